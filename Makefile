@@ -1,0 +1,41 @@
+# softrom — every target sets up its own virtual environment first.
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+CONFIG ?= diamond
+STORE  ?= artifacts
+OUT    ?= out
+
+.PHONY: install test demo bench paper lint clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e ".[test]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+demo: $(STAMP)
+	$(BIN)/softrom run --config $(CONFIG) --store $(STORE)
+	$(BIN)/softrom compare --config $(CONFIG) --store $(STORE) --task figure8 --out $(OUT)/$(CONFIG)
+
+paper: $(STAMP)
+	$(BIN)/softrom run --config diamond-paper --store $(STORE) --jobs 2
+	$(BIN)/softrom compare --config diamond-paper --store $(STORE) --task figure8 --out $(OUT)/diamond-paper
+
+bench: $(STAMP)
+	$(BIN)/softrom bench fem --json
+	$(BIN)/softrom bench pipeline --config $(CONFIG) --json
+	$(BIN)/softrom bench control --config $(CONFIG) --json
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache $(OUT) *.egg-info
+	find . -name __pycache__ -type d -prune -exec rm -rf {} +

@@ -1,0 +1,65 @@
+"""Options shared by every ``softrom`` command that works on a config and a store."""
+
+from __future__ import annotations
+
+import functools
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import click
+
+#: Exit codes of every softrom command.
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class Options:
+    """What the common options of a command resolved to."""
+
+    config: str
+    mesh: Path | None
+    store: Path
+    jobs: int
+    backend: str
+    scheduler: str | None
+    json: bool
+    quiet: bool
+
+    @property
+    def progress(self) -> bool:
+        """Show progress bars: not asked to be quiet and writing to a terminal."""
+        return not self.quiet and not self.json and sys.stderr.isatty()
+
+
+def common_options(func: Callable[..., Any]) -> Callable[..., Any]:
+    """Add ``--config --mesh --store --jobs --backend --scheduler --json --quiet``.
+
+    The wrapped command receives one keyword argument ``opts`` (:class:`Options`).
+    """
+
+    @click.option("--config", "config", default="diamond", show_default=True,
+                  help="Built-in config name (e.g. diamond, diamond-paper) or a TOML path.")
+    @click.option("--mesh", type=click.Path(path_type=Path), default=None,
+                  help="Mesh file for configs that need one (overrides robot.mesh).")
+    @click.option("--store", type=click.Path(path_type=Path), default=Path("artifacts"),
+                  show_default=True, help="Artifact store directory.")
+    @click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True,
+                  help="Parallel worker processes.")
+    @click.option("--backend", type=click.Choice(["loky", "dask"]), default="loky",
+                  show_default=True, help="Parallel backend for independent tasks.")
+    @click.option("--scheduler", default=None,
+                  help="Dask scheduler address (with --backend dask); default: a local cluster.")
+    @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+    @click.option("--quiet", is_flag=True, help="No progress bars.")
+    @functools.wraps(func)
+    def wrapper(*args: Any, config: str, mesh: Path | None, store: Path, jobs: int,
+                backend: str, scheduler: str | None, as_json: bool, quiet: bool,
+                **kwargs: Any) -> Any:
+        opts = Options(config=config, mesh=mesh, store=store, jobs=jobs, backend=backend,
+                       scheduler=scheduler, json=as_json, quiet=quiet)
+        return func(*args, opts=opts, **kwargs)
+
+    return wrapper
