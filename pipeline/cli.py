@@ -1,7 +1,6 @@
 """The ``softrom`` command line."""
 
 import click
-
 from softrom.pipeline import __version__
 
 
