@@ -1,0 +1,196 @@
+"""Tetrahedral mesh input, validation and placement (fem.md §1).
+
+Points are read as float32 and then used as float64, as SOFA does: the rounding changes the
+trajectories at the 1e-6 mm level, far above the round-off of the step itself.
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+from softrom.fem.errors import MeshError
+
+#: A tet whose |volume| is below this fraction of (mean edge length)³ counts as degenerate.
+DEGENERATE_VOLUME_FRACTION = 1e-10
+
+
+def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read the tetrahedra of any meshio-readable file.
+
+    Parameters
+    ----------
+    path
+        Mesh file (.vtu, legacy .vtk, .msh, ...).
+
+    Returns
+    -------
+    points : ndarray, shape (N, 3), float64
+        Node coordinates in the file's units (mm), rounded to float32 first.
+    tets : ndarray, shape (E, 4), int64
+        Node indices of every tetrahedron, node order as stored in the file.
+
+    Raises
+    ------
+    MeshError
+        If the file is missing, unreadable or holds no tetrahedra.
+    """
+    import meshio
+
+    path = Path(path)
+    if not path.is_file():
+        raise MeshError("mesh file does not exist", str(path))
+    try:
+        mesh = meshio.read(path)
+    except Exception as exc:  # meshio raises many unrelated types for unreadable files
+        raise MeshError(f"cannot read mesh: {exc}", str(path)) from exc
+    blocks = [np.asarray(c.data) for c in mesh.cells if c.type == "tetra"]
+    if not blocks:
+        kinds = sorted({c.type for c in mesh.cells}) or ["none"]
+        raise MeshError(f"mesh has no tetrahedra (cell types: {', '.join(kinds)})", str(path))
+    tets = np.concatenate(blocks).astype(np.int64)
+    points = np.asarray(mesh.points)
+    if points.ndim != 2 or points.shape[1] not in (2, 3):
+        raise MeshError(f"points must have shape (N, 3), got {points.shape}", str(path))
+    if points.shape[1] == 2:
+        raise MeshError("mesh is two-dimensional; a tetrahedral robot needs 3-D points", str(path))
+    points = points.astype(np.float32).astype(np.float64)
+    return points, tets
+
+
+def check_mesh(points: np.ndarray, tets: np.ndarray, source: str | None = None,
+               drop_unused: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Validate a tetrahedral mesh and return it as contiguous float64/int64 arrays.
+
+    Parameters
+    ----------
+    points : ndarray, shape (N, 3)
+        Node coordinates, mm.
+    tets : ndarray, shape (E, 4)
+        Node indices of every tetrahedron.
+    source
+        Where the mesh came from (file name), used in error messages.
+    drop_unused
+        Nodes used by no tet are an error unless this is set; then they are dropped with a
+        warning and the remaining nodes renumbered in their original order.
+
+    Returns
+    -------
+    points : ndarray, shape (N', 3), float64
+    tets : ndarray, shape (E, 4), int64
+
+    Raises
+    ------
+    MeshError
+        No tetrahedra, NaN/Inf coordinates, node index out of range, repeated node in a tet,
+        inverted or zero-volume tet, unused nodes (unless ``drop_unused``).
+    """
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    tets = np.asarray(tets)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise MeshError(f"points must have shape (N, 3), got {points.shape}", source)
+    if tets.ndim != 2 or tets.shape[1] != 4:
+        raise MeshError(f"tets must have shape (E, 4), got {tets.shape}", source)
+    if len(tets) == 0:
+        raise MeshError("mesh has no tetrahedra", source)
+    if not np.issubdtype(tets.dtype, np.integer):
+        raise MeshError(f"tet node indices must be integers, got {tets.dtype}", source)
+    tets = np.ascontiguousarray(tets, dtype=np.int64)
+    bad = np.flatnonzero(~np.isfinite(points).all(axis=1))
+    if bad.size:
+        raise MeshError(f"node {bad[0]} has non-finite coordinates {points[bad[0]].tolist()}"
+                        f" ({bad.size} such nodes)", source)
+    n = len(points)
+    out = np.flatnonzero(((tets < 0) | (tets >= n)).any(axis=1))
+    if out.size:
+        raise MeshError(f"tet {out[0]} uses node indices {tets[out[0]].tolist()} outside "
+                        f"0..{n - 1} ({out.size} such tets)", source)
+    srt = np.sort(tets, axis=1)
+    rep = np.flatnonzero((srt[:, 1:] == srt[:, :-1]).any(axis=1))
+    if rep.size:
+        raise MeshError(f"tet {rep[0]} repeats a node: {tets[rep[0]].tolist()}", source)
+    volume = signed_volumes(points, tets)
+    edges = points[tets[:, [1, 2, 3, 2, 3, 3]]] - points[tets[:, [0, 0, 0, 1, 1, 2]]]
+    scale = np.linalg.norm(edges, axis=2).mean()
+    tiny = np.flatnonzero(np.abs(volume) <= DEGENERATE_VOLUME_FRACTION * scale**3)
+    if tiny.size:
+        raise MeshError(f"tet {tiny[0]} (nodes {tets[tiny[0]].tolist()}) has zero volume "
+                        f"{volume[tiny[0]]:.3e} mm^3 ({tiny.size} such tets)", source)
+    neg = np.flatnonzero(volume < 0)
+    if neg.size:
+        raise MeshError(f"tet {neg[0]} (nodes {tets[neg[0]].tolist()}) is inverted: signed "
+                        f"volume {volume[neg[0]]:.3e} mm^3 ({neg.size} such tets)", source)
+    used = np.zeros(n, dtype=bool)
+    used[tets.ravel()] = True
+    unused = np.flatnonzero(~used)
+    if unused.size:
+        listed = ", ".join(map(str, unused[:10])) + (", ..." if unused.size > 10 else "")
+        if not drop_unused:
+            raise MeshError(f"{unused.size} nodes are used by no tet: {listed} "
+                            "(set robot.drop_unused_nodes = true to drop them)", source)
+        warnings.warn(f"{source or 'mesh'}: dropping {unused.size} nodes used by no tet: "
+                      f"{listed}; node indices refer to the remaining nodes", stacklevel=2)
+        new_index = np.cumsum(used) - 1
+        points = points[used]
+        tets = new_index[tets]
+    return points, tets
+
+
+def signed_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """Signed volume of every tet, (x_b − x_a)·((x_c − x_a) × (x_d − x_a)) / 6.
+
+    Parameters
+    ----------
+    points : ndarray, shape (N, 3)
+    tets : ndarray, shape (E, 4)
+
+    Returns
+    -------
+    ndarray, shape (E,)
+        Volumes in mm³, positive for the right-handed node order.
+    """
+    p = points[tets]
+    e1, e2, e3 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
+    return np.einsum("ij,ij->i", e1, np.cross(e2, e3)) / 6.0
+
+
+def rotation_matrix(rotation_deg: np.ndarray) -> np.ndarray:
+    """Rotation from Euler angles: about x, then y, then z (fixed axes), R = Rz Ry Rx.
+
+    Parameters
+    ----------
+    rotation_deg : array_like, shape (3,)
+        Angles about x, y, z in degrees.
+
+    Returns
+    -------
+    ndarray, shape (3, 3)
+    """
+    ax, ay, az = np.deg2rad(np.asarray(rotation_deg, dtype=np.float64))
+    cx, sx, cy, sy, cz, sz = np.cos(ax), np.sin(ax), np.cos(ay), np.sin(ay), np.cos(az), np.sin(az)
+    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    r = rz @ ry @ rx
+    # cos(90°) is 6e-17, not 0: snapping keeps a quarter turn an exact permutation, as in
+    # SOFA's placement of the Diamond.
+    r[np.abs(r) < 1e-15] = 0.0
+    return r
+
+
+def place(points: np.ndarray, rotation_deg: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """Place raw mesh points in the scene: rotate (see :func:`rotation_matrix`), then translate.
+
+    Parameters
+    ----------
+    points : ndarray, shape (N, 3)
+    rotation_deg : array_like, shape (3,)
+    translation : array_like, shape (3,), mm
+
+    Returns
+    -------
+    ndarray, shape (N, 3), float64
+    """
+    r = rotation_matrix(rotation_deg)
+    return points @ r.T + np.asarray(translation, dtype=np.float64)

@@ -1,0 +1,436 @@
+"""The full-order model: linearised backward Euler on the corotational FEM (fem.md §3–§7)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+from softrom.fem.errors import SimulationDiverged
+from softrom.fem.kernels import corotational, element_stiffness, rest_frames
+from softrom.fem.robot import Robot
+from softrom.fem.solver import StepSolver
+
+
+@dataclass(frozen=True)
+class Linearization:
+    """First-order model M v̇ = f(q) − D v + H(q) u at a state q (fem.md §7).
+
+    Attributes
+    ----------
+    f : ndarray, shape (3N,)
+        Elastic + gravity + base-spring force, mN (no damping, no cables).
+    K : scipy.sparse.csr_matrix, shape (3N, 3N)
+        Corotational tangent Σ R̂ K_e R̂ᵀ plus base springs, mN/mm.
+    D : scipy.sparse.csr_matrix, shape (3N, 3N)
+        Rayleigh damping α M + β K, mN·s/mm.
+    H : ndarray, shape (3N, m)
+        Cable input matrix: force per mN of tension.
+    M : scipy.sparse.csr_matrix, shape (3N, 3N)
+        Lumped mass, kg (diagonal).
+    """
+
+    f: np.ndarray
+    K: sp.csr_matrix
+    D: sp.csr_matrix
+    H: np.ndarray
+    M: sp.csr_matrix
+
+
+def _csr_pattern(tets: np.ndarray, n_nodes: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Scalar CSR pattern of the node-coupling graph and the element scatter map.
+
+    Returns
+    -------
+    indptr : (3N + 1,) int32, indices : (nnz,) int32 — sorted columns per row
+    scatter : (E, 144) int64 — CSR position of entry (r, c) of each element's 12×12 block
+    """
+    e = len(tets)
+    dof = (3 * tets[:, :, None] + np.arange(3)).reshape(e, 12)       # (E, 12)
+    rows = np.repeat(dof, 12, axis=1).ravel()
+    cols = np.tile(dof, (1, 12)).ravel()
+    n = 3 * n_nodes
+    diag = np.arange(n)
+    keys = np.unique(np.concatenate([rows * n + cols, diag * n + diag]))
+    indptr = np.searchsorted(keys // n, np.arange(n + 1)).astype(np.int32)
+    indices = (keys % n).astype(np.int32)
+    scatter = np.searchsorted(keys, rows * n + cols).reshape(e, 144)
+    return indptr, indices, scatter
+
+
+class FEM:
+    """Corotational linear-tetrahedron FEM of a cable-driven robot, SOFA's scene exactly.
+
+    Parameters
+    ----------
+    robot
+        The robot (see :func:`softrom.fem.load_robot`).
+    solver
+        ``"reuse"`` (default): a sparse LU factorisation of an earlier step matrix used as the
+        preconditioner of conjugate gradients, refactorised when convergence slows; every
+        solve is checked to be within ``solve_tolerance`` of the direct solution.
+        ``"direct"``: a fresh LU factorisation of every step matrix.
+    solve_tolerance
+        Relative accuracy of every step solve, ‖Δv − Δv_direct‖ / ‖Δv_direct‖ (reuse solver).
+    divergence_mm
+        A step whose largest node displacement from rest exceeds this bound (mm) raises
+        :class:`SimulationDiverged`; default 10× the diagonal of the robot's bounding box.
+
+    Attributes
+    ----------
+    n_nodes, n_dof, n_inputs : int
+        N, 3N and the number of cables m.
+    dt : float
+        Time step, s.
+    X0 : ndarray, shape (3N,)
+        Rest positions, mm, node-major.
+    mass : float
+        Lumped mass of each node, kg.
+    """
+
+    def __init__(self, robot: Robot, *, solver: str = "reuse", solve_tolerance: float = 1e-10,
+                 divergence_mm: float | None = None) -> None:
+        if solver not in ("reuse", "direct"):
+            raise ValueError(f"solver must be 'reuse' or 'direct', got {solver!r}")
+        self.robot = robot
+        self._options = {"solver": solver, "solve_tolerance": solve_tolerance,
+                         "divergence_mm": divergence_mm}
+        pts = np.ascontiguousarray(robot.points, dtype=np.float64)
+        tets = np.ascontiguousarray(robot.tets, dtype=np.int64)
+        self.n_nodes = len(pts)
+        self.n_dof = 3 * self.n_nodes
+        self.n_inputs = len(robot.cables)
+        self.dt = float(robot.dt)
+        self.X0 = pts.ravel().copy()
+        self.X0.setflags(write=False)
+        self.mass = robot.total_mass / self.n_nodes
+        self._tets = tets
+        self._points = pts
+
+        k0, _ = element_stiffness(pts, tets, robot.young_modulus, robot.poisson_ratio)
+        r0 = rest_frames(pts, tets)                                   # (E, 3, 3)
+        # K_loc = R̂0ᵀ K0 R̂0 blockwise, rest positions in the rest frame: R0ᵀ X0_j
+        k4 = k0.reshape(-1, 4, 3, 4, 3)
+        self._k_local = np.ascontiguousarray(
+            np.einsum("emi,eambn,enk->eaibk", r0, k4, r0).reshape(-1, 12, 12))
+        self._p_local = np.ascontiguousarray(np.einsum("eki,ejk->eji", r0, pts[tets]))
+        self._indptr, self._indices, self._scatter = _csr_pattern(tets, self.n_nodes)
+        nnz = len(self._indices)
+        rows = np.repeat(np.arange(self.n_dof), np.diff(self._indptr))
+        self._diag = np.flatnonzero(rows == self._indices)
+
+        fixed_dof = (3 * robot.fixed_nodes[:, None] + np.arange(3)).ravel()
+        self._fixed_dof = fixed_dof
+        self._fixed_diag = self._diag[fixed_dof]
+        self._ks = robot.fixed_stiffness
+        self._gravity_force = np.tile(self.mass * robot.gravity, self.n_nodes)
+
+        m = self.n_inputs
+        self._cable_nodes = np.array([c.nodes for c in robot.cables], dtype=np.int64)  # (m,4)
+        self._cable_weights = np.array([c.weights for c in robot.cables])             # (m,4)
+        self._pull = np.array([c.pull_point for c in robot.cables]).reshape(m, 3)
+
+        h, a, b = self.dt, robot.rayleigh_mass, robot.rayleigh_stiffness
+        self._c_mass = (1.0 + h * a) * self.mass
+        self._c_stiff = h * (h + b)
+        self._f = np.empty(self.n_dof)
+        self._kdata = np.empty(nnz)
+        self._adata = np.empty(nnz)
+        self._K = sp.csr_matrix((self._kdata, self._indices, self._indptr),
+                                shape=(self.n_dof, self.n_dof))
+        self._solver = StepSolver(self._indptr, self._indices, mode=solver,
+                                  tolerance=solve_tolerance)
+        extent = np.linalg.norm(pts.max(axis=0) - pts.min(axis=0))
+        self.divergence_mm = float(divergence_mm) if divergence_mm else 10.0 * extent
+        self.timings = {"forces": 0.0, "assembly": 0.0, "solve": 0.0}
+
+    # ------------------------------------------------------------------ pickling
+    def __getstate__(self) -> dict[str, Any]:
+        # Rebuilding from the robot is ~0.1 s and avoids shipping factorisations to workers.
+        return {"robot": self.robot, "options": self._options}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(state["robot"], **state["options"])
+
+    # ------------------------------------------------------------------ physics
+    def _forces(self, q: np.ndarray, with_tangent: bool) -> np.ndarray:
+        """f(q) into self._f (and K(q) into self._kdata)."""
+        x = q.reshape(-1, 3)
+        corotational(x, self._tets, self._k_local, self._p_local, self._scatter, self._f,
+                     self._kdata, with_tangent)
+        f = self._f
+        f += self._gravity_force
+        fd = self._fixed_dof
+        f[fd] -= self._ks * (q[fd] - self.X0[fd])
+        if with_tangent:
+            self._kdata[self._fixed_diag] += self._ks
+        return f
+
+    def _cable_directions(self, q: np.ndarray) -> np.ndarray:
+        """Unit directions (m, 3) from each current attachment point towards its pull point."""
+        x = q.reshape(-1, 3)
+        p = np.einsum("kj,kjd->kd", self._cable_weights, x[self._cable_nodes])
+        d = self._pull - p
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    def cable_force(self, q: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """H(q) max(u, 0): nodal force of the cable tensions u (m,) mN, shape (3N,)."""
+        d = self._cable_directions(q)
+        up = np.maximum(np.asarray(u, dtype=np.float64), 0.0)
+        out = np.zeros((self.n_nodes, 3))
+        np.add.at(out, self._cable_nodes.ravel(),
+                  ((self._cable_weights * up[:, None])[:, :, None] * d[:, None, :]).reshape(-1, 3))
+        return out.ravel()
+
+    def input_matrix(self, q: np.ndarray) -> np.ndarray:
+        """H(q), shape (3N, m): column k is the nodal force of 1 mN tension in cable k."""
+        d = self._cable_directions(q)
+        H = np.zeros((self.n_nodes, 3, self.n_inputs))
+        for k in range(self.n_inputs):
+            for j in range(4):
+                H[self._cable_nodes[k, j], :, k] += self._cable_weights[k, j] * d[k]
+        return H.reshape(self.n_dof, self.n_inputs)
+
+    def _check_input(self, u: Any, where: str) -> np.ndarray:
+        u = np.asarray(u, dtype=np.float64)
+        if u.shape != (self.n_inputs,):
+            raise ValueError(f"{where}: u must have shape ({self.n_inputs},), got {u.shape}")
+        return u
+
+    def _check_state(self, q: Any, name: str) -> np.ndarray:
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != (self.n_dof,):
+            raise ValueError(f"{name} must have shape ({self.n_dof},), got {q.shape}")
+        return q
+
+    def _step(self, q: np.ndarray, v: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        import time
+
+        t0 = time.perf_counter()
+        f = self._forces(q, with_tangent=True)
+        t1 = time.perf_counter()
+        h = self.dt
+        alpha = self.robot.rayleigh_mass
+        beta = self.robot.rayleigh_stiffness
+        adata = self._adata
+        np.multiply(self._kdata, self._c_stiff, out=adata)
+        adata[self._diag] += self._c_mass
+        b = f - (alpha * self.mass) * v - (h + beta) * (self._K @ v) + self.cable_force(q, u)
+        b *= h
+        t2 = time.perf_counter()
+        dv = self._solver.solve(adata, b)
+        t3 = time.perf_counter()
+        tm = self.timings
+        tm["forces"] += t1 - t0
+        tm["assembly"] += t2 - t1
+        tm["solve"] += t3 - t2
+        v_next = v + dv
+        return q + h * v_next, v_next
+
+    def step(self, q: np.ndarray, v: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One linearised backward-Euler step (fem.md §6).
+
+        Parameters
+        ----------
+        q, v : ndarray, shape (3N,)
+            Positions (mm) and velocities (mm/s) at the start of the step, node-major.
+        u : ndarray, shape (m,)
+            Cable tensions during the step, mN (negative values act as 0).
+
+        Returns
+        -------
+        q_next, v_next : ndarray, shape (3N,)
+
+        Raises
+        ------
+        SimulationDiverged
+            The new state has NaN/Inf or a displacement beyond ``divergence_mm``
+            (step 0, time 0; :meth:`simulate` reports the real step index).
+        """
+        q = self._check_state(q, "q")
+        v = self._check_state(v, "v")
+        u = self._check_input(u, "step")
+        q1, v1 = self._step(q, v, u)
+        reason = self._diverged(q1, v1)
+        if reason:
+            raise SimulationDiverged(0, 0.0, reason)
+        return q1, v1
+
+    def _diverged(self, q: np.ndarray, v: np.ndarray) -> str | None:
+        s = float(np.dot(q, q) + np.dot(v, v))
+        if not np.isfinite(s):
+            return "non-finite position or velocity"
+        disp = np.abs(q - self.X0).max()
+        if disp > self.divergence_mm:
+            node = int(np.argmax(np.abs(q - self.X0))) // 3
+            return (f"node {node} moved {disp:.4g} mm from rest, beyond the divergence bound "
+                    f"{self.divergence_mm:.4g} mm")
+        return None
+
+    def simulate(self, u: np.ndarray, q0: np.ndarray | None = None, v0: np.ndarray | None = None,
+                 *, nodes: np.ndarray | None = None,
+                 callback: Callable[[int, np.ndarray, np.ndarray], Any] | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """Simulate a sequence of cable tensions.
+
+        Parameters
+        ----------
+        u : ndarray, shape (T, m)
+            Tension during each step, mN.
+        q0, v0 : ndarray, shape (3N,), optional
+            Initial state; default the rest positions X0 and zero velocity.
+        nodes : array_like of int, shape (k,), optional
+            Record only these nodes.
+        callback : callable, optional
+            Called as ``callback(k, q_k, v_k)`` for every recorded state k = 0..T (the arrays
+            are the model's own; copy them to keep them).
+
+        Returns
+        -------
+        Q, V : ndarray
+            Positions (mm) and velocities (mm/s), shape (T+1, 3N), or (T+1, k, 3) with
+            ``nodes``.
+
+        Raises
+        ------
+        SimulationDiverged
+            With the index and start time of the failing step.
+        """
+        u = np.asarray(u, dtype=np.float64)
+        if u.ndim != 2 or u.shape[1] != self.n_inputs:
+            raise ValueError(f"u must have shape (T, {self.n_inputs}), got {u.shape}")
+        bad = np.argwhere(~np.isfinite(u))
+        if bad.size:
+            raise ValueError(f"u[{bad[0, 0]}, {bad[0, 1]}] is not finite ({u[tuple(bad[0])]})")
+        q = self.X0.copy() if q0 is None else self._check_state(q0, "q0").copy()
+        v = np.zeros(self.n_dof) if v0 is None else self._check_state(v0, "v0").copy()
+        T = len(u)
+        if nodes is None:
+            Q = np.empty((T + 1, self.n_dof))
+            V = np.empty((T + 1, self.n_dof))
+
+            def record(k: int, q: np.ndarray, v: np.ndarray) -> None:
+                Q[k] = q
+                V[k] = v
+        else:
+            nodes = np.asarray(nodes, dtype=np.int64).ravel()
+            out = nodes[(nodes < 0) | (nodes >= self.n_nodes)]
+            if out.size:
+                raise ValueError(f"nodes: index {out[0]} out of range 0..{self.n_nodes - 1}")
+            Q = np.empty((T + 1, len(nodes), 3))
+            V = np.empty((T + 1, len(nodes), 3))
+
+            def record(k: int, q: np.ndarray, v: np.ndarray) -> None:
+                Q[k] = q.reshape(-1, 3)[nodes]
+                V[k] = v.reshape(-1, 3)[nodes]
+
+        record(0, q, v)
+        if callback is not None:
+            callback(0, q, v)
+        for k in range(T):
+            q, v = self._step(q, v, u[k])
+            reason = self._diverged(q, v)
+            if reason:
+                raise SimulationDiverged(k, k * self.dt, reason)
+            record(k + 1, q, v)
+            if callback is not None:
+                callback(k + 1, q, v)
+        return Q, V
+
+    def forces(self, q: np.ndarray) -> np.ndarray:
+        """f(q): elastic + gravity + base-spring force, shape (3N,), mN (a copy)."""
+        return self._forces(self._check_state(q, "q"), with_tangent=False).copy()
+
+    def stiffness(self, q: np.ndarray) -> sp.csr_matrix:
+        """K(q) = Σ_e R̂ K_e R̂ᵀ + base springs, (3N, 3N) csr, mN/mm (a copy)."""
+        self._forces(self._check_state(q, "q"), with_tangent=True)
+        return sp.csr_matrix((self._kdata.copy(), self._indices.copy(), self._indptr.copy()),
+                             shape=(self.n_dof, self.n_dof))
+
+    def mass_matrix(self) -> sp.csr_matrix:
+        """Lumped mass M, (3N, 3N) diagonal csr, kg."""
+        return sp.identity(self.n_dof, format="csr") * self.mass
+
+    def linearize(self, q: np.ndarray) -> Linearization:
+        """f, K, D, H and M at positions q (fem.md §7).
+
+        Parameters
+        ----------
+        q : ndarray, shape (3N,)
+            Positions, mm.
+
+        Returns
+        -------
+        Linearization
+        """
+        q = self._check_state(q, "q")
+        f = self._forces(q, with_tangent=True).copy()
+        K = sp.csr_matrix((self._kdata.copy(), self._indices.copy(), self._indptr.copy()),
+                          shape=(self.n_dof, self.n_dof))
+        M = self.mass_matrix()
+        D = (self.robot.rayleigh_mass * M + self.robot.rayleigh_stiffness * K).tocsr()
+        return Linearization(f=f, K=K, D=D, H=self.input_matrix(q), M=M)
+
+    def static_equilibrium(self, u: np.ndarray | None = None, q0: np.ndarray | None = None, *,
+                           tol: float = 1e-10, max_iter: int = 100) -> np.ndarray:
+        """Positions q with f(q) + H(q) max(u, 0) = 0, by Newton with a backtracking line search.
+
+        The Newton matrix is the corotational tangent K(q) (no rotation-derivative term), so
+        convergence is linear with a small rate rather than quadratic.
+
+        Parameters
+        ----------
+        u : ndarray, shape (m,), optional
+            Cable tensions, mN; default none.
+        q0 : ndarray, shape (3N,), optional
+            Start, default X0.
+        tol
+            Stop when ‖f‖ ≤ tol · ‖m g‖ (total gravity force on the robot, or 1 mN without
+            gravity).
+        max_iter
+            Newton iterations before giving up.
+
+        Returns
+        -------
+        q : ndarray, shape (3N,)
+
+        Raises
+        ------
+        RuntimeError
+            No convergence within ``max_iter`` iterations.
+        """
+        from scipy.sparse.linalg import splu
+
+        u = np.zeros(self.n_inputs) if u is None else self._check_input(u, "static_equilibrium")
+        q = self.X0.copy() if q0 is None else self._check_state(q0, "q0").copy()
+        scale = max(np.linalg.norm(self._gravity_force), 1.0)
+
+        def residual(q: np.ndarray, tangent: bool) -> np.ndarray:
+            return self._forces(q, tangent) + self.cable_force(q, u)
+
+        r = residual(q, True)
+        rn = np.linalg.norm(r)
+        for _ in range(max_iter):
+            if rn <= tol * scale:
+                return q
+            K = sp.csr_matrix((self._kdata, self._indices, self._indptr),
+                              shape=(self.n_dof, self.n_dof)).tocsc()
+            dq = splu(K, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                      options={"SymmetricMode": True}).solve(r)
+            step = 1.0
+            while True:
+                q_try = q + step * dq
+                r_try = residual(q_try, False)
+                rn_try = np.linalg.norm(r_try)
+                if np.isfinite(rn_try) and rn_try < rn or step < 1e-4:
+                    break
+                step *= 0.5
+            q = q_try
+            r = residual(q, True)
+            rn = np.linalg.norm(r)
+        if rn <= tol * scale:
+            return q
+        raise RuntimeError(f"static equilibrium: no convergence in {max_iter} Newton iterations "
+                           f"(|f| = {rn:.3e} mN)")

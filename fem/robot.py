@@ -1,0 +1,420 @@
+"""The robot description: placed mesh, material, mass, fixed base, cables, sensors.
+
+:func:`load_robot` turns a ``[robot]`` TOML table into a validated, immutable :class:`Robot`.
+Every bad value raises :class:`~softrom.fem.errors.RobotConfigError` naming its key path.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from softrom.fem.errors import MeshError, RobotConfigError
+from softrom.fem.mesh import check_mesh, place, read_mesh
+
+#: Keys of the ``[robot]`` table and their defaults (``None``: required unless a generator
+#: provides it). ``mesh`` / ``generator``: exactly one of them.
+ROBOT_DEFAULTS: dict[str, Any] = {
+    "name": None,
+    "mesh": None,
+    "generator": None,
+    "generator_options": {},
+    "drop_unused_nodes": False,
+    "rotation_deg": [0.0, 0.0, 0.0],
+    "translation": [0.0, 0.0, 0.0],
+    "young_modulus": None,
+    "poisson_ratio": None,
+    "total_mass": None,
+    "rayleigh_mass": 0.0,
+    "rayleigh_stiffness": 0.0,
+    "gravity": [0.0, 0.0, -9810.0],
+    "dt": None,
+    "fixed_box": None,
+    "fixed_stiffness": 1e12,
+    "cables": None,
+    "cable_max_distance": 10.0,
+    "end_effector": None,
+    "measured_nodes": [],
+}
+
+#: Keys of one ``[[robot.cables]]`` entry (``None``: required).
+CABLE_DEFAULTS: dict[str, Any] = {
+    "name": None, "attachment": None, "pull_point": None, "max_tension": None,
+}
+
+_ENV = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
+
+
+@dataclass(frozen=True, eq=False)
+class Cable:
+    """One cable: a force of tension u (mN) at a point tied to the mesh, towards a fixed point.
+
+    Attributes
+    ----------
+    name : str
+    attachment : ndarray, shape (3,)
+        Attachment point at rest, mm (scene coordinates).
+    pull_point : ndarray, shape (3,)
+        Fixed point the cable pulls towards, mm.
+    max_tension : float
+        Largest tension the actuator gives, mN (a bound for planners; the plant does not clip).
+    tet : int
+        Tet the attachment is tied to.
+    nodes : ndarray, shape (4,), int64
+        Nodes of that tet.
+    weights : ndarray, shape (4,)
+        Barycentric weights of the attachment in that tet at rest (may be negative when the
+        point lies outside the mesh); they sum to 1.
+    """
+
+    name: str
+    attachment: np.ndarray
+    pull_point: np.ndarray
+    max_tension: float
+    tet: int
+    nodes: np.ndarray
+    weights: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class Robot:
+    """A validated robot, everything in scene coordinates and SI-mm units.
+
+    Attributes
+    ----------
+    name : str
+    points : ndarray, shape (N, 3)
+        Placed rest positions, mm.
+    tets : ndarray, shape (E, 4), int64
+    young_modulus : float
+        kPa.
+    poisson_ratio : float
+    total_mass : float
+        kg, lumped equally on all N nodes.
+    rayleigh_mass, rayleigh_stiffness : float
+        Rayleigh damping D = α M + β K (α in 1/s, β in s).
+    dt : float
+        Time step, s.
+    gravity : ndarray, shape (3,)
+        mm/s².
+    fixed_nodes : ndarray, shape (k,), int64
+        Nodes held by the base springs.
+    fixed_stiffness : float
+        Base spring stiffness, mN/mm.
+    end_effector : int
+    measured_nodes : ndarray, shape (k,), int64
+    cables : tuple of Cable
+    source : str
+        Mesh file or generator the geometry came from.
+    """
+
+    name: str
+    points: np.ndarray
+    tets: np.ndarray
+    young_modulus: float
+    poisson_ratio: float
+    total_mass: float
+    rayleigh_mass: float
+    rayleigh_stiffness: float
+    dt: float
+    gravity: np.ndarray
+    fixed_nodes: np.ndarray
+    fixed_stiffness: float
+    end_effector: int
+    measured_nodes: np.ndarray
+    cables: tuple[Cable, ...]
+    source: str = ""
+    digest: str = field(init=False)
+
+    def __post_init__(self) -> None:
+        for arr in (self.points, self.tets, self.gravity, self.fixed_nodes, self.measured_nodes):
+            arr.setflags(write=False)
+        object.__setattr__(self, "digest", self._compute_digest())
+
+    @property
+    def n_nodes(self) -> int:
+        """Number of nodes N."""
+        return len(self.points)
+
+    def _compute_digest(self) -> str:
+        h = hashlib.sha256()
+        h.update(np.ascontiguousarray(self.points, dtype="<f8").tobytes())
+        h.update(np.ascontiguousarray(self.tets, dtype="<i8").tobytes())
+        h.update(np.ascontiguousarray(self.fixed_nodes, dtype="<i8").tobytes())
+        params = {
+            "young_modulus": self.young_modulus, "poisson_ratio": self.poisson_ratio,
+            "total_mass": self.total_mass, "rayleigh_mass": self.rayleigh_mass,
+            "rayleigh_stiffness": self.rayleigh_stiffness, "dt": self.dt,
+            "gravity": self.gravity.tolist(), "fixed_stiffness": self.fixed_stiffness,
+            "end_effector": self.end_effector, "measured_nodes": self.measured_nodes.tolist(),
+            "cables": [{"name": c.name, "attachment": c.attachment.tolist(),
+                        "pull_point": c.pull_point.tolist(), "max_tension": c.max_tension,
+                        "tet": c.tet, "weights": c.weights.tolist()} for c in self.cables],
+        }
+        h.update(json.dumps(params, sort_keys=True, separators=(",", ":")).encode())
+        return h.hexdigest()
+
+
+# ----------------------------------------------------------------------------- parsing
+
+def _number(table: Mapping[str, Any], key: str, path: str, *, positive: bool = False,
+            nonnegative: bool = False) -> float:
+    value = table[key]
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise RobotConfigError(f"{path}.{key}", f"must be a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise RobotConfigError(f"{path}.{key}", f"must be finite, got {value}")
+    if positive and value <= 0:
+        raise RobotConfigError(f"{path}.{key}", f"must be > 0, got {value:g}")
+    if nonnegative and value < 0:
+        raise RobotConfigError(f"{path}.{key}", f"must be >= 0, got {value:g}")
+    return value
+
+
+def _vector(value: Any, key: str, length: int) -> np.ndarray:
+    if (not isinstance(value, list | tuple | np.ndarray) or len(value) != length
+            or any(isinstance(v, bool) or not isinstance(v, int | float | np.number)
+                   for v in value)):
+        raise RobotConfigError(key, f"must be a list of {length} numbers, got {value!r}")
+    arr = np.asarray(value, dtype=np.float64)
+    if not np.isfinite(arr).all():
+        raise RobotConfigError(key, f"must be finite, got {value!r}")
+    return arr
+
+
+def _index(value: Any, key: str, n: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise RobotConfigError(key, f"must be a node index (integer), got {value!r}")
+    if not 0 <= value < n:
+        raise RobotConfigError(key, f"node index {value} out of range 0..{n - 1}")
+    return int(value)
+
+
+def _expand_mesh_path(value: str, base_dir: Path) -> Path:
+    """Expand ``${VAR}`` / ``${VAR:-fallback}`` and resolve against ``base_dir``."""
+
+    def sub(match: re.Match[str]) -> str:
+        var, fallback = match.group(1), match.group(2)
+        env = os.environ.get(var)
+        if env:
+            return env
+        if fallback is not None and (base_dir / fallback).exists():
+            return str((base_dir / fallback).resolve())
+        hint = f" and the fallback {fallback!r} does not exist" if fallback is not None else ""
+        raise RobotConfigError("robot.mesh", f"environment variable {var} is not set{hint}; "
+                               f"pass --mesh PATH or set {var} to the mesh file")
+
+    expanded = _ENV.sub(sub, value)
+    path = Path(expanded).expanduser()
+    return path if path.is_absolute() else base_dir / path
+
+
+def _attach(points: np.ndarray, tets: np.ndarray, p: np.ndarray) -> tuple[int, np.ndarray]:
+    """Tet and barycentric weights tying point p to the mesh, as SOFA chooses them.
+
+    The first tet containing p (all weights >= −1e-12), else the tet whose centroid is nearest.
+    """
+    x = points[tets]                                     # (E, 4, 3)
+    d = np.stack([x[:, 1] - x[:, 0], x[:, 2] - x[:, 0], x[:, 3] - x[:, 0]], axis=2)
+    lam = np.linalg.solve(d, (p - x[:, 0])[:, :, None])[:, :, 0]   # (E, 3)
+    w = np.column_stack([1.0 - lam.sum(axis=1), lam])
+    inside = np.flatnonzero((w >= -1e-12).all(axis=1))
+    if inside.size:
+        e = int(inside[0])
+    else:
+        e = int(np.argmin(np.linalg.norm(x.mean(axis=1) - p, axis=1)))
+    return e, w[e]
+
+
+def _cables(raw: Any, points: np.ndarray, tets: np.ndarray, max_distance: float
+            ) -> tuple[Cable, ...]:
+    if not isinstance(raw, list | tuple):
+        raise RobotConfigError("robot.cables", f"must be a list of tables, got {raw!r}")
+    cables: list[Cable] = []
+    names: set[str] = set()
+    for i, entry in enumerate(raw):
+        key = f"robot.cables[{i}]"
+        if not isinstance(entry, Mapping):
+            raise RobotConfigError(key, f"must be a table, got {entry!r}")
+        unknown = sorted(set(entry) - set(CABLE_DEFAULTS))
+        if unknown:
+            raise RobotConfigError(f"{key}.{unknown[0]}", "unknown key (allowed: "
+                                   + ", ".join(CABLE_DEFAULTS) + ")")
+        for k in CABLE_DEFAULTS:
+            if k not in entry:
+                raise RobotConfigError(f"{key}.{k}", "missing")
+        name = entry["name"]
+        if not isinstance(name, str) or not name:
+            raise RobotConfigError(f"{key}.name", f"must be a non-empty string, got {name!r}")
+        if name in names:
+            raise RobotConfigError(f"{key}.name", f"duplicate cable name {name!r}")
+        names.add(name)
+        p = _vector(entry["attachment"], f"{key}.attachment", 3)
+        pull = _vector(entry["pull_point"], f"{key}.pull_point", 3)
+        tension = _number(entry, "max_tension", key, positive=True)
+        if np.linalg.norm(pull - p) < 1e-9:
+            raise RobotConfigError(f"{key}.pull_point", "coincides with the attachment point")
+        nearest = int(np.argmin(np.linalg.norm(points - p, axis=1)))
+        dist = float(np.linalg.norm(points[nearest] - p))
+        if dist > max_distance:
+            raise RobotConfigError(f"{key}.attachment", f"{p.tolist()} is {dist:.3g} mm from "
+                                   f"the nearest mesh node ({nearest}), more than "
+                                   f"robot.cable_max_distance = {max_distance:g} mm")
+        e, w = _attach(points, tets, p)
+        cables.append(Cable(name=name, attachment=p, pull_point=pull, max_tension=tension,
+                            tet=e, nodes=tets[e].copy(), weights=w))
+    if not cables:
+        raise RobotConfigError("robot.cables", "at least one cable is needed")
+    return tuple(cables)
+
+
+def load_robot(table: Mapping[str, Any], base_dir: str | Path = ".",
+               mesh: str | Path | None = None) -> Robot:
+    """Build a :class:`Robot` from a ``[robot]`` table.
+
+    Parameters
+    ----------
+    table
+        The ``[robot]`` TOML table: keys of :data:`ROBOT_DEFAULTS`, cables as a list of
+        tables with the keys of :data:`CABLE_DEFAULTS`.
+    base_dir
+        Folder that a relative ``mesh`` path is resolved against (the config's folder).
+    mesh
+        Mesh file overriding ``robot.mesh`` (the ``--mesh`` option).
+
+    Returns
+    -------
+    Robot
+
+    Raises
+    ------
+    RobotConfigError
+        A key is unknown, missing, of the wrong type or out of range; the mesh has a problem
+        (the key is then ``robot.mesh``, the message names the file and element/node).
+    """
+    if not isinstance(table, Mapping):
+        raise RobotConfigError("robot", f"must be a table, got {type(table).__name__}")
+    unknown = sorted(set(table) - set(ROBOT_DEFAULTS))
+    if unknown:
+        raise RobotConfigError(f"robot.{unknown[0]}", "unknown key")
+    base_dir = Path(base_dir)
+    t: dict[str, Any] = {k: v for k, v in ROBOT_DEFAULTS.items() if v is not None}
+    t.update(table)
+
+    # -- geometry: a file or a built-in generator
+    defaults: dict[str, Any] = {}
+    drop = t["drop_unused_nodes"]
+    if not isinstance(drop, bool):
+        raise RobotConfigError("robot.drop_unused_nodes", f"must be true/false, got {drop!r}")
+    if mesh is not None or "mesh" in t:
+        if mesh is None and "generator" in t:
+            raise RobotConfigError("robot.mesh", "give either mesh or generator, not both")
+        if mesh is not None:
+            path = Path(mesh)
+        else:
+            if not isinstance(t["mesh"], str) or not t["mesh"]:
+                raise RobotConfigError("robot.mesh", f"must be a file path, got {t['mesh']!r}")
+            path = _expand_mesh_path(t["mesh"], base_dir)
+        try:
+            raw_points, tets = read_mesh(path)
+        except MeshError as exc:
+            raise RobotConfigError("robot.mesh", str(exc)) from exc
+        source = str(path)
+        default_name = path.stem
+    elif "generator" in t:
+        gen = t["generator"]
+        options = t["generator_options"]
+        if not isinstance(gen, str):
+            raise RobotConfigError("robot.generator", f"must be a name, got {gen!r}")
+        if not isinstance(options, Mapping):
+            raise RobotConfigError("robot.generator_options", f"must be a table, got {options!r}")
+        try:
+            from softrom.fem.generator import generate
+        except ImportError as exc:
+            raise RobotConfigError("robot.generator", f"built-in generators are not available "
+                                   f"({exc}); give robot.mesh instead") from exc
+        try:
+            generated = generate(gen, dict(options))
+        except (ValueError, KeyError) as exc:
+            if isinstance(exc, RobotConfigError):
+                raise
+            raise RobotConfigError("robot.generator_options", str(exc)) from exc
+        raw_points = np.asarray(generated.points, dtype=np.float64)
+        tets = np.asarray(generated.tets)
+        defaults = dict(getattr(generated, "defaults", {}) or {})
+        source = f"generator:{gen}"
+        default_name = gen
+    else:
+        raise RobotConfigError("robot.mesh", "missing: give robot.mesh (a file) or "
+                               "robot.generator (a built-in robot)")
+    for k, v in defaults.items():
+        if k not in table:
+            t[k] = v
+
+    rotation = _vector(t["rotation_deg"], "robot.rotation_deg", 3)
+    translation = _vector(t["translation"], "robot.translation", 3)
+    try:
+        raw_points, tets = check_mesh(raw_points, tets, source, drop_unused=drop)
+    except MeshError as exc:
+        raise RobotConfigError("robot.mesh", str(exc)) from exc
+    points = place(raw_points, rotation, translation)
+    n = len(points)
+
+    # -- scalars
+    for k in ("young_modulus", "poisson_ratio", "total_mass", "dt"):
+        if k not in t:
+            raise RobotConfigError(f"robot.{k}", "missing")
+    young = _number(t, "young_modulus", "robot", positive=True)
+    nu = _number(t, "poisson_ratio", "robot")
+    if not -1.0 < nu < 0.5:
+        raise RobotConfigError("robot.poisson_ratio", f"must be in (-1, 0.5), got {nu:g}")
+    mass = _number(t, "total_mass", "robot", positive=True)
+    dt = _number(t, "dt", "robot", positive=True)
+    alpha = _number(t, "rayleigh_mass", "robot", nonnegative=True)
+    beta = _number(t, "rayleigh_stiffness", "robot", nonnegative=True)
+    ks = _number(t, "fixed_stiffness", "robot", positive=True)
+    max_dist = _number(t, "cable_max_distance", "robot", positive=True)
+    gravity = _vector(t["gravity"], "robot.gravity", 3)
+
+    # -- fixed base
+    if "fixed_box" not in t:
+        raise RobotConfigError("robot.fixed_box", "missing: the robot needs a fixed base")
+    box = _vector(t["fixed_box"], "robot.fixed_box", 6)
+    if (box[:3] > box[3:]).any():
+        raise RobotConfigError("robot.fixed_box", f"min corner {box[:3].tolist()} exceeds max "
+                               f"corner {box[3:].tolist()}")
+    fixed = np.flatnonzero(((points >= box[:3]) & (points <= box[3:])).all(axis=1))
+    if fixed.size == 0:
+        lo, hi = points.min(axis=0), points.max(axis=0)
+        raise RobotConfigError("robot.fixed_box", f"{box.tolist()} contains no node (the placed "
+                               f"mesh spans {lo.round(3).tolist()} to {hi.round(3).tolist()})")
+
+    # -- cables and sensors
+    if "cables" not in t:
+        raise RobotConfigError("robot.cables", "missing: at least one cable is needed")
+    cables = _cables(t["cables"], points, tets, max_dist)
+    if "end_effector" not in t:
+        raise RobotConfigError("robot.end_effector", "missing")
+    ee = _index(t["end_effector"], "robot.end_effector", n)
+    measured_raw = t["measured_nodes"]
+    if not isinstance(measured_raw, list | tuple):
+        raise RobotConfigError("robot.measured_nodes", f"must be a list of node indices, "
+                               f"got {measured_raw!r}")
+    measured = np.array([_index(v, f"robot.measured_nodes[{i}]", n)
+                         for i, v in enumerate(measured_raw)], dtype=np.int64)
+    name = t.get("name", default_name)
+    if not isinstance(name, str) or not name:
+        raise RobotConfigError("robot.name", f"must be a non-empty string, got {name!r}")
+    return Robot(name=name, points=points, tets=tets, young_modulus=young, poisson_ratio=nu,
+                 total_mass=mass, rayleigh_mass=alpha, rayleigh_stiffness=beta, dt=dt,
+                 gravity=gravity, fixed_nodes=fixed.astype(np.int64), fixed_stiffness=ks,
+                 end_effector=ee, measured_nodes=measured, cables=cables, source=source)
