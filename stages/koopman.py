@@ -1,0 +1,223 @@
+"""Stage ``koopman``: the EDMD baseline model (method.md §8).
+
+Lifted state psi(zeta) = every monomial of degree <= ``degree`` of the scaled variables
+zeta = [z_k (3), z_{k-1} (3), u_{k-1} (m)], z the end-effector position (mm), each variable
+scaled to [-1, 1] over the training data: ``(zeta - scale_center) / scale_half_range``.
+With degree 2 and m = 4 that is 66 observables, the first being the constant 1.
+
+The model ``psi_{k+1} = A psi_k + B u_k`` (u in mN, step ``dt``) is fitted by ridge
+regression on the POD-run snapshots resampled at ``dt`` (the input of a resampled step is
+the mean of the fine inputs it spans). The fit is done with scaled inputs and converted to
+raw mN, the input offset going into the column of the constant observable, so A and B act
+on unscaled u.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import numpy as np
+from softrom.stages.errors import StageError
+
+
+@dataclass
+class KoopmanModel:
+    """A fitted EDMD model.
+
+    Attributes
+    ----------
+    A : (p, p).  B : (p, m) per mN.  exponents : (p, 3 + 3 + m) int.
+    scale_center, scale_half_range : (3 + 3 + m,).  position_index : (3,) int.
+    dt : float, s.  errors : dict of held-out prediction errors (mm).
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    exponents: np.ndarray
+    scale_center: np.ndarray
+    scale_half_range: np.ndarray
+    position_index: np.ndarray
+    dt: float
+    errors: dict[str, float] = field(default_factory=dict)
+
+    def lift(self, zeta: np.ndarray) -> np.ndarray:
+        """psi of unscaled zeta, shape (..., n_vars) -> (..., p)."""
+        s = (np.asarray(zeta) - self.scale_center) / self.scale_half_range
+        return monomials(s, self.exponents)
+
+    def position(self, psi: np.ndarray) -> np.ndarray:
+        """End-effector position (mm) read back from lifted states (..., p) -> (..., 3)."""
+        i = self.position_index
+        return psi[..., i] * self.scale_half_range[:3] + self.scale_center[:3]
+
+
+def monomial_exponents(n_vars: int, degree: int) -> np.ndarray:
+    """Exponents of all monomials of total degree <= ``degree``, graded order.
+
+    Returns
+    -------
+    ndarray of int64, shape (C(n_vars + degree, degree), n_vars)
+        Row 0 is the constant; rows 1..n_vars the variables themselves.
+    """
+    rows = [np.zeros(n_vars, dtype=np.int64)]
+    for deg in range(1, degree + 1):
+        for combo in itertools.combinations_with_replacement(range(n_vars), deg):
+            e = np.zeros(n_vars, dtype=np.int64)
+            np.add.at(e, list(combo), 1)
+            rows.append(e)
+    return np.asarray(rows)
+
+
+def monomials(s: np.ndarray, exponents: np.ndarray) -> np.ndarray:
+    """Evaluate monomials: (..., n_vars) -> (..., p)."""
+    return np.prod(np.power(s[..., None, :], exponents), axis=-1)
+
+
+def resample(z: np.ndarray, u: np.ndarray, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """Resample one segment at ``stride`` fine steps.
+
+    Parameters
+    ----------
+    z : ndarray, shape (L + 1, 3)
+        Positions at every fine state.
+    u : ndarray, shape (L, m)
+        Fine inputs.
+
+    Returns
+    -------
+    z_c : (n + 1, 3) positions every ``stride`` states;  u_c : (n, m) mean inputs.
+    """
+    n = u.shape[0] // stride
+    return z[: n * stride + 1: stride], u[: n * stride].reshape(n, stride, -1).mean(axis=1)
+
+
+def _samples(segments: list[tuple[np.ndarray, np.ndarray]]
+             ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per segment: zeta_j (n-1, 10) for j >= 1, the input u_j (n-1, m), and zeta_{j+1}."""
+    out = []
+    for z, u in segments:
+        if u.shape[0] < 2:
+            continue
+        # Row j - 1 is zeta_j = [z_j, z_{j-1}, u_{j-1}] for j = 1..n.
+        zeta = np.hstack([z[1:], z[:-1], u])
+        out.append((zeta[:-1], u[1:], zeta[1:]))
+    return out
+
+
+def fit_koopman(segments: list[tuple[np.ndarray, np.ndarray]], *, dt: float, degree: int = 2,
+                regularization: float = 1e-6, holdout_fraction: float = 0.2,
+                horizon: float = 1.0) -> KoopmanModel:
+    """Fit the EDMD model and measure its held-out prediction errors.
+
+    Parameters
+    ----------
+    segments
+        Resampled data, per segment ``(z (n + 1, 3) mm, u (n, m) mN)`` at step ``dt``.
+    dt
+        Model time step, s.
+    degree
+        Largest monomial degree.
+    regularization
+        Ridge weight λ on the coefficients (scaled variables), ``koopman.regularization``.
+    holdout_fraction
+        Share of the samples (the last ones in time) kept out of the fit for the errors.
+    horizon
+        Open-loop prediction length for the error, s.
+
+    Returns
+    -------
+    KoopmanModel
+        ``errors``: ``one_step_rms_mm``, ``one_step_max_mm``, ``open_loop_rms_mm``,
+        ``open_loop_max_mm`` (at ``horizon``), ``n_train``, ``n_test``.
+    """
+    if not 0.0 <= holdout_fraction < 1.0:
+        raise StageError("koopman.holdout_fraction", f"must be in [0, 1), got "
+                         f"{holdout_fraction!r}")
+    if regularization < 0:
+        raise StageError("koopman.regularization", f"must be >= 0, got {regularization!r}")
+    data = _samples(segments)
+    if not data:
+        raise StageError("koopman.dt", "no segment has 2 or more resampled steps; lower "
+                         "koopman.dt or simulate longer runs")
+    X = np.vstack([d[0] for d in data])
+    Uin = np.vstack([d[1] for d in data])
+    Y = np.vstack([d[2] for d in data])
+    n_total = X.shape[0]
+    n_test = int(round(holdout_fraction * n_total))
+    n_train = n_total - n_test
+    m = Uin.shape[1]
+    n_vars = X.shape[1]
+    lo = np.minimum(X[:n_train].min(axis=0), Y[:n_train].min(axis=0))
+    hi = np.maximum(X[:n_train].max(axis=0), Y[:n_train].max(axis=0))
+    center = 0.5 * (hi + lo)
+    half = 0.5 * (hi - lo)
+    const = np.flatnonzero(half <= 1e-12 * np.maximum(1.0, np.abs(center)))
+    if const.size:
+        raise StageError("koopman", f"variable {int(const[0])} of zeta is constant over the "
+                         "training data; the POD run does not excite it (check sample.pod_*)")
+    exps = monomial_exponents(n_vars, degree)
+    p = exps.shape[0]
+    model = KoopmanModel(A=np.zeros((p, p)), B=np.zeros((p, m)), exponents=exps,
+                         scale_center=center, scale_half_range=half,
+                         position_index=np.arange(1, 4), dt=float(dt))
+    Psi_x = model.lift(X[:n_train])
+    Psi_y = model.lift(Y[:n_train])
+    u_center, u_half = center[6:6 + m], half[6:6 + m]
+    Us = (Uin[:n_train] - u_center) / u_half
+    Phi = np.hstack([Psi_x, Us])                              # (n, p + m)
+    if Phi.shape[0] < Phi.shape[1]:
+        raise StageError("koopman", f"{Phi.shape[0]} training samples for {Phi.shape[1]} "
+                         "unknowns per row; simulate more POD-run samples or lower "
+                         "koopman.holdout_fraction")
+    sv = np.linalg.svd(Phi, compute_uv=False)
+    cond = (sv[0] ** 2 + regularization) / (sv[-1] ** 2 + regularization)
+    if not np.isfinite(cond) or cond > 1e12:
+        rank = int(np.sum(sv > sv[0] * 1e-10))
+        raise StageError("koopman.regularization",
+                         f"the EDMD least-squares problem is rank-deficient (numerical rank "
+                         f"{rank} of {Phi.shape[1]}, condition {cond:.3g}) with "
+                         f"regularization {regularization:g}; raise koopman.regularization "
+                         f"or excite the robot more (sample.pod_ramps/pod_steps)")
+    G = Phi.T @ Phi + regularization * np.eye(Phi.shape[1])
+    AB = np.linalg.solve(G, Phi.T @ Psi_y).T                  # (p, p + m)
+    A = AB[:, :p].copy()
+    Bs = AB[:, p:]
+    B = Bs / u_half
+    A[:, 0] -= Bs @ (u_center / u_half)                      # psi[0] == 1
+    model.A, model.B = A, B
+    model.errors = _errors(model, data, n_train, horizon)
+    return model
+
+
+def _errors(model: KoopmanModel, data: list, n_train: int, horizon: float) -> dict[str, float]:
+    """One-step and open-loop position errors (mm) on the samples after ``n_train``."""
+    steps = max(1, int(round(horizon / model.dt)))
+    one, loop = [], []
+    offset = 0
+    for X, U, Y in data:
+        n = X.shape[0]
+        start = max(0, n_train - offset)
+        offset += n
+        if start >= n:
+            continue
+        Xs, Us, Ys = X[start:], U[start:], Y[start:]
+        psi = model.lift(Xs)
+        pred = psi @ model.A.T + Us @ model.B.T
+        one.append(np.linalg.norm(model.position(pred) - Ys[:, :3], axis=1))
+        for j in range(0, Xs.shape[0] - steps + 1, steps):
+            s = model.lift(Xs[j])
+            for i in range(steps):
+                s = model.A @ s + model.B @ Us[j + i]
+            loop.append(np.linalg.norm(model.position(s) - Ys[j + steps - 1, :3]))
+    e1 = np.concatenate(one) if one else np.zeros(0)
+    el = np.asarray(loop)
+    return {
+        "one_step_rms_mm": float(np.sqrt(np.mean(e1**2))) if e1.size else float("nan"),
+        "one_step_max_mm": float(e1.max()) if e1.size else float("nan"),
+        "open_loop_rms_mm": float(np.sqrt(np.mean(el**2))) if el.size else float("nan"),
+        "open_loop_max_mm": float(el.max()) if el.size else float("nan"),
+        "open_loop_horizon_s": float(steps * model.dt),
+        "n_train": int(n_train),
+        "n_test": int(sum(d[0].shape[0] for d in data) - n_train),
+    }

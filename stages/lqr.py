@@ -1,0 +1,105 @@
+"""Stage ``lqr``: the LQR gain schedule (method.md §6).
+
+For every linearisation point i the discrete model (A_d, B_d) at the feedback rate gets the
+infinite-horizon gain ``G_i = -(B_d^T P B_d + R)^{-1} B_d^T P A_d`` with P the stabilising
+solution of the discrete algebraic Riccati equation (DARE) for ``Q_G = C_z^T Q C_z`` and
+``R_G = R``. Online the feedback is ``u = u* + G_i (x_hat - x*)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg as sla
+from softrom.stages.errors import StageError
+
+
+def output_weight(q_weight: float, axes: tuple[int, ...] = (3, 4)) -> np.ndarray:
+    """Weight Q (6, 6) on the end-effector [v; q]: ``q_weight`` on positions x, y."""
+    Q = np.zeros((6, 6))
+    Q[list(axes), list(axes)] = q_weight
+    return Q
+
+
+def dare_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, *,
+              point: int | None = None, key: str = "lqr") -> tuple[np.ndarray, np.ndarray]:
+    """Stabilising DARE solution and LQR gain of one discrete model.
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n)
+    B : ndarray, shape (n, m)
+    Q : ndarray, shape (n, n)
+        State weight (positive semidefinite).
+    R : ndarray, shape (m, m)
+        Input weight (positive definite).
+    point, key
+        For the error message.
+
+    Returns
+    -------
+    G : ndarray, shape (m, n)
+        Gain (sign included: ``u = G x``).
+    P : ndarray, shape (n, n)
+    """
+    where = f" at point {point}" if point is not None else ""
+    # Symmetrise: the product C^T Q C is symmetric only up to round-off, which the
+    # Riccati solver's checks reject.
+    Q = 0.5 * (Q + Q.T)
+    try:
+        P = sla.solve_discrete_are(A, B, Q, R, balanced=True)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise StageError(key, f"the Riccati equation has no stabilising solution{where}: "
+                         f"{exc}") from exc
+    P = 0.5 * (P + P.T)
+    BtP = B.T @ P
+    G = -np.linalg.solve(BtP @ B + R, BtP @ A)
+    rho = np.max(np.abs(np.linalg.eigvals(A + B @ G)))
+    if not np.isfinite(rho) or rho >= 1.0:
+        raise StageError(key, f"closed loop not stable{where} (spectral radius {rho:.6g})")
+    return G, P
+
+
+def gain_schedule(A: np.ndarray, B: np.ndarray, C_z: np.ndarray, Q: np.ndarray,
+                  R: np.ndarray) -> np.ndarray:
+    """LQR gain at every point.
+
+    Parameters
+    ----------
+    A : ndarray, shape (N, 2r, 2r)
+    B : ndarray, shape (N, 2r, m)
+        Discrete models at the feedback rate.
+    C_z : ndarray, shape (6, 2r)
+        Reduced end-effector output matrix.
+    Q : ndarray, shape (6, 6)
+    R : ndarray, shape (m, m)
+
+    Returns
+    -------
+    ndarray, shape (N, m, 2r)
+    """
+    QG = C_z.T @ Q @ C_z
+    return np.stack([dare_gain(A[i], B[i], QG, R, point=i)[0] for i in range(A.shape[0])])
+
+
+def observer_gain(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray, *,
+                  key: str = "linear.observer_r_weight") -> np.ndarray:
+    """Steady-state predictor gain L from the dual DARE.
+
+    The observer is ``x_hat_{k+1} = A x_hat_k + B u_k + d + L (y_k - C x_hat_k - y_ref)``
+    with ``L = A P C^T (C P C^T + R)^{-1}``, P the stabilising solution of the DARE of
+    (A^T, C^T, Q, R).
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n)
+    C : ndarray, shape (p, n)
+    Q : ndarray, shape (n, n)
+    R : ndarray, shape (p, p)
+
+    Returns
+    -------
+    ndarray, shape (n, p)
+    """
+    Gd, P = dare_gain(A.T, C.T, Q, R, key=key)
+    # The dual gain is -(C P C^T + R)^{-1} C P A^T, i.e. -L^T.
+    return -Gd.T
