@@ -1,0 +1,100 @@
+"""The Koopman (EDMD) baseline's lifted linear model (method.md §8).
+
+Lifted state psi(zeta) = all monomials of degree <= d of the scaled
+zeta = [p_k (3), p_{k-1} (3), u_{k-1} (m)], scaled to [-1, 1] by
+``(zeta - scale_center) / scale_half_range``; dynamics psi_{k+1} = A psi_k + B u~_k at
+``dt``. Scaling choice (the paper's code scaled the lifted regression's input but fed raw
+tensions to the MPC): here B always multiplies the input scaled exactly like zeta's input
+part, ``u~ = (u - scale_center[6:]) / scale_half_range[6:]``, both when fitting and when
+controlling, and :meth:`KoopmanModel.affine` turns that into an affine model in raw mN.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+__all__ = ["KoopmanModel"]
+
+
+@dataclass(eq=False)
+class KoopmanModel:
+    """Lifted linear model of the end-effector position.
+
+    Attributes
+    ----------
+    A : ndarray, shape (p, p)
+    B : ndarray, shape (p, m)
+        Acts on the scaled input u~.
+    exponents : ndarray of int, shape (p, 6 + m)
+        Monomial exponents of every lifted coordinate.
+    scale_center, scale_half_range : ndarray, shape (6 + m,)
+    position_index : ndarray of int, shape (3,)
+        Lifted coordinates holding the scaled position p_k.
+    dt : float
+        Sampling time (s).
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    exponents: np.ndarray
+    scale_center: np.ndarray
+    scale_half_range: np.ndarray
+    position_index: np.ndarray
+    dt: float
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.A = np.asarray(self.A, float)
+        self.B = np.asarray(self.B, float)
+        self.exponents = np.asarray(self.exponents, dtype=np.int64)
+        self.scale_center = np.asarray(self.scale_center, float)
+        self.scale_half_range = np.asarray(self.scale_half_range, float)
+        self.position_index = np.asarray(self.position_index, dtype=np.intp)
+        p, m = self.B.shape
+        nz = self.exponents.shape[1] if self.exponents.ndim == 2 else -1
+        problems = []
+        if self.A.shape != (p, p):
+            problems.append(f"A: expected ({p}, {p}), got {self.A.shape}")
+        if self.exponents.shape != (p, 6 + m):
+            problems.append(f"exponents: expected ({p}, {6 + m}), got {self.exponents.shape}")
+        for name in ("scale_center", "scale_half_range"):
+            if getattr(self, name).shape != (nz,):
+                problems.append(f"{name}: expected ({nz},), got {getattr(self, name).shape}")
+        if self.position_index.shape != (3,) or np.any(self.position_index >= p):
+            problems.append(f"position_index: expected 3 indices < {p}")
+        if np.any(self.scale_half_range <= 0):
+            problems.append("scale_half_range: must be > 0")
+        if problems:
+            raise ValueError("koopman model: " + "; ".join(problems))
+
+    @property
+    def n_lifted(self) -> int:
+        """Number of observables p."""
+        return self.A.shape[0]
+
+    @property
+    def n_inputs(self) -> int:
+        """Number of cables m."""
+        return self.B.shape[1]
+
+    def lift(self, p_now: np.ndarray, p_prev: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """Lifted state psi (shape (..., p)) from raw positions (mm) and input (mN)."""
+        zeta = np.concatenate([p_now, p_prev, u_prev], axis=-1)
+        s = (zeta - self.scale_center) / self.scale_half_range
+        return np.prod(s[..., None, :] ** self.exponents, axis=-1)
+
+    def position_map(self) -> tuple[np.ndarray, np.ndarray]:
+        """``C`` (3, p), ``c`` (3,) with position (mm) = C psi + c."""
+        C = np.zeros((3, self.n_lifted))
+        C[np.arange(3), self.position_index] = self.scale_half_range[:3]
+        return C, self.scale_center[:3].copy()
+
+    def affine(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The dynamics in raw input units: ``psi+ = A psi + B_u u + d`` (u in mN)."""
+        h = self.scale_half_range[6:]
+        c = self.scale_center[6:]
+        B_u = self.B / h
+        return self.A, B_u, -B_u @ c

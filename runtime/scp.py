@@ -1,0 +1,412 @@
+"""The tracking OCP as a condensed QP on one persistent OSQP object, and the SCP around it.
+
+The OCP (method.md §7) over a horizon of T steps::
+
+    min  sum_{j=1..T} |p_j - p_d,j|_Q^2 + sum_{j<T} |u_j|_R^2 + rho * sum(s)
+    s.t. x_{j+1} = A_j x_j + B_j u_j + d_j,   x_0 given
+         u_min <= u_j <= u_max
+         lo - s_j <= p_j <= hi + s_j,  s_j >= 0          (j = 1..T, exact-penalty slacks)
+         |x_j - xbar_j| <= radius * scale                (trust region, SCP only)
+
+with p_j = C_p x_j + p_ref the end effector's (x, y). The states are eliminated (the
+"condensed" form): x_j is affine in the inputs, so the QP has only T m inputs and 2T
+slacks as variables. The sparsity pattern is fixed by causality, so one OSQP object is
+set up once and then only updated by values (``Px``, ``Ax``, ``q``, ``l``, ``u``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+from softrom.runtime.model import ReducedModel
+from softrom.runtime.settings import ControlSettings
+
+__all__ = ["QPResult", "SCP", "SCPResult", "TrackingQP"]
+
+_SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
+
+
+@dataclass
+class QPResult:
+    """One QP solve.
+
+    Attributes
+    ----------
+    u : ndarray, shape (T, m)
+        Inputs (mN).
+    X : ndarray, shape (T + 1, n)
+        States predicted by the affine models the QP was built on.
+    slack : ndarray, shape (T, 2)
+        Output-constraint violation the QP needed (mm).
+    ok : bool
+        OSQP reported "solved" (inaccurate counts as failed).
+    status : str
+    iterations : int
+        ADMM iterations.
+    seconds : float
+        Wall time of update + solve.
+    """
+
+    u: np.ndarray
+    X: np.ndarray
+    slack: np.ndarray
+    ok: bool
+    status: str
+    iterations: int
+    seconds: float
+
+
+class TrackingQP:
+    """The condensed tracking QP with a fixed sparsity pattern on one OSQP object.
+
+    Parameters
+    ----------
+    n, m, horizon : int
+        State size, number of inputs, horizon T.
+    C_p : ndarray, shape (2, n)
+    p_ref : ndarray, shape (2,)
+        Tracked output p = C_p x + p_ref (mm).
+    q_weight : float
+        Weight on both tracked outputs (per mm²).
+    r_weight : float
+        Input weight (per mN²).
+    u_min, u_max : float or ndarray, shape (m,)
+        Input box (mN).
+    p_lo, p_hi : ndarray, shape (2,)
+        Output box (mm), softened with exact-penalty slacks.
+    slack_penalty : float
+        l1 penalty per mm of violation per knot.
+    state_scale : ndarray, shape (n,), optional
+        Per-state scale of the trust region; ``None``: no trust-region rows at all.
+    trust_states : ndarray of int, optional
+        States the trust region bounds (default all).
+    eps, max_iter : OSQP tolerances.
+
+    Attributes
+    ----------
+    setups : int
+        How many times the OSQP object was set up (1 for the object's whole life).
+    """
+
+    def __init__(self, n: int, m: int, horizon: int, C_p: np.ndarray, p_ref: np.ndarray, *,
+                 q_weight: float, r_weight: float, u_min: float | np.ndarray,
+                 u_max: float | np.ndarray, p_lo: np.ndarray, p_hi: np.ndarray,
+                 slack_penalty: float, state_scale: np.ndarray | None = None,
+                 trust_states: np.ndarray | None = None,
+                 eps: float = 1e-5, max_iter: int = 4000) -> None:
+        T = horizon
+        self.n, self.m, self.T = n, m, T
+        self.C_p = np.asarray(C_p, dtype=float)
+        self.p_ref = np.asarray(p_ref, dtype=float)
+        self.Q = float(q_weight)
+        self.u_min = np.broadcast_to(np.asarray(u_min, float), (m,)).copy()
+        self.u_max = np.broadcast_to(np.asarray(u_max, float), (m,)).copy()
+        # Inputs are scaled to O(1) (u = u_scale * w) so OSQP's tolerances mean the same
+        # on inputs and slacks.
+        self.u_scale = np.maximum(np.maximum(np.abs(self.u_min), np.abs(self.u_max)), 1.0)
+        self.R_w = 2.0 * r_weight * np.tile(self.u_scale ** 2, T)
+        self.p_lo = np.asarray(p_lo, dtype=float)
+        self.p_hi = np.asarray(p_hi, dtype=float)
+        self.trust = state_scale is not None
+        if trust_states is None:
+            trust_states = np.arange(n)
+        self.trust_states = np.asarray(trust_states, dtype=np.intp)
+        self.scale = (None if state_scale is None
+                      else np.asarray(state_scale, float)[self.trust_states])
+        nu, ns = T * m, 2 * T
+        self.nu, self.ns = nu, ns
+        self.nv = nu + ns
+        n_tr = self.trust_states.size * T if self.trust else 0
+        self.nc = nu + ns + 2 * ns + n_tr
+
+        # Causal masks: x_j (j = 1..T) depends on u_0..u_{j-1} only.
+        causal = np.zeros((T, nu), dtype=bool)
+        for j in range(T):
+            causal[j, :(j + 1) * m] = True
+        A_mask = np.zeros((self.nc, self.nv), dtype=bool)
+        r0 = 0
+        A_mask[r0:r0 + nu, :nu] = np.eye(nu, dtype=bool)
+        r0 += nu
+        A_mask[r0:r0 + ns, nu:] = np.eye(ns, dtype=bool)
+        r0 += ns
+        for _side in range(2):
+            A_mask[r0:r0 + ns, :nu] = np.repeat(causal, 2, axis=0)
+            A_mask[r0:r0 + ns, nu:] = np.eye(ns, dtype=bool)
+            r0 += ns
+        if self.trust:
+            A_mask[r0:, :nu] = np.repeat(causal, self.trust_states.size, axis=0)
+        P_mask = np.zeros((self.nv, self.nv), dtype=bool)
+        P_mask[:nu, :nu] = np.triu(np.ones((nu, nu), dtype=bool))
+        # Column-major pattern (CSC order) so data vectors can be gathered by fancy index.
+        self._A_cols, self._A_rows = np.nonzero(A_mask.T)
+        self._P_cols, self._P_rows = np.nonzero(P_mask.T)
+        self._A = np.zeros((self.nc, self.nv))
+        self._A[:nu, :nu] = np.eye(nu)
+        self._A[nu:nu + ns, nu:] = np.eye(ns)
+        self._A[nu + ns:nu + 2 * ns, nu:] = np.eye(ns)
+        self._A[nu + 2 * ns:nu + 3 * ns, nu:] = -np.eye(ns)
+        self._l = np.full(self.nc, -np.inf)
+        self._u = np.full(self.nc, np.inf)
+        self._l[:nu] = np.tile(self.u_min / self.u_scale, T)
+        self._u[:nu] = np.tile(self.u_max / self.u_scale, T)
+        self._l[nu:nu + ns] = 0.0
+        self._q = np.zeros(self.nv)
+        self._q[nu:] = slack_penalty
+        self._G = np.zeros((T + 1, n, nu))
+        self._free = np.zeros((T + 1, n))
+        self.settings = dict(eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=True,
+                             warm_starting=True, verbose=False, adaptive_rho=True)
+        self._solver: osqp.OSQP | None = None
+        self.setups = 0
+        self._w = np.zeros(self.nv)
+
+    def _csc(self, dense: np.ndarray, rows: np.ndarray, cols: np.ndarray, shape
+             ) -> sp.csc_matrix:
+        indptr = np.searchsorted(cols, np.arange(shape[1] + 1))
+        return sp.csc_matrix((dense[rows, cols], rows, indptr), shape=shape)
+
+    def solve(self, x0: np.ndarray, A: np.ndarray, B: np.ndarray, d: np.ndarray,
+              target: np.ndarray, x_bar: np.ndarray | None = None, radius: float | None = None,
+              u_warm: np.ndarray | None = None) -> QPResult:
+        """Build the QP from the affine models along the horizon and solve it.
+
+        Parameters
+        ----------
+        x0 : ndarray, shape (n,)
+        A, B, d : ndarrays, shapes (T, n, n), (T, n, m), (T, n)
+            Affine model of every step.
+        target : ndarray, shape (T + 1, 2)
+            Desired (x, y) at the knots (mm); knot 0 is fixed by x0 and ignored.
+        x_bar : ndarray, shape (T + 1, n), optional
+            Current guess (trust-region centre).
+        radius : float, optional
+            Trust-region radius in state-scale units; ``None`` leaves the states free.
+        u_warm : ndarray, shape (T, m), optional
+            Warm start of the inputs.
+        """
+        T, n, m, nu, ns = self.T, self.n, self.m, self.nu, self.ns
+        t_start = time.perf_counter()
+        G, f = self._G, self._free
+        G[0] = 0.0
+        f[0] = x0
+        Bs = B * self.u_scale
+        for j in range(T):
+            G[j + 1] = A[j] @ G[j]
+            G[j + 1][:, j * m:(j + 1) * m] = Bs[j]
+            f[j + 1] = A[j] @ f[j] + d[j]
+        E = np.einsum("pi,jiu->jpu", self.C_p, G[1:]).reshape(2 * T, nu)
+        e = (f[1:] @ self.C_p.T + self.p_ref).reshape(2 * T)
+        P = 2.0 * self.Q * (E.T @ E)
+        P[np.diag_indices(nu)] += self.R_w
+        self._q[:nu] = 2.0 * self.Q * (E.T @ (e - np.asarray(target)[1:].reshape(2 * T)))
+        lo = np.tile(self.p_lo, T) - e
+        hi = np.tile(self.p_hi, T) - e
+        r = nu + ns
+        self._A[r:r + ns, :nu] = E
+        self._l[r:r + ns] = lo
+        self._A[r + ns:r + 2 * ns, :nu] = E
+        self._u[r + ns:r + 2 * ns] = hi
+        if self.trust:
+            r0 = r + 2 * ns
+            ts = self.trust_states
+            self._A[r0:, :nu] = (G[1:, ts] / self.scale[None, :, None]).reshape(T * ts.size, nu)
+            if radius is None or x_bar is None:
+                self._l[r0:], self._u[r0:] = -np.inf, np.inf
+            else:
+                centre = ((x_bar[1:, ts] - f[1:, ts]) / self.scale).reshape(T * ts.size)
+                self._l[r0:] = centre - radius
+                self._u[r0:] = centre + radius
+        Px = P[self._P_rows, self._P_cols]
+        Ax = self._A[self._A_rows, self._A_cols]
+        if self._solver is None:
+            self._solver = osqp.OSQP()
+            self._solver.setup(P=self._csc(P, self._P_rows, self._P_cols, (self.nv, self.nv)),
+                               q=self._q, A=self._csc(self._A, self._A_rows, self._A_cols,
+                                                      (self.nc, self.nv)),
+                               l=self._l, u=self._u, **self.settings)
+            self.setups += 1
+        else:
+            self._solver.update(q=self._q, l=self._l, u=self._u, Px=Px, Ax=Ax)
+        if u_warm is not None:
+            w = self._w.copy()
+            w[:nu] = (np.asarray(u_warm) / self.u_scale).reshape(nu)
+            self._solver.warm_start(x=w)
+        res = self._solver.solve(raise_error=False)
+        seconds = time.perf_counter() - t_start
+        ok = res.info.status_val == _SOLVED and res.x is not None and np.all(np.isfinite(res.x))
+        if ok:
+            self._w = res.x.copy()
+            w = res.x
+        else:
+            w = np.zeros(self.nv) if u_warm is None else np.r_[
+                (np.asarray(u_warm) / self.u_scale).reshape(nu), np.zeros(ns)]
+        u = (w[:nu].reshape(T, m) * self.u_scale)
+        X = np.empty((T + 1, n))
+        X[0] = x0
+        X[1:] = np.einsum("jiu,u->ji", G[1:], w[:nu]) + f[1:]
+        return QPResult(u=u, X=X, slack=np.maximum(w[nu:], 0.0).reshape(T, 2), ok=bool(ok),
+                        status=str(res.info.status), iterations=int(res.info.iter),
+                        seconds=seconds)
+
+
+@dataclass
+class SCPResult:
+    """One controller call.
+
+    Attributes
+    ----------
+    X : ndarray, shape (T + 1, n)
+        Planned states (PWA rollout of ``U`` from x0).
+    U : ndarray, shape (T, m)
+        Planned inputs (mN).
+    scp_iterations, qp_iterations : int
+    qp_seconds : float
+        Cumulative QP time (update + solve) over the call.
+    wall_seconds : float
+        Whole call.
+    converged : bool
+    fallback : bool
+        No QP of the call succeeded: the plan is the shifted previous one.
+    qp_failures : int
+    rejected : int
+        SCP steps the acceptance test rejected.
+    predicted_violation : float
+        Largest output-constraint violation of the plan's predicted end effector (mm).
+    """
+
+    X: np.ndarray
+    U: np.ndarray
+    scp_iterations: int = 0
+    qp_iterations: int = 0
+    qp_seconds: float = 0.0
+    wall_seconds: float = 0.0
+    converged: bool = False
+    fallback: bool = False
+    qp_failures: int = 0
+    rejected: int = 0
+    predicted_violation: float = 0.0
+    statuses: list[str] = field(default_factory=list)
+
+
+class SCP:
+    """Sequential convex programming for the tracking OCP on a PWA model (GuSTO-style).
+
+    Every iterate is a PWA rollout of its inputs from x0 (so the guess is always
+    dynamically consistent and the trust region centred on it is always feasible). The
+    QP is built on the nearest points' affine models along the guess; its solution is
+    rolled out through the PWA model and accepted when the model-accuracy ratio
+    ``|rollout - prediction| / |prediction - guess|`` (scaled infinity norms) is below
+    ``rho_reject``; the radius shrinks on a rejection and grows when the ratio is below
+    ``rho_grow``. The call converges when the mean scaled state change of an accepted
+    step is below ``scp_tolerance``.
+
+    Parameters
+    ----------
+    model : ReducedModel
+    settings : ControlSettings
+    trust_region : bool
+        ``False`` (the ROMPC baseline): one QP per call, states free.
+    """
+
+    def __init__(self, model: ReducedModel, settings: ControlSettings,
+                 trust_region: bool = True) -> None:
+        self.model = model
+        self.settings = settings
+        self.trust_region = trust_region
+        s = settings
+        model.rate(s.dt)  # fail early on a missing rate
+        # The region a state falls in is decided by the weighted metric alone, so the
+        # trust region bounds exactly the states the metric sees (the positions q for the
+        # paper's W = blkdiag(0, I)); the others follow from them through the dynamics.
+        self.trust_states = np.flatnonzero(model.metric_weights > 0)
+        if self.trust_states.size == 0:
+            self.trust_states = np.arange(model.n_state)
+        self.qp = TrackingQP(
+            model.n_state, model.n_inputs, s.horizon, model.C_z[3:5], model.z_ref[3:5],
+            q_weight=s.q_weight, r_weight=s.r_weight, u_min=s.u_min, u_max=s.u_max,
+            p_lo=np.array([s.x_bounds[0], s.y_bounds[0]]),
+            p_hi=np.array([s.x_bounds[1], s.y_bounds[1]]), slack_penalty=s.slack_penalty,
+            state_scale=model.state_scale if trust_region else None,
+            trust_states=self.trust_states, eps=s.qp_eps,
+            max_iter=s.qp_max_iter)
+        self.radius = s.trust_region
+
+    def _violation(self, X: np.ndarray) -> float:
+        s = self.settings
+        p = X[1:] @ self.model.C_z[3:5].T + self.model.z_ref[3:5]
+        lo = np.array([s.x_bounds[0], s.y_bounds[0]])
+        hi = np.array([s.x_bounds[1], s.y_bounds[1]])
+        return float(np.max(np.maximum(np.maximum(lo - p, p - hi), 0.0)))
+
+    def solve(self, x0: np.ndarray, target: np.ndarray, u_guess: np.ndarray) -> SCPResult:
+        """Plan from ``x0``.
+
+        Parameters
+        ----------
+        x0 : ndarray, shape (n,)
+        target : ndarray, shape (T + 1, 2)
+            Desired end-effector (x, y) at the knots (mm).
+        u_guess : ndarray, shape (T, m)
+            Warm start (the shifted previous plan), clipped to the input box.
+        """
+        s, model = self.settings, self.model
+        t0 = time.perf_counter()
+        u_bar = np.clip(u_guess, s.u_min, s.u_max)
+        X_bar, _ = model.rollout(x0, u_bar, s.dt)
+        scale = model.state_scale
+        out = SCPResult(X=X_bar, U=u_bar)
+        accepted = 0
+        radius = self.radius if self.trust_region else None
+        for _ in range(s.scp_max_iterations if self.trust_region else 1):
+            if time.perf_counter() - t0 > s.scp_time_limit:
+                break
+            A, B, d, regions = model.jacobians(X_bar[:-1], s.dt)
+            res = self.qp.solve(x0, A, B, d, target, X_bar, radius, u_bar)
+            out.scp_iterations += 1
+            out.qp_iterations += res.iterations
+            out.qp_seconds += res.seconds
+            out.statuses.append(res.status)
+            if not res.ok:
+                out.qp_failures += 1
+                break
+            X_new, regions_new = model.rollout(x0, res.u, s.dt)
+            if not self.trust_region:
+                u_bar, X_bar = res.u, X_new
+                accepted += 1
+                out.converged = True
+                break
+            err = float(np.max(np.abs(X_new - res.X) / scale))
+            pred = float(np.max(np.abs(res.X - X_bar) / scale))
+            ratio = err / max(pred, 1e-12)
+            change = float(np.mean(np.abs(X_new - X_bar) / scale))
+            if ratio > s.rho_reject and err > s.scp_tolerance:
+                out.rejected += 1
+                radius = max(radius * 0.5, s.trust_region_min)
+                if radius <= s.trust_region_min:
+                    break
+                continue
+            binding = float(np.max(np.abs(res.X - X_bar)[1:, self.trust_states]
+                                   / scale[self.trust_states])) > radius * (1 - 1e-6)
+            u_bar, X_bar = res.u, X_new
+            accepted += 1
+            if ratio < s.rho_grow:
+                radius = min(radius * 2.0, s.trust_region_max)
+            # Same regions and a slack trust region: the next QP would be this one again,
+            # so its solution is already a fixed point of the iteration.
+            if change < s.scp_tolerance or (not binding
+                                            and np.array_equal(regions, regions_new)):
+                out.converged = True
+                break
+        if self.trust_region:
+            # The next call starts from a neighbouring problem: keep what the radius learnt,
+            # but never below the configured start (so one bad call cannot freeze the plan).
+            self.radius = max(radius, s.trust_region)
+        out.fallback = accepted == 0
+        out.X, out.U = X_bar, u_bar
+        out.predicted_violation = self._violation(X_bar)
+        out.wall_seconds = time.perf_counter() - t0
+        return out
