@@ -1,13 +1,278 @@
-"""The ``softrom`` command line."""
+"""The ``softrom`` command line.
+
+Pipeline commands defined here: ``run [STAGE…]``, ``status``, ``show KEY|REF``,
+``verify [--rerun]``, ``gc [--dry-run]``. Other rooms add theirs through
+``softrom.pipeline.commands.{fem,build,control}.register(main)``.
+
+Exit codes: 0 ok, 1 failure (a stage failed, a corrupted artifact, verify found problems),
+2 usage or config error (message on stderr, no traceback). Set ``SOFTROM_TRACEBACK=1`` to
+see the traceback of a failing stage. ``SOFTROM_STAGES=module:attr`` replaces the stage
+graph (see :mod:`softrom.pipeline.graph`).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import sys
+import traceback
+from collections.abc import Callable
+from typing import Any
 
 import click
 from softrom.pipeline import __version__
+from softrom.pipeline.options import EXIT_FAILURE, EXIT_OK, EXIT_USAGE, Options, common_options
+
+
+def human_size(n: int) -> str:
+    """Bytes as text with a binary unit, e.g. ``"1.5 MiB"``."""
+    size = float(n)
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if size < 1024 or unit == "GiB":
+            return f"{size:.0f} {unit}" if unit == "B" else f"{size:.1f} {unit}"
+        size /= 1024
+    return f"{size:.1f} GiB"
+
+
+def _fail(message: str, code: int) -> None:
+    click.echo(f"error: {message}", err=True)
+    raise SystemExit(code)
+
+
+def handle_errors(func: Callable[..., Any]) -> Callable[..., Any]:
+    """Turn softrom's errors into a message on stderr and the right exit code."""
+
+    @functools.wraps(func)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        from softrom.pipeline.config import ConfigError
+        from softrom.pipeline.graph import GraphError, StageFailed
+        from softrom.pipeline.store import StoreError
+
+        try:
+            return func(*args, **kwargs)
+        except ConfigError as exc:
+            _fail(str(exc), EXIT_USAGE)
+        except GraphError as exc:
+            _fail(str(exc), EXIT_USAGE)
+        except StageFailed as exc:
+            if os.environ.get("SOFTROM_TRACEBACK"):
+                traceback.print_exception(exc.cause, file=sys.stderr)
+            hint = "" if os.environ.get("SOFTROM_TRACEBACK") else \
+                " (set SOFTROM_TRACEBACK=1 for the traceback)"
+            _fail(f"{exc}{hint}", EXIT_FAILURE)
+        except StoreError as exc:
+            _fail(str(exc), EXIT_FAILURE)
+        except KeyboardInterrupt:
+            _fail("interrupted", EXIT_FAILURE)
+
+    return wrapper
+
+
+def _setup(opts: Options) -> tuple[Any, Any, Any]:
+    from softrom.pipeline.config import load_config
+    from softrom.pipeline.graph import default_graph
+    from softrom.pipeline.store import Store
+
+    config = load_config(opts.config, mesh=opts.mesh)
+    graph = default_graph()
+    return graph, config, Store(opts.store)
 
 
 @click.group()
 @click.version_option(__version__, prog_name="softrom")
 def main() -> None:
     """softrom: reduced-order FEM models and real-time MPC for soft robots."""
+
+
+@main.command("run")
+@click.argument("stages", nargs=-1)
+@common_options
+@handle_errors
+def run_cmd(stages: tuple[str, ...], opts: Options) -> None:
+    """Bring STAGES (default: all) and their inputs up to date in the store."""
+    from softrom.pipeline.graph import run
+
+    graph, config, store = _setup(opts)
+
+    def on_event(kind: str, info: dict[str, Any]) -> None:
+        if kind == "done" and not opts.json:
+            r = info["result"]
+            click.echo(f"{r.stage:<12} {r.status:<7} {r.seconds:9.2f} s  {r.key[:12]}  "
+                       f"{human_size(r.size)}")
+        elif kind == "wait":
+            click.echo(info["message"], err=True)
+        elif kind == "log" and not opts.quiet:
+            click.echo(info["message"], err=True)
+
+    results = run(config, store, list(stages) or None, graph=graph, jobs=opts.jobs,
+                  backend=opts.backend, scheduler=opts.scheduler, progress=opts.progress,
+                  on_event=on_event)
+    if opts.json:
+        click.echo(json.dumps([{"stage": r.stage, "key": r.key, "status": r.status,
+                                "seconds": r.seconds, "size": r.size} for r in results],
+                              indent=2))
+
+
+def _status_rows(graph: Any, config: Any, store: Any) -> list[dict[str, Any]]:
+    keys = graph.keys(config)
+    ref_stages: dict[str, str] = {}
+    if config.name in store.refs():
+        ref_stages = store.read_ref(config.name)["stages"]
+    rows = []
+    for stage in graph.order():
+        key = keys[stage.name][0]
+        row: dict[str, Any] = {"stage": stage.name, "key": key, "size": None, "summary": ""}
+        if store.exists(stage.name, key):
+            art = store.open(stage.name, key, verify=False)
+            row.update(state="up to date", size=art.size)
+            if stage.summary is not None:
+                try:
+                    row["summary"] = stage.summary(art)
+                except Exception as exc:  # a summary must never break status
+                    row["summary"] = f"(summary failed: {exc})"
+        elif stage.name in ref_stages or any(True for _ in store.artifacts(stage.name)):
+            old = ref_stages.get(stage.name)
+            row.update(state="stale", previous=old)
+            if old and store.exists(stage.name, old):
+                row["size"] = store.open(stage.name, old, verify=False).size
+        else:
+            row["state"] = "missing"
+        rows.append(row)
+    return rows
+
+
+@main.command("status")
+@common_options
+@handle_errors
+def status_cmd(opts: Options) -> None:
+    """Each stage of the config: up to date, stale or missing, with key and size."""
+    graph, config, store = _setup(opts)
+    rows = _status_rows(graph, config, store)
+    if opts.json:
+        click.echo(json.dumps({"config": config.name, "store": str(store.root),
+                               "stages": rows}, indent=2))
+        return
+    click.echo(f"config {config.name} ({config.path})  store {store.root}")
+    for row in rows:
+        size = human_size(row["size"]) if row["size"] is not None else "-"
+        note = row["summary"]
+        if row["state"] == "stale" and row.get("previous"):
+            note = f"ref has {row['previous'][:12]}"
+        click.echo(f"{row['stage']:<12} {row['state']:<11} {row['key'][:12]}  {size:>10}  "
+                   f"{note}".rstrip())
+
+
+@main.command("show")
+@click.argument("what")
+@common_options
+@handle_errors
+def show_cmd(what: str, opts: Options) -> None:
+    """Manifest and dataset summary of an artifact (KEY, key prefix, stage/KEY) or a REF."""
+    from softrom.pipeline.store import Store
+
+    store = Store(opts.store)
+    is_ref = what in store.refs()
+    keys = store.resolve(what)
+    if is_ref:
+        ref = store.read_ref(what)
+        entries = []
+        for stage, key in keys.items():
+            art = store.open(stage, key, verify=False)
+            entries.append({"stage": stage, "key": key, "size": art.size,
+                            "created_at": art.manifest.get("created_at")})
+        if opts.json:
+            click.echo(json.dumps({"ref": what, **ref, "artifacts": entries}, indent=2))
+            return
+        click.echo(f"ref {what}  (config {ref.get('config', '?')}, updated "
+                   f"{ref.get('updated_at', '?')})")
+        for e in entries:
+            click.echo(f"  {e['stage']:<12} {e['key'][:12]}  {human_size(e['size']):>10}  "
+                       f"{e['created_at']}")
+        return
+    stage, key = store.find(what)
+    art = store.open(stage, key)
+    datasets = art.datasets()
+    if opts.json:
+        click.echo(json.dumps({"manifest": art.manifest, "datasets": datasets}, indent=2))
+        return
+    m = art.manifest
+    click.echo(f"{stage}/{key}")
+    for field in ("code_version", "package_version", "git_commit", "created_at", "wall_time_s",
+                  "config"):
+        click.echo(f"  {field}: {m.get(field)}")
+    click.echo(f"  inputs: {', '.join(f'{s}/{k[:12]}' for s, k in art.inputs.items()) or '-'}")
+    click.echo(f"  parameters: {json.dumps(m.get('parameters', {}), sort_keys=True)}")
+    if m.get("info"):
+        click.echo(f"  info: {json.dumps(m['info'], sort_keys=True)}")
+    click.echo(f"  files: {len(art.files)}, {human_size(art.size)}")
+    for d in datasets:
+        shape = "×".join(str(s) for s in d["shape"]) or "scalar"
+        click.echo(f"  {d['file']}:{d['name']:<20} {shape:<14} {d['dtype']:<8} "
+                   f"[{d['units']}] {d['description']}")
+
+
+@main.command("verify")
+@click.option("--rerun", is_flag=True, help="Also recompute the config's stages and compare "
+                                            "digests (reproducibility check).")
+@common_options
+@handle_errors
+def verify_cmd(rerun: bool, opts: Options) -> None:
+    """Re-hash every data file against its manifest; report corrupted or missing files."""
+    from softrom.pipeline.graph import rerun as rerun_stages
+    from softrom.pipeline.store import Store
+
+    store = Store(opts.store)
+    artifacts = list(store.artifacts())
+    problems = store.verify(artifacts)
+    report: dict[str, Any] = {"artifacts": len(artifacts),
+                              "problems": [{"path": str(p.path), "kind": p.kind,
+                                            "detail": p.detail} for p in problems]}
+    if not opts.json:
+        for p in problems:
+            click.echo(str(p))
+        click.echo(f"verified {len(artifacts)} artifacts: "
+                   f"{len(problems) or 'no'} problem{'s' if len(problems) != 1 else ''}")
+    failed = bool(problems)
+    if rerun:
+        graph, config, _ = _setup(opts)
+        results = rerun_stages(config, store, graph=graph, jobs=opts.jobs,
+                               backend=opts.backend, scheduler=opts.scheduler,
+                               progress=opts.progress)
+        report["rerun"] = [{"stage": r.stage, "key": r.key, "status": r.status,
+                            "differences": r.differences} for r in results]
+        if not opts.json:
+            for r in results:
+                extra = f"  differs: {', '.join(r.differences)}" if r.differences else ""
+                click.echo(f"{r.stage:<12} {r.status:<8} {r.key[:12]}{extra}")
+        failed = failed or any(r.status == "differs" for r in results)
+    if opts.json:
+        click.echo(json.dumps(report, indent=2))
+    if failed:
+        raise SystemExit(EXIT_FAILURE)
+
+
+@main.command("gc")
+@click.option("--dry-run", is_flag=True, help="Only list what would be removed.")
+@common_options
+@handle_errors
+def gc_cmd(dry_run: bool, opts: Options) -> None:
+    """Remove artifacts no ref reaches (and leftovers of crashed runs)."""
+    from softrom.pipeline.store import Store
+
+    store = Store(opts.store)
+    removed = store.gc(dry_run=dry_run,
+                       on_wait=lambda m: click.echo(m, err=True))
+    total = sum(size for _, size in removed)
+    if opts.json:
+        click.echo(json.dumps({"dry_run": dry_run, "bytes": total,
+                               "removed": [{"path": str(p), "size": s} for p, s in removed]},
+                              indent=2))
+        return
+    verb = "would remove" if dry_run else "removed"
+    for path, size in removed:
+        click.echo(f"{verb} {path} ({human_size(size)})")
+    click.echo(f"{verb} {len(removed)} entries, {human_size(total)}")
 
 
 def _register_commands() -> None:
@@ -20,4 +285,6 @@ def _register_commands() -> None:
 _register_commands()
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
+
+__all__ = ["main", "handle_errors", "human_size", "EXIT_OK"]

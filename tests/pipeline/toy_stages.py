@@ -8,7 +8,7 @@ folder on PYTHONPATH), by ``softrom`` subprocesses. Graph::
 
 ``segments`` is chunked (one chunk per segment, resumable). Environment knobs for the
 crash and concurrency tests: ``TOY_CHUNK_SLEEP`` (seconds per chunk), ``TOY_LOG`` (a file
-each computed chunk appends its name to).
+each computed chunk appends its name to), ``TOY_FAIL_AT`` (a chunk name that raises).
 """
 
 from __future__ import annotations
@@ -35,6 +35,8 @@ def segment(task):
     delay = float(os.environ.get("TOY_CHUNK_SLEEP", "0"))
     if delay:
         time.sleep(delay)
+    if os.environ.get("TOY_FAIL_AT") == name:
+        raise RuntimeError(f"toy failure in {name}")
     log = os.environ.get("TOY_LOG")
     if log:
         with open(log, "a") as f:

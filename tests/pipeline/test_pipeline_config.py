@@ -1,0 +1,191 @@
+"""Config loading and validation: every error names its key path, the file and a hint."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from softrom.pipeline.config import ConfigError, builtin_configs, load_config
+from softrom.pipeline.schema import SCHEMA, FloatList, Int, SchemaError, validate_table
+
+SHARED_MESH = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "meshes" / \
+    "diamond.vtu"
+
+
+def write(tmp_path: Path, text: str, name: str = "diamond.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def error_of(path: Path) -> ConfigError:
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    return info.value
+
+
+def test_defaults_are_the_papers_settings(tmp_path):
+    config = load_config(write(tmp_path, ""))
+    assert config.name == "diamond"
+    assert set(config.tables) == set(SCHEMA)
+    assert config["pod"]["tolerance"] == 5e-5
+    assert config["pod"]["snapshot"] == "velocity_increment"
+    assert config["tpwl"]["threshold"] == 200.0
+    assert config["discretize"]["rates"] == [0.05, 0.01]
+    assert config["lqr"]["r_weight"] == 1e-5
+    assert config["control"]["x_bounds"] == [-23.0, 12.0]
+    assert config["sample"]["tpwl_ramps"] == 500 and config["sample"]["pod_seed"] == 1234
+    assert config.robot_table is None
+
+
+def test_out_of_range_message_names_key_file_and_hint(tmp_path):
+    err = error_of(write(tmp_path, "[pod]\ntolerance = 2.0\n"))
+    assert str(err).splitlines()[0] == "pod.tolerance: must be in (0, 1), got 2.0 (diamond.toml)"
+    assert err.key == "pod.tolerance" and err.file == "diamond.toml"
+    assert "energy" in err.hint and "hint:" in str(err)
+
+
+def test_open_and_closed_bounds(tmp_path):
+    assert error_of(write(tmp_path, "[pod]\ntolerance = 0\n")).problem == \
+        "must be in (0, 1), got 0.0"
+    assert error_of(write(tmp_path, "[pod]\nrank = -1\n")).problem == "must be >= 0, got -1"
+    assert load_config(write(tmp_path, "[pod]\nrank = 0\n"))["pod"]["rank"] == 0
+
+
+def test_unknown_key_suggests_the_close_one(tmp_path):
+    err = error_of(write(tmp_path, "[pod]\ntolerence = 1e-4\n"))
+    assert err.key == "pod.tolerence" and err.problem == "unknown key"
+    assert "did you mean 'tolerance'" in err.hint
+
+
+def test_unknown_table(tmp_path):
+    err = error_of(write(tmp_path, "[podd]\nrank = 3\n"))
+    assert err.key == "podd" and err.problem == "unknown table"
+    assert "did you mean 'pod'" in err.hint
+
+
+def test_wrong_types(tmp_path):
+    err = error_of(write(tmp_path, '[pod]\nrank = "3"\n'))
+    assert err.key == "pod.rank" and err.problem == "expected an integer, got '3' (string)"
+    err = error_of(write(tmp_path, "[pod]\nrank = 3.0\n"))
+    assert err.problem == "expected an integer, got 3.0 (number)"
+    err = error_of(write(tmp_path, "[lqr]\nq_weight = true\n"))
+    assert err.problem == "expected a number, got true (boolean)"
+    # an integer where a number is expected is fine and becomes a float
+    config = load_config(write(tmp_path, "[tpwl]\nthreshold = 150\n"))
+    assert config["tpwl"]["threshold"] == 150.0 and isinstance(config["tpwl"]["threshold"], float)
+
+
+def test_choices_and_list_items(tmp_path):
+    err = error_of(write(tmp_path, '[pod]\nsnapshot = "positon"\n'))
+    assert err.key == "pod.snapshot" and "did you mean 'position'" in err.hint
+    err = error_of(write(tmp_path, "[discretize]\nrates = [0.05, -0.01]\n"))
+    assert err.key == "discretize.rates[1]" and err.problem == "must be > 0, got -0.01"
+    err = error_of(write(tmp_path, "[control]\nx_bounds = [1.0, 2.0, 3.0]\n"))
+    assert err.key == "control.x_bounds" and err.problem == "expected a list of 2 items, got 3"
+
+
+def test_cross_checks(tmp_path):
+    err = error_of(write(tmp_path, "[control]\nx_bounds = [12.0, -23.0]\n"))
+    assert err.key == "control.x_bounds" and "lower bound" in err.problem
+    err = error_of(write(tmp_path, "[lqr]\nrate = 0.02\n"))
+    assert err.key == "lqr.rate" and "discretize.rates" in err.problem
+    err = error_of(write(tmp_path, '[task]\nname = "csv"\n'))
+    assert err.key == "task.csv"
+
+
+def test_invalid_toml_names_the_file(tmp_path):
+    err = error_of(write(tmp_path, "[pod\ntolerance = 1\n", name="broken.toml"))
+    assert err.file == "broken.toml" and "invalid TOML" in err.problem
+
+
+def test_relative_paths_resolve_against_the_config_folder(tmp_path, monkeypatch):
+    sub = tmp_path / "experiments"
+    sub.mkdir()
+    (sub / "data").mkdir()
+    (sub / "data" / "path.csv").write_text("t,x,y\n0,0,0\n")
+    path = write(sub, '[task]\nname = "csv"\ncsv = "data/path.csv"\n', name="exp.toml")
+    monkeypatch.chdir(tmp_path)  # not the config's folder
+    config = load_config(Path("experiments/exp.toml"))
+    assert config["task"]["csv"] == (sub / "data" / "path.csv").resolve()
+    assert config.path == path.resolve()
+    err = error_of(write(sub, '[task]\ncsv = "missing.csv"\n', name="exp2.toml"))
+    assert err.key == "task.csv" and str(sub / "missing.csv") in err.problem
+
+
+def test_unknown_config_name_lists_builtins():
+    with pytest.raises(ConfigError) as info:
+        load_config("no-such-config")
+    assert "no built-in config" in str(info.value)
+    for name in builtin_configs():
+        assert name in info.value.hint
+
+
+def test_builtin_config_by_name():
+    names = builtin_configs()
+    if not names:
+        pytest.skip("no built-in configs shipped yet")
+    name = names[0]
+    try:
+        config = load_config(name, validate_robot=False)
+    except ConfigError as exc:  # a built-in config may need data that is absent here
+        pytest.skip(f"built-in config {name} cannot be loaded here: {exc}")
+    assert config.name == name and config.path.name == f"{name}.toml"
+    assert config.path.parent.name == "configs"
+
+
+def test_robot_errors_become_config_errors_with_the_file(tmp_path):
+    from softrom import fem
+
+    if not hasattr(fem, "load_robot"):
+        pytest.skip("softrom.fem.load_robot is not available yet")
+    err = error_of(write(tmp_path, '[robot]\nname = "x"\nyoung_modulus = -5.0\n',
+                         name="bad-robot.toml"))
+    assert err.key.startswith("robot") and err.file == "bad-robot.toml"
+    assert "Traceback" not in str(err)
+
+
+def test_robot_is_loaded_relative_to_the_config(tmp_path):
+    if not SHARED_MESH.is_file():
+        pytest.skip(f"reference mesh not found at {SHARED_MESH} (../shared/data is absent)")
+    from softrom import fem
+
+    if not hasattr(fem, "load_robot"):
+        pytest.skip("softrom.fem.load_robot is not available yet")
+    builtin = load_config("diamond-paper", validate_robot=False)
+    text = builtin.path.read_text()
+    # the same robot, with its mesh given relative to a config in another folder
+    mesh_line = next(line for line in text.splitlines() if line.startswith("mesh"))
+    local = tmp_path / "meshes"
+    local.mkdir()
+    (local / "diamond.vtu").symlink_to(SHARED_MESH.resolve())
+    path = write(tmp_path, text.replace(mesh_line, 'mesh = "meshes/diamond.vtu"'))
+    config = load_config(path)
+    assert config.robot.points.shape == (1628, 3)
+    assert config.robot.digest == builtin.robot.digest
+
+
+def test_cli_reports_config_error_without_traceback(tmp_path, toy_env):
+    path = write(tmp_path, "[pod]\ntolerance = 2.0\n")
+    out = subprocess.run([sys.executable, "-m", "softrom.pipeline.cli", "run", "--config",
+                          str(path), "--store", str(tmp_path / "store")], env=toy_env,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert "pod.tolerance: must be in (0, 1), got 2.0 (diamond.toml)" in out.stderr
+    assert "Traceback" not in out.stderr
+    assert not (tmp_path / "store").exists()  # nothing was computed
+
+
+def test_schema_is_extensible_by_one_line():
+    fields = {"n": Int(3, ge=1, help="a count"), "w": FloatList([1.0], min_length=1)}
+    SCHEMA["_probe"] = fields
+    try:
+        assert validate_table("_probe", {"n": 4}) == {"n": 4, "w": [1.0]}
+        with pytest.raises(SchemaError) as info:
+            validate_table("_probe", {"w": []})
+        assert info.value.key == "_probe.w" and info.value.message == \
+            "expected at least 1 items, got 0"
+    finally:
+        del SCHEMA["_probe"]

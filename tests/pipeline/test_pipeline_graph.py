@@ -1,0 +1,212 @@
+"""Stage graph and cache: keys, exactly-the-right re-runs, failures, resumable chunks."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import h5py
+import numpy as np
+import pytest
+import toy_stages
+import zarr
+from softrom.pipeline.config import load_config
+from softrom.pipeline.graph import (
+    Graph,
+    GraphError,
+    Stage,
+    StageFailed,
+    cache_key,
+    canonical_json,
+    rerun,
+    run,
+)
+from softrom.pipeline.store import Store
+
+ALL = {"source", "segments", "reduce", "side", "final"}
+
+
+def ran(results) -> set[str]:
+    return {r.stage for r in results if r.status == "ran"}
+
+
+def config_with(tmp_path, text: str, name: str = "toy"):
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text)
+    return load_config(path)
+
+
+BASE = "[sample]\npod_ramps = 23\n[simulate]\nchunk_steps = 5\n"
+
+
+def test_cache_key_is_sha256_of_canonical_json():
+    params = {"pod": {"tolerance": 5e-5, "rank": 0}}
+    key = cache_key("pod", "2", params, {"simulate": "ab" * 32})
+    payload = json.dumps({"stage": "pod", "version": "2", "parameters": params,
+                          "inputs": {"simulate": "ab" * 32}}, sort_keys=True,
+                         separators=(",", ":"))
+    assert key == hashlib.sha256(payload.encode()).hexdigest()
+    # key order and numpy types do not matter; values, version and inputs do
+    assert cache_key("pod", "2", {"pod": {"rank": np.int64(0), "tolerance": 5e-5}},
+                     {"simulate": "ab" * 32}) == key
+    assert cache_key("pod", "3", params, {"simulate": "ab" * 32}) != key
+    assert cache_key("pod", "2", {"pod": {"tolerance": 5e-5, "rank": 1}},
+                     {"simulate": "ab" * 32}) != key
+    assert cache_key("pod", "2", params, {"simulate": "cd" * 32}) != key
+
+
+def test_canonical_json_hashes_files_by_content(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "sub"
+    b.mkdir()
+    (a).write_text("t,x\n0,1\n")
+    (b / "a").write_text("t,x\n0,1\n")
+    assert canonical_json({"csv": a}) == canonical_json({"csv": b / "a"})
+    (b / "a").write_text("t,x\n0,2\n")
+    assert canonical_json({"csv": a}) != canonical_json({"csv": b / "a"})
+    with pytest.raises(ValueError, match="finite"):
+        canonical_json({"x": float("nan")})
+
+
+def test_graph_declaration_errors():
+    def nothing(ctx):
+        pass
+
+    with pytest.raises(GraphError, match="unknown input stage 'b'"):
+        Graph([Stage("a", nothing, inputs=("b",))])
+    with pytest.raises(GraphError, match="cycle among: a, b"):
+        Graph([Stage("a", nothing, inputs=("b",)), Stage("b", nothing, inputs=("a",))])
+    with pytest.raises(GraphError, match="declared twice"):
+        Graph([Stage("a", nothing), Stage("a", nothing)])
+    graph = Graph(toy_stages.STAGES)
+    assert [s.name for s in graph.order(["reduce"])] == ["source", "segments", "reduce"]
+    assert graph.descendants("segments") == {"reduce", "final"}
+    with pytest.raises(GraphError, match="unknown stage 'nope'"):
+        graph.order(["nope"])
+
+
+def test_parameter_change_reruns_exactly_the_stage_and_its_descendants(tmp_path):
+    graph, store = Graph(toy_stages.STAGES), Store(tmp_path / "store")
+    base = config_with(tmp_path, BASE)
+    assert ran(run(base, store, graph=graph)) == ALL
+    assert ran(run(base, store, graph=graph)) == set()
+
+    # pod feeds reduce -> final; nothing upstream or on the side branch re-runs
+    changed = config_with(tmp_path, BASE + "[pod]\ntolerance = 0.25\n")
+    assert ran(run(changed, store, graph=graph)) == {"reduce", "final"}
+    # tpwl feeds side -> final
+    changed2 = config_with(tmp_path, BASE + "[pod]\ntolerance = 0.25\n[tpwl]\nthreshold = 7\n")
+    assert ran(run(changed2, store, graph=graph)) == {"side", "final"}
+    # the sample table is at the root: everything re-runs
+    changed3 = config_with(tmp_path, BASE.replace("23", "24"))
+    assert ran(run(changed3, store, graph=graph)) == ALL
+    # and back: every artifact of the original parameters is still there
+    assert ran(run(base, store, graph=graph)) == set()
+    # an explicitly equal value (here the default, written out) is the same key
+    same = config_with(tmp_path, BASE + "[lqr]\nq_weight = 100\n")
+    assert ran(run(same, store, graph=graph)) == set()
+
+
+def test_code_version_change_reruns_descendants(tmp_path):
+    store, config = Store(tmp_path / "store"), config_with(tmp_path, BASE)
+    run(config, store, graph=Graph(toy_stages.STAGES))
+    bumped = [Stage(s.name, s.run, inputs=s.inputs, params=s.params,
+                    version="2" if s.name == "side" else s.version) for s in toy_stages.STAGES]
+    assert ran(run(config, store, graph=Graph(bumped))) == {"side", "final"}
+
+
+def test_selected_stages_run_with_their_ancestors_only(tmp_path):
+    store, config = Store(tmp_path / "store"), config_with(tmp_path, BASE)
+    results = run(config, store, ["side"], graph=Graph(toy_stages.STAGES))
+    assert [r.stage for r in results] == ["source", "side"]
+    assert set(store.read_ref("toy")["stages"]) == {"source", "side"}
+    run(config, store, graph=Graph(toy_stages.STAGES))
+    assert set(store.read_ref("toy")["stages"]) == ALL
+
+
+def test_artifacts_are_plain_hdf5_and_zarr_with_units(tmp_path):
+    store, config = Store(tmp_path / "store"), config_with(tmp_path, BASE)
+    run(config, store, graph=Graph(toy_stages.STAGES))
+    keys = store.resolve("toy")
+    src = store.artifact_dir("source", keys["source"])
+    with h5py.File(src / "data.h5", "r") as f:
+        u = f["u"][...]
+        assert f["u"].attrs["units"] == "mN" and "toy input" in f["u"].attrs["description"]
+        assert f.attrs["seed"] == config["sample"]["pod_seed"] == 1234
+    expected = np.random.default_rng(config["sample"]["pod_seed"]).uniform(0, 6000, (23, 2))
+    np.testing.assert_array_equal(u, expected)
+    seg = zarr.open_group(str(store.artifact_dir("segments", keys["segments"]) / "data.zarr"),
+                          mode="r")
+    x = seg["x"][...]
+    assert seg["x"].attrs["units"] == "mm"
+    # chunked cumulative sums of 5 rows, exactly
+    np.testing.assert_array_equal(x[5:10], np.cumsum(expected[5:10], axis=0))
+    manifest = store.manifest("segments", keys["segments"])
+    for field in ("schema_version", "stage", "code_version", "parameters", "inputs",
+                  "package_version", "git_commit", "created_at", "wall_time_s", "files"):
+        assert field in manifest
+    assert manifest["inputs"] == {"source": keys["source"]}
+    assert manifest["parameters"] == {"simulate": config["simulate"]}
+    assert all(set(v) == {"sha256", "size"} for v in manifest["files"].values())
+    assert "data.zarr/x/zarr.json" in manifest["files"]
+
+
+def test_identical_inputs_give_byte_identical_artifacts(tmp_path):
+    config = config_with(tmp_path, BASE)
+    a, b = Store(tmp_path / "a"), Store(tmp_path / "b")
+    run(config, a, graph=Graph(toy_stages.STAGES))
+    run(config, b, graph=Graph(toy_stages.STAGES))
+    for stage, key in a.resolve("toy").items():
+        assert a.manifest(stage, key)["files"] == b.manifest(stage, key)["files"]
+
+
+def test_failed_stage_leaves_no_artifact_and_resumes_from_finished_chunks(
+        tmp_path, monkeypatch):
+    graph, store = Graph(toy_stages.STAGES), Store(tmp_path / "store")
+    config = config_with(tmp_path, BASE)
+    log = tmp_path / "chunks.log"
+    monkeypatch.setenv("TOY_LOG", str(log))
+    monkeypatch.setenv("TOY_FAIL_AT", "segment-0003")
+    with pytest.raises(StageFailed, match="stage 'segments' failed: RuntimeError: toy failure"):
+        run(config, store, graph=graph)
+    key = graph.keys(config)["segments"][0]
+    assert not store.exists("segments", key)
+    assert not list((store.root / "segments").glob(".tmp-*"))
+    assert store.chunk_area("segments", key).names() == [f"segment-{i:04d}" for i in range(3)]
+    assert set(store.read_ref("toy")["stages"]) == {"source"}
+
+    monkeypatch.delenv("TOY_FAIL_AT")
+    log.write_text("")
+    results = run(config, store, graph=graph)
+    assert {r.stage: r.status for r in results}["source"] == "cached"
+    assert log.read_text().split() == ["segment-0003", "segment-0004"]
+    assert not store.chunk_area("segments", key).path.exists()  # cleared once published
+    # resuming gave the same bytes as an uninterrupted run
+    fresh = Store(tmp_path / "fresh")
+    run(config, fresh, graph=graph)
+    assert fresh.manifest("segments", key)["files"] == store.manifest("segments", key)["files"]
+
+
+def test_rerun_detects_a_non_reproducible_stage(tmp_path):
+    graph, store = Graph(toy_stages.NOISY), Store(tmp_path / "store")
+    config = config_with(tmp_path, BASE)
+    run(config, store, graph=graph)
+    before = sorted(p.relative_to(store.root) for p in store.root.rglob("*"))
+    results = {r.stage: r for r in rerun(config, store, graph=graph)}
+    assert results["noisy"].status == "differs" and results["noisy"].differences == ["data.h5"]
+    assert all(r.status == "same" for name, r in results.items() if name != "noisy")
+    after = sorted(p.relative_to(store.root) for p in store.root.rglob("*"))
+    assert before == after  # nothing published, nothing left behind
+
+
+def test_missing_robot_table_is_a_config_error_before_anything_runs(tmp_path):
+    from softrom.pipeline.config import ConfigError
+
+    def nothing(ctx):
+        ctx.write("x", [1.0], units="1", description="x")
+
+    graph = Graph([Stage("first", nothing), Stage("needs_robot", nothing, inputs=("first",),
+                                                  params=("robot",))])
+    store = Store(tmp_path / "store")
+    with pytest.raises(ConfigError, match=r"robot: missing table \(toy.toml\)"):
+        run(config_with(tmp_path, BASE), store, graph=graph)
+    assert not store.root.exists()
