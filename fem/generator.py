@@ -1,0 +1,591 @@
+r"""Built-in robots meshed at run time, so that ``softrom`` works without any mesh file.
+
+A ``[robot]`` table with ``generator = "diamond"`` instead of ``mesh = ...`` asks
+:func:`generate` for the mesh; :func:`softrom.fem.load_robot` does that lazily and fills the
+robot keys the table leaves out from :attr:`GeneratedMesh.defaults`.
+
+The Diamond
+-----------
+A parametric version of the cable-driven silicone "Diamond" robot of the paper
+(``../shared/data/meshes/diamond.vtu``, placed). Seen from above it is a plus sign of four
+arms of constant width; each arm is a plate whose section in its own radial-vertical plane
+(radial coordinate s from the vertical axis, height z) is this polygon::
+
+    z ^
+      |_______ hub
+      |___    \_
+          \_    \_             upper arm
+            \_    \_
+              \     |  elbow face (cable attachment at its centre, s = radius)
+         hole /     |
+            _/    _/
+      _____/    _/             lower arm
+      |       _/
+      |______/  base
+      +-----------------------> s
+
+The base plate (fixed), four lower arms going out and up to the elbows, four upper arms
+going in and up to the top hub, whose centre is the end effector. The four plates overlap
+in the central square ``|x|, |y| <= arm_width / 2``, which is solid in the base and the
+hub and hollow in between, as in the paper's robot.
+
+All lengths are mm, in the placed frame (z up). The defaults reproduce the paper's robot's
+proportions: base bottom at z = -37, end effector at (0, 0, 125), elbows at radius 97 and
+z = 45, cables pulled towards (±10, 0, 30) / (0, ±10, 30); volume ≈ 3.9e5 mm³ (paper:
+3.92e5 mm³).
+
+The mesh is deterministic: the same options give identical arrays, in this process or
+another one (gmsh runs single-threaded with every option that affects the mesh set
+explicitly).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import warnings
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from softrom.fem.errors import RobotConfigError
+
+__all__ = [
+    "GeneratedMesh",
+    "DIAMOND_DEFAULTS",
+    "DIAMOND_OPTION_HELP",
+    "diamond",
+    "diamond_outline",
+    "mean_ratio",
+    "generate",
+    "GENERATORS",
+]
+
+_OPTIONS_KEY = "robot.generator_options"
+
+#: Default options of the ``diamond`` generator (lengths mm, tension mN).
+DIAMOND_DEFAULTS: dict[str, float] = {
+    "resolution": 8.5,
+    "radius": 97.0,
+    "height": 162.0,
+    "elbow_height": 82.0,
+    "elbow_face": 10.0,
+    "arm_width": 24.0,
+    "lower_arm_thickness": 20.0,
+    "upper_arm_thickness": 13.0,
+    "base_radius": 40.0,
+    "base_thickness": 27.0,
+    "hub_radius": 15.0,
+    "hub_thickness": 12.0,
+    "base_z": -37.0,
+    "fixed_half_width": 15.0,
+    "pull_radius": 10.0,
+    "pull_height": 67.0,
+    "max_tension": 6000.0,
+}
+
+#: One line per option of the ``diamond`` generator.
+DIAMOND_OPTION_HELP: dict[str, str] = {
+    "resolution": "target edge length of the tetrahedra (gmsh characteristic length), mm",
+    "radius": "distance of the outer elbow face from the vertical axis, mm",
+    "height": "from the bottom of the base to the top of the hub, mm",
+    "elbow_height": "height of the elbow centre (cable attachment) above the base bottom, mm",
+    "elbow_face": "height of the flat outer elbow face, mm",
+    "arm_width": "width of every arm plate (tangential), mm",
+    "lower_arm_thickness": "thickness of the lower arms (base to elbow), normal to their axis, mm",
+    "upper_arm_thickness": "thickness of the upper arms (elbow to hub), normal to their axis, mm",
+    "base_radius": "radial extent of the bottom face of every arm's base, mm",
+    "base_thickness": "height of the solid base plate, mm",
+    "hub_radius": "radial extent of the top face of every arm's hub, mm",
+    "hub_thickness": "height of the solid top hub, mm",
+    "base_z": "z of the bottom of the base in the placed frame, mm",
+    "fixed_half_width": "half width of the fixed box around the vertical axis, mm",
+    "pull_radius": "distance of the cable pull points from the vertical axis, mm",
+    "pull_height": "height of the cable pull points above the base bottom, mm",
+    "max_tension": "max_tension of every cable, mN",
+}
+
+# Options that may be zero or negative (a position, not a length).
+_SIGNED_OPTIONS = frozenset({"base_z"})
+
+# Below this resolution the default Diamond has ~1e5 nodes: far beyond what the pipeline
+# is meant for, and gmsh takes minutes; it is almost certainly a unit mistake (m vs mm).
+_MIN_RESOLUTION = 2.0
+
+# A mean ratio below this is a sliver: the defaults give > 0.3 at every resolution.
+_MIN_QUALITY = 0.05
+
+# Cable names and the direction of their arm, as in the paper: A on +y, B on -x, C on -y,
+# D on +x.
+_CABLE_DIRECTIONS: tuple[tuple[str, tuple[int, int]], ...] = (
+    ("A", (0, 1)),
+    ("B", (-1, 0)),
+    ("C", (0, -1)),
+    ("D", (1, 0)),
+)
+
+# gmsh keeps global state: one meshing at a time per process.
+_GMSH_LOCK = threading.Lock()
+
+
+@dataclass(frozen=True)
+class GeneratedMesh:
+    """A robot mesh made by a generator, already placed (z up, mm).
+
+    Attributes
+    ----------
+    points : ndarray, shape (N, 3), float64
+        Rest positions of the nodes, mm.
+    tets : ndarray, shape (E, 4), int64
+        Node indices of every tetrahedron, positively oriented
+        (det[p1 - p0, p2 - p0, p3 - p0] > 0). Every node is used by some tet.
+    defaults : dict
+        ``[robot]`` keys that apply when the table does not give them: ``cables`` (list of
+        ``{name, attachment [x, y, z], pull_point [x, y, z], max_tension}``), ``fixed_box``
+        ``[xmin, ymin, zmin, xmax, ymax, zmax]``, ``end_effector`` (node index) and
+        ``measured_nodes`` (end effector first, then the elbow of every cable in cable
+        order).
+    name : str
+        Generator name.
+    options : dict
+        The options actually used (the given ones with every default filled in).
+    """
+
+    points: np.ndarray
+    tets: np.ndarray
+    defaults: dict[str, Any]
+    name: str = ""
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- options
+
+
+def _resolve_options(options: Mapping[str, Any] | None, defaults: Mapping[str, float],
+                     signed: frozenset[str]) -> dict[str, float]:
+    """Check option names and values and fill in the defaults."""
+    if options is None:
+        options = {}
+    if not isinstance(options, Mapping):
+        raise RobotConfigError(_OPTIONS_KEY,
+                               f"must be a table of options, got {type(options).__name__}")
+    resolved = dict(defaults)
+    for key, value in options.items():
+        path = f"{_OPTIONS_KEY}.{key}"
+        if key not in defaults:
+            known = ", ".join(sorted(defaults))
+            raise RobotConfigError(path, f"unknown option (known: {known})")
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise RobotConfigError(path, f"must be a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise RobotConfigError(path, f"must be finite, got {value}")
+        if key not in signed and value <= 0:
+            raise RobotConfigError(path, f"must be > 0, got {value:g}")
+        resolved[key] = value
+    return resolved
+
+
+def _bad(key: str, message: str) -> RobotConfigError:
+    return RobotConfigError(f"{_OPTIONS_KEY}.{key}", message)
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+def _intersect(p: np.ndarray, u: np.ndarray, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Intersection of the lines p + a u and q + b v (2-D)."""
+    a, _ = np.linalg.solve(np.column_stack([u, -v]), q - p)
+    return p + a * u
+
+
+def _left_normal(u: np.ndarray) -> np.ndarray:
+    return np.array([-u[1], u[0]])
+
+
+def _segments_cross(p1: np.ndarray, p2: np.ndarray, q1: np.ndarray, q2: np.ndarray) -> bool:
+    """Whether two closed 2-D segments share a point."""
+    def orient(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> float:
+        return float((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+
+    d1, d2 = orient(q1, q2, p1), orient(q1, q2, p2)
+    d3, d4 = orient(p1, p2, q1), orient(p1, p2, q2)
+    if ((d1 > 0) != (d2 > 0)) and ((d3 > 0) != (d4 > 0)) and d1 * d2 != 0 and d3 * d4 != 0:
+        return True
+    # Touching or collinear overlap counts as crossing: the outline would be degenerate.
+    def on(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: float) -> bool:
+        return d == 0 and min(a[0], b[0]) <= c[0] <= max(a[0], b[0]) and \
+            min(a[1], b[1]) <= c[1] <= max(a[1], b[1])
+
+    return on(q1, q2, p1, d1) or on(q1, q2, p2, d2) or on(p1, p2, q1, d3) or on(p1, p2, q2, d4)
+
+
+def diamond_outline(options: Mapping[str, Any] | None = None) -> np.ndarray:
+    """Section of one Diamond arm in its radial-vertical plane.
+
+    Parameters
+    ----------
+    options
+        Generator options (see :data:`DIAMOND_DEFAULTS`); missing ones take their default.
+
+    Returns
+    -------
+    ndarray, shape (11, 2)
+        Vertices (s, z) of the outline, mm, counter-clockwise: s is the distance along the
+        arm's direction from the vertical axis (negative inside the central square), z the
+        placed height. Order: base bottom inner/outer, outer elbow bottom/top, hub top
+        outer/inner, hub bottom inner, upper-arm inner end, inner elbow, lower-arm inner
+        end, base top inner.
+
+    Raises
+    ------
+    RobotConfigError
+        If an option is unknown or invalid, or the options describe no valid robot (the
+        message names the options involved).
+    """
+    o = _resolve_options(options, DIAMOND_DEFAULTS, _SIGNED_OPTIONS)
+    return _outline(o)
+
+
+def _outline(o: Mapping[str, float]) -> np.ndarray:
+    half = o["arm_width"] / 2
+    zb = o["base_z"]
+    zt = zb + o["height"]
+    ze = zb + o["elbow_height"]
+    e = o["elbow_face"] / 2
+    radius = o["radius"]
+    t_low, t_up = o["lower_arm_thickness"], o["upper_arm_thickness"]
+    z_base_top = zb + o["base_thickness"]
+    z_hub_bottom = zt - o["hub_thickness"]
+
+    # Checks in order of "most likely the option the user just changed".
+    for key in ("base_radius", "hub_radius", "fixed_half_width", "pull_radius"):
+        if o[key] >= radius:
+            raise _bad(key, f"must be < radius ({radius:g}), got {o[key]:g}")
+    if o["elbow_height"] - e <= o["base_thickness"]:
+        raise _bad("elbow_height", "the elbow face must lie above the base plate: need "
+                   f"elbow_height - elbow_face/2 > base_thickness, got {o['elbow_height']:g} - "
+                   f"{e:g} <= {o['base_thickness']:g}")
+    if o["elbow_height"] + e >= o["height"] - o["hub_thickness"]:
+        raise _bad("elbow_height", "the elbow face must lie below the hub: need "
+                   "elbow_height + elbow_face/2 < height - hub_thickness, got "
+                   f"{o['elbow_height']:g} + {e:g} >= {o['height']:g} - {o['hub_thickness']:g}")
+    if o["pull_height"] >= o["height"]:
+        raise _bad("pull_height", f"must be < height ({o['height']:g}), got {o['pull_height']:g}")
+
+    base_outer = np.array([o["base_radius"], zb])
+    elbow_low = np.array([radius, ze - e])
+    elbow_high = np.array([radius, ze + e])
+    hub_outer = np.array([o["hub_radius"], zt])
+    # Lower arm goes up and out: its inside is on the left of base_outer -> elbow_low.
+    u_low = (elbow_low - base_outer) / np.linalg.norm(elbow_low - base_outer)
+    p_low = base_outer + t_low * _left_normal(u_low)
+    # Upper arm goes up and in: its inside is on the left of elbow_high -> hub_outer.
+    u_up = (hub_outer - elbow_high) / np.linalg.norm(hub_outer - elbow_high)
+    p_up = elbow_high + t_up * _left_normal(u_up)
+    horizontal = np.array([1.0, 0.0])
+    inner_elbow = _intersect(p_low, u_low, p_up, u_up)
+    low_end = _intersect(p_low, u_low, np.array([0.0, z_base_top]), horizontal)
+    up_end = _intersect(p_up, u_up, np.array([0.0, z_hub_bottom]), horizontal)
+
+    if not (z_base_top < inner_elbow[1] < z_hub_bottom) or inner_elbow[0] >= radius:
+        raise _bad("lower_arm_thickness",
+                   f"the arms are too thick: their inner edges meet at (s, z) = "
+                   f"({inner_elbow[0]:.1f}, {inner_elbow[1]:.1f}), outside the hole between "
+                   f"base and hub (lower_arm_thickness = {t_low:g}, upper_arm_thickness = "
+                   f"{t_up:g}; reduce them or increase radius/height)")
+    if not -half < low_end[0] < inner_elbow[0]:
+        raise _bad("lower_arm_thickness",
+                   f"the lower arms' inner edge meets the base top at s = {low_end[0]:.1f}, "
+                   f"outside (-arm_width/2, inner elbow) = ({-half:g}, {inner_elbow[0]:.1f}) "
+                   f"(lower_arm_thickness = {t_low:g}, base_radius = {o['base_radius']:g}, "
+                   f"base_thickness = {o['base_thickness']:g})")
+    if not -half < up_end[0] < inner_elbow[0]:
+        raise _bad("upper_arm_thickness",
+                   f"the upper arms' inner edge meets the hub bottom at s = {up_end[0]:.1f}, "
+                   f"outside (-arm_width/2, inner elbow) = ({-half:g}, {inner_elbow[0]:.1f}) "
+                   f"(upper_arm_thickness = {t_up:g}, hub_radius = {o['hub_radius']:g}, "
+                   f"hub_thickness = {o['hub_thickness']:g})")
+
+    outline = np.array([
+        [-half, zb], base_outer, elbow_low, elbow_high, hub_outer, [-half, zt],
+        [-half, z_hub_bottom], up_end, inner_elbow, low_end, [-half, z_base_top],
+    ])
+    n = len(outline)
+    for i in range(n):
+        for j in range(i + 2, n):
+            if i == 0 and j == n - 1:
+                continue  # adjacent through the closing edge
+            if _segments_cross(outline[i], outline[(i + 1) % n], outline[j], outline[(j + 1) % n]):
+                raise RobotConfigError(
+                    _OPTIONS_KEY, f"the arm outline intersects itself (edges {i} and {j}); "
+                    "the geometry options are inconsistent: "
+                    + ", ".join(f"{k} = {o[k]:g}" for k in DIAMOND_DEFAULTS if k != "max_tension"))
+    return outline
+
+
+def _to_world(s: np.ndarray, tau: np.ndarray, z: np.ndarray,
+              direction: tuple[int, int]) -> np.ndarray:
+    """Arm-local (s along the arm, tau across it, z) to world (x, y, z).
+
+    The directions are axis-aligned unit vectors, so the map is exact in floating point
+    (no sin/cos round-off: the four arms are exact mirror images).
+    """
+    cx, cy = direction
+    return np.column_stack([s * cx - tau * cy, s * cy + tau * cx, z])
+
+
+# --------------------------------------------------------------------------- gmsh
+
+
+# Every gmsh option that changes the mesh, set explicitly so that the result does not
+# depend on a user's gmshrc or on an already running gmsh session.
+def _gmsh_options(resolution: float) -> dict[str, float]:
+    return {
+        "General.Terminal": 0,
+        "General.Verbosity": 0,
+        "General.NumThreads": 1,
+        "Geometry.OCCUnionUnify": 1,
+        "Geometry.Tolerance": 1e-8,
+        "Geometry.ToleranceBoolean": 0,
+        "Mesh.MaxNumThreads1D": 1,
+        "Mesh.MaxNumThreads2D": 1,
+        "Mesh.MaxNumThreads3D": 1,
+        "Mesh.Algorithm": 6,
+        "Mesh.Algorithm3D": 1,
+        "Mesh.ElementOrder": 1,
+        "Mesh.MeshSizeMax": resolution,
+        "Mesh.MeshSizeMin": 0,
+        "Mesh.MeshSizeFactor": 1,
+        "Mesh.MeshSizeFromPoints": 1,
+        "Mesh.MeshSizeFromCurvature": 0,
+        "Mesh.MeshSizeExtendFromBoundary": 1,
+        "Mesh.Optimize": 1,
+        "Mesh.OptimizeNetgen": 0,
+        "Mesh.OptimizeThreshold": 0.3,
+        "Mesh.Smoothing": 1,
+        "Mesh.RandomFactor": 1e-9,
+        "Mesh.RandomFactor3D": 1e-12,
+        "Mesh.RandomSeed": 1,
+        "Mesh.SaveAll": 0,
+    }
+
+
+@contextmanager
+def _gmsh_session(resolution: float) -> Iterator[Any]:
+    """A private gmsh model with our options; restores any session the caller had."""
+    import gmsh
+
+    with _GMSH_LOCK:
+        owner = not gmsh.isInitialized()
+        if owner:
+            # interruptible=False: no SIGINT handler, so this also works outside the main
+            # thread (joblib/dask workers).
+            gmsh.initialize(argv=[], readConfigFiles=False, run=False, interruptible=False)
+        options = _gmsh_options(resolution)
+        previous_model = None if owner else gmsh.model.getCurrent()
+        saved = {} if owner else {k: gmsh.option.getNumber(k) for k in options}
+        try:
+            for key, value in options.items():
+                gmsh.option.setNumber(key, value)
+            gmsh.model.add("softrom_generator")
+            try:
+                yield gmsh
+            finally:
+                gmsh.model.remove()
+        finally:
+            if owner:
+                gmsh.finalize()
+            else:
+                for key, value in saved.items():
+                    gmsh.option.setNumber(key, value)
+                if previous_model:
+                    gmsh.model.setCurrent(previous_model)
+
+
+def _mesh_diamond(o: Mapping[str, float], outline: np.ndarray,
+                  embedded: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Build the four arms with OpenCASCADE, fuse them and mesh the solid.
+
+    ``embedded`` (k, 3) are points that must be mesh nodes (end effector, attachments).
+    """
+    half = o["arm_width"] / 2
+    with _gmsh_session(o["resolution"]) as gmsh:
+        occ = gmsh.model.occ
+        arms = []
+        for _, direction in _CABLE_DIRECTIONS:
+            corners = _to_world(outline[:, 0], np.full(len(outline), -half), outline[:, 1],
+                                direction)
+            tags = [occ.addPoint(*c) for c in corners]
+            lines = [occ.addLine(tags[i], tags[(i + 1) % len(tags)]) for i in range(len(tags))]
+            surface = occ.addPlaneSurface([occ.addCurveLoop(lines)])
+            cx, cy = direction
+            extruded = occ.extrude([(2, surface)], -cy * 2 * half, cx * 2 * half, 0)
+            arms += [d for d in extruded if d[0] == 3]
+        solid, _ = occ.fuse(arms[:1], arms[1:])
+        # Fragmenting with points makes them mesh nodes (embedded in their face).
+        points = [(0, occ.addPoint(*p)) for p in embedded]
+        occ.fragment(solid, points)
+        occ.synchronize()
+        volumes = gmsh.model.getEntities(3)
+        if len(volumes) != 1:
+            raise RobotConfigError(_OPTIONS_KEY, f"the four arms do not fuse into one solid "
+                                   f"({len(volumes)} pieces); check the geometry options")
+        gmsh.model.mesh.generate(3)
+        node_tags, coords, _ = gmsh.model.mesh.getNodes()
+        tet_tags = gmsh.model.mesh.getElementsByType(4)[1]
+    node_tags = np.asarray(node_tags, dtype=np.int64)
+    coords = np.asarray(coords, dtype=np.float64).reshape(-1, 3)
+    tets = np.asarray(tet_tags, dtype=np.int64).reshape(-1, 4)
+    return _compact(node_tags, coords, tets)
+
+
+def _compact(node_tags: np.ndarray, coords: np.ndarray,
+             tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Keep the nodes used by tets (in gmsh tag order), index from 0, orient positively."""
+    order = np.argsort(node_tags, kind="stable")
+    node_tags, coords = node_tags[order], coords[order]
+    used = np.unique(tets)
+    points = coords[np.searchsorted(node_tags, used)]
+    tets = np.searchsorted(used, tets)
+    p = points[tets]
+    det = np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p[:, 3] - p[:, 0])
+    flip = det < 0
+    tets[flip] = tets[flip][:, [0, 1, 3, 2]]
+    return np.ascontiguousarray(points), np.ascontiguousarray(tets)
+
+
+def mean_ratio(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """Mean-ratio shape quality of every tetrahedron.
+
+    Parameters
+    ----------
+    points : ndarray, shape (N, 3)
+        Node coordinates, mm.
+    tets : ndarray, shape (E, 4)
+        Node indices.
+
+    Returns
+    -------
+    ndarray, shape (E,)
+        12 (3|V|)^(2/3) / (sum of squared edge lengths): 1 for a regular tet, 0 for a flat one.
+    """
+    p = np.asarray(points, dtype=np.float64)[np.asarray(tets)]
+    volume = np.abs(np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]),
+                              p[:, 3] - p[:, 0])) / 6
+    pairs = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
+    squared = sum(np.einsum("ij,ij->i", p[:, a] - p[:, b], p[:, a] - p[:, b]) for a, b in pairs)
+    return 12 * (3 * volume) ** (2 / 3) / squared
+
+
+# --------------------------------------------------------------------------- generators
+
+
+def diamond(options: Mapping[str, Any] | None = None) -> GeneratedMesh:
+    """Mesh the parametric Diamond robot.
+
+    Parameters
+    ----------
+    options
+        ``[robot.generator_options]``; every key of :data:`DIAMOND_DEFAULTS` may be given
+        (lengths in mm, ``max_tension`` in mN), the others take their default.
+
+    Returns
+    -------
+    GeneratedMesh
+        ``points`` (N, 3) mm, placed (z up, base at the bottom); ``tets`` (E, 4); defaults:
+        cables A (+y), B (-x), C (-y), D (+x), each attached at the centre of its arm's outer
+        elbow face (a mesh node) and pulled towards a point at ``pull_radius`` from the axis,
+        ``pull_height`` above the base bottom; ``fixed_box`` the central part of the base;
+        ``end_effector`` the node at the centre of the hub's top face; ``measured_nodes``
+        the end effector and the four elbow (attachment) nodes.
+
+    Raises
+    ------
+    RobotConfigError
+        (a ``ValueError``) for an unknown option, a non-numeric, non-finite or non-positive
+        value, or options that describe no valid robot; the message names the key, e.g.
+        ``robot.generator_options.resolution: must be > 0, got -1``.
+    """
+    o = _resolve_options(options, DIAMOND_DEFAULTS, _SIGNED_OPTIONS)
+    if o["resolution"] < _MIN_RESOLUTION:
+        raise _bad("resolution", f"must be >= {_MIN_RESOLUTION:g} mm (finer meshes have more "
+                   f"than ~1e5 nodes; lengths are in mm), got {o['resolution']:g}")
+    outline = _outline(o)
+    zb = o["base_z"]
+    top = np.array([0.0, 0.0, zb + o["height"]])
+    elbow_z = zb + o["elbow_height"]
+    attachments = np.array([[o["radius"] * cx, o["radius"] * cy, elbow_z]
+                            for _, (cx, cy) in _CABLE_DIRECTIONS])
+    pulls = np.array([[o["pull_radius"] * cx, o["pull_radius"] * cy, zb + o["pull_height"]]
+                      for _, (cx, cy) in _CABLE_DIRECTIONS])
+    embedded = np.vstack([top, attachments])
+
+    points, tets = _mesh_diamond(o, outline, embedded)
+    quality = float(mean_ratio(points, tets).min())
+    if quality < _MIN_QUALITY:
+        warnings.warn(f"diamond mesh has poor tetrahedra (smallest mean ratio {quality:.3f} < "
+                      f"{_MIN_QUALITY:g}): the options make a feature much smaller than "
+                      f"resolution = {o['resolution']:g} mm (e.g. an inner arm edge meeting the "
+                      "base or hub next to a neighbouring arm's side)", stacklevel=3)
+
+    # The embedded points are nodes; find them (exactly, up to gmsh's round-off).
+    dist = np.linalg.norm(points[None, :, :] - embedded[:, None, :], axis=2)
+    nodes = np.argmin(dist, axis=1)
+    worst = float(dist[np.arange(len(embedded)), nodes].max())
+    if worst > 1e-6 * max(1.0, o["radius"]):
+        raise RuntimeError(f"gmsh did not keep the embedded points as nodes (off by {worst} mm)")
+    end_effector, elbows = int(nodes[0]), [int(n) for n in nodes[1:]]
+
+    f = o["fixed_half_width"]
+    # 1 mm margins: the box is inclusive and must hold the bottom and top faces of the base
+    # plate, but nothing of the lower arms (which start at s > base top's inner end).
+    fixed_box = [-f, -f, zb - 1.0, f, f, zb + o["base_thickness"] + 1.0]
+    cables = [
+        {"name": name, "attachment": attachments[k].tolist(), "pull_point": pulls[k].tolist(),
+         "max_tension": o["max_tension"]}
+        for k, (name, _) in enumerate(_CABLE_DIRECTIONS)
+    ]
+    defaults = {
+        "cables": cables,
+        "fixed_box": fixed_box,
+        "end_effector": end_effector,
+        "measured_nodes": [end_effector, *elbows],
+    }
+    return GeneratedMesh(points=points, tets=tets, defaults=defaults, name="diamond", options=o)
+
+
+#: Generator name -> function(options) -> GeneratedMesh.
+GENERATORS: dict[str, Callable[[Mapping[str, Any] | None], GeneratedMesh]] = {
+    "diamond": diamond,
+}
+
+
+def generate(name: str, options: Mapping[str, Any] | None = None) -> GeneratedMesh:
+    """Mesh a built-in robot.
+
+    Parameters
+    ----------
+    name
+        Generator name, a key of :data:`GENERATORS` (the ``robot.generator`` config value).
+    options
+        Its options (the ``[robot.generator_options]`` table); None or {} for the defaults.
+
+    Returns
+    -------
+    GeneratedMesh
+        Placed mesh (``points`` (N, 3) mm, ``tets`` (E, 4) positively oriented) and the
+        robot keys it implies (``defaults``).
+
+    Raises
+    ------
+    RobotConfigError
+        (a ``ValueError``) naming ``robot.generator`` for an unknown name, or
+        ``robot.generator_options.<key>`` for a bad option.
+    """
+    if not isinstance(name, str) or name not in GENERATORS:
+        known = ", ".join(sorted(GENERATORS))
+        raise RobotConfigError("robot.generator", f"unknown generator {name!r} (known: {known})")
+    return GENERATORS[name](options)
