@@ -567,7 +567,7 @@ def run(config: Config, store: Store, stages: Sequence[str] | None = None, *,
         (a :class:`StageResult` under ``"result"``), ``"log"`` or ``"wait"`` (message).
     write_ref : bool
         Point ``refs/<config.name>.json`` at the current key of every stage that has an
-        artifact (also after a failure, for what was completed).
+        artifact; updated after each stage, so a failure or crash keeps what was done.
 
     Returns
     -------
@@ -597,6 +597,12 @@ def run(config: Config, store: Store, stages: Sequence[str] | None = None, *,
 
     def wait(message: str) -> None:
         emit("wait", {"message": message})
+
+    def update_ref() -> None:
+        if write_ref:
+            current = {name: k for name, (k, _) in all_keys.items() if store.exists(name, k)}
+            if current:
+                store.write_ref(config.name, current, config=str(config.path))
 
     results: list[StageResult] = []
     store.root.mkdir(parents=True, exist_ok=True)
@@ -634,13 +640,11 @@ def run(config: Config, store: Store, stages: Sequence[str] | None = None, *,
                 results.append(StageResult(stage.name, key, status,
                                            time.perf_counter() - start,
                                            store.size(stage.name, key)))
+                # The ref follows every finished stage, so a crash later keeps what is done.
+                update_ref()
                 emit("done", {"result": results[-1]})
         finally:
-            if write_ref:
-                current = {name: k for name, (k, _) in all_keys.items()
-                           if store.exists(name, k)}
-                if current:
-                    store.write_ref(config.name, current, config=str(config.path))
+            update_ref()
     return results
 
 

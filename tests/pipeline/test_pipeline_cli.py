@@ -1,0 +1,171 @@
+"""The softrom CLI on toy stages, in subprocesses: commands, crashes and concurrent runs."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+
+import pytest
+from pipeline_testutil import softrom, softrom_popen, statuses
+from softrom.pipeline.store import Store
+
+ALL = {"source", "segments", "reduce", "side", "final"}
+
+
+def test_run_status_show_verify_gc(tmp_path, toy_config_path, toy_env):
+    store = tmp_path / "store"
+    common = ["--config", str(toy_config_path), "--store", str(store)]
+
+    out = softrom("status", *common, env=toy_env)
+    assert out.returncode == 0, out.stderr
+    assert {line.split()[0]: line.split()[1] for line in out.stdout.splitlines()[1:]} == \
+        dict.fromkeys(ALL, "missing")
+
+    out = softrom("run", *common, env=toy_env)
+    assert out.returncode == 0, out.stderr
+    assert statuses(out.stdout) == dict.fromkeys(ALL, "ran")
+    assert softrom("run", *common, env=toy_env).stdout.count("cached") == len(ALL)
+
+    status = json.loads(softrom("status", *common, "--json", env=toy_env).stdout)
+    keys = Store(store).resolve("toy")
+    assert {r["stage"]: (r["state"], r["key"]) for r in status["stages"]} == \
+        {s: ("up to date", keys[s]) for s in ALL}
+    assert all(r["size"] > 0 for r in status["stages"])
+
+    # a changed parameter makes the affected stages stale, the others stay up to date
+    toy_config_path.write_text(toy_config_path.read_text() + "[tpwl]\nthreshold = 3\n")
+    status = json.loads(softrom("status", *common, "--json", env=toy_env).stdout)
+    assert {r["stage"]: r["state"] for r in status["stages"]} == {
+        "source": "up to date", "segments": "up to date", "reduce": "up to date",
+        "side": "stale", "final": "stale"}
+
+    out = softrom("show", "toy", "--store", str(store), env=toy_env)
+    assert out.returncode == 0 and keys["final"][:12] in out.stdout
+    out = softrom("show", keys["source"][:8], "--store", str(store), env=toy_env)
+    assert out.returncode == 0, out.stderr
+    assert "data.h5:u" in out.stdout and "[mN]" in out.stdout and "toy input" in out.stdout
+    shown = json.loads(softrom("show", keys["side"], "--store", str(store), "--json",
+                               env=toy_env).stdout)
+    assert shown["manifest"]["inputs"] == {"source": keys["source"]}
+    assert softrom("show", "nothing-here", "--store", str(store), env=toy_env).returncode == 1
+
+    out = softrom("verify", "--store", str(store), env=toy_env)
+    assert out.returncode == 0 and "verified 5 artifacts: no problems" in out.stdout
+
+    # re-run with the new threshold: two artifacts become unreachable from the ref
+    assert statuses(softrom("run", *common, env=toy_env).stdout) == {
+        "source": "cached", "segments": "cached", "reduce": "cached", "side": "ran",
+        "final": "ran"}
+    out = softrom("gc", "--dry-run", "--store", str(store), "--json", env=toy_env)
+    planned = json.loads(out.stdout)
+    assert {p["path"] for p in planned["removed"]} == {
+        str(store / "side" / keys["side"]), str(store / "final" / keys["final"])}
+    assert (store / "side" / keys["side"]).exists()
+    out = softrom("gc", "--store", str(store), env=toy_env)
+    assert out.returncode == 0 and "removed 2 entries" in out.stdout
+    assert not (store / "side" / keys["side"]).exists()
+    assert softrom("verify", "--store", str(store), env=toy_env).returncode == 0
+
+
+def test_usage_errors_exit_2(tmp_path, toy_config_path, toy_env):
+    common = ["--config", str(toy_config_path), "--store", str(tmp_path / "s")]
+    out = softrom("run", "nope", *common, env=toy_env)
+    assert out.returncode == 2 and "unknown stage 'nope'" in out.stderr
+    assert "Traceback" not in out.stderr
+    out = softrom("run", "--config", str(tmp_path / "missing.toml"), env=toy_env)
+    assert out.returncode == 2 and "no such config file" in out.stderr
+    env = {**toy_env, "SOFTROM_STAGES": "no_such_module:STAGES"}
+    out = softrom("run", *common, env=env)
+    assert out.returncode == 2 and "cannot load 'no_such_module:STAGES'" in out.stderr
+
+
+def test_failing_stage_exits_1_with_its_name(tmp_path, toy_config_path, toy_env):
+    env = {**toy_env, "TOY_FAIL_AT": "segment-0002"}
+    out = softrom("run", "--config", str(toy_config_path), "--store", str(tmp_path / "s"),
+                  env=env)
+    assert out.returncode == 1
+    assert "stage 'segments' failed: RuntimeError: toy failure in segment-0002" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_verify_cli_finds_corruption_and_rerun_finds_nondeterminism(
+        tmp_path, toy_config_path, toy_env):
+    store = tmp_path / "store"
+    env = {**toy_env, "SOFTROM_STAGES": "toy_stages:NOISY"}
+    common = ["--config", str(toy_config_path), "--store", str(store)]
+    assert softrom("run", *common, env=env).returncode == 0
+    out = softrom("verify", "--rerun", *common, "--json", env=env)
+    report = json.loads(out.stdout)
+    assert out.returncode == 1 and report["problems"] == []
+    assert {r["stage"]: r["status"] for r in report["rerun"]} == {
+        **dict.fromkeys(ALL, "same"), "noisy": "differs"}
+
+    keys = Store(store).resolve("toy")
+    victim = store / "source" / keys["source"] / "data.h5"
+    victim.write_bytes(victim.read_bytes()[:-1] + b"\x01")
+    out = softrom("verify", *common, env=env)
+    assert out.returncode == 1 and f"corrupted: {victim}" in out.stdout
+    # and a run refuses to build on it
+    toy_config_path.write_text(toy_config_path.read_text() + "[tpwl]\nthreshold = 3\n")
+    out = softrom("run", *common, env=env)
+    assert out.returncode == 1 and str(victim) in out.stderr
+
+
+def test_sigkill_mid_stage_then_resume(tmp_path, toy_config_path, toy_env):
+    store = Store(tmp_path / "store")
+    log = tmp_path / "computed.log"
+    env = {**toy_env, "TOY_CHUNK_SLEEP": "0.4", "TOY_LOG": str(log)}
+    proc = softrom_popen("run", "--config", str(toy_config_path), "--store", str(store.root),
+                         env=env)
+    chunk_dir = store.root / ".chunks" / "segments"
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        areas = list(chunk_dir.glob("*")) if chunk_dir.is_dir() else []
+        if areas and len(list(areas[0].glob("*.npz"))) >= 2:
+            break
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.05)
+    else:
+        proc.kill()
+        pytest.fail("the toy run never finished two chunks")
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=10)
+    assert proc.returncode == -signal.SIGKILL
+
+    seg_key = areas[0].name
+    finished = {p.stem for p in areas[0].glob("*.npz")}
+    assert store.exists("source", Store(store.root).resolve("toy")["source"])
+    assert not store.exists("segments", seg_key)  # nothing that looks complete
+    assert list((store.root / "segments").glob(f".tmp-{seg_key}-*"))  # just the leftovers
+    assert [s for s, _ in store.artifacts()] == ["source"]
+
+    log.write_text("")
+    out = softrom("run", "--config", str(toy_config_path), "--store", str(store.root),
+                  env={**env, "TOY_CHUNK_SLEEP": "0"})
+    assert out.returncode == 0, out.stderr
+    assert statuses(out.stdout) == {**dict.fromkeys(ALL, "ran"), "source": "cached"}
+    all_chunks = {f"segment-{i:04d}" for i in range(5)}
+    assert set(log.read_text().split()) == all_chunks - finished
+    assert f"resuming: {len(finished)} of 5 chunks already done" in out.stderr
+    assert not list((store.root / "segments").glob(".tmp-*"))
+    assert store.verify() == []
+
+
+def test_two_concurrent_runs_do_not_corrupt_the_store(tmp_path, toy_config_path, toy_env):
+    store = Store(tmp_path / "store")
+    log = tmp_path / "computed.log"
+    env = {**toy_env, "TOY_CHUNK_SLEEP": "0.15", "TOY_LOG": str(log)}
+    args = ("run", "--config", str(toy_config_path), "--store", str(store.root))
+    procs = [softrom_popen(*args, env=env) for _ in range(2)]
+    outs = [p.communicate(timeout=60) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    runs = [statuses(stdout) for stdout, _ in outs]
+    for stage in ALL:  # computed by exactly one of the two, found cached by the other
+        assert sorted(r[stage] for r in runs) == ["cached", "ran"], runs
+    assert sorted(log.read_text().split()) == [f"segment-{i:04d}" for i in range(5)]
+    assert store.verify() == []
+    assert sorted(s for s, _ in store.artifacts()) == sorted(ALL)
+    assert not [p for p in store.root.rglob(".tmp-*")]
+    assert set(store.resolve("toy")) == ALL
