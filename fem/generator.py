@@ -114,8 +114,9 @@ _SIGNED_OPTIONS = frozenset({"base_z"})
 # is meant for, and gmsh takes minutes; it is almost certainly a unit mistake (m vs mm).
 _MIN_RESOLUTION = 2.0
 
-# A mean ratio below this is a sliver: the defaults give > 0.3 at every resolution.
-_MIN_QUALITY = 0.05
+# A mean ratio below this is a sliver: the defaults give >= 0.2 at every resolution (>= 0.3
+# up to resolution 20), a near-coincidence of two outline features gives < 0.08.
+_MIN_QUALITY = 0.1
 
 # Cable names and the direction of their arm, as in the paper: A on +y, B on -x, C on -y,
 # D on +x.
