@@ -45,63 +45,42 @@ def start_state(model: Any, start: int, q_equilibrium: np.ndarray) -> tuple[np.n
 
 
 def simulate_segment(model: Any, u: np.ndarray, q0: np.ndarray, v0: np.ndarray, *,
-                     divergence_mm: float, segment: int = 0, time_offset: float = 0.0,
-                     run: str = "run") -> Segment:
-    """Simulate one segment with the FEM and check it stays physical.
+                     segment: int = 0, time_offset: float = 0.0, run: str = "run") -> Segment:
+    """Simulate one segment with the FEM.
 
     Parameters
     ----------
     model
-        A ``softrom.fem.FEM`` (anything with ``step(q, v, u)``, ``X0``, ``dt``).
+        A ``softrom.fem.FEM`` whose ``divergence_mm`` is the bound of
+        ``simulate.divergence_mm``; use a fresh model per segment so the result does not
+        depend on which segments the same worker simulated before.
     u : ndarray, shape (L, m)
         Tensions, mN.
     q0, v0 : ndarray, shape (3N,)
         Start state, mm and mm/s.
-    divergence_mm
-        A run whose any node moves farther than this from the undeformed mesh, or turns
-        non-finite, is reported as diverged (``simulate.divergence_mm``).
     segment, time_offset, run
         Where the segment lies in its run, for the error message.
 
     Returns
     -------
     Segment
+
+    Raises
+    ------
+    StageError
+        ``simulate.divergence_mm`` when the run diverged (NaN/Inf or a node beyond the
+        bound), naming the run, segment, step and time.
     """
+    from softrom.fem import SimulationDiverged
+
     u = np.asarray(u, dtype=np.float64)
-    n = u.shape[0]
-    ndof = q0.size
-    q = np.empty((n + 1, ndof))
-    v = np.empty((n + 1, ndof))
-    q[0], v[0] = q0, v0
-    x0 = np.asarray(model.X0, dtype=np.float64)
-    dt = float(model.dt)
-    for k in range(n):
-        try:
-            qn, vn = model.step(q[k], v[k], u[k])
-        except Exception as exc:  # the FEM's own divergence/solver errors
-            if type(exc).__name__ != "SimulationDiverged" and not isinstance(
-                    exc, (FloatingPointError, ArithmeticError)):
-                raise
-            raise StageError("simulate.divergence_mm", _diverged(run, segment, k, time_offset,
-                                                                 dt, str(exc))) from exc
-        q[k + 1], v[k + 1] = qn, vn
-        if not (np.all(np.isfinite(qn)) and np.all(np.isfinite(vn))):
-            raise StageError("simulate.divergence_mm",
-                             _diverged(run, segment, k + 1, time_offset, dt,
-                                       "non-finite state"))
-    dev = np.max(np.abs(q - x0[None, :]), axis=1)
-    bad = np.flatnonzero(dev > divergence_mm)
-    if bad.size:
-        k = int(bad[0])
-        node = int(np.argmax(np.abs(q[k] - x0)) // 3)
+    try:
+        q, v = model.simulate(u, q0, v0)
+    except SimulationDiverged as exc:
+        t = time_offset + exc.step * float(model.dt)
         raise StageError("simulate.divergence_mm",
-                         _diverged(run, segment, k, time_offset, dt,
-                                   f"node {node} is {dev[k]:.3g} mm from rest "
-                                   f"(limit {divergence_mm:g} mm)"))
+                         f"the {run} snapshot run diverged in segment {segment} at step "
+                         f"{exc.step} of the segment (run time {t:.2f} s): {exc.reason}; "
+                         f"check the robot parameters and input bounds, or raise "
+                         f"simulate.divergence_mm if the motion is genuine") from exc
     return Segment(q=q, v=v, dv=np.diff(v, axis=0))
-
-
-def _diverged(run: str, segment: int, k: int, t0: float, dt: float, why: str) -> str:
-    return (f"the {run} snapshot run diverged in segment {segment} at step {k} "
-            f"(t = {t0 + k * dt:.2f} s): {why}; check the robot parameters, the input "
-            f"bounds, or raise the limit if the motion is genuine")
