@@ -14,6 +14,7 @@ import numpy as np
 from softrom.runtime.controller import CallRecord, Plan
 from softrom.runtime.settings import ControlSettings
 from softrom.runtime.tasks import Reference
+from softrom.runtime.threads import single_threaded_blas
 
 __all__ = ["Run", "load_run", "run_closed_loop", "save_run", "summarize", "tracking_error"]
 
@@ -86,17 +87,20 @@ def run_closed_loop(plant: Any, controller: Any, settings: ControlSettings,
     u = np.empty((K, controller.m))
     z_hat = None
     start = time.perf_counter()
-    for k in range(K):
-        z[k] = plant.end_effector()
-        u[k] = controller(t[k], plant.measure())
-        est = controller.estimate
-        if z_hat is None:
-            z_hat = np.empty((K, est.size))
-        z_hat[k] = est
-        if k < K - 1:
-            plant.step(u[k])
-        if progress is not None:
-            progress(k + 1, K)
+    # Small dense kernels: threads only add latency (the FEM's sparse solves do not use BLAS
+    # threads either).
+    with single_threaded_blas():
+        for k in range(K):
+            z[k] = plant.end_effector()
+            u[k] = controller(t[k], plant.measure())
+            est = controller.estimate
+            if z_hat is None:
+                z_hat = np.empty((K, est.size))
+            z_hat[k] = est
+            if k < K - 1:
+                plant.step(u[k])
+            if progress is not None:
+                progress(k + 1, K)
     wall = time.perf_counter() - start
     return Run(controller.name, t, z, z_hat, u, reference(t), list(controller.calls),
                list(controller.plans), wall, settings)

@@ -3,10 +3,12 @@
 Lifted state psi(zeta) = all monomials of degree <= d of the scaled
 zeta = [p_k (3), p_{k-1} (3), u_{k-1} (m)], scaled to [-1, 1] by
 ``(zeta - scale_center) / scale_half_range``; dynamics psi_{k+1} = A psi_k + B u~_k at
-``dt``. Scaling choice (the paper's code scaled the lifted regression's input but fed raw
-tensions to the MPC): here B always multiplies the input scaled exactly like zeta's input
-part, ``u~ = (u - scale_center[6:]) / scale_half_range[6:]``, both when fitting and when
-controlling, and :meth:`KoopmanModel.affine` turns that into an affine model in raw mN.
+``dt``. Scaling choice: the paper's code fitted on scaled inputs but fed raw tensions to
+its MPC. Here the scaling lives in the lift only: ``B`` acts on raw tensions (mN), which
+is what the ``koopman`` stage stores (it fits with scaled inputs and converts, the input
+offset going into the constant observable's column); a model whose B acts on scaled
+inputs ``u~ = (u - scale_center[6:]) / scale_half_range[6:]`` is accepted with
+``input_scaled=True`` and converted in :meth:`KoopmanModel.affine`.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ class KoopmanModel:
     ----------
     A : ndarray, shape (p, p)
     B : ndarray, shape (p, m)
-        Acts on the scaled input u~.
+        Input matrix (per mN; per scaled unit when ``input_scaled``).
     exponents : ndarray of int, shape (p, 6 + m)
         Monomial exponents of every lifted coordinate.
     scale_center, scale_half_range : ndarray, shape (6 + m,)
@@ -44,6 +46,7 @@ class KoopmanModel:
     scale_half_range: np.ndarray
     position_index: np.ndarray
     dt: float
+    input_scaled: bool = False
     metadata: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -94,6 +97,8 @@ class KoopmanModel:
 
     def affine(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The dynamics in raw input units: ``psi+ = A psi + B_u u + d`` (u in mN)."""
+        if not self.input_scaled:
+            return self.A, self.B, np.zeros(self.n_lifted)
         h = self.scale_half_range[6:]
         c = self.scale_center[6:]
         B_u = self.B / h

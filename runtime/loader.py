@@ -1,0 +1,188 @@
+"""Load reduced models from the artifact store (design.md "Artifact contents").
+
+>>> from softrom.runtime import load
+>>> model = load("artifacts", "diamond")             # pod + tpwl + discretize + lqr
+>>> linear, L = load_linear("artifacts", "diamond")  # the ROMPC baseline's model + observer
+>>> koop = load_koopman("artifacts", "diamond")
+
+Every artifact is opened through :class:`softrom.pipeline.store.Store`, which checks the
+manifest's schema version and re-hashes every file against its digest; a missing,
+corrupt or inconsistent artifact raises :class:`LoadError` naming it.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from softrom.pipeline.store import Artifact, Store, StoreError
+from softrom.runtime.koopman import KoopmanModel
+from softrom.runtime.model import ModelError, ReducedModel
+
+__all__ = ["LoadError", "load", "load_koopman", "load_linear"]
+
+
+class LoadError(RuntimeError):
+    """An artifact the runtime needs is missing, corrupt or incompatible (message names it)."""
+
+
+def _store(store: Store | str | os.PathLike[str]) -> Store:
+    return store if isinstance(store, Store) else Store(Path(store))
+
+
+def _open(store: Store, keys: dict[str, str], stage: str, ref: str) -> Artifact:
+    if stage not in keys:
+        have = ", ".join(sorted(keys)) or "nothing"
+        raise LoadError(f"{ref}: no {stage!r} artifact (the ref reaches {have}); "
+                        f"run `softrom run {stage}` for this config")
+    try:
+        return store.open(stage, keys[stage])
+    except StoreError as exc:
+        raise LoadError(f"{stage}/{keys[stage][:12]}: {exc}") from None
+
+
+def _read(art: Artifact, f: Any, name: str) -> np.ndarray:
+    if name not in f:
+        raise LoadError(f"{art.stage}/{art.key[:12]} ({art.path / 'data.h5'}): no dataset "
+                        f"{name!r}; the artifact is incompatible with this runtime")
+    return f[name][()]
+
+
+def _resolve(store: Store, ref_or_key: str) -> dict[str, str]:
+    try:
+        return store.resolve(ref_or_key)
+    except StoreError as exc:
+        raise LoadError(f"{ref_or_key!r} in {store.root}: {exc}") from None
+
+
+def _pod(store: Store, keys: dict[str, str], ref: str) -> tuple[dict[str, Any], Artifact]:
+    art = _open(store, keys, "pod", ref)
+    with art.h5() as f:
+        out = {k: _read(art, f, k) for k in ("C_z", "z_ref", "C_y", "y_ref")}
+    return out, art
+
+
+def _rates(art: Artifact, f: Any) -> dict[float, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    out = {}
+    for name, grp in f.items():
+        if not name.startswith("dt_") or not hasattr(grp, "keys"):
+            continue
+        dt = float(grp.attrs["dt"]) if "dt" in grp.attrs else float(name[3:])
+        out[dt] = tuple(_read(art, grp, k) for k in ("A", "B", "d"))
+    if not out:
+        raise LoadError(f"{art.stage}/{art.key[:12]}: no dt_* group; incompatible artifact")
+    return out
+
+
+def _build(art_names: str, **kwargs: Any) -> ReducedModel:
+    try:
+        return ReducedModel.from_arrays(**kwargs)
+    except ModelError as exc:
+        raise LoadError(f"{art_names}: inconsistent arrays: {exc}") from None
+
+
+def load(store: Store | str | os.PathLike[str], ref_or_key: str) -> ReducedModel:
+    """Load the TPWL model (points, rates, gain schedule, output maps) of a ref or key.
+
+    Parameters
+    ----------
+    store : Store or path
+    ref_or_key : str
+        Ref name (``"diamond"``), artifact key / unique prefix, or ``"stage/key"``.
+
+    Returns
+    -------
+    ReducedModel
+
+    Raises
+    ------
+    LoadError
+    """
+    store = _store(store)
+    keys = _resolve(store, ref_or_key)
+    pod, pod_art = _pod(store, keys, ref_or_key)
+    tp = _open(store, keys, "tpwl", ref_or_key)
+    with tp.h5() as f:
+        points = _read(tp, f, "x")
+        point_inputs = _read(tp, f, "u")
+        weights = np.asarray(f.attrs["metric_weights"], float) if "metric_weights" in f.attrs \
+            else None
+    ds = _open(store, keys, "discretize", ref_or_key)
+    with ds.h5() as f:
+        discrete = _rates(ds, f)
+    lq = _open(store, keys, "lqr", ref_or_key)
+    with lq.h5() as f:
+        gains = _read(lq, f, "gain")
+        gain_dt = float(f.attrs["dt"]) if "dt" in f.attrs else 0.01
+    provenance = {a.stage: a.key for a in (pod_art, tp, ds, lq)}
+    provenance["ref"] = ref_or_key
+    return _build("pod/tpwl/discretize/lqr", points=points, point_inputs=point_inputs,
+                  discrete=discrete, gains=gains, gain_dt=gain_dt, C_z=pod["C_z"],
+                  z_ref=pod["z_ref"], C_y=pod["C_y"], y_ref=pod["y_ref"],
+                  metric_weights=weights, metadata=_pod_meta(pod_art), provenance=provenance)
+
+
+def _pod_meta(art: Artifact) -> dict[str, Any]:
+    with art.h5() as f:
+        meta = {}
+        for k, v in f.attrs.items():
+            v = v.decode() if isinstance(v, bytes) else v
+            meta[k] = v.tolist() if isinstance(v, np.ndarray) else v
+        if "basis" in f:
+            meta["rank"] = int(f["basis"].shape[1])
+    return meta
+
+
+def load_linear(store: Store | str | os.PathLike[str], ref_or_key: str
+                ) -> tuple[ReducedModel, np.ndarray]:
+    """Load the one-point linear ROM of the ROMPC baseline and its observer gain.
+
+    Returns
+    -------
+    model : ReducedModel
+        One point; rates from the ``linear`` artifact's ``dt_*`` groups; the single LQR gain.
+    observer_gain : ndarray, shape (2r, 6k)
+    """
+    store = _store(store)
+    keys = _resolve(store, ref_or_key)
+    pod, pod_art = _pod(store, keys, ref_or_key)
+    ln = _open(store, keys, "linear", ref_or_key)
+    with ln.h5() as f:
+        x = _read(ln, f, "x")
+        u = _read(ln, f, "u")
+        discrete = _rates(ln, f)
+        grp = next((g for n, g in f.items() if n.startswith("dt_") and "gain" in g), None)
+        if grp is None:
+            raise LoadError(f"linear/{ln.key[:12]}: no dt_*/gain dataset")
+        gain = grp["gain"][()]
+        gain_dt = float(grp.attrs["dt"]) if "dt" in grp.attrs else 0.01
+        if "observer_gain" not in grp:
+            raise LoadError(f"linear/{ln.key[:12]}: no observer_gain dataset")
+        L = grp["observer_gain"][()]
+    model = _build("pod/linear", points=x[None], point_inputs=u[None], discrete=discrete,
+                   gains=gain, gain_dt=gain_dt, C_z=pod["C_z"], z_ref=pod["z_ref"],
+                   C_y=pod["C_y"], y_ref=pod["y_ref"], metadata=_pod_meta(pod_art),
+                   provenance={"pod": pod_art.key, "linear": ln.key, "ref": ref_or_key})
+    if L.shape != (model.n_state, model.C_y.shape[0]):
+        raise LoadError(f"linear/{ln.key[:12]}: observer_gain has shape {L.shape}, expected "
+                        f"{(model.n_state, model.C_y.shape[0])}")
+    return model, L
+
+
+def load_koopman(store: Store | str | os.PathLike[str], ref_or_key: str) -> KoopmanModel:
+    """Load the Koopman baseline's lifted model (``koopman`` artifact)."""
+    store = _store(store)
+    keys = _resolve(store, ref_or_key)
+    art = _open(store, keys, "koopman", ref_or_key)
+    with art.h5() as f:
+        arrays = {k: _read(art, f, k) for k in ("A", "B", "exponents", "scale_center",
+                                                "scale_half_range", "position_index")}
+        dt = float(f.attrs["dt"]) if "dt" in f.attrs else 0.05
+        scaled = bool(f.attrs.get("input_scaled", False))
+    try:
+        return KoopmanModel(**arrays, dt=dt, input_scaled=scaled,
+                            metadata={"koopman": art.key, "ref": ref_or_key})
+    except ValueError as exc:
+        raise LoadError(f"koopman/{art.key[:12]}: {exc}") from None
