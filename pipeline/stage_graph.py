@@ -40,10 +40,17 @@ __all__ = ["STAGES", "RUNS", "equilibrium"]
 #: The two data runs of the method (method.md §1).
 RUNS = ("pod", "tpwl")
 
-#: Relative force tolerance of the static equilibrium. The base springs (1e12 mN/mm) put
-#: a round-off floor of ~1e-6 |m g| on the residual of the fixed dofs, so a tighter bound
-#: never converges; at this tolerance the free dofs are in equilibrium to ~1e-6 mm.
-EQUILIBRIUM_TOL = 2e-5
+#: Relative force tolerance of the Newton polish of the static equilibrium. The base
+#: springs (1e12 mN/mm) put a round-off floor of ~1e-4 (relative to the gravity load) on the
+#: residual of the fixed dofs, so a tighter bound never converges.
+EQUILIBRIUM_TOL = 2e-4
+
+#: The dynamic settle before the Newton polish stops when every velocity is below this.
+SETTLED_SPEED = 1e-7  # mm/s
+
+#: ...or after this much simulated time.
+SETTLE_LIMIT_S = 30.0
+
 
 #: Dense SVD up to this many bytes of snapshot matrix (pod.svd = "auto").
 DENSE_SVD_BYTES = 1.5e9
@@ -56,11 +63,36 @@ def _fem(robot: Any, divergence_mm: float | None = None) -> Any:
 
 
 def equilibrium(model: Any) -> np.ndarray:
-    """Unactuated static equilibrium of a FEM model (3N,), mm."""
+    """Unactuated static equilibrium of a FEM model (3N,), mm.
+
+    Newton on f(q) = 0 with the corotational tangent (no geometric term) can stall far from
+    the solution when started from the undeformed mesh, so the robot is first settled
+    dynamically under zero input (the damped step converges to the equilibrium) and Newton
+    only polishes the settled state; if the polish cannot improve on it, the settled state
+    (all speeds below :data:`SETTLED_SPEED`) is the equilibrium.
+    """
+    from softrom.fem import SimulationDiverged
+
+    m = model.n_inputs
+    q, v = model.X0.copy(), np.zeros(model.n_dof)
+    steps = int(round(0.5 / model.dt))
+    t = 0.0
     try:
-        return model.static_equilibrium(tol=EQUILIBRIUM_TOL, max_iter=200)
-    except RuntimeError as exc:
-        raise StageError("robot", f"no static equilibrium under gravity: {exc}") from exc
+        while t < SETTLE_LIMIT_S:
+            Q, V = model.simulate(np.zeros((steps, m)), q, v)
+            q, v = Q[-1].copy(), V[-1].copy()
+            t += steps * model.dt
+            if np.abs(v).max() < SETTLED_SPEED:
+                break
+    except SimulationDiverged as exc:
+        raise StageError("robot", f"the robot does not settle under gravity: {exc}") from exc
+    try:
+        return model.static_equilibrium(q0=q, tol=EQUILIBRIUM_TOL, max_iter=30)
+    except RuntimeError:
+        if np.abs(v).max() < SETTLED_SPEED:
+            return q
+        raise StageError("robot", f"no static equilibrium under gravity: still moving at "
+                         f"{np.abs(v).max():.3g} mm/s after {t:g} s of settling") from None
 
 
 # ----------------------------------------------------------------------------- sample
