@@ -189,6 +189,10 @@ def _resolve_options(options: Mapping[str, Any] | None, defaults: Mapping[str, f
     return resolved
 
 
+def _describe(o: Mapping[str, float]) -> str:
+    return ", ".join(f"{k} = {o[k]:g}" for k in DIAMOND_DEFAULTS if k != "max_tension")
+
+
 def _bad(key: str, message: str) -> RobotConfigError:
     return RobotConfigError(f"{_OPTIONS_KEY}.{key}", message)
 
@@ -322,8 +326,7 @@ def _outline(o: Mapping[str, float]) -> np.ndarray:
             if _segments_cross(outline[i], outline[(i + 1) % n], outline[j], outline[(j + 1) % n]):
                 raise RobotConfigError(
                     _OPTIONS_KEY, f"the arm outline intersects itself (edges {i} and {j}); "
-                    "the geometry options are inconsistent: "
-                    + ", ".join(f"{k} = {o[k]:g}" for k in DIAMOND_DEFAULTS if k != "max_tension"))
+                    "the geometry options are inconsistent: " + _describe(o))
     return outline
 
 
@@ -415,28 +418,36 @@ def _mesh_diamond(o: Mapping[str, float], outline: np.ndarray,
     half = o["arm_width"] / 2
     with _gmsh_session(o["resolution"]) as gmsh:
         occ = gmsh.model.occ
-        arms = []
-        for _, direction in _CABLE_DIRECTIONS:
-            corners = _to_world(outline[:, 0], np.full(len(outline), -half), outline[:, 1],
-                                direction)
-            tags = [occ.addPoint(*c) for c in corners]
-            lines = [occ.addLine(tags[i], tags[(i + 1) % len(tags)]) for i in range(len(tags))]
-            surface = occ.addPlaneSurface([occ.addCurveLoop(lines)])
-            cx, cy = direction
-            extruded = occ.extrude([(2, surface)], -cy * 2 * half, cx * 2 * half, 0)
-            arms += [d for d in extruded if d[0] == 3]
-        solid, _ = occ.fuse(arms[:1], arms[1:])
-        # Fragmenting with points makes them mesh nodes (embedded in their face).
-        points = [(0, occ.addPoint(*p)) for p in embedded]
-        occ.fragment(solid, points)
-        occ.synchronize()
-        volumes = gmsh.model.getEntities(3)
-        if len(volumes) != 1:
-            raise RobotConfigError(_OPTIONS_KEY, f"the four arms do not fuse into one solid "
-                                   f"({len(volumes)} pieces); check the geometry options")
-        gmsh.model.mesh.generate(3)
-        node_tags, coords, _ = gmsh.model.mesh.getNodes()
-        tet_tags = gmsh.model.mesh.getElementsByType(4)[1]
+        try:
+            arms = []
+            for _, direction in _CABLE_DIRECTIONS:
+                corners = _to_world(outline[:, 0], np.full(len(outline), -half), outline[:, 1],
+                                    direction)
+                tags = [occ.addPoint(*c) for c in corners]
+                lines = [occ.addLine(tags[i], tags[(i + 1) % len(tags)])
+                         for i in range(len(tags))]
+                surface = occ.addPlaneSurface([occ.addCurveLoop(lines)])
+                cx, cy = direction
+                extruded = occ.extrude([(2, surface)], -cy * 2 * half, cx * 2 * half, 0)
+                arms += [d for d in extruded if d[0] == 3]
+            solid, _ = occ.fuse(arms[:1], arms[1:])
+            # Fragmenting with points makes them mesh nodes (embedded in their face).
+            points = [(0, occ.addPoint(*p)) for p in embedded]
+            occ.fragment(solid, points)
+            occ.synchronize()
+            n_volumes = len(gmsh.model.getEntities(3))
+            if n_volumes == 1:
+                gmsh.model.mesh.generate(3)
+                node_tags, coords, _ = gmsh.model.mesh.getNodes()
+                tet_tags = gmsh.model.mesh.getElementsByType(4)[1]
+        except Exception as exc:  # gmsh raises bare Exception with its log message
+            raise RobotConfigError(_OPTIONS_KEY, f"gmsh could not mesh the Diamond: {exc} ("
+                                   + _describe(o) + ")") from exc
+    if n_volumes != 1:
+        raise RobotConfigError(_OPTIONS_KEY, f"the four arms do not fuse into one solid "
+                               f"({n_volumes} pieces): " + _describe(o))
+    if len(tet_tags) == 0:
+        raise RobotConfigError(_OPTIONS_KEY, "gmsh made no tetrahedra: " + _describe(o))
     node_tags = np.asarray(node_tags, dtype=np.int64)
     coords = np.asarray(coords, dtype=np.float64).reshape(-1, 3)
     tets = np.asarray(tet_tags, dtype=np.int64).reshape(-1, 4)

@@ -297,6 +297,19 @@ def test_unknown_generator() -> None:
     assert set(DIAMOND_OPTION_HELP) == set(DIAMOND_DEFAULTS)
 
 
+def test_a_gmsh_failure_is_a_config_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    import gmsh
+
+    def fail(dim: int = 3) -> None:
+        raise Exception("Invalid boundary mesh (overlapping facets) on surface 12")
+
+    monkeypatch.setattr(gmsh.model.mesh, "generate", fail)
+    with pytest.raises(RobotConfigError, match=r"robot\.generator_options: gmsh could not mesh "
+                                               r"the Diamond: Invalid boundary mesh .*radius = 97"):
+        generate("diamond", COARSE)
+    assert not gmsh.isInitialized()  # the session was closed despite the failure
+
+
 def test_a_sliver_prone_geometry_warns() -> None:
     # hub_thickness = 15 puts the upper arm's inner edge 0.14 mm from the neighbouring arm's
     # side face, which forces slivers; the user is told.
