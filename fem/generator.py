@@ -32,16 +32,21 @@ hub and hollow in between, as in the paper's robot.
 All lengths are mm, in the placed frame (z up). The defaults reproduce the paper's robot's
 proportions: base bottom at z = -37, end effector at (0, 0, 125), elbows at radius 97 and
 z = 45, cables pulled towards (±10, 0, 30) / (0, ±10, 30); volume ≈ 3.9e5 mm³ (paper:
-3.92e5 mm³).
+3.92e5 mm³). With the paper's material (E = 450 kPa, ν = 0.45, 0.5 kg) and the default
+resolution (1,734 nodes) the end effector settles 5.8 mm below its rest position under
+gravity (paper's mesh: 10.4 mm) and one cable at 1,000 mN moves it 7.1–7.4 mm sideways, away
+from that cable's arm (paper's mesh, linear estimate: ~4.5 mm).
 
 The mesh is deterministic: the same options give identical arrays, in this process or
-another one (gmsh runs single-threaded with every option that affects the mesh set
-explicitly).
+another one, for a given gmsh version (gmsh runs single-threaded with every option that
+affects the mesh set explicitly). Meshing takes well under a second at the default
+resolution.
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 import threading
 import warnings
 from collections.abc import Callable, Iterator, Mapping
@@ -178,7 +183,7 @@ def _resolve_options(options: Mapping[str, Any] | None, defaults: Mapping[str, f
         if key not in defaults:
             known = ", ".join(sorted(defaults))
             raise RobotConfigError(path, f"unknown option (known: {known})")
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
             raise RobotConfigError(path, f"must be a number, got {value!r}")
         value = float(value)
         if not math.isfinite(value):
