@@ -65,6 +65,8 @@ def handle_errors(func: Callable[..., Any]) -> Callable[..., Any]:
             _fail(str(exc), EXIT_FAILURE)
         except KeyboardInterrupt:
             _fail("interrupted", EXIT_FAILURE)
+        except OSError as exc:  # e.g. an unwritable store or a full disk
+            _fail(f"{exc.filename or ''}: {exc.strerror or exc}".lstrip(": "), EXIT_FAILURE)
 
     return wrapper
 

@@ -228,11 +228,15 @@ class Graph:
         self._order = self._toposort()
 
     def _toposort(self) -> list[str]:
+        # Kahn's algorithm, always taking the ready stage declared first, so the order
+        # follows the declarations wherever the dependencies allow.
         indegree = {n: len(s.inputs) for n, s in self.stages.items()}
+        rank = {n: i for i, n in enumerate(self.stages)}
         order: list[str] = []
         ready = [n for n in self.stages if indegree[n] == 0]
         while ready:
-            name = ready.pop(0)
+            name = min(ready, key=rank.__getitem__)
+            ready.remove(name)
             order.append(name)
             for other, s in self.stages.items():
                 if name in s.inputs:

@@ -721,22 +721,43 @@ class Store:
         return matches[0]
 
     def closure(self, stage: str, key: str) -> dict[str, str]:
-        """``{stage: key}`` of an artifact and, transitively, all its inputs."""
-        out: dict[str, str] = {}
-        todo = [(stage, key)]
+        """``{stage: key}`` of an artifact and, transitively, all its inputs.
+
+        Ordered so that every artifact comes after its inputs.
+        """
+        return self._dependency_order({stage: key})
+
+    def _dependency_order(self, roots: Mapping[str, str]) -> dict[str, str]:
+        found: dict[str, str] = {}
+        inputs: dict[str, dict[str, str]] = {}
+        todo = list(roots.items())
         while todo:
             s, k = todo.pop()
-            if s in out:
-                if out[s] != k:
+            if s in found:
+                if found[s] != k:
                     raise StoreError(f"inconsistent inputs: stage {s} appears with keys "
-                                     f"{out[s][:12]} and {k[:12]}")
+                                     f"{found[s][:12]} and {k[:12]}")
                 continue
-            out[s] = k
-            todo.extend(self.manifest(s, k).get("inputs", {}).items())
+            found[s] = k
+            inputs[s] = dict(self.manifest(s, k).get("inputs", {}))
+            todo.extend(inputs[s].items())
+        out: dict[str, str] = {}
+
+        def visit(s: str) -> None:
+            if s not in out:
+                for dep in sorted(inputs[s]):
+                    visit(dep)
+                out[s] = found[s]
+
+        for s in sorted(found):
+            visit(s)
         return out
 
     def resolve(self, ref_or_key: str) -> dict[str, str]:
         """``{stage: key}`` of a ref, or of an artifact (by key) and all its inputs.
+
+        The result is ordered so that every artifact comes after its inputs, and checked
+        for consistency (one key per stage).
 
         Parameters
         ----------
@@ -748,12 +769,7 @@ class Store:
         ArtifactNotFound
         """
         if _NAME_RE.match(ref_or_key) and (self.root / "refs" / f"{ref_or_key}.json").is_file():
-            stages = self.read_ref(ref_or_key)["stages"]
-            out: dict[str, str] = {}
-            for s, k in stages.items():
-                for s2, k2 in self.closure(s, k).items():
-                    out.setdefault(s2, k2)
-            return out
+            return self._dependency_order(self.read_ref(ref_or_key)["stages"])
         try:
             return self.closure(*self.find(ref_or_key))
         except ArtifactNotFound as exc:
