@@ -195,6 +195,16 @@ def test_deterministic_in_process_and_across_processes(default_mesh: GeneratedMe
     assert out.stdout.strip() == _digest(default_mesh)
 
 
+def test_worker_threads_get_the_same_mesh(coarse_mesh: GeneratedMesh) -> None:
+    # gmsh is process-global: concurrent calls (thread-based joblib/dask workers) must be
+    # serialised, and must work outside the main thread.
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(2) as pool:
+        meshes = list(pool.map(lambda _: generate("diamond", COARSE), range(3)))
+    assert {_digest(m) for m in meshes} == {_digest(coarse_mesh)}
+
+
 def test_resolution_controls_the_node_count(default_mesh: GeneratedMesh,
                                             coarse_mesh: GeneratedMesh) -> None:
     finer = generate("diamond", {"resolution": 6.0})
