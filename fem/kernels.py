@@ -53,26 +53,57 @@ def rest_frames(x: np.ndarray, tets: np.ndarray) -> np.ndarray:
 
 
 @nb.njit(cache=True)
-def corotational(x: np.ndarray, tets: np.ndarray, k_local: np.ndarray, p_local: np.ndarray,
-                 scatter: np.ndarray, f: np.ndarray, kdata: np.ndarray,
+def local_rest(x: np.ndarray, tets: np.ndarray, r0: np.ndarray) -> np.ndarray:
+    """Rest positions in each element's rest frame, R0ᵀ X0_j, shape (E, 4, 3).
+
+    Computed with the very expression :func:`corotational` applies to the current
+    positions, so that at rest the local displacement is exactly zero.
+    """
+    out = np.empty((tets.shape[0], 4, 3))
+    for e in range(tets.shape[0]):
+        for j in range(4):
+            n = tets[e, j]
+            for i in range(3):
+                out[e, j, i] = r0[e, 0, i] * x[n, 0] + r0[e, 1, i] * x[n, 1] + r0[e, 2, i] * x[n, 2]
+    return out
+
+
+@nb.njit(cache=True)
+def corotational(x: np.ndarray, tets: np.ndarray, grads: np.ndarray, volume: np.ndarray,
+                 p_local: np.ndarray, lam: float, mu: float, base: np.ndarray,
+                 row_len: np.ndarray, f: np.ndarray, kdata: np.ndarray,
                  with_tangent: bool) -> None:
-    """Elastic forces and (optionally) the R K Rᵀ tangent at positions x.
+    """Elastic forces and (optionally) the R K Rᵀ tangent at positions x (fem.md §2).
+
+    Everything is written in the element's frame: with R the current Gram–Schmidt frame and
+    the local displacement u_b = Rᵀ x_b − R0ᵀ X0_b, K_e u is V σ(ε) g_a per node a (ε the
+    symmetric part of Σ_b u_b g_bᵀ, σ = λ tr ε I + 2 μ ε, g the rest-frame shape-function
+    gradients), and block (a, b) of R̂ K_e R̂ᵀ is V (λ ĝ_a ĝ_bᵀ + μ ĝ_b ĝ_aᵀ + μ (g_a · g_b) I)
+    with ĝ = R g. Because C is isotropic this equals f = −Q̂ K0_e (Q̂ᵀ x − X0) and
+    Q̂ K0_e Q̂ᵀ of fem.md §2.3–2.4, but it reads 25 numbers per element instead of 144+,
+    which is what bounds this loop.
 
     Parameters
     ----------
     x : ndarray, shape (N, 3)
         Current positions, mm.
     tets : ndarray, shape (E, 4), int64
-    k_local : ndarray, shape (E, 12, 12)
-        Element stiffness in the rest element frame, R̂0ᵀ K0_e R̂0, mN/mm.
+    grads : ndarray, shape (E, 4, 3)
+        Shape-function gradients at rest in the rest element frame, R0ᵀ ∇N_a, 1/mm.
+    volume : ndarray, shape (E,)
+        Rest volumes, mm³.
     p_local : ndarray, shape (E, 4, 3)
-        Rest positions in the rest element frame, R0ᵀ X0_e, mm.
-    scatter : ndarray, shape (E, 144), int64
-        Position in ``kdata`` of entry (r, c) of the element's 12×12 block (row-major).
+        Rest positions in the rest element frame (:func:`local_rest`), mm.
+    lam, mu : float
+        Lamé constants, kPa.
+    base : ndarray, shape (E, 16), int32
+        CSR position of entry (3a, 3b) for node pair (a, b) = (j // 4, j % 4) of the element.
+    row_len : ndarray, shape (N,), int32
+        Length of the CSR rows of each node (its three rows are equally long).
     f : ndarray, shape (3N,)
         Output: elastic force, mN (overwritten).
     kdata : ndarray, shape (nnz,)
-        Output: CSR data of K = Σ_e R̂ K_e R̂ᵀ (overwritten when ``with_tangent``).
+        Output: CSR data of Σ_e R̂ K_e R̂ᵀ (overwritten when ``with_tangent``).
     with_tangent
         Also assemble the tangent.
     """
@@ -80,51 +111,91 @@ def corotational(x: np.ndarray, tets: np.ndarray, k_local: np.ndarray, p_local: 
     if with_tangent:
         kdata[:] = 0.0
     r = np.empty((3, 3))
-    u = np.empty(12)
-    g = np.empty(12)
-    w = np.empty((12, 12))
+    u = np.empty((4, 3))
+    gh = np.empty((4, 3))
+    eps = np.empty((3, 3))
     nodes = np.empty(4, dtype=np.int64)
     for e in range(tets.shape[0]):
         for j in range(4):
             nodes[j] = tets[e, j]
         _frame(x, nodes[0], nodes[1], nodes[2], r)
-        # local displacement u = R̂ᵀ x_e − R0ᵀ X0_e
         for j in range(4):
             n = nodes[j]
             for i in range(3):
-                u[3 * j + i] = (r[0, i] * x[n, 0] + r[1, i] * x[n, 1] + r[2, i] * x[n, 2]
-                                - p_local[e, j, i])
-        ke = k_local[e]
-        for a in range(12):
-            s = 0.0
-            for b in range(12):
-                s += ke[a, b] * u[b]
-            g[a] = s
+                u[j, i] = (r[0, i] * x[n, 0] + r[1, i] * x[n, 1] + r[2, i] * x[n, 2]
+                           - p_local[e, j, i])
+        for i in range(3):
+            for k in range(3):
+                s = 0.0
+                for j in range(4):
+                    s += u[j, i] * grads[e, j, k]
+                eps[i, k] = s
+        for i in range(3):
+            for k in range(i + 1, 3):
+                s = 0.5 * (eps[i, k] + eps[k, i])
+                eps[i, k] = s
+                eps[k, i] = s
+        vol = volume[e]
+        tr = lam * (eps[0, 0] + eps[1, 1] + eps[2, 2])
         for j in range(4):
+            g0 = grads[e, j, 0]
+            g1 = grads[e, j, 1]
+            g2 = grads[e, j, 2]
+            # V σ g_j in the element frame, rotated to the world by R
+            s0 = vol * (tr * g0 + 2 * mu * (eps[0, 0] * g0 + eps[0, 1] * g1 + eps[0, 2] * g2))
+            s1 = vol * (tr * g1 + 2 * mu * (eps[1, 0] * g0 + eps[1, 1] * g1 + eps[1, 2] * g2))
+            s2 = vol * (tr * g2 + 2 * mu * (eps[2, 0] * g0 + eps[2, 1] * g1 + eps[2, 2] * g2))
             n = nodes[j]
             for i in range(3):
-                f[3 * n + i] -= (r[i, 0] * g[3 * j] + r[i, 1] * g[3 * j + 1]
-                                 + r[i, 2] * g[3 * j + 2])
+                f[3 * n + i] -= r[i, 0] * s0 + r[i, 1] * s1 + r[i, 2] * s2
+                gh[j, i] = r[i, 0] * g0 + r[i, 1] * g1 + r[i, 2] * g2
         if not with_tangent:
             continue
-        # w = K_loc R̂ᵀ, then R̂ w, scattered entry by entry
-        for a in range(12):
-            for lb in range(4):
-                k0 = ke[a, 3 * lb]
-                k1 = ke[a, 3 * lb + 1]
-                k2 = ke[a, 3 * lb + 2]
-                for k in range(3):
-                    w[a, 3 * lb + k] = k0 * r[k, 0] + k1 * r[k, 1] + k2 * r[k, 2]
-        sc = scatter[e]
         for ja in range(4):
-            for i in range(3):
-                row = 3 * ja + i
-                r0 = r[i, 0]
-                r1 = r[i, 1]
-                r2 = r[i, 2]
-                for col in range(12):
-                    kdata[sc[row * 12 + col]] += (r0 * w[3 * ja, col] + r1 * w[3 * ja + 1, col]
-                                                  + r2 * w[3 * ja + 2, col])
+            stride = row_len[nodes[ja]]
+            for lb in range(4):
+                diag = mu * vol * (grads[e, ja, 0] * grads[e, lb, 0]
+                                   + grads[e, ja, 1] * grads[e, lb, 1]
+                                   + grads[e, ja, 2] * grads[e, lb, 2])
+                p = base[e, 4 * ja + lb]
+                for i in range(3):
+                    la = lam * vol * gh[ja, i]
+                    ma = mu * vol * gh[lb, i]
+                    for k in range(3):
+                        kdata[p + k] += la * gh[lb, k] + ma * gh[ja, k]
+                    kdata[p + i] += diag
+                    p += stride
+
+
+def lame(young_modulus: float, poisson_ratio: float) -> tuple[float, float]:
+    """Lamé constants λ = Eν/((1+ν)(1−2ν)), μ = E/(2(1+ν)), same units as E (kPa)."""
+    nu = poisson_ratio
+    return young_modulus * nu / ((1 + nu) * (1 - 2 * nu)), young_modulus / (2 * (1 + nu))
+
+
+def shape_gradients(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gradients of the four linear shape functions of every tet, and its volume.
+
+    Parameters
+    ----------
+    points : ndarray, shape (N, 3)
+        Rest positions, mm.
+    tets : ndarray, shape (E, 4)
+
+    Returns
+    -------
+    grads : ndarray, shape (E, 4, 3)
+        ∇N_a in 1/mm; they sum to zero over a.
+    volume : ndarray, shape (E,)
+        Unsigned rest volumes |V|, mm³.
+    """
+    p = points[tets]
+    d = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]], axis=1)  # rows
+    volume = np.abs(np.linalg.det(d)) / 6.0
+    # x − p0 = dᵀ λ, so ∇λ_i is row i of d⁻ᵀ
+    g3 = np.linalg.inv(d).transpose(0, 2, 1)
+    grads = np.concatenate([-g3.sum(axis=1, keepdims=True), g3], axis=1)
+    return np.ascontiguousarray(grads), volume
 
 
 def element_stiffness(points: np.ndarray, tets: np.ndarray, young_modulus: float,
@@ -147,14 +218,8 @@ def element_stiffness(points: np.ndarray, tets: np.ndarray, young_modulus: float
     volume : ndarray, shape (E,)
         Unsigned rest volumes, mm³.
     """
-    lam = young_modulus * poisson_ratio / ((1 + poisson_ratio) * (1 - 2 * poisson_ratio))
-    mu = young_modulus / (2 * (1 + poisson_ratio))
-    p = points[tets]
-    d = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]], axis=1)  # rows
-    volume = np.abs(np.linalg.det(d)) / 6.0
-    # gradients of the shape functions: rows of inv(d)ᵀ... solve d G = I for G (3×3)
-    g3 = np.linalg.inv(d).transpose(0, 2, 1)            # grad N_1..3 as rows
-    grads = np.concatenate([-g3.sum(axis=1, keepdims=True), g3], axis=1)  # (E, 4, 3)
+    lam, mu = lame(young_modulus, poisson_ratio)
+    grads, volume = shape_gradients(points, tets)
     # K_ab[i,k] = V (λ a_i b_k + μ a_k b_i + μ (a·b) δ_ik)
     dot = np.einsum("eai,ebi->eab", grads, grads)
     k = (lam * np.einsum("eai,ebk->eaibk", grads, grads)

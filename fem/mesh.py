@@ -1,7 +1,10 @@
 """Tetrahedral mesh input, validation and placement (fem.md §1).
 
-Points are read as float32 and then used as float64, as SOFA does: the rounding changes the
-trajectories at the 1e-6 mm level, far above the round-off of the step itself.
+Points are read as float32 and then used as float64, as SOFA does. SOFA passes them from
+the loader to the simulation through their shortest decimal text ("-4.84459"), so the
+float64 value is the double nearest to that decimal, not the float32 value itself: the
+recorded initial end-effector position is exactly (−4.84459, 1.63629, 125.3601). The two
+differ by up to 1e-7 mm, which would show up as 1e-6 mm in a replay.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     Returns
     -------
     points : ndarray, shape (N, 3), float64
-        Node coordinates in the file's units (mm), rounded to float32 first.
+        Node coordinates in the file's units (mm), rounded as by :func:`float32_decimal`.
     tets : ndarray, shape (E, 4), int64
         Node indices of every tetrahedron, node order as stored in the file.
 
@@ -55,8 +58,23 @@ def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         raise MeshError(f"points must have shape (N, 3), got {points.shape}", str(path))
     if points.shape[1] == 2:
         raise MeshError("mesh is two-dimensional; a tetrahedral robot needs 3-D points", str(path))
-    points = points.astype(np.float32).astype(np.float64)
-    return points, tets
+    return float32_decimal(points), tets
+
+
+def float32_decimal(points: np.ndarray) -> np.ndarray:
+    """Round to float32, then to float64 through the shortest decimal of each float32.
+
+    Parameters
+    ----------
+    points : ndarray, any shape
+
+    Returns
+    -------
+    ndarray, same shape, float64
+    """
+    # numpy prints float32 with the shortest string that round-trips (Dragon4), as SOFA's
+    # text serialisation does
+    return np.asarray(points, dtype=np.float32).astype(str).astype(np.float64)
 
 
 def check_mesh(points: np.ndarray, tets: np.ndarray, source: str | None = None,

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 from softrom.fem.errors import SimulationDiverged
-from softrom.fem.kernels import corotational, element_stiffness, rest_frames
+from softrom.fem.kernels import corotational, lame, local_rest, rest_frames, shape_gradients
 from softrom.fem.robot import Robot
 from softrom.fem.solver import StepSolver
 
@@ -39,13 +39,15 @@ class Linearization:
     M: sp.csr_matrix
 
 
-def _csr_pattern(tets: np.ndarray, n_nodes: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _csr_pattern(tets: np.ndarray, n_nodes: int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Scalar CSR pattern of the node-coupling graph and the element scatter map.
 
     Returns
     -------
     indptr : (3N + 1,) int32, indices : (nnz,) int32 — sorted columns per row
-    scatter : (E, 144) int64 — CSR position of entry (r, c) of each element's 12×12 block
+    base : (E, 16) int32 — CSR position of entry (3a, 3b) of node pair (a, b) of each element
+    row_len : (N,) int32 — length of the three CSR rows of each node
     """
     e = len(tets)
     dof = (3 * tets[:, :, None] + np.arange(3)).reshape(e, 12)       # (E, 12)
@@ -56,8 +58,10 @@ def _csr_pattern(tets: np.ndarray, n_nodes: int) -> tuple[np.ndarray, np.ndarray
     keys = np.unique(np.concatenate([rows * n + cols, diag * n + diag]))
     indptr = np.searchsorted(keys // n, np.arange(n + 1)).astype(np.int32)
     indices = (keys % n).astype(np.int32)
-    scatter = np.searchsorted(keys, rows * n + cols).reshape(e, 144)
-    return indptr, indices, scatter
+    scatter = np.searchsorted(keys, rows * n + cols).reshape(e, 4, 3, 4, 3)
+    base = scatter[:, :, 0, :, 0].reshape(e, 16).astype(np.int32)
+    row_len = np.diff(indptr)[::3].astype(np.int32)
+    return indptr, indices, base, row_len
 
 
 class FEM:
@@ -90,7 +94,7 @@ class FEM:
         Lumped mass of each node, kg.
     """
 
-    def __init__(self, robot: Robot, *, solver: str = "reuse", solve_tolerance: float = 1e-10,
+    def __init__(self, robot: Robot, *, solver: str = "reuse", solve_tolerance: float = 1e-9,
                  divergence_mm: float | None = None) -> None:
         if solver not in ("reuse", "direct"):
             raise ValueError(f"solver must be 'reuse' or 'direct', got {solver!r}")
@@ -109,14 +113,13 @@ class FEM:
         self._tets = tets
         self._points = pts
 
-        k0, _ = element_stiffness(pts, tets, robot.young_modulus, robot.poisson_ratio)
+        grads, self._volume = shape_gradients(pts, tets)
         r0 = rest_frames(pts, tets)                                   # (E, 3, 3)
-        # K_loc = R̂0ᵀ K0 R̂0 blockwise, rest positions in the rest frame: R0ᵀ X0_j
-        k4 = k0.reshape(-1, 4, 3, 4, 3)
-        self._k_local = np.ascontiguousarray(
-            np.einsum("emi,eambn,enk->eaibk", r0, k4, r0).reshape(-1, 12, 12))
-        self._p_local = np.ascontiguousarray(np.einsum("eki,ejk->eji", r0, pts[tets]))
-        self._indptr, self._indices, self._scatter = _csr_pattern(tets, self.n_nodes)
+        self._grads = np.ascontiguousarray(np.einsum("eki,eak->eai", r0, grads))
+        self._p_local = local_rest(pts, tets, r0)
+        self._lam, self._mu = lame(robot.young_modulus, robot.poisson_ratio)
+        self._indptr, self._indices, self._base, self._row_len = _csr_pattern(tets,
+                                                                              self.n_nodes)
         nnz = len(self._indices)
         rows = np.repeat(np.arange(self.n_dof), np.diff(self._indptr))
         self._diag = np.flatnonzero(rows == self._indices)
@@ -158,8 +161,8 @@ class FEM:
     def _forces(self, q: np.ndarray, with_tangent: bool) -> np.ndarray:
         """f(q) into self._f (and K(q) into self._kdata)."""
         x = q.reshape(-1, 3)
-        corotational(x, self._tets, self._k_local, self._p_local, self._scatter, self._f,
-                     self._kdata, with_tangent)
+        corotational(x, self._tets, self._grads, self._volume, self._p_local, self._lam,
+                     self._mu, self._base, self._row_len, self._f, self._kdata, with_tangent)
         f = self._f
         f += self._gravity_force
         fd = self._fixed_dof

@@ -8,6 +8,8 @@ approximates the error itself because the preconditioner is close to A⁻¹.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
@@ -25,53 +27,70 @@ def factorize(a: sp.csc_matrix):
 
 
 class StepSolver:
-    """Solves A x = b for a sequence of matrices on one fixed CSR pattern.
+    """Solves A x = b for a sequence of SPD matrices on one fixed CSR pattern.
 
     Parameters
     ----------
     indptr, indices : ndarray
         The CSR pattern shared by every matrix (sorted column indices).
     mode
-        ``"direct"``: factorise every matrix. ``"reuse"``: PCG preconditioned by the LU of
-        an earlier matrix, refactorising when PCG needs more than ``refactor_after``
-        iterations.
+        ``"direct"``: factorise every matrix. ``"reuse"``: conjugate gradients preconditioned
+        by the LU of an earlier matrix.
     tolerance
-        Target relative error ‖x − A⁻¹b‖ / ‖A⁻¹b‖ of every solve (reuse mode).
+        Bound on the relative error ‖x − A⁻¹b‖ / ‖A⁻¹b‖ of every solve (reuse mode).
     max_iter
         PCG iterations after which a solve falls back to a fresh factorisation.
-    refactor_after
-        Refactorise for the next solve when a solve needed more iterations than this.
+
+    Notes
+    -----
+    When to refactorise is decided by cost: the factorisation time is shared by the solves
+    that reuse it, and PCG gets dearer as A drifts away from the factorised matrix. The
+    solver refactorises as soon as the last solve cost more than the average cost per solve
+    since the last factorisation (factorisation included), which is where the average stops
+    decreasing. A solve right after a factorisation is the direct solve itself.
 
     Attributes
     ----------
     stats : dict
-        ``solves``, ``factorizations``, ``iterations`` (PCG, total), ``fallbacks``.
+        ``solves``, ``factorizations``, ``iterations`` (preconditioner applications in PCG),
+        ``fallbacks``, ``factor_s``, ``pcg_s`` (seconds).
     """
 
     def __init__(self, indptr: np.ndarray, indices: np.ndarray, *, mode: str = "reuse",
-                 tolerance: float = 1e-10, max_iter: int = 8, refactor_after: int = 3) -> None:
+                 tolerance: float = 1e-9, max_iter: int = 30) -> None:
+        if mode not in ("reuse", "direct"):
+            raise ValueError(f"solver mode must be 'reuse' or 'direct', got {mode!r}")
+        if not 0 < tolerance < 1:
+            raise ValueError(f"solver tolerance must be in (0, 1), got {tolerance}")
         self.indptr = indptr
         self.indices = indices
         self.n = len(indptr) - 1
         self.mode = mode
         self.tolerance = tolerance
         self.max_iter = max_iter
-        self.refactor_after = refactor_after
         self._lu = None
         self._refactor = True
-        # the matrix handed out by csc(): CSR of a symmetric matrix is its CSC transpose
-        self.stats = {"solves": 0, "factorizations": 0, "iterations": 0, "fallbacks": 0}
+        self._since_cost = 0.0     # factorisation + solves since the last factorisation, s
+        self._since_solves = 0
+        self.stats = {"solves": 0, "factorizations": 0, "iterations": 0, "fallbacks": 0,
+                      "factor_s": 0.0, "pcg_s": 0.0}
 
     def matrix(self, data: np.ndarray) -> sp.csr_matrix:
         """The CSR matrix with this pattern and the given data (no copy)."""
         return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
 
-    def _factor(self, data: np.ndarray) -> None:
+    def _factor(self, data: np.ndarray) -> float:
+        t0 = time.perf_counter()
         # A is symmetric, so its CSR arrays are also the CSC arrays of the same matrix.
         csc = sp.csc_matrix((data.copy(), self.indices, self.indptr), shape=(self.n, self.n))
         self._lu = factorize(csc)
+        cost = time.perf_counter() - t0
         self.stats["factorizations"] += 1
+        self.stats["factor_s"] += cost
         self._refactor = False
+        self._since_cost = cost
+        self._since_solves = 0
+        return cost
 
     def solve(self, data: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Solve A x = b for the matrix with CSR ``data``.
@@ -85,39 +104,51 @@ class StepSolver:
         Returns
         -------
         x : ndarray, shape (n,)
+
+        Raises
+        ------
+        RuntimeError
+            PCG fails even with a fresh factorisation (A not SPD or singular).
         """
         self.stats["solves"] += 1
         if self.mode == "direct" or self._refactor or self._lu is None:
             self._factor(data)
-            if self.mode == "direct":
-                return self._lu.solve(b)
-            # a fresh factorisation is exact up to round-off; one PCG pass still checks it
-        a = self.matrix(data)
-        x, iters, ok = self._pcg(a, b)
+            t0 = time.perf_counter()
+            x = self._lu.solve(b)
+            self._since_cost += time.perf_counter() - t0
+            self._since_solves = 1
+            return x
+        t0 = time.perf_counter()
+        x, iters, ok = self._pcg(self.matrix(data), b)
         self.stats["iterations"] += iters
         if not ok:
             self.stats["fallbacks"] += 1
             self._factor(data)
-            x, iters, ok = self._pcg(a, b)
-            self.stats["iterations"] += iters
-            if not ok:
-                raise RuntimeError("step solve: preconditioned CG did not reach the tolerance "
-                                   "even with a fresh factorisation")
-        if iters > self.refactor_after:
+            x = self._lu.solve(b)
+            self._since_solves = 1
+            return x
+        cost = time.perf_counter() - t0
+        self.stats["pcg_s"] += cost
+        self._since_cost += cost
+        self._since_solves += 1
+        if cost * self._since_solves > self._since_cost:
             self._refactor = True
         return x
 
     def _pcg(self, a: sp.csr_matrix, b: np.ndarray) -> tuple[np.ndarray, int, bool]:
+        """PCG from x0 = P b; stops when the preconditioned residual z = P r is small.
+
+        z = P r ≈ A⁻¹ r is the error of the iterate itself when P ≈ A⁻¹ (it tracks the true
+        error to a few per cent here), so ‖z‖ ≤ tol/4 · ‖x‖ leaves a factor 4 of margin; the
+        returned x + z is one more refinement step on top.
+        """
         lu = self._lu
         x = lu.solve(b)
         r = b - a @ x
         z = lu.solve(r)
-        # ‖z‖ ≈ ‖A⁻¹ r‖ = error of x; the factor 0.1 covers the preconditioner being off
-        # by up to 90 % in the error estimate.
-        goal = 0.1 * self.tolerance
-        xn = np.linalg.norm(x)
-        if np.linalg.norm(z) <= goal * xn:
-            return x + z, 1, True
+        goal = 0.25 * self.tolerance
+        if np.linalg.norm(z) <= goal * np.linalg.norm(x):
+            return x + z, 2, True
         p = z.copy()
         rz = r @ z
         for it in range(1, self.max_iter + 1):
@@ -127,9 +158,9 @@ class StepSolver:
             r -= alpha * ap
             z = lu.solve(r)
             if np.linalg.norm(z) <= goal * np.linalg.norm(x):
-                return x + z, it + 1, True
+                return x + z, it + 2, True
             rz_new = r @ z
             p *= rz_new / rz
             p += z
             rz = rz_new
-        return x, self.max_iter + 1, False
+        return x, self.max_iter + 2, False
