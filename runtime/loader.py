@@ -129,7 +129,8 @@ def _pod_meta(art: Artifact) -> dict[str, Any]:
         meta = {}
         for k, v in f.attrs.items():
             v = v.decode() if isinstance(v, bytes) else v
-            meta[k] = v.tolist() if isinstance(v, np.ndarray) else v
+            meta[k] = v.tolist() if isinstance(v, np.ndarray) else (
+                v.item() if isinstance(v, np.generic) else v)
         if "basis" in f:
             meta["rank"] = int(f["basis"].shape[1])
     return meta

@@ -1,0 +1,142 @@
+"""Assemble the three controllers from a store and run them on one plant (issue 6 item 3).
+
+>>> from softrom.runtime.experiment import build_controller, check_reference
+>>> ctrl = build_controller("tpwl", "artifacts", "diamond", settings, reference)
+
+The plant is passed in (the runtime does not import the FEM): build it with
+``FEMPlant(FEM(robot), robot.measured_nodes, robot.end_effector, noise_std, seed)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from typing import Any
+
+import numpy as np
+from softrom.runtime.controller import (
+    KoopmanController,
+    MPCController,
+    rompc_controller,
+    tpwl_controller,
+)
+from softrom.runtime.loader import load, load_koopman, load_linear
+from softrom.runtime.model import ReducedModel
+from softrom.runtime.settings import ControlSettings
+from softrom.runtime.tasks import Reference, TaskError
+
+__all__ = ["CONTROLLERS", "ModelMismatch", "build_controller", "check_reference",
+           "check_robot", "end_effector_rows"]
+
+#: The controllers of the paper's comparison, in its Table I order.
+CONTROLLERS = ("rompc", "koopman", "tpwl")
+
+
+class ModelMismatch(ValueError):
+    """The model was built for another robot than the plant's."""
+
+
+def check_robot(model_digest: str | None, plant_digest: str | None, what: str) -> None:
+    """Refuse a model whose ``robot_digest`` differs from the plant's robot.
+
+    Parameters
+    ----------
+    model_digest, plant_digest : str or None
+        ``None`` (unknown) skips the check.
+    what : str
+        Names the model in the message (e.g. ``"pod/5552e5b9c431"``).
+    """
+    if model_digest and plant_digest and model_digest != plant_digest:
+        raise ModelMismatch(f"{what} was built for robot {model_digest[:12]}…, but the plant is "
+                            f"robot {plant_digest[:12]}… (another mesh, material or cables); "
+                            f"rebuild the model with `softrom run` for this config")
+
+
+def end_effector_rows(metadata: dict[str, Any], n_measured: int) -> np.ndarray:
+    """Rows of y = [v (3k); q (3k)] holding the end effector's position."""
+    nodes = [int(n) for n in np.atleast_1d(metadata.get("measured_nodes", []))]
+    ee = int(metadata.get("end_effector", nodes[0] if nodes else 0))
+    if ee not in nodes:
+        raise ValueError(f"end effector {ee} is not among the measured nodes {nodes}")
+    e = nodes.index(ee)
+    return 3 * n_measured + 3 * e + np.arange(3)
+
+
+def check_reference(reference: Reference, settings: ControlSettings,
+                    model: ReducedModel | None = None) -> list[str]:
+    """Check a reference against the horizon and the model's workspace.
+
+    Raises :class:`TaskError` if the reference is shorter than one OCP horizon; returns
+    (and emits as :class:`UserWarning`) warnings when it ends before the run does or when
+    the target, clipped to the constraint box, leaves the range of end-effector positions
+    the model's linearisation points cover by more than 10 % of that range.
+    """
+    s = settings
+    span = reference.end - float(reference.t[0])
+    out: list[str] = []
+    if span < s.horizon * s.dt - 1e-9:
+        raise TaskError(f"task {reference.name}: the reference lasts {span:g} s, shorter than "
+                        f"the OCP horizon control.horizon × control.dt = {s.horizon * s.dt:g} s")
+    if reference.end < s.duration - 1e-9:
+        out.append(f"task {reference.name}: the reference ends at t = {reference.end:g} s, "
+                   f"before the run (control.duration = {s.duration:g} s); its last point "
+                   f"is held")
+    if model is not None and model.n_points > 1:
+        xy = model.output(model.points)[:, 3:5]
+        lo, hi = xy.min(axis=0), xy.max(axis=0)
+        margin = 0.1 * (hi - lo)
+        t = np.arange(s.settle_time, s.duration, s.feedback_dt)
+        box_lo = np.array([s.x_bounds[0], s.y_bounds[0]])
+        box_hi = np.array([s.x_bounds[1], s.y_bounds[1]])
+        target = np.clip(reference(t), box_lo, box_hi)
+        excess = np.maximum(np.maximum(lo - margin - target, target - hi - margin), 0)
+        worst = int(np.argmax(excess.max(axis=1)))
+        if excess[worst].max() > 0:
+            out.append(
+                f"task {reference.name}: at t = {t[worst]:.2f} s the target "
+                f"({target[worst, 0]:.1f}, {target[worst, 1]:.1f}) mm lies outside the "
+                f"workspace the model was built on (x {lo[0]:.1f}..{hi[0]:.1f}, "
+                f"y {lo[1]:.1f}..{hi[1]:.1f} mm); expect the robot to stop short of it")
+    for msg in out:
+        warnings.warn(msg, UserWarning, stacklevel=2)
+    return out
+
+
+def build_controller(kind: str, store: Any, ref: str, settings: ControlSettings,
+                     reference: Reference, plant_digest: str | None = None
+                     ) -> MPCController | KoopmanController:
+    """One of the three controllers from the artifacts of ``ref``.
+
+    Parameters
+    ----------
+    kind : {"tpwl", "rompc", "koopman"}
+    store : Store or path
+    ref : str
+        Ref name or artifact key.
+    settings : ControlSettings
+    reference : Reference
+    plant_digest : str, optional
+        The plant robot's digest; a model of another robot raises :class:`ModelMismatch`.
+    """
+    if kind == "tpwl":
+        model = load(store, ref)
+        check_robot(model.metadata.get("robot_digest"), plant_digest,
+                    f"model {ref!r} (pod/{model.provenance.get('pod', '?')[:12]})")
+        check_reference(reference, settings, model)
+        return tpwl_controller(model, settings, reference)
+    if kind == "rompc":
+        model, L = load_linear(store, ref)
+        check_robot(model.metadata.get("robot_digest"), plant_digest, f"linear model {ref!r}")
+        return rompc_controller(model, settings, reference, L)
+    if kind == "koopman":
+        koop = load_koopman(store, ref)
+        # The measurement layout comes from the basis metadata (same robot, same nodes).
+        pod_model, _ = load_linear(store, ref)
+        check_robot(pod_model.metadata.get("robot_digest"), plant_digest, f"model {ref!r}")
+        k = pod_model.C_y.shape[0] // 6
+        rows = end_effector_rows(pod_model.metadata, k)
+        if abs(koop.dt - settings.dt) > 1e-12:
+            settings = dataclasses.replace(settings, dt=koop.dt)
+        return KoopmanController(koop, settings, reference, rows)
+    raise ValueError(f"unknown controller {kind!r}; known: {', '.join(CONTROLLERS)}")
+
