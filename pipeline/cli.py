@@ -245,7 +245,11 @@ def verify_cmd(rerun: bool, opts: Options) -> None:
                             "differences": r.differences} for r in results]
         if not opts.json:
             for r in results:
-                extra = f"  differs: {', '.join(r.differences)}" if r.differences else ""
+                shown = r.differences[:5]
+                more = len(r.differences) - len(shown)
+                extra = (f"  differs: {', '.join(shown)}" + (f" and {more} more files"
+                                                             if more else "")
+                         ) if r.differences else ""
                 click.echo(f"{r.stage:<12} {r.status:<8} {r.key[:12]}{extra}")
         failed = failed or any(r.status == "differs" for r in results)
     if opts.json:

@@ -40,6 +40,10 @@ __all__ = ["BACKENDS", "Executor", "map_tasks", "progress_factory", "ProgressBar
 #: Names accepted for ``backend``.
 BACKENDS = ("loky", "dask")
 
+#: The scheduler's HTTP endpoint (health, metrics; no dashboard) on a free loopback port:
+#: without it the scheduler takes port 8787 and warns when another cluster has it.
+LOOPBACK_HTTP = {"dashboard": False, "dashboard_address": "127.0.0.1:0"}
+
 
 class ProgressBar(Protocol):
     """What a progress bar must offer."""
@@ -122,6 +126,7 @@ class Executor:
                 self._cluster = LocalCluster(n_workers=self.jobs, threads_per_worker=1,
                                              processes=True, host="127.0.0.1",
                                              dashboard_address=None,
+                                             scheduler_kwargs=LOOPBACK_HTTP,
                                              silence_logs=logging.ERROR)
                 self._client = Client(self._cluster, set_as_default=False)
         return self._client

@@ -9,7 +9,7 @@ import pytest
 import toy_stages
 from softrom.pipeline.config import load_config
 from softrom.pipeline.graph import Graph, run
-from softrom.pipeline.parallel import Executor, map_tasks
+from softrom.pipeline.parallel import LOOPBACK_HTTP, Executor, map_tasks
 from softrom.pipeline.store import Store
 
 distributed = pytest.importorskip("distributed", reason="dask[distributed] is not installed")
@@ -21,6 +21,7 @@ TASKS = [(f"segment-{i:04d}", np.linspace(i, i + 1, 7).reshape(-1, 1) ** 2) for 
 def cluster():
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   host="127.0.0.1", dashboard_address=None,
+                                  scheduler_kwargs=LOOPBACK_HTTP,
                                   silence_logs=logging.ERROR) as c:
         assert c.scheduler_address.startswith("tcp://127.0.0.1:")
         yield c
