@@ -22,6 +22,7 @@ Public API
 
 from __future__ import annotations
 
+import os
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -66,7 +67,8 @@ def builtin_configs() -> list[str]:
 def _locate(name_or_path: str | Path) -> Path:
     text = str(name_or_path)
     as_path = Path(text).expanduser()
-    looks_like_path = text.endswith(".toml") or "/" in text or as_path.exists()
+    looks_like_path = text.endswith(".toml") or os.sep in text or "/" in text \
+        or as_path.is_file()
     if looks_like_path:
         if not as_path.is_file():
             raise ConfigError("", "no such config file", text,

@@ -82,6 +82,7 @@ from softrom.pipeline.store import (
     Store,
     StoreError,
     git_commit,
+    git_dirty,
     sha256_file,
 )
 
@@ -533,6 +534,7 @@ def _manifest_fields(stage: Stage, params: dict[str, Any], input_keys: Mapping[s
         "inputs": dict(input_keys),
         "package_version": __version__,
         "git_commit": git_commit(),
+        "git_dirty": git_dirty(),
         "created_at": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "wall_time_s": round(seconds, 6),
         "config": config.name,

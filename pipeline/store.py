@@ -74,7 +74,7 @@ import numpy as np
 __all__ = [
     "MANIFEST_SCHEMA_VERSION", "REF_SCHEMA_VERSION", "Store", "Artifact", "ArtifactWriter",
     "ChunkArea", "FileProblem", "StoreError", "ArtifactNotFound", "CorruptArtifact",
-    "sha256_file", "write_dataset",
+    "sha256_file", "write_dataset", "git_commit", "git_dirty",
 ]
 
 #: Version of the manifest format; readers refuse manifests with a newer one.
@@ -187,6 +187,20 @@ def git_commit() -> str | None:
         return None
     commit = out.stdout.strip()
     return commit if out.returncode == 0 and re.fullmatch(r"[0-9a-f]{40}", commit) else None
+
+
+@functools.lru_cache(maxsize=1)
+def git_dirty() -> bool | None:
+    """True when tracked files of the checkout differ from its commit; None if unknown."""
+    if git_commit() is None:
+        return None
+    here = Path(__file__).resolve().parent
+    try:
+        out = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                             cwd=here, capture_output=True, text=True, timeout=10, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return bool(out.stdout.strip()) if out.returncode == 0 else None
 
 
 def write_dataset(group: Any, name: str, data: Any, *, units: str, description: str,
@@ -825,13 +839,28 @@ class Store:
         """The resumable chunk area of the (unfinished) artifact ``stage/key``."""
         return ChunkArea(self.root / ".chunks" / stage / key)
 
-    def clean_tmp(self, stage: str, key: str) -> list[Path]:
-        """Remove temporary directories left by crashed writers of ``stage/key``.
+    def incomplete(self) -> list[Path]:
+        """Artifact directories without a manifest (damaged by hand: never by a crash)."""
+        if not self.root.is_dir():
+            return []
+        return sorted(d for folder in self.root.iterdir()
+                      if folder.is_dir() and not folder.name.startswith(".")
+                      and folder.name != "refs"
+                      for d in folder.iterdir()
+                      if _KEY_RE.match(d.name) and d.is_dir() and not (d / MANIFEST).exists())
 
-        Only call this while holding :meth:`key_lock` for the same artifact.
+    def clean_tmp(self, stage: str, key: str) -> list[Path]:
+        """Remove what crashed writers left of ``stage/key`` before it is rebuilt.
+
+        That is the temporary directories, and a final directory without manifest (which
+        can only come from manual damage, and would block the atomic rename). Only call
+        this while holding :meth:`key_lock` for the same artifact.
         """
         folder = self.root / stage
         stale = sorted(folder.glob(f".tmp-{key}-*")) if folder.is_dir() else []
+        final = folder / key
+        if final.is_dir() and not (final / MANIFEST).exists():
+            stale.append(final)
         for d in stale:
             shutil.rmtree(d, ignore_errors=True)
         return stale
@@ -861,7 +890,12 @@ class Store:
             Corrupted, missing and unexpected files and unreadable manifests, by path.
         """
         problems: list[FileProblem] = []
-        for stage, key in (artifacts if artifacts is not None else list(self.artifacts())):
+        if artifacts is None:
+            artifacts = list(self.artifacts())
+            problems.extend(FileProblem(d / MANIFEST, "missing", "artifact directory without "
+                                                                "manifest")
+                            for d in self.incomplete())
+        for stage, key in artifacts:
             try:
                 manifest = self.manifest(stage, key)
             except CorruptArtifact as exc:

@@ -210,3 +210,30 @@ def test_missing_robot_table_is_a_config_error_before_anything_runs(tmp_path):
     with pytest.raises(ConfigError, match=r"robot: missing table \(toy.toml\)"):
         run(config_with(tmp_path, BASE), store, graph=graph)
     assert not store.root.exists()
+
+
+def test_progress_bars_and_events_reach_the_caller(tmp_path):
+    bars: list[dict] = []
+
+    class Bar:
+        def __init__(self, total, desc):
+            self.record = {"total": total, "desc": desc, "done": 0, "closed": False}
+            bars.append(self.record)
+
+        def update(self, n=1):
+            self.record["done"] += n
+
+        def close(self):
+            self.record["closed"] = True
+
+    events: list[tuple[str, str]] = []
+
+    def on_event(kind, info):
+        events.append((kind, info["result"].stage if kind == "done" else info.get("stage", "")))
+
+    run(config_with(tmp_path, BASE), Store(tmp_path / "s"), graph=Graph(toy_stages.STAGES),
+        progress=lambda total=None, desc="": Bar(total, desc), on_event=on_event)
+    assert bars == [{"total": 5, "desc": "segments", "done": 5, "closed": True}]
+    order = ["source", "segments", "reduce", "side", "final"]
+    assert [s for kind, s in events if kind == "start"] == order
+    assert [s for kind, s in events if kind == "done"] == order

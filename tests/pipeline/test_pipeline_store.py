@@ -170,3 +170,19 @@ def test_chunk_area_publishes_atomically(tmp_path):
         area.load("seg-3")
     with pytest.raises(ValueError, match="chunk name"):
         area.save("../escape", {"x": np.zeros(1)})
+
+
+def test_artifact_without_manifest_is_reported_and_rebuilt(tmp_path):
+    path = tmp_path / "toy.toml"
+    path.write_text("[sample]\npod_ramps = 12\n[simulate]\nchunk_steps = 4\n")
+    config, graph = load_config(path), Graph(toy_stages.STAGES)
+    store = Store(tmp_path / "store")
+    run(config, store, graph=graph)
+    key = store.resolve("toy")["side"]
+    manifest = store.artifact_dir("side", key) / "manifest.json"
+    manifest.unlink()
+    assert [(p.kind, p.path) for p in store.verify()] == [("missing", manifest)]
+    results = {r.stage: r.status for r in run(config, store, graph=graph)}
+    assert results == {"source": "cached", "segments": "cached", "reduce": "cached",
+                       "side": "ran", "final": "cached"}
+    assert store.verify() == [] and manifest.is_file()
