@@ -1,7 +1,8 @@
 """The ``softrom`` command line.
 
 Pipeline commands defined here: ``run [STAGE…]``, ``status``, ``show KEY|REF``,
-``verify [--rerun]``, ``gc [--dry-run]``. Other rooms add theirs through
+``verify [--rerun]``, ``gc [--dry-run]``, and the ``bench`` group with ``bench store`` (the
+other rooms add ``bench fem|pipeline|control`` to the same group). Other rooms add theirs through
 ``softrom.pipeline.commands.{fem,build,control}.register(main)``.
 
 Exit codes: 0 ok, 1 failure (a stage failed, a corrupted artifact, verify found problems),
@@ -279,6 +280,34 @@ def gc_cmd(dry_run: bool, opts: Options) -> None:
     for path, size in removed:
         click.echo(f"{verb} {path} ({human_size(size)})")
     click.echo(f"{verb} {len(removed)} entries, {human_size(total)}")
+
+
+@main.group("bench")
+def bench() -> None:
+    """Benchmarks; every result is a ratio against a baseline measured in the same run."""
+
+
+@bench.command("store")
+@click.option("--mb", "megabytes", type=click.FloatRange(min=0, min_open=True), default=64.0,
+              show_default=True, help="Size of the test array (MiB).")
+@click.option("--repeat", type=click.IntRange(min=1), default=3, show_default=True,
+              help="Repetitions; the fastest of each is kept.")
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@handle_errors
+def bench_store_cmd(megabytes: float, repeat: int, as_json: bool) -> None:
+    """Store overhead (hash, fsync, manifest, rename; verify on open) vs plain h5py/zarr."""
+    from softrom.pipeline.bench import bench_store
+
+    result = bench_store(megabytes, repeat)
+    if as_json:
+        click.echo(json.dumps(result, indent=2))
+        return
+    click.echo(f"array {human_size(result['bytes'])}, best of {repeat}")
+    for name in ("publish_h5", "publish_h5_vs_fsync", "publish_zarr", "open_verified"):
+        r = result[name]
+        click.echo(f"{name:<20} softrom {r['softrom_s']:.3f} s  baseline {r['baseline_s']:.3f} s"
+                   f"  ratio {r['ratio']:.2f}")
+    click.echo(f"sha256 {result['hash_mib_per_s']:.0f} MiB/s")
 
 
 def _register_commands() -> None:
