@@ -48,11 +48,12 @@ def handle_errors(func: Callable[..., Any]) -> Callable[..., Any]:
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         from softrom.pipeline.config import ConfigError
         from softrom.pipeline.graph import GraphError, StageFailed
+        from softrom.pipeline.parallel import BackendError
         from softrom.pipeline.store import StoreError
 
         try:
             return func(*args, **kwargs)
-        except ConfigError as exc:
+        except (ConfigError, BackendError) as exc:
             _fail(str(exc), EXIT_USAGE)
         except GraphError as exc:
             _fail(str(exc), EXIT_USAGE)

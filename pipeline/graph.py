@@ -611,8 +611,9 @@ def run(config: Config, store: Store, stages: Sequence[str] | None = None, *,
                 store.write_ref(config.name, current, config=str(config.path))
 
     results: list[StageResult] = []
+    executor = Executor(jobs, backend, scheduler)  # checks its arguments: before any write
     store.root.mkdir(parents=True, exist_ok=True)
-    with store.shared_lock(wait), Executor(jobs, backend, scheduler) as executor:
+    with store.shared_lock(wait), executor:
         try:
             for stage in todo:
                 key, params = all_keys[stage.name]
@@ -684,8 +685,8 @@ def rerun(config: Config, store: Store, stages: Sequence[str] | None = None, *,
     def log(message: str) -> None:
         emit("log", {"message": message})
 
-    with store.shared_lock(lambda m: emit("wait", {"message": m})), \
-            Executor(jobs, backend, scheduler) as executor:
+    executor = Executor(jobs, backend, scheduler)
+    with store.shared_lock(lambda m: emit("wait", {"message": m})), executor:
         for stage in graph.order(stages):
             key, params = all_keys[stage.name]
             if not store.exists(stage.name, key):

@@ -34,7 +34,7 @@ from typing import Any, Protocol
 
 import joblib
 
-__all__ = ["BACKENDS", "Executor", "map_tasks", "progress_factory", "ProgressBar",
+__all__ = ["BACKENDS", "BackendError", "Executor", "map_tasks", "progress_factory", "ProgressBar",
            "ProgressFactory"]
 
 #: Names accepted for ``backend``.
@@ -43,6 +43,10 @@ BACKENDS = ("loky", "dask")
 #: The scheduler's HTTP endpoint (health, metrics; no dashboard) on a free loopback port:
 #: without it the scheduler takes port 8787 and warns when another cluster has it.
 LOOPBACK_HTTP = {"dashboard": False, "dashboard_address": "127.0.0.1:0"}
+
+
+class BackendError(ValueError):
+    """The parallel backend cannot be used as asked (bad arguments, dask not installed)."""
 
 
 class ProgressBar(Protocol):
@@ -95,11 +99,13 @@ class Executor:
     def __init__(self, jobs: int = 1, backend: str = "loky",
                  scheduler: str | None = None) -> None:
         if backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+            raise BackendError(f"backend must be one of {', '.join(BACKENDS)}, "
+                               f"got {backend!r}")
         if not isinstance(jobs, int) or jobs < 1:
-            raise ValueError(f"jobs must be a positive integer, got {jobs!r}")
+            raise BackendError(f"jobs must be a positive integer, got {jobs!r}")
         if scheduler is not None and backend != "dask":
-            raise ValueError("a scheduler address needs backend='dask'")
+            raise BackendError("a scheduler address (--scheduler) needs backend 'dask' "
+                               "(--backend dask)")
         self.jobs, self.backend, self.scheduler = jobs, backend, scheduler
         self._client: Any = None
         self._cluster: Any = None
@@ -118,7 +124,7 @@ class Executor:
             try:
                 from distributed import Client, LocalCluster
             except ImportError:
-                raise RuntimeError("backend 'dask' needs the optional dependency: "
+                raise BackendError("backend 'dask' needs the optional dependency: "
                                    "pip install 'softrom[dask]'") from None
             if self.scheduler:
                 self._client = Client(self.scheduler, set_as_default=False)

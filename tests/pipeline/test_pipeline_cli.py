@@ -76,6 +76,9 @@ def test_usage_errors_exit_2(tmp_path, toy_config_path, toy_env):
     assert "Traceback" not in out.stderr
     out = softrom("run", "--config", str(tmp_path / "missing.toml"), env=toy_env)
     assert out.returncode == 2 and "no such config file" in out.stderr
+    out = softrom("run", *common, "--scheduler", "tcp://127.0.0.1:1", env=toy_env)
+    assert out.returncode == 2 and "needs backend 'dask'" in out.stderr
+    assert not (tmp_path / "s").exists()
     env = {**toy_env, "SOFTROM_STAGES": "no_such_module:STAGES"}
     out = softrom("run", *common, env=env)
     assert out.returncode == 2 and "cannot load 'no_such_module:STAGES'" in out.stderr

@@ -9,7 +9,7 @@ import pytest
 import toy_stages
 from softrom.pipeline.config import load_config
 from softrom.pipeline.graph import Graph, run
-from softrom.pipeline.parallel import LOOPBACK_HTTP, Executor, map_tasks
+from softrom.pipeline.parallel import LOOPBACK_HTTP, BackendError, Executor, map_tasks
 from softrom.pipeline.store import Store
 
 distributed = pytest.importorskip("distributed", reason="dask[distributed] is not installed")
@@ -69,9 +69,9 @@ def test_graph_through_dask_matches_loky(tmp_path, cluster):
 
 
 def test_bad_executor_arguments():
-    with pytest.raises(ValueError, match="backend must be one of loky, dask"):
+    with pytest.raises(BackendError, match="backend must be one of loky, dask"):
         Executor(1, "threads")
-    with pytest.raises(ValueError, match="jobs must be a positive integer"):
+    with pytest.raises(BackendError, match="jobs must be a positive integer"):
         Executor(0)
-    with pytest.raises(ValueError, match="needs backend='dask'"):
+    with pytest.raises(BackendError, match="needs backend 'dask'"):
         Executor(1, "loky", "tcp://127.0.0.1:1")
