@@ -11,7 +11,11 @@ import scipy.sparse as sp
 from softrom.fem.errors import SimulationDiverged
 from softrom.fem.kernels import corotational, lame, local_rest, rest_frames, shape_gradients
 from softrom.fem.robot import Robot
-from softrom.fem.solver import StepSolver
+from softrom.fem.solver import StepSolver, factorize
+
+
+class _Diverged(Exception):
+    """Raised inside a step; the caller adds the step index and time."""
 
 
 @dataclass(frozen=True)
@@ -223,7 +227,12 @@ class FEM:
         b = f - (alpha * self.mass) * v - (h + beta) * (self._K @ v) + self.cable_force(q, u)
         b *= h
         t2 = time.perf_counter()
-        dv = self._solver.solve(adata, b)
+        if not np.isfinite(b.sum()):
+            raise _Diverged("non-finite force (position, velocity or tension not finite)")
+        try:
+            dv = self._solver.solve(adata, b)
+        except RuntimeError as exc:       # SuperLU: singular matrix; PCG: no convergence
+            raise _Diverged(f"step matrix cannot be solved: {exc}") from exc
         t3 = time.perf_counter()
         tm = self.timings
         tm["forces"] += t1 - t0
@@ -255,7 +264,10 @@ class FEM:
         q = self._check_state(q, "q")
         v = self._check_state(v, "v")
         u = self._check_input(u, "step")
-        q1, v1 = self._step(q, v, u)
+        try:
+            q1, v1 = self._step(q, v, u)
+        except _Diverged as exc:
+            raise SimulationDiverged(0, 0.0, str(exc)) from None
         reason = self._diverged(q1, v1)
         if reason:
             raise SimulationDiverged(0, 0.0, reason)
@@ -333,7 +345,10 @@ class FEM:
         if callback is not None:
             callback(0, q, v)
         for k in range(T):
-            q, v = self._step(q, v, u[k])
+            try:
+                q, v = self._step(q, v, u[k])
+            except _Diverged as exc:
+                raise SimulationDiverged(k, k * self.dt, str(exc)) from None
             reason = self._diverged(q, v)
             if reason:
                 raise SimulationDiverged(k, k * self.dt, reason)
@@ -390,8 +405,9 @@ class FEM:
         q0 : ndarray, shape (3N,), optional
             Start, default X0.
         tol
-            Stop when ‖f‖ ≤ tol · ‖m g‖ (total gravity force on the robot, or 1 mN without
-            gravity).
+            Stop when ‖f‖ over the free (not spring-held) nodes ≤ tol · (total weight + total
+            tension), or tol · 1 mN when both are zero; or when the Newton correction is below
+            1e-10 of the robot's size (or 1e-7 of it and no longer contracting: round-off).
         max_iter
             Newton iterations before giving up.
 
@@ -404,36 +420,54 @@ class FEM:
         RuntimeError
             No convergence within ``max_iter`` iterations.
         """
-        from scipy.sparse.linalg import splu
-
         u = np.zeros(self.n_inputs) if u is None else self._check_input(u, "static_equilibrium")
         q = self.X0.copy() if q0 is None else self._check_state(q0, "q0").copy()
-        scale = max(np.linalg.norm(self._gravity_force), 1.0)
+        # The residual on the spring-held nodes is round-off of a 1e12 spring times the
+        # position (~1e-2 mN), so convergence is judged on the free nodes, against the total
+        # load on the robot.
+        free = np.ones(self.n_dof, dtype=bool)
+        free[self._fixed_dof] = False
+        scale = max(self.robot.total_mass * np.linalg.norm(self.robot.gravity)
+                    + np.maximum(u, 0.0).sum(), 1.0)
 
-        def residual(q: np.ndarray, tangent: bool) -> np.ndarray:
-            return self._forces(q, tangent) + self.cable_force(q, u)
+        def residual(q: np.ndarray, tangent: bool) -> tuple[np.ndarray, float]:
+            r = self._forces(q, tangent) + self.cable_force(q, u)
+            return r, float(np.linalg.norm(r[free]))
 
-        r = residual(q, True)
-        rn = np.linalg.norm(r)
+        extent = float(np.linalg.norm(np.ptp(self._points, axis=0)))
+        r, rn = residual(q, True)
         for _ in range(max_iter):
             if rn <= tol * scale:
                 return q
             K = sp.csr_matrix((self._kdata, self._indices, self._indptr),
                               shape=(self.n_dof, self.n_dof)).tocsc()
-            dq = splu(K, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                      options={"SymmetricMode": True}).solve(r)
+            lu = factorize(K)
+            dq = lu.solve(r)
+            dq_norm = float(np.linalg.norm(dq))
+            dq_max = float(np.abs(dq).max())
+            if dq_max <= 1e-10 * extent:
+                return q      # the correction is below anything physical
+            # Natural monotonicity test (Deuflhard): the simplified Newton correction at the
+            # trial point must be shorter than the step (contraction: the tangent is not the
+            # exact Jacobian, so no faster rate can be demanded). ‖f‖ is a poor merit function
+            # here: without the rotation-derivative term a good step can raise ‖f‖ a
+            # hundredfold on a slender structure.
             step = 1.0
             while True:
                 q_try = q + step * dq
-                r_try = residual(q_try, False)
-                rn_try = np.linalg.norm(r_try)
-                if np.isfinite(rn_try) and rn_try < rn or step < 1e-4:
+                r_try, _ = residual(q_try, False)
+                bar = float(np.linalg.norm(lu.solve(r_try)))
+                if np.isfinite(bar) and bar < dq_norm:
                     break
                 step *= 0.5
+                if step < 1e-3 and dq_max <= 1e-7 * extent:
+                    return q  # no contraction left: the residual is at its round-off floor
+                if step < 1e-6:
+                    raise RuntimeError("static equilibrium: line search failed (no step reduces "
+                                       f"the Newton correction, |dq| = {dq_norm:.3e} mm)")
             q = q_try
-            r = residual(q, True)
-            rn = np.linalg.norm(r)
+            r, rn = residual(q, True)
         if rn <= tol * scale:
             return q
         raise RuntimeError(f"static equilibrium: no convergence in {max_iter} Newton iterations "
-                           f"(|f| = {rn:.3e} mN)")
+                           f"(|f| on free nodes = {rn:.3e} mN)")
