@@ -48,7 +48,7 @@ class QPResult:
     iterations : int
         ADMM iterations.
     seconds : float
-        Wall time of update + solve.
+        Wall time of the solver's update (or set-up) and solve.
     """
 
     u: np.ndarray
@@ -96,8 +96,11 @@ class TrackingQP:
                  q_weight: float, r_weight: float, u_min: float | np.ndarray,
                  u_max: float | np.ndarray, p_lo: np.ndarray, p_hi: np.ndarray,
                  slack_penalty: float, state_scale: np.ndarray | None = None,
-                 trust_states: np.ndarray | None = None,
-                 eps: float = 1e-5, max_iter: int = 4000) -> None:
+                 trust_states: np.ndarray | None = None, trust_mode: str = "penalty",
+                 trust_weight: float = 100.0, eps: float = 1e-4, max_iter: int = 4000
+                 ) -> None:
+        if trust_mode not in ("penalty", "constraint"):
+            raise ValueError(f"trust_mode: 'penalty' or 'constraint', got {trust_mode!r}")
         T = horizon
         self.n, self.m, self.T = n, m, T
         self.C_p = np.asarray(C_p, dtype=float)
@@ -112,6 +115,10 @@ class TrackingQP:
         self.p_lo = np.asarray(p_lo, dtype=float)
         self.p_hi = np.asarray(p_hi, dtype=float)
         self.trust = state_scale is not None
+        self.trust_mode = trust_mode
+        self.trust_weight = float(trust_weight)
+        # Only the constraint mode needs rows; the penalty lives in P and q.
+        self.trust_rows = self.trust and trust_mode == "constraint"
         if trust_states is None:
             trust_states = np.arange(n)
         self.trust_states = np.asarray(trust_states, dtype=np.intp)
@@ -120,7 +127,7 @@ class TrackingQP:
         nu, ns = T * m, 2 * T
         self.nu, self.ns = nu, ns
         self.nv = nu + ns
-        n_tr = self.trust_states.size * T if self.trust else 0
+        n_tr = self.trust_states.size * T if self.trust_rows else 0
         self.nc = nu + ns + 2 * ns + n_tr
 
         # Causal masks: x_j (j = 1..T) depends on u_0..u_{j-1} only.
@@ -137,7 +144,7 @@ class TrackingQP:
             A_mask[r0:r0 + ns, :nu] = np.repeat(causal, 2, axis=0)
             A_mask[r0:r0 + ns, nu:] = np.eye(ns, dtype=bool)
             r0 += ns
-        if self.trust:
+        if self.trust_rows:
             A_mask[r0:, :nu] = np.repeat(causal, self.trust_states.size, axis=0)
         P_mask = np.zeros((self.nv, self.nv), dtype=bool)
         P_mask[:nu, :nu] = np.triu(np.ones((nu, nu), dtype=bool))
@@ -158,11 +165,14 @@ class TrackingQP:
         self._q[nu:] = slack_penalty
         self._G = np.zeros((T + 1, n, nu))
         self._free = np.zeros((T + 1, n))
-        self.settings = dict(eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=True,
+        # No polishing: it costs a second factorisation per solve and the inputs are
+        # re-checked by the rollout anyway.
+        self.settings = dict(eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=False,
                              warm_starting=True, verbose=False, adaptive_rho=True)
         self._solver: osqp.OSQP | None = None
         self.setups = 0
         self._w = np.zeros(self.nv)
+        self._y = np.zeros(self.nc)
 
     def _csc(self, dense: np.ndarray, rows: np.ndarray, cols: np.ndarray, shape
              ) -> sp.csc_matrix:
@@ -189,7 +199,6 @@ class TrackingQP:
             Warm start of the inputs.
         """
         T, n, m, nu, ns = self.T, self.n, self.m, self.nu, self.ns
-        t_start = time.perf_counter()
         G, f = self._G, self._free
         G[0] = 0.0
         f[0] = x0
@@ -203,6 +212,16 @@ class TrackingQP:
         P = 2.0 * self.Q * (E.T @ E)
         P[np.diag_indices(nu)] += self.R_w
         self._q[:nu] = 2.0 * self.Q * (E.T @ (e - np.asarray(target)[1:].reshape(2 * T)))
+        if self.trust and self.trust_mode == "penalty" and radius is not None \
+                and x_bar is not None:
+            # GuSTO's penalised trust region: mu / radius^2 * |(x - xbar) / scale|^2 on the
+            # states the metric sees, a proximal term that keeps P's pattern.
+            ts = self.trust_states
+            Gt = (G[1:, ts] / self.scale[None, :, None]).reshape(T * ts.size, nu)
+            ft = ((f[1:, ts] - x_bar[1:, ts]) / self.scale).reshape(T * ts.size)
+            w = 2.0 * self.trust_weight / radius ** 2
+            P += w * (Gt.T @ Gt)
+            self._q[:nu] += w * (Gt.T @ ft)
         lo = np.tile(self.p_lo, T) - e
         hi = np.tile(self.p_hi, T) - e
         r = nu + ns
@@ -210,7 +229,7 @@ class TrackingQP:
         self._l[r:r + ns] = lo
         self._A[r + ns:r + 2 * ns, :nu] = E
         self._u[r + ns:r + 2 * ns] = hi
-        if self.trust:
+        if self.trust_rows:
             r0 = r + 2 * ns
             ts = self.trust_states
             self._A[r0:, :nu] = (G[1:, ts] / self.scale[None, :, None]).reshape(T * ts.size, nu)
@@ -222,6 +241,9 @@ class TrackingQP:
                 self._u[r0:] = centre + radius
         Px = P[self._P_rows, self._P_cols]
         Ax = self._A[self._A_rows, self._A_cols]
+        # QP time = what the solver does (set-up or update + solve), like the paper's
+        # Gurobi times; building the condensed matrices counts in the controller's time.
+        t_qp = time.perf_counter()
         if self._solver is None:
             self._solver = osqp.OSQP()
             self._solver.setup(P=self._csc(P, self._P_rows, self._P_cols, (self.nv, self.nv)),
@@ -234,12 +256,13 @@ class TrackingQP:
         if u_warm is not None:
             w = self._w.copy()
             w[:nu] = (np.asarray(u_warm) / self.u_scale).reshape(nu)
-            self._solver.warm_start(x=w)
+            self._solver.warm_start(x=w, y=self._y)
         res = self._solver.solve(raise_error=False)
-        seconds = time.perf_counter() - t_start
+        seconds = time.perf_counter() - t_qp
         ok = res.info.status_val == _SOLVED and res.x is not None and np.all(np.isfinite(res.x))
         if ok:
             self._w = res.x.copy()
+            self._y = res.y.copy()
             w = res.x
         else:
             w = np.zeros(self.nv) if u_warm is None else np.r_[
@@ -331,7 +354,8 @@ class SCP:
             p_lo=np.array([s.x_bounds[0], s.y_bounds[0]]),
             p_hi=np.array([s.x_bounds[1], s.y_bounds[1]]), slack_penalty=s.slack_penalty,
             state_scale=model.state_scale if trust_region else None,
-            trust_states=self.trust_states, eps=s.qp_eps,
+            trust_states=self.trust_states, trust_mode=s.trust_mode,
+            trust_weight=s.trust_weight, eps=s.qp_eps,
             max_iter=s.qp_max_iter)
         self.radius = s.trust_region
 
@@ -361,11 +385,14 @@ class SCP:
         out = SCPResult(X=X_bar, U=u_bar)
         accepted = 0
         radius = self.radius if self.trust_region else None
+        penalty = s.trust_mode == "penalty"
+        free_step = False  # next QP without the trust region (the model is exact there)
         for _ in range(s.scp_max_iterations if self.trust_region else 1):
             if time.perf_counter() - t0 > s.scp_time_limit:
                 break
             A, B, d, regions = model.jacobians(X_bar[:-1], s.dt)
-            res = self.qp.solve(x0, A, B, d, target, X_bar, radius, u_bar)
+            used = None if (free_step or not self.trust_region) else radius
+            res = self.qp.solve(x0, A, B, d, target, X_bar, used, u_bar)
             out.scp_iterations += 1
             out.qp_iterations += res.iterations
             out.qp_seconds += res.seconds
@@ -385,22 +412,27 @@ class SCP:
             change = float(np.mean(np.abs(X_new - X_bar) / scale))
             if ratio > s.rho_reject and err > s.scp_tolerance:
                 out.rejected += 1
+                free_step = False
                 radius = max(radius * 0.5, s.trust_region_min)
                 if radius <= s.trust_region_min:
                     break
                 continue
-            binding = float(np.max(np.abs(res.X - X_bar)[1:, self.trust_states]
-                                   / scale[self.trust_states])) > radius * (1 - 1e-6)
+            ts = self.trust_states
+            binding = used is not None and (penalty or float(
+                np.max(np.abs(res.X - X_bar)[1:, ts] / scale[ts])) > radius * (1 - 1e-6))
+            same = bool(np.array_equal(regions, regions_new))
             u_bar, X_bar = res.u, X_new
             accepted += 1
             if ratio < s.rho_grow:
                 radius = min(radius * 2.0, s.trust_region_max)
-            # Same regions and a slack trust region: the next QP would be this one again,
-            # so its solution is already a fixed point of the iteration.
-            if change < s.scp_tolerance or (not binding
-                                            and np.array_equal(regions, regions_new)):
+            # Same regions and no active trust region: the next QP would be this one
+            # again, so its solution is a fixed point of the iteration. With the same
+            # regions but an active trust region, the affine models are exact along the
+            # whole step, so the next QP may drop the trust region.
+            if change < s.scp_tolerance or (same and not binding):
                 out.converged = True
                 break
+            free_step = same
         if self.trust_region:
             # The next call starts from a neighbouring problem: keep what the radius learnt,
             # but never below the configured start (so one bad call cannot freeze the plan).

@@ -45,6 +45,10 @@ class ControlSettings:
     #: (largest |x| over the linearisation points).
     trust_region: float = 0.5
     trust_region_min: float = 1e-4
+    #: ``"penalty"`` (GuSTO: ``trust_weight / radius^2 * |dx / scale|^2`` in the cost, no
+    #: extra QP rows) or ``"constraint"`` (hard box rows on the scaled state change).
+    trust_mode: str = "penalty"
+    trust_weight: float = 100.0
     trust_region_max: float = 10.0
     #: GuSTO acceptance test on the model-accuracy ratio
     #: rho = |rollout - linear prediction| / |linear prediction - guess|:
@@ -73,6 +77,8 @@ class ControlSettings:
             ("trust_region", self.trust_region_min <= self.trust_region <= self.trust_region_max,
              "must lie in [trust_region_min, trust_region_max]"),
             ("rho_grow", 0 <= self.rho_grow <= self.rho_reject, "must be in [0, rho_reject]"),
+            ("trust_mode", self.trust_mode in ("penalty", "constraint"),
+             f"must be 'penalty' or 'constraint', got {self.trust_mode!r}"),
         ]
         for key, ok, msg in checks:
             if not ok:

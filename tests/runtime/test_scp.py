@@ -72,17 +72,31 @@ def test_scp_on_a_linear_pwa_model_equals_one_qp(paper_model, linear_pwa):
     assert res.predicted_violation < 0.02
 
 
-def test_trust_region_bounds_the_first_step(linear_pwa):
-    s = ControlSettings(trust_region=0.01, trust_region_min=1e-4, rho_grow=0.0)
-    scp = SCP(linear_pwa, s)
-    A, B, d, _ = linear_pwa.jacobians(np.zeros((5, 42)), s.dt)
-    X_bar = linear_pwa.rollout(np.zeros(42), np.zeros((5, 4)), s.dt)[0]
-    res = scp.qp.solve(np.zeros(42), A, B, d, np.tile([-20.0, 8.0], (6, 1)), X_bar, 0.01,
+def _first_step(model, mode, radius):
+    s = ControlSettings(trust_mode=mode)
+    scp = SCP(model, s)
+    A, B, d, _ = model.jacobians(np.zeros((5, 42)), s.dt)
+    X_bar = model.rollout(np.zeros(42), np.zeros((5, 4)), s.dt)[0]
+    res = scp.qp.solve(np.zeros(42), A, B, d, np.tile([-20.0, 8.0], (6, 1)), X_bar, radius,
                        np.zeros((5, 4)))
-    ts = scp.trust_states
-    step = np.abs(res.X - X_bar)[1:, ts] / linear_pwa.state_scale[ts]
     assert res.ok
-    assert step.max() == pytest.approx(0.01, rel=1e-2)  # binding, and respected
+    ts = scp.trust_states
+    return res, (np.abs(res.X - X_bar)[1:, ts] / model.state_scale[ts]).max()
+
+
+def test_trust_region_constraint_bounds_the_step(linear_pwa):
+    _, step = _first_step(linear_pwa, "constraint", 0.01)
+    assert step == pytest.approx(0.01, rel=1e-2)  # binding, and respected
+
+
+def test_trust_region_penalty_shrinks_the_step(linear_pwa):
+    free, free_step = _first_step(linear_pwa, "penalty", None)
+    steps = [_first_step(linear_pwa, "penalty", r)[1] for r in (0.01, 0.1, 1.0, 100.0)]
+    assert steps[0] < steps[1] < steps[2] < steps[3] <= free_step * (1 + 1e-3)
+    assert steps[0] < 0.05 * free_step
+    # A huge radius leaves the step of the free QP.
+    big, _ = _first_step(linear_pwa, "penalty", 1e4)
+    np.testing.assert_allclose(big.u, free.u, atol=5.0)
 
 
 def test_infeasible_outputs_are_softened_and_reported(paper_model):
