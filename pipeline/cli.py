@@ -116,6 +116,11 @@ def run_cmd(stages: tuple[str, ...], opts: Options) -> None:
         click.echo(json.dumps([{"stage": r.stage, "key": r.key, "status": r.status,
                                 "seconds": r.seconds, "size": r.size} for r in results],
                               indent=2))
+    elif not opts.quiet:
+        n_ran = sum(r.status == "ran" for r in results)
+        click.echo(f"{len(results)} stages: {n_ran} ran, {len(results) - n_ran} cached, "
+                   f"{sum(r.seconds for r in results):.2f} s; ref {config.name} -> "
+                   f"{store.root / 'refs' / (config.name + '.json')}", err=True)
 
 
 def _status_rows(graph: Any, config: Any, store: Any) -> list[dict[str, Any]]:

@@ -38,7 +38,7 @@ files) or ``writer.write_zarr(...)`` / ``writer.create_zarr_array(...)``; then
 
 Concurrency
 -----------
-``Store.shared_lock()`` is held by runs and readers of many artifacts, ``Store.exclusive_lock()``
+``Store.shared_lock()`` is held by runs and reruns, ``Store.exclusive_lock()``
 by ``gc``; ``Store.key_lock(stage, key)`` serialises the computation of one artifact, so two
 concurrent runs compute it once and the second finds it cached. Locks are ``flock`` locks,
 released by the kernel when a process dies.
@@ -887,7 +887,9 @@ class Store:
         Returns
         -------
         list[FileProblem]
-            Corrupted, missing and unexpected files and unreadable manifests, by path.
+            Corrupted, missing and unexpected files and unreadable manifests, by path; when
+            checking the whole store also artifact directories without manifest, unreadable
+            refs and artifacts a ref names but the store lacks.
         """
         problems: list[FileProblem] = []
         if artifacts is None:
@@ -895,6 +897,7 @@ class Store:
             problems.extend(FileProblem(d / MANIFEST, "missing", "artifact directory without "
                                                                 "manifest")
                             for d in self.incomplete())
+            problems.extend(self._dangling_refs())
         for stage, key in artifacts:
             try:
                 manifest = self.manifest(stage, key)
@@ -907,6 +910,22 @@ class Store:
                 continue
             problems.extend(Artifact(stage, key, self.artifact_dir(stage, key),
                                      manifest).verify())
+        return problems
+
+    def _dangling_refs(self) -> list[FileProblem]:
+        problems = []
+        for name in self.refs():
+            path = self.root / "refs" / f"{name}.json"
+            try:
+                stages = self.read_ref(name)["stages"]
+            except StoreError as exc:
+                problems.append(FileProblem(path, "manifest", str(exc)))
+                continue
+            for s, k in stages.items():
+                target = self.artifact_dir(s, k)
+                if not (target / MANIFEST).exists() and not target.is_dir():
+                    problems.append(FileProblem(target, "missing",
+                                                f"artifact referenced by {path}"))
         return problems
 
     def reachable(self) -> set[tuple[str, str]]:

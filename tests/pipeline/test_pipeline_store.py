@@ -186,3 +186,14 @@ def test_artifact_without_manifest_is_reported_and_rebuilt(tmp_path):
     assert results == {"source": "cached", "segments": "cached", "reduce": "cached",
                        "side": "ran", "final": "cached"}
     assert store.verify() == [] and manifest.is_file()
+
+
+def test_verify_reports_an_artifact_a_ref_names_but_the_store_lacks(toy_store):
+    import shutil
+
+    keys = toy_store.resolve("toy")
+    gone = toy_store.artifact_dir("reduce", keys["reduce"])
+    shutil.rmtree(gone)
+    problems = toy_store.verify()
+    assert [(p.kind, p.path) for p in problems] == [("missing", gone)]
+    assert "refs/toy.json" in problems[0].detail
