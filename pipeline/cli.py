@@ -207,8 +207,8 @@ def show_cmd(what: str, opts: Options) -> None:
         return
     m = art.manifest
     click.echo(f"{stage}/{key}")
-    for field in ("code_version", "package_version", "git_commit", "created_at", "wall_time_s",
-                  "config"):
+    for field in ("code_version", "package_version", "git_commit", "git_dirty", "created_at",
+                  "wall_time_s", "config"):
         click.echo(f"  {field}: {m.get(field)}")
     click.echo(f"  inputs: {', '.join(f'{s}/{k[:12]}' for s, k in art.inputs.items()) or '-'}")
     click.echo(f"  parameters: {json.dumps(m.get('parameters', {}), sort_keys=True)}")

@@ -159,7 +159,12 @@ class Stage:
                 else:
                     raise ConfigError(table, f"stage {self.name!r} needs this table, which "
                                              f"the schema does not define", config.path.name)
-        return json.loads(canonical_json(values))
+        try:
+            return json.loads(canonical_json(values))
+        except (TypeError, ValueError) as exc:
+            where = self.name if callable(self.params) else ", ".join(self.params)
+            raise ConfigError(where, f"parameters of stage {self.name!r}: {exc}",
+                              config.path.name) from None
 
 
 def _plain(obj: Any) -> Any:

@@ -237,3 +237,18 @@ def test_progress_bars_and_events_reach_the_caller(tmp_path):
     order = ["source", "segments", "reduce", "side", "final"]
     assert [s for kind, s in events if kind == "start"] == order
     assert [s for kind, s in events if kind == "done"] == order
+
+
+def test_unusable_parameters_are_a_config_error_naming_the_stage(tmp_path):
+    from softrom.pipeline.config import ConfigError
+
+    def nothing(ctx):
+        pass
+
+    graph = Graph([Stage("odd", nothing, params=lambda config: {"when": object()})])
+    with pytest.raises(ConfigError, match=r"odd: parameters of stage 'odd': cannot use object"):
+        run(config_with(tmp_path, BASE), Store(tmp_path / "s"), graph=graph)
+    missing = tmp_path / "gone.csv"
+    graph = Graph([Stage("csv", nothing, params=lambda config: {"file": missing})])
+    with pytest.raises(ConfigError, match="parameter file not found: .*gone.csv"):
+        run(config_with(tmp_path, BASE), Store(tmp_path / "s"), graph=graph)
