@@ -197,3 +197,30 @@ def test_verify_reports_an_artifact_a_ref_names_but_the_store_lacks(toy_store):
     problems = toy_store.verify()
     assert [(p.kind, p.path) for p in problems] == [("missing", gone)]
     assert "refs/toy.json" in problems[0].detail
+
+
+def test_newer_manifest_schema_is_refused(tmp_path):
+    import json
+
+    store = Store(tmp_path / "s")
+    art = publish(store, "one", KEY_A, 1.0)
+    manifest = json.loads((art.path / "manifest.json").read_text())
+    manifest["schema_version"] = 99
+    (art.path / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(StoreError, match="schema version 99 is newer"):
+        store.open("one", KEY_A)
+
+
+def test_ambiguous_key_prefix_and_unreadable_ref(tmp_path):
+    store = Store(tmp_path / "s")
+    publish(store, "one", KEY_A, 1.0)
+    publish(store, "two", "a" * 63 + "b", 2.0)
+    with pytest.raises(ArtifactNotFound, match="ambiguous: one/aaaaaaaaaaaa, two/aaaaaaaaaaaa"):
+        store.find("aaaaaa")
+    assert store.find("two/aaaaaa") == ("two", "a" * 63 + "b")
+    store.write_ref("m", {"one": KEY_A})
+    ref = tmp_path / "s" / "refs" / "m.json"
+    ref.write_text('{"stages": 3}')
+    with pytest.raises(StoreError, match=r"m.json: unreadable ref"):
+        store.resolve("m")
+    assert [(p.kind, p.path) for p in store.verify()] == [("manifest", ref)]
