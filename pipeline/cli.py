@@ -1,9 +1,10 @@
 """The ``softrom`` command line.
 
 Pipeline commands defined here: ``run [STAGE…]``, ``status``, ``show KEY|REF``,
-``verify [--rerun]``, ``gc [--dry-run]``, and the ``bench`` group with ``bench store`` (the
-other rooms add ``bench fem|pipeline|control`` to the same group). Other rooms add theirs through
-``softrom.pipeline.commands.{fem,build,control}.register(main)``.
+``verify [--rerun]``, ``gc [--dry-run]``, and the ``bench`` group with ``bench store``.
+Other rooms add their commands (and ``bench fem|pipeline|control`` to the same group)
+through ``softrom.pipeline.commands.{fem,build,control}.register(main)``; they may use
+:func:`handle_errors` for the same error reporting.
 
 Exit codes: 0 ok, 1 failure (a stage failed, a corrupted artifact, verify found problems),
 2 usage or config error (message on stderr, no traceback). Set ``SOFTROM_TRACEBACK=1`` to
@@ -23,7 +24,9 @@ from typing import Any
 
 import click
 from softrom.pipeline import __version__
-from softrom.pipeline.options import EXIT_FAILURE, EXIT_OK, EXIT_USAGE, Options, common_options
+from softrom.pipeline.options import EXIT_FAILURE, EXIT_USAGE, Options, common_options
+
+__all__ = ["main", "handle_errors", "human_size"]
 
 
 def human_size(n: int) -> str:
@@ -327,5 +330,3 @@ _register_commands()
 
 if __name__ == "__main__":
     sys.exit(main())
-
-__all__ = ["main", "handle_errors", "human_size", "EXIT_OK"]
