@@ -89,21 +89,31 @@ def run_closed_loop(plant: Any, controller: Any, settings: ControlSettings,
     start = time.perf_counter()
     # Small dense kernels: threads only add latency (the FEM's sparse solves do not use BLAS
     # threads either).
+    plant_s = control_s = 0.0
     with single_threaded_blas():
         for k in range(K):
             z[k] = plant.end_effector()
-            u[k] = controller(t[k], plant.measure())
+            y = plant.measure()
+            t0 = time.perf_counter()
+            u[k] = controller(t[k], y)
+            control_s += time.perf_counter() - t0
             est = controller.estimate
             if z_hat is None:
                 z_hat = np.empty((K, est.size))
             z_hat[k] = est
             if k < K - 1:
+                t0 = time.perf_counter()
                 plant.step(u[k])
+                plant_s += time.perf_counter() - t0
             if progress is not None:
                 progress(k + 1, K)
     wall = time.perf_counter() - start
+    # Where the loop's time went: the plant (FEM) versus everything the controller does
+    # (estimator and feedback every step, the OCP solves).
+    info = {"plant_seconds": plant_s, "controller_seconds": control_s,
+            "steps": K}
     return Run(controller.name, t, z, z_hat, u, reference(t), list(controller.calls),
-               list(controller.plans), wall, settings)
+               list(controller.plans), wall, settings, info)
 
 
 def tracking_error(run: Run) -> dict[str, np.ndarray | float]:

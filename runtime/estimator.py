@@ -74,8 +74,12 @@ class EKF:
         C = self.model.C_y
         PCt = self.P @ C.T
         S = C @ PCt + self.V
-        cho = scipy.linalg.cho_factor(S, check_finite=False)
-        K = scipy.linalg.cho_solve(cho, PCt.T, check_finite=False).T
+        try:
+            cho = scipy.linalg.cho_factor(S, check_finite=False)
+            K = scipy.linalg.cho_solve(cho, PCt.T, check_finite=False).T
+        except np.linalg.LinAlgError:
+            # Round-off made S indefinite: a least-squares gain keeps the loop running.
+            K = np.linalg.lstsq(S, PCt.T, rcond=None)[0].T
         innovation = y - C @ self.x - self.model.y_ref
         self.x = self.x + K @ innovation
         # Joseph form: keeps P symmetric positive definite in floating point.

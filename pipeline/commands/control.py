@@ -336,7 +336,9 @@ def bench_control_cmd(opts: Options, configs: str | None, task: str | None,
             failed = True
             continue
         out = summarize(run)
-        fem_step_ms = 1e3 * run.wall_seconds / len(run.t)
+        steps = run.info.get("steps", len(run.t))
+        fem_step_ms = 1e3 * run.info.get("plant_seconds", 0.0) / max(steps - 1, 1)
+        ctrl_step_ms = 1e3 * run.info.get("controller_seconds", 0.0) / steps
         checks = {
             "mse_mm2": out["mse_mm2"] <= _TARGETS["mse_mm2"],
             "max_violation_mm": out["max_violation_mm"] <= _TARGETS["max_violation_mm"],
@@ -346,7 +348,10 @@ def bench_control_cmd(opts: Options, configs: str | None, task: str | None,
             "fallbacks": out["fallbacks"] == 0,
             "realtime_factor": out["realtime_factor"] >= _TARGETS["realtime_factor"],
         }
-        report[name] = {**out, "loop_step_ms": fem_step_ms,
+        report[name] = {**out, "plant_step_ms": fem_step_ms,
+                        "controller_step_ms": ctrl_step_ms,
+                        "controller_realtime_factor":
+                            1e3 * run.settings.feedback_dt / max(ctrl_step_ms, 1e-9),
                         "qp_mean_per_baseline_qp": out["qp_ms"]["mean"] / baseline,
                         "controller_mean_per_baseline_qp":
                             out["controller_ms"]["mean"] / baseline,
