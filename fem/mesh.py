@@ -174,7 +174,11 @@ def signed_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
 
 
 def rotation_matrix(rotation_deg: np.ndarray) -> np.ndarray:
-    """Rotation from Euler angles: about x, then y, then z (fixed axes), R = Rz Ry Rx.
+    """Rotation from Euler angles about x, then y, then z (fixed axes): R = Rz Ry Rx.
+
+    Built as SOFA builds it: the angles make a unit quaternion, and the quaternion the
+    matrix. A quarter turn is then not an exact permutation (1 − 2 sin²45° = 2.2e-16); SOFA's
+    recorded initial positions carry exactly that rounding.
 
     Parameters
     ----------
@@ -185,16 +189,18 @@ def rotation_matrix(rotation_deg: np.ndarray) -> np.ndarray:
     -------
     ndarray, shape (3, 3)
     """
-    ax, ay, az = np.deg2rad(np.asarray(rotation_deg, dtype=np.float64))
-    cx, sx, cy, sy, cz, sz = np.cos(ax), np.sin(ax), np.cos(ay), np.sin(ay), np.cos(az), np.sin(az)
-    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
-    r = rz @ ry @ rx
-    # cos(90°) is 6e-17, not 0: snapping keeps a quarter turn an exact permutation, as in
-    # SOFA's placement of the Diamond.
-    r[np.abs(r) < 1e-15] = 0.0
-    return r
+    half = np.asarray(rotation_deg, dtype=np.float64) * (np.pi / 180.0) / 2.0
+    c1, c2, c3 = np.cos(half)
+    s1, s2, s3 = np.sin(half)
+    x = s1 * c2 * c3 - c1 * s2 * s3
+    y = c1 * s2 * c3 + s1 * c2 * s3
+    z = c1 * c2 * s3 - s1 * s2 * c3
+    w = c1 * c2 * c3 + s1 * s2 * s3
+    return np.array([
+        [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - z * w), 2.0 * (z * x + y * w)],
+        [2.0 * (x * y + z * w), 1.0 - 2.0 * (z * z + x * x), 2.0 * (y * z - x * w)],
+        [2.0 * (z * x - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (y * y + x * x)],
+    ])
 
 
 def place(points: np.ndarray, rotation_deg: np.ndarray, translation: np.ndarray) -> np.ndarray:
@@ -211,4 +217,7 @@ def place(points: np.ndarray, rotation_deg: np.ndarray, translation: np.ndarray)
     ndarray, shape (N, 3), float64
     """
     r = rotation_matrix(rotation_deg)
-    return points @ r.T + np.asarray(translation, dtype=np.float64)
+    # elementwise in SOFA's order of operations (a BLAS product may round differently)
+    rotated = (r[None, :, 0] * points[:, :1] + r[None, :, 1] * points[:, 1:2]
+               + r[None, :, 2] * points[:, 2:3])
+    return rotated + np.asarray(translation, dtype=np.float64)
