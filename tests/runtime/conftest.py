@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -70,3 +71,62 @@ def _single_threaded_blas():
 
     with single_threaded_blas():
         yield
+
+
+def _key(text: str) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _publish(store, stage: str, datasets: dict, attrs: dict, inputs: dict) -> str:
+    key = _key(stage + repr(sorted(inputs.items())) + repr(sorted(map(str, attrs.items()))))
+    w = store.begin(stage, key)
+    for name, data in datasets.items():
+        w.write(name, data, units="1", description=name)
+        if name.endswith("/A"):
+            w.h5()[name.split("/")[0]].attrs["dt"] = float(name.split("/")[0][3:])
+    w.attrs.update(attrs)
+    w.publish({"code_version": 1, "parameters": {}, "inputs": inputs})
+    return key
+
+
+def _publish_model(store, model, name: str = "toy", digest: str = "robot-a",
+                   extra: dict | None = None) -> dict:
+    """Write pod/tpwl/discretize/lqr/linear artifacts of ``model`` as the stages do."""
+    r = model.n_state // 2
+    pod = _publish(store, "pod", {"basis": np.eye(3 * 5, r), "q_ref": np.zeros(15),
+                                  "C_z": model.C_z, "z_ref": model.z_ref, "C_y": model.C_y,
+                                  "y_ref": model.y_ref},
+                   {"snapshot": "velocity_increment", "robot_digest": digest,
+                    "end_effector": 1354, "measured_nodes": np.array([1354, 726, 139, 1445,
+                                                                      729])}, {})
+    tpwl = _publish(store, "tpwl", {"x": model.points, "u": model.point_inputs},
+                    {"metric_weights": model.metric_weights}, {"pod": pod})
+    disc = {}
+    for dt, dm in model.rates.items():
+        g = f"dt_{dt:g}"
+        disc.update({f"{g}/A": dm.A, f"{g}/B": dm.B, f"{g}/d": dm.d})
+    dk = _publish(store, "discretize", disc, {}, {"tpwl": tpwl})
+    lk = _publish(store, "lqr", {"gain": model.gains, "Q": np.eye(6), "R": np.eye(4)},
+                  {"dt": model.gain_dt}, {"discretize": dk})
+    lin = {"x": model.points[0], "u": model.point_inputs[0]}
+    for dt, dm in model.rates.items():
+        g = f"dt_{dt:g}"
+        lin.update({f"{g}/A": dm.A[0], f"{g}/B": dm.B[0], f"{g}/d": dm.d[0]})
+    lin["dt_0.01/gain"] = model.gains[0]
+    lin["dt_0.01/observer_gain"] = np.zeros((model.n_state, model.C_y.shape[0]))
+    ln = _publish(store, "linear", lin, {}, {"pod": pod})
+    keys = {"lqr": lk, "linear": ln, **(extra or {})}
+    store.write_ref(name, keys)
+    return {"pod": pod, "tpwl": tpwl, "discretize": dk, "lqr": lk, "linear": ln}
+
+
+@pytest.fixture(scope="session")
+def publish_model():
+    """``publish_model(store, model, name, digest, extra)``: artifacts as the stages write them."""
+    return _publish_model
+
+
+@pytest.fixture(scope="session")
+def publish_artifact():
+    """``publish_artifact(store, stage, datasets, attrs, inputs) -> key``."""
+    return _publish
