@@ -356,6 +356,14 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "scp_max_iterations": Int(20, ge=1, help="SCP iterations per solve, at most"),
         "scp_tolerance": Float(1e-3, gt=0, help="SCP stops when the mean scaled state "
                                                 "change is below this"),
+        "trust_mode": Str("penalty", choices=("penalty", "constraint"),
+                          help="SCP trust region: GuSTO penalty in the cost, or hard rows"),
+        "trust_region": Float(0.5, gt=0, help="initial SCP trust-region radius (units of the "
+                                              "largest |x| over the points)"),
+        "trust_weight": Float(100.0, gt=0, help="weight of the penalised trust region"),
+        "slack_penalty": Float(1e4, gt=0, help="exact penalty per mm of output-constraint "
+                                               "violation per OCP knot"),
+        "scp_time_limit": Float(0.05, gt=0, help="wall-time cap of one SCP call (s)"),
     },
     "task": {
         "name": Str("figure8", choices=("figure8", "circle", "csv"),

@@ -29,8 +29,8 @@ class _Fail(Exception):
         self.code = code
 
 
-def _setup(opts: Options, task: str | None, duration: float | None, seed: int | None
-           ) -> dict[str, Any]:
+def _setup(opts: Options, task: str | None, duration: float | None, seed: int | None,
+           noise_std: float | None = None) -> dict[str, Any]:
     """Config, settings, reference and FEM of a command; errors become exit codes."""
     from softrom.pipeline.config import ConfigError, load_config
     from softrom.runtime.settings import ControlSettings, SettingsError
@@ -43,6 +43,8 @@ def _setup(opts: Options, task: str | None, duration: float | None, seed: int | 
             overrides["duration"] = duration
         if seed is not None:
             overrides["seed"] = seed
+        if noise_std is not None:
+            overrides["noise_std"] = noise_std
         settings = ControlSettings.from_table(cfg["control"], **overrides)
         spec = task or cfg["task"].get("name", "figure8")
         reference = make_task(spec, cfg["task"], start=settings.settle_time,
@@ -175,6 +177,9 @@ _duration_opt = click.option("--duration", type=click.FloatRange(min=0, min_open
                              default=None, help="Run length in s (default control.duration).")
 _seed_opt = click.option("--seed", type=int, default=None,
                          help="Measurement-noise seed (default control.seed).")
+_noise_opt = click.option("--noise-std", "noise_std", type=click.FloatRange(min=0), default=None,
+                          help="Measurement-noise standard deviation (default "
+                               "control.noise_std; the paper's recorded runs: 0.316).")
 
 
 @click.command("control")
@@ -184,15 +189,16 @@ _seed_opt = click.option("--seed", type=int, default=None,
               show_default=True, help="Which controller to run.")
 @_duration_opt
 @_seed_opt
+@_noise_opt
 @click.option("--plot", "plot_dir", type=click.Path(path_type=Path), default=None,
               help="Write PNGs (x-y path, x(t)/y(t), tensions, controller time) here.")
 @_guard
 def control_cmd(opts: Options, task: str | None, kind: str, duration: float | None,
-                seed: int | None, plot_dir: Path | None) -> None:
+                seed: int | None, noise_std: float | None, plot_dir: Path | None) -> None:
     """Run a controller in closed loop on the config's FEM robot and store the run."""
     from softrom.runtime.closed_loop import summarize
 
-    ctx = _setup(opts, task, duration, seed)
+    ctx = _setup(opts, task, duration, seed, noise_std)
     run = _run_one(opts, ctx, kind)
     out = summarize(run)
     path = _store_run(opts, ctx, run)
@@ -247,16 +253,17 @@ def comparison_markdown(results: dict[str, dict[str, Any]], config: str, task: s
 @_task_opt
 @_duration_opt
 @_seed_opt
+@_noise_opt
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), default=None,
               help="Folder for comparison.md/.json/.png (default: reports/<config>-<task>).")
 @_guard
 def compare_cmd(opts: Options, task: str | None, duration: float | None, seed: int | None,
-                out_dir: Path | None) -> None:
+                noise_std: float | None, out_dir: Path | None) -> None:
     """Run ROMPC, Koopman and TPWL + SCP on the same plant, noise and task (Table I)."""
     from softrom.runtime.closed_loop import summarize
     from softrom.runtime.plots import plot_comparison
 
-    ctx = _setup(opts, task, duration, seed)
+    ctx = _setup(opts, task, duration, seed, noise_std)
     runs, results = {}, {}
     for kind in ("rompc", "koopman", "tpwl"):
         run = _run_one(opts, ctx, kind)
@@ -313,9 +320,10 @@ def _baseline_qp_ms(repeats: int = 200) -> float:
               help="Comma-separated configs to measure (default: diamond-paper,diamond).")
 @_task_opt
 @_duration_opt
+@_noise_opt
 @_guard
 def bench_control_cmd(opts: Options, configs: str | None, task: str | None,
-                      duration: float | None) -> None:
+                      duration: float | None, noise_std: float | None) -> None:
     """Measure the TPWL + SCP closed loop against issue 5's targets on each config."""
     from softrom.runtime.closed_loop import summarize
     from softrom.runtime.threads import single_threaded_blas
@@ -329,7 +337,7 @@ def bench_control_cmd(opts: Options, configs: str | None, task: str | None,
     for name in names:
         o = dataclasses.replace(opts, config=name)
         try:
-            ctx = _setup(o, task, duration, None)
+            ctx = _setup(o, task, duration, None, noise_std)
             run = _run_one(o, ctx, "tpwl")
         except _Fail as exc:
             report[name] = {"error": str(exc)}
