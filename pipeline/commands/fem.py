@@ -1,7 +1,230 @@
-"""CLI commands: fem (placeholder, filled in by its owner)."""
+"""CLI: ``softrom replay`` (open-loop simulation of recorded tensions) and ``softrom bench fem``.
+
+``softrom replay --config C --inputs U.npz --out OUT.npz [--vtu-every n --vtu-dir DIR]``
+    Simulates the robot of config C from its undeformed mesh at rest with the per-step
+    tensions ``U.npz["u"]`` (shape (T, m), mN) and writes OUT.npz with ``t`` (T+1,) s,
+    ``ee_q``, ``ee_v`` (T+1, 3) mm, mm/s, ``measured_q``, ``measured_v`` (T+1, k, 3),
+    ``measured_nodes`` (k,) and ``u``. With ``--vtu-every n`` every n-th state of the whole
+    mesh goes to DIR as ``mesh_<step>.vtu`` (point data ``displacement``, ``velocity``) plus
+    ``mesh.pvd``, a time series ParaView opens.
+``softrom bench fem [--steps N] [--memory-steps N]``
+    One step of the FEM against one ``scipy.sparse.linalg.splu`` factorisation of the same
+    step matrix, measured in the same run. Without an explicit ``--config`` it benchmarks
+    ``diamond-paper`` when its mesh is found (the paper's 1628-node Diamond), else the
+    built-in ``diamond``.
+
+Exit codes: 0 ok, 1 the simulation diverged or a file cannot be written, 2 bad config or
+bad inputs (the message names the file, key and index).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
 
 import click
+import numpy as np
+from softrom.pipeline.options import EXIT_FAILURE, EXIT_USAGE, Options, common_options
+
+
+def _fail(message: str, code: int) -> None:
+    click.echo(f"error: {message}", err=True)
+    sys.exit(code)
+
+
+def _robot(opts: Options) -> Any:
+    from softrom.pipeline.config import ConfigError, load_config
+
+    try:
+        return load_config(opts.config, mesh=opts.mesh).robot
+    except ConfigError as exc:
+        _fail(str(exc), EXIT_USAGE)
+
+
+def read_inputs(path: Path, n_cables: int) -> np.ndarray:
+    """Read and check ``u`` (T, m) from an .npz file; ValueError names file and index."""
+    name = str(path)
+    if not path.is_file():
+        raise ValueError(f"{name}: inputs file not found")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if "u" not in data.files:
+                raise ValueError(f"{name}: no array 'u' (arrays: {', '.join(data.files)})")
+            u = data["u"]
+    except ValueError:
+        raise
+    except Exception as exc:  # zipfile/npy errors of a damaged or foreign file
+        raise ValueError(f"{name}: not a readable .npz file ({exc})") from None
+    if u.ndim != 2 or u.shape[1] != n_cables:
+        raise ValueError(f"{name}: u must have shape (T, {n_cables}) for this robot's "
+                         f"{n_cables} cables, got {u.shape}")
+    if len(u) == 0:
+        raise ValueError(f"{name}: u has no steps")
+    if not np.issubdtype(u.dtype, np.number) or np.iscomplexobj(u):
+        raise ValueError(f"{name}: u must be real numbers, got dtype {u.dtype}")
+    u = u.astype(np.float64)
+    bad = np.argwhere(~np.isfinite(u))
+    if bad.size:
+        k, c = bad[0]
+        raise ValueError(f"{name}: u[{k}, {c}] is {u[k, c]} (step {k}, cable {c}); "
+                         f"{len(bad)} non-finite entries")
+    return u
+
+
+def _write_pvd(folder: Path, entries: list[tuple[float, str]]) -> None:
+    lines = ['<?xml version="1.0"?>',
+             '<VTKFile type="Collection" version="0.1" byte_order="LittleEndian">',
+             "  <Collection>"]
+    lines += [f'    <DataSet timestep="{t:.6g}" group="" part="0" file="{f}"/>'
+              for t, f in entries]
+    lines += ["  </Collection>", "</VTKFile>", ""]
+    (folder / "mesh.pvd").write_text("\n".join(lines), encoding="utf-8")
+
+
+@click.command("replay")
+@common_options
+@click.option("--inputs", "inputs", required=True, type=click.Path(path_type=Path),
+              help="NPZ file with u (T, m): tension of each cable during each step, mN.")
+@click.option("--out", "out", required=True, type=click.Path(path_type=Path),
+              help="Output NPZ: t, ee_q, ee_v, measured_q, measured_v.")
+@click.option("--vtu-every", type=click.IntRange(min=1), default=None,
+              help="Write the deformed mesh every n steps (VTU files + a .pvd series).")
+@click.option("--vtu-dir", type=click.Path(path_type=Path), default=None,
+              help="Folder of the VTU series (default: OUT without suffix + '_vtu').")
+def replay_cmd(opts: Options, inputs: Path, out: Path, vtu_every: int | None,
+               vtu_dir: Path | None) -> None:
+    """Simulate recorded cable tensions open loop from the robot at rest."""
+    from softrom.fem import FEM, SimulationDiverged
+
+    robot = _robot(opts)
+    try:
+        u = read_inputs(inputs, len(robot.cables))
+    except ValueError as exc:
+        _fail(str(exc), EXIT_USAGE)
+    model = FEM(robot)
+    T = len(u)
+    bar = None
+    if not opts.quiet and not opts.json:
+        from tqdm import tqdm
+
+        bar = tqdm(total=T, unit="step", desc="replay", file=sys.stderr,
+                   disable=not sys.stderr.isatty() and not os.environ.get("SOFTROM_PROGRESS"))
+    entries: list[tuple[float, str]] = []
+    if vtu_every is not None:
+        import meshio
+
+        vtu_dir = vtu_dir or out.with_name(out.stem + "_vtu")
+        try:
+            vtu_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            _fail(f"{vtu_dir}: cannot create folder ({exc.strerror})", EXIT_FAILURE)
+        cells = [("tetra", np.asarray(robot.tets))]
+        x0 = robot.points
+
+    def callback(k: int, q: np.ndarray, v: np.ndarray) -> None:
+        if bar is not None and k:
+            bar.update(1)
+        if vtu_every is not None and (k % vtu_every == 0 or k == T):
+            x = q.reshape(-1, 3)
+            name = f"mesh_{k:06d}.vtu"
+            meshio.write(vtu_dir / name, meshio.Mesh(
+                x, cells, point_data={"displacement": x - x0, "velocity": v.reshape(-1, 3)}))
+            entries.append((k * model.dt, name))
+
+    nodes = np.concatenate([[robot.end_effector], robot.measured_nodes]).astype(int)
+    try:
+        Q, V = model.simulate(u, nodes=nodes, callback=callback)
+    except SimulationDiverged as exc:
+        _fail(f"{inputs}: {exc}", EXIT_FAILURE)
+    finally:
+        if bar is not None:
+            bar.close()
+    if entries:
+        _write_pvd(vtu_dir, entries)
+    result = {
+        "t": np.arange(T + 1) * model.dt, "ee_q": Q[:, 0], "ee_v": V[:, 0],
+        "measured_q": Q[:, 1:], "measured_v": V[:, 1:],
+        "measured_nodes": np.asarray(robot.measured_nodes), "u": u,
+    }
+    tmp = out.with_name(out.name + ".tmp.npz")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(tmp, **result)
+        os.replace(tmp, out)
+    except OSError as exc:
+        _fail(f"{out}: cannot write ({exc.strerror or exc})", EXIT_FAILURE)
+    summary = {"out": str(out), "steps": T, "ee_final": Q[-1, 0].tolist(),
+               "vtu_files": len(entries)}
+    if opts.json:
+        click.echo(json.dumps(summary))
+    elif not opts.quiet:
+        click.echo(f"wrote {out} ({T} steps; end effector at "
+                   f"{np.array2string(Q[-1, 0], precision=3)} mm)"
+                   + (f"; {len(entries)} VTU files in {vtu_dir}" if entries else ""))
+
+
+@click.command("fem")
+@common_options
+@click.option("--steps", type=click.IntRange(min=10), default=1200, show_default=True,
+              help="Steps of the timed replay.")
+@click.option("--memory-steps", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Also run this many steps (e.g. 30000) and report resident memory.")
+def bench_fem_cmd(opts: Options, steps: int, memory_steps: int) -> None:
+    """Time one FEM step against one splu factorisation of the same step matrix."""
+    from softrom.fem.bench import bench_fem, measure_memory, synthetic_inputs
+
+    ctx = click.get_current_context()
+    if ctx.get_parameter_source("config") == click.core.ParameterSource.DEFAULT:
+        try:
+            robot = _quiet_robot("diamond-paper", opts.mesh)
+            config = "diamond-paper"
+        except Exception:                 # mesh not found: fall back to the built-in robot
+            robot, config = _robot(opts), opts.config
+    else:
+        robot, config = _robot(opts), opts.config
+    u = synthetic_inputs(robot, steps)
+    report = bench_fem(robot, u)
+    report = {"config": config, **report}
+    if memory_steps:
+        report["memory"] = measure_memory(robot, memory_steps)
+    if opts.json:
+        click.echo(json.dumps(report, indent=2))
+        return
+    b = report["breakdown_ms"]
+    click.echo(f"{config}: {report['nodes']} nodes, {steps} steps")
+    click.echo(f"  step            {report['step_ms_median']:8.2f} ms median "
+               f"({report['step_ms_mean']:.2f} mean)")
+    click.echo(f"  splu factor     {report['splu_factor_ms_median']:8.2f} ms median")
+    click.echo(f"  ratio           {report['ratio']:8.3f}  (mean step: "
+               f"{report['ratio_mean']:.3f})")
+    click.echo(f"  real time       {report['realtime_factor']:8.2f} x")
+    click.echo(f"  breakdown       forces {b['forces']:.2f}, assembly {b['assembly']:.2f}, "
+               f"solve {b['solve']:.2f} ms/step")
+    click.echo(f"  solver          {report['factorizations']} factorisations, "
+               f"{report['pcg_iterations_per_step']:.2f} preconditioner solves/step, "
+               f"max deviation from direct {report['max_solve_rel_error']:.1e}")
+    if memory_steps:
+        mem = report["memory"]
+        click.echo(f"  memory          {mem['steps']} steps: RSS growth "
+                   f"{mem['rss_growth_mb']:.1f} MiB (samples {mem['rss_mb'][:1]}...)")
+
+
+def _quiet_robot(name: str, mesh: Path | None) -> Any:
+    from softrom.pipeline.config import load_config
+
+    return load_config(name, mesh=mesh).robot
 
 
 def register(main: click.Group) -> None:
-    """Add this module's commands to the softrom group."""
+    """Add ``replay`` and ``bench fem`` to the softrom group."""
+    main.add_command(replay_cmd, "replay")
+    bench = main.commands.get("bench")
+    if bench is None:
+        @click.group("bench")
+        def bench() -> None:
+            """Benchmarks (performance as ratios against baselines measured in the same run)."""
+        main.add_command(bench, "bench")
+    bench.add_command(bench_fem_cmd, "fem")
