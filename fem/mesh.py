@@ -46,7 +46,7 @@ def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         raise MeshError("mesh file does not exist", str(path))
     try:
         mesh = meshio.read(path)
-    except Exception as exc:  # meshio raises many unrelated types for unreadable files
+    except (Exception, SystemExit) as exc:  # meshio raises many types, even SystemExit
         raise MeshError(f"cannot read mesh: {exc}", str(path)) from exc
     blocks = [np.asarray(c.data) for c in mesh.cells if c.type == "tetra"]
     if not blocks:
