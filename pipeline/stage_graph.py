@@ -41,11 +41,12 @@ __all__ = ["STAGES", "RUNS", "equilibrium"]
 RUNS = ("pod", "tpwl")
 
 #: Relative force tolerance of the Newton polish of the static equilibrium. The base
-#: springs (1e12 mN/mm) put a round-off floor of ~1e-4 (relative to the gravity load) on the
-#: residual of the fixed dofs, so a tighter bound never converges.
-EQUILIBRIUM_TOL = 2e-4
+#: springs (1e12 mN/mm) put a round-off floor of ~1e-5..1e-4 (relative to the gravity load)
+#: on the residual of the fixed dofs, so the polish may not reach it.
+EQUILIBRIUM_TOL = 2e-5
 
-#: The dynamic settle before the Newton polish stops when every velocity is below this.
+#: The robot counts as settled when every speed is below this (with the slowest mode at
+#: ~10 1/s, the state is then within ~1e-8 mm of the equilibrium).
 SETTLED_SPEED = 1e-7  # mm/s
 
 #: ...or after this much simulated time.
@@ -57,9 +58,7 @@ DENSE_SVD_BYTES = 1.5e9
 
 
 def _fem(robot: Any, divergence_mm: float | None = None) -> Any:
-    from softrom.fem import FEM
-
-    return FEM(robot, divergence_mm=divergence_mm)
+    return _sim.deterministic_fem(robot, divergence_mm)
 
 
 def equilibrium(model: Any) -> np.ndarray:
@@ -67,32 +66,36 @@ def equilibrium(model: Any) -> np.ndarray:
 
     Newton on f(q) = 0 with the corotational tangent (no geometric term) can stall far from
     the solution when started from the undeformed mesh, so the robot is first settled
-    dynamically under zero input (the damped step converges to the equilibrium) and Newton
-    only polishes the settled state; if the polish cannot improve on it, the settled state
-    (all speeds below :data:`SETTLED_SPEED`) is the equilibrium.
+    dynamically under zero input (the damped step converges to the equilibrium) until every
+    speed is below :data:`SETTLED_SPEED`, and a few Newton steps polish the settled state
+    where the round-off floor of the residual allows it.
     """
     from softrom.fem import SimulationDiverged
 
     m = model.n_inputs
     q, v = model.X0.copy(), np.zeros(model.n_dof)
-    steps = int(round(0.5 / model.dt))
+    steps = int(round(0.25 / model.dt))
     t = 0.0
-    try:
-        while t < SETTLE_LIMIT_S:
-            Q, V = model.simulate(np.zeros((steps, m)), q, v)
-            q, v = Q[-1].copy(), V[-1].copy()
-            t += steps * model.dt
-            if np.abs(v).max() < SETTLED_SPEED:
-                break
-    except SimulationDiverged as exc:
-        raise StageError("robot", f"the robot does not settle under gravity: {exc}") from exc
-    try:
-        return model.static_equilibrium(q0=q, tol=EQUILIBRIUM_TOL, max_iter=30)
-    except RuntimeError:
-        if np.abs(v).max() < SETTLED_SPEED:
-            return q
+
+    def settle(speed: float) -> None:
+        nonlocal q, v, t
+        try:
+            while t == 0.0 or (t < SETTLE_LIMIT_S and np.abs(v).max() >= speed):
+                Q, V = model.simulate(np.zeros((steps, m)), q, v)
+                q, v = Q[-1].copy(), V[-1].copy()
+                t += steps * model.dt
+        except SimulationDiverged as exc:
+            raise StageError("robot", f"the robot does not settle under gravity: {exc}"
+                             ) from exc
+
+    settle(SETTLED_SPEED)
+    if np.abs(v).max() >= SETTLED_SPEED:
         raise StageError("robot", f"no static equilibrium under gravity: still moving at "
-                         f"{np.abs(v).max():.3g} mm/s after {t:g} s of settling") from None
+                         f"{np.abs(v).max():.3g} mm/s after {t:g} s of settling")
+    try:
+        return model.static_equilibrium(q0=q, tol=EQUILIBRIUM_TOL, max_iter=5)
+    except RuntimeError:
+        return q
 
 
 # ----------------------------------------------------------------------------- sample
@@ -151,7 +154,8 @@ def _segment_task(task: dict[str, Any]) -> str:
 def _run_simulate(ctx: StageContext) -> None:
     p = ctx.params["simulate"]
     robot = ctx.config.robot
-    model = _fem(robot, p["divergence_mm"])
+    # The equilibrium is a property of the robot, not of the snapshot runs' bound.
+    model = _fem(robot)
     started = time.perf_counter()
     q_eq = equilibrium(model)
     ctx.info["equilibrium_s"] = round(time.perf_counter() - started, 3)
@@ -245,10 +249,13 @@ def _reference(ctx: StageContext, z: Any, robot: Any) -> np.ndarray:
     dt = float(robot.dt)
     k = int(round(p["settled_time"] / dt))
     offsets = np.asarray(z["pod/state_offset"][...])
-    if int(z["pod/segment_start"][0]) != _sample.START_REST or k >= offsets[1]:
+    u = np.asarray(z["pod/u"][:k])
+    settling = (int(z["pod/segment_start"][0]) == _sample.START_REST and k < offsets[1]
+                and u.shape[0] == k and not np.any(u))
+    if not settling:
         raise StageError("pod.settled_time", f"{p['settled_time']} s is not inside the POD "
-                         f"run's first settling segment ({(offsets[1] - 1) * dt:.2f} s long); "
-                         f"lower it or raise sample.settle_steps")
+                         f"run's zero-input settling phase from rest; lower it or raise "
+                         f"sample.settle_steps")
     return np.asarray(z["pod/q"][k])
 
 
@@ -586,7 +593,7 @@ STAGES: list[Stage] = [
     Stage("sample", _run_sample, params=("sample", "robot"), version="1",
           summary=_summary_sample, description="seeded LHS input designs and segments"),
     Stage("simulate", _run_simulate, inputs=("sample",), params=("simulate", "robot"),
-          version="1", summary=_summary_simulate,
+          version="2", summary=_summary_simulate,
           description="FEM snapshots of the input runs (Zarr)"),
     Stage("pod", _run_pod, inputs=("simulate",), params=("pod", "robot"), version="1",
           summary=_summary_pod, description="POD basis and output matrices"),

@@ -129,7 +129,8 @@ def fit_koopman(segments: list[tuple[np.ndarray, np.ndarray]], *, dt: float, deg
     -------
     KoopmanModel
         ``errors``: ``one_step_rms_mm``, ``one_step_max_mm``, ``open_loop_rms_mm``,
-        ``open_loop_max_mm`` (at ``horizon``), ``n_train``, ``n_test``.
+        ``open_loop_max_mm``, ``open_loop_horizon_s`` (``horizon``, or less when no
+        held-out segment is that long), ``n_train``, ``n_test``.
     """
     if not 0.0 <= holdout_fraction < 1.0:
         raise StageError("koopman.holdout_fraction", f"must be in [0, 1), got "
@@ -193,6 +194,13 @@ def fit_koopman(segments: list[tuple[np.ndarray, np.ndarray]], *, dt: float, deg
 def _errors(model: KoopmanModel, data: list, n_train: int, horizon: float) -> dict[str, float]:
     """One-step and open-loop position errors (mm) on the samples after ``n_train``."""
     steps = max(1, int(round(horizon / model.dt)))
+    # Held-out segments shorter than the horizon (short parallel-simulation cuts) give a
+    # shorter horizon rather than no number; the horizon used is reported.
+    offset, longest = 0, 0
+    for X, _, _ in data:
+        longest = max(longest, X.shape[0] - max(0, n_train - offset))
+        offset += X.shape[0]
+    steps = max(1, min(steps, longest))
     one, loop = [], []
     offset = 0
     for X, U, Y in data:

@@ -50,7 +50,8 @@ class InputRun:
         return int(self.u.shape[0])
 
 
-def latin_hypercube(n: int, upper: np.ndarray, seed: int, *, key: str = "sample") -> np.ndarray:
+def latin_hypercube(n: int, upper: np.ndarray, seed: int, *, optimize: bool = True,
+                    key: str = "sample") -> np.ndarray:
     """Seeded Latin-hypercube design in the box ``[0, upper]``.
 
     Uses scipy's scrambled LHS improved by random coordinate swaps on the centred
@@ -64,6 +65,9 @@ def latin_hypercube(n: int, upper: np.ndarray, seed: int, *, key: str = "sample"
         Upper bound of every input (mN); the lower bound is 0.
     seed
         Seed of the design; the same seed gives the same design.
+    optimize
+        Improve space filling by random-cd swaps (seconds for n = 500); without it, a
+        plain scrambled LHS.
     key
         Config key named in error messages.
 
@@ -77,7 +81,8 @@ def latin_hypercube(n: int, upper: np.ndarray, seed: int, *, key: str = "sample"
         raise StageError(key, f"need at least 1 sample, got {n}")
     if upper.ndim != 1 or upper.size == 0 or np.any(~np.isfinite(upper)) or np.any(upper <= 0):
         raise StageError(key, f"input upper bounds must be finite and > 0, got {upper.tolist()}")
-    sampler = qmc.LatinHypercube(d=upper.size, optimization="random-cd" if n > 1 else None,
+    method = "random-cd" if optimize and n > 1 else None
+    sampler = qmc.LatinHypercube(d=upper.size, optimization=method,
                                  rng=np.random.default_rng(seed))
     return sampler.random(n) * upper
 
@@ -130,7 +135,7 @@ def _cut(unit_lengths: np.ndarray, first: int, segment_steps: int) -> list[tuple
 
 def design_run(upper: np.ndarray, *, ramps: int, steps: int, interpolation_points: int,
                hold_steps: int, settle_steps: int, seed: int, segment_steps: int = 0,
-               key: str = "sample") -> InputRun:
+               optimize: bool = True, key: str = "sample") -> InputRun:
     """The input sequence of one data run: settle + ramps, then settle + steps.
 
     The two designs use seeds ``seed`` (ramps) and ``seed + 1`` (steps).
@@ -151,6 +156,8 @@ def design_run(upper: np.ndarray, *, ramps: int, steps: int, interpolation_point
         Seed of the run.
     segment_steps
         Approximate segment length for parallel simulation; 0 keeps each design whole.
+    optimize
+        Space-filling optimisation of the LHS (see :func:`latin_hypercube`).
     key
         Config table named in error messages (the counts are ``<key>.<run>_ramps`` etc.).
 
@@ -174,13 +181,13 @@ def design_run(upper: np.ndarray, *, ramps: int, steps: int, interpolation_point
     offset = 0
     designs = []
     if ramps:
-        s = latin_hypercube(ramps, upper, seed, key=key)
+        s = latin_hypercube(ramps, upper, seed, optimize=optimize, key=key)
         # The leading u = 0 of a ramp design counts with the first ramp (one extra step).
         lengths = np.full(ramps, interpolation_points + 1)
         lengths[0] += 1
         designs.append((ramp_inputs(s, interpolation_points), lengths))
     if steps:
-        s = latin_hypercube(steps, upper, seed + 1, key=key)
+        s = latin_hypercube(steps, upper, seed + 1, optimize=optimize, key=key)
         designs.append((step_inputs(s, hold_steps), np.full(steps, hold_steps)))
     for inputs, lengths in designs:
         parts.append(np.zeros((settle_steps, m)))

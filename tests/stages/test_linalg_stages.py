@@ -25,13 +25,16 @@ def test_lhs_is_latin_and_seeded():
 def test_paper_run_lengths_and_segments():
     upper = np.full(4, 6000.0)
     kw = dict(interpolation_points=10, hold_steps=50, settle_steps=50)
-    pod_run = sample.design_run(upper, ramps=50, steps=50, seed=1234, **kw)
+    pod_run = sample.design_run(upper, ramps=50, steps=50, seed=1234, optimize=False, **kw)
     # method.md: 3,152 and 30,602 states.
     assert pod_run.n_steps + 1 == 3152
     assert pod_run.segment_start.tolist() == [sample.START_REST] * 2
-    cut_pod = sample.design_run(upper, ramps=50, steps=50, seed=1234, segment_steps=500, **kw)
+    cut_pod = sample.design_run(upper, ramps=50, steps=50, seed=1234, segment_steps=500,
+                                optimize=False, **kw)
     np.testing.assert_array_equal(cut_pod.u, pod_run.u)       # cutting changes no input
-    cut = sample.design_run(upper, ramps=500, steps=500, seed=4321, segment_steps=2500, **kw)
+    # (Lengths and cuts do not depend on the space-filling optimisation; skip its cost.)
+    cut = sample.design_run(upper, ramps=500, steps=500, seed=4321, segment_steps=2500,
+                            optimize=False, **kw)
     assert cut.n_steps + 1 == 30602
     b = cut.segment_bounds
     assert b[0, 0] == 0 and b[-1, 1] == cut.n_steps
