@@ -486,8 +486,8 @@ def _run_linear(ctx: StageContext) -> None:
     ctx.write(f"{g}/gain", lm.gain, units="mN per state unit",
               description="single LQR gain (m, 2r): u = u* + G (x - x*)")
     ctx.write(f"{g}/observer_gain", lm.observer_gain, units="1",
-              description="Luenberger predictor gain (2r, 6k): x+ = A x + B u + d + "
-                          "L (y - C_y x - y_ref)")
+              description="Luenberger gain, filter form (2r, 6k): x = x- + "
+                          "L (y - C_y x- - y_ref)")
     ctx.attrs["feedback_dt"] = lm.feedback_dt
 
 
@@ -605,7 +605,7 @@ STAGES: list[Stage] = [
     Stage("lqr", _run_lqr, inputs=("discretize", "pod"), params=("lqr",), version="1",
           description="DARE gain schedule"),
     Stage("linear", _run_linear, inputs=("simulate", "pod"), params=_linear_params,
-          version="1", description="single equilibrium ROM of the ROMPC baseline"),
+          version="2", description="single equilibrium ROM of the ROMPC baseline"),
     Stage("koopman", _run_koopman, inputs=("simulate",), params=("koopman", "robot"),
           version="1", summary=_summary_koopman, description="EDMD baseline model"),
     Stage("validate", _run_validate, inputs=("simulate", "pod", "tpwl"),

@@ -29,7 +29,7 @@ class LinearModel:
     gain : ndarray, shape (m, 2r)
         LQR gain at ``feedback_dt``.
     observer_gain : ndarray, shape (2r, 6k)
-        Predictor-form observer gain at ``feedback_dt``.
+        Filter-form observer gain at ``feedback_dt`` (``x = x- + L (y - C_y x- - y_ref)``).
     feedback_dt : float
     """
 

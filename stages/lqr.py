@@ -83,11 +83,12 @@ def gain_schedule(A: np.ndarray, B: np.ndarray, C_z: np.ndarray, Q: np.ndarray,
 
 def observer_gain(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray, *,
                   key: str = "linear.observer_r_weight") -> np.ndarray:
-    """Steady-state predictor gain L from the dual DARE.
+    """Steady-state observer gain L (filter form) from the dual DARE.
 
-    The observer is ``x_hat_{k+1} = A x_hat_k + B u_k + d + L (y_k - C x_hat_k - y_ref)``
-    with ``L = A P C^T (C P C^T + R)^{-1}``, P the stabilising solution of the DARE of
-    (A^T, C^T, Q, R).
+    The observer predicts ``x- = A x + B u + d`` and corrects
+    ``x = x- + L (y - C x- - y_ref)`` with ``L = P C^T (C P C^T + R)^{-1}``, P the
+    stabilising solution of the DARE of (A^T, C^T, Q, R) (the a-priori error covariance of
+    the matching Kalman filter).
 
     Parameters
     ----------
@@ -100,6 +101,6 @@ def observer_gain(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray, *,
     -------
     ndarray, shape (n, p)
     """
-    Gd, P = dare_gain(A.T, C.T, Q, R, key=key)
-    # The dual gain is -(C P C^T + R)^{-1} C P A^T, i.e. -L^T.
-    return -Gd.T
+    _, P = dare_gain(A.T, C.T, Q, R, key=key)
+    PCt = P @ C.T
+    return np.linalg.solve(C @ PCt + R, PCt.T).T

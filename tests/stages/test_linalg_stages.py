@@ -199,11 +199,10 @@ def test_gain_schedule_and_observer():
     Cy = np.eye(4)[:2]
     L = lqr.observer_gain(Ad, Cy, Cz.T @ Q @ Cz + 1e-3 * np.eye(4), 1e-3 * np.eye(2))
     assert L.shape == (4, 2)
-    # Predictor form: A - L C must be stable and L = A P C^T (C P C^T + R)^-1.
-    assert np.max(np.abs(np.linalg.eigvals(Ad - L @ Cy))) < 1
+    # Filter form: the error e+ = (I - L C) A e decays, and L = P C^T (C P C^T + R)^-1.
+    assert np.max(np.abs(np.linalg.eigvals((np.eye(4) - L @ Cy) @ Ad))) < 1
     P = sla.solve_discrete_are(Ad.T, Cy.T, Cz.T @ Q @ Cz + 1e-3 * np.eye(4), 1e-3 * np.eye(2))
-    np.testing.assert_allclose(L, Ad @ P @ Cy.T @ np.linalg.inv(Cy @ P @ Cy.T
-                                                                + 1e-3 * np.eye(2)),
+    np.testing.assert_allclose(L, P @ Cy.T @ np.linalg.inv(Cy @ P @ Cy.T + 1e-3 * np.eye(2)),
                                rtol=1e-6, atol=1e-10)
 
 
