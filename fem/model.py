@@ -216,9 +216,9 @@ class FEM:
         import time
 
         t0 = time.perf_counter()
+        h = self.dt
         f = self._forces(q, with_tangent=True)
         t1 = time.perf_counter()
-        h = self.dt
         alpha = self.robot.rayleigh_mass
         beta = self.robot.rayleigh_stiffness
         adata = self._adata

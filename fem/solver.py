@@ -26,6 +26,11 @@ def factorize(a: sp.csc_matrix):
                 options={"SymmetricMode": True})
 
 
+#: Factorisation time over its flop count relative to a triangular solve's, measured on the
+#: paper's Diamond (SuperLU: 24 ms factorisation ≈ 26 solves of 0.93 ms, flop ratio 34.9).
+FACTOR_EFFICIENCY = 0.75
+
+
 class StepSolver:
     """Solves A x = b for a sequence of SPD matrices on one fixed CSR pattern.
 
@@ -43,11 +48,16 @@ class StepSolver:
 
     Notes
     -----
-    When to refactorise is decided by cost: the factorisation time is shared by the solves
-    that reuse it, and PCG gets dearer as A drifts away from the factorised matrix. The
-    solver refactorises as soon as the last solve cost more than the average cost per solve
-    since the last factorisation (factorisation included), which is where the average stops
-    decreasing. A solve right after a factorisation is the direct solve itself.
+    When to refactorise is decided by cost: the factorisation is shared by the solves that
+    reuse it, and PCG gets dearer as A drifts away from the factorised matrix. The solver
+    refactorises as soon as the last solve cost more than the average cost per solve since
+    the last factorisation (factorisation included), which is where the average stops
+    decreasing. Costs are counted, not timed, so that results do not depend on the machine's
+    load: one unit is one application of the factorisation (two triangular solves), and a
+    factorisation costs :data:`FACTOR_EFFICIENCY` · Σ_j c_j² / (2 nnz(L)) units, c_j the
+    column counts of L (its flops over a solve's, discounted because the supernodal
+    factorisation runs at a higher flop rate than the triangular solves). A solve right after
+    a factorisation is the direct solve itself.
 
     Attributes
     ----------
@@ -70,8 +80,9 @@ class StepSolver:
         self.max_iter = max_iter
         self._lu = None
         self._refactor = True
-        self._since_cost = 0.0     # factorisation + solves since the last factorisation, s
+        self._since_cost = 0.0     # factorisation + solves since the last factorisation, units
         self._since_solves = 0
+        self.factor_units: float | None = None
         self.stats = {"solves": 0, "factorizations": 0, "iterations": 0, "fallbacks": 0,
                       "factor_s": 0.0, "pcg_s": 0.0}
 
@@ -79,18 +90,22 @@ class StepSolver:
         """The CSR matrix with this pattern and the given data (no copy)."""
         return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
 
-    def _factor(self, data: np.ndarray) -> float:
+    def _factor(self, data: np.ndarray) -> None:
         t0 = time.perf_counter()
         # A is symmetric, so its CSR arrays are also the CSC arrays of the same matrix.
         csc = sp.csc_matrix((data.copy(), self.indices, self.indptr), shape=(self.n, self.n))
         self._lu = factorize(csc)
-        cost = time.perf_counter() - t0
         self.stats["factorizations"] += 1
-        self.stats["factor_s"] += cost
+        self.stats["factor_s"] += time.perf_counter() - t0
+        if self.factor_units is None:
+            # the ordering depends on the pattern only, so L's structure is the same for
+            # every matrix of this solver
+            counts = np.diff(self._lu.L.indptr).astype(np.float64)
+            self.factor_units = FACTOR_EFFICIENCY * float((counts**2).sum()
+                                                          / (2.0 * counts.sum()))
         self._refactor = False
-        self._since_cost = cost
-        self._since_solves = 0
-        return cost
+        self._since_cost = self.factor_units + 1.0
+        self._since_solves = 1
 
     def solve(self, data: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Solve A x = b for the matrix with CSR ``data``.
@@ -113,25 +128,18 @@ class StepSolver:
         self.stats["solves"] += 1
         if self.mode == "direct" or self._refactor or self._lu is None:
             self._factor(data)
-            t0 = time.perf_counter()
-            x = self._lu.solve(b)
-            self._since_cost += time.perf_counter() - t0
-            self._since_solves = 1
-            return x
+            return self._lu.solve(b)
         t0 = time.perf_counter()
         x, iters, ok = self._pcg(self.matrix(data), b)
         self.stats["iterations"] += iters
+        self.stats["pcg_s"] += time.perf_counter() - t0
         if not ok:
             self.stats["fallbacks"] += 1
             self._factor(data)
-            x = self._lu.solve(b)
-            self._since_solves = 1
-            return x
-        cost = time.perf_counter() - t0
-        self.stats["pcg_s"] += cost
-        self._since_cost += cost
+            return self._lu.solve(b)
+        self._since_cost += iters
         self._since_solves += 1
-        if cost * self._since_solves > self._since_cost:
+        if iters * self._since_solves > self._since_cost:
             self._refactor = True
         return x
 

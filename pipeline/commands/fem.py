@@ -51,13 +51,12 @@ def read_inputs(path: Path, n_cables: int) -> np.ndarray:
         raise ValueError(f"{name}: inputs file not found")
     try:
         with np.load(path, allow_pickle=False) as data:
-            if "u" not in data.files:
-                raise ValueError(f"{name}: no array 'u' (arrays: {', '.join(data.files)})")
-            u = data["u"]
-    except ValueError:
-        raise
-    except Exception as exc:  # zipfile/npy errors of a damaged or foreign file
+            files = list(data.files)
+            u = data["u"] if "u" in files else None
+    except Exception as exc:  # zip/npy/pickle errors of a damaged or foreign file
         raise ValueError(f"{name}: not a readable .npz file ({exc})") from None
+    if u is None:
+        raise ValueError(f"{name}: no array 'u' (arrays: {', '.join(files) or 'none'})")
     if u.ndim != 2 or u.shape[1] != n_cables:
         raise ValueError(f"{name}: u must have shape (T, {n_cables}) for this robot's "
                          f"{n_cables} cables, got {u.shape}")
