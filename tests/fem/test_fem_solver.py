@@ -1,0 +1,67 @@
+"""The reuse solver stays within 1e-9 of a direct solve at every step (issue 3 item 4)."""
+
+from __future__ import annotations
+
+import meshio
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from femtest_helpers import beam_mesh, beam_table
+from softrom.fem import FEM, load_robot
+from softrom.fem.bench import solve_accuracy, synthetic_inputs
+from softrom.fem.solver import StepSolver, factorize
+
+
+@pytest.fixture(scope="module")
+def beam_robot(tmp_path_factory):
+    path = tmp_path_factory.mktemp("solver") / "beam.vtu"
+    p, t = beam_mesh(100.0, 6.0, 5.0, 16, 2, 2)
+    meshio.write(path, meshio.Mesh(p, [("tetra", t)]))
+    # soft enough to swing through large rotations under the cable
+    return load_robot(beam_table(str(path), young_modulus=5000.0))
+
+
+def test_reuse_matches_direct_at_every_step(beam_robot):
+    u = np.zeros((300, 1))
+    u[20:120] = 60.0
+    u[160:] = np.linspace(0.0, 80.0, 140)[:, None]
+    assert solve_accuracy(beam_robot, u) <= 1e-9
+    reuse, direct = FEM(beam_robot), FEM(beam_robot, solver="direct")
+    Qr, Vr = reuse.simulate(u)
+    Qd, Vd = direct.simulate(u)
+    assert np.abs(Qr - Qd).max() <= 1e-8 * np.abs(Qd - reuse.X0).max()
+    assert reuse._solver.stats["factorizations"] < 0.5 * len(u)
+    assert direct._solver.stats["factorizations"] == len(u)
+
+
+def test_reuse_on_the_paper_diamond(paper_robot):
+    u = synthetic_inputs(paper_robot, 60, settle=0, hold=20, fraction=0.8)
+    assert solve_accuracy(paper_robot, u) <= 1e-9
+
+
+def test_refactorisation_is_deterministic(beam_robot):
+    u = synthetic_inputs(beam_robot, 120, settle=10, hold=15, fraction=1.0)
+    a, b = FEM(beam_robot), FEM(beam_robot)
+    assert np.array_equal(a.simulate(u)[0], b.simulate(u)[0])
+    assert a._solver.stats == {**b._solver.stats, "factor_s": a._solver.stats["factor_s"],
+                               "pcg_s": a._solver.stats["pcg_s"]}
+
+
+def test_solver_falls_back_when_pcg_cannot_converge():
+    rng = np.random.default_rng(0)
+    n = 60
+    B = sp.random(n, n, density=0.1, random_state=1) + sp.identity(n) * 5
+    A = (B @ B.T).tocsr()
+    A.sort_indices()
+    solver = StepSolver(A.indptr, A.indices, tolerance=1e-9, max_iter=2)
+    b = rng.standard_normal(n)
+    solver.solve(A.data.copy(), b)                     # factorises A
+    far = (A + sp.diags(rng.uniform(0, 50, n))).tocsr()
+    far.sort_indices()
+    assert np.array_equal(far.indices, A.indices)       # same pattern, very different values
+    x = solver.solve(far.data.copy(), b)
+    exact = factorize(far.tocsc()).solve(b)
+    assert np.linalg.norm(x - exact) <= 1e-12 * np.linalg.norm(exact)
+    assert solver.stats["fallbacks"] == 1 and solver.stats["factorizations"] == 2
+    with pytest.raises(ValueError, match="tolerance"):
+        StepSolver(A.indptr, A.indices, tolerance=2.0)
