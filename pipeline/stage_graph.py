@@ -598,7 +598,7 @@ STAGES: list[Stage] = [
     Stage("pod", _run_pod, inputs=("simulate",), params=("pod", "robot"), version="1",
           summary=_summary_pod, description="POD basis and output matrices"),
     Stage("tpwl", _run_tpwl, inputs=("simulate", "pod"), params=("tpwl", "robot"),
-          version="1", summary=_summary_tpwl,
+          version="2", summary=_summary_tpwl,
           description="TPWL point selection and reduced affine models"),
     Stage("discretize", _run_discretize, inputs=("tpwl",), params=("discretize",),
           version="1", description="exact ZOH of every point at every rate"),

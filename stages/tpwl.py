@@ -68,13 +68,17 @@ def reduce_linearization(lin: Any, basis: np.ndarray, q_full: np.ndarray, v_full
     ReducedPoint
     """
     U = basis
-    F = U.T @ np.asarray(lin.f)
-    K = U.T @ (lin.K @ U)
-    D = U.T @ (lin.D @ U)
-    M = U.T @ (lin.M @ U)
-    H = U.T @ np.asarray(lin.H)
-    q = U.T @ (q_full - q_ref)
-    v = U.T @ v_full
+    r = U.shape[1]
+    m = np.asarray(lin.H).shape[1]
+    # One projection of every column, U^T [K U, D U, M U, H, f, q - q_ref, v], by einsum:
+    # threaded BLAS on this transposed tall-skinny product was measured 5-50x slower on a
+    # busy 2-core machine (thread synchronisation), einsum's cost does not depend on load.
+    X = np.column_stack([lin.K @ U, lin.D @ U, lin.M @ U, np.asarray(lin.H),
+                         np.asarray(lin.f), q_full - q_ref, v_full])
+    P = np.einsum("ij,ik->jk", U, X)
+    K, D, M = P[:, :r], P[:, r:2 * r], P[:, 2 * r:3 * r]
+    H = P[:, 3 * r:3 * r + m]
+    F, q, v = P[:, 3 * r + m], P[:, 3 * r + m + 1], P[:, 3 * r + m + 2]
     A, B, d = continuous_model(F, K, D, M, H, q)
     return ReducedPoint(x=np.concatenate([v, q]), F=F, K=K, D=D, M=M, H=H, A_c=A, B_c=B,
                         d_c=d)
