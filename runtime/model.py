@@ -181,8 +181,11 @@ class ReducedModel:
             raise ModelError("metric_weights: must be >= 0")
         # The metric only needs sqrt(W)-scaled points; squared norms are cached so that
         # a nearest-point query is one matrix-vector product.
-        self._sw = np.sqrt(self.metric_weights)
-        self._pw = self.points * self._sw
+        # Only the weighted components enter (the positions q for W = blkdiag(0, I)).
+        self._mi = np.flatnonzero(self.metric_weights > 0)
+        self._sw = np.sqrt(self.metric_weights[self._mi])
+        self._pw = np.ascontiguousarray(self.points[:, self._mi] * self._sw)
+        self._pwT = np.ascontiguousarray(self._pw.T)
         self._pw2 = np.einsum("ij,ij->i", self._pw, self._pw)
         # Per-component scale of the state: largest |x| over the points (trust region, EKF).
         # A single point says nothing about the range of the states: unit scale then.
@@ -317,7 +320,7 @@ class ReducedModel:
         if self.n_points == 1:
             return 0 if x.ndim == 1 else np.zeros(x.shape[:-1], dtype=np.intp)
         # ||a - b||^2 = |b|^2 - 2 a.b + const(a); the constant does not change the argmin.
-        score = self._pw2 - 2.0 * ((x * self._sw) @ self._pw.T)
+        score = self._pw2 - 2.0 * ((x[..., self._mi] * self._sw) @ self._pwT)
         idx = np.argmin(score, axis=-1)
         return int(idx) if x.ndim == 1 else idx
 

@@ -359,6 +359,16 @@ class SCP:
             max_iter=s.qp_max_iter)
         self.radius = s.trust_region
 
+    def cost(self, X: np.ndarray, U: np.ndarray, target: np.ndarray) -> float:
+        """The OCP's objective of a trajectory: tracking + input + exact penalty."""
+        s = self.settings
+        p = X[1:] @ self.model.C_z[3:5].T + self.model.z_ref[3:5]
+        lo = np.array([s.x_bounds[0], s.y_bounds[0]])
+        hi = np.array([s.x_bounds[1], s.y_bounds[1]])
+        excess = np.maximum(np.maximum(lo - p, p - hi), 0.0)
+        return float(s.q_weight * np.sum((p - target[1:]) ** 2) + s.r_weight * np.sum(U ** 2)
+                     + s.slack_penalty * np.sum(excess))
+
     def _violation(self, X: np.ndarray) -> float:
         s = self.settings
         p = X[1:] @ self.model.C_z[3:5].T + self.model.z_ref[3:5]
@@ -410,7 +420,20 @@ class SCP:
             pred = float(np.max(np.abs(res.X - X_bar) / scale))
             ratio = err / max(pred, 1e-12)
             change = float(np.mean(np.abs(X_new - X_bar) / scale))
-            if ratio > s.rho_reject and err > s.scp_tolerance:
+            if s.acceptance == "cost":
+                # Classic trust-region test on the true (PWA) cost: robust to the model's
+                # discontinuities, where the accuracy ratio can be large for a good step.
+                j_bar = self.cost(X_bar, u_bar, target)
+                j_new = self.cost(X_new, res.u, target)
+                j_lin = self.cost(res.X, res.u, target)
+                predicted = j_bar - j_lin
+                actual = j_bar - j_new
+                ratio = 0.0 if predicted <= 1e-12 * max(j_bar, 1.0) else (
+                    1.0 - actual / predicted)
+                reject = actual < 0 and err > s.scp_tolerance
+            else:
+                reject = ratio > s.rho_reject and err > s.scp_tolerance
+            if reject:
                 out.rejected += 1
                 free_step = False
                 radius = max(radius * 0.5, s.trust_region_min)

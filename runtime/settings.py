@@ -55,6 +55,10 @@ class ControlSettings:
     #: reject and shrink above ``rho_reject``, accept and grow below ``rho_grow``.
     rho_reject: float = 0.5
     rho_grow: float = 0.1
+    #: ``"accuracy"``: the GuSTO model-accuracy test above; ``"cost"``: accept a step that
+    #: does not increase the true (PWA rollout) cost, grow the radius when the actual
+    #: decrease is at least ``1 - rho_grow`` of the predicted one.
+    acceptance: str = "cost"
     #: Exact (l1) penalty per mm of output-constraint violation per OCP knot.
     slack_penalty: float = 1e4
     #: Wall-time cap of one SCP call (s): the next plan must be ready within replan time.
