@@ -602,7 +602,7 @@ STAGES: list[Stage] = [
           description="TPWL point selection and reduced affine models"),
     Stage("discretize", _run_discretize, inputs=("tpwl",), params=("discretize",),
           version="1", description="exact ZOH of every point at every rate"),
-    Stage("lqr", _run_lqr, inputs=("discretize", "pod"), params=("lqr",), version="1",
+    Stage("lqr", _run_lqr, inputs=("discretize", "pod"), params=("lqr",), version="2",
           description="DARE gain schedule"),
     Stage("linear", _run_linear, inputs=("simulate", "pod"), params=_linear_params,
           version="2", description="single equilibrium ROM of the ROMPC baseline"),

@@ -59,6 +59,52 @@ def dare_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, *,
     return G, P
 
 
+def dare_doubling(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, *,
+                  max_iter: int = 64, rtol: float = 1e-13) -> tuple[np.ndarray, np.ndarray]:
+    """Stabilising DARE solutions of a batch of models by the structure-preserving doubling
+    algorithm (SDA; Chu, Fan & Lin 2005), vectorised over the batch.
+
+    With A_0 = A, G_0 = B R^{-1} B^T, H_0 = Q and W = I + G_k H_k:
+    ``A_{k+1} = A_k W^{-1} A_k``, ``G_{k+1} = G_k + A_k W^{-1} G_k A_k^T``,
+    ``H_{k+1} = H_k + A_k^T H_k W^{-1} A_k``; H_k converges quadratically to P for
+    stabilisable, detectable problems.
+
+    Parameters
+    ----------
+    A : ndarray, shape (N, n, n)
+    B : ndarray, shape (N, n, m)
+    Q : ndarray, shape (n, n)
+    R : ndarray, shape (m, m)
+
+    Returns
+    -------
+    P : ndarray, shape (N, n, n)
+    converged : ndarray of bool, shape (N,)
+    """
+    Ak = np.array(A, dtype=np.float64)
+    G = B @ np.linalg.solve(R, np.swapaxes(B, 1, 2))
+    H = np.broadcast_to(0.5 * (Q + Q.T), Ak.shape).copy()
+    eye = np.eye(Ak.shape[1])
+    done = np.zeros(Ak.shape[0], dtype=bool)
+    for _ in range(max_iter):
+        W = eye + G @ H
+        WA = np.linalg.solve(W, Ak)                       # W^{-1} A_k
+        WG = np.linalg.solve(W, G)                        # W^{-1} G_k
+        At = np.swapaxes(Ak, 1, 2)
+        H_new = H + At @ H @ WA
+        G = G + Ak @ WG @ At
+        Ak = Ak @ WA
+        H_new = 0.5 * (H_new + np.swapaxes(H_new, 1, 2))
+        G = 0.5 * (G + np.swapaxes(G, 1, 2))
+        change = np.linalg.norm(H_new - H, axis=(1, 2))
+        H = H_new
+        done = change <= rtol * np.maximum(np.linalg.norm(H, axis=(1, 2)), 1e-300)
+        if np.all(done):
+            break
+    ok = done & np.all(np.isfinite(H), axis=(1, 2))
+    return H, ok
+
+
 def gain_schedule(A: np.ndarray, B: np.ndarray, C_z: np.ndarray, Q: np.ndarray,
                   R: np.ndarray) -> np.ndarray:
     """LQR gain at every point.
@@ -78,7 +124,21 @@ def gain_schedule(A: np.ndarray, B: np.ndarray, C_z: np.ndarray, Q: np.ndarray,
     ndarray, shape (N, m, 2r)
     """
     QG = C_z.T @ Q @ C_z
-    return np.stack([dare_gain(A[i], B[i], QG, R, point=i)[0] for i in range(A.shape[0])])
+    QG = 0.5 * (QG + QG.T)
+    # All points at once by doubling; any point it does not settle falls back to the
+    # Schur-method solver of scipy.
+    P, ok = dare_doubling(A, B, QG, R)
+    BtP = np.swapaxes(B, 1, 2) @ P
+    gains = -np.linalg.solve(BtP @ B + R, BtP @ A)
+    for i in np.flatnonzero(~ok):
+        gains[i] = dare_gain(A[i], B[i], QG, R, point=i)[0]
+    rho = np.max(np.abs(np.linalg.eigvals(A + B @ gains)), axis=1)
+    bad = np.flatnonzero(~(rho < 1.0))
+    if bad.size:
+        i = int(bad[0])
+        raise StageError("lqr", f"closed loop not stable at point {i} (spectral radius "
+                         f"{rho[i]:.6g})")
+    return gains
 
 
 def observer_gain(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray, *,

@@ -283,3 +283,24 @@ def test_pwa_rollout_uses_nearest_point():
     v = validate.compare(np.arange(3.0), np.zeros((3, 3)), np.array([[0, 0, 0], [3, 4, 0],
                                                                     [0, 0, 0]]))
     assert v.max_mm == 5.0 and v.rms_mm == pytest.approx(np.sqrt(25 / 3))
+
+
+def test_doubling_matches_schur_dare_on_stiff_batch():
+    rng = np.random.default_rng(7)
+    systems = [_stiff_system(seed=s, n=6, m=2) for s in range(5)]
+    Ad, Bd, _ = discretize.zoh(np.stack([s[0] for s in systems]),
+                               np.stack([s[1] for s in systems]), np.zeros((5, 6)), 0.01)
+    C = rng.standard_normal((2, 6))
+    Q = C.T @ C
+    R = 1e-3 * np.eye(2)
+    P, ok = lqr.dare_doubling(Ad, Bd, Q, R)
+    assert ok.all()
+    for i in range(5):
+        np.testing.assert_allclose(P[i], sla.solve_discrete_are(Ad[i], Bd[i], Q, R),
+                                   rtol=1e-8, atol=1e-10)
+    Cz = np.zeros((6, 6))
+    Cz[3:5] = C
+    G = lqr.gain_schedule(Ad, Bd, Cz, lqr.output_weight(1.0), R)
+    for i in range(5):
+        np.testing.assert_allclose(G[i], lqr.dare_gain(Ad[i], Bd[i], Q, R)[0], rtol=1e-7,
+                                   atol=1e-9)
