@@ -363,7 +363,8 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "trust_weight": Float(100.0, gt=0, help="weight of the penalised trust region"),
         "slack_penalty": Float(1e4, gt=0, help="exact penalty per mm of output-constraint "
                                                "violation per OCP knot"),
-        "scp_time_limit": Float(0.05, gt=0, help="wall-time cap of one SCP call (s)"),
+        "scp_time_limit": Float(0.08, gt=0, help="wall-time cap of one SCP call (s); the "
+                                               "next plan is due after replan_steps × dt"),
     },
     "task": {
         "name": Str("figure8", choices=("figure8", "circle", "csv"),

@@ -390,7 +390,9 @@ class SCP:
         s, model = self.settings, self.model
         t0 = time.perf_counter()
         u_bar = np.clip(u_guess, s.u_min, s.u_max)
-        X_bar, _ = model.rollout(x0, u_bar, s.dt)
+        X_bar, regions = model.rollout(x0, u_bar, s.dt)
+        dm = model.rate(s.dt)
+        j_bar = None
         scale = model.state_scale
         out = SCPResult(X=X_bar, U=u_bar)
         accepted = 0
@@ -400,7 +402,9 @@ class SCP:
         for _ in range(s.scp_max_iterations if self.trust_region else 1):
             if time.perf_counter() - t0 > s.scp_time_limit:
                 break
-            A, B, d, regions = model.jacobians(X_bar[:-1], s.dt)
+            # The rollout already found the regions along the guess: its affine models are
+            # the Jacobians (the PWA model's linearisation is its nearest point's model).
+            A, B, d = dm.A[regions], dm.B[regions], dm.d[regions]
             used = None if (free_step or not self.trust_region) else radius
             res = self.qp.solve(x0, A, B, d, target, X_bar, used, u_bar)
             out.scp_iterations += 1
@@ -423,7 +427,8 @@ class SCP:
             if s.acceptance == "cost":
                 # Classic trust-region test on the true (PWA) cost: robust to the model's
                 # discontinuities, where the accuracy ratio can be large for a good step.
-                j_bar = self.cost(X_bar, u_bar, target)
+                if j_bar is None:
+                    j_bar = self.cost(X_bar, u_bar, target)
                 j_new = self.cost(X_new, res.u, target)
                 j_lin = self.cost(res.X, res.u, target)
                 predicted = j_bar - j_lin
@@ -445,6 +450,9 @@ class SCP:
                 np.max(np.abs(res.X - X_bar)[1:, ts] / scale[ts])) > radius * (1 - 1e-6))
             same = bool(np.array_equal(regions, regions_new))
             u_bar, X_bar = res.u, X_new
+            regions = regions_new
+            if s.acceptance == "cost":
+                j_bar = j_new
             accepted += 1
             if ratio < s.rho_grow:
                 radius = min(radius * 2.0, s.trust_region_max)

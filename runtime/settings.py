@@ -62,7 +62,7 @@ class ControlSettings:
     #: Exact (l1) penalty per mm of output-constraint violation per OCP knot.
     slack_penalty: float = 1e4
     #: Wall-time cap of one SCP call (s): the next plan must be ready within replan time.
-    scp_time_limit: float = 0.05
+    scp_time_limit: float = 0.08
     qp_eps: float = 1e-4
     qp_max_iter: int = 4000
 
