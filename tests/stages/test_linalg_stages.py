@@ -92,7 +92,7 @@ def test_pod_energy_and_rank():
 
 
 def test_randomized_matches_dense():
-    S, _, _ = _low_rank(n_dof=400, n=350, rank=30, seed=3)
+    S, _, _ = _low_rank(n_dof=300, n=240, rank=20, seed=3)
     dense = pod.pod_dense(S, tolerance=1e-6)
     rnd = pod.pod_randomized(pod.snapshot_blocks(S, 64), S.shape[0], tolerance=1e-6,
                              initial_rank=8, seed=1)

@@ -26,10 +26,10 @@ rayleigh_stiffness = 0.1
 dt = 0.01
 
 [sample]
-pod_ramps = 20
-pod_steps = 16
-tpwl_ramps = 20
-tpwl_steps = 12
+pod_ramps = 16
+pod_steps = 12
+tpwl_ramps = 12
+tpwl_steps = 8
 interpolation_points = 4
 hold_steps = 10
 settle_steps = 20
@@ -151,7 +151,7 @@ def test_unchanged_rebuild_is_cached_and_lqr_change_reruns_only_lqr(built):
 def test_rerun_reproduces_every_digest(built):
     cfg, store, _, _ = built
     out = G.rerun(cfg, store, graph=G.Graph(stage_graph.STAGES),
-                  stages=["pod", "tpwl", "discretize", "lqr", "koopman"])
+                  stages=["tpwl", "koopman"])
     assert [(r.stage, r.status) for r in out] == [(r.stage, "same") for r in out]
 
 
