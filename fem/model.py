@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -213,8 +214,6 @@ class FEM:
         return q
 
     def _step(self, q: np.ndarray, v: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        import time
-
         t0 = time.perf_counter()
         h = self.dt
         f = self._forces(q, with_tangent=True)

@@ -32,27 +32,50 @@ def test_scene_matches_sofa(paper_robot):
         assert cable.weights.sum() == pytest.approx(1.0, abs=1e-14)
 
 
-def test_gravity_only_end_effector_at_two_seconds(paper_robot):
+#: All three recorded runs apply no tension before step 200 (the controllers start at
+#: t = 2 s) and record identical states up to there, so that prefix is simulated once.
+PREFIX = 200
+
+
+@pytest.fixture(scope="module")
+def gravity_prefix(paper_robot):
+    """Node 1354 over the first 200 gravity-only steps, and the full state at step 200."""
+    model = FEM(paper_robot)
+    last = {}
+
+    def keep(k, q, v):
+        if k == PREFIX:
+            last["q"], last["v"] = q.copy(), v.copy()
+
+    Q, V = model.simulate(np.zeros((PREFIX, 4)), nodes=[1354], callback=keep)
+    return Q[:, 0], V[:, 0], last["q"], last["v"]
+
+
+def test_gravity_only_end_effector_at_two_seconds(gravity_prefix):
     """fem.md §8: node 1354 at t = 2.00 s is (−5.61416614, 1.48867085, 114.99146841)."""
-    Q, _ = FEM(paper_robot).simulate(np.zeros((200, 4)), nodes=[1354])
-    assert np.abs(Q[-1, 0] - [-5.61416614, 1.48867085, 114.99146841]).max() < 1e-8
+    Q, _, _, _ = gravity_prefix
+    assert np.abs(Q[PREFIX] - [-5.61416614, 1.48867085, 114.99146841]).max() < 1e-8
 
 
 @pytest.mark.parametrize("name", ["rompc_sim", "scp_sim", "koopman_sim"])
-def test_replay_reproduces_sofa(paper_robot, name):
+def test_replay_reproduces_sofa(paper_robot, gravity_prefix, name):
     data = np.load(sofa_file(f"{name}.npz"))
     u, z = data["u"], data["z"]
+    assert not u[:PREFIX].any()
+    Q0, V0, q, v = gravity_prefix
     model = FEM(paper_robot)
-    Q, V = model.simulate(u[:-1], nodes=[1354])
-    assert Q.shape == (len(z), 1, 3)
-    pos_err = np.abs(Q[:, 0] - z[:, 3:]).max()
-    vel_err = np.abs(V[:, 0] - z[:, :3]).max()
+    Q, V = model.simulate(u[PREFIX:-1], q0=q, v0=v, nodes=[1354])
+    pos = np.concatenate([Q0, Q[1:, 0]])
+    vel = np.concatenate([V0, V[1:, 0]])
+    assert pos.shape == (len(z), 3)
+    pos_err = np.abs(pos - z[:, 3:]).max()
+    vel_err = np.abs(vel - z[:, :3]).max()
     # fem.md: 1e-5 mm / 1e-4 mm/s are generous; this implementation reaches ~1e-11 / 1e-9
     assert pos_err < 1e-5, pos_err
     assert vel_err < 1e-4, vel_err
     assert pos_err < 1e-9 and vel_err < 1e-7
     # the reuse solver factorised far fewer matrices than it solved
-    assert model._solver.stats["factorizations"] < 0.3 * len(u)
+    assert model._solver.stats["factorizations"] < 0.3 * (len(u) - PREFIX)
 
 
 def test_reduced_linearisation_matches_sofa(paper_fem):
