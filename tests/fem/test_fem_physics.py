@@ -206,3 +206,18 @@ def test_cantilever_converges_to_euler_bernoulli(tmp_path):
     assert err[-1] < 0.12
     richardson = ratios[-1] + (ratios[-1] - ratios[-2]) / 3
     assert abs(richardson - 1.0) < 0.05
+
+
+def _simulate_in_worker(model: FEM, u: np.ndarray) -> np.ndarray:
+    return model.simulate(u)[0]
+
+
+def test_model_runs_in_a_spawned_worker(beam):
+    """What the simulate stage does: ship a FEM to a fresh process (numba cache, pickling)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    u = np.full((5, 1), 15.0)
+    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
+        remote = pool.submit(_simulate_in_worker, beam, u).result(timeout=120)
+    assert np.array_equal(remote, FEM(beam.robot).simulate(u)[0])
