@@ -101,3 +101,20 @@ def test_reduced_linearisation_matches_sofa(paper_fem):
     # by ~7e-5
     off = paper_fem.linearize(q_ref + U @ ref["q"])
     assert rel(U.T @ (off.K @ U), ref["K"]) > 1e-6
+
+
+def test_diamond_force_vanishes_at_rest_and_under_rigid_motion(paper_fem):
+    from softrom.fem.mesh import rotation_matrix
+
+    model = paper_fem
+    gravity = np.tile(model.mass * model.robot.gravity, model.n_nodes)
+    assert np.abs(model.forces(model.X0) - gravity).max() == 0.0
+    x = model.X0.reshape(-1, 3) @ rotation_matrix([31.0, 12.0, -75.0]).T + [3.0, -8.0, 20.0]
+    q = x.ravel()
+    fixed = (3 * model.robot.fixed_nodes[:, None] + np.arange(3)).ravel()
+    elastic = model.forces(q) - gravity
+    elastic[fixed] += model.robot.fixed_stiffness * (q[fixed] - model.X0[fixed])
+    # against the elastic force of the sagged robot (~gravity-sized)
+    sag = model.static_equilibrium()
+    scale = np.abs(model.forces(sag) - gravity).max()
+    assert np.abs(elastic).max() <= 1e-8 * scale
