@@ -84,25 +84,32 @@ def test_tpwl_controller_on_a_linear_pwa_plant(linear_pwa):
 
 @pytest.mark.slow
 def test_rompc_on_the_fem_diamond_tracks_like_the_paper(data_dir, rompc_model):
+    # The paper's own ROMPC model and settings against our FEM of its scene, over the first
+    # half of the figure-8 (2 s settle + 5 s, which includes the stretch beyond the x bound):
+    # MSE, violation and time outside must match the paper's recorded SOFA run over the
+    # same window within a factor of 2.
     fem_mod = pytest.importorskip("softrom.fem")
     from softrom.pipeline.config import load_config
     from softrom.runtime.plant import FEMPlant
 
-    cfg = load_config("diamond-paper", mesh=data_dir / "meshes" / "diamond.vtu")
-    robot = fem_mod.load_robot(cfg.robot_table, base_dir=cfg.path.parent,
-                               mesh=data_dir / "meshes" / "diamond.vtu")
+    mesh = data_dir / "meshes" / "diamond.vtu"
+    cfg = load_config("diamond-paper", mesh=mesh)
+    robot = fem_mod.load_robot(cfg.robot_table, base_dir=cfg.path.parent, mesh=mesh)
     plant = FEMPlant(fem_mod.FEM(robot), robot.measured_nodes, robot.end_effector,
                      PAPER_NOISE, 0)
-    s = ControlSettings(noise_std=PAPER_NOISE)
+    s = ControlSettings(noise_std=PAPER_NOISE, duration=7.0)
     ref = make_task("figure8")
     run = run_closed_loop(plant, rompc_controller(rompc_model, s, ref, _rompc_gain(rompc_model)),
                           s, ref)
-    out = summarize(run)
-    # The paper: 5.80 mm², 2.44 mm max violation, 42 % of the time outside (SOFA + Gurobi).
-    assert 2.9 < out["mse_mm2"] < 11.6
-    assert 1.2 < out["max_violation_mm"] < 4.9
-    assert 0.25 < out["violation_fraction"] < 0.6
-    assert out["fallbacks"] == 0
-    # Closed loop before the controller starts: settled under gravity like SOFA's run.
+    ours = tracking_error(run)
     d = np.load(data_dir / "sofa" / "rompc_sim.npz")
+    n = len(run.t)
+    paper = tracking_error(Run("rompc", d["t"][:n], d["z"][:n], d["z_hat"][:n], d["u"][:n],
+                               ref(d["t"][:n]), [], [], 1.0, s))
+    assert ours["samples"] == paper["samples"] == 500
+    assert 0.5 < ours["mse_mm2"] / paper["mse_mm2"] < 2.0
+    assert 0.5 < ours["max_violation_mm"] / paper["max_violation_mm"] < 2.0
+    assert abs(ours["violation_fraction"] - paper["violation_fraction"]) < 0.1
+    assert summarize(run)["fallbacks"] == 0
+    # Before the controller starts: settled under gravity like SOFA's run.
     np.testing.assert_allclose(run.z[200, 3:], d["z"][200, 3:], atol=0.05)
