@@ -284,7 +284,9 @@ SCHEMA: dict[str, dict[str, Field]] = {
                                            "simulation (0: no cut)"),
     },
     "simulate": {
-        "chunk_steps": Int(500, ge=1, help="time steps per stored (and resumable) chunk"),
+        "chunk_steps": Int(500, ge=1, help="time steps per Zarr chunk of the stored snapshots "
+                                           "(the resumable unit is a segment, see "
+                                           "sample.segment_steps)"),
         "divergence_mm": Float(1000.0, gt=0, help="stop with an error when any node moves "
                                                   "farther than this from rest (mm)"),
     },
