@@ -20,7 +20,7 @@ from softrom.runtime.controller import (
     rompc_controller,
     tpwl_controller,
 )
-from softrom.runtime.loader import load, load_koopman, load_linear
+from softrom.runtime.loader import load, load_basis_metadata, load_koopman, load_linear
 from softrom.runtime.model import ReducedModel
 from softrom.runtime.settings import ControlSettings
 from softrom.runtime.tasks import Reference, TaskError
@@ -131,10 +131,10 @@ def build_controller(kind: str, store: Any, ref: str, settings: ControlSettings,
     if kind == "koopman":
         koop = load_koopman(store, ref)
         # The measurement layout comes from the basis metadata (same robot, same nodes).
-        pod_model, _ = load_linear(store, ref)
-        check_robot(pod_model.metadata.get("robot_digest"), plant_digest, f"model {ref!r}")
-        k = pod_model.C_y.shape[0] // 6
-        rows = end_effector_rows(pod_model.metadata, k)
+        meta = load_basis_metadata(store, ref)
+        check_robot(meta.get("robot_digest"), plant_digest, f"model {ref!r}")
+        k = len(np.atleast_1d(meta.get("measured_nodes", [])))
+        rows = end_effector_rows(meta, k)
         if abs(koop.dt - settings.dt) > 1e-12:
             settings = dataclasses.replace(settings, dt=koop.dt)
         return KoopmanController(koop, settings, reference, rows)

@@ -21,7 +21,7 @@ from softrom.pipeline.store import Artifact, Store, StoreError
 from softrom.runtime.koopman import KoopmanModel
 from softrom.runtime.model import ModelError, ReducedModel
 
-__all__ = ["LoadError", "load", "load_koopman", "load_linear"]
+__all__ = ["LoadError", "load", "load_basis_metadata", "load_koopman", "load_linear"]
 
 
 class LoadError(RuntimeError):
@@ -187,3 +187,14 @@ def load_koopman(store: Store | str | os.PathLike[str], ref_or_key: str) -> Koop
                             metadata={"koopman": art.key, "ref": ref_or_key})
     except ValueError as exc:
         raise LoadError(f"koopman/{art.key[:12]}: {exc}") from None
+
+
+def load_basis_metadata(store: Store | str | os.PathLike[str], ref_or_key: str
+                        ) -> dict[str, Any]:
+    """The ``pod`` artifact's attributes (``robot_digest``, ``end_effector``,
+    ``measured_nodes``, ``snapshot``, ``rank``...) of a ref, and its key as ``pod``."""
+    store = _store(store)
+    keys = _resolve(store, ref_or_key)
+    art = _open(store, keys, "pod", ref_or_key)
+    return {**_pod_meta(art), "pod": art.key}
+
