@@ -77,7 +77,9 @@ def check_reference(reference: Reference, settings: ControlSettings,
     if span < s.horizon * s.dt - 1e-9:
         raise TaskError(f"task {reference.name}: the reference lasts {span:g} s, shorter than "
                         f"the OCP horizon control.horizon × control.dt = {s.horizon * s.dt:g} s")
-    if reference.end < s.duration - 1e-9:
+    # The metrics use samples up to duration - feedback_dt: a reference reaching that far
+    # covers the run (the paper's figure-8 ends exactly there).
+    if reference.end < s.duration - s.feedback_dt - 1e-9:
         out.append(f"task {reference.name}: the reference ends at t = {reference.end:g} s, "
                    f"before the run (control.duration = {s.duration:g} s); its last point "
                    f"is held")

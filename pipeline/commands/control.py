@@ -304,7 +304,7 @@ def _baseline_qp_ms(repeats: int = 200) -> float:
     A = sp.csc_matrix(rng.standard_normal((m, n)))
     q, lo, hi = rng.standard_normal(n), -np.ones(m), np.ones(m)
     prob = osqp.OSQP()
-    prob.setup(P=P, q=q, A=A, l=lo, u=hi, verbose=False, warm_starting=False, polishing=True)
+    prob.setup(P=P, q=q, A=A, l=lo, u=hi, verbose=False, warm_starting=False, polishing=False)
     times = []
     for _ in range(repeats):
         t = time.perf_counter()

@@ -63,3 +63,8 @@ def test_cli_exit_codes(tmp_path):
                                "--duration", "3"])
     assert res.exit_code == 1
     assert "softrom run --config tiny" in res.output
+
+
+def test_the_papers_figure8_needs_no_warning(recwarn):
+    assert check_reference(make_task("figure8"), ControlSettings()) == []
+    assert len(recwarn) == 0
