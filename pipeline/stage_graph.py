@@ -58,7 +58,7 @@ DENSE_SVD_BYTES = 1.5e9
 
 
 def _fem(robot: Any, divergence_mm: float | None = None) -> Any:
-    return _sim.deterministic_fem(robot, divergence_mm)
+    return _sim.make_fem(robot, divergence_mm)
 
 
 def equilibrium(model: Any) -> np.ndarray:
@@ -593,7 +593,7 @@ STAGES: list[Stage] = [
     Stage("sample", _run_sample, params=("sample", "robot"), version="1",
           summary=_summary_sample, description="seeded LHS input designs and segments"),
     Stage("simulate", _run_simulate, inputs=("sample",), params=("simulate", "robot"),
-          version="2", summary=_summary_simulate,
+          version="3", summary=_summary_simulate,
           description="FEM snapshots of the input runs (Zarr)"),
     Stage("pod", _run_pod, inputs=("simulate",), params=("pod", "robot"), version="1",
           summary=_summary_pod, description="POD basis and output matrices"),

@@ -86,45 +86,14 @@ def simulate_segment(model: Any, u: np.ndarray, q0: np.ndarray, v0: np.ndarray, 
     return Segment(q=q, v=v, dv=np.diff(v, axis=0))
 
 
-#: Cost of one factorisation of the step matrix, in PCG iterations (one LU solve plus one
-#: sparse product each); measured ~15-25 on the Diamond meshes.
-FACTOR_COST_ITERATIONS = 20.0
 
+def make_fem(robot: Any, divergence_mm: float | None = None) -> Any:
+    """The ``softrom.fem.FEM`` every stage simulates with (one fresh model per segment).
 
-def deterministic_fem(robot: Any, divergence_mm: float | None = None) -> Any:
-    """A ``softrom.fem.FEM`` whose trajectories do not depend on timing.
-
-    The FEM's reusing step solver decides when to refactorise from measured wall times, so
-    two runs of the same segment can differ in round-off (~1e-11 mm), which breaks
-    bit-identical, content-addressed artifacts. This applies the same cost rule
-    (refactorise once the last solve costs more than the average since the last
-    factorisation) with costs counted in PCG iterations, which are deterministic.
+    Its reusing step solver decides when to refactorise from counted (not timed) costs, so
+    a segment's trajectory depends only on its inputs and start state: results are
+    bit-identical for any number of jobs and across reruns.
     """
     from softrom.fem import FEM
-    from softrom.fem.solver import StepSolver
 
-    model = FEM(robot, divergence_mm=divergence_mm)
-    solver = getattr(model, "_solver", None)
-    if type(solver) is not StepSolver or solver.mode != "reuse":
-        return FEM(robot, solver="direct", divergence_mm=divergence_mm)
-
-    class _IterationCostSolver(StepSolver):
-        def solve(self, data: np.ndarray, b: np.ndarray) -> np.ndarray:
-            factorizations = self.stats["factorizations"]
-            iterations = self.stats["iterations"]
-            x = super().solve(data, b)
-            if self.stats["factorizations"] != factorizations:
-                self._it_since, self._it_solves = FACTOR_COST_ITERATIONS + 1.0, 1
-            else:
-                last = self.stats["iterations"] - iterations
-                self._it_since += last
-                self._it_solves += 1
-                self._refactor = last * self._it_solves > self._it_since
-                return x
-            self._refactor = False
-            return x
-
-    det = _IterationCostSolver(solver.indptr, solver.indices, mode="reuse",
-                               tolerance=solver.tolerance, max_iter=solver.max_iter)
-    model._solver = det
-    return model
+    return FEM(robot, divergence_mm=divergence_mm)

@@ -40,9 +40,9 @@ def _shared_sofa() -> Path:
 
 def baseline_step_ms(robot: Any, steps: int) -> float:
     """Mean wall time (ms) of one FEM step of ``robot`` under a moderate constant tension."""
-    from softrom.stages.simulate import deterministic_fem
+    from softrom.stages.simulate import make_fem
 
-    model = deterministic_fem(robot)
+    model = make_fem(robot)
     u = np.tile(0.3 * np.array([c.max_tension for c in robot.cables]), (steps, 1))
     model.simulate(u[:2])                                  # warm-up (JIT, first factorisation)
     start = time.perf_counter()

@@ -163,9 +163,14 @@ def test_jobs_two_is_bit_identical_and_simulation_resumes(built, tmp_path, monke
     store2 = Store(tmp_path / "store2")
     real = stage_graph._segment_task
     calls: list[str] = []
+    sample_art = store.open("sample", keys["sample"])
+    n_pod = len(sample_art.read("pod/segment_start"))
+    names = [f"pod-{i:05d}" for i in range(n_pod)] + \
+        [f"tpwl-{i:05d}" for i in range(len(sample_art.read("tpwl/segment_start")))]
+    assert len(names) >= 5
 
     def flaky(task):
-        if task["name"] == "pod-00003" and not calls.count("failed"):
+        if task["name"] == names[3] and not calls.count("failed"):
             calls.append("failed")
             raise KeyboardInterrupt
         calls.append(task["name"])
@@ -175,7 +180,7 @@ def test_jobs_two_is_bit_identical_and_simulation_resumes(built, tmp_path, monke
     graph = G.Graph(stage_graph.STAGES)
     with pytest.raises(KeyboardInterrupt):
         G.run(cfg, store2, ["simulate"], graph=graph, jobs=1)
-    assert calls[:3] == ["pod-00000", "pod-00001", "pod-00002"]
+    assert calls[:3] == names[:3]
     monkeypatch.setattr(stage_graph, "_segment_task", real)
     # Resume with two worker processes: the three finished segments are not recomputed.
     res = G.run(cfg, store2, ["simulate"], graph=graph, jobs=2)
