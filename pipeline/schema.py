@@ -353,7 +353,9 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "y_bounds": FloatList([-18.5, 21.5], length=2, help="end-effector y range (mm)"),
         "settle_time": Float(2.0, ge=0, help="time before the controller starts (s)"),
         "duration": Float(12.0, gt=0, help="length of the closed-loop run (s)"),
-        "noise_std": Float(0.1, ge=0, help="measurement noise standard deviation (mm, mm/s)"),
+        # The paper's y + N(0, 0.1 I) is a covariance: std sqrt(0.1), as its recorded runs show.
+        "noise_std": Float(0.31622776601683794, ge=0,
+                           help="measurement noise standard deviation (mm, mm/s)"),
         "seed": Int(0, ge=0, help="seed of the measurement noise"),
         "scp_max_iterations": Int(20, ge=1, help="SCP iterations per solve, at most"),
         "scp_tolerance": Float(1e-3, gt=0, help="SCP stops when the mean scaled state "

@@ -179,7 +179,7 @@ _seed_opt = click.option("--seed", type=int, default=None,
                          help="Measurement-noise seed (default control.seed).")
 _noise_opt = click.option("--noise-std", "noise_std", type=click.FloatRange(min=0), default=None,
                           help="Measurement-noise standard deviation (default "
-                               "control.noise_std; the paper's recorded runs: 0.316).")
+                               "control.noise_std = sqrt(0.1), the paper's).")
 
 
 @click.command("control")
