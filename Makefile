@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 CONFIG ?= diamond
 STORE  ?= artifacts
-OUT    ?= out
+JOBS   ?= 2
 
 .PHONY: install test demo bench paper lint clean
 
@@ -21,21 +21,22 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 demo: $(STAMP)
-	$(BIN)/softrom run --config $(CONFIG) --store $(STORE)
-	$(BIN)/softrom compare --config $(CONFIG) --store $(STORE) --task figure8 --out $(OUT)/$(CONFIG)
+	$(BIN)/softrom run --config $(CONFIG) --store $(STORE) --jobs $(JOBS)
+	$(BIN)/softrom compare --config $(CONFIG) --store $(STORE) --task figure8
 
 paper: $(STAMP)
-	$(BIN)/softrom run --config diamond-paper --store $(STORE) --jobs 2
-	$(BIN)/softrom compare --config diamond-paper --store $(STORE) --task figure8 --out $(OUT)/diamond-paper
+	$(BIN)/softrom run --config diamond-paper --store $(STORE) --jobs $(JOBS)
+	$(BIN)/softrom compare --config diamond-paper --store $(STORE) --task figure8
 
 bench: $(STAMP)
 	$(BIN)/softrom bench fem --json
 	$(BIN)/softrom bench pipeline --config $(CONFIG) --json
 	$(BIN)/softrom bench control --config $(CONFIG) --json
+	$(BIN)/softrom bench store --json
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache $(OUT) *.egg-info
+	rm -rf $(VENV) .pytest_cache .ruff_cache reports *.egg-info
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +
