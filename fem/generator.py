@@ -33,9 +33,11 @@ All lengths are mm, in the placed frame (z up). The defaults reproduce the paper
 proportions: base bottom at z = -37, end effector at (0, 0, 125), elbows at radius 97 and
 z = 45, cables pulled towards (±10, 0, 30) / (0, ±10, 30); volume ≈ 3.9e5 mm³ (paper:
 3.92e5 mm³). With the paper's material (E = 450 kPa, ν = 0.45, 0.5 kg) and the default
-resolution (1,734 nodes) the end effector settles 5.8 mm below its rest position under
+resolution 8.5 (1,734 nodes) the end effector settles 5.8 mm below its rest position under
 gravity (paper's mesh: 10.4 mm) and one cable at 1,000 mN moves it 7.1–7.4 mm sideways, away
-from that cable's arm (paper's mesh, linear estimate: ~4.5 mm).
+from that cable's arm (paper's mesh, linear estimate: ~4.5 mm). The default resolution is
+9.1 (1,592 nodes): its step matrix factorises with much less fill than at 8.5, so a FEM step
+costs ~0.6x as much.
 
 The mesh is deterministic: the same options give identical arrays, in this process or
 another one, for a given gmsh version (gmsh runs single-threaded with every option that
@@ -72,7 +74,7 @@ _OPTIONS_KEY = "robot.generator_options"
 
 #: Default options of the ``diamond`` generator (lengths mm, tension mN).
 DIAMOND_DEFAULTS: dict[str, float] = {
-    "resolution": 8.5,
+    "resolution": 9.1,
     "radius": 97.0,
     "height": 162.0,
     "elbow_height": 82.0,

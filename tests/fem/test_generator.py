@@ -212,7 +212,7 @@ def test_resolution_controls_the_node_count(default_mesh: GeneratedMesh,
         finer.points)
     assert n_coarse < n_default < n_fine
     # Node count scales roughly like resolution^-3 in the bulk (^-2 on thin parts).
-    assert 1.5 < n_fine / n_default < (8.5 / 6) ** 3 * 1.2
+    assert 1.5 < n_fine / n_default < (DIAMOND_DEFAULTS["resolution"] / 6) ** 3 * 1.2
     # Same solid at every resolution.
     for m in (coarse_mesh, finer):
         assert _signed_volumes(m.points, m.tets).sum() == pytest.approx(
