@@ -69,7 +69,12 @@ def _plant(ctx: dict[str, Any]) -> Any:
                     robot_digest=robot.digest)
 
 
-def _run_one(opts: Options, ctx: dict[str, Any], kind: str) -> Any:
+def _run_one(opts: Options, ctx: dict[str, Any], kind: str, *, reuse: bool = False) -> Any:
+    """Run controller ``kind`` in closed loop; with ``reuse``, a stored identical run instead.
+
+    The loop is deterministic (seeded noise, deterministic FEM), so a run stored under the
+    same key has the same trajectory; only its timings are from the earlier run.
+    """
     from softrom.runtime.closed_loop import run_closed_loop
     from softrom.runtime.experiment import ModelMismatch, build_controller
     from softrom.runtime.loader import LoadError
@@ -88,6 +93,10 @@ def _run_one(opts: Options, ctx: dict[str, Any], kind: str) -> Any:
                     f"--store {opts.store}", EXIT_FAILURE) from None
     except (ModelMismatch, TaskError) as exc:
         raise _Fail(str(exc), EXIT_USAGE) from None
+    if reuse:
+        stored = _stored_run(opts, ctx, kind, controller.settings)
+        if stored is not None:
+            return stored
     bar = None
     if opts.progress:
         from tqdm import tqdm
@@ -110,22 +119,48 @@ def _ref_name(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_.-") or "run"
 
 
+def _run_key(opts: Options, ctx: dict[str, Any], kind: str, settings: Any
+             ) -> tuple[str, str, dict[str, str], dict[str, Any]]:
+    """(key, ref name, input keys, parameters) of the stored run of controller ``kind``."""
+    from softrom.pipeline.store import Store
+
+    keys = Store(opts.store).resolve(ctx["config"].name)
+    inputs = {k: v for k, v in keys.items()
+              if k in ({"pod", "tpwl", "discretize", "lqr"} if kind == "tpwl" else
+                       {"pod", "linear"} if kind == "rompc" else {"koopman", "pod"})}
+    params = {"controller": kind, "task": ctx["task"],
+              "settings": dataclasses.asdict(settings), "robot": ctx["robot"].digest}
+    blob = json.dumps({"stage": "control", "params": params, "inputs": inputs},
+                      sort_keys=True, default=list)
+    key = hashlib.sha256(blob.encode()).hexdigest()
+    ref = _ref_name(f"run-{ctx['config'].name}-{ctx['task']}-{kind}")
+    return key, ref, inputs, params
+
+
+def _stored_run(opts: Options, ctx: dict[str, Any], kind: str, settings: Any) -> Any:
+    """The stored run of ``kind`` with these settings (digests checked), or None."""
+    from types import SimpleNamespace
+
+    from softrom.pipeline.store import Store
+    from softrom.runtime.closed_loop import load_run
+
+    store = Store(opts.store)
+    key, ref, _, _ = _run_key(opts, ctx, kind, settings)
+    if not store.exists("control", key):
+        return None
+    data = load_run(store.open("control", key).path / "data.h5")
+    store.write_ref(ref, {"control": key}, config=ctx["config"].name)
+    return SimpleNamespace(controller=kind, t=data["t"], z=data["z"], target=data["target"],
+                           settings=settings, summary=data["summary"], stored_key=key)
+
+
 def _store_run(opts: Options, ctx: dict[str, Any], run: Any) -> Path:
     """Publish the run as artifact ``control/<key>`` and point ref ``run-<cfg>-<task>-<kind>``."""
     from softrom.pipeline.store import Store, StoreError
     from softrom.runtime.closed_loop import save_run
 
     store = Store(opts.store)
-    keys = store.resolve(ctx["config"].name)
-    inputs = {k: v for k, v in keys.items()
-              if k in ({"pod", "tpwl", "discretize", "lqr"} if run.controller == "tpwl" else
-                       {"pod", "linear"} if run.controller == "rompc" else {"koopman", "pod"})}
-    params = {"controller": run.controller, "task": ctx["task"],
-              "settings": dataclasses.asdict(run.settings), "robot": ctx["robot"].digest}
-    blob = json.dumps({"stage": "control", "params": params, "inputs": inputs},
-                      sort_keys=True, default=list)
-    key = hashlib.sha256(blob.encode()).hexdigest()
-    ref = _ref_name(f"run-{ctx['config'].name}-{ctx['task']}-{run.controller}")
+    key, ref, inputs, params = _run_key(opts, ctx, run.controller, run.settings)
     if store.exists("control", key):
         # Same model, settings, task and seed: the stored run has the same trajectory (the
         # loop is deterministic); only its timings differ, so it is kept.
@@ -266,12 +301,17 @@ def compare_cmd(opts: Options, task: str | None, duration: float | None, seed: i
     ctx = _setup(opts, task, duration, seed, noise_std)
     runs, results = {}, {}
     for kind in ("rompc", "koopman", "tpwl"):
-        run = _run_one(opts, ctx, kind)
+        run = _run_one(opts, ctx, kind, reuse=True)
         runs[kind] = run
-        results[kind] = summarize(run)
-        _store_run(opts, ctx, run)
+        stored = getattr(run, "stored_key", None)
+        if stored is None:
+            results[kind] = summarize(run)
+            _store_run(opts, ctx, run)
+        else:
+            results[kind] = run.summary
         if not opts.json and not opts.quiet:
-            click.echo(_fmt_summary(kind, results[kind]), err=True)
+            note = f"  (stored run control/{stored[:12]})" if stored else ""
+            click.echo(_fmt_summary(kind, results[kind]) + note, err=True)
     out_dir = out_dir or Path("reports") / _ref_name(f"{ctx['config'].name}-{ctx['task']}")
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "comparison.json").write_text(json.dumps(

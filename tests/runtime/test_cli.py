@@ -69,6 +69,13 @@ def test_compare_writes_the_report(tiny_store, tmp_path):
     assert "| ROMPC |" in md and "| TPWL + SCP |" in md and "5.80" in md
     assert (tmp_path / "comparison.png").stat().st_size > 10_000
 
+    # Same model, task, settings and seed: the second compare reuses the stored runs.
+    again = CliRunner().invoke(main, ["compare", "--config", "tiny", "--store", str(tiny_store),
+                                      "--duration", "2.5", "--out", str(tmp_path / "again")])
+    assert again.exit_code == 0, again.output
+    assert again.output.count("(stored run control/") == 3
+    assert json.loads((tmp_path / "again" / "comparison.json").read_text()) == data
+
 
 def test_model_of_another_robot_exits_2(tiny_store, tmp_path):
     import shutil
