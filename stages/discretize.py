@@ -11,7 +11,7 @@ and squaring of ``scipy.linalg.expm`` handles; no explicit integration is involv
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg as sla
+from softrom.runtime.model import zoh as runtime_zoh
 from softrom.stages.errors import StageError
 
 
@@ -42,8 +42,7 @@ def zoh(A: np.ndarray, B: np.ndarray, d: np.ndarray, h: float
     B = np.asarray(B)[None] if single else np.asarray(B)
     d = np.asarray(d)[None] if single else np.asarray(d)
     N, n, _ = A.shape
-    m = B.shape[2]
-    if B.shape[:2] != (N, n) or d.shape != (N, n):
+    if B.ndim != 3 or B.shape[:2] != (N, n) or d.shape != (N, n):
         raise StageError("discretize", f"inconsistent shapes A {A.shape}, B {B.shape}, "
                          f"d {d.shape}")
     if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B)) and np.all(np.isfinite(d))):
@@ -51,12 +50,8 @@ def zoh(A: np.ndarray, B: np.ndarray, d: np.ndarray, h: float
                                    & np.isfinite(B).all(axis=(1, 2))
                                    & np.isfinite(d).all(axis=1)))[0])
         raise StageError("discretize", f"point {bad} has non-finite model matrices")
-    aug = np.zeros((N, n + m + 1, n + m + 1))
-    aug[:, :n, :n] = A * h
-    aug[:, :n, n:n + m] = B * h
-    aug[:, :n, n + m] = d * h
-    E = sla.expm(aug)
-    Ad, Bd, dd = E[:, :n, :n], E[:, :n, n:n + m], E[:, :n, n + m]
+    # The runtime's ZOH, so the controller's models are discretised by the very same code.
+    Ad, Bd, dd = runtime_zoh(A, B, d, h)
     if single:
         return Ad[0].copy(), Bd[0].copy(), dd[0].copy()
     return np.ascontiguousarray(Ad), np.ascontiguousarray(Bd), np.ascontiguousarray(dd)
