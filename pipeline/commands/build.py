@@ -202,10 +202,4 @@ def bench_pipeline_cmd(opts: Options, baseline_steps: int) -> None:
 
 def register(main: click.Group) -> None:
     """Add ``bench pipeline`` to the softrom group."""
-    bench = main.commands.get("bench")
-    if bench is None:
-        @click.group("bench")
-        def bench() -> None:
-            """Benchmarks (performance as ratios against baselines measured in the same run)."""
-        main.add_command(bench, "bench")
-    bench.add_command(bench_pipeline_cmd, "pipeline")
+    main.commands["bench"].add_command(bench_pipeline_cmd, "pipeline")

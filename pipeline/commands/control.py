@@ -420,10 +420,4 @@ def register(main: click.Group) -> None:
     """Add ``control``, ``compare`` and ``bench control`` to the softrom group."""
     main.add_command(control_cmd, "control")
     main.add_command(compare_cmd, "compare")
-    bench = main.commands.get("bench")
-    if bench is None:
-        @click.group("bench")
-        def bench() -> None:
-            """Benchmarks (performance as ratios against baselines measured in the same run)."""
-        main.add_command(bench, "bench")
-    bench.add_command(bench_control_cmd, "control")
+    main.commands["bench"].add_command(bench_control_cmd, "control")

@@ -220,10 +220,4 @@ def _quiet_robot(name: str, mesh: Path | None) -> Any:
 def register(main: click.Group) -> None:
     """Add ``replay`` and ``bench fem`` to the softrom group."""
     main.add_command(replay_cmd, "replay")
-    bench = main.commands.get("bench")
-    if bench is None:
-        @click.group("bench")
-        def bench() -> None:
-            """Benchmarks (performance as ratios against baselines measured in the same run)."""
-        main.add_command(bench, "bench")
-    bench.add_command(bench_fem_cmd, "fem")
+    main.commands["bench"].add_command(bench_fem_cmd, "fem")
