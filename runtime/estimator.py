@@ -5,28 +5,9 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg
 from softrom.runtime.model import ReducedModel
+from softrom.runtime.riccati import observer_gain
 
 __all__ = ["EKF", "Luenberger", "observer_gain"]
-
-
-def observer_gain(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """Steady-state observer gain from the dual DARE (filter form ``x = x- + L (y - C x-)``).
-
-    Parameters
-    ----------
-    A : ndarray, shape (n, n)
-    C : ndarray, shape (p, n)
-    Q : ndarray, shape (n, n)
-        State weight (the paper: ``C_z' Q C_z``).
-    R : ndarray, shape (p, p)
-        Measurement weight (the paper: 1e-3 I).
-
-    Returns
-    -------
-    ndarray, shape (n, p)
-    """
-    P = scipy.linalg.solve_discrete_are(A.T, C.T, Q, R)
-    return P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
 
 
 class EKF:

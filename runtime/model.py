@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg
+from softrom.runtime.riccati import dlqr
 
 __all__ = ["DiscreteModel", "ModelError", "ReducedModel", "dlqr", "zoh"]
 
@@ -78,26 +79,6 @@ def zoh(A_c: np.ndarray, B_c: np.ndarray, d_c: np.ndarray, dt: float
     big[..., :n, n + m] = d_c
     E = scipy.linalg.expm(big * dt)
     return E[..., :n, :n], E[..., :n, n:n + m], E[..., :n, n + m]
-
-
-def dlqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """Discrete-time LQR gain ``G = -(B'PB + R)^-1 B'PA`` (so that ``u = G x``).
-
-    Parameters
-    ----------
-    A : ndarray, shape (n, n)
-    B : ndarray, shape (n, m)
-    Q : ndarray, shape (n, n)
-        State weight (positive semi-definite).
-    R : ndarray, shape (m, m)
-        Input weight (positive definite).
-
-    Returns
-    -------
-    ndarray, shape (m, n)
-    """
-    P = scipy.linalg.solve_discrete_are(A, B, Q, R)
-    return -np.linalg.solve(B.T @ P @ B + R, B.T @ P @ A)
 
 
 def _as_array(name: str, value: Any, shape: Sequence[int | None]) -> np.ndarray:
@@ -262,6 +243,11 @@ class ReducedModel:
         points : ndarray, shape (N, n) or (n,)
         point_inputs : ndarray, shape (N, m) or (m,)
         A_c, B_c, d_c : ndarrays, shapes (N, n, n), (N, n, m), (N, n) (or without N)
+
+        Raises
+        ------
+        softrom.runtime.riccati.RiccatiError
+            A point whose Riccati equation has no stabilising solution (named by index).
         """
         A_c, B_c, d_c = (np.asarray(a, dtype=float) for a in (A_c, B_c, d_c))
         if A_c.ndim == 2:
@@ -274,8 +260,7 @@ class ReducedModel:
         Q_G = C_z.T @ Qz @ C_z
         m = B_c.shape[-1]
         A_g, B_g, _ = discrete[gain_dt]
-        gains = np.stack([dlqr(A_g[i], B_g[i], Q_G, r_weight * np.eye(m))
-                          for i in range(A_g.shape[0])])
+        gains = dlqr(A_g, B_g, Q_G, r_weight * np.eye(m))
         return cls.from_arrays(points, point_inputs, discrete, gains, gain_dt, C_z, z_ref, C_y,
                                y_ref, metric_weights, metadata, provenance)
 

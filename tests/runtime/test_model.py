@@ -74,8 +74,16 @@ def test_gains_are_lqr_gains():
     dm = model.rate(0.01)
     Qz = np.zeros((6, 6))
     Qz[3, 3] = Qz[4, 4] = 100.0
-    G = dlqr(dm.A[1], dm.B[1], model.C_z.T @ Qz @ model.C_z, 1e-2 * np.eye(2))
+    Q = model.C_z.T @ Qz @ model.C_z
+    R = 1e-2 * np.eye(2)
+    G = dlqr(dm.A[1], dm.B[1], Q, R)
     np.testing.assert_allclose(model.gains[1], G)
+    # Independent check: the gain of Riccati value iteration run to its fixed point.
+    A, B, P = dm.A[1], dm.B[1], Q.copy()
+    for _ in range(5000):
+        K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+        P = Q + A.T @ P @ (A - B @ K)
+    np.testing.assert_allclose(G, -K, rtol=1e-8, atol=1e-10)
     # Closed loop A + B G is stable.
     assert np.abs(np.linalg.eigvals(dm.A[1] + dm.B[1] @ G)).max() < 1.0
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import scipy.linalg as sla
 from scipy.integrate import solve_ivp
+from softrom.runtime.riccati import dare_doubling
 from softrom.stages import discretize, koopman, lqr, pod, sample, validate
 from softrom.stages.errors import StageError
 
@@ -293,7 +294,7 @@ def test_doubling_matches_schur_dare_on_stiff_batch():
     C = rng.standard_normal((2, 6))
     Q = C.T @ C
     R = 1e-3 * np.eye(2)
-    P, ok = lqr.dare_doubling(Ad, Bd, Q, R)
+    P, ok = dare_doubling(Ad, Bd, Q, R)
     assert ok.all()
     for i in range(5):
         np.testing.assert_allclose(P[i], sla.solve_discrete_are(Ad[i], Bd[i], Q, R),
