@@ -18,7 +18,23 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["KoopmanModel"]
+__all__ = ["KoopmanModel", "monomials"]
+
+
+def monomials(s: np.ndarray, exponents: np.ndarray) -> np.ndarray:
+    """Evaluate the monomials ``prod_j s_j ** exponents[i, j]`` of every observable i.
+
+    Parameters
+    ----------
+    s : ndarray, shape (..., n_vars)
+        Scaled variables.
+    exponents : ndarray of int, shape (p, n_vars)
+
+    Returns
+    -------
+    ndarray, shape (..., p)
+    """
+    return np.prod(s[..., None, :] ** exponents, axis=-1)
 
 
 @dataclass(eq=False)
@@ -37,6 +53,14 @@ class KoopmanModel:
         Lifted coordinates holding the scaled position p_k.
     dt : float
         Sampling time (s).
+    input_scaled : bool
+        ``B`` acts on scaled inputs (module docstring).
+    metadata : dict
+        Provenance (artifact key, ref) when loaded.
+    errors : dict of str to float
+        Held-out prediction errors of the fit (mm; ``n_train``, ``n_test`` sample counts),
+        as the ``koopman`` stage records them in its artifact's attributes; empty when
+        unknown.
     """
 
     A: np.ndarray
@@ -48,6 +72,7 @@ class KoopmanModel:
     dt: float
     input_scaled: bool = False
     metadata: dict[str, Any] = field(default_factory=dict)
+    errors: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.A = np.asarray(self.A, float)
@@ -84,10 +109,21 @@ class KoopmanModel:
         return self.B.shape[1]
 
     def lift(self, p_now: np.ndarray, p_prev: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
-        """Lifted state psi (shape (..., p)) from raw positions (mm) and input (mN)."""
+        """Lifted state psi from raw positions and input.
+
+        Parameters
+        ----------
+        p_now, p_prev : ndarray, shape (..., 3)
+            End-effector positions at steps k and k - 1 (mm).
+        u_prev : ndarray, shape (..., m)
+            Input applied over step k - 1 (mN).
+
+        Returns
+        -------
+        ndarray, shape (..., p)
+        """
         zeta = np.concatenate([p_now, p_prev, u_prev], axis=-1)
-        s = (zeta - self.scale_center) / self.scale_half_range
-        return np.prod(s[..., None, :] ** self.exponents, axis=-1)
+        return monomials((zeta - self.scale_center) / self.scale_half_range, self.exponents)
 
     def position_map(self) -> tuple[np.ndarray, np.ndarray]:
         """``C`` (3, p), ``c`` (3,) with position (mm) = C psi + c."""

@@ -14,42 +14,12 @@ on unscaled u.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
-from dataclasses import dataclass, field
 
 import numpy as np
+from softrom.runtime.koopman import KoopmanModel
 from softrom.stages.errors import StageError
-
-
-@dataclass
-class KoopmanModel:
-    """A fitted EDMD model.
-
-    Attributes
-    ----------
-    A : (p, p).  B : (p, m) per mN.  exponents : (p, 3 + 3 + m) int.
-    scale_center, scale_half_range : (3 + 3 + m,).  position_index : (3,) int.
-    dt : float, s.  errors : dict of held-out prediction errors (mm).
-    """
-
-    A: np.ndarray
-    B: np.ndarray
-    exponents: np.ndarray
-    scale_center: np.ndarray
-    scale_half_range: np.ndarray
-    position_index: np.ndarray
-    dt: float
-    errors: dict[str, float] = field(default_factory=dict)
-
-    def lift(self, zeta: np.ndarray) -> np.ndarray:
-        """psi of unscaled zeta, shape (..., n_vars) -> (..., p)."""
-        s = (np.asarray(zeta) - self.scale_center) / self.scale_half_range
-        return monomials(s, self.exponents)
-
-    def position(self, psi: np.ndarray) -> np.ndarray:
-        """End-effector position (mm) read back from lifted states (..., p) -> (..., 3)."""
-        i = self.position_index
-        return psi[..., i] * self.scale_half_range[:3] + self.scale_center[:3]
 
 
 def monomial_exponents(n_vars: int, degree: int) -> np.ndarray:
@@ -67,11 +37,6 @@ def monomial_exponents(n_vars: int, degree: int) -> np.ndarray:
             np.add.at(e, list(combo), 1)
             rows.append(e)
     return np.asarray(rows)
-
-
-def monomials(s: np.ndarray, exponents: np.ndarray) -> np.ndarray:
-    """Evaluate monomials: (..., n_vars) -> (..., p)."""
-    return np.prod(np.power(s[..., None, :], exponents), axis=-1)
 
 
 def resample(z: np.ndarray, u: np.ndarray, stride: int) -> tuple[np.ndarray, np.ndarray]:
@@ -127,10 +92,11 @@ def fit_koopman(segments: list[tuple[np.ndarray, np.ndarray]], *, dt: float, deg
 
     Returns
     -------
-    KoopmanModel
-        ``errors``: ``one_step_rms_mm``, ``one_step_max_mm``, ``open_loop_rms_mm``,
-        ``open_loop_max_mm``, ``open_loop_horizon_s`` (``horizon``, or less when no
-        held-out segment is that long), ``n_train``, ``n_test``.
+    softrom.runtime.KoopmanModel
+        The runtime's model (B on raw tensions, mN); ``errors``: ``one_step_rms_mm``,
+        ``one_step_max_mm``, ``open_loop_rms_mm``, ``open_loop_max_mm``,
+        ``open_loop_horizon_s`` (``horizon``, or less when no held-out segment is that
+        long), ``n_train``, ``n_test``.
     """
     if not 0.0 <= holdout_fraction < 1.0:
         raise StageError("koopman.holdout_fraction", f"must be in [0, 1), got "
@@ -159,11 +125,12 @@ def fit_koopman(segments: list[tuple[np.ndarray, np.ndarray]], *, dt: float, deg
                          "training data; the POD run does not excite it (check sample.pod_*)")
     exps = monomial_exponents(n_vars, degree)
     p = exps.shape[0]
-    model = KoopmanModel(A=np.zeros((p, p)), B=np.zeros((p, m)), exponents=exps,
-                         scale_center=center, scale_half_range=half,
-                         position_index=np.arange(1, 4), dt=float(dt))
-    Psi_x = model.lift(X[:n_train])
-    Psi_y = model.lift(Y[:n_train])
+    # The lift needs only the observables and the scaling; A and B come from the fit.
+    scaling = KoopmanModel(A=np.zeros((p, p)), B=np.zeros((p, m)), exponents=exps,
+                           scale_center=center, scale_half_range=half,
+                           position_index=np.arange(1, 4), dt=float(dt))
+    Psi_x = _lift(scaling, X[:n_train])
+    Psi_y = _lift(scaling, Y[:n_train])
     u_center, u_half = center[6:6 + m], half[6:6 + m]
     Us = (Uin[:n_train] - u_center) / u_half
     Phi = np.hstack([Psi_x, Us])                              # (n, p + m)
@@ -186,9 +153,14 @@ def fit_koopman(segments: list[tuple[np.ndarray, np.ndarray]], *, dt: float, deg
     Bs = AB[:, p:]
     B = Bs / u_half
     A[:, 0] -= Bs @ (u_center / u_half)                      # psi[0] == 1
-    model.A, model.B = A, B
+    model = dataclasses.replace(scaling, A=A, B=B)
     model.errors = _errors(model, data, n_train, horizon)
     return model
+
+
+def _lift(model: KoopmanModel, zeta: np.ndarray) -> np.ndarray:
+    """The runtime's lift of stacked zeta = [z_k, z_{k-1}, u_{k-1}], (..., 6 + m) -> (..., p)."""
+    return model.lift(zeta[..., :3], zeta[..., 3:6], zeta[..., 6:])
 
 
 def _errors(model: KoopmanModel, data: list, n_train: int, horizon: float) -> dict[str, float]:
@@ -201,6 +173,7 @@ def _errors(model: KoopmanModel, data: list, n_train: int, horizon: float) -> di
         longest = max(longest, X.shape[0] - max(0, n_train - offset))
         offset += X.shape[0]
     steps = max(1, min(steps, longest))
+    C, c = model.position_map()
     one, loop = [], []
     offset = 0
     for X, U, Y in data:
@@ -210,14 +183,14 @@ def _errors(model: KoopmanModel, data: list, n_train: int, horizon: float) -> di
         if start >= n:
             continue
         Xs, Us, Ys = X[start:], U[start:], Y[start:]
-        psi = model.lift(Xs)
+        psi = _lift(model, Xs)
         pred = psi @ model.A.T + Us @ model.B.T
-        one.append(np.linalg.norm(model.position(pred) - Ys[:, :3], axis=1))
+        one.append(np.linalg.norm(pred @ C.T + c - Ys[:, :3], axis=1))
         for j in range(0, Xs.shape[0] - steps + 1, steps):
-            s = model.lift(Xs[j])
+            s = _lift(model, Xs[j])
             for i in range(steps):
                 s = model.A @ s + model.B @ Us[j + i]
-            loop.append(np.linalg.norm(model.position(s) - Ys[j + steps - 1, :3]))
+            loop.append(np.linalg.norm(C @ s + c - Ys[j + steps - 1, :3]))
     e1 = np.concatenate(one) if one else np.zeros(0)
     el = np.asarray(loop)
     return {

@@ -23,16 +23,23 @@ def fitted(rompc_model):
     z = m.output(X)[:, 3:6]
     z5, u5 = stage.resample(z, u, 5)
     fit = stage.fit_koopman([(z5, u5)], dt=0.05, degree=2, regularization=1e-8)
-    return KoopmanModel(fit.A, fit.B, fit.exponents, fit.scale_center, fit.scale_half_range,
-                        fit.position_index, fit.dt)
+    assert isinstance(fit, KoopmanModel)  # the stage fits the runtime's class
+    return fit
 
 
-def test_lift_matches_the_stage(fitted):
-    stage = pytest.importorskip("softrom.stages.koopman")
+def test_lift_is_the_scaled_monomials(fitted):
     zeta = np.r_[1.0, 2.0, 110.0, 1.5, 2.5, 111.0, 100.0, 0.0, 50.0, 3000.0]
-    ref = stage.monomials((zeta - fitted.scale_center) / fitted.scale_half_range,
-                          fitted.exponents)
-    np.testing.assert_allclose(fitted.lift(zeta[:3], zeta[3:6], zeta[6:]), ref)
+    s = (zeta - fitted.scale_center) / fitted.scale_half_range
+    # Reference by plain Python products, observable by observable.
+    ref = np.array([np.prod([s[j] ** int(e[j]) for j in range(s.size)])
+                    for e in fitted.exponents])
+    assert ref.size == 66 and ref[0] == 1.0
+    np.testing.assert_allclose(ref[1:11], s)
+    psi = fitted.lift(zeta[:3], zeta[3:6], zeta[6:])
+    np.testing.assert_allclose(psi, ref, rtol=1e-13)
+    # Batched lift = row by row.
+    Z = np.stack([zeta, 0.5 * zeta])
+    np.testing.assert_allclose(fitted.lift(Z[:, :3], Z[:, 3:6], Z[:, 6:])[0], psi, rtol=1e-15)
     C, c = fitted.position_map()
     np.testing.assert_allclose(C @ ref + c, zeta[:3], atol=1e-9)
 

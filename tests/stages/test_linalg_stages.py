@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import scipy.linalg as sla
 from scipy.integrate import solve_ivp
+from softrom.runtime.koopman import KoopmanModel
 from softrom.runtime.riccati import dare_doubling
 from softrom.stages import discretize, koopman, lqr, pod, sample, validate
 from softrom.stages.errors import StageError
@@ -236,6 +237,8 @@ def _linear_plant_data(n_seg=6, n=300, seed=0):
 def test_koopman_recovers_a_linear_system():
     segs, (A1, A2), B = _linear_plant_data()
     model = koopman.fit_koopman(segs, dt=0.05, regularization=1e-10, holdout_fraction=0.25)
+    # The stage fits the runtime's model itself (one lift, one position map).
+    assert type(model) is KoopmanModel and not model.input_scaled
     assert model.A.shape == (66, 66) and model.B.shape == (66, 4)
     assert model.exponents.shape == (66, 10)
     assert model.exponents[0].sum() == 0
@@ -247,8 +250,9 @@ def test_koopman_recovers_a_linear_system():
     # Predict one step by hand from a new state.
     z1, z0, u0, u1 = np.array([1.0, -2, 0.5]), np.array([0.9, -1.8, 0.4]), np.full(4, 300.0), \
         np.full(4, 500.0)
-    psi = model.lift(np.concatenate([z1, z0, u0]))
-    nxt = model.position(model.A @ psi + model.B @ u1)
+    psi = model.lift(z1, z0, u0)
+    C, c = model.position_map()
+    nxt = C @ (model.A @ psi + model.B @ u1) + c
     np.testing.assert_allclose(nxt, A1 @ z1 + A2 @ z0 + B @ u1, atol=1e-5)
 
 
