@@ -18,7 +18,6 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 from softrom.fem.model import FEM
 from softrom.fem.robot import Robot
-from softrom.fem.solver import factorize
 
 __all__ = ["bench_fem", "measure_memory", "synthetic_inputs"]
 
@@ -55,7 +54,7 @@ def _rss_mb() -> float:
         return 0.0
 
 
-def bench_fem(robot: Robot, u: np.ndarray, *, splu_repeats: int = 7,
+def bench_fem(robot: Robot, u: np.ndarray, *, solver: str = "reuse", splu_repeats: int = 7,
               accuracy_steps: int = 300,
               progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Time the step on a replay of ``u`` against a plain ``splu`` of the same step matrix.
@@ -70,6 +69,8 @@ def bench_fem(robot: Robot, u: np.ndarray, *, splu_repeats: int = 7,
         The robot.
     u : ndarray, shape (T, m)
         Tensions, mN.
+    solver
+        The FEM's solver mode (:data:`softrom.fem.solver.MODES`).
     splu_repeats
         Number of baseline factorisations (one per round).
     accuracy_steps
@@ -84,14 +85,14 @@ def bench_fem(robot: Robot, u: np.ndarray, *, splu_repeats: int = 7,
         ``nodes``, ``steps``, ``step_ms_median``, ``step_ms_mean``, ``splu_factor_ms_median``,
         ``ratio`` (median step / median splu), ``ratio_mean``, ``realtime_factor``
         (dt / mean step), ``breakdown_ms`` (per step: forces, assembly, solve),
-        ``factorizations``, ``pcg_iterations_per_step``, ``symmetric_factor_ms_median``
+        ``factorizations``, ``pcg_iterations_per_step``, ``cholesky_factor_ms_median``
         (the factorisation the solver itself uses), ``max_solve_rel_error``.
     """
-    model = FEM(robot)
+    model = FEM(robot, solver=solver)
     T = len(u)
     q, v = model.X0.copy(), np.zeros(model.n_dof)
     model.step(q, v, u[0])                      # compile / load the kernels
-    model = FEM(robot)
+    model = FEM(robot, solver=solver)
     step_times = np.empty(T)
     splu_times: list[float] = []
     sym_times: list[float] = []
@@ -108,7 +109,7 @@ def bench_fem(robot: Robot, u: np.ndarray, *, splu_repeats: int = 7,
         splu(A)
         splu_times.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        factorize(A)
+        model._solver.factorize(a)
         sym_times.append(time.perf_counter() - t0)
         for k in range(bounds[r], bounds[r + 1]):
             t0 = time.perf_counter()
@@ -133,31 +134,32 @@ def bench_fem(robot: Robot, u: np.ndarray, *, splu_repeats: int = 7,
         "breakdown_ms": breakdown,
         "factorizations": stats["factorizations"],
         "pcg_iterations_per_step": stats["iterations"] / T,
-        "symmetric_factor_ms_median": 1e3 * float(np.median(sym_times)),
-        "max_solve_rel_error": solve_accuracy(robot, u[:accuracy_steps]),
+        "cholesky_factor_ms_median": 1e3 * float(np.median(sym_times)),
+        "max_solve_rel_error": solve_accuracy(robot, u[:accuracy_steps], solver=solver),
     }
 
 
-def solve_accuracy(robot: Robot, u: np.ndarray) -> float:
+def solve_accuracy(robot: Robot, u: np.ndarray, solver: str = "reuse") -> float:
     """Largest ‖Δv − Δv_direct‖ / ‖Δv_direct‖ over the steps of a replay of u.
 
-    Runs the reuse solver and, on the same matrices and right-hand sides, a fresh
-    factorisation of every step.
+    Runs the FEM with the given solver mode and, on the same matrices and right-hand sides,
+    an independent direct solve (SuperLU) of every step.
     """
-    model = FEM(robot)
-    solver = model._solver
+    model = FEM(robot, solver=solver)
+    step_solver = model._solver
     worst = 0.0
-    inner = solver.solve
+    inner = step_solver.solve
 
     def checked(data: np.ndarray, b: np.ndarray) -> np.ndarray:
         nonlocal worst
         x = inner(data, b)
-        csc = sp.csc_matrix((data, solver.indices, solver.indptr), shape=(solver.n,) * 2)
-        xd = factorize(csc).solve(b)
+        csc = sp.csc_matrix((data, step_solver.indices, step_solver.indptr),
+                            shape=(step_solver.n,) * 2)
+        xd = splu(csc).solve(b)
         worst = max(worst, float(np.linalg.norm(x - xd) / np.linalg.norm(xd)))
         return x
 
-    solver.solve = checked
+    step_solver.solve = checked
     model.simulate(u, nodes=[robot.end_effector])
     return worst
 

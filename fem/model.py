@@ -12,7 +12,7 @@ import scipy.sparse as sp
 from softrom.fem.errors import SimulationDiverged
 from softrom.fem.kernels import corotational, lame, local_rest, rest_frames, shape_gradients
 from softrom.fem.robot import Robot
-from softrom.fem.solver import StepSolver, factorize
+from softrom.fem.solver import MODES, StepSolver
 
 
 class _Diverged(Exception):
@@ -77,10 +77,10 @@ class FEM:
     robot
         The robot (see :func:`softrom.fem.load_robot`).
     solver
-        ``"reuse"`` (default): a sparse LU factorisation of an earlier step matrix used as the
+        ``"reuse"`` (default): the Cholesky factor of an earlier step matrix used as the
         preconditioner of conjugate gradients, refactorised when convergence slows; every
-        solve is checked to be within ``solve_tolerance`` of the direct solution.
-        ``"direct"``: a fresh LU factorisation of every step matrix.
+        solve is within ``solve_tolerance`` of the direct solution. ``"direct"``: a fresh
+        factorisation of every step matrix.
     solve_tolerance
         Relative accuracy of every step solve, ‖Δv − Δv_direct‖ / ‖Δv_direct‖ (reuse solver).
     divergence_mm
@@ -101,8 +101,8 @@ class FEM:
 
     def __init__(self, robot: Robot, *, solver: str = "reuse", solve_tolerance: float = 1e-9,
                  divergence_mm: float | None = None) -> None:
-        if solver not in ("reuse", "direct"):
-            raise ValueError(f"solver must be 'reuse' or 'direct', got {solver!r}")
+        if solver not in MODES:
+            raise ValueError(f"solver must be one of {', '.join(MODES)}; got {solver!r}")
         self.robot = robot
         self._options = {"solver": solver, "solve_tolerance": solve_tolerance,
                          "divergence_mm": divergence_mm}
@@ -230,7 +230,7 @@ class FEM:
             raise _Diverged("non-finite force (position, velocity or tension not finite)")
         try:
             dv = self._solver.solve(adata, b)
-        except RuntimeError as exc:       # SuperLU: singular matrix; PCG: no convergence
+        except RuntimeError as exc:       # not positive definite; PCG: no convergence
             raise _Diverged(f"step matrix cannot be solved: {exc}") from exc
         t3 = time.perf_counter()
         tm = self.timings
@@ -438,9 +438,7 @@ class FEM:
         for _ in range(max_iter):
             if rn <= tol * scale:
                 return q
-            K = sp.csr_matrix((self._kdata, self._indices, self._indptr),
-                              shape=(self.n_dof, self.n_dof)).tocsc()
-            lu = factorize(K)
+            lu = self._solver.factorize(self._kdata)
             dq = lu.solve(r)
             dq_norm = float(np.linalg.norm(dq))
             dq_max = float(np.abs(dq).max())

@@ -593,7 +593,7 @@ STAGES: list[Stage] = [
     Stage("sample", _run_sample, params=("sample", "robot"), version="1",
           summary=_summary_sample, description="seeded LHS input designs and segments"),
     Stage("simulate", _run_simulate, inputs=("sample",), params=("simulate", "robot"),
-          version="3", summary=_summary_simulate,
+          version="4", summary=_summary_simulate,
           description="FEM snapshots of the input runs (Zarr)"),
     Stage("pod", _run_pod, inputs=("simulate",), params=("pod", "robot"), version="1",
           summary=_summary_pod, description="POD basis and output matrices"),

@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 from femtest_helpers import beam_mesh, beam_table
+from scipy.sparse.linalg import splu
 from softrom.fem import FEM, load_robot
 from softrom.fem.bench import solve_accuracy, synthetic_inputs
-from softrom.fem.solver import StepSolver, factorize
+from softrom.fem.solver import StepSolver
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +61,7 @@ def test_solver_falls_back_when_pcg_cannot_converge():
     far.sort_indices()
     assert np.array_equal(far.indices, A.indices)       # same pattern, very different values
     x = solver.solve(far.data.copy(), b)
-    exact = factorize(far.tocsc()).solve(b)
+    exact = splu(far.tocsc()).solve(b)
     assert np.linalg.norm(x - exact) <= 1e-12 * np.linalg.norm(exact)
     assert solver.stats["fallbacks"] == 1 and solver.stats["factorizations"] == 2
     with pytest.raises(ValueError, match="tolerance"):
