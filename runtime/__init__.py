@@ -25,6 +25,7 @@ from softrom.runtime.koopman import KoopmanModel
 from softrom.runtime.loader import LoadError, load, load_koopman, load_linear
 from softrom.runtime.model import DiscreteModel, ModelError, ReducedModel, dlqr, zoh
 from softrom.runtime.plant import FEMPlant, ModelPlant
+from softrom.runtime.riccati import RiccatiError, lqr_gain
 from softrom.runtime.scp import SCP, TrackingQP
 from softrom.runtime.settings import ControlSettings, SettingsError
 from softrom.runtime.tasks import Reference, TaskError, make_task
@@ -32,8 +33,8 @@ from softrom.runtime.tasks import Reference, TaskError, make_task
 __all__ = [
     "EKF", "SCP", "ControlSettings", "DiscreteModel", "FEMPlant", "KoopmanController",
     "KoopmanModel", "LoadError", "Luenberger", "MPCController", "ModelError", "ModelPlant",
-    "ReducedModel", "Reference", "Run", "SettingsError", "TaskError", "TrackingQP", "dlqr",
-    "load", "load_koopman", "load_linear", "load_run", "make_task", "observer_gain",
-    "rompc_controller", "run_closed_loop", "save_run", "summarize", "tpwl_controller",
-    "tracking_error", "zoh",
+    "ReducedModel", "Reference", "RiccatiError", "Run", "SettingsError", "TaskError",
+    "TrackingQP", "dlqr", "load", "load_koopman", "load_linear", "load_run", "lqr_gain",
+    "make_task", "observer_gain", "rompc_controller", "run_closed_loop", "save_run",
+    "summarize", "tpwl_controller", "tracking_error", "zoh",
 ]

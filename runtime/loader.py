@@ -182,8 +182,11 @@ def load_koopman(store: Store | str | os.PathLike[str], ref_or_key: str) -> Koop
                                                 "scale_half_range", "position_index")}
         dt = float(f.attrs["dt"]) if "dt" in f.attrs else 0.05
         scaled = bool(f.attrs.get("input_scaled", False))
+        # the held-out fit errors the stage stored next to the model (mm, sample counts)
+        errors = {k: float(v) for k, v in f.attrs.items()
+                  if k.endswith(("_mm", "_s")) or k in ("n_train", "n_test")}
     try:
-        return KoopmanModel(**arrays, dt=dt, input_scaled=scaled,
+        return KoopmanModel(**arrays, dt=dt, input_scaled=scaled, errors=errors,
                             metadata={"koopman": art.key, "ref": ref_or_key})
     except ValueError as exc:
         raise LoadError(f"koopman/{art.key[:12]}: {exc}") from None

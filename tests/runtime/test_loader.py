@@ -62,3 +62,24 @@ def test_model_of_another_robot_is_refused(store):
     with pytest.raises(ModelMismatch, match=r"built for robot robot-a.*plant is robot robot-b"):
         build_controller("tpwl", s, "toy", ControlSettings(), make_task("figure8"),
                          plant_digest="robot-b")
+
+
+def test_koopman_round_trip_keeps_the_fit_errors(tmp_path, publish_artifact):
+    from softrom.runtime.loader import load_koopman
+
+    s = Store(tmp_path / "store")
+    p, m = 11, 4
+    exps = np.zeros((p, 10), dtype=np.int64)
+    for i in range(1, 11):
+        exps[i, i - 1] = 1
+    arrays = {"A": 0.5 * np.eye(p), "B": np.full((p, m), 1e-6), "exponents": exps,
+              "scale_center": np.zeros(10), "scale_half_range": np.ones(10),
+              "position_index": np.arange(1, 4)}
+    attrs = {"dt": 0.05, "one_step_rms_mm": 0.12, "open_loop_max_mm": 3.4,
+             "open_loop_horizon_s": 1.0, "n_train": 800, "n_test": 200}
+    key = publish_artifact(s, "koopman", arrays, attrs, {})
+    model = load_koopman(s, key)
+    np.testing.assert_array_equal(model.A, arrays["A"])
+    assert model.dt == 0.05
+    assert model.errors == {"one_step_rms_mm": 0.12, "open_loop_max_mm": 3.4,
+                            "open_loop_horizon_s": 1.0, "n_train": 800.0, "n_test": 200.0}
