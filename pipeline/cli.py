@@ -24,7 +24,13 @@ from typing import Any
 
 import click
 from softrom.pipeline import __version__
-from softrom.pipeline.options import EXIT_FAILURE, EXIT_USAGE, Options, common_options
+from softrom.pipeline.options import (
+    EXIT_FAILURE,
+    EXIT_USAGE,
+    Options,
+    bench_provenance,
+    common_options,
+)
 
 __all__ = ["main", "handle_errors", "human_size"]
 
@@ -307,7 +313,7 @@ def bench_store_cmd(megabytes: float, repeat: int, as_json: bool) -> None:
     """Store overhead (hash, fsync, manifest, rename; verify on open) vs plain h5py/zarr."""
     from softrom.pipeline.bench import bench_store
 
-    result = bench_store(megabytes, repeat)
+    result = {**bench_provenance(), **bench_store(megabytes, repeat)}
     if as_json:
         click.echo(json.dumps(result, indent=2))
         return

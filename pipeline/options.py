@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import functools
+import os
+import platform
+import shlex
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -63,3 +66,35 @@ def common_options(func: Callable[..., Any]) -> Callable[..., Any]:
         return func(*args, opts=opts, **kwargs)
 
     return wrapper
+
+
+def _command_line() -> str:
+    """The running command as a shell line: the command path plus every option the user
+    set (defaults omitted, so it re-runs the same measurement)."""
+    ctx = click.get_current_context(silent=True)
+    if ctx is None:
+        return shlex.join(["softrom", *sys.argv[1:]])
+    names, c = [], ctx
+    while c.parent is not None:          # the root's name depends on how it was started
+        names.append(c.info_name)
+        c = c.parent
+    words = ["softrom", *reversed(names)]
+    for param in ctx.command.params:
+        source = ctx.get_parameter_source(param.name)
+        if source in (None, click.core.ParameterSource.DEFAULT) or not param.opts:
+            continue
+        value = ctx.params.get(param.name)
+        if getattr(param, "is_flag", False):
+            if value:
+                words.append(param.opts[-1])
+            continue
+        words += [param.opts[-1], str(value)]
+    return shlex.join(words)
+
+
+def bench_provenance() -> dict[str, Any]:
+    """What every ``softrom bench`` report starts with: the command that produced it and the
+    machine it ran on (a figure means nothing without both)."""
+    return {"command": _command_line(),
+            "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or
+                        platform.machine(), "python": platform.python_version()}}

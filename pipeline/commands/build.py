@@ -28,7 +28,7 @@ from typing import Any
 
 import click
 import numpy as np
-from softrom.pipeline.options import EXIT_USAGE, Options, common_options
+from softrom.pipeline.options import EXIT_USAGE, Options, bench_provenance, common_options
 
 #: The issue's targets (seconds).
 TARGETS = {"build_s": 15 * 60.0, "tpwl_s": 60.0, "rebuild_s": 2.0}
@@ -178,7 +178,7 @@ def bench_pipeline_cmd(opts: Options, baseline_steps: int) -> None:
         click.echo(f"error: {exc.message}", err=True)
         raise SystemExit(EXIT_USAGE) from None
     if opts.json:
-        click.echo(json.dumps(report, indent=2))
+        click.echo(json.dumps({**bench_provenance(), **report}, indent=2))
         return
     click.echo(f"{report['config']}: {report['nodes']} nodes, --jobs {report['jobs']}, "
                f"{report['fem_steps']} FEM steps")

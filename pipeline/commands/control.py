@@ -18,7 +18,13 @@ from typing import Any
 
 import click
 import numpy as np
-from softrom.pipeline.options import EXIT_FAILURE, EXIT_USAGE, Options, common_options
+from softrom.pipeline.options import (
+    EXIT_FAILURE,
+    EXIT_USAGE,
+    Options,
+    bench_provenance,
+    common_options,
+)
 
 _KINDS = ("tpwl", "rompc", "koopman")
 
@@ -409,7 +415,7 @@ def bench_control_cmd(opts: Options, configs: str | None, task: str | None,
             click.echo("  targets: " + ", ".join(f"{k} {'ok' if v else 'MISSED'}"
                                                  for k, v in checks.items()))
     if opts.json:
-        click.echo(json.dumps(report, indent=2))
+        click.echo(json.dumps({**bench_provenance(), **report}, indent=2))
     else:
         click.echo(f"baseline: one fixed 30-variable OSQP solve takes {baseline:.3f} ms here")
     if failed:

@@ -27,7 +27,13 @@ from typing import Any
 
 import click
 import numpy as np
-from softrom.pipeline.options import EXIT_FAILURE, EXIT_USAGE, Options, common_options
+from softrom.pipeline.options import (
+    EXIT_FAILURE,
+    EXIT_USAGE,
+    Options,
+    bench_provenance,
+    common_options,
+)
 
 
 def _fail(message: str, code: int) -> None:
@@ -186,7 +192,7 @@ def bench_fem_cmd(opts: Options, steps: int, memory_steps: int) -> None:
         robot, config = _robot(opts), opts.config
     u = synthetic_inputs(robot, steps)
     report = bench_fem(robot, u)
-    report = {"config": config, **report}
+    report = {**bench_provenance(), "config": config, **report}
     if memory_steps:
         report["memory"] = measure_memory(robot, memory_steps)
     if opts.json:

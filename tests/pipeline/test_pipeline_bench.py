@@ -21,4 +21,8 @@ def test_bench_store_measures_the_requested_size(tmp_path):
 def test_bench_store_cli_json(toy_env):
     out = softrom("bench", "store", "--mb", "0.25", "--repeat", "1", "--json", env=toy_env)
     assert out.returncode == 0, out.stderr
-    assert json.loads(out.stdout)["bytes"] == 2**18
+    report = json.loads(out.stdout)
+    assert report["bytes"] == 2**18
+    # the report names the command that re-runs it (options the user set, defaults left out)
+    assert report["command"] == "softrom bench store --mb 0.25 --repeat 1 --json"
+    assert report["machine"]["cpus"] >= 1
