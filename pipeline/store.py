@@ -38,10 +38,11 @@ files) or ``writer.write_zarr(...)`` / ``writer.create_zarr_array(...)``; then
 
 Concurrency
 -----------
-``Store.shared_lock()`` is held by runs and reruns, ``Store.exclusive_lock()``
-by ``gc``; ``Store.key_lock(stage, key)`` serialises the computation of one artifact, so two
-concurrent runs compute it once and the second finds it cached. Locks are ``flock`` locks,
-released by the kernel when a process dies.
+``Store.shared_lock()`` is held by runs and reruns and ``Store.reading()`` by readers
+outside a run (the runtime's loader), ``Store.exclusive_lock()`` by ``gc``;
+``Store.key_lock(stage, key)`` serialises the computation of one artifact, so two concurrent
+runs compute it once and the second finds it cached. Locks are ``flock`` locks, released by
+the kernel when a process dies.
 
 Maintenance
 -----------
@@ -869,6 +870,16 @@ class Store:
     def shared_lock(self, on_wait: Callable[[str], None] | None = None) -> _Lock:
         """Lock held while running or reading; excludes only :meth:`exclusive_lock`."""
         return _Lock(self.root / ".lock", fcntl.LOCK_SH, on_wait, "the store lock")
+
+    def reading(self) -> contextlib.AbstractContextManager[Any]:
+        """The shared lock for a reader outside a run, so that ``gc`` waits for it.
+
+        A store that does not exist, or that this process cannot write to, cannot be
+        collected by it either: there this takes no lock (and creates nothing).
+        """
+        if not self.root.is_dir() or not os.access(self.root, os.W_OK):
+            return contextlib.nullcontext()
+        return self.shared_lock()
 
     def exclusive_lock(self, on_wait: Callable[[str], None] | None = None) -> _Lock:
         """Lock held by ``gc``: no run or reader is active meanwhile."""

@@ -12,7 +12,9 @@ corrupt or inconsistent artifact raises :class:`LoadError` naming it.
 
 from __future__ import annotations
 
+import functools
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +32,17 @@ class LoadError(RuntimeError):
 
 def _store(store: Store | str | os.PathLike[str]) -> Store:
     return store if isinstance(store, Store) else Store(Path(store))
+
+
+def _reading(load_fn: Callable[..., Any]) -> Callable[..., Any]:
+    """Run a loader under the store's reader lock: ``softrom gc`` cannot remove what is
+    being read (every loader reads its arrays into memory before it returns)."""
+    @functools.wraps(load_fn)
+    def locked(store: Store | str | os.PathLike[str], *args: Any, **kwargs: Any) -> Any:
+        store = _store(store)
+        with store.reading():
+            return load_fn(store, *args, **kwargs)
+    return locked
 
 
 def _open(store: Store, keys: dict[str, str], stage: str, ref: str) -> Artifact:
@@ -83,6 +96,7 @@ def _build(art_names: str, **kwargs: Any) -> ReducedModel:
         raise LoadError(f"{art_names}: inconsistent arrays: {exc}") from None
 
 
+@_reading
 def load(store: Store | str | os.PathLike[str], ref_or_key: str) -> ReducedModel:
     """Load the TPWL model (points, rates, gain schedule, output maps) of a ref or key.
 
@@ -136,6 +150,7 @@ def _pod_meta(art: Artifact) -> dict[str, Any]:
     return meta
 
 
+@_reading
 def load_linear(store: Store | str | os.PathLike[str], ref_or_key: str
                 ) -> tuple[ReducedModel, np.ndarray]:
     """Load the one-point linear ROM of the ROMPC baseline and its observer gain.
@@ -172,6 +187,7 @@ def load_linear(store: Store | str | os.PathLike[str], ref_or_key: str
     return model, L
 
 
+@_reading
 def load_koopman(store: Store | str | os.PathLike[str], ref_or_key: str) -> KoopmanModel:
     """Load the Koopman baseline's lifted model (``koopman`` artifact)."""
     store = _store(store)
@@ -192,6 +208,7 @@ def load_koopman(store: Store | str | os.PathLike[str], ref_or_key: str) -> Koop
         raise LoadError(f"koopman/{art.key[:12]}: {exc}") from None
 
 
+@_reading
 def load_basis_metadata(store: Store | str | os.PathLike[str], ref_or_key: str
                         ) -> dict[str, Any]:
     """The ``pod`` artifact's attributes (``robot_digest``, ``end_effector``,

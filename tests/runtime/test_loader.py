@@ -83,3 +83,33 @@ def test_koopman_round_trip_keeps_the_fit_errors(tmp_path, publish_artifact):
     assert model.dt == 0.05
     assert model.errors == {"one_step_rms_mm": 0.12, "open_loop_max_mm": 3.4,
                             "open_loop_horizon_s": 1.0, "n_train": 800.0, "n_test": 200.0}
+
+
+def test_gc_waits_for_a_reader(store):
+    """The loader holds the store's reader lock: gc cannot remove what is being read."""
+    import threading
+
+    s, _ = store
+    waited, done = [], threading.Event()
+
+    def collect():
+        s.gc(on_wait=waited.append)
+        done.set()
+
+    with s.reading():
+        worker = threading.Thread(target=collect)
+        worker.start()
+        for _ in range(200):
+            if waited:
+                break
+            time.sleep(0.01)
+        assert waited and "exclusive store lock" in waited[0]
+        assert not done.is_set()                      # gc is blocked while we read
+    worker.join(10)
+    assert done.is_set()
+
+
+def test_loading_from_a_missing_store_creates_nothing(tmp_path):
+    with pytest.raises(LoadError):
+        load(tmp_path / "no-store", "toy")
+    assert not (tmp_path / "no-store").exists()
