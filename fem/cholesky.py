@@ -120,10 +120,6 @@ def _ordering(indptr: np.ndarray, indices: np.ndarray, n: int) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------- numeric kernels
-#: Multiply-adds above which a supernode update goes to BLAS (below, a loop is cheaper).
-BLAS_MIN = 100000000
-
-
 @nb.njit(cache=True, inline="always")
 def _u(i: int) -> int:
     # An unsigned index spares numba's negative-index wraparound test on every access,
