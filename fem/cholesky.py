@@ -22,6 +22,7 @@ import numba as nb
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
+from softrom.fem.kernels import uidx as _u
 
 __all__ = ["SymbolicCholesky", "CholeskyFactor", "NotPositiveDefinite"]
 
@@ -121,13 +122,6 @@ def _ordering(indptr: np.ndarray, indices: np.ndarray, n: int) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------- numeric kernels
-@nb.njit(cache=True, inline="always")
-def _u(i: int) -> int:
-    # An unsigned index spares numba's negative-index wraparound test on every access,
-    # which costs a third of the time of these memory-bound loops.
-    return np.uint64(i)
-
-
 @nb.njit(cache=True)
 def _assemble(data: np.ndarray, amap: np.ndarray, values: np.ndarray) -> None:
     values[:] = 0.0

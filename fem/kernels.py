@@ -13,18 +13,26 @@ import numpy as np
 
 
 @nb.njit(cache=True, inline="always")
+def uidx(i: int) -> int:
+    """``i`` as an unsigned index: spares numba's negative-index wraparound test on each
+    access through an index loaded from an array (a third of the time of the solver's
+    memory-bound loops)."""
+    return np.uint64(i)
+
+
+@nb.njit(cache=True, inline="always")
 def _frame(x: np.ndarray, a: int, b: int, c: int, r: np.ndarray) -> None:
     """Gram–Schmidt frame of nodes a, b, c into r (columns e_x, e_y, e_z)."""
-    ex0 = x[b, 0] - x[a, 0]
-    ex1 = x[b, 1] - x[a, 1]
-    ex2 = x[b, 2] - x[a, 2]
+    ex0 = x[uidx(b), 0] - x[uidx(a), 0]
+    ex1 = x[uidx(b), 1] - x[uidx(a), 1]
+    ex2 = x[uidx(b), 2] - x[uidx(a), 2]
     n = np.sqrt(ex0 * ex0 + ex1 * ex1 + ex2 * ex2)
     ex0 /= n
     ex1 /= n
     ex2 /= n
-    c0 = x[c, 0] - x[a, 0]
-    c1 = x[c, 1] - x[a, 1]
-    c2 = x[c, 2] - x[a, 2]
+    c0 = x[uidx(c), 0] - x[uidx(a), 0]
+    c1 = x[uidx(c), 1] - x[uidx(a), 1]
+    c2 = x[uidx(c), 2] - x[uidx(a), 2]
     ez0 = ex1 * c2 - ex2 * c1
     ez1 = ex2 * c0 - ex0 * c2
     ez2 = ex0 * c1 - ex1 * c0
@@ -120,7 +128,7 @@ def corotational(x: np.ndarray, tets: np.ndarray, grads: np.ndarray, volume: np.
             nodes[j] = tets[e, j]
         _frame(x, nodes[0], nodes[1], nodes[2], r)
         for j in range(4):
-            n = nodes[j]
+            n = uidx(nodes[j])
             for i in range(3):
                 u[j, i] = (r[0, i] * x[n, 0] + r[1, i] * x[n, 1] + r[2, i] * x[n, 2]
                            - p_local[e, j, i])
@@ -147,12 +155,12 @@ def corotational(x: np.ndarray, tets: np.ndarray, grads: np.ndarray, volume: np.
             s2 = vol * (tr * g2 + 2 * mu * (eps[2, 0] * g0 + eps[2, 1] * g1 + eps[2, 2] * g2))
             n = nodes[j]
             for i in range(3):
-                f[3 * n + i] -= r[i, 0] * s0 + r[i, 1] * s1 + r[i, 2] * s2
+                f[uidx(3 * n + i)] -= r[i, 0] * s0 + r[i, 1] * s1 + r[i, 2] * s2
                 gh[j, i] = r[i, 0] * g0 + r[i, 1] * g1 + r[i, 2] * g2
         if not with_tangent:
             continue
         for ja in range(4):
-            stride = row_len[nodes[ja]]
+            stride = row_len[uidx(nodes[ja])]
             for lb in range(4):
                 diag = mu * vol * (grads[e, ja, 0] * grads[e, lb, 0]
                                    + grads[e, ja, 1] * grads[e, lb, 1]
@@ -162,8 +170,8 @@ def corotational(x: np.ndarray, tets: np.ndarray, grads: np.ndarray, volume: np.
                     la = lam * vol * gh[ja, i]
                     ma = mu * vol * gh[lb, i]
                     for k in range(3):
-                        kdata[p + k] += la * gh[lb, k] + ma * gh[ja, k]
-                    kdata[p + i] += diag
+                        kdata[uidx(p + k)] += la * gh[lb, k] + ma * gh[ja, k]
+                    kdata[uidx(p + i)] += diag
                     p += stride
 
 
