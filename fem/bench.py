@@ -54,7 +54,7 @@ def _rss_mb() -> float:
         return 0.0
 
 
-def bench_fem(robot: Robot, u: np.ndarray, *, solver: str = "reuse", splu_repeats: int = 7,
+def bench_fem(robot: Robot, u: np.ndarray, *, splu_repeats: int = 7,
               accuracy_steps: int = 300,
               progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Time the step on a replay of ``u`` against a plain ``splu`` of the same step matrix.
@@ -69,8 +69,6 @@ def bench_fem(robot: Robot, u: np.ndarray, *, solver: str = "reuse", splu_repeat
         The robot.
     u : ndarray, shape (T, m)
         Tensions, mN.
-    solver
-        The FEM's solver mode (:data:`softrom.fem.solver.MODES`).
     splu_repeats
         Number of baseline factorisations (one per round).
     accuracy_steps
@@ -88,11 +86,11 @@ def bench_fem(robot: Robot, u: np.ndarray, *, solver: str = "reuse", splu_repeat
         ``factorizations``, ``pcg_iterations_per_step``, ``cholesky_factor_ms_median``
         (the factorisation the solver itself uses), ``max_solve_rel_error``.
     """
-    model = FEM(robot, solver=solver)
+    model = FEM(robot)
     T = len(u)
     q, v = model.X0.copy(), np.zeros(model.n_dof)
     model.step(q, v, u[0])                      # compile / load the kernels
-    model = FEM(robot, solver=solver)
+    model = FEM(robot)
     step_times = np.empty(T)
     splu_times: list[float] = []
     sym_times: list[float] = []
@@ -135,17 +133,17 @@ def bench_fem(robot: Robot, u: np.ndarray, *, solver: str = "reuse", splu_repeat
         "factorizations": stats["factorizations"],
         "pcg_iterations_per_step": stats["iterations"] / T,
         "cholesky_factor_ms_median": 1e3 * float(np.median(sym_times)),
-        "max_solve_rel_error": solve_accuracy(robot, u[:accuracy_steps], solver=solver),
+        "max_solve_rel_error": solve_accuracy(robot, u[:accuracy_steps]),
     }
 
 
-def solve_accuracy(robot: Robot, u: np.ndarray, solver: str = "reuse") -> float:
+def solve_accuracy(robot: Robot, u: np.ndarray) -> float:
     """Largest ‖Δv − Δv_direct‖ / ‖Δv_direct‖ over the steps of a replay of u.
 
-    Runs the FEM with the given solver mode and, on the same matrices and right-hand sides,
-    an independent direct solve (SuperLU) of every step.
+    Runs the FEM's reuse solver and, on the same matrices and right-hand sides, an
+    independent direct solve (SuperLU) of every step.
     """
-    model = FEM(robot, solver=solver)
+    model = FEM(robot)
     step_solver = model._solver
     worst = 0.0
     inner = step_solver.solve

@@ -349,10 +349,12 @@ class SymbolicCholesky:
         perm = _ordering(indptr, indices, n)
         # postorder the elimination tree so that supernodes are runs of consecutive columns
         pp, pi = _permuted(indptr, indices, perm)
-        post = _postorder(_etree(pp, pi, n))
-        perm = np.argsort(post)[perm]
-        pp, pi = _permuted(indptr, indices, perm)
         parent = _etree(pp, pi, n)
+        post = _postorder(parent)
+        renumber = np.argsort(post)          # position in the postorder of each column
+        perm = renumber[perm]
+        parent = np.where(parent[post] >= 0, renumber[parent[post]], -1)
+        pp, pi = _permuted(indptr, indices, perm)
         colptr, rowind = _column_structure(pp, pi, parent, n)
         counts = np.diff(colptr)
         # fundamental supernodes: column j+1 continues j's when L_{j+1,j} ≠ 0 and

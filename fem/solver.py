@@ -13,7 +13,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import scipy.sparse as sp
 from softrom.fem.cholesky import CholeskyFactor, SymbolicCholesky
 
 __all__ = ["StepSolver", "MODES"]
@@ -85,10 +84,6 @@ class StepSolver:
         self._since_solves = 0
         self.stats = {"solves": 0, "factorizations": 0, "iterations": 0, "fallbacks": 0,
                       "factor_s": 0.0, "pcg_s": 0.0}
-
-    def matrix(self, data: np.ndarray) -> sp.csr_matrix:
-        """The CSR matrix with this pattern and the given data (no copy)."""
-        return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
 
     def factorize(self, data: np.ndarray) -> CholeskyFactor:
         """The Cholesky factor of the matrix with CSR ``data`` (not kept by the solver)."""

@@ -114,7 +114,6 @@ def load(store: Store | str | os.PathLike[str], ref_or_key: str) -> ReducedModel
     ------
     LoadError
     """
-    store = _store(store)
     keys = _resolve(store, ref_or_key)
     pod, pod_art = _pod(store, keys, ref_or_key)
     tp = _open(store, keys, "tpwl", ref_or_key)
@@ -161,7 +160,6 @@ def load_linear(store: Store | str | os.PathLike[str], ref_or_key: str
         One point; rates from the ``linear`` artifact's ``dt_*`` groups; the single LQR gain.
     observer_gain : ndarray, shape (2r, 6k)
     """
-    store = _store(store)
     keys = _resolve(store, ref_or_key)
     pod, pod_art = _pod(store, keys, ref_or_key)
     ln = _open(store, keys, "linear", ref_or_key)
@@ -190,7 +188,6 @@ def load_linear(store: Store | str | os.PathLike[str], ref_or_key: str
 @_reading
 def load_koopman(store: Store | str | os.PathLike[str], ref_or_key: str) -> KoopmanModel:
     """Load the Koopman baseline's lifted model (``koopman`` artifact)."""
-    store = _store(store)
     keys = _resolve(store, ref_or_key)
     art = _open(store, keys, "koopman", ref_or_key)
     with art.h5() as f:
@@ -213,7 +210,6 @@ def load_basis_metadata(store: Store | str | os.PathLike[str], ref_or_key: str
                         ) -> dict[str, Any]:
     """The ``pod`` artifact's attributes (``robot_digest``, ``end_effector``,
     ``measured_nodes``, ``snapshot``, ``rank``...) of a ref, and its key as ``pod``."""
-    store = _store(store)
     keys = _resolve(store, ref_or_key)
     art = _open(store, keys, "pod", ref_or_key)
     return {**_pod_meta(art), "pod": art.key}
