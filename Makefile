@@ -7,18 +7,36 @@ CONFIG ?= diamond
 STORE  ?= artifacts
 JOBS   ?= 2
 
-.PHONY: install test demo bench paper lint clean
+.PHONY: install test demo bench paper lint lock docs clean
 
-$(STAMP): pyproject.toml
+# Installs the exact versions of constraints.txt, so every install (and CI) gets the same
+# packages; `make lock` refreshes them.
+$(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e ".[test]"
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[test]"
 	touch $(STAMP)
 
 install: $(STAMP)
 
 test: $(STAMP)
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
+
+# Newest releases allowed by pyproject.toml, resolved in a scratch venv, written as pins.
+lock:
+	rm -rf .lock-venv
+	$(PYTHON) -m venv .lock-venv
+	.lock-venv/bin/python -m pip install --quiet --upgrade pip
+	.lock-venv/bin/python -m pip install --quiet ".[test]"
+	{ echo "# Exact versions of every dependency, used by 'make install' and CI (pip -c)."; \
+	  echo "# Refresh with 'make lock' (a fresh venv, newest releases allowed by pyproject.toml)."; \
+	  .lock-venv/bin/python -m pip freeze --exclude-editable | grep -iv '^softrom'; } > constraints.txt
+	rm -rf .lock-venv
+
+# The config reference is generated from the declarations in the code.
+docs: $(STAMP)
+	$(BIN)/softrom config --reference > docs/config.md
 
 demo: $(STAMP)
 	$(BIN)/softrom run --config $(CONFIG) --store $(STORE) --jobs $(JOBS)
@@ -38,5 +56,5 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache reports *.egg-info
+	rm -rf $(VENV) .lock-venv .pytest_cache .ruff_cache reports *.egg-info
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +

@@ -1,14 +1,20 @@
 """softrom.fem — the full-order corotational FEM of cable-driven soft robots.
 
 Build a robot from a ``[robot]`` table with :func:`load_robot`, then simulate it with
-:class:`FEM`. The model reproduces SOFA's scene of the paper (see ``docs/design.md``).
+:class:`FEM`. The model reproduces SOFA's scene of the paper (see ``docs/fem.md``).
 """
 
-from softrom.fem.errors import MeshError, RobotConfigError, SimulationDiverged
+from softrom.fem.errors import (
+    EquilibriumNotReached,
+    MeshError,
+    RobotConfigError,
+    SimulationDiverged,
+)
 from softrom.fem.model import FEM, Linearization
 from softrom.fem.robot import CABLE_DEFAULTS, ROBOT_DEFAULTS, Cable, Robot, load_robot
 
 __all__ = [
-    "CABLE_DEFAULTS", "FEM", "ROBOT_DEFAULTS", "Cable", "Linearization", "MeshError", "Robot",
-    "RobotConfigError", "SimulationDiverged", "load_robot",
+    "CABLE_DEFAULTS", "EquilibriumNotReached", "FEM", "ROBOT_DEFAULTS", "Cable",
+    "Linearization", "MeshError", "Robot", "RobotConfigError", "SimulationDiverged",
+    "load_robot",
 ]

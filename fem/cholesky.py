@@ -6,9 +6,9 @@ structure of L and its partition into supernodes (runs of columns with the same 
 below the diagonal) — is computed once. Each factorisation is then a purely numerical
 left-looking sweep over the supernodes, and each solve two sweeps over dense blocks.
 Compared with SuperLU (a general LU that repeats its symbolic work on every call and
-stores both L and U) this does half the flops on half the memory: on the paper's Diamond
-a factorisation takes 8.6 ms against SuperLU's 25 ms with the same ordering, a solve
-0.44 ms against 0.96 ms.
+stores both L and U) this does half the flops on half the memory, and none of the
+symbolic work is repeated. docs/fem.md §9 describes its use; ``softrom bench fem`` measures
+it, and ``fem/README.md`` lists the measured times.
 
 Storage: supernode s owns columns ``c0 = first[s]`` … ``first[s+1] − 1`` (width w) and the
 sorted row list ``rows[rowptr[s]:rowptr[s+1]]`` (length m ≥ w, its first w entries are its
@@ -358,8 +358,9 @@ class SymbolicCholesky:
         colptr, rowind = _column_structure(pp, pi, parent, n)
         counts = np.diff(colptr)
         # fundamental supernodes: column j+1 continues j's when L_{j+1,j} ≠ 0 and
-        # struct(j) = {j+1} ∪ struct(j+1). (Relaxing them into wider blocks with explicit
-        # zeros, as CHOLMOD does, was measured slower here: the blocks are narrow anyway.)
+        # struct(j) = {j+1} ∪ struct(j+1). (Relaxed supernodes, wider blocks with explicit
+        # zeros as in CHOLMOD, are not used: on these meshes the extra zeros cost more than
+        # the wider blocks save.)
         joins = (parent[:-1] == np.arange(1, n)) & (counts[:-1] == counts[1:] + 1)
         first = np.r_[np.flatnonzero(np.r_[True, ~joins]), n].astype(np.int64)
         widths = np.diff(first)

@@ -59,3 +59,11 @@ class SimulationDiverged(RuntimeError):
         self.time = time
         self.reason = reason
         super().__init__(f"simulation diverged at step {step} (t = {time:.4f} s): {reason}")
+
+
+class EquilibriumNotReached(RuntimeError):
+    """Newton on the static equilibrium stopped without meeting its tolerance.
+
+    Raised only for a failed line search or too few iterations; a step matrix that is not
+    positive definite raises :class:`softrom.fem.cholesky.NotPositiveDefinite` instead.
+    """

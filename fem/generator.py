@@ -6,10 +6,11 @@ robot keys the table leaves out from :attr:`GeneratedMesh.defaults`.
 
 The Diamond
 -----------
-A parametric version of the cable-driven silicone "Diamond" robot of the paper
-(``../shared/data/meshes/diamond.vtu``, placed). Seen from above it is a plus sign of four
-arms of constant width; each arm is a plate whose section in its own radial-vertical plane
-(radial coordinate s from the vertical axis, height z) is this polygon::
+A parametric version of the cable-driven silicone "Diamond" robot of the paper (its mesh
+``diamond.vtu``, not part of this repository, placed as in its scene; docs/fem.md §2).
+Seen from above it is a plus sign of four arms of constant width; each arm is a plate
+whose section in its own radial-vertical plane (radial coordinate s from the vertical axis,
+height z) is this polygon::
 
     z ^
       |_______ hub
@@ -32,17 +33,17 @@ hub and hollow in between, as in the paper's robot.
 All lengths are mm, in the placed frame (z up). The defaults reproduce the paper's robot's
 proportions: base bottom at z = -37, end effector at (0, 0, 125), elbows at radius 97 and
 z = 45, cables pulled towards (±10, 0, 30) / (0, ±10, 30); volume ≈ 3.9e5 mm³ (paper:
-3.92e5 mm³). With the paper's material (E = 450 kPa, ν = 0.45, 0.5 kg) and the default
-resolution 8.5 (1,734 nodes) the end effector settles 5.8 mm below its rest position under
-gravity (paper's mesh: 10.4 mm) and one cable at 1,000 mN moves it 7.1–7.4 mm sideways, away
+3.92e5 mm³). With the paper's material (E = 450 kPa, ν = 0.45, 0.5 kg) and resolution 8.5
+(1,734 nodes) the end effector settles 5.8 mm below its rest position under gravity
+(paper's mesh: 10.4 mm) and one cable at 1,000 mN moves it 7.1–7.4 mm sideways, away
 from that cable's arm (paper's mesh, linear estimate: ~4.5 mm). The default resolution is
 9.1 (1,592 nodes): its step matrix factorises with much less fill than at 8.5, so a FEM step
-costs ~0.6x as much.
+is markedly cheaper.
 
 The mesh is deterministic: the same options give identical arrays, in this process or
 another one, for a given gmsh version (gmsh runs single-threaded with every option that
-affects the mesh set explicitly). Meshing takes well under a second at the default
-resolution.
+affects the mesh set explicitly). Meshing is cheap next to a simulation, which is why the
+mesh is made at run time instead of being stored.
 """
 
 from __future__ import annotations

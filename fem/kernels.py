@@ -1,4 +1,4 @@
-"""Compiled per-element kernels of the corotational tetrahedron (fem.md §2).
+"""Compiled per-element kernels of the corotational tetrahedron (docs/fem.md §4).
 
 The element loop runs in numba (``cache=True`` so worker processes load the compiled code
 from ``__pycache__`` instead of re-compiling). Element blocks are added straight into the
@@ -15,8 +15,8 @@ import numpy as np
 @nb.njit(cache=True, inline="always")
 def uidx(i: int) -> int:
     """``i`` as an unsigned index: spares numba's negative-index wraparound test on each
-    access through an index loaded from an array (a third of the time of the solver's
-    memory-bound loops)."""
+    access through an index loaded from an array, which is a large share of the work in
+    the memory-bound loops of the element kernel and the sparse solver."""
     return np.uint64(i)
 
 
@@ -81,14 +81,14 @@ def corotational(x: np.ndarray, tets: np.ndarray, grads: np.ndarray, volume: np.
                  p_local: np.ndarray, lam: float, mu: float, base: np.ndarray,
                  row_len: np.ndarray, f: np.ndarray, kdata: np.ndarray,
                  with_tangent: bool) -> None:
-    """Elastic forces and (optionally) the R K Rᵀ tangent at positions x (fem.md §2).
+    """Elastic forces and (optionally) the R K Rᵀ tangent at positions x (docs/fem.md §4).
 
     Everything is written in the element's frame: with R the current Gram–Schmidt frame and
     the local displacement u_b = Rᵀ x_b − R0ᵀ X0_b, K_e u is V σ(ε) g_a per node a (ε the
     symmetric part of Σ_b u_b g_bᵀ, σ = λ tr ε I + 2 μ ε, g the rest-frame shape-function
     gradients), and block (a, b) of R̂ K_e R̂ᵀ is V (λ ĝ_a ĝ_bᵀ + μ ĝ_b ĝ_aᵀ + μ (g_a · g_b) I)
     with ĝ = R g. Because C is isotropic this equals f = −Q̂ K0_e (Q̂ᵀ x − X0) and
-    Q̂ K0_e Q̂ᵀ of fem.md §2.3–2.4, but it reads 25 numbers per element instead of 144+,
+    Q̂ K0_e Q̂ᵀ (docs/fem.md §4), but it reads 25 numbers per element instead of 144+,
     which is what bounds this loop.
 
     Parameters

@@ -1,4 +1,4 @@
-"""Tetrahedral mesh input, validation and placement (fem.md §1).
+"""Tetrahedral mesh input, validation and placement (docs/fem.md §2).
 
 Points are read as float32 and then used as float64, as SOFA does. SOFA passes them from
 the loader to the simulation through their shortest decimal text ("-4.84459"), so the

@@ -1,4 +1,4 @@
-"""The full-order model: linearised backward Euler on the corotational FEM (fem.md §3–§7)."""
+"""The full-order model: linearised backward Euler on the corotational FEM (docs/fem.md §3–§11)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
-from softrom.fem.errors import SimulationDiverged
+from softrom.fem.errors import EquilibriumNotReached, SimulationDiverged
 from softrom.fem.kernels import corotational, lame, local_rest, rest_frames, shape_gradients
 from softrom.fem.robot import Robot
 from softrom.fem.solver import MODES, StepSolver
@@ -21,7 +21,7 @@ class _Diverged(Exception):
 
 @dataclass(frozen=True)
 class Linearization:
-    """First-order model M v̇ = f(q) − D v + H(q) u at a state q (fem.md §7).
+    """First-order model M v̇ = f(q) − D v + H(q) u at a state q (docs/fem.md §11).
 
     Attributes
     ----------
@@ -156,7 +156,8 @@ class FEM:
 
     # ------------------------------------------------------------------ pickling
     def __getstate__(self) -> dict[str, Any]:
-        # Rebuilding from the robot is ~0.1 s and avoids shipping factorisations to workers.
+        # Only the robot and the options travel (to worker processes): the model is rebuilt
+        # from them, so no factorisation is ever pickled (docs/fem.md §8).
         return {"robot": self.robot, "options": self._options}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
@@ -241,7 +242,7 @@ class FEM:
         return q + h * v_next, v_next
 
     def step(self, q: np.ndarray, v: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """One linearised backward-Euler step (fem.md §6).
+        """One linearised backward-Euler step (docs/fem.md §8).
 
         Parameters
         ----------
@@ -371,7 +372,7 @@ class FEM:
         return sp.identity(self.n_dof, format="csr") * self.mass
 
     def linearize(self, q: np.ndarray) -> Linearization:
-        """f, K, D, H and M at positions q (fem.md §7).
+        """f, K, D, H and M at positions q (docs/fem.md §11).
 
         Parameters
         ----------
@@ -416,8 +417,8 @@ class FEM:
 
         Raises
         ------
-        RuntimeError
-            No convergence within ``max_iter`` iterations.
+        EquilibriumNotReached
+            No convergence within ``max_iter`` iterations, or a failed line search.
         """
         u = np.zeros(self.n_inputs) if u is None else self._check_input(u, "static_equilibrium")
         q = self.X0.copy() if q0 is None else self._check_state(q0, "q0").copy()
@@ -460,11 +461,12 @@ class FEM:
                 if step < 1e-3 and dq_max <= 1e-7 * extent:
                     return q  # no contraction left: the residual is at its round-off floor
                 if step < 1e-6:
-                    raise RuntimeError("static equilibrium: line search failed (no step reduces "
-                                       f"the Newton correction, |dq| = {dq_norm:.3e} mm)")
+                    raise EquilibriumNotReached(
+                        "static equilibrium: line search failed (no step reduces the Newton "
+                        f"correction, |dq| = {dq_norm:.3e} mm)")
             q = q_try
             r, rn = residual(q, True)
         if rn <= tol * scale:
             return q
-        raise RuntimeError(f"static equilibrium: no convergence in {max_iter} Newton iterations "
-                           f"(|f| on free nodes = {rn:.3e} mN)")
+        raise EquilibriumNotReached(f"static equilibrium: no convergence in {max_iter} Newton "
+                                    f"iterations (|f| on free nodes = {rn:.3e} mN)")

@@ -111,6 +111,7 @@ class Robot:
         Base spring stiffness, mN/mm.
     end_effector : int
     measured_nodes : ndarray, shape (k,), int64
+        Nodes whose [v; q] the estimators measure, the end effector first.
     cables : tuple of Cable
     source : str
         Mesh file or generator the geometry came from.
@@ -411,6 +412,12 @@ def load_robot(table: Mapping[str, Any], base_dir: str | Path = ".",
                                f"got {measured_raw!r}")
     measured = np.array([_index(v, f"robot.measured_nodes[{i}]", n)
                          for i, v in enumerate(measured_raw)], dtype=np.int64)
+    # The estimators and the Koopman model read the end effector as the first measured node.
+    if measured.size == 0:
+        measured = np.array([ee], dtype=np.int64)
+    elif measured[0] != ee:
+        raise RobotConfigError("robot.measured_nodes", f"must start with the end effector "
+                               f"(robot.end_effector = {ee}), got {measured.tolist()}")
     name = t.get("name", default_name)
     if not isinstance(name, str) or not name:
         raise RobotConfigError("robot.name", f"must be a non-empty string, got {name!r}")

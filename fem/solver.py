@@ -1,4 +1,4 @@
-"""Linear solves of the step matrix A = (1 + hα) M + h(h + β) K_n (fem.md §6).
+"""Linear solves of the step matrix A = (1 + hα) M + h(h + β) K_n (docs/fem.md §8–§9).
 
 A is symmetric positive definite and keeps one sparsity pattern, so it is factorised by the
 supernodal Cholesky of :mod:`softrom.fem.cholesky` (symbolic analysis once). A also changes
@@ -21,9 +21,13 @@ __all__ = ["StepSolver", "MODES"]
 #: ``"direct"``: a fresh factorisation of every matrix.
 MODES = ("reuse", "direct")
 
-#: Factorisation time over its flop count relative to one application of the factor in PCG
-#: (two triangular solves and a product with A), measured on the paper's Diamond:
-#: an 8.8 ms factorisation ≈ 15 applications of 0.59 ms, flop ratio 34.9.
+#: Cost of a factorisation per multiply–add, relative to one application of the factor in
+#: PCG (two triangular solves and a product with A) per multiply–add: the factorisation
+#: works on dense supernode blocks and does more per unit of memory traffic. Calibrated once
+#: on the paper's Diamond (factorisation time over application time, divided by their
+#: multiply–add ratio). As a constant it keeps the refactorisation policy deterministic; it
+#: only decides when to refactorise, and every solve meets its tolerance whatever its value
+#: (docs/fem.md §9).
 FACTOR_EFFICIENCY = 0.43
 
 
@@ -52,9 +56,9 @@ class StepSolver:
     :data:`FACTOR_EFFICIENCY` · Σ_j c_j² / (2 nnz(L)) units, c_j the column counts of L.
     A solve right after a factorisation is the direct solve itself.
 
-    (Computing the next factor on a second core instead, adopted a fixed number of steps
-    later so that results stay deterministic, was measured: 10 % off the mean step on the
-    paper's Diamond for twice the CPU, so it was not kept.)
+    The next factor is not computed ahead on a second core: adopting it a fixed number of
+    steps later would keep results deterministic, but it saves little of the mean step for
+    twice the CPU. See docs/fem.md §9.
 
     Attributes
     ----------

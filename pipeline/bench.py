@@ -3,7 +3,7 @@
 Each measurement is paired with a baseline taken in the same run on the same data (the
 machine is shared and noisy, so absolute times mean little):
 
-- ``publish_h5``: write one array through :class:`~softrom.pipeline.store.ArtifactWriter`
+- ``publish_h5``: write one array through :class:`~softrom.store.ArtifactWriter`
   and publish (sha256 of every file, fsync, manifest, atomic rename), against writing the
   same array with plain h5py.
 - ``publish_h5_vs_fsync``: the same against plain h5py followed by one fsync (what
@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from softrom.pipeline.store import Store
+from softrom.store import Store
 
 __all__ = ["bench_store"]
 
@@ -119,7 +119,7 @@ def bench_store(megabytes: float = 64.0, repeat: int = 3, folder: Path | None = 
             t_base, t_ours = _best(base, repeat), _best(ours, repeat)
             out[name] = {"baseline_s": t_base, "softrom_s": t_ours,
                          "ratio": t_ours / t_base if t_base > 0 else float("inf")}
-        from softrom.pipeline.store import sha256_file
+        from softrom.store import sha256_file
 
         t_hash = _best(lambda i: sha256_file(plain / "0.h5"), repeat)
         out["hash_mib_per_s"] = (plain / "0.h5").stat().st_size / 2**20 / t_hash

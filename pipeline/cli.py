@@ -1,35 +1,33 @@
 """The ``softrom`` command line.
 
 Pipeline commands defined here: ``run [STAGE…]``, ``status``, ``show KEY|REF``,
-``verify [--rerun]``, ``gc [--dry-run]``, and the ``bench`` group with ``bench store``.
+``verify [--rerun]``, ``gc [--dry-run]``, ``config --defaults|--reference``, and the
+``bench`` group with ``bench store``.
 Other rooms add their commands (and ``bench fem|pipeline|control`` to the same group)
 through ``softrom.pipeline.commands.{fem,build,control}.register(main)``; they may use
 :func:`handle_errors` for the same error reporting.
 
 Exit codes: 0 ok, 1 failure (a stage failed, a corrupted artifact, verify found problems),
 2 usage or config error (message on stderr, no traceback). Set ``SOFTROM_TRACEBACK=1`` to
-see the traceback of a failing stage. ``SOFTROM_STAGES=module:attr`` replaces the stage
-graph (see :mod:`softrom.pipeline.graph`).
+see the traceback of a failing stage. ``main(obj={"graph": graph})`` runs the commands on
+another stage graph (tests, experiments).
 """
 
 from __future__ import annotations
 
-import functools
 import json
-import os
 import sys
-import traceback
-from collections.abc import Callable
 from typing import Any
 
 import click
 from softrom.pipeline import __version__
 from softrom.pipeline.options import (
     EXIT_FAILURE,
-    EXIT_USAGE,
     Options,
     bench_provenance,
     common_options,
+    current_graph,
+    handle_errors,
 )
 
 __all__ = ["main", "handle_errors", "human_size"]
@@ -45,51 +43,28 @@ def human_size(n: int) -> str:
     return f"{size:.1f} GiB"
 
 
-def _fail(message: str, code: int) -> None:
-    click.echo(f"error: {message}", err=True)
-    raise SystemExit(code)
-
-
-def handle_errors(func: Callable[..., Any]) -> Callable[..., Any]:
-    """Turn softrom's errors into a message on stderr and the right exit code."""
-
-    @functools.wraps(func)
-    def wrapper(*args: Any, **kwargs: Any) -> Any:
-        from softrom.pipeline.config import ConfigError
-        from softrom.pipeline.graph import GraphError, StageFailed
-        from softrom.pipeline.parallel import BackendError
-        from softrom.pipeline.store import StoreError
-
-        try:
-            return func(*args, **kwargs)
-        except (ConfigError, BackendError) as exc:
-            _fail(str(exc), EXIT_USAGE)
-        except GraphError as exc:
-            _fail(str(exc), EXIT_USAGE)
-        except StageFailed as exc:
-            if os.environ.get("SOFTROM_TRACEBACK"):
-                traceback.print_exception(exc.cause, file=sys.stderr)
-            hint = "" if os.environ.get("SOFTROM_TRACEBACK") else \
-                " (set SOFTROM_TRACEBACK=1 for the traceback)"
-            _fail(f"{exc}{hint}", EXIT_FAILURE)
-        except StoreError as exc:
-            _fail(str(exc), EXIT_FAILURE)
-        except KeyboardInterrupt:
-            _fail("interrupted", EXIT_FAILURE)
-        except OSError as exc:  # e.g. an unwritable store or a full disk
-            _fail(f"{exc.filename or ''}: {exc.strerror or exc}".lstrip(": "), EXIT_FAILURE)
-
-    return wrapper
-
-
 def _setup(opts: Options) -> tuple[Any, Any, Any]:
     from softrom.pipeline.config import load_config
-    from softrom.pipeline.graph import default_graph
-    from softrom.pipeline.store import Store
+    from softrom.store import Store
 
-    config = load_config(opts.config, mesh=opts.mesh)
-    graph = default_graph()
+    graph = current_graph()
+    config = load_config(opts.config, mesh=opts.mesh, graph=graph)
     return graph, config, Store(opts.store)
+
+
+def repair_hint(store: Any, stage: str, key: str) -> str:
+    """The command that rebuilds a damaged artifact (from its manifest's config)."""
+    import shlex
+
+    config = None
+    try:
+        config = store.manifest(stage, key).get("config")
+    except Exception:  # an unreadable manifest is part of the damage
+        config = None
+    words = ["softrom", "run", stage, "--store", str(store.root)]
+    if config:
+        words[3:3] = ["--config", str(config)]
+    return shlex.join(words)
 
 
 @click.group()
@@ -117,6 +92,10 @@ def run_cmd(stages: tuple[str, ...], opts: Options) -> None:
             click.echo(info["message"], err=True)
         elif kind == "log" and not opts.quiet:
             click.echo(info["message"], err=True)
+        elif kind == "damaged":
+            click.echo(f"{info['stage']}/{info['key'][:12]} is damaged ("
+                       + "; ".join(str(p) for p in info["problems"][:3])
+                       + f"); moved to {info['moved_to']} and rebuilding", err=True)
 
     results = run(config, store, list(stages) or None, graph=graph, jobs=opts.jobs,
                   backend=opts.backend, scheduler=opts.scheduler, progress=opts.progress,
@@ -126,25 +105,34 @@ def run_cmd(stages: tuple[str, ...], opts: Options) -> None:
                                 "seconds": r.seconds, "size": r.size} for r in results],
                               indent=2))
     elif not opts.quiet:
-        n_ran = sum(r.status == "ran" for r in results)
-        click.echo(f"{len(results)} stages: {n_ran} ran, {len(results) - n_ran} cached, "
-                   f"{sum(r.seconds for r in results):.2f} s; ref {config.name} -> "
-                   f"{store.root / 'refs' / (config.name + '.json')}", err=True)
+        counts = {s: sum(r.status == s for r in results) for s in ("ran", "repaired", "cached")}
+        done = ", ".join(f"{n} {s}" for s, n in counts.items() if n or s != "repaired")
+        click.echo(f"{len(results)} stages: {done}, {sum(r.seconds for r in results):.2f} s; "
+                   f"ref {config.ref_name} -> "
+                   f"{store.root / 'refs' / (config.ref_name + '.json')}", err=True)
 
 
-def _status_rows(graph: Any, config: Any, store: Any) -> list[dict[str, Any]]:
+def status_rows(graph: Any, config: Any, store: Any) -> list[dict[str, Any]]:
+    """Each stage of ``config``: ``state`` (up to date, damaged, stale or missing), key, size.
+
+    Reads only: works on a read-only store. ``damaged`` means the stored artifact's files
+    changed size or time and no longer match their digests (``softrom run`` rebuilds it).
+    """
     keys = graph.keys(config)
     ref_stages: dict[str, str] = {}
-    if config.name in store.refs():
-        ref_stages = store.read_ref(config.name)["stages"]
+    if config.ref_name in store.refs():
+        ref_stages = store.read_ref(config.ref_name)["stages"]
     rows = []
     for stage in graph.order():
-        key = keys[stage.name][0]
+        key = keys[stage.name].key
         row: dict[str, Any] = {"stage": stage.name, "key": key, "size": None, "summary": ""}
         if store.exists(stage.name, key):
             art = store.open(stage.name, key, verify=False)
-            row.update(state="up to date", size=art.size)
-            if stage.summary is not None:
+            problems = store.check(stage.name, key)
+            row.update(state="damaged" if problems else "up to date", size=art.size)
+            if problems:
+                row["summary"] = "; ".join(str(p) for p in problems[:2])
+            elif stage.summary is not None:
                 try:
                     row["summary"] = stage.summary(art)
                 except Exception as exc:  # a summary must never break status
@@ -166,12 +154,14 @@ def _status_rows(graph: Any, config: Any, store: Any) -> list[dict[str, Any]]:
 def status_cmd(opts: Options) -> None:
     """Each stage of the config: up to date, stale or missing, with key and size."""
     graph, config, store = _setup(opts)
-    rows = _status_rows(graph, config, store)
+    with store.reading():
+        rows = status_rows(graph, config, store)
     if opts.json:
-        click.echo(json.dumps({"config": config.name, "store": str(store.root),
+        click.echo(json.dumps({"config": str(config.path), "config_digest": config.digest,
+                               "ref": config.ref_name, "store": str(store.root),
                                "stages": rows}, indent=2))
         return
-    click.echo(f"config {config.name} ({config.path})  store {store.root}")
+    click.echo(f"config {config.path} (ref {config.ref_name})  store {store.root}")
     for row in rows:
         size = human_size(row["size"]) if row["size"] is not None else "-"
         note = row["summary"]
@@ -187,9 +177,14 @@ def status_cmd(opts: Options) -> None:
 @handle_errors
 def show_cmd(what: str, opts: Options) -> None:
     """Manifest and dataset summary of an artifact (KEY, key prefix, stage/KEY) or a REF."""
-    from softrom.pipeline.store import Store
+    from softrom.store import Store
 
     store = Store(opts.store)
+    with store.reading():
+        _show(store, what, opts)
+
+
+def _show(store: Any, what: str, opts: Options) -> None:
     is_ref = what in store.refs()
     keys = store.resolve(what)
     if is_ref:
@@ -216,8 +211,8 @@ def show_cmd(what: str, opts: Options) -> None:
         return
     m = art.manifest
     click.echo(f"{stage}/{key}")
-    for field in ("code_version", "package_version", "git_commit", "git_dirty", "created_at",
-                  "wall_time_s", "config"):
+    for field in ("code_digest", "package_version", "git_commit", "git_dirty", "created_at",
+                  "wall_time_s", "config", "config_digest"):
         click.echo(f"  {field}: {m.get(field)}")
     click.echo(f"  inputs: {', '.join(f'{s}/{k[:12]}' for s, k in art.inputs.items()) or '-'}")
     click.echo(f"  parameters: {json.dumps(m.get('parameters', {}), sort_keys=True)}")
@@ -238,17 +233,25 @@ def show_cmd(what: str, opts: Options) -> None:
 def verify_cmd(rerun: bool, opts: Options) -> None:
     """Re-hash every data file against its manifest; report corrupted or missing files."""
     from softrom.pipeline.graph import rerun as rerun_stages
-    from softrom.pipeline.store import Store
+    from softrom.store import Store
 
     store = Store(opts.store)
-    artifacts = list(store.artifacts())
-    problems = store.verify(artifacts)
+    with store.reading():
+        artifacts = list(store.artifacts())
+        problems = store.verify(artifacts)
+        damaged = store.damaged(problems)
+        repairs = {f"{s}/{k}": repair_hint(store, s, k) for s, k in damaged}
     report: dict[str, Any] = {"artifacts": len(artifacts),
                               "problems": [{"path": str(p.path), "kind": p.kind,
-                                            "detail": p.detail} for p in problems]}
+                                            "detail": p.detail, "stage": p.stage,
+                                            "key": p.key} for p in problems],
+                              "damaged": [{"artifact": a, "repair": cmd}
+                                          for a, cmd in repairs.items()]}
     if not opts.json:
         for p in problems:
             click.echo(str(p))
+        for artifact, cmd in repairs.items():
+            click.echo(f"damaged artifact {artifact}; repair: {cmd}")
         click.echo(f"verified {len(artifacts)} artifacts: "
                    f"{len(problems) or 'no'} problem{'s' if len(problems) != 1 else ''}")
     failed = bool(problems)
@@ -280,7 +283,7 @@ def verify_cmd(rerun: bool, opts: Options) -> None:
 @handle_errors
 def gc_cmd(dry_run: bool, opts: Options) -> None:
     """Remove artifacts no ref reaches (and leftovers of crashed runs)."""
-    from softrom.pipeline.store import Store
+    from softrom.store import Store
 
     store = Store(opts.store)
     removed = store.gc(dry_run=dry_run,
@@ -295,6 +298,26 @@ def gc_cmd(dry_run: bool, opts: Options) -> None:
     for path, size in removed:
         click.echo(f"{verb} {path} ({human_size(size)})")
     click.echo(f"{verb} {len(removed)} entries, {human_size(total)}")
+
+
+@main.command("config")
+@click.option("--defaults", "mode", flag_value="defaults", default=True,
+              help="Print the complete effective config (defaults filled in) as TOML.")
+@click.option("--reference", "mode", flag_value="reference",
+              help="Print the reference of every config key (Markdown).")
+@common_options
+@handle_errors
+def config_cmd(mode: str, opts: Options) -> None:
+    """The effective config as commented TOML, or the reference of every key."""
+    from softrom.pipeline.config import effective_toml, load_config
+    from softrom.pipeline.reference import config_reference
+
+    graph = current_graph()
+    if mode == "reference":
+        click.echo(config_reference(graph), nl=False)
+        return
+    click.echo(effective_toml(load_config(opts.config, mesh=opts.mesh, graph=graph), graph),
+               nl=False)
 
 
 @main.group("bench")

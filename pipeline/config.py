@@ -1,27 +1,26 @@
 """Experiment configs: find, parse and validate a TOML file before anything runs.
 
+A config has one table per stage (declared by the stage module: :mod:`softrom.stages`),
+``[robot]`` (validated by :func:`softrom.fem.load_robot`), ``[control]`` (declared by
+:class:`softrom.runtime.settings.ControlSettings`), ``[task]``
+(:data:`softrom.runtime.tasks.TASK_TABLE`) and ``[model]`` (:data:`MODEL_TABLE`). There is
+no other list of keys or defaults: :func:`schema` collects these declarations.
+
 Public API
 ----------
-``load_config(name_or_path, mesh=None) -> Config``
+``load_config(name_or_path, mesh=None, *, graph=None) -> Config``
     ``name_or_path`` is a built-in config name (``"diamond"`` → the package's
-    ``configs/diamond.toml``, found through :mod:`importlib.resources`) or a path to a TOML
-    file. Every table except ``[robot]`` is checked against :mod:`softrom.pipeline.schema`
-    and completed with defaults; ``[robot]`` is checked by :func:`softrom.fem.load_robot`
-    (when that function exists). Relative paths resolve against the config file's folder.
-``Config``
-    ``.name`` (file stem, also the name of the ref a run writes), ``.path``,
-    ``.tables[name]`` (validated dicts; every schema table is present), ``.robot_table``
-    (raw ``[robot]`` dict or None), ``.robot`` (the loaded :class:`softrom.fem` robot,
-    built once on first use), ``.base_dir``, ``.mesh``.
+    ``configs/diamond.toml``) or a path to a TOML file. Every table is checked and completed
+    with defaults; relative paths resolve against the config file's folder.
 ``ConfigError``
-    Message ``"<key path>: <problem> (<file name>)"`` plus a hint line; attributes ``key``,
-    ``problem``, ``file``, ``hint``.
-``builtin_configs() -> list[str]``
-    Names of the built-in configs.
+    Message ``"<key path>: <problem> (<file name>)"`` plus a hint line.
+``builtin_configs() -> list[str]``, ``schema(graph) -> {table: Table}``,
+``effective_toml(config, graph) -> str`` (the complete config as commented TOML).
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import tomllib
 from dataclasses import dataclass, field
@@ -29,12 +28,32 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from softrom.pipeline.schema import SCHEMA, SchemaError, check_cross, suggest, validate_table
+from softrom.core.schema import (
+    SchemaError,
+    Str,
+    Table,
+    suggest,
+    table_toml,
+    toml_value,
+    validate_table,
+)
+from softrom.runtime.settings import CONTROL_TABLE, ControlSettings, SettingsError
+from softrom.runtime.tasks import TASK_TABLE
+from softrom.stages.base import Check
 
-__all__ = ["Config", "ConfigError", "load_config", "builtin_configs"]
+__all__ = ["Config", "ConfigError", "MODEL_TABLE", "builtin_configs", "effective_toml",
+           "load_config", "schema"]
 
-#: Tables that are not described by the schema but by another room.
-EXTERNAL_TABLES = ("robot",)
+#: The ``[model]`` table: how the built model is named in the store.
+MODEL_TABLE: Table = {
+    "name": Str(None, optional=True,
+                help="name of the model's ref in the store (softrom.runtime.load(store, "
+                     "name)); default: <file stem>-<8 hex digits of the config's path>"),
+}
+
+#: Tables that no stage declares, with their declarations (``[robot]`` is the FEM's).
+OTHER_TABLES: dict[str, Table] = {"control": CONTROL_TABLE, "task": TASK_TABLE,
+                                  "model": MODEL_TABLE}
 
 
 class ConfigError(ValueError):
@@ -82,6 +101,46 @@ def _locate(name_or_path: str | Path) -> Path:
     return Path(str(candidate)).resolve()
 
 
+def schema(graph: Any) -> dict[str, Table]:
+    """Every config table but ``[robot]``: the stages' own tables, then the others."""
+    tables = {s.name: s.table for s in graph.order() if s.table}
+    for name, table in OTHER_TABLES.items():
+        tables.setdefault(name, table)
+    return tables
+
+
+def _ordered(key: str) -> Check:
+    def check(tables: dict[str, dict[str, Any]]) -> str | None:
+        table, _, name = key.partition(".")
+        lo, hi = tables[table][name]
+        if not lo < hi:
+            return f"{key}: lower bound must be below upper bound, got [{lo}, {hi}]"
+        return None
+    return check
+
+
+def _control_rate(tables: dict[str, dict[str, Any]]) -> str | None:
+    if "discretize" not in tables:
+        return None
+    from softrom.stages.discretize import rate_check
+
+    return rate_check("control", "dt")(tables)
+
+
+def _task_csv(tables: dict[str, dict[str, Any]]) -> str | None:
+    task = tables["task"]
+    if task["name"] == "csv" and task["csv"] is None:
+        return "task.csv: missing; task.name = 'csv' needs a CSV file with columns t, x, y"
+    if task["csv"] is not None and not task["csv"].is_file():
+        return f"task.csv: file not found: {task['csv']}"
+    return None
+
+
+#: Checks across keys of tables that no single stage owns.
+OTHER_CHECKS = [_ordered("control.x_bounds"), _ordered("control.y_bounds"), _control_rate,
+                _task_csv]
+
+
 @dataclass
 class Config:
     """A validated experiment config.
@@ -89,19 +148,22 @@ class Config:
     Attributes
     ----------
     name : str
-        The config's name (file stem); runs write the ref ``refs/<name>.json``.
+        The config file's stem.
     path : Path
-        The TOML file.
+        The TOML file (resolved).
+    digest : str
+        SHA-256 of the file's bytes.
     tables : dict[str, dict]
-        Validated table values with defaults filled in, one entry per schema table.
+        Validated table values with defaults filled in, one entry per declared table.
     robot_table : dict or None
-        The raw ``[robot]`` table (validated by :mod:`softrom.fem` when available).
+        The raw ``[robot]`` table.
     mesh : Path or None
         Mesh override (``--mesh``), passed to :func:`softrom.fem.load_robot`.
     """
 
     name: str
     path: Path
+    digest: str
     tables: dict[str, dict[str, Any]]
     robot_table: dict[str, Any] | None
     mesh: Path | None = None
@@ -111,6 +173,17 @@ class Config:
     def base_dir(self) -> Path:
         """The config file's folder; relative paths resolve against it."""
         return self.path.parent
+
+    @property
+    def ref_name(self) -> str:
+        """The model's ref: ``[model] name``, else the stem and a digest of the path.
+
+        Two configs of the same file name in different folders never share a ref.
+        """
+        name = self.tables.get("model", {}).get("name")
+        if name:
+            return str(name)
+        return f"{self.name}-{hashlib.sha256(str(self.path).encode()).hexdigest()[:8]}"
 
     def __getitem__(self, table: str) -> dict[str, Any]:
         return self.tables[table]
@@ -131,19 +204,29 @@ class Config:
             self._robot = _load_robot(self.robot_table, self.base_dir, self.mesh, self.path.name)
         return self._robot
 
+    def control_settings(self, **overrides: Any) -> ControlSettings:
+        """The ``[control]`` settings with ``u_max`` resolved against the robot's cables.
+
+        Raises
+        ------
+        ConfigError
+            Inconsistent settings, or ``control.u_max`` above a cable's ``max_tension``.
+        """
+        try:
+            settings = ControlSettings.from_table(self.tables["control"], **overrides)
+            return settings.for_robot([c.max_tension for c in self.robot.cables])
+        except SettingsError as exc:
+            key, _, problem = str(exc).partition(": ")
+            raise ConfigError(key, problem, self.path.name) from None
+
 
 def _load_robot(table: dict[str, Any], base_dir: Path, mesh: Path | None, file: str) -> Any:
-    from softrom import fem
+    from softrom.fem import MeshError, RobotConfigError, load_robot
 
-    load_robot = getattr(fem, "load_robot", None)
-    if load_robot is None:
-        raise ConfigError("robot", "softrom.fem.load_robot is not available in this version",
-                          file, "the full-order model is not installed")
-    errors = tuple(getattr(fem, n) for n in ("RobotConfigError", "MeshError") if hasattr(fem, n))
     try:
         return load_robot(table, base_dir=base_dir, mesh=mesh)
-    except errors as exc:
-        key = getattr(exc, "key", None) or ("robot.mesh" if type(exc).__name__ == "MeshError"
+    except (RobotConfigError, MeshError) as exc:
+        key = getattr(exc, "key", None) or ("robot.mesh" if isinstance(exc, MeshError)
                                             else "robot")
         message = getattr(exc, "message", None) or str(exc)
         raise ConfigError(key, message, file) from None
@@ -151,7 +234,7 @@ def _load_robot(table: dict[str, Any], base_dir: Path, mesh: Path | None, file: 
         raise ConfigError("robot.mesh", f"file not found: {exc.filename}", file) from None
 
 
-def load_config(name_or_path: str | Path, mesh: Path | None = None, *,
+def load_config(name_or_path: str | Path, mesh: Path | None = None, *, graph: Any = None,
                 validate_robot: bool = True) -> Config:
     """Find, parse and validate a config.
 
@@ -161,9 +244,11 @@ def load_config(name_or_path: str | Path, mesh: Path | None = None, *,
         Built-in config name (``"diamond"``) or a path to a TOML file.
     mesh : Path, optional
         Mesh file overriding ``robot.mesh`` (the ``--mesh`` option).
+    graph : Graph, optional
+        The stages whose tables the config may hold (default: the project's stages).
     validate_robot : bool
-        Load the ``[robot]`` table now (with :func:`softrom.fem.load_robot`, if the FEM
-        package provides it) so that its errors are reported before anything runs.
+        Load the ``[robot]`` table now, so that its errors (and ``control.u_max`` above a
+        cable's limit) are reported before anything runs.
 
     Returns
     -------
@@ -173,17 +258,23 @@ def load_config(name_or_path: str | Path, mesh: Path | None = None, *,
     ------
     ConfigError
         Unknown file or name, invalid TOML, unknown table or key, wrong type, value out of
-        range, or an invalid ``[robot]`` table; nothing is computed.
+        range, inconsistent settings, or an invalid ``[robot]`` table; nothing is computed.
     """
+    if graph is None:
+        from softrom.pipeline.graph import default_graph
+
+        graph = default_graph()
     path = _locate(name_or_path)
     file = path.name
     try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+        data = path.read_bytes()
+        raw = tomllib.loads(data.decode("utf-8"))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError("", f"invalid TOML: {exc}", file) from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError("", f"cannot read: {exc}", file) from None
-    known = list(SCHEMA) + list(EXTERNAL_TABLES)
+    declared = schema(graph)
+    known = [*declared, "robot"]
     for table, values in raw.items():
         if table not in known:
             raise ConfigError(table, "unknown table", file, suggest(table, known))
@@ -191,21 +282,56 @@ def load_config(name_or_path: str | Path, mesh: Path | None = None, *,
             raise ConfigError(table, f"expected a table, got {values!r}", file,
                               f"write it as [{table}] followed by its keys")
     tables: dict[str, dict[str, Any]] = {}
+    checks = [c for stage in graph.order() for c in stage.checks] + OTHER_CHECKS
     try:
-        for table in SCHEMA:
-            tables[table] = validate_table(table, raw.get(table, {}), path.parent)
-        check_cross(tables)
+        for table, fields in declared.items():
+            tables[table] = validate_table(table, fields, raw.get(table, {}), path.parent)
+        for check in checks:
+            problem = check(tables)
+            if problem:
+                key, _, message = problem.partition(": ")
+                raise SchemaError(key, message)
+        ControlSettings.from_table(tables["control"])
     except SchemaError as exc:
         raise ConfigError(exc.key, exc.message, file, exc.hint) from None
+    except SettingsError as exc:
+        key, _, problem = str(exc).partition(": ")
+        raise ConfigError(key, problem, file) from None
     if mesh is not None:
         mesh = Path(mesh).expanduser().resolve()
         if not mesh.is_file():
             raise ConfigError("robot.mesh", f"mesh file given by --mesh not found: {mesh}", file)
-    config = Config(name=path.stem, path=path, tables=tables, robot_table=raw.get("robot"),
-                    mesh=mesh)
+    config = Config(name=path.stem, path=path, digest=hashlib.sha256(data).hexdigest(),
+                    tables=tables, robot_table=raw.get("robot"), mesh=mesh)
     if validate_robot and config.robot_table is not None:
-        from softrom import fem
-
-        if hasattr(fem, "load_robot"):
-            _ = config.robot
+        config.control_settings()
     return config
+
+
+def effective_toml(config: Config, graph: Any) -> str:
+    """The complete effective config as commented TOML (every key, its unit and help).
+
+    ``[robot]`` is printed as given (the FEM validates it; see ``softrom.fem.ROBOT_DEFAULTS``).
+    """
+    parts = [f"# effective config of {config.path} (sha256 {config.digest[:12]}…)\n"
+             f"# every key with its value; defaults filled in\n"]
+    for name, fields in schema(graph).items():
+        parts.append(table_toml(name, fields, config.tables.get(name)))
+    if config.robot_table is not None:
+        parts.append("# [robot] as given; softrom.fem.ROBOT_DEFAULTS has the other keys\n"
+                     + _toml_table("robot", config.robot_table))
+    return "\n".join(parts)
+
+
+def _toml_table(name: str, table: dict[str, Any]) -> str:
+    """A plain TOML table with its sub-tables and arrays of tables."""
+    lines, subs = [f"[{name}]"], []
+    for key, value in table.items():
+        if isinstance(value, dict):
+            subs.append(_toml_table(f"{name}.{key}", value))
+        elif isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+            subs.extend("[" + _toml_table(f"{name}.{key}", v).replace("]", "]]", 1)
+                        for v in value)
+        else:
+            lines.append(f"{key} = {toml_value(value)}")
+    return "\n".join([*lines, *("\n" + s.rstrip() for s in subs)]) + "\n"

@@ -1,99 +1,50 @@
-"""The stage graph: declared stages, cache keys, and running what is missing.
+"""The engine: the stage graph, cache keys, and running what is missing or damaged.
 
-Declaring a stage
------------------
-::
-
-    from softrom.pipeline.graph import Stage
-
-    def run_pod(ctx):                              # ctx: StageContext
-        snapshots = ctx.inputs["simulate"].zarr()["velocity_increment"][...]
-        U, s = ...                                 # pure computation (softrom.stages)
-        ctx.write("basis", U, units="1", description="POD basis (3N, r), orthonormal")
-        ctx.attrs["snapshot"] = ctx.params["pod"]["snapshot"]
-
-    POD = Stage("pod", inputs=("simulate",), params=("pod", "robot"), version="1",
-                run=run_pod)
-
-``params`` is a tuple of config table names (``"robot"`` contributes the robot's
-``digest``, not its file paths) or a function ``Config -> dict``. ``version`` is the code
-version: bump it when the stage's output for the same parameters changes.
+Stages are declared in their own modules (:mod:`softrom.stages`, one ``STAGE`` each);
+:func:`default_graph` is the graph of the registry :data:`softrom.stages.STAGES`.
 
 Cache key
 ---------
-``cache_key(name, version, parameters, inputs)`` = SHA-256 of the canonical JSON
-(:func:`canonical_json`: sorted keys, no spaces, shortest float repr, paths replaced by
-their file's SHA-256) of ``{"stage", "version", "parameters", "inputs": {stage: key}}``.
-Changing a parameter changes that stage's key and so the keys of all its descendants;
-nothing else changes.
+A stage's key is :func:`softrom.pipeline.keys.cache_key` of its name, its parameters (its
+config table and what it ``uses`` of others, defaults filled in, files by content), its
+input artifacts' keys, and the code digest of its module (with every softrom module it
+imports). Changing a parameter or a line of code a stage runs changes that stage's key and
+so its descendants'; nothing else changes.
 
 Running
 -------
-``run(config, store, stages=None, *, graph=None, jobs=1, backend="loky", scheduler=None,
-progress=False, on_event=None) -> list[StageResult]`` runs the requested stages (default:
-all) and their ancestors, in dependency order, skipping every stage whose key already has
-a complete artifact, then points ``refs/<config.name>.json`` at the current key of every
-stage that has an artifact. ``rerun(...)`` recomputes existing artifacts in a scratch
-directory and compares digests (``softrom verify --rerun``).
-
-The graph
----------
-``default_graph()`` is the project's graph: the stages of
-``softrom.pipeline.stage_graph.STAGES``, or, when the environment variable
-``SOFTROM_STAGES=module:attr[,module:attr...]`` is set, the stages found there instead
-(a list of :class:`Stage` or a :class:`Graph`; used by tests and experiments to run other
-stage definitions through the ``softrom`` CLI).
-
-What a stage's run function gets (:class:`StageContext`)
---------------------------------------------------------
-``ctx.params`` (``{table: values}`` or the params function's dict), ``ctx.config``,
-``ctx.inputs[stage] -> Artifact`` (digests verified), writers ``ctx.write`` /
-``ctx.write_zarr`` / ``ctx.create_zarr_array`` / ``ctx.h5()`` / ``ctx.zarr()`` /
-``ctx.attrs`` (root attributes), ``ctx.info`` (small JSON-able facts stored in the
-manifest, e.g. the basis size), ``ctx.map(func, tasks)`` (parallel, with the run's
-jobs/backend/progress), ``ctx.progress(total, desc)``, ``ctx.chunks`` (a
-:class:`~softrom.pipeline.store.ChunkArea`) and ``ctx.map_chunks(func, tasks, names)``
-which computes only the chunks not finished by an earlier, interrupted run.
+``run(config, store, stages=None, *, graph=None, jobs=1, ...) -> list[StageResult]`` runs
+the requested stages (default: all) and their ancestors in dependency order, skipping every
+stage whose key has an intact artifact. A cached artifact whose files changed size or
+modification time is re-hashed; if damaged it is moved to ``<store>/.damaged/`` and rebuilt
+(status ``"repaired"``). The config's ref (:attr:`Config.ref_name`) then names the current
+key of every stage that has an artifact. ``rerun(...)`` recomputes existing artifacts in a
+scratch directory and compares digests (``softrom verify --rerun``).
 """
 
 from __future__ import annotations
 
 import datetime as _dt
-import hashlib
-import importlib
 import json
-import math
 import os
 import platform
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
-import numpy as np
 from softrom.pipeline import __version__
 from softrom.pipeline.config import Config, ConfigError
+from softrom.pipeline.keys import CODE, CodeIndex, ParameterError, cache_key, canonical_json
 from softrom.pipeline.parallel import Executor, ProgressFactory, progress_factory
-from softrom.pipeline.store import (
-    Artifact,
-    ArtifactWriter,
-    ChunkArea,
-    Store,
-    StoreError,
-    git_commit,
-    git_dirty,
-    sha256_file,
-)
+from softrom.stages import STAGES
+from softrom.stages.base import Stage, StageContext
+from softrom.store import ArtifactWriter, ChunkArea, Store, git_commit, git_dirty, sha256_file
 
 __all__ = [
-    "Stage", "Graph", "GraphError", "StageFailed", "StageContext", "StageResult",
-    "RerunResult", "canonical_json", "cache_key", "default_graph", "run", "rerun",
-    "STAGES_ENV",
+    "Graph", "GraphError", "StageFailed", "StageResult", "RerunResult", "StageKey",
+    "default_graph", "manifest_fields", "run", "rerun",
 ]
-
-#: Environment variable naming other stage definitions (``module:attr,...``).
-STAGES_ENV = "SOFTROM_STAGES"
 
 
 class GraphError(ValueError):
@@ -109,97 +60,24 @@ class StageFailed(RuntimeError):
 
 
 @dataclass(frozen=True)
-class Stage:
-    """One step of the offline pipeline.
+class StageKey:
+    """A stage's cache key and what it was computed from.
 
     Attributes
     ----------
-    name : str
-        Stage name, also its folder in the store.
-    run : callable
-        ``run(ctx: StageContext) -> None``; writes the artifact through ``ctx``.
-    inputs : tuple of str
-        Names of the stages whose artifacts it reads.
-    params : tuple of str or callable
-        Config tables that are its parameters (``"robot"`` stands for the robot's digest),
-        or a function ``Config -> dict`` returning them.
-    version : str
-        Code version; part of the cache key.
-    summary : callable, optional
-        ``summary(artifact) -> str``: a one-line description for ``softrom status``.
-    description : str
-        What the stage computes (for ``--help`` and listings).
+    key : str
+    parameters : dict
+        ``{table: {key: value}}`` as hashed (files as name + digest).
+    inputs : dict
+        ``{stage: key}`` of the inputs.
+    code : str
+        Digest of the stage's code.
     """
 
-    name: str
-    run: Callable[[StageContext], None]
-    inputs: tuple[str, ...] = ()
-    params: tuple[str, ...] | Callable[[Config], Mapping[str, Any]] = ()
-    version: str = "1"
-    summary: Callable[[Artifact], str] | None = None
-    description: str = ""
-
-    def parameters(self, config: Config) -> dict[str, Any]:
-        """This stage's parameters under ``config``, as plain JSON-able values.
-
-        Raises
-        ------
-        ConfigError
-            If a needed table (e.g. ``[robot]``) is missing or invalid.
-        """
-        if callable(self.params):
-            values = dict(self.params(config))
-        else:
-            values = {}
-            for table in self.params:
-                if table == "robot":
-                    values["robot"] = {"digest": config.robot.digest}
-                elif table in config.tables:
-                    values[table] = config.tables[table]
-                else:
-                    raise ConfigError(table, f"stage {self.name!r} needs this table, which "
-                                             f"the schema does not define", config.path.name)
-        try:
-            return json.loads(canonical_json(values))
-        except (TypeError, ValueError) as exc:
-            where = self.name if callable(self.params) else ", ".join(self.params)
-            raise ConfigError(where, f"parameters of stage {self.name!r}: {exc}",
-                              config.path.name) from None
-
-
-def _plain(obj: Any) -> Any:
-    if isinstance(obj, Mapping):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _plain(obj.tolist())
-    if isinstance(obj, np.generic):
-        return _plain(obj.item())
-    if isinstance(obj, Path):
-        # Content, not location: the same file elsewhere gives the same key.
-        if not obj.is_file():
-            raise ValueError(f"parameter file not found: {obj}")
-        return {"file": obj.name, "sha256": sha256_file(obj)}
-    if isinstance(obj, float) and not math.isfinite(obj):
-        raise ValueError(f"parameters must be finite numbers, got {obj!r}")
-    if obj is None or isinstance(obj, bool | int | float | str):
-        return obj
-    raise TypeError(f"cannot use {type(obj).__name__} {obj!r} as a parameter")
-
-
-def canonical_json(obj: Any) -> str:
-    """Deterministic JSON of parameters: sorted keys, no spaces, paths as file digests."""
-    return json.dumps(_plain(obj), sort_keys=True, separators=(",", ":"), ensure_ascii=False,
-                      allow_nan=False)
-
-
-def cache_key(name: str, version: str, parameters: Mapping[str, Any],
-              inputs: Mapping[str, str]) -> str:
-    """SHA-256 hex of the canonical JSON of (stage name, code version, parameters, input keys)."""
-    payload = canonical_json({"stage": name, "version": version, "parameters": parameters,
-                              "inputs": dict(inputs)})
-    return hashlib.sha256(payload.encode("utf-8")).hexdigest()
+    key: str
+    parameters: dict[str, Any]
+    inputs: dict[str, str]
+    code: str
 
 
 class Graph:
@@ -292,183 +170,32 @@ class Graph:
                     todo.append(other)
         return out
 
-    def keys(self, config: Config, targets: Sequence[str] | None = None
-             ) -> dict[str, tuple[str, dict[str, Any]]]:
-        """``{stage: (cache key, parameters)}`` for ``targets`` and ancestors, in order."""
-        out: dict[str, tuple[str, dict[str, Any]]] = {}
+    def keys(self, config: Config, targets: Sequence[str] | None = None, *,
+             code: CodeIndex = CODE) -> dict[str, StageKey]:
+        """:class:`StageKey` of ``targets`` and their ancestors, in dependency order.
+
+        Raises
+        ------
+        ConfigError
+            A parameter cannot be formed (missing ``[robot]``, a file that does not exist).
+        """
+        out: dict[str, StageKey] = {}
         for stage in self.order(targets):
-            params = stage.parameters(config)
-            inputs = {dep: out[dep][0] for dep in stage.inputs}
-            out[stage.name] = (cache_key(stage.name, stage.version, params, inputs), params)
+            try:
+                params = json.loads(canonical_json(stage.parameters(config)))
+            except ParameterError as exc:
+                raise ConfigError(stage.name, f"parameters of stage {stage.name!r}: {exc}",
+                                  config.path.name) from None
+            inputs = {dep: out[dep].key for dep in stage.inputs}
+            digest = code.digest(stage.run.__module__)
+            out[stage.name] = StageKey(cache_key(stage.name, params, inputs, digest), params,
+                                       inputs, digest)
         return out
 
 
-def _load_stage_list(spec: str) -> list[Stage]:
-    module_name, _, attr = spec.partition(":")
-    if not module_name or not attr:
-        raise GraphError(f"{STAGES_ENV}: expected module:attr, got {spec!r}")
-    try:
-        obj = getattr(importlib.import_module(module_name), attr)
-    except (ImportError, AttributeError) as exc:
-        raise GraphError(f"{STAGES_ENV}: cannot load {spec!r}: {exc}") from None
-    if isinstance(obj, Graph):
-        return list(obj.stages.values())
-    return list(obj)
-
-
 def default_graph() -> Graph:
-    """The project's stage graph (see the module docstring for ``SOFTROM_STAGES``).
-
-    Raises
-    ------
-    GraphError
-        If no stage definitions can be found or they are inconsistent.
-    """
-    spec = os.environ.get(STAGES_ENV, "").strip()
-    if spec:
-        return Graph(s for part in spec.split(",") if part.strip()
-                     for s in _load_stage_list(part.strip()))
-    try:
-        module = importlib.import_module("softrom.pipeline.stage_graph")
-    except ModuleNotFoundError as exc:
-        if exc.name != "softrom.pipeline.stage_graph":
-            raise
-        raise GraphError("no stages defined yet: softrom.pipeline.stage_graph is missing "
-                         f"(set {STAGES_ENV}=module:attr to use other stage definitions)"
-                         ) from None
-    stages = getattr(module, "STAGES", None)
-    if stages is None:
-        raise GraphError("softrom.pipeline.stage_graph defines no STAGES list")
-    return Graph(stages)
-
-
-class StageContext:
-    """Everything a stage's run function may use (see the module docstring).
-
-    Attributes
-    ----------
-    stage : Stage
-    key : str
-        The cache key of the artifact being built.
-    config : Config
-    params : dict
-        The stage's parameters (as hashed into the key).
-    inputs : dict[str, Artifact]
-        Input artifacts by stage name, verified.
-    output : ArtifactWriter
-        Where the artifact is written (a temporary directory until published).
-    chunks : ChunkArea
-        Resumable area for finished pieces of this artifact.
-    attrs : dict
-        Root attributes of ``data.h5`` (or ``data.zarr``), written at publish.
-    info : dict
-        Small JSON-able facts recorded in the manifest under ``"info"``.
-    jobs : int
-    backend : str
-    """
-
-    def __init__(self, stage: Stage, key: str, config: Config, params: dict[str, Any],
-                 inputs: dict[str, Artifact], output: ArtifactWriter, chunks: ChunkArea,
-                 executor: Executor, progress: ProgressFactory,
-                 log: Callable[[str], None]) -> None:
-        self.stage, self.key, self.config, self.params = stage, key, config, params
-        self.inputs, self.output, self.chunks = inputs, output, chunks
-        self.attrs = output.attrs
-        self.info: dict[str, Any] = {}
-        self._executor, self._progress, self._log = executor, progress, log
-
-    @property
-    def jobs(self) -> int:
-        return self._executor.jobs
-
-    @property
-    def backend(self) -> str:
-        return self._executor.backend
-
-    def log(self, message: str) -> None:
-        """Report progress text (shown by the CLI unless quiet)."""
-        self._log(f"{self.stage.name}: {message}")
-
-    def h5(self) -> Any:
-        """The output ``data.h5`` as an open, writable :class:`h5py.File`."""
-        return self.output.h5()
-
-    def zarr(self) -> Any:
-        """The output ``data.zarr`` as an open, writable Zarr v3 group."""
-        return self.output.zarr()
-
-    def write(self, name: str, data: Any, *, units: str, description: str,
-              attrs: Mapping[str, Any] | None = None, compress: bool = False) -> Any:
-        """Write an HDF5 dataset with ``units`` and ``description`` attributes."""
-        return self.output.write(name, data, units=units, description=description,
-                                 attrs=attrs, compress=compress)
-
-    def write_zarr(self, name: str, data: Any, *, units: str, description: str,
-                   attrs: Mapping[str, Any] | None = None) -> Any:
-        """Write a Zarr v3 array with ``units`` and ``description`` attributes."""
-        return self.output.write_zarr(name, data, units=units, description=description,
-                                      attrs=attrs)
-
-    def create_zarr_array(self, name: str, shape: tuple[int, ...], dtype: Any, *,
-                          chunks: tuple[int, ...], units: str, description: str,
-                          attrs: Mapping[str, Any] | None = None) -> Any:
-        """Create an empty chunked Zarr v3 array to fill piece by piece."""
-        return self.output.create_zarr_array(name, shape, dtype, chunks=chunks, units=units,
-                                             description=description, attrs=attrs)
-
-    def progress(self, total: int | None = None, desc: str = "") -> Any:
-        """A progress bar (tqdm when the run shows progress, silent otherwise)."""
-        return self._progress(total=total, desc=desc or self.stage.name)
-
-    def map(self, func: Callable[[Any], Any], tasks: Iterable[Any], *, desc: str = "",
-            on_result: Callable[[int, Any], None] | None = None) -> list[Any]:
-        """Run independent tasks with the run's jobs and backend; results in input order."""
-        return self._executor.map(func, tasks, progress=self._progress,
-                                  desc=desc or self.stage.name, on_result=on_result)
-
-    def map_chunks(self, func: Callable[[Any], Mapping[str, Any]], tasks: Sequence[Any],
-                   names: Sequence[str], *, desc: str = "") -> list[dict[str, np.ndarray]]:
-        """Like :meth:`map` for chunked work that survives a crash.
-
-        Parameters
-        ----------
-        func : callable
-            ``func(task) -> {name: array}``, module-level (runs in a worker).
-        tasks : sequence
-            One task per chunk.
-        names : sequence of str
-            A stable name per chunk (e.g. ``"segment-0003"``).
-        desc : str
-            Progress bar label.
-
-        Returns
-        -------
-        list of dict
-            The arrays of every chunk, in task order; chunks finished by an earlier run
-            are read back instead of recomputed, each new chunk is published as soon as it
-            (and every chunk before it) is done.
-        """
-        if len(tasks) != len(names) or len(set(names)) != len(names):
-            raise ValueError("map_chunks needs one distinct name per task")
-        results: dict[int, dict[str, np.ndarray]] = {}
-        for i, name in enumerate(names):
-            if self.chunks.has(name):
-                try:
-                    results[i] = self.chunks.load(name)
-                except StoreError as exc:
-                    self.log(f"{exc}; recomputing it")
-                    self.chunks.discard(name)
-        pending = [i for i in range(len(tasks)) if i not in results]
-        if len(results):
-            self.log(f"resuming: {len(results)} of {len(tasks)} chunks already done")
-
-        def publish(j: int, arrays: Mapping[str, Any]) -> None:
-            i = pending[j]
-            self.chunks.save(names[i], arrays)
-            results[i] = {k: np.asarray(v) for k, v in arrays.items()}
-
-        self.map(func, [tasks[i] for i in pending], desc=desc, on_result=publish)
-        return [results[i] for i in range(len(tasks))]
+    """The project's stage graph: the registry :data:`softrom.stages.STAGES`."""
+    return Graph(STAGES)
 
 
 @dataclass(frozen=True)
@@ -479,7 +206,8 @@ class StageResult:
     ----------
     stage, key : str
     status : str
-        ``"cached"`` (artifact already complete) or ``"ran"``.
+        ``"cached"`` (artifact already complete and intact), ``"ran"``, or ``"repaired"``
+        (the stored artifact was damaged, moved to ``.damaged/`` and rebuilt).
     seconds : float
         Wall time spent on the stage in this run.
     size : int
@@ -531,32 +259,70 @@ def _execute(stage: Stage, key: str, params: dict[str, Any], config: Config, sto
     return ctx, time.perf_counter() - start
 
 
-def _manifest_fields(stage: Stage, params: dict[str, Any], input_keys: Mapping[str, str],
-                     seconds: float, config: Config, info: dict[str, Any]) -> dict[str, Any]:
+def manifest_fields(key: StageKey, seconds: float, config: Config,
+                    info: Mapping[str, Any]) -> dict[str, Any]:
+    """The manifest of every artifact (stage results and stored runs alike).
+
+    Besides what :meth:`ArtifactWriter.publish` adds (schema version, stage, key, files):
+    code digest, parameters, input keys, package version, git commit, creation time, wall
+    time, the config's path and digest, Python version and the run's small facts.
+    """
     return {
-        "code_version": stage.version,
-        "parameters": params,
-        "inputs": dict(input_keys),
+        "code_digest": key.code,
+        "parameters": key.parameters,
+        "inputs": dict(key.inputs),
         "package_version": __version__,
         "git_commit": git_commit(),
         "git_dirty": git_dirty(),
         "created_at": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "wall_time_s": round(seconds, 6),
-        "config": config.name,
+        "config": str(config.path),
+        "config_digest": config.digest,
         "python": platform.python_version(),
         "info": json.loads(canonical_json(info)),
     }
 
 
-def _noop(_: str) -> None:
-    pass
+def check_ref_owner(config: Config, store: Store) -> None:
+    """Refuse to take over a ref that another config wrote.
+
+    Raises
+    ------
+    ConfigError
+        ``model.name``: the config's ref exists and names another config file.
+    """
+    name = config.ref_name
+    if name not in store.refs():
+        return
+    owner = store.read_ref(name).get("config")
+    if owner and owner != str(config.path):
+        raise ConfigError("model.name", f"the ref {name!r} in {store.root} belongs to another "
+                          f"config ({owner})", config.path.name,
+                          "give this config its own name: [model] name = \"...\"")
+
+
+def _update_ref(config: Config, store: Store, keys: Mapping[str, StageKey],
+                emit: Callable[[str, dict[str, Any]], None]) -> None:
+    current = {name: k.key for name, k in keys.items() if store.exists(name, k.key)}
+    if not current:
+        return
+    name = config.ref_name
+    if name in store.refs():
+        ref = store.read_ref(name)
+        if ref.get("stages") == current and ref.get("config") == str(config.path) \
+                and ref.get("config_digest") == config.digest:
+            return
+    if not store.writable():
+        emit("log", {"message": f"store {store.root} is read-only: ref {name} not updated"})
+        return
+    store.write_ref(name, current, config=str(config.path), config_digest=config.digest)
 
 
 def run(config: Config, store: Store, stages: Sequence[str] | None = None, *,
         graph: Graph | None = None, jobs: int = 1, backend: str = "loky",
         scheduler: str | None = None, progress: bool | ProgressFactory = False,
         on_event: Callable[[str, dict[str, Any]], None] | None = None,
-        write_ref: bool = True) -> list[StageResult]:
+        write_ref: bool = True, code: CodeIndex = CODE) -> list[StageResult]:
     """Bring the requested stages up to date.
 
     Parameters
@@ -575,10 +341,13 @@ def run(config: Config, store: Store, stages: Sequence[str] | None = None, *,
         Show progress bars (tqdm) while stages work.
     on_event : callable, optional
         ``on_event(kind, info)`` with kind ``"start"`` (stage, key), ``"done"``
-        (a :class:`StageResult` under ``"result"``), ``"log"`` or ``"wait"`` (message).
+        (a :class:`StageResult` under ``"result"``), ``"damaged"`` (stage, key, problems,
+        moved_to), ``"log"`` or ``"wait"`` (message).
     write_ref : bool
-        Point ``refs/<config.name>.json`` at the current key of every stage that has an
-        artifact; updated after each stage, so a failure or crash keeps what was done.
+        Point the config's ref at the current key of every stage that has an artifact;
+        updated after each stage, so a failure or crash keeps what was done.
+    code : CodeIndex
+        Where the code digests come from (default: the code on disk).
 
     Returns
     -------
@@ -588,20 +357,31 @@ def run(config: Config, store: Store, stages: Sequence[str] | None = None, *,
     Raises
     ------
     ConfigError
-        Before anything runs, if a stage's parameters cannot be formed.
+        Before anything runs, if a stage's parameters cannot be formed or the config's ref
+        belongs to another config.
     GraphError
         Unknown stage names.
+    StoreError
+        The store is read-only and a stage must be built.
     StageFailed
         A stage raised; its partial output is discarded (finished chunks are kept).
     """
+    from softrom.store import StoreError
+
     graph = graph if graph is not None else default_graph()
     for name in stages or ():
         graph[name]  # noqa: B018 - raises GraphError naming the unknown stage
     emit = on_event or (lambda kind, info: None)
     factory = progress if callable(progress) else progress_factory(bool(progress))
     # Every key first: a config problem in any stage is reported before anything runs.
-    all_keys = graph.keys(config)
+    all_keys = graph.keys(config, code=code)
     todo = graph.order(stages)
+    if write_ref:
+        check_ref_owner(config, store)
+    missing = [s.name for s in todo if not store.exists(s.name, all_keys[s.name].key)]
+    if missing and not store.writable():
+        raise StoreError(f"{store.root} is read-only: cannot build {', '.join(missing)}; "
+                         f"use a writable --store")
 
     def log(message: str) -> None:
         emit("log", {"message": message})
@@ -611,44 +391,48 @@ def run(config: Config, store: Store, stages: Sequence[str] | None = None, *,
 
     def update_ref() -> None:
         if write_ref:
-            current = {name: k for name, (k, _) in all_keys.items() if store.exists(name, k)}
-            if current:
-                store.write_ref(config.name, current, config=str(config.path))
+            _update_ref(config, store, all_keys, emit)
 
     results: list[StageResult] = []
     executor = Executor(jobs, backend, scheduler)  # checks its arguments: before any write
-    store.root.mkdir(parents=True, exist_ok=True)
     with store.shared_lock(wait), executor:
         try:
             for stage in todo:
-                key, params = all_keys[stage.name]
-                input_keys = {dep: all_keys[dep][0] for dep in stage.inputs}
+                sk = all_keys[stage.name]
+                key = sk.key
                 start = time.perf_counter()
+                status = "ran"
                 if store.exists(stage.name, key):
-                    results.append(StageResult(stage.name, key, "cached",
-                                               time.perf_counter() - start,
-                                               store.size(stage.name, key)))
-                    emit("done", {"result": results[-1]})
-                    continue
+                    if not store.check(stage.name, key):
+                        results.append(StageResult(stage.name, key, "cached",
+                                                   time.perf_counter() - start,
+                                                   store.size(stage.name, key)))
+                        emit("done", {"result": results[-1]})
+                        continue
+                    status = "repaired"
                 with store.key_lock(stage.name, key, wait):
-                    if store.exists(stage.name, key):  # another process just made it
-                        status = "cached"
-                    else:
+                    if store.exists(stage.name, key):
+                        problems = store.check(stage.name, key)
+                        if problems:
+                            moved = store.quarantine(stage.name, key)
+                            emit("damaged", {"stage": stage.name, "key": key,
+                                             "problems": problems, "moved_to": moved})
+                        else:  # another process just made (or repaired) it
+                            status = "cached"
+                    if status != "cached":
                         emit("start", {"stage": stage.name, "key": key})
                         store.clean_tmp(stage.name, key)
                         writer = store.begin(stage.name, key)
                         chunks = store.chunk_area(stage.name, key)
                         try:
-                            ctx, seconds = _execute(stage, key, params, config, store,
-                                                    input_keys, writer, chunks, executor,
+                            ctx, seconds = _execute(stage, key, sk.parameters, config, store,
+                                                    sk.inputs, writer, chunks, executor,
                                                     factory, log)
-                            writer.publish(_manifest_fields(stage, params, input_keys,
-                                                            seconds, config, ctx.info))
+                            writer.publish(manifest_fields(sk, seconds, config, ctx.info))
                         except BaseException:
                             writer.abort()
                             raise
                         chunks.clear()
-                        status = "ran"
                 results.append(StageResult(stage.name, key, status,
                                            time.perf_counter() - start,
                                            store.size(stage.name, key)))
@@ -693,18 +477,17 @@ def rerun(config: Config, store: Store, stages: Sequence[str] | None = None, *,
     executor = Executor(jobs, backend, scheduler)
     with store.shared_lock(lambda m: emit("wait", {"message": m})), executor:
         for stage in graph.order(stages):
-            key, params = all_keys[stage.name]
-            if not store.exists(stage.name, key):
-                out.append(RerunResult(stage.name, key, "missing"))
+            sk = all_keys[stage.name]
+            if not store.exists(stage.name, sk.key):
+                out.append(RerunResult(stage.name, sk.key, "missing"))
                 continue
-            stored = store.open(stage.name, key).files
-            emit("start", {"stage": stage.name, "key": key})
-            writer = store.begin(stage.name, key)
+            stored = store.open(stage.name, sk.key).files
+            emit("start", {"stage": stage.name, "key": sk.key})
+            writer = store.begin(stage.name, sk.key)
             scratch = ChunkArea(store.root / ".chunks" / f".rerun-{os.getpid()}" / stage.name)
             try:
-                input_keys = {dep: all_keys[dep][0] for dep in stage.inputs}
-                ctx, _ = _execute(stage, key, params, config, store, input_keys, writer,
-                                  scratch, executor, factory, log)
+                _execute(stage, sk.key, sk.parameters, config, store, sk.inputs, writer,
+                         scratch, executor, factory, log)
                 writer.close()
                 fresh = {p.relative_to(writer.dir).as_posix(): sha256_file(p)
                          for p in writer.dir.rglob("*") if p.is_file()}
@@ -713,6 +496,6 @@ def rerun(config: Config, store: Store, stages: Sequence[str] | None = None, *,
                 scratch.clear()
             diff = sorted(rel for rel in set(stored) | set(fresh)
                           if stored.get(rel, {}).get("sha256") != fresh.get(rel))
-            out.append(RerunResult(stage.name, key, "differs" if diff else "same", diff))
+            out.append(RerunResult(stage.name, sk.key, "differs" if diff else "same", diff))
             emit("rerun", {"result": out[-1]})
     return out

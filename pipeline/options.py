@@ -7,6 +7,7 @@ import os
 import platform
 import shlex
 import sys
+import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,6 +69,18 @@ def common_options(func: Callable[..., Any]) -> Callable[..., Any]:
     return wrapper
 
 
+def current_graph() -> Any:
+    """The stage graph of the running command: ``main(obj={"graph": graph})`` if given
+    (tests and experiments run other stage definitions that way), else the registry's."""
+    ctx = click.get_current_context(silent=True)
+    obj = ctx.find_object(dict) if ctx is not None else None
+    if obj and obj.get("graph") is not None:
+        return obj["graph"]
+    from softrom.pipeline.graph import default_graph
+
+    return default_graph()
+
+
 def _command_line() -> str:
     """The running command as a shell line: the command path plus every option the user
     set (defaults omitted, so it re-runs the same measurement)."""
@@ -98,3 +111,40 @@ def bench_provenance() -> dict[str, Any]:
     return {"command": _command_line(),
             "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or
                         platform.machine(), "python": platform.python_version()}}
+
+
+def _fail(message: str, code: int) -> None:
+    click.echo(f"error: {message}", err=True)
+    raise SystemExit(code)
+
+
+def handle_errors(func: Callable[..., Any]) -> Callable[..., Any]:
+    """Turn softrom's errors into a message on stderr and the right exit code."""
+
+    @functools.wraps(func)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        from softrom.pipeline.config import ConfigError
+        from softrom.pipeline.graph import GraphError, StageFailed
+        from softrom.pipeline.parallel import BackendError
+        from softrom.store import StoreError
+
+        try:
+            return func(*args, **kwargs)
+        except (ConfigError, BackendError) as exc:
+            _fail(str(exc), EXIT_USAGE)
+        except GraphError as exc:
+            _fail(str(exc), EXIT_USAGE)
+        except StageFailed as exc:
+            if os.environ.get("SOFTROM_TRACEBACK"):
+                traceback.print_exception(exc.cause, file=sys.stderr)
+            hint = "" if os.environ.get("SOFTROM_TRACEBACK") else \
+                " (set SOFTROM_TRACEBACK=1 for the traceback)"
+            _fail(f"{exc}{hint}", EXIT_FAILURE)
+        except StoreError as exc:
+            _fail(str(exc), EXIT_FAILURE)
+        except KeyboardInterrupt:
+            _fail("interrupted", EXIT_FAILURE)
+        except OSError as exc:  # e.g. an unwritable store or a full disk
+            _fail(f"{exc.filename or ''}: {exc.strerror or exc}".lstrip(": "), EXIT_FAILURE)
+
+    return wrapper

@@ -6,6 +6,8 @@ ROMPC / Koopman baselines), reference tasks and the closed-loop runner. It depen
 artifacts only, never on the offline stages or the CLI.
 """
 
+from softrom.core.koopman import KoopmanModel
+from softrom.core.riccati import RiccatiError, lqr_gain
 from softrom.runtime.closed_loop import (
                                          Run,
                                          load_run,
@@ -21,11 +23,9 @@ from softrom.runtime.controller import (
                                          tpwl_controller,
 )
 from softrom.runtime.estimator import EKF, Luenberger, observer_gain
-from softrom.runtime.koopman import KoopmanModel
 from softrom.runtime.loader import LoadError, load, load_koopman, load_linear
 from softrom.runtime.model import DiscreteModel, ModelError, ReducedModel, dlqr, zoh
 from softrom.runtime.plant import FEMPlant, ModelPlant
-from softrom.runtime.riccati import RiccatiError, lqr_gain
 from softrom.runtime.scp import SCP, TrackingQP
 from softrom.runtime.settings import ControlSettings, SettingsError
 from softrom.runtime.tasks import Reference, TaskError, make_task

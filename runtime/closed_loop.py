@@ -1,4 +1,4 @@
-"""The closed loop (issue 5 item 5), its metrics (method.md §9) and its stored form."""
+"""The closed loop, its metrics (docs/method.md, Metrics) and its stored form."""
 
 from __future__ import annotations
 
@@ -117,7 +117,7 @@ def run_closed_loop(plant: Any, controller: Any, settings: ControlSettings,
 
 
 def tracking_error(run: Run) -> dict[str, np.ndarray | float]:
-    """Metrics of method.md §9 over t in [settle_time, duration).
+    """The metrics of docs/method.md (Metrics) over t in [settle_time, duration).
 
     MSE of the end effector's (x, y) against the target clipped to the constraint box;
     violation = distance of the true (x, y) outside the box.
@@ -136,7 +136,7 @@ def tracking_error(run: Run) -> dict[str, np.ndarray | float]:
 
 
 def summarize(run: Run) -> dict[str, Any]:
-    """The ``--json`` summary of a run (exactly the keys of issue 5 item 5)."""
+    """The ``--json`` summary of a run: exactly the keys of :data:`SUMMARY_KEYS`."""
     err = tracking_error(run)
     qp = np.array([c.qp_seconds for c in run.calls]) * 1e3
     wall = np.array([c.wall_seconds for c in run.calls]) * 1e3

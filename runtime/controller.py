@@ -8,11 +8,11 @@ applies zero input (the robot settles; the estimator already runs).
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
+from softrom.core.koopman import KoopmanModel
 from softrom.runtime.estimator import EKF, Luenberger
-from softrom.runtime.koopman import KoopmanModel
 from softrom.runtime.model import ReducedModel
 from softrom.runtime.scp import SCP, SCPResult, TrackingQP
 from softrom.runtime.settings import ControlSettings
@@ -42,10 +42,6 @@ class CallRecord:
         """Record of an SCP call; ``wall`` is the whole controller call."""
         return cls(t, r.scp_iterations, r.qp_iterations, r.qp_seconds, wall, r.converged,
                    r.fallback, r.qp_failures, r.rejected, r.predicted_violation)
-
-    def as_dict(self) -> dict:
-        """Plain dict (for tables and JSON)."""
-        return asdict(self)
 
 
 @dataclass
@@ -93,11 +89,12 @@ class _Base:
 
 
 class MPCController(_Base):
-    """Output-feedback MPC on a reduced model (method.md §7).
+    """Output-feedback MPC on a reduced model (docs/method.md, receding horizon and feedback).
 
     OCP every ``replan_steps`` OCP steps (first from the estimate, then from the planned
     state), plan interpolated to the feedback rate, ``u = u* + G (x_hat - x*)`` with the
-    gain of the point nearest to x*, saturated to ``[u_min, u_max]``.
+    gain of the point nearest to x*, saturated to ``[u_min, u_max]`` (per cable when
+    ``u_max`` holds one limit per cable).
 
     Parameters
     ----------
@@ -167,7 +164,7 @@ class MPCController(_Base):
             u_next = plan.U[min(j + 1, s.horizon - 1)]
             u_star = (1 - a) * plan.U[j] + a * u_next
             u = u_star + self.model.gain(x_star) @ (self.x_hat - x_star)
-            u = np.clip(u, s.u_min, s.u_max)
+            u = np.clip(u, s.u_min, s.u_upper)
         self._u_prev = u
         return u
 
@@ -219,7 +216,7 @@ class KoopmanController(_Base):
         s = settings
         self.qp = TrackingQP(
             model.n_lifted, model.n_inputs, s.horizon, C[:2], c[:2], q_weight=s.q_weight,
-            r_weight=s.r_weight, u_min=s.u_min, u_max=s.u_max,
+            r_weight=s.r_weight, u_min=s.u_min, u_max=s.u_upper,
             p_lo=np.array([s.x_bounds[0], s.y_bounds[0]]),
             p_hi=np.array([s.x_bounds[1], s.y_bounds[1]]), slack_penalty=s.slack_penalty,
             eps=s.qp_eps, max_iter=s.qp_max_iter)
@@ -270,7 +267,7 @@ class KoopmanController(_Base):
             self.calls.append(CallRecord(t, 1, res.iterations, res.seconds,
                                          time.perf_counter() - t_call, res.ok, fallback,
                                          int(not res.ok), 0, viol))
-            self._u_hold = np.clip(self._U[0], s.u_min, s.u_max)
+            self._u_hold = np.clip(self._U[0], s.u_min, s.u_upper)
         else:
             self._u_hold = np.zeros(self.m)
         self._p_prev = self._p_now

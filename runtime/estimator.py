@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.linalg
+from softrom.core.riccati import observer_gain
 from softrom.runtime.model import ReducedModel
-from softrom.runtime.riccati import observer_gain
 
 __all__ = ["EKF", "Luenberger", "observer_gain"]
 
 
 class EKF:
-    """Extended Kalman filter on the PWA model (method.md §7).
+    """Extended Kalman filter on the PWA model (docs/method.md, estimator).
 
     The Jacobians of the PWA map are those of the nearest point, so the prediction is
     ``x- = A_i x + B_i u + d_i`` and ``P- = A_i P A_i' + W``.

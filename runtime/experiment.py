@@ -1,4 +1,4 @@
-"""Assemble the three controllers from a store and run them on one plant (issue 6 item 3).
+"""Assemble the three controllers from a store and run them on one plant.
 
 >>> from softrom.runtime.experiment import build_controller, check_reference
 >>> ctrl = build_controller("tpwl", "artifacts", "diamond", settings, reference)
@@ -104,7 +104,7 @@ def check_reference(reference: Reference, settings: ControlSettings,
     return out
 
 
-def build_controller(kind: str, store: Any, ref: str, settings: ControlSettings,
+def build_controller(kind: str, store: Any, ref: Any, settings: ControlSettings,
                      reference: Reference, plant_digest: str | None = None
                      ) -> MPCController | KoopmanController:
     """One of the three controllers from the artifacts of ``ref``.
@@ -113,8 +113,8 @@ def build_controller(kind: str, store: Any, ref: str, settings: ControlSettings,
     ----------
     kind : {"tpwl", "rompc", "koopman"}
     store : Store or path
-    ref : str
-        Ref name or artifact key.
+    ref : str or mapping
+        Ref name, artifact key, or the ``{stage: key}`` mapping of the model's artifacts.
     settings : ControlSettings
     reference : Reference
     plant_digest : str, optional
@@ -123,18 +123,18 @@ def build_controller(kind: str, store: Any, ref: str, settings: ControlSettings,
     if kind == "tpwl":
         model = load(store, ref)
         check_robot(model.metadata.get("robot_digest"), plant_digest,
-                    f"model {ref!r} (pod/{model.provenance.get('pod', '?')[:12]})")
+                    f"model pod/{model.provenance.get('pod', '?')[:12]}")
         check_reference(reference, settings, model)
         return tpwl_controller(model, settings, reference)
     if kind == "rompc":
         model, L = load_linear(store, ref)
-        check_robot(model.metadata.get("robot_digest"), plant_digest, f"linear model {ref!r}")
+        check_robot(model.metadata.get("robot_digest"), plant_digest, "the linear model")
         return rompc_controller(model, settings, reference, L)
     if kind == "koopman":
         koop = load_koopman(store, ref)
         # The measurement layout comes from the basis metadata (same robot, same nodes).
         meta = load_basis_metadata(store, ref)
-        check_robot(meta.get("robot_digest"), plant_digest, f"model {ref!r}")
+        check_robot(meta.get("robot_digest"), plant_digest, "the Koopman model")
         k = len(np.atleast_1d(meta.get("measured_nodes", [])))
         rows = end_effector_rows(meta, k)
         if abs(koop.dt - settings.dt) > 1e-12:

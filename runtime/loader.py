@@ -5,7 +5,7 @@
 >>> linear, L = load_linear("artifacts", "diamond")  # the ROMPC baseline's model + observer
 >>> koop = load_koopman("artifacts", "diamond")
 
-Every artifact is opened through :class:`softrom.pipeline.store.Store`, which checks the
+Every artifact is opened through :class:`softrom.store.Store`, which checks the
 manifest's schema version and re-hashes every file against its digest; a missing,
 corrupt or inconsistent artifact raises :class:`LoadError` naming it.
 """
@@ -14,14 +14,14 @@ from __future__ import annotations
 
 import functools
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from softrom.pipeline.store import Artifact, Store, StoreError
-from softrom.runtime.koopman import KoopmanModel
+from softrom.core.koopman import KoopmanModel
 from softrom.runtime.model import ModelError, ReducedModel
+from softrom.store import Artifact, Store, StoreError
 
 __all__ = ["LoadError", "load", "load_basis_metadata", "load_koopman", "load_linear"]
 
@@ -45,8 +45,9 @@ def _reading(load_fn: Callable[..., Any]) -> Callable[..., Any]:
     return locked
 
 
-def _open(store: Store, keys: dict[str, str], stage: str, ref: str) -> Artifact:
+def _open(store: Store, keys: dict[str, str], stage: str, ref: ModelRef) -> Artifact:
     if stage not in keys:
+        ref = ref if isinstance(ref, str) else "the model"
         have = ", ".join(sorted(keys)) or "nothing"
         raise LoadError(f"{ref}: no {stage!r} artifact (the ref reaches {have}); "
                         f"run `softrom run {stage}` for this config")
@@ -63,14 +64,21 @@ def _read(art: Artifact, f: Any, name: str) -> np.ndarray:
     return f[name][()]
 
 
-def _resolve(store: Store, ref_or_key: str) -> dict[str, str]:
+#: What names a model: a ref name, an artifact key (prefix) or ``"stage/key"``, or the
+#: ``{stage: key}`` mapping itself (as the pipeline computes it from a config).
+ModelRef = str | Mapping[str, str]
+
+
+def _resolve(store: Store, ref_or_key: ModelRef) -> dict[str, str]:
+    if isinstance(ref_or_key, Mapping):
+        return dict(ref_or_key)
     try:
         return store.resolve(ref_or_key)
     except StoreError as exc:
         raise LoadError(f"{ref_or_key!r} in {store.root}: {exc}") from None
 
 
-def _pod(store: Store, keys: dict[str, str], ref: str) -> tuple[dict[str, Any], Artifact]:
+def _pod(store: Store, keys: dict[str, str], ref: ModelRef) -> tuple[dict[str, Any], Artifact]:
     art = _open(store, keys, "pod", ref)
     with art.h5() as f:
         out = {k: _read(art, f, k) for k in ("C_z", "z_ref", "C_y", "y_ref")}
@@ -82,7 +90,10 @@ def _rates(art: Artifact, f: Any) -> dict[float, tuple[np.ndarray, np.ndarray, n
     for name, grp in f.items():
         if not name.startswith("dt_") or not hasattr(grp, "keys"):
             continue
-        dt = float(grp.attrs["dt"]) if "dt" in grp.attrs else float(name[3:])
+        if "dt" not in grp.attrs:
+            raise LoadError(f"{art.stage}/{art.key[:12]}: group {name} has no 'dt' attribute; "
+                            f"incompatible artifact")
+        dt = float(grp.attrs["dt"])
         out[dt] = tuple(_read(art, grp, k) for k in ("A", "B", "d"))
     if not out:
         raise LoadError(f"{art.stage}/{art.key[:12]}: no dt_* group; incompatible artifact")
@@ -97,14 +108,15 @@ def _build(art_names: str, **kwargs: Any) -> ReducedModel:
 
 
 @_reading
-def load(store: Store | str | os.PathLike[str], ref_or_key: str) -> ReducedModel:
+def load(store: Store | str | os.PathLike[str], ref_or_key: ModelRef) -> ReducedModel:
     """Load the TPWL model (points, rates, gain schedule, output maps) of a ref or key.
 
     Parameters
     ----------
     store : Store or path
-    ref_or_key : str
-        Ref name (``"diamond"``), artifact key / unique prefix, or ``"stage/key"``.
+    ref_or_key : str or mapping
+        Ref name (``"diamond"``), artifact key / unique prefix, ``"stage/key"``, or the
+        ``{stage: key}`` mapping of the model's artifacts.
 
     Returns
     -------
@@ -150,7 +162,7 @@ def _pod_meta(art: Artifact) -> dict[str, Any]:
 
 
 @_reading
-def load_linear(store: Store | str | os.PathLike[str], ref_or_key: str
+def load_linear(store: Store | str | os.PathLike[str], ref_or_key: ModelRef
                 ) -> tuple[ReducedModel, np.ndarray]:
     """Load the one-point linear ROM of the ROMPC baseline and its observer gain.
 
@@ -186,7 +198,7 @@ def load_linear(store: Store | str | os.PathLike[str], ref_or_key: str
 
 
 @_reading
-def load_koopman(store: Store | str | os.PathLike[str], ref_or_key: str) -> KoopmanModel:
+def load_koopman(store: Store | str | os.PathLike[str], ref_or_key: ModelRef) -> KoopmanModel:
     """Load the Koopman baseline's lifted model (``koopman`` artifact)."""
     keys = _resolve(store, ref_or_key)
     art = _open(store, keys, "koopman", ref_or_key)
@@ -206,7 +218,7 @@ def load_koopman(store: Store | str | os.PathLike[str], ref_or_key: str) -> Koop
 
 
 @_reading
-def load_basis_metadata(store: Store | str | os.PathLike[str], ref_or_key: str
+def load_basis_metadata(store: Store | str | os.PathLike[str], ref_or_key: ModelRef
                         ) -> dict[str, Any]:
     """The ``pod`` artifact's attributes (``robot_digest``, ``end_effector``,
     ``measured_nodes``, ``snapshot``, ``rank``...) of a ref, and its key as ``pod``."""

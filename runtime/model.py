@@ -18,8 +18,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import scipy.linalg
-from softrom.runtime.riccati import dlqr
+from softrom.core.pwa import PointMetric, pwa_rollout
+from softrom.core.riccati import dlqr
+from softrom.core.zoh import zoh
 
 __all__ = ["DiscreteModel", "ModelError", "ReducedModel", "dlqr", "zoh"]
 
@@ -47,38 +48,6 @@ class DiscreteModel:
     A: np.ndarray
     B: np.ndarray
     d: np.ndarray
-
-
-def zoh(A_c: np.ndarray, B_c: np.ndarray, d_c: np.ndarray, dt: float
-        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Exact zero-order-hold discretisation of ``x' = A x + B u + d``.
-
-    Exponentiates ``[[A, B, d], [0, 0, 0]] dt``; the model is stiff (eigenvalues down to
-    about -7e5 on the Diamond), so no explicit scheme would do.
-
-    Parameters
-    ----------
-    A_c : ndarray, shape (..., n, n)
-    B_c : ndarray, shape (..., n, m)
-    d_c : ndarray, shape (..., n)
-    dt : float
-        Sampling time (s).
-
-    Returns
-    -------
-    A_d, B_d, d_d : ndarrays of shapes (..., n, n), (..., n, m), (..., n)
-    """
-    A_c = np.asarray(A_c, dtype=float)
-    B_c = np.asarray(B_c, dtype=float)
-    d_c = np.asarray(d_c, dtype=float)
-    n, m = B_c.shape[-2], B_c.shape[-1]
-    lead = A_c.shape[:-2]
-    big = np.zeros(lead + (n + m + 1, n + m + 1))
-    big[..., :n, :n] = A_c
-    big[..., :n, n:n + m] = B_c
-    big[..., :n, n + m] = d_c
-    E = scipy.linalg.expm(big * dt)
-    return E[..., :n, :n], E[..., :n, n:n + m], E[..., :n, n + m]
 
 
 def _as_array(name: str, value: Any, shape: Sequence[int | None]) -> np.ndarray:
@@ -160,14 +129,7 @@ class ReducedModel:
         self.metric_weights = _as_array("metric_weights", self.metric_weights, (n,))
         if np.any(self.metric_weights < 0):
             raise ModelError("metric_weights: must be >= 0")
-        # The metric only needs sqrt(W)-scaled points; squared norms are cached so that
-        # a nearest-point query is one matrix-vector product.
-        # Only the weighted components enter (the positions q for W = blkdiag(0, I)).
-        self._mi = np.flatnonzero(self.metric_weights > 0)
-        self._sw = np.sqrt(self.metric_weights[self._mi])
-        self._pw = np.ascontiguousarray(self.points[:, self._mi] * self._sw)
-        self._pwT = np.ascontiguousarray(self._pw.T)
-        self._pw2 = np.einsum("ij,ij->i", self._pw, self._pw)
+        self._metric = PointMetric(self.points, self.metric_weights)
         # Per-component scale of the state: largest |x| over the points (trust region, EKF).
         # A single point says nothing about the range of the states: unit scale then.
         # Otherwise velocities and positions are floored separately at 1e-3 of their
@@ -235,8 +197,9 @@ class ReducedModel:
 
         The gain of every point is the DARE gain at ``gain_dt`` with
         ``Q_G = C_z' Q C_z`` (Q = ``q_weight`` on the end effector's x and y) and
-        ``R_G = r_weight I`` (method.md §6). Handy for the one-point ROMPC model and for
-        tests; the pipeline's ``discretize`` and ``lqr`` stages do the same offline.
+        ``R_G = r_weight I`` (docs/method.md, lqr stage). Handy for the one-point ROMPC
+        model and for tests; the pipeline's ``discretize`` and ``lqr`` stages do the same
+        offline.
 
         Parameters
         ----------
@@ -246,7 +209,7 @@ class ReducedModel:
 
         Raises
         ------
-        softrom.runtime.riccati.RiccatiError
+        softrom.core.riccati.RiccatiError
             A point whose Riccati equation has no stabilising solution (named by index).
         """
         A_c, B_c, d_c = (np.asarray(a, dtype=float) for a in (A_c, B_c, d_c))
@@ -301,13 +264,7 @@ class ReducedModel:
         -------
         int or ndarray of int, shape (...)
         """
-        x = np.asarray(x, dtype=float)
-        if self.n_points == 1:
-            return 0 if x.ndim == 1 else np.zeros(x.shape[:-1], dtype=np.intp)
-        # ||a - b||^2 = |b|^2 - 2 a.b + const(a); the constant does not change the argmin.
-        score = self._pw2 - 2.0 * ((x[..., self._mi] * self._sw) @ self._pwT)
-        idx = np.argmin(score, axis=-1)
-        return int(idx) if x.ndim == 1 else idx
+        return self._metric.nearest(x)
 
     def step(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
         """One step of the PWA model: ``x+ = A_i x + B_i u + d_i`` with i nearest to x.
@@ -347,15 +304,7 @@ class ReducedModel:
             Point used for each step.
         """
         dm = self.rate(dt)
-        T = u.shape[0]
-        X = np.empty((T + 1, self.n_state))
-        regions = np.empty(T, dtype=np.intp)
-        X[0] = x0
-        for j in range(T):
-            i = self.nearest(X[j])
-            regions[j] = i
-            X[j + 1] = dm.A[i] @ X[j] + dm.B[i] @ u[j] + dm.d[i]
-        return X, regions
+        return pwa_rollout(x0, u, self._metric, dm.A, dm.B, dm.d)
 
     def jacobians(self, X: np.ndarray, dt: float
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -392,7 +341,7 @@ class ReducedModel:
     def process_noise(self, dt: float) -> np.ndarray:
         """Diagonal process covariance: the largest one-step change per state over the points.
 
-        Each point is stepped once from itself under its own input (method.md §7).
+        Each point is stepped once from itself under its own input (docs/method.md, estimator).
 
         Returns
         -------

@@ -1,4 +1,4 @@
-"""The paper's own one-point ROM from its recorded SOFA data (``shared/data/sofa``).
+"""The paper's own one-point ROM from its recorded SOFA data (the ``sofa/`` reference data).
 
 ``pod_basis.npz`` (U, q_ref) and ``equilibrium_linearization.npz`` (A_c, B_c, d_c at the
 unactuated equilibrium, state [v; q]) give the ROMPC baseline model of the paper, with
@@ -49,7 +49,7 @@ def paper_linear_model(data_dir: Path, **kwargs) -> ReducedModel:
     Parameters
     ----------
     data_dir : Path
-        The ``shared/data`` folder (holding ``sofa/``).
+        The reference data folder (holding ``sofa/``).
     **kwargs
         Passed to :meth:`ReducedModel.from_continuous` (``rates``, ``r_weight``...).
     """

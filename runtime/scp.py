@@ -1,6 +1,6 @@
 """The tracking OCP as a condensed QP on one persistent OSQP object, and the SCP around it.
 
-The OCP (method.md §7) over a horizon of T steps::
+The OCP (docs/method.md, condensed QP and SCP) over a horizon of T steps::
 
     min  sum_{j=1..T} |p_j - p_d,j|_Q^2 + sum_{j<T} |u_j|_R^2 + rho * sum(s)
     s.t. x_{j+1} = A_j x_j + B_j u_j + d_j,   x_0 given
@@ -17,7 +17,7 @@ set up once and then only updated by values (``Px``, ``Ax``, ``q``, ``l``, ``u``
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import osqp
@@ -289,8 +289,6 @@ class SCPResult:
     scp_iterations, qp_iterations : int
     qp_seconds : float
         Cumulative QP time (update + solve) over the call.
-    wall_seconds : float
-        Whole call.
     converged : bool
     fallback : bool
         No QP of the call succeeded: the plan is the shifted previous one.
@@ -306,13 +304,11 @@ class SCPResult:
     scp_iterations: int = 0
     qp_iterations: int = 0
     qp_seconds: float = 0.0
-    wall_seconds: float = 0.0
     converged: bool = False
     fallback: bool = False
     qp_failures: int = 0
     rejected: int = 0
     predicted_violation: float = 0.0
-    statuses: list[str] = field(default_factory=list)
 
 
 class SCP:
@@ -350,7 +346,7 @@ class SCP:
             self.trust_states = np.arange(model.n_state)
         self.qp = TrackingQP(
             model.n_state, model.n_inputs, s.horizon, model.C_z[3:5], model.z_ref[3:5],
-            q_weight=s.q_weight, r_weight=s.r_weight, u_min=s.u_min, u_max=s.u_max,
+            q_weight=s.q_weight, r_weight=s.r_weight, u_min=s.u_min, u_max=s.u_upper,
             p_lo=np.array([s.x_bounds[0], s.y_bounds[0]]),
             p_hi=np.array([s.x_bounds[1], s.y_bounds[1]]), slack_penalty=s.slack_penalty,
             state_scale=model.state_scale if trust_region else None,
@@ -389,7 +385,7 @@ class SCP:
         """
         s, model = self.settings, self.model
         t0 = time.perf_counter()
-        u_bar = np.clip(u_guess, s.u_min, s.u_max)
+        u_bar = np.clip(u_guess, s.u_min, s.u_upper)
         X_bar, regions = model.rollout(x0, u_bar, s.dt)
         dm = model.rate(s.dt)
         j_bar = None
@@ -410,7 +406,6 @@ class SCP:
             out.scp_iterations += 1
             out.qp_iterations += res.iterations
             out.qp_seconds += res.seconds
-            out.statuses.append(res.status)
             if not res.ok:
                 out.qp_failures += 1
                 break
@@ -471,5 +466,4 @@ class SCP:
         out.fallback = accepted == 0
         out.X, out.U = X_bar, u_bar
         out.predicted_violation = self._violation(X_bar)
-        out.wall_seconds = time.perf_counter() - t0
         return out

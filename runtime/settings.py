@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["ControlSettings", "SettingsError"]
+import numpy as np
+from softrom.core.schema import Float, FloatList, Int, Str, setting, settings_table
+
+__all__ = ["CONTROL_TABLE", "ControlSettings", "SettingsError"]
 
 
 class SettingsError(ValueError):
@@ -20,51 +23,73 @@ class SettingsError(ValueError):
 
 @dataclass(frozen=True)
 class ControlSettings:
-    """The paper's controller settings (method.md §7); defaults are the paper's.
+    """The controller settings: the ``[control]`` config table, declared once.
 
-    Times in s, tensions in mN, positions in mm.
+    Every field is a config key of ``[control]`` with its default, unit and help (see
+    :data:`CONTROL_TABLE`); the defaults are the paper's settings. Times in s, tensions in
+    mN, positions in mm.
     """
 
-    horizon: int = 5
-    dt: float = 0.05
-    feedback_dt: float = 0.01
-    replan_steps: int = 2
-    q_weight: float = 100.0
-    r_weight: float = 1e-5
-    u_min: float = 0.0
-    u_max: float = 6000.0
-    x_bounds: tuple[float, float] = (-23.0, 12.0)
-    y_bounds: tuple[float, float] = (-18.5, 21.5)
-    settle_time: float = 2.0
-    duration: float = 12.0
-    noise_std: float = 0.1
-    seed: int = 0
-    scp_max_iterations: int = 20
-    scp_tolerance: float = 1e-3
-    #: Initial trust-region radius on the state change, in units of the per-state scale
-    #: (largest |x| over the linearisation points).
-    trust_region: float = 0.5
-    trust_region_min: float = 1e-4
-    #: ``"penalty"`` (GuSTO: ``trust_weight / radius^2 * |dx / scale|^2`` in the cost, no
-    #: extra QP rows) or ``"constraint"`` (hard box rows on the scaled state change).
-    trust_mode: str = "penalty"
-    trust_weight: float = 100.0
-    trust_region_max: float = 10.0
-    #: GuSTO acceptance test on the model-accuracy ratio
-    #: rho = |rollout - linear prediction| / |linear prediction - guess|:
-    #: reject and shrink above ``rho_reject``, accept and grow below ``rho_grow``.
-    rho_reject: float = 0.5
-    rho_grow: float = 0.1
-    #: ``"accuracy"``: the GuSTO model-accuracy test above; ``"cost"``: accept a step that
-    #: does not increase the true (PWA rollout) cost, grow the radius when the actual
-    #: decrease is at least ``1 - rho_grow`` of the predicted one.
-    acceptance: str = "cost"
-    #: Exact (l1) penalty per mm of output-constraint violation per OCP knot.
-    slack_penalty: float = 1e4
-    #: Wall-time cap of one SCP call (s): the next plan must be ready within replan time.
-    scp_time_limit: float = 0.08
-    qp_eps: float = 1e-4
-    qp_max_iter: int = 4000
+    horizon: int = setting(Int(5, ge=1, unit="steps", help="OCP horizon T (steps of control.dt)"))
+    dt: float = setting(Float(0.05, gt=0, unit="s",
+                              help="OCP step; one of discretize.rates"))
+    feedback_dt: float = setting(Float(0.01, gt=0, unit="s",
+                                       help="feedback and estimator step; the robot's dt"))
+    replan_steps: int = setting(Int(2, ge=1, unit="steps", help="OCP steps between two solves"))
+    q_weight: float = setting(Float(100.0, ge=0, unit="1/mm^2",
+                                    help="weight on end-effector x and y"))
+    r_weight: float = setting(Float(1e-5, gt=0, unit="1/mN^2", help="input weight"))
+    u_min: float = setting(Float(0.0, ge=0, unit="mN", help="lowest cable tension"))
+    u_max: float | tuple[float, ...] | None = setting(Float(
+        None, optional=True, gt=0, unit="mN",
+        help="highest cable tension; default: each cable's robot.cables[i].max_tension, "
+             "which it may not exceed"))
+    x_bounds: tuple[float, float] = setting(FloatList([-23.0, 12.0], length=2, unit="mm",
+                                                      help="end-effector x range"))
+    y_bounds: tuple[float, float] = setting(FloatList([-18.5, 21.5], length=2, unit="mm",
+                                                      help="end-effector y range"))
+    settle_time: float = setting(Float(2.0, ge=0, unit="s",
+                                       help="time before the controller starts"))
+    duration: float = setting(Float(12.0, gt=0, unit="s", help="length of the closed-loop run"))
+    # The paper's y + N(0, 0.1 I) is a covariance: std sqrt(0.1), as its recorded runs show.
+    noise_std: float = setting(Float(0.31622776601683794, ge=0, unit="mm, mm/s",
+                                     help="measurement noise standard deviation"))
+    seed: int = setting(Int(0, ge=0, help="seed of the measurement noise"))
+    scp_max_iterations: int = setting(Int(20, ge=1, help="SCP iterations per solve, at most"))
+    scp_tolerance: float = setting(Float(1e-3, gt=0, unit="1",
+                                         help="SCP stops when the mean scaled state change is "
+                                              "below this"))
+    trust_region: float = setting(Float(0.5, gt=0, unit="1",
+                                        help="initial SCP trust-region radius, in units of the "
+                                             "largest |x| over the points"))
+    trust_region_min: float = setting(Float(1e-4, gt=0, unit="1",
+                                            help="smallest trust-region radius"))
+    trust_region_max: float = setting(Float(10.0, gt=0, unit="1",
+                                            help="largest trust-region radius"))
+    trust_mode: str = setting(Str("penalty", choices=("penalty", "constraint"),
+                                  help="GuSTO penalty trust_weight / radius^2 * |dx / scale|^2 "
+                                       "in the cost, or hard box rows on the scaled change"))
+    trust_weight: float = setting(Float(100.0, gt=0, unit="1",
+                                        help="weight of the penalised trust region"))
+    acceptance: str = setting(Str("cost", choices=("cost", "accuracy"),
+                                  help="accept a step that does not raise the true (PWA "
+                                       "rollout) cost, or the GuSTO model-accuracy test"))
+    rho_reject: float = setting(Float(0.5, ge=0, unit="1",
+                                      help="accuracy test: reject and shrink above this ratio "
+                                           "|rollout - linear| / |linear - guess|"))
+    rho_grow: float = setting(Float(0.1, ge=0, unit="1",
+                                    help="grow the radius below this ratio (accuracy test), or "
+                                         "when the actual decrease is >= 1 - rho_grow of the "
+                                         "predicted one (cost test)"))
+    slack_penalty: float = setting(Float(1e4, gt=0, unit="1/mm",
+                                         help="exact penalty per mm of output-constraint "
+                                              "violation per OCP knot"))
+    scp_time_limit: float = setting(Float(0.08, gt=0, unit="s",
+                                          help="wall-time cap of one SCP call; the next plan is "
+                                               "due after replan_steps x dt"))
+    qp_eps: float = setting(Float(1e-4, gt=0, unit="1",
+                                  help="OSQP absolute and relative tolerance"))
+    qp_max_iter: int = setting(Int(4000, ge=1, help="OSQP iterations per QP, at most"))
 
     def __post_init__(self) -> None:
         checks = [
@@ -73,7 +98,8 @@ class ControlSettings:
              f"must be in [1, horizon = {self.horizon}), got {self.replan_steps}"),
             ("dt", self.dt > 0, "must be > 0"),
             ("feedback_dt", 0 < self.feedback_dt <= self.dt, "must be in (0, dt]"),
-            ("u_max", self.u_max > self.u_min, f"must exceed u_min = {self.u_min}"),
+            ("u_max", self.u_max is None or bool(np.all(np.asarray(self.u_max) > self.u_min)),
+             f"must exceed u_min = {self.u_min}"),
             ("x_bounds", self.x_bounds[0] < self.x_bounds[1], "lower bound must be below upper"),
             ("y_bounds", self.y_bounds[0] < self.y_bounds[1], "lower bound must be below upper"),
             ("duration", self.duration > self.settle_time,
@@ -115,4 +141,49 @@ class ControlSettings:
         for key in ("x_bounds", "y_bounds"):
             if key in values:
                 values[key] = tuple(float(v) for v in values[key])
+        if isinstance(values.get("u_max"), list | tuple):
+            values["u_max"] = tuple(float(v) for v in values["u_max"])
         return cls(**values)
+
+    def for_robot(self, limits: Sequence[float]) -> ControlSettings:
+        """These settings with ``u_max`` resolved against the robot's input limits.
+
+        Parameters
+        ----------
+        limits : sequence of float
+            Each input's largest admissible value (a cable's ``max_tension``, mN).
+
+        Returns
+        -------
+        ControlSettings
+            ``u_max`` = ``limits`` when unset; unchanged when it is within every limit.
+
+        Raises
+        ------
+        SettingsError
+            ``control.u_max`` above an input's limit (naming that input's key).
+        """
+        limits = tuple(float(v) for v in limits)
+        if self.u_max is None:
+            return dataclasses.replace(self, u_max=limits)
+        u_max = np.broadcast_to(np.asarray(self.u_max, dtype=float), (len(limits),))
+        for i, (value, limit) in enumerate(zip(u_max, limits, strict=True)):
+            if value > limit:
+                raise SettingsError("control.u_max",
+                                    f"{value:g} mN exceeds robot.cables[{i}].max_tension = "
+                                    f"{limit:g} mN; lower control.u_max or leave it out (it "
+                                    f"then defaults to every cable's max_tension)")
+        return self
+
+    @property
+    def u_upper(self) -> float | tuple[float, ...]:
+        """``u_max``, which must be set (see :meth:`for_robot`)."""
+        if self.u_max is None:
+            raise SettingsError("control.u_max", "not resolved: call "
+                                "ControlSettings.for_robot(limits) with the robot's input "
+                                "limits first")
+        return self.u_max
+
+
+#: The ``[control]`` config table, derived from :class:`ControlSettings`.
+CONTROL_TABLE = settings_table(ControlSettings)

@@ -9,8 +9,28 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from softrom.core.schema import Float, PathField, Str
 
-__all__ = ["Reference", "TaskError", "make_task"]
+__all__ = ["TASK_NAMES", "TASK_TABLE", "Reference", "TaskError", "make_task"]
+
+#: The task shapes; ``csv`` reads the reference from a file.
+TASK_NAMES = ("figure8", "circle", "setpoint", "csv")
+
+#: The ``[task]`` config table: the reference the controllers track.
+TASK_TABLE = {
+    "name": Str("figure8", choices=TASK_NAMES,
+                help="reference of the end effector: figure8 (x = -amplitude_x sin(th) + "
+                     "center_x, y = amplitude_y sin(2 th) + center_y), circle, setpoint (hold "
+                     "the centre) or csv (the file task.csv)"),
+    "center_x": Float(-5.5, unit="mm", help="centre of the shape, x"),
+    "center_y": Float(1.5, unit="mm", help="centre of the shape, y"),
+    "amplitude_x": Float(20.0, ge=0, unit="mm", help="half-width of the shape in x"),
+    "amplitude_y": Float(10.0, ge=0, unit="mm", help="half-height of the shape in y"),
+    "period": Float(10.0, gt=0, unit="s", help="time for one lap (figure8, circle); length of "
+                                               "the setpoint reference"),
+    "csv": PathField(optional=True, help="CSV file with a header and columns t (s from the "
+                                         "controller's start), x, y (mm); for name = 'csv'"),
+}
 
 
 class TaskError(ValueError):
@@ -119,10 +139,10 @@ def make_task(spec: str, table: Mapping[str, Any] | None = None, *, start: float
         (an effective period of ``period - dt``); this reproduces its Table I MSEs
         (0.0661 / 5.80 / 0.17 mm² from the recorded runs). ``None``: exact period.
     """
-    table = dict(table or {})
-    centre = (float(table.get("center_x", -5.5)), float(table.get("center_y", 1.5)))
-    amplitude = (float(table.get("amplitude_x", 20.0)), float(table.get("amplitude_y", 10.0)))
-    period = float(table.get("period", 10.0))
+    table = {k: f.default for k, f in TASK_TABLE.items() if not f.optional} | dict(table or {})
+    centre = (float(table["center_x"]), float(table["center_y"]))
+    amplitude = (float(table["amplitude_x"]), float(table["amplitude_y"]))
+    period = float(table["period"])
     if spec.startswith("csv:"):
         return _read_csv(Path(spec[4:]), start)
     if spec == "csv":

@@ -1,10 +1,10 @@
 """Keep BLAS single-threaded in the control loop.
 
-The online kernels are products of 42 × 42 matrices; on such sizes a multi-threaded BLAS
-spends far more time waking threads than computing (10× slower per EKF step on a shared
-2-core machine). :func:`single_threaded_blas` limits the BLAS pools for a block of code,
-with ``threadpoolctl`` when it is installed (otherwise it is a no-op and the caller can
-set ``OPENBLAS_NUM_THREADS=1`` before starting Python).
+The online kernels are products of small matrices (the reduced state's size); on such
+sizes a multi-threaded BLAS spends more time waking threads than computing.
+:func:`single_threaded_blas` limits the BLAS pools for a block of code, with
+``threadpoolctl`` when it is installed (otherwise it is a no-op and the caller can set
+``OPENBLAS_NUM_THREADS=1`` before starting Python).
 """
 
 from __future__ import annotations

@@ -1,1 +1,25 @@
-"""softrom.stages"""
+"""softrom.stages: the offline stages, one module each, and their registry.
+
+Each module declares its stage (``STAGE``: config table, input stages, run function) next
+to the pure functions that do the work. :data:`STAGES` is the registry the pipeline builds
+its graph, config schema, ``softrom status`` and the config reference from; adding a stage
+is its module plus one line here.
+"""
+
+from softrom.stages import discretize, koopman, linear, lqr, pod, sample, simulate, tpwl, validate
+from softrom.stages.base import Stage
+
+__all__ = ["STAGES", "Stage"]
+
+#: Every stage of the offline pipeline, in the order ``softrom status`` lists them.
+STAGES: tuple[Stage, ...] = (
+    sample.STAGE,
+    simulate.STAGE,
+    pod.STAGE,
+    tpwl.STAGE,
+    discretize.STAGE,
+    lqr.STAGE,
+    linear.STAGE,
+    koopman.STAGE,
+    validate.STAGE,
+)

@@ -1,18 +1,21 @@
-"""Stage ``discretize``: exact zero-order hold of the affine models (method.md §5).
+"""Stage ``discretize``: exact zero-order hold of every point's affine model at every rate.
 
-For x' = A x + B u + d with u held over [0, h]:
-
-    expm([[A, B, d], [0, 0, 0]] h) = [[A_d, B_d, d_d], [0, I, 0], [0, 0, 1]]
-
-The reduced Diamond is very stiff (eigenvalues down to about -7e5 1/s), which the scaling
-and squaring of ``scipy.linalg.expm`` handles; no explicit integration is involved.
+The exponentiation is :func:`softrom.core.zoh.zoh`, the very code the online controller
+uses; this stage checks its inputs and names the offending point.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
-from softrom.runtime.model import zoh as runtime_zoh
+from softrom.core.schema import FloatList
+from softrom.core.zoh import rate_group
+from softrom.core.zoh import zoh as exact_zoh
+from softrom.stages.base import Check, Stage, StageContext
 from softrom.stages.errors import StageError
+
+__all__ = ["zoh", "rate_group", "STAGE"]
 
 
 def zoh(A: np.ndarray, B: np.ndarray, d: np.ndarray, h: float
@@ -50,13 +53,53 @@ def zoh(A: np.ndarray, B: np.ndarray, d: np.ndarray, h: float
                                    & np.isfinite(B).all(axis=(1, 2))
                                    & np.isfinite(d).all(axis=1)))[0])
         raise StageError("discretize", f"point {bad} has non-finite model matrices")
-    # The runtime's ZOH, so the controller's models are discretised by the very same code.
-    Ad, Bd, dd = runtime_zoh(A, B, d, h)
+    Ad, Bd, dd = exact_zoh(A, B, d, h)
     if single:
         return Ad[0].copy(), Bd[0].copy(), dd[0].copy()
     return np.ascontiguousarray(Ad), np.ascontiguousarray(Bd), np.ascontiguousarray(dd)
 
 
-def rate_group(h: float) -> str:
-    """HDF5 group name of a rate (design.md): ``f"dt_{h:g}"``."""
-    return f"dt_{h:g}"
+# ----------------------------------------------------------------------------- the stage
+
+TABLE = {
+    "rates": FloatList([0.05, 0.01], min_length=1, gt=0, unit="s",
+                       help="zero-order-hold sampling times"),
+}
+
+
+def _distinct_rates(tables: dict) -> str | None:
+    rates = tables["discretize"]["rates"]
+    if len({rate_group(r) for r in rates}) != len(rates):
+        return f"discretize.rates: rates must be distinct, got {rates}"
+    return None
+
+
+def rate_check(table: str, key: str) -> Check:
+    """A check that ``[table] key`` is one of ``discretize.rates``."""
+    def check(tables: dict) -> str | None:
+        rates = tables["discretize"]["rates"]
+        value = tables[table][key]
+        if not any(math.isclose(value, r, rel_tol=1e-12) for r in rates):
+            return f"{table}.{key}: must be one of discretize.rates {rates}, got {value}"
+        return None
+    return check
+
+
+def run(ctx: StageContext) -> None:
+    """ZOH of every TPWL point at every rate."""
+    rates = ctx.params["discretize"]["rates"]
+    with ctx.inputs["tpwl"].h5() as f:
+        A, B, d = f["A_c"][()], f["B_c"][()], f["d_c"][()]
+    for h in rates:
+        Ad, Bd, dd = zoh(A, B, d, h)
+        g = rate_group(h)
+        ctx.write(f"{g}/A", Ad, units="1", description=f"ZOH state matrices at {h:g} s")
+        ctx.write(f"{g}/B", Bd, units="1/kg s", description=f"ZOH input matrices at {h:g} s")
+        ctx.write(f"{g}/d", dd, units="mm/s, mm", description=f"ZOH affine terms at {h:g} s")
+        ctx.h5()[g].attrs["dt"] = float(h)
+    ctx.info["rates"] = list(rates)
+    ctx.info["n_points"] = int(A.shape[0])
+
+
+STAGE = Stage("discretize", run, inputs=("tpwl",), table=TABLE, checks=(_distinct_rates,),
+              description="exact ZOH of every point at every rate")

@@ -1,4 +1,4 @@
-"""Stage ``koopman``: the EDMD baseline model (method.md §8).
+"""Stage ``koopman``: the EDMD baseline model.
 
 Lifted state psi(zeta) = every monomial of degree <= ``degree`` of the scaled variables
 zeta = [z_k (3), z_{k-1} (3), u_{k-1} (m)], z the end-effector position (mm), each variable
@@ -18,8 +18,12 @@ import dataclasses
 import itertools
 
 import numpy as np
-from softrom.runtime.koopman import KoopmanModel
+from softrom.core.koopman import KoopmanModel
+from softrom.core.schema import Float, Int
+from softrom.stages.base import Stage, StageContext
 from softrom.stages.errors import StageError
+from softrom.stages.snapshots import rows
+from softrom.store import Artifact
 
 
 def monomial_exponents(n_vars: int, degree: int) -> np.ndarray:
@@ -202,3 +206,68 @@ def _errors(model: KoopmanModel, data: list, n_train: int, horizon: float) -> di
         "n_train": int(n_train),
         "n_test": int(sum(d[0].shape[0] for d in data) - n_train),
     }
+
+
+# ----------------------------------------------------------------------------- the stage
+
+TABLE = {
+    "degree": Int(2, ge=1, le=4, help="largest monomial degree of the lifted state"),
+    "dt": Float(0.05, gt=0, unit="s", help="sampling time of the lifted linear model"),
+    "regularization": Float(1e-6, ge=0, unit="1", help="ridge weight of the least-squares fit"),
+    "holdout_fraction": Float(0.2, ge=0, lt=1, unit="1",
+                              help="share of the data kept out of the fit to report its error"),
+}
+
+
+def run(ctx: StageContext) -> None:
+    """Fit the lifted model on the POD run's end-effector trajectory."""
+    p = ctx.params["koopman"]
+    robot = ctx.config.robot
+    dt = float(robot.dt)
+    stride = p["dt"] / dt
+    if abs(stride - round(stride)) > 1e-9 or round(stride) < 1:
+        raise StageError("koopman.dt", f"must be a whole multiple of the FEM step {dt:g} s, "
+                         f"got {p['dt']:g}")
+    stride = int(round(stride))
+    z = ctx.inputs["simulate"].zarr()
+    ee = int(robot.end_effector)
+    pos = np.vstack([block[:, 3 * ee:3 * ee + 3] for block in rows(z["pod/q"])])
+    u = np.asarray(z["pod/u"][...])
+    offsets = np.asarray(z["pod/state_offset"][...])
+    segments = []
+    step0 = 0
+    for s in range(offsets.size - 1):
+        zs = pos[offsets[s]:offsets[s + 1]]
+        us = u[step0:step0 + zs.shape[0] - 1]
+        step0 += zs.shape[0] - 1
+        segments.append(resample(zs, us, stride))
+    model = fit_koopman(segments, dt=p["dt"], degree=p["degree"],
+                        regularization=p["regularization"],
+                        holdout_fraction=p["holdout_fraction"])
+    ctx.write("A", model.A, units="1", description="lifted state matrix (p, p)")
+    ctx.write("B", model.B, units="1/mN", description="lifted input matrix (p, m), u in mN")
+    ctx.write("exponents", model.exponents, units="1",
+              description="monomial exponents of the observables over "
+                          "zeta = [z_k, z_{k-1}, u_{k-1}] (p, 10)")
+    ctx.write("scale_center", model.scale_center, units="mm, mN",
+              description="zeta scaling: (zeta - center) / half_range in [-1, 1]")
+    ctx.write("scale_half_range", model.scale_half_range, units="mm, mN",
+              description="zeta scaling half ranges (10,)")
+    ctx.write("position_index", model.position_index, units="1",
+              description="rows of the lifted state holding the scaled position (3,)")
+    ctx.attrs["dt"] = float(p["dt"])
+    for k, v in model.errors.items():
+        ctx.attrs[k] = v
+    ctx.info.update(model.errors)
+
+
+def summary(art: Artifact) -> str:
+    """One line for ``softrom status``."""
+    i = art.manifest.get("info", {})
+    return (f"held-out one-step RMS {i.get('one_step_rms_mm', float('nan')):.3g} mm, "
+            f"{i.get('open_loop_horizon_s', 1.0):g} s open-loop RMS "
+            f"{i.get('open_loop_rms_mm', float('nan')):.3g} mm")
+
+
+STAGE = Stage("koopman", run, inputs=("simulate",), table=TABLE, uses=("robot",),
+              summary=summary, description="EDMD baseline model")

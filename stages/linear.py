@@ -1,4 +1,4 @@
-"""Stage ``linear``: the single-point ROM of the ROMPC baseline (method.md §8).
+"""Stage ``linear``: the single-point ROM of the ROMPC baseline.
 
 One linearisation at the unactuated static equilibrium, in the POD basis, discretised at
 every rate; at the feedback rate a single LQR gain (R = ``lqr_r_weight`` I) and a
@@ -11,9 +11,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from softrom.stages.discretize import zoh
-from softrom.stages.lqr import dare_gain, observer_gain
-from softrom.stages.tpwl import ReducedPoint
+from softrom.core.schema import Float
+from softrom.core.zoh import rate_group
+from softrom.stages.base import Stage, StageContext
+from softrom.stages.discretize import rate_check, zoh
+from softrom.stages.lqr import dare_gain, observer_gain, output_weight
+from softrom.stages.simulate import make_fem
+from softrom.stages.tpwl import ReducedPoint, reduce_linearization
 
 
 @dataclass(frozen=True)
@@ -69,3 +73,54 @@ def linear_model(point: ReducedPoint, rates: list[float], feedback_dt: float,
     L = observer_gain(A, C_y, QG, observer_r_weight * np.eye(C_y.shape[0]))
     return LinearModel(point=point, discrete=discrete, gain=G, observer_gain=L,
                        feedback_dt=float(feedback_dt))
+
+
+# ----------------------------------------------------------------------------- the stage
+
+TABLE = {
+    "lqr_r_weight": Float(1e-4, gt=0, unit="1/mN^2",
+                          help="input weight of the single LQR gain (ROMPC)"),
+    "observer_r_weight": Float(1e-3, gt=0, unit="1",
+                               help="measurement weight of the Luenberger observer "
+                                    "(dual DARE)"),
+}
+
+
+def run(ctx: StageContext) -> None:
+    """Linearise at the static equilibrium; discretise, LQR gain and observer gain."""
+    p = ctx.params
+    robot = ctx.config.robot
+    z = ctx.inputs["simulate"].zarr()
+    q_eq = np.asarray(z["q_equilibrium"][...])
+    with ctx.inputs["pod"].h5() as f:
+        U, q_ref, C_z, C_y = f["basis"][()], f["q_ref"][()], f["C_z"][()], f["C_y"][()]
+    model = make_fem(robot)
+    point = reduce_linearization(model.linearize(q_eq), U, q_eq, np.zeros_like(q_eq), q_ref)
+    lm = linear_model(point, p["discretize"]["rates"], p["control"]["feedback_dt"], C_z, C_y,
+                      output_weight(p["control"]["q_weight"]), p["linear"]["lqr_r_weight"],
+                      p["linear"]["observer_r_weight"])
+    ctx.write("x", point.x, units="mm/s, mm", description="equilibrium point [v; q] (2r,)")
+    ctx.write("u", np.zeros(len(robot.cables)), units="mN",
+              description="input at the equilibrium (m,)")
+    ctx.write("A_c", point.A_c, units="1/s", description="continuous state matrix (2r, 2r)")
+    ctx.write("B_c", point.B_c, units="1/(kg s)", description="continuous input matrix (2r, m)")
+    ctx.write("d_c", point.d_c, units="mm/s^2", description="continuous affine term (2r,)")
+    for h, (A, B, d) in lm.discrete.items():
+        g = rate_group(h)
+        ctx.write(f"{g}/A", A, units="1", description=f"ZOH state matrix at {h:g} s")
+        ctx.write(f"{g}/B", B, units="1/kg s", description=f"ZOH input matrix at {h:g} s")
+        ctx.write(f"{g}/d", d, units="mm/s, mm", description=f"ZOH affine term at {h:g} s")
+        ctx.h5()[g].attrs["dt"] = float(h)
+    g = rate_group(lm.feedback_dt)
+    ctx.write(f"{g}/gain", lm.gain, units="mN per state unit",
+              description="single LQR gain (m, 2r): u = u* + G (x - x*)")
+    ctx.write(f"{g}/observer_gain", lm.observer_gain, units="1",
+              description="Luenberger gain, filter form (2r, 6k): x = x- + "
+                          "L (y - C_y x- - y_ref)")
+    ctx.attrs["feedback_dt"] = lm.feedback_dt
+
+
+STAGE = Stage("linear", run, inputs=("simulate", "pod"), table=TABLE,
+              uses=("discretize.rates", "control.feedback_dt", "control.q_weight", "robot"),
+              checks=(rate_check("control", "feedback_dt"),),
+              description="single equilibrium ROM of the ROMPC baseline")

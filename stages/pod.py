@@ -1,4 +1,4 @@
-"""Stage ``pod``: proper orthogonal decomposition of the snapshots (method.md §3).
+"""Stage ``pod``: proper orthogonal decomposition of the snapshots.
 
 Snapshots are the columns of S (3N x n). The basis is the leading r left singular vectors;
 r is either fixed or the smallest r whose discarded energy
@@ -18,10 +18,20 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
+from softrom.core.outputs import output_matrices, project
+from softrom.core.schema import Float, Int, Str
+from softrom.stages.base import Stage, StageContext
 from softrom.stages.errors import StageError
+from softrom.stages.sample import START_REST
+from softrom.stages.snapshots import rows
+from softrom.store import Artifact
+
+__all__ = ["PODResult", "choose_rank", "pod_dense", "pod_randomized", "snapshot_blocks",
+           "output_matrices", "project", "principal_angles", "STAGE"]
 
 #: A snapshot source: calling it yields blocks of columns (3N, b) of S, in a fixed order.
 BlockSource = Callable[[], Iterator[np.ndarray]]
@@ -211,53 +221,105 @@ def snapshot_blocks(S: np.ndarray, block: int = 1024) -> BlockSource:
     return source
 
 
-def output_matrices(basis: np.ndarray, q_ref: np.ndarray, nodes: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """Reduced output map of the nodes' [v; q] (method.md §7).
-
-    For y = [v_nodes (3k); q_nodes (3k)] and x = [v; q] reduced:
-    ``y = C x + y_ref`` with ``C = blkdiag(P U, P U)`` and ``y_ref = [0; P q_ref]``, P the
-    row selection of the nodes' dofs.
-
-    Parameters
-    ----------
-    basis : ndarray, shape (3N, r)
-    q_ref : ndarray, shape (3N,)
-        mm.
-    nodes : ndarray of int, shape (k,)
-
-    Returns
-    -------
-    C : ndarray, shape (6k, 2r)
-    y_ref : ndarray, shape (6k,)
-        mm/s (zeros) then mm.
-    """
-    nodes = np.atleast_1d(np.asarray(nodes, dtype=np.int64))
-    rows = (3 * nodes[:, None] + np.arange(3)[None, :]).ravel()
-    k3, r = rows.size, basis.shape[1]
-    C = np.zeros((2 * k3, 2 * r))
-    C[:k3, :r] = basis[rows]
-    C[k3:, r:] = basis[rows]
-    y_ref = np.concatenate([np.zeros(k3), q_ref[rows]])
-    return C, y_ref
-
-
-def project(basis: np.ndarray, q: np.ndarray, v: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
-    """Reduced states x = [U^T v; U^T (q - q_ref)] of full states.
-
-    Parameters
-    ----------
-    q, v : ndarray, shape (T, 3N) or (3N,)
-
-    Returns
-    -------
-    ndarray, shape (T, 2r) or (2r,)
-    """
-    q = np.asarray(q)
-    v = np.asarray(v)
-    return np.concatenate([v @ basis, (q - q_ref) @ basis], axis=-1)
-
-
 def principal_angles(U1: np.ndarray, U2: np.ndarray) -> np.ndarray:
     """Principal angles (radians, ascending) between the column spaces of two bases."""
     return sla.subspace_angles(U1, U2)[::-1]
+
+
+# ----------------------------------------------------------------------------- the stage
+
+#: Dense SVD up to this many bytes of snapshot matrix (``pod.svd = "auto"``).
+DENSE_SVD_BYTES = 1.5e9
+
+TABLE = {
+    "snapshot": Str("velocity_increment", choices=("velocity_increment", "position", "velocity"),
+                    help="snapshot type; the paper uses velocity increments v_{k+1} - v_k"),
+    "tolerance": Float(5e-5, gt=0, lt=1, unit="1",
+                       help="largest discarded fraction of snapshot energy (paper: 5e-5)"),
+    "rank": Int(0, ge=0, help="basis size r; 0 chooses it from pod.tolerance"),
+    "reference": Str("equilibrium", choices=("equilibrium", "settled"),
+                     help="q_ref: the static equilibrium, or the state after "
+                          "pod.settled_time of settling (the paper's code)"),
+    "settled_time": Float(0.45, gt=0, unit="s", help="settling time for reference = 'settled'"),
+    "svd": Str("auto", choices=("auto", "dense", "randomized"),
+               help="SVD of the snapshot matrix; auto: dense up to 1.5 GB of snapshots"),
+}
+
+
+def _reference(p: dict, z: Any, dt: float) -> np.ndarray:
+    if p["reference"] == "equilibrium":
+        return np.asarray(z["q_equilibrium"][...])
+    k = int(round(p["settled_time"] / dt))
+    offsets = np.asarray(z["pod/state_offset"][...])
+    u = np.asarray(z["pod/u"][:k])
+    settling = (int(z["pod/segment_start"][0]) == START_REST and k < offsets[1]
+                and u.shape[0] == k and not np.any(u))
+    if not settling:
+        raise StageError("pod.settled_time", f"{p['settled_time']} s is not inside the POD "
+                         f"run's zero-input settling phase from rest; lower it or raise "
+                         f"sample.settle_steps")
+    return np.asarray(z["pod/q"][k])
+
+
+def run(ctx: StageContext) -> None:
+    """POD basis of the POD run's snapshots and the output maps of the robot's nodes."""
+    p = ctx.params["pod"]
+    robot = ctx.config.robot
+    z = ctx.inputs["simulate"].zarr()
+    q_ref = _reference(p, z, float(robot.dt))
+    kind = p["snapshot"]
+    arr = z[{"velocity_increment": "pod/dv", "position": "pod/q", "velocity": "pod/v"}[kind]]
+    n, n_dof = arr.shape
+    shift = q_ref if kind == "position" else np.zeros(n_dof)
+    method = p["svd"]
+    if method == "auto":
+        method = "dense" if 8.0 * n * n_dof <= DENSE_SVD_BYTES else "randomized"
+    if p["rank"] > 0 and p["rank"] > n:
+        raise StageError("pod.rank", f"requested r = {p['rank']} but the POD run has only "
+                         f"{n} snapshots; lower pod.rank or raise sample.pod_ramps/pod_steps")
+    bar = ctx.progress(total=None, desc=f"pod ({method} SVD of {n} snapshots)")
+    try:
+        if method == "dense":
+            S = (np.asarray(arr[...]) - shift).T
+            res = pod_dense(S, tolerance=p["tolerance"], rank=p["rank"])
+            del S
+        else:
+            def source() -> Iterator[np.ndarray]:
+                for block in rows(arr):
+                    bar.update(block.shape[0])
+                    yield (block - shift).T
+            res = pod_randomized(source, n_dof, tolerance=p["tolerance"], rank=p["rank"])
+    finally:
+        bar.close()
+    U = res.basis
+    measured = np.asarray(robot.measured_nodes, dtype=np.int64)
+    C_z, z_ref = output_matrices(U, q_ref, np.array([robot.end_effector]))
+    C_y, y_ref = output_matrices(U, q_ref, measured)
+    ctx.write("basis", U, units="1", description="POD basis U (3N, r), orthonormal columns")
+    ctx.write("q_ref", q_ref, units="mm", description="reference positions q_ref (3N,)")
+    ctx.write("singular_values", res.singular_values, units="snapshot units",
+              description="singular values of the snapshot matrix, descending (n,)")
+    ctx.write("energy_discarded", res.energy_discarded, units="1",
+              description="entry j: share of snapshot energy discarded keeping j modes (n,)")
+    ctx.write("C_z", C_z, units="1", description="z = C_z x + z_ref: end effector [v; q] (6, 2r)")
+    ctx.write("z_ref", z_ref, units="mm/s, mm", description="end-effector offset (6,)")
+    ctx.write("C_y", C_y, units="1",
+              description="y = C_y x + y_ref: measured nodes [v (3k); q (3k)] (6k, 2r)")
+    ctx.write("y_ref", y_ref, units="mm/s, mm", description="measured-node offset (6k,)")
+    ctx.attrs.update(snapshot=kind, robot_digest=robot.digest,
+                     end_effector=int(robot.end_effector), measured_nodes=measured,
+                     svd=res.method, reference=p["reference"], rank=res.rank)
+    ctx.info.update(rank=res.rank, n_snapshots=int(n), svd=res.method,
+                    energy_discarded=float(res.energy_discarded[res.rank])
+                    if res.rank < res.energy_discarded.size else 0.0)
+
+
+def summary(art: Artifact) -> str:
+    """One line for ``softrom status``."""
+    i = art.manifest.get("info", {})
+    return (f"r = {i.get('rank')} from {i.get('n_snapshots')} snapshots ({i.get('svd')} SVD), "
+            f"discarded energy {i.get('energy_discarded', float('nan')):.2e}")
+
+
+STAGE = Stage("pod", run, inputs=("simulate",), table=TABLE, uses=("robot",), summary=summary,
+              description="POD basis and output matrices")

@@ -1,4 +1,4 @@
-"""Stage ``sample``: seeded Latin-hypercube input designs (method.md §1).
+"""Stage ``sample``: seeded Latin-hypercube input designs (docs/method.md).
 
 A *run* (the POD run or the TPWL run) is two designs, each preceded by a zero-input settling
 segment from the undeformed mesh: *ramps* (the input moves linearly from one sample to the
@@ -19,7 +19,13 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.stats import qmc
+from softrom.core.schema import Int
+from softrom.stages.base import Stage, StageContext
 from softrom.stages.errors import StageError
+from softrom.store import Artifact
+
+#: The two data runs of the method: the POD run and the TPWL run.
+RUNS = ("pod", "tpwl")
 
 #: Segment start codes stored in the artifact.
 START_REST, START_EQUILIBRIUM = 0, 1
@@ -224,3 +230,67 @@ def smooth_random_inputs(upper: np.ndarray, n_steps: int, dt: float, seed: int, 
     knots[0] = 0.0
     t_knots = np.arange(n_knots) * knot_time
     return PchipInterpolator(t_knots, knots, axis=0)(np.arange(n_steps) * dt)
+
+
+# ----------------------------------------------------------------------------- the stage
+
+TABLE = {
+    "pod_ramps": Int(50, ge=1, unit="samples",
+                     help="ramp samples of the POD input design (LHS)"),
+    "pod_steps": Int(50, ge=0, unit="samples",
+                     help="held-step samples of the POD input design (LHS)"),
+    "tpwl_ramps": Int(500, ge=1, unit="samples",
+                      help="ramp samples of the TPWL input design (LHS)"),
+    "tpwl_steps": Int(500, ge=0, unit="samples",
+                      help="held-step samples of the TPWL input design (LHS)"),
+    "interpolation_points": Int(10, ge=1, unit="steps",
+                                help="time steps of linear interpolation between two ramp "
+                                     "samples, minus one"),
+    "hold_steps": Int(50, ge=1, unit="steps", help="time steps each step sample is held"),
+    "settle_steps": Int(50, ge=0, unit="steps",
+                        help="zero-input settling steps before each design"),
+    "pod_seed": Int(1234, ge=0, help="seed of the POD input design"),
+    "tpwl_seed": Int(4321, ge=0, help="seed of the TPWL input design"),
+    "segment_steps": Int(0, ge=0, unit="steps",
+                         help="cut the input sequences into independent segments of about "
+                              "this many steps for parallel simulation (0: no cut)"),
+}
+
+
+def run(ctx: StageContext) -> None:
+    """Write both runs' input sequences and segment bounds."""
+    p = ctx.params["sample"]
+    robot = ctx.config.robot
+    upper = np.array([c.max_tension for c in robot.cables], dtype=np.float64)
+    for name in RUNS:
+        design = design_run(
+            upper, ramps=p[f"{name}_ramps"], steps=p[f"{name}_steps"],
+            interpolation_points=p["interpolation_points"], hold_steps=p["hold_steps"],
+            settle_steps=p["settle_steps"], seed=p[f"{name}_seed"],
+            segment_steps=p["segment_steps"], key="sample")
+        ctx.write(f"{name}/u", design.u, units="mN",
+                  description=f"cable tensions of the {name} run, one row per step (T, m)",
+                  compress=True)
+        ctx.write(f"{name}/segment_bounds", design.segment_bounds, units="step",
+                  description="[start, stop) steps of each independently simulated segment "
+                              "(S, 2)")
+        ctx.write(f"{name}/segment_start", design.segment_start, units="1",
+                  description="initial state of each segment: 0 undeformed rest, "
+                              "1 static equilibrium (S,)")
+        ctx.info[f"{name}_steps"] = design.n_steps
+        ctx.info[f"{name}_segments"] = int(design.segment_bounds.shape[0])
+    ctx.attrs["upper_bounds_mN"] = upper
+    ctx.attrs["dt"] = float(robot.dt)
+    ctx.attrs["pod_seed"] = p["pod_seed"]
+    ctx.attrs["tpwl_seed"] = p["tpwl_seed"]
+
+
+def summary(art: Artifact) -> str:
+    """One line for ``softrom status``."""
+    i = art.manifest.get("info", {})
+    return (f"POD run {i.get('pod_steps')} steps ({i.get('pod_segments')} segments), "
+            f"TPWL run {i.get('tpwl_steps')} steps ({i.get('tpwl_segments')} segments)")
+
+
+STAGE = Stage("sample", run, table=TABLE, uses=("robot",), summary=summary,
+              description="seeded LHS input designs and segments")

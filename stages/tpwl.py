@@ -1,6 +1,6 @@
-"""Stage ``tpwl``: piecewise-affine reduced model by TPWL point selection (method.md §4).
+"""Stage ``tpwl``: piecewise-affine reduced model by TPWL point selection.
 
-Reduced model at linearisation point i (fem.md §7), state x = [v; q]:
+Reduced model at linearisation point i (docs/fem.md), state x = [v; q]:
 
     A_i = [[-M^{-1} D_i, -M^{-1} K_i], [I, 0]],   B_i = [[M^{-1} H_i], [0]],
     d_i = [M^{-1} (F_i + K_i q_i); 0]
@@ -19,13 +19,19 @@ adds the state where it started (k - 1). The first state of the run is always a 
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from softrom.stages.discretize import zoh
+from softrom.core.schema import Float, Str
+from softrom.core.zoh import zoh
+from softrom.stages.base import Stage, StageContext
 from softrom.stages.errors import StageError
+from softrom.stages.simulate import make_fem
+from softrom.stages.snapshots import RowReader, project_run
+from softrom.store import Artifact
 
 
 @dataclass(frozen=True)
@@ -141,7 +147,8 @@ def metric_weights(r: int) -> np.ndarray:
 def select_points(x: np.ndarray, u: np.ndarray, step_from: np.ndarray,
                   model_at: Callable[[int], ReducedPoint], *, dt: float, threshold: float,
                   weight_q: float = 0.0, weight_v: float = 1.0, variant: str = "code",
-                  window: int = 256) -> Selection:
+                  window: int = 256, progress: Callable[[int], Any] | None = None
+                  ) -> Selection:
     """Select TPWL points along a stored trajectory.
 
     Parameters
@@ -165,6 +172,8 @@ def select_points(x: np.ndarray, u: np.ndarray, step_from: np.ndarray,
         ``"code"`` or ``"text"``.
     window
         Steps predicted per vectorised batch (performance only).
+    progress
+        Called with the number of steps tested since the last call.
 
     Returns
     -------
@@ -231,6 +240,8 @@ def select_points(x: np.ndarray, u: np.ndarray, step_from: np.ndarray,
         if over.size == 0:
             errors[pos:pos + js.size] = e
             pos += js.size
+            if progress is not None:
+                progress(js.size)
             continue
         first = int(over[0])
         errors[pos:pos + first + 1] = e[:first + 1]
@@ -238,6 +249,8 @@ def select_points(x: np.ndarray, u: np.ndarray, step_from: np.ndarray,
         if state not in states:
             add(state, int(js[first]))
         pos += first + 1
+        if progress is not None:
+            progress(first + 1)
 
     if len(points) == 1 and u.shape[0] > 0:
         raise StageError("tpwl.threshold",
@@ -274,3 +287,91 @@ def stack_points(points: list[ReducedPoint]) -> dict[str, np.ndarray]:
            for name in ("x", "A_c", "B_c", "d_c", "F", "K", "D", "H")}
     out["M"] = points[0].M
     return out
+
+
+# ----------------------------------------------------------------------------- the stage
+
+TABLE = {
+    "threshold": Float(200.0, gt=0, unit="mm/s",
+                       help="one-step prediction error above which a linearisation point is "
+                            "added (paper: 200)"),
+    "weight_q": Float(0.0, ge=0, help="weight W_q of the reduced-position error"),
+    "weight_v": Float(1.0, ge=0, help="weight W_v of the reduced-velocity error"),
+    "variant": Str("code", choices=("code", "text"),
+                   help="'code': add the state where the prediction ended (paper's code); "
+                        "'text': where it started (paper's Algorithm 1)"),
+}
+
+
+def run(ctx: StageContext) -> None:
+    """Select the points along the TPWL run and store their reduced affine models."""
+    p = ctx.params["tpwl"]
+    robot = ctx.config.robot
+    z = ctx.inputs["simulate"].zarr()
+    with ctx.inputs["pod"].h5() as f:
+        U, q_ref = f["basis"][()], f["q_ref"][()]
+    started = time.perf_counter()
+    x = project_run(z, "tpwl", U, q_ref)
+    u = np.asarray(z["tpwl/u"][...])
+    step_from = np.asarray(z["tpwl/step_from"][...])
+    t_project = time.perf_counter() - started
+    model = make_fem(robot)
+    q_rows, v_rows = RowReader(z["tpwl/q"]), RowReader(z["tpwl/v"])
+    t_lin = [0.0]
+
+    def model_at(state: int) -> ReducedPoint:
+        t0 = time.perf_counter()
+        qf, vf = q_rows[state], v_rows[state]
+        point = reduce_linearization(model.linearize(qf), U, qf, vf, q_ref)
+        t_lin[0] += time.perf_counter() - t0
+        return point
+
+    started = time.perf_counter()
+    bar = ctx.progress(total=int(u.shape[0]), desc="tpwl selection")
+    try:
+        sel = select_points(x, u, step_from, model_at, dt=float(robot.dt),
+                            threshold=p["threshold"], weight_q=p["weight_q"],
+                            weight_v=p["weight_v"], variant=p["variant"], progress=bar.update)
+    finally:
+        bar.close()
+    t_select = time.perf_counter() - started
+    arrays = stack_points(sel.points)
+    r, m = U.shape[1], u.shape[1]
+    trig = sel.trigger_steps
+    u_pts = np.where(trig[:, None] >= 0, u[np.maximum(trig, 0)], 0.0).reshape(-1, m)
+    ctx.write("x", arrays["x"], units="mm/s, mm",
+              description="linearisation points [v; q] (N, 2r), reduced")
+    ctx.write("u", u_pts, units="mN", description="input of the step that added each point "
+                                                  "(N, m); 0 for the first point")
+    ctx.write("state_index", sel.states, units="1",
+              description="index of each point's state in the simulate artifact's tpwl run")
+    for name, units, desc in (
+            ("A_c", "1/s", "continuous state matrices (N, 2r, 2r)"),
+            ("B_c", "1/(kg s)", "continuous input matrices (N, 2r, m); u in mN"),
+            ("d_c", "mm/s^2", "continuous affine terms (N, 2r)"),
+            ("F", "mN", "reduced internal + gravity force U^T f(q_i) (N, r)"),
+            ("K", "mN/mm", "reduced tangent stiffness U^T K U (N, r, r)"),
+            ("D", "mN s/mm", "reduced damping U^T D U (N, r, r)"),
+            ("H", "1", "reduced input matrix U^T H(q_i) (N, r, m)"),
+            ("M", "kg", "reduced mass matrix U^T M U (r, r)")):
+        ctx.write(name, arrays[name], units=units, description=desc)
+    ctx.write("selection_errors", sel.errors, units="mm/s",
+              description="one-step error of every tested step during selection")
+    ctx.attrs["metric_weights"] = metric_weights(r)
+    ctx.attrs["variant"] = p["variant"]
+    ctx.attrs["threshold"] = p["threshold"]
+    ctx.info.update(sel.stats)
+    ctx.info.update(project_s=round(t_project, 3), select_s=round(t_select, 3),
+                    linearize_s=round(t_lin[0], 3))
+
+
+def summary(art: Artifact) -> str:
+    """One line for ``softrom status``."""
+    i = art.manifest.get("info", {})
+    return (f"N = {i.get('n_points')} points (threshold {i.get('threshold')}, one-step error "
+            f"mean {i.get('error_mean', float('nan')):.3g}, max "
+            f"{i.get('error_max', float('nan')):.3g})")
+
+
+STAGE = Stage("tpwl", run, inputs=("simulate", "pod"), table=TABLE, uses=("robot",),
+              summary=summary, description="TPWL point selection and reduced affine models")

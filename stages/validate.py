@@ -8,9 +8,18 @@ time step; the end-effector position is read back through C_z, z_ref.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from softrom.core.outputs import project
+from softrom.core.pwa import PointMetric, pwa_rollout
+from softrom.core.schema import Float, Int
+from softrom.core.zoh import zoh
+from softrom.stages.base import Stage, StageContext
+from softrom.stages.sample import smooth_random_inputs
+from softrom.stages.simulate import make_fem
+from softrom.store import Artifact
 
 
 @dataclass(frozen=True)
@@ -30,34 +39,72 @@ class Validation:
     max_mm: float
 
 
-def pwa_rollout(x0: np.ndarray, u: np.ndarray, points: np.ndarray, weights: np.ndarray,
-                A: np.ndarray, B: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Open-loop simulation of a piecewise-affine model.
-
-    Parameters
-    ----------
-    x0 : (2r,) start.  u : (T, m) inputs, mN.  points : (N, 2r) linearisation points.
-    weights : (2r,) diagonal of the nearest-point metric W.
-    A : (N, 2r, 2r).  B : (N, 2r, m).  d : (N, 2r) discrete models at the input's step.
-
-    Returns
-    -------
-    x : (T + 1, 2r) states.  active : (T,) int index of the point used at each step.
-    """
-    sw = np.sqrt(weights)
-    pw = points * sw
-    x = np.empty((u.shape[0] + 1, x0.size))
-    x[0] = x0
-    active = np.empty(u.shape[0], dtype=np.int64)
-    for k in range(u.shape[0]):
-        i = int(np.argmin(np.sum((pw - x[k] * sw) ** 2, axis=1)))
-        active[k] = i
-        x[k + 1] = A[i] @ x[k] + B[i] @ u[k] + d[i]
-    return x, active
-
-
 def compare(t: np.ndarray, ee_fem: np.ndarray, ee_rom: np.ndarray) -> Validation:
     """Error statistics of two end-effector trajectories (T + 1, 3), mm."""
     err = np.linalg.norm(ee_fem - ee_rom, axis=1)
     return Validation(t=t, ee_fem=ee_fem, ee_rom=ee_rom, rms_mm=float(np.sqrt(np.mean(err**2))),
                       max_mm=float(err.max()))
+
+
+# ----------------------------------------------------------------------------- the stage
+
+TABLE = {
+    "duration": Float(10.0, gt=0, unit="s", help="length of the open-loop validation run"),
+    "seed": Int(0, ge=0, help="seed of the random validation input"),
+}
+
+
+def run(ctx: StageContext) -> None:
+    """Simulate FEM and PWA ROM open loop from the equilibrium under an unseen input."""
+    p = ctx.params["validate"]
+    robot = ctx.config.robot
+    dt = float(robot.dt)
+    n = int(math.ceil(p["duration"] / dt - 1e-9))
+    upper = np.array([c.max_tension for c in robot.cables])
+    u = smooth_random_inputs(upper, n, dt, p["seed"])
+    z = ctx.inputs["simulate"].zarr()
+    q_eq = np.asarray(z["q_equilibrium"][...])
+    with ctx.inputs["pod"].h5() as f:
+        U, q_ref, C_z, z_ref = f["basis"][()], f["q_ref"][()], f["C_z"][()], f["z_ref"][()]
+    with ctx.inputs["tpwl"].h5() as f:
+        pts, A, B, d = f["x"][()], f["A_c"][()], f["B_c"][()], f["d_c"][()]
+        weights = f.attrs["metric_weights"]
+    model = make_fem(robot, ctx.params["simulate"]["divergence_mm"])
+    ee = int(robot.end_effector)
+    bar = ctx.progress(total=n, desc="validate (FEM)")
+
+    def advance(k: int, q: np.ndarray, v: np.ndarray) -> None:
+        if k:
+            bar.update(1)
+
+    try:
+        Q, _ = model.simulate(u, q_eq, None, nodes=np.array([ee]), callback=advance)
+    finally:
+        bar.close()
+    ee_fem = Q[:, 0, :]
+    Ad, Bd, dd = zoh(A, B, d, dt)
+    x0 = project(U, q_eq, np.zeros_like(q_eq), q_ref)
+    x, active = pwa_rollout(x0, u, PointMetric(pts, weights), Ad, Bd, dd)
+    ee_rom = (x @ C_z.T + z_ref)[:, 3:6]
+    res = compare(np.arange(n + 1) * dt, ee_fem, ee_rom)
+    ctx.write("t", res.t, units="s", description="time of every state (T + 1,)")
+    ctx.write("u", u, units="mN", description="validation input (T, m), seeded random smooth")
+    ctx.write("ee_fem", res.ee_fem, units="mm", description="FEM end-effector position (T+1, 3)")
+    ctx.write("ee_rom", res.ee_rom, units="mm",
+              description="PWA ROM open-loop end-effector position (T+1, 3)")
+    ctx.write("active_point", active, units="1", description="point used at each ROM step")
+    ctx.attrs.update(rms_mm=res.rms_mm, max_mm=res.max_mm, duration=n * dt)
+    ctx.info.update(rms_mm=res.rms_mm, max_mm=res.max_mm, duration_s=n * dt,
+                    points_used=int(np.unique(active).size))
+
+
+def summary(art: Artifact) -> str:
+    """One line for ``softrom status``."""
+    i = art.manifest.get("info", {})
+    return (f"open-loop end-effector error over {i.get('duration_s', 0):g} s: RMS "
+            f"{i.get('rms_mm', float('nan')):.3g} mm, max {i.get('max_mm', float('nan')):.3g} mm")
+
+
+STAGE = Stage("validate", run, inputs=("simulate", "pod", "tpwl"), table=TABLE,
+              uses=("simulate.divergence_mm", "robot"), summary=summary,
+              description="open-loop ROM vs FEM on an unseen input")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from softrom.pipeline.cli import main
-from softrom.pipeline.store import Store
+from softrom.store import Store
 
 REPO = Path(__file__).resolve().parents[1]
 FINGER = REPO.parent / "shared" / "data" / "meshes" / "finger.vtk"

@@ -30,7 +30,7 @@ import click
 import numpy as np
 from softrom.pipeline.options import EXIT_USAGE, Options, bench_provenance, common_options
 
-#: The issue's targets (seconds).
+#: Targets of the build (seconds).
 TARGETS = {"build_s": 15 * 60.0, "tpwl_s": 60.0, "rebuild_s": 2.0}
 
 
@@ -55,8 +55,8 @@ def paper_check(store: Any, keys: dict[str, str], robot: Any) -> dict[str, Any] 
 
     Returns None when the reference data is absent or the robot is not the paper's mesh.
     """
-    from softrom.pipeline.stage_graph import _fem
     from softrom.stages.pod import principal_angles
+    from softrom.stages.simulate import make_fem
     from softrom.stages.tpwl import reduce_linearization
 
     sofa = _shared_sofa()
@@ -68,7 +68,7 @@ def paper_check(store: Any, keys: dict[str, str], robot: Any) -> dict[str, Any] 
         U = f["basis"][()]
     angles = np.degrees(principal_angles(U, ref["U"]))
     q_eq = np.asarray(store.open("simulate", keys["simulate"]).zarr()["q_equilibrium"][...])
-    model = _fem(robot)
+    model = make_fem(robot)
     point = reduce_linearization(model.linearize(q_eq), ref["U"], q_eq, np.zeros_like(q_eq),
                                  ref["q_ref"])
     r = ref["U"].shape[1]
@@ -97,7 +97,7 @@ def bench_pipeline(opts: Options, baseline_steps: int) -> dict[str, Any]:
     """Run the benchmark (see the module docstring) and return its report."""
     from softrom.pipeline.config import load_config
     from softrom.pipeline.graph import default_graph, run
-    from softrom.pipeline.store import Store
+    from softrom.store import Store
 
     config = load_config(opts.config, mesh=opts.mesh)
     graph = default_graph()
@@ -170,7 +170,7 @@ def bench_pipeline(opts: Options, baseline_steps: int) -> dict[str, Any]:
               help="FEM steps of the in-run baseline measurement.")
 def bench_pipeline_cmd(opts: Options, baseline_steps: int) -> None:
     """Build a model from an empty store; time every stage and a no-change rebuild."""
-    from softrom.pipeline.cli import handle_errors
+    from softrom.pipeline.options import handle_errors
 
     try:
         report = handle_errors(bench_pipeline)(opts, baseline_steps)

@@ -1,13 +1,19 @@
 """CLI: ``softrom control``, ``softrom compare``, ``softrom bench control``.
 
 Each runs closed loops of the online controllers (``softrom.runtime``) against the FEM
-plant of the config's robot, with the model of the config's ref in the store.
+plant of the config's robot. The model is the one the config's *current* keys name (as
+``softrom status`` computes them), never a ref written earlier: a missing, stale or damaged
+stage is reported and the command stops (exit 2) unless ``--build`` brings it up to date.
+
+A closed-loop run is stored like a stage artifact (``control/<key>``, the same manifest):
+its key covers the controller, the task (shape keys, or the CSV file's content), every
+controller setting, the robot, the model's artifact keys and the code that runs the loop.
+With a read-only store the results go to ``--out`` only.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import re
 import sys
@@ -24,9 +30,18 @@ from softrom.pipeline.options import (
     Options,
     bench_provenance,
     common_options,
+    current_graph,
 )
 
 _KINDS = ("tpwl", "rompc", "koopman")
+
+#: The stages each controller's model is made of.
+MODEL_STAGES = {"tpwl": ("pod", "tpwl", "discretize", "lqr"), "rompc": ("pod", "linear"),
+                "koopman": ("pod", "koopman")}
+
+#: The code that runs a closed loop (its digest is part of a run's key).
+LOOP_CODE = ("softrom.runtime.experiment", "softrom.runtime.closed_loop",
+             "softrom.runtime.plant", "softrom.runtime.tasks", "softrom.fem")
 
 
 class _Fail(Exception):
@@ -35,15 +50,29 @@ class _Fail(Exception):
         self.code = code
 
 
-def _setup(opts: Options, task: str | None, duration: float | None, seed: int | None,
-           noise_std: float | None = None) -> dict[str, Any]:
-    """Config, settings, reference and FEM of a command; errors become exit codes."""
-    from softrom.pipeline.config import ConfigError, load_config
-    from softrom.runtime.settings import ControlSettings, SettingsError
-    from softrom.runtime.tasks import TaskError, make_task
+def _writable_dir(path: Path) -> bool:
+    """Create ``path`` if needed and prove a file can be written in it."""
+    import tempfile
 
     try:
-        cfg = load_config(opts.config, mesh=opts.mesh)
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".probe-"):
+            pass
+        return True
+    except OSError:
+        return False
+
+
+def _setup(opts: Options, task: str | None, duration: float | None, seed: int | None,
+           noise_std: float | None = None) -> dict[str, Any]:
+    """Config, settings, reference, model keys and FEM of a command; errors become exit codes."""
+    from softrom.pipeline.config import ConfigError, load_config
+    from softrom.runtime.tasks import TaskError, make_task
+    from softrom.store import Store
+
+    graph = current_graph()
+    try:
+        cfg = load_config(opts.config, mesh=opts.mesh, graph=graph)
         overrides: dict[str, Any] = {}
         if duration is not None:
             overrides["duration"] = duration
@@ -51,28 +80,96 @@ def _setup(opts: Options, task: str | None, duration: float | None, seed: int | 
             overrides["seed"] = seed
         if noise_std is not None:
             overrides["noise_std"] = noise_std
-        settings = ControlSettings.from_table(cfg["control"], **overrides)
-        spec = task or cfg["task"].get("name", "figure8")
+        settings = cfg.control_settings(**overrides)
+        spec = task or cfg["task"]["name"]
         reference = make_task(spec, cfg["task"], start=settings.settle_time,
                               sample_dt=settings.feedback_dt)
         robot = cfg.robot
-    except (ConfigError, SettingsError, TaskError) as exc:
+        keys = graph.keys(cfg)
+    except (ConfigError, TaskError) as exc:
         raise _Fail(str(exc), EXIT_USAGE) from None
-    from softrom.fem import FEM
-
     if abs(robot.dt - settings.feedback_dt) > 1e-12:
         raise _Fail(f"control.feedback_dt = {settings.feedback_dt:g} s differs from the "
                     f"robot's step robot.dt = {robot.dt:g} s", EXIT_USAGE)
-    return {"config": cfg, "settings": settings, "reference": reference, "robot": robot,
-            "fem": FEM(robot), "task": spec}
+    return {"config": cfg, "graph": graph, "keys": keys, "settings": settings,
+            "reference": reference, "robot": robot, "task": spec, "store": Store(opts.store)}
 
 
-def _plant(ctx: dict[str, Any]) -> Any:
-    from softrom.runtime.plant import FEMPlant
+def _task_parameters(ctx: dict[str, Any]) -> dict[str, Any]:
+    """What of the task the run depends on: the shape's keys, or the CSV file (by content)."""
+    spec, table = ctx["task"], ctx["config"]["task"]
+    if spec.startswith("csv:"):
+        return {"spec": "csv", "file": Path(spec[4:]).expanduser().resolve()}
+    if spec == "csv":
+        return {"spec": "csv", "file": table["csv"]}
+    return {"spec": spec, **{k: v for k, v in table.items() if k not in ("name", "csv")}}
 
-    robot, s = ctx["robot"], ctx["settings"]
-    return FEMPlant(ctx["fem"], robot.measured_nodes, robot.end_effector, s.noise_std, s.seed,
-                    robot_digest=robot.digest)
+
+def require_model(opts: Options, ctx: dict[str, Any], kinds: tuple[str, ...],
+                  build: bool) -> None:
+    """Make sure the stages of ``kinds``' models are built and intact at the current keys.
+
+    Without ``build`` a missing, stale or damaged stage stops the command (exit 2), naming
+    it and the command that builds it; with ``build`` they are brought up to date first.
+    """
+    from softrom.pipeline.graph import run
+
+    store, keys, cfg = ctx["store"], ctx["keys"], ctx["config"]
+    needed = sorted({s for k in kinds for s in MODEL_STAGES[k]})
+    problems = []
+    with store.reading():
+        for stage in needed:
+            key = keys[stage].key
+            if store.exists(stage, key):
+                damage = store.check(stage, key)
+                if damage:
+                    problems.append(f"{stage} is damaged ({damage[0]})")
+            elif any(True for _ in store.artifacts(stage)):
+                problems.append(f"{stage} is stale (the store has no artifact at its current "
+                                f"key {key[:12]}: the config or the code changed)")
+            else:
+                problems.append(f"{stage} is missing")
+    if not problems:
+        return
+    if not build:
+        raise _Fail(f"the model of config {cfg.path} is not up to date in {store.root}: "
+                    + "; ".join(problems) + f"\nbuild it: softrom run --config {opts.config} "
+                    f"--store {opts.store} (or pass --build)", EXIT_USAGE)
+    from softrom.pipeline.cli import human_size
+
+    def on_event(kind: str, info: dict[str, Any]) -> None:
+        if kind == "done" and not opts.quiet and not opts.json:
+            r = info["result"]
+            click.echo(f"{r.stage:<12} {r.status:<8} {r.seconds:9.2f} s  {r.key[:12]}  "
+                       f"{human_size(r.size)}", err=True)
+
+    run(cfg, store, needed, graph=ctx["graph"], jobs=opts.jobs, backend=opts.backend,
+        scheduler=opts.scheduler, progress=opts.progress, on_event=on_event)
+
+
+def _model_keys(ctx: dict[str, Any], kind: str) -> dict[str, str]:
+    return {s: ctx["keys"][s].key for s in MODEL_STAGES[kind]}
+
+
+def _run_key(ctx: dict[str, Any], kind: str, settings: Any) -> Any:
+    """The :class:`StageKey` of the stored run of controller ``kind``."""
+    from softrom.pipeline.graph import StageKey
+    from softrom.pipeline.keys import CODE, cache_key, canonical_json
+
+    params = json.loads(canonical_json({
+        "controller": kind, "task": _task_parameters(ctx),
+        "settings": dataclasses.asdict(settings), "robot": ctx["robot"].digest}))
+    inputs = _model_keys(ctx, kind)
+    code = CODE.digest(*LOOP_CODE)
+    return StageKey(cache_key("control", params, inputs, code), params, inputs, code)
+
+
+def _ref_name(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_.-") or "run"
+
+
+def _run_ref(ctx: dict[str, Any], kind: str) -> str:
+    return _ref_name(f"run-{ctx['config'].ref_name}-{ctx['task']}-{kind}")
 
 
 def _run_one(opts: Options, ctx: dict[str, Any], kind: str, *, reuse: bool = False) -> Any:
@@ -81,26 +178,29 @@ def _run_one(opts: Options, ctx: dict[str, Any], kind: str, *, reuse: bool = Fal
     The loop is deterministic (seeded noise, deterministic FEM), so a run stored under the
     same key has the same trajectory; only its timings are from the earlier run.
     """
+    from softrom.fem import FEM
     from softrom.runtime.closed_loop import run_closed_loop
     from softrom.runtime.experiment import ModelMismatch, build_controller
     from softrom.runtime.loader import LoadError
+    from softrom.runtime.plant import FEMPlant
     from softrom.runtime.tasks import TaskError
 
-    name = ctx["config"].name
+    store = ctx["store"]
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            controller = build_controller(kind, opts.store, name, ctx["settings"],
+            controller = build_controller(kind, store, _model_keys(ctx, kind), ctx["settings"],
                                           ctx["reference"], ctx["robot"].digest)
         for w in caught:
             click.echo(f"warning: {w.message}", err=True)
     except LoadError as exc:
-        raise _Fail(f"{exc}\nbuild the model first: softrom run --config {opts.config} "
+        raise _Fail(f"{exc}\nrepair it: softrom run --config {opts.config} "
                     f"--store {opts.store}", EXIT_FAILURE) from None
     except (ModelMismatch, TaskError) as exc:
         raise _Fail(str(exc), EXIT_USAGE) from None
+    key = _run_key(ctx, kind, controller.settings)
     if reuse:
-        stored = _stored_run(opts, ctx, kind, controller.settings)
+        stored = _stored_run(ctx, kind, controller.settings, key)
         if stored is not None:
             return stored
     bar = None
@@ -110,83 +210,82 @@ def _run_one(opts: Options, ctx: dict[str, Any], kind: str, *, reuse: bool = Fal
         bar = tqdm(total=int(round(ctx["settings"].duration / ctx["settings"].feedback_dt)) + 1,
                    desc=f"{kind} closed loop", unit="step", leave=False)
     progress = (lambda k, n: bar.update(1)) if bar is not None else None
+    robot, s = ctx["robot"], controller.settings
+    plant = FEMPlant(FEM(robot), robot.measured_nodes, robot.end_effector, s.noise_std, s.seed,
+                     robot_digest=robot.digest)
     try:
-        run = run_closed_loop(_plant(ctx), controller, controller.settings, ctx["reference"],
+        run = run_closed_loop(plant, controller, controller.settings, ctx["reference"],
                               progress)
     finally:
         if bar is not None:
             bar.close()
-    model = controller.model
-    run.info["model"] = getattr(model, "provenance", None) or dict(model.metadata)
+    run.info["model"] = _model_keys(ctx, kind)
+    run.info["run_key"] = key.key
+    run.stage_key = key
     return run
 
 
-def _ref_name(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_.-") or "run"
-
-
-def _run_key(opts: Options, ctx: dict[str, Any], kind: str, settings: Any
-             ) -> tuple[str, str, dict[str, str], dict[str, Any]]:
-    """(key, ref name, input keys, parameters) of the stored run of controller ``kind``."""
-    from softrom.pipeline.store import Store
-
-    keys = Store(opts.store).resolve(ctx["config"].name)
-    inputs = {k: v for k, v in keys.items()
-              if k in ({"pod", "tpwl", "discretize", "lqr"} if kind == "tpwl" else
-                       {"pod", "linear"} if kind == "rompc" else {"koopman", "pod"})}
-    params = {"controller": kind, "task": ctx["task"],
-              "settings": dataclasses.asdict(settings), "robot": ctx["robot"].digest}
-    blob = json.dumps({"stage": "control", "params": params, "inputs": inputs},
-                      sort_keys=True, default=list)
-    key = hashlib.sha256(blob.encode()).hexdigest()
-    ref = _ref_name(f"run-{ctx['config'].name}-{ctx['task']}-{kind}")
-    return key, ref, inputs, params
-
-
-def _stored_run(opts: Options, ctx: dict[str, Any], kind: str, settings: Any) -> Any:
-    """The stored run of ``kind`` with these settings (digests checked), or None."""
+def _stored_run(ctx: dict[str, Any], kind: str, settings: Any, key: Any) -> Any:
+    """The stored run of ``kind`` under ``key`` (digests checked), or None."""
     from types import SimpleNamespace
 
-    from softrom.pipeline.store import Store
     from softrom.runtime.closed_loop import load_run
 
-    store = Store(opts.store)
-    key, ref, _, _ = _run_key(opts, ctx, kind, settings)
-    if not store.exists("control", key):
-        return None
-    data = load_run(store.open("control", key).path / "data.h5")
-    store.write_ref(ref, {"control": key}, config=ctx["config"].name)
+    store = ctx["store"]
+    with store.reading():
+        if not store.exists("control", key.key) or store.check("control", key.key):
+            return None
+        data = load_run(store.open("control", key.key).path / "data.h5")
+    if store.writable():
+        store.write_ref(_run_ref(ctx, kind), {"control": key.key},
+                        config=str(ctx["config"].path))
     return SimpleNamespace(controller=kind, t=data["t"], z=data["z"], target=data["target"],
-                           settings=settings, summary=data["summary"], stored_key=key)
+                           u=data["u"], settings=settings, summary=data["summary"],
+                           stored_key=key.key, info={"model": _model_keys(ctx, kind),
+                                                     "run_key": key.key})
 
 
-def _store_run(opts: Options, ctx: dict[str, Any], run: Any) -> Path:
-    """Publish the run as artifact ``control/<key>`` and point ref ``run-<cfg>-<task>-<kind>``."""
-    from softrom.pipeline.store import Store, StoreError
-    from softrom.runtime.closed_loop import save_run
+def _store_run(ctx: dict[str, Any], run: Any, out_dir: Path | None) -> Path:
+    """Publish the run as artifact ``control/<key>`` (or, read-only, write it to ``out_dir``).
 
-    store = Store(opts.store)
-    key, ref, inputs, params = _run_key(opts, ctx, run.controller, run.settings)
-    if store.exists("control", key):
+    Returns the path of the run's ``data.h5``.
+    """
+    from softrom.pipeline.graph import manifest_fields
+    from softrom.runtime.closed_loop import save_run, summarize
+
+    store, key = ctx["store"], run.stage_key
+    attrs = {"task": ctx["task"], "config": str(ctx["config"].path)}
+    if not store.writable():
+        path = Path(out_dir) / f"run-{run.controller}.h5"
+        return save_run(run, path, attrs=attrs)
+    ref = _run_ref(ctx, run.controller)
+    if store.exists("control", key.key) and not store.check("control", key.key):
         # Same model, settings, task and seed: the stored run has the same trajectory (the
         # loop is deterministic); only its timings differ, so it is kept.
-        store.write_ref(ref, {"control": key}, config=ctx["config"].name)
-        return store.artifact_dir("control", key) / "data.h5"
-    writer = store.begin("control", key)
-    try:
-        save_run(run, writer.dir / "data.h5", attrs={"task": ctx["task"],
-                                                     "config": ctx["config"].name})
-        from softrom.pipeline import __version__
-
-        art = writer.publish({"code_version": 1, "parameters": params, "inputs": inputs,
-                              "package_version": __version__,
-                              "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                              "wall_time": run.wall_seconds})
-    except StoreError:
-        writer.abort()
-        raise
-    store.write_ref(ref, {"control": key}, config=ctx["config"].name)
+        store.write_ref(ref, {"control": key.key}, config=str(ctx["config"].path))
+        return store.artifact_dir("control", key.key) / "data.h5"
+    with store.key_lock("control", key.key):
+        if store.exists("control", key.key):
+            store.quarantine("control", key.key)
+        writer = store.begin("control", key.key)
+        try:
+            save_run(run, writer.dir / "data.h5", attrs=attrs)
+            art = writer.publish(manifest_fields(key, run.wall_seconds, ctx["config"],
+                                                 summarize(run)))
+        except BaseException:
+            writer.abort()
+            raise
+    store.write_ref(ref, {"control": key.key}, config=str(ctx["config"].path))
     return art.path / "data.h5"
+
+
+def _describe(ctx: dict[str, Any]) -> dict[str, Any]:
+    """What every result says about where it comes from."""
+    from softrom.pipeline import __version__
+
+    cfg = ctx["config"]
+    return {"config": str(cfg.path), "config_digest": cfg.digest, "task": ctx["task"],
+            "seed": ctx["settings"].seed, "package_version": __version__}
 
 
 def _fmt_summary(name: str, out: dict[str, Any]) -> str:
@@ -199,8 +298,11 @@ def _fmt_summary(name: str, out: dict[str, Any]) -> str:
             f"{out['realtime_factor']:.2f}")
 
 
-def _guard(func):
-    def inner(*args, **kwargs):
+def _guard(func):  # noqa: ANN001, ANN202 - a click callback wrapper
+    from softrom.pipeline.options import handle_errors
+
+    @handle_errors
+    def inner(*args: Any, **kwargs: Any) -> Any:
         try:
             return func(*args, **kwargs)
         except _Fail as exc:
@@ -221,6 +323,19 @@ _seed_opt = click.option("--seed", type=int, default=None,
 _noise_opt = click.option("--noise-std", "noise_std", type=click.FloatRange(min=0), default=None,
                           help="Measurement-noise standard deviation (default "
                                "control.noise_std = sqrt(0.1), the paper's).")
+_build_opt = click.option("--build", is_flag=True,
+                          help="Build (or repair) the model's stages first if they are "
+                               "missing, stale or damaged.")
+
+
+def _out_dir(ctx: dict[str, Any], out: Path | None) -> Path:
+    return out or Path("reports") / _ref_name(f"{ctx['config'].ref_name}-{ctx['task']}")
+
+
+def _check_outputs(ctx: dict[str, Any], out_dir: Path, needed: bool) -> None:
+    """Before any loop runs: every place results go must be writable."""
+    if (needed or not ctx["store"].writable()) and not _writable_dir(out_dir):
+        raise _Fail(f"cannot write to {out_dir}: give a writable folder with --out", EXIT_USAGE)
 
 
 @click.command("control")
@@ -231,27 +346,41 @@ _noise_opt = click.option("--noise-std", "noise_std", type=click.FloatRange(min=
 @_duration_opt
 @_seed_opt
 @_noise_opt
+@_build_opt
 @click.option("--plot", "plot_dir", type=click.Path(path_type=Path), default=None,
               help="Write PNGs (x-y path, x(t)/y(t), tensions, controller time) here.")
+@click.option("--out", "out_dir", type=click.Path(path_type=Path), default=None,
+              help="Folder for the run when the store is read-only (default: "
+                   "reports/<model>-<task>).")
 @_guard
 def control_cmd(opts: Options, task: str | None, kind: str, duration: float | None,
-                seed: int | None, noise_std: float | None, plot_dir: Path | None) -> None:
+                seed: int | None, noise_std: float | None, build: bool,
+                plot_dir: Path | None, out_dir: Path | None) -> None:
     """Run a controller in closed loop on the config's FEM robot and store the run."""
     from softrom.runtime.closed_loop import summarize
 
     ctx = _setup(opts, task, duration, seed, noise_std)
+    out_dir = _out_dir(ctx, out_dir)
+    _check_outputs(ctx, out_dir, needed=False)
+    if plot_dir is not None and not _writable_dir(plot_dir):
+        raise _Fail(f"cannot write to {plot_dir} (--plot)", EXIT_USAGE)
+    require_model(opts, ctx, (kind,), build)
     run = _run_one(opts, ctx, kind)
     out = summarize(run)
-    path = _store_run(opts, ctx, run)
+    path = _store_run(ctx, run, out_dir)
     if plot_dir is not None:
         from softrom.runtime.plots import plot_run
 
         plot_run(run, plot_dir)
     if opts.json:
-        click.echo(json.dumps(out, indent=2))
+        click.echo(json.dumps({**_describe(ctx), "controller": kind, "model": run.info["model"],
+                               "run_key": run.info["run_key"], "run": str(path), **out},
+                              indent=2))
     else:
         click.echo(_fmt_summary(kind, out))
-        click.echo(f"run stored in {path}" + (f"; pictures in {plot_dir}" if plot_dir else ""))
+        where = "stored in" if ctx["store"].writable() else \
+            f"written to (the store {ctx['store'].root} is read-only)"
+        click.echo(f"run {where} {path}" + (f"; pictures in {plot_dir}" if plot_dir else ""))
 
 
 _PAPER = {"rompc": (5.80, 10, 9, 18, 2.44, 0.42), "koopman": (0.17, 21, 17, 38, 0.53, 0.34),
@@ -259,8 +388,9 @@ _PAPER = {"rompc": (5.80, 10, 9, 18, 2.44, 0.42), "koopman": (0.17, 21, 17, 38, 
 _LABEL = {"rompc": "ROMPC", "koopman": "Koopman", "tpwl": "TPWL + SCP"}
 
 
-def comparison_markdown(results: dict[str, dict[str, Any]], config: str, task: str) -> str:
-    """Table I of the paper with our numbers beside the paper's."""
+def comparison_markdown(results: dict[str, dict[str, Any]], config: str, task: str,
+                        paper: bool = False) -> str:
+    """The comparison table; with ``paper``, the paper's Table I beside it."""
     lines = [f"# Controller comparison: config `{config}`, task `{task}`", "",
              "| method | MSE (mm²) | QP time mean / min / max (ms) | max violation (mm) "
              "| time outside (%) | controller mean (ms) | calls | fallbacks |",
@@ -274,19 +404,28 @@ def comparison_markdown(results: dict[str, dict[str, Any]], config: str, task: s
                      f" / {q['max']:.2f} | {r['max_violation_mm']:.2f} | "
                      f"{100 * r['violation_fraction']:.1f} | {r['controller_ms']['mean']:.2f} | "
                      f"{r['calls']} | {r['fallbacks']} |")
-    lines += ["", "The paper (SOFA + Gurobi on a 2.5 GHz Core i5; recomputed from its recorded "
-              "runs):", "",
-              "| method | MSE (mm²) | QP time mean / min / max (ms) | max violation (mm) "
-              "| time outside (%) |", "|---|---|---|---|---|"]
-    for kind in ("rompc", "koopman", "tpwl"):
-        p = _PAPER[kind]
-        lines.append(f"| {_LABEL[kind]} | {p[0]:.2f} | {p[1]} / {p[2]} / {p[3]} | {p[4]:.2f} | "
-                     f"{100 * p[5]:.1f} |")
     if all(k in results for k in _KINDS):
         order = sorted(_KINDS, key=lambda k: results[k]["mse_mm2"])
-        lines += ["", f"Ordering by MSE (best first): {', '.join(_LABEL[k] for k in order)} "
-                      f"(the paper: TPWL + SCP, Koopman, ROMPC)."]
+        lines += ["", f"Ordering by MSE (best first): {', '.join(_LABEL[k] for k in order)}."]
+    if paper:
+        lines += ["", "The paper's Table I (SOFA + Gurobi on a 2.5 GHz Core i5; recomputed "
+                  "from its recorded runs), same robot and task:", "",
+                  "| method | MSE (mm²) | QP time mean / min / max (ms) | max violation (mm) "
+                  "| time outside (%) |", "|---|---|---|---|---|"]
+        for kind in ("rompc", "koopman", "tpwl"):
+            p = _PAPER[kind]
+            lines.append(f"| {_LABEL[kind]} | {p[0]:.2f} | {p[1]} / {p[2]} / {p[3]} | "
+                         f"{p[4]:.2f} | {100 * p[5]:.1f} |")
+        lines += ["", "The paper's ordering by MSE: TPWL + SCP, Koopman, ROMPC."]
     return "\n".join(lines) + "\n"
+
+
+def _is_paper_setup(ctx: dict[str, Any]) -> bool:
+    """The paper's robot and task: the built-in ``diamond-paper`` config on the figure-8."""
+    from softrom.pipeline.config import _locate
+
+    return (ctx["task"] == "figure8"
+            and ctx["config"].path == _locate("diamond-paper"))
 
 
 @click.command("compare")
@@ -295,16 +434,20 @@ def comparison_markdown(results: dict[str, dict[str, Any]], config: str, task: s
 @_duration_opt
 @_seed_opt
 @_noise_opt
+@_build_opt
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), default=None,
-              help="Folder for comparison.md/.json/.png (default: reports/<config>-<task>).")
+              help="Folder for comparison.md/.json/.png (default: reports/<model>-<task>).")
 @_guard
 def compare_cmd(opts: Options, task: str | None, duration: float | None, seed: int | None,
-                noise_std: float | None, out_dir: Path | None) -> None:
-    """Run ROMPC, Koopman and TPWL + SCP on the same plant, noise and task (Table I)."""
+                noise_std: float | None, build: bool, out_dir: Path | None) -> None:
+    """Run ROMPC, Koopman and TPWL + SCP on the same plant, noise and task."""
     from softrom.runtime.closed_loop import summarize
     from softrom.runtime.plots import plot_comparison
 
     ctx = _setup(opts, task, duration, seed, noise_std)
+    out_dir = _out_dir(ctx, out_dir)
+    _check_outputs(ctx, out_dir, needed=True)
+    require_model(opts, ctx, _KINDS, build)
     runs, results = {}, {}
     for kind in ("rompc", "koopman", "tpwl"):
         run = _run_one(opts, ctx, kind, reuse=True)
@@ -312,22 +455,22 @@ def compare_cmd(opts: Options, task: str | None, duration: float | None, seed: i
         stored = getattr(run, "stored_key", None)
         if stored is None:
             results[kind] = summarize(run)
-            _store_run(opts, ctx, run)
+            _store_run(ctx, run, out_dir)
         else:
             results[kind] = run.summary
+        results[kind] = {**results[kind], "model": run.info["model"],
+                         "run_key": run.info["run_key"]}
         if not opts.json and not opts.quiet:
             note = f"  (stored run control/{stored[:12]})" if stored else ""
             click.echo(_fmt_summary(kind, results[kind]) + note, err=True)
-    out_dir = out_dir or Path("reports") / _ref_name(f"{ctx['config'].name}-{ctx['task']}")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "comparison.json").write_text(json.dumps(
-        {"tpwl": results["tpwl"], "rompc": results["rompc"], "koopman": results["koopman"]},
-        indent=2) + "\n")
-    md = comparison_markdown(results, ctx["config"].name, ctx["task"])
+    report = {**_describe(ctx), **{k: results[k] for k in ("tpwl", "rompc", "koopman")}}
+    (out_dir / "comparison.json").write_text(json.dumps(report, indent=2) + "\n")
+    md = comparison_markdown(results, ctx["config"].ref_name, ctx["task"],
+                             paper=_is_paper_setup(ctx))
     (out_dir / "comparison.md").write_text(md)
     plot_comparison(runs, out_dir / "comparison.png")
     if opts.json:
-        click.echo(json.dumps({k: results[k] for k in ("tpwl", "rompc", "koopman")}, indent=2))
+        click.echo(json.dumps(report, indent=2))
     else:
         click.echo(md)
         click.echo(f"report: {out_dir / 'comparison.md'}, {out_dir / 'comparison.json'}; "
@@ -370,7 +513,7 @@ def _baseline_qp_ms(repeats: int = 200) -> float:
 @_guard
 def bench_control_cmd(opts: Options, configs: str | None, task: str | None,
                       duration: float | None, noise_std: float | None) -> None:
-    """Measure the TPWL + SCP closed loop against issue 5's targets on each config."""
+    """Measure the TPWL + SCP closed loop against its targets on each config."""
     from softrom.runtime.closed_loop import summarize
     from softrom.runtime.threads import single_threaded_blas
 
@@ -384,6 +527,7 @@ def bench_control_cmd(opts: Options, configs: str | None, task: str | None,
         o = dataclasses.replace(opts, config=name)
         try:
             ctx = _setup(o, task, duration, None, noise_std)
+            require_model(o, ctx, ("tpwl",), build=False)
             run = _run_one(o, ctx, "tpwl")
         except _Fail as exc:
             report[name] = {"error": str(exc)}

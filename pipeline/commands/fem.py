@@ -4,9 +4,13 @@
     Simulates the robot of config C from its undeformed mesh at rest with the per-step
     tensions ``U.npz["u"]`` (shape (T, m), mN) and writes OUT.npz with ``t`` (T+1,) s,
     ``ee_q``, ``ee_v`` (T+1, 3) mm, mm/s, ``measured_q``, ``measured_v`` (T+1, k, 3),
-    ``measured_nodes`` (k,) and ``u``. With ``--vtu-every n`` every n-th state of the whole
-    mesh goes to DIR as ``mesh_<step>.vtu`` (point data ``displacement``, ``velocity``) plus
-    ``mesh.pvd``, a time series ParaView opens.
+    ``measured_nodes`` (k,) and ``u``, the tensions applied. Every tension is clipped to its
+    cable's [0, max_tension] (a cable cannot push, its actuator gives no more than
+    ``max_tension``); each clipped cable gets a warning on stderr with the count and the
+    worst value, and ``--json`` reports the counts per cable under ``clipped``. With
+    ``--vtu-every n`` every n-th state of the whole mesh goes to DIR as ``mesh_<step>.vtu``
+    (point data ``displacement``, ``velocity``) plus ``mesh.pvd``, a time series ParaView
+    opens.
 ``softrom bench fem [--steps N] [--memory-steps N]``
     One step of the FEM against one ``scipy.sparse.linalg.splu`` factorisation of the same
     step matrix, measured in the same run. Without an explicit ``--config`` it benchmarks
@@ -79,6 +83,46 @@ def read_inputs(path: Path, n_cables: int) -> np.ndarray:
     return u
 
 
+def clip_inputs(u: np.ndarray, cables: Any) -> tuple[np.ndarray, list[dict[str, Any]]]:
+    """Clip every cable's tensions to [0, max_tension].
+
+    Parameters
+    ----------
+    u : ndarray, shape (T, m)
+        Tensions, mN.
+    cables : sequence of Cable
+        The robot's cables (``name``, ``max_tension``), in the order of u's columns.
+
+    Returns
+    -------
+    u : ndarray, shape (T, m)
+        The clipped tensions (a new array).
+    clipped : list of dict
+        One entry per cable: ``index``, ``name``, ``limit`` (mN), ``count`` (clipped steps)
+        and, when ``count > 0``, ``worst`` (the value farthest outside [0, limit], mN) and
+        ``step`` (its index).
+    """
+    limits = np.array([float(c.max_tension) for c in cables])
+    clipped = np.clip(u, 0.0, limits)
+    report = []
+    for i, cable in enumerate(cables):
+        excess = np.abs(u[:, i] - clipped[:, i])
+        entry: dict[str, Any] = {"index": i, "name": cable.name, "limit": float(limits[i]),
+                                 "count": int(np.count_nonzero(excess))}
+        if entry["count"]:
+            k = int(np.argmax(excess))
+            entry.update(worst=float(u[k, i]), step=k)
+        report.append(entry)
+    return clipped, report
+
+
+def clip_warnings(report: list[dict[str, Any]], steps: int) -> list[str]:
+    """One line per clipped cable of a :func:`clip_inputs` report."""
+    return [f"clipped {c['count']} of {steps} tensions of cable {c['name']!r} "
+            f"(robot.cables[{c['index']}]) to [0, {c['limit']:g}] mN; worst {c['worst']:g} mN "
+            f"at step {c['step']}" for c in report if c["count"]]
+
+
 def _write_pvd(folder: Path, entries: list[tuple[float, str]]) -> None:
     lines = ['<?xml version="1.0"?>',
              '<VTKFile type="Collection" version="0.1" byte_order="LittleEndian">',
@@ -92,9 +136,10 @@ def _write_pvd(folder: Path, entries: list[tuple[float, str]]) -> None:
 @click.command("replay")
 @common_options
 @click.option("--inputs", "inputs", required=True, type=click.Path(path_type=Path),
-              help="NPZ file with u (T, m): tension of each cable during each step, mN.")
+              help="NPZ file with u (T, m): tension of each cable during each step, mN; "
+                   "clipped to [0, max_tension] with a warning.")
 @click.option("--out", "out", required=True, type=click.Path(path_type=Path),
-              help="Output NPZ: t, ee_q, ee_v, measured_q, measured_v.")
+              help="Output NPZ: t, ee_q, ee_v, measured_q, measured_v, u (as applied).")
 @click.option("--vtu-every", type=click.IntRange(min=1), default=None,
               help="Write the deformed mesh every n steps (VTU files + a .pvd series).")
 @click.option("--vtu-dir", type=click.Path(path_type=Path), default=None,
@@ -109,8 +154,11 @@ def replay_cmd(opts: Options, inputs: Path, out: Path, vtu_every: int | None,
         u = read_inputs(inputs, len(robot.cables))
     except ValueError as exc:
         _fail(str(exc), EXIT_USAGE)
-    model = FEM(robot)
     T = len(u)
+    u, clipped = clip_inputs(u, robot.cables)
+    for line in clip_warnings(clipped, T):
+        click.echo(f"warning: {line}", err=True)
+    model = FEM(robot)
     bar = None
     if not opts.quiet and not opts.json:
         from tqdm import tqdm
@@ -162,7 +210,8 @@ def replay_cmd(opts: Options, inputs: Path, out: Path, vtu_every: int | None,
     except OSError as exc:
         _fail(f"{out}: cannot write ({exc.strerror or exc})", EXIT_FAILURE)
     summary = {"out": str(out), "steps": T, "ee_final": Q[-1, 0].tolist(),
-               "vtu_files": len(entries)}
+               "vtu_files": len(entries),
+               "clipped": {c["name"]: c["count"] for c in clipped}}
     if opts.json:
         click.echo(json.dumps(summary))
     elif not opts.quiet:

@@ -31,19 +31,44 @@ measured_nodes = [{ee}, 3]
 name = "tip"
 attachment = [100.0, 0.0, 0.0]
 pull_point = [100.0, 0.0, -1000000.0]
-max_tension = 100.0
+max_tension = {max_tension}
 """
+
+#: A second cable pulling the tip sideways, for the per-cable clipping test.
+SIDE_CABLE = """
+[[robot.cables]]
+name = "side"
+attachment = [100.0, 0.0, 0.0]
+pull_point = [100.0, -1000000.0, 0.0]
+max_tension = 50.0
+"""
+
+
+def _write_config(folder, name: str, max_tension: float = 100.0, extra: str = ""):
+    p, t = beam_mesh(100.0, 6.0, 5.0, 8, 2, 2)
+    if not (folder / "beam.vtu").exists():
+        meshio.write(folder / "beam.vtu", meshio.Mesh(p, [("tetra", t)]))
+    ee = int(np.argmin(np.linalg.norm(p - [100.0, 0.0, 0.0], axis=1)))
+    path = folder / name
+    path.write_text(ROBOT.format(ee=ee, max_tension=max_tension) + extra)
+    return path
 
 
 @pytest.fixture(scope="module")
 def config(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("cfg")
-    p, t = beam_mesh(100.0, 6.0, 5.0, 8, 2, 2)
-    meshio.write(folder / "beam.vtu", meshio.Mesh(p, [("tetra", t)]))
-    ee = int(np.argmin(np.linalg.norm(p - [100.0, 0.0, 0.0], axis=1)))
-    path = folder / "beam.toml"
-    path.write_text(ROBOT.format(ee=ee))
-    return path
+    return _write_config(tmp_path_factory.mktemp("cfg"), "beam.toml")
+
+
+@pytest.fixture(scope="module")
+def config2(config):
+    """The beam with two cables: "tip" (max 100 mN) and "side" (max 50 mN)."""
+    return _write_config(config.parent, "beam2.toml", extra=SIDE_CABLE)
+
+
+@pytest.fixture(scope="module")
+def config_strong(config):
+    """The beam with a cable whose actuator may pull 1e12 mN."""
+    return _write_config(config.parent, "strong.toml", max_tension=1e12)
 
 
 def _run(*args):
@@ -104,11 +129,12 @@ def test_replay_not_an_npz(tmp_path, config):
     assert res.exit_code == 2 and "not a readable .npz" in res.output
 
 
-def test_replay_divergence_reports_step_and_time(tmp_path, config):
+def test_replay_divergence_reports_step_and_time(tmp_path, config_strong):
+    # Within this cable's limit (1e12 mN), so nothing is clipped and the tip is thrown away.
     u = np.zeros((40, 1))
     u[5:] = 1e9
     np.savez(tmp_path / "u.npz", u=u)
-    res = _run("replay", "--config", config, "--inputs", tmp_path / "u.npz", "--out",
+    res = _run("replay", "--config", config_strong, "--inputs", tmp_path / "u.npz", "--out",
                tmp_path / "o.npz")
     assert res.exit_code == 1
     assert "diverged at step" in res.output and "t = " in res.output
@@ -137,3 +163,65 @@ def test_bench_fem_json(config):
                                             / report["splu_factor_ms_median"])
     assert set(report["breakdown_ms"]) == {"forces", "assembly", "solve"}
     assert report["max_solve_rel_error"] <= 1e-9
+
+
+def test_replay_in_range_inputs_warn_nothing(tmp_path, config):
+    np.savez(tmp_path / "u.npz", u=np.r_[np.zeros((5, 1)), np.full((5, 1), 100.0)])
+    res = _run("replay", "--config", config, "--inputs", tmp_path / "u.npz", "--out",
+               tmp_path / "o.npz", "--json")
+    assert res.exit_code == 0, res.output
+    assert res.stderr == ""
+    assert json.loads(res.stdout)["clipped"] == {"tip": 0}
+
+
+def test_replay_clips_every_cable_to_its_limits_and_says_so(tmp_path, config2):
+    T = 30
+    u = np.zeros((T, 2))
+    u[:, 0] = 40.0
+    u[[3, 7, 12], 0] = [130.0, 250.5, 101.0]     # tip: 3 above its 100 mN, worst at step 7
+    u[[20, 21], 0] = [-5.0, -1.0]               # and 2 below 0: 5 clipped in all
+    u[:, 1] = 20.0
+    u[[4, 9], 1] = [-80.0, 60.0]                # side: 2 clipped, worst -80 mN at step 4
+    np.savez(tmp_path / "u.npz", u=u)
+    out = tmp_path / "o.npz"
+    res = _run("replay", "--config", config2, "--inputs", tmp_path / "u.npz", "--out", out,
+               "--json")
+    assert res.exit_code == 0, res.output
+    lines = res.stderr.splitlines()
+    assert lines == [
+        "warning: clipped 5 of 30 tensions of cable 'tip' (robot.cables[0]) to [0, 100] mN; "
+        "worst 250.5 mN at step 7",
+        "warning: clipped 2 of 30 tensions of cable 'side' (robot.cables[1]) to [0, 50] mN; "
+        "worst -80 mN at step 4",
+    ]
+    summary = json.loads(res.stdout)
+    assert summary["clipped"] == {"tip": 5, "side": 2}
+    # The simulation is the one of the clipped inputs, and records them.
+    pre = np.clip(u, 0.0, [100.0, 50.0])
+    data = np.load(out)
+    np.testing.assert_array_equal(data["u"], pre)
+    np.savez(tmp_path / "pre.npz", u=pre)
+    res = _run("replay", "--config", config2, "--inputs", tmp_path / "pre.npz", "--out",
+               tmp_path / "pre_out.npz", "--json")
+    assert res.exit_code == 0, res.output
+    assert res.stderr == ""
+    assert json.loads(res.stdout)["clipped"] == {"tip": 0, "side": 0}
+    ref = np.load(tmp_path / "pre_out.npz")
+    for key in ("ee_q", "ee_v", "measured_q", "measured_v"):
+        np.testing.assert_array_equal(data[key], ref[key])
+    # Clipping changed the motion: the unclipped tensions would move the tip elsewhere.
+    import tomllib
+
+    robot = load_robot(tomllib.loads(config2.read_text())["robot"], base_dir=config2.parent)
+    Q, _ = FEM(robot).simulate(np.maximum(u, 0.0), nodes=[robot.end_effector])
+    assert not np.allclose(Q[:, 0], data["ee_q"])
+
+
+def test_replay_clipping_warns_without_json_too(tmp_path, config):
+    np.savez(tmp_path / "u.npz", u=np.full((4, 1), 1000.0))
+    res = _run("replay", "--config", config, "--inputs", tmp_path / "u.npz", "--out",
+               tmp_path / "o.npz", "--quiet")
+    assert res.exit_code == 0, res.output
+    assert res.stdout == ""
+    assert res.stderr == ("warning: clipped 4 of 4 tensions of cable 'tip' (robot.cables[0]) "
+                          "to [0, 100] mN; worst 1000 mN at step 0\n")

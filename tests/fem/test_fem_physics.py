@@ -1,4 +1,4 @@
-"""Physics of softrom.fem against independent statements of fem.md §2–§7."""
+"""Physics of softrom.fem against independent statements of docs/fem.md"""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ def _frame(p):
 
 
 def reference_force_and_tangent(model: FEM, q: np.ndarray):
-    """fem.md §2.3–2.4 literally: f_e = −Q̂ K0_e (Q̂ᵀ x_e − X0_e), K = Σ Q̂ K0_e Q̂ᵀ (+ springs)."""
+    """docs/fem.md literally: f_e = −Q̂ K0_e (Q̂ᵀ x_e − X0_e), K = Σ Q̂ K0_e Q̂ᵀ (+ springs)."""
     robot = model.robot
     x0 = robot.points
     tets = robot.tets
@@ -57,7 +57,8 @@ def beam(tmp_path_factory):
     path = tmp_path_factory.mktemp("beam") / "beam.vtu"
     p, t = beam_mesh(100.0, 6.0, 5.0, 12, 2, 2)
     meshio.write(path, meshio.Mesh(p, [("tetra", t)]))
-    return FEM(load_robot(beam_table(str(path), end_effector=int(np.argmax(p[:, 0])))))
+    tip = int(np.argmax(p[:, 0]))
+    return FEM(load_robot(beam_table(str(path), end_effector=tip, measured_nodes=[tip])))
 
 
 def _deformed(model: FEM, seed: int = 0, amplitude: float = 2.0) -> np.ndarray:
@@ -102,7 +103,7 @@ def test_tangent_is_the_jacobian_up_to_the_rotation_term(beam):
     dq[(3 * beam.robot.fixed_nodes[:, None] + np.arange(3)).ravel()] = 0.0
     df = beam.forces(q + dq) - beam.forces(q - dq)
     rel = np.linalg.norm(df + 2 * (K @ dq)) / np.linalg.norm(2 * (K @ dq))
-    # fem.md §2.4: close to, but not exactly, the Jacobian (no geometric term)
+    # docs/fem.md: close to, but not exactly, the Jacobian (no geometric term)
     assert 1e-6 < rel < 0.05
 
 

@@ -1,4 +1,4 @@
-"""Robot loading and bad input (issue 3 items 1 and 7)."""
+"""Robot loading and bad input."""
 
 from __future__ import annotations
 
@@ -194,6 +194,20 @@ def test_measured_node_index_is_named(beam_file):
     path, p, _ = beam_file
     err = _error(beam_table(str(path), measured_nodes=[0, len(p)]))
     assert err.key == "robot.measured_nodes[1]" and f"0..{len(p) - 1}" in str(err)
+
+
+def test_measured_nodes_start_with_the_end_effector(beam_file):
+    path, p, _ = beam_file
+    table = beam_table(str(path))
+    ee = table["end_effector"]
+    other = (ee + 1) % len(p)
+    err = _error(beam_table(str(path), measured_nodes=[other, ee]))
+    assert err.key == "robot.measured_nodes"
+    assert f"must start with the end effector (robot.end_effector = {ee})" in str(err)
+    robot = load_robot(beam_table(str(path), measured_nodes=[]), base_dir=path.parent)
+    assert robot.measured_nodes.tolist() == [ee]
+    robot = load_robot(beam_table(str(path), measured_nodes=[ee, other]), base_dir=path.parent)
+    assert robot.measured_nodes.tolist() == [ee, other]
 
 
 def test_unknown_and_missing_keys(beam_file):

@@ -7,7 +7,7 @@ import pytest
 from femtest_helpers import sofa_file
 from softrom.fem import FEM
 
-# fem.md §5: SOFA's choice of tet and barycentric weights for the Diamond's four cables
+# docs/fem.md: SOFA's choice of tet and barycentric weights for the Diamond's four cables
 SOFA_CABLES = {
     "A": (3826, [1237, 1445, 483, 444], [0.4102983, -0.1703199, 0.7072538, 0.0527679]),
     "B": (1775, [527, 729, 386, 189], [0.0345978, 0.6807292, -0.0458234, 0.3304964]),
@@ -52,7 +52,7 @@ def gravity_prefix(paper_robot):
 
 
 def test_gravity_only_end_effector_at_two_seconds(gravity_prefix):
-    """fem.md §8: node 1354 at t = 2.00 s is (−5.61416614, 1.48867085, 114.99146841)."""
+    """docs/fem.md: node 1354 at t = 2.00 s is (−5.61416614, 1.48867085, 114.99146841)."""
     Q, _, _, _ = gravity_prefix
     assert np.abs(Q[PREFIX] - [-5.61416614, 1.48867085, 114.99146841]).max() < 1e-8
 
@@ -70,7 +70,7 @@ def test_replay_reproduces_sofa(paper_robot, gravity_prefix, name):
     assert pos.shape == (len(z), 3)
     pos_err = np.abs(pos - z[:, 3:]).max()
     vel_err = np.abs(vel - z[:, :3]).max()
-    # fem.md: 1e-5 mm / 1e-4 mm/s are generous; this implementation reaches ~1e-11 / 1e-9
+    # docs/fem.md: 1e-5 mm / 1e-4 mm/s are generous; this implementation reaches ~1e-11 / 1e-9
     assert pos_err < 1e-5, pos_err
     assert vel_err < 1e-4, vel_err
     assert pos_err < 1e-9 and vel_err < 1e-7

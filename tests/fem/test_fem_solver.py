@@ -1,4 +1,4 @@
-"""The reuse solver stays within 1e-9 of a direct solve at every step (issue 3 item 4)."""
+"""The reuse solver stays within 1e-9 of a direct solve at every step."""
 
 from __future__ import annotations
 

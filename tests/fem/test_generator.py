@@ -237,7 +237,7 @@ def test_cables_and_elbows(default_mesh: GeneratedMesh) -> None:
     d, points = default_mesh.defaults, default_mesh.points
     cables = d["cables"]
     assert [c["name"] for c in cables] == ["A", "B", "C", "D"]
-    # The paper's scene (fem.md §5).
+    # The paper's scene (docs/fem.md).
     assert [c["attachment"] for c in cables] == [[0.0, 97.0, 45.0], [-97.0, 0.0, 45.0],
                                                  [0.0, -97.0, 45.0], [97.0, 0.0, 45.0]]
     assert [c["pull_point"] for c in cables] == [[0.0, 10.0, 30.0], [-10.0, 0.0, 30.0],

@@ -10,16 +10,19 @@ import pytest
 HERE = Path(__file__).resolve().parent
 
 TOY_TOML = """\
-# toy config: only tables the toy stages read
-[sample]
-pod_ramps = 23
-pod_seed = 7
+# toy config: tables of the toy stages
+[source]
+n = 23
+seed = 7
 
-[simulate]
+[segments]
 chunk_steps = 5
 
-[pod]
-tolerance = 0.5
+[reduce]
+scale = 0.5
+
+[model]
+name = "toy"
 """
 
 
@@ -36,7 +39,7 @@ def toy_env() -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(HERE), env.get("PYTHONPATH", "")]).rstrip(
         os.pathsep)
-    env["SOFTROM_STAGES"] = "toy_stages:STAGES"
+    env["TOY_GRAPH"] = "STAGES"
     for knob in ("TOY_CHUNK_SLEEP", "TOY_LOG", "TOY_FAIL_AT", "SOFTROM_TRACEBACK"):
         env.pop(knob, None)
     return env

@@ -9,7 +9,7 @@ import time
 
 import pytest
 from pipeline_testutil import softrom, softrom_popen, statuses
-from softrom.pipeline.store import Store
+from softrom.store import Store
 
 ALL = {"source", "segments", "reduce", "side", "final"}
 
@@ -35,7 +35,7 @@ def test_run_status_show_verify_gc(tmp_path, toy_config_path, toy_env):
     assert all(r["size"] > 0 for r in status["stages"])
 
     # a changed parameter makes the affected stages stale, the others stay up to date
-    toy_config_path.write_text(toy_config_path.read_text() + "[tpwl]\nthreshold = 3\n")
+    toy_config_path.write_text(toy_config_path.read_text() + "[side]\noffset = 3\n")
     status = json.loads(softrom("status", *common, "--json", env=toy_env).stdout)
     assert {r["stage"]: r["state"] for r in status["stages"]} == {
         "source": "up to date", "segments": "up to date", "reduce": "up to date",
@@ -79,9 +79,6 @@ def test_usage_errors_exit_2(tmp_path, toy_config_path, toy_env):
     out = softrom("run", *common, "--scheduler", "tcp://127.0.0.1:1", env=toy_env)
     assert out.returncode == 2 and "needs backend 'dask'" in out.stderr
     assert not (tmp_path / "s").exists()
-    env = {**toy_env, "SOFTROM_STAGES": "no_such_module:STAGES"}
-    out = softrom("run", *common, env=env)
-    assert out.returncode == 2 and "cannot load 'no_such_module:STAGES'" in out.stderr
 
 
 def test_failing_stage_exits_1_with_its_name(tmp_path, toy_config_path, toy_env):
@@ -96,7 +93,7 @@ def test_failing_stage_exits_1_with_its_name(tmp_path, toy_config_path, toy_env)
 def test_verify_cli_finds_corruption_and_rerun_finds_nondeterminism(
         tmp_path, toy_config_path, toy_env):
     store = tmp_path / "store"
-    env = {**toy_env, "SOFTROM_STAGES": "toy_stages:NOISY"}
+    env = {**toy_env, "TOY_GRAPH": "NOISY"}
     common = ["--config", str(toy_config_path), "--store", str(store)]
     assert softrom("run", *common, env=env).returncode == 0
     out = softrom("verify", "--rerun", *common, "--json", env=env)
@@ -105,15 +102,36 @@ def test_verify_cli_finds_corruption_and_rerun_finds_nondeterminism(
     assert {r["stage"]: r["status"] for r in report["rerun"]} == {
         **dict.fromkeys(ALL, "same"), "noisy": "differs"}
 
+
+def test_a_flipped_byte_is_named_by_verify_and_repaired_by_run(
+        tmp_path, toy_config_path, toy_env):
+    store = tmp_path / "store"
+    common = ["--config", str(toy_config_path), "--store", str(store)]
+    assert softrom("run", *common, env=toy_env).returncode == 0
     keys = Store(store).resolve("toy")
     victim = store / "source" / keys["source"] / "data.h5"
-    victim.write_bytes(victim.read_bytes()[:-1] + b"\x01")
-    out = softrom("verify", *common, env=env)
+    data = bytearray(victim.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    victim.write_bytes(bytes(data))
+
+    out = softrom("verify", "--store", str(store), env=toy_env)
     assert out.returncode == 1 and f"corrupted: {victim}" in out.stdout
-    # and a run refuses to build on it
-    toy_config_path.write_text(toy_config_path.read_text() + "[tpwl]\nthreshold = 3\n")
-    out = softrom("run", *common, env=env)
-    assert out.returncode == 1 and str(victim) in out.stderr
+    assert (f"damaged artifact source/{keys['source']}; repair: softrom run source --config "
+            f"{toy_config_path} --store {store}") in out.stdout
+    out = softrom("status", *common, "--json", env=toy_env)
+    assert {r["stage"]: r["state"] for r in json.loads(out.stdout)["stages"]}["source"] == \
+        "damaged"
+
+    out = softrom("run", *common, env=toy_env)
+    assert out.returncode == 0, out.stderr
+    # the damaged artifact is rebuilt under the same key; its dependents stay valid
+    assert statuses(out.stdout) == {**dict.fromkeys(ALL, "cached"), "source": "repaired"}
+    assert f"source/{keys['source'][:12]} is damaged" in out.stderr
+    moved = list((store / ".damaged" / "source").iterdir())
+    assert len(moved) == 1 and moved[0].name.startswith(keys["source"])
+    assert Store(store).verify() == []
+    assert (store / "source" / keys["source"] / "data.h5").read_bytes() != bytes(data)
+    assert softrom("run", *common, env=toy_env).stdout.count("cached") == len(ALL)
 
 
 def test_sigkill_mid_stage_then_resume(tmp_path, toy_config_path, toy_env):

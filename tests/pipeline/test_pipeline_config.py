@@ -7,8 +7,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from softrom.pipeline.config import ConfigError, builtin_configs, load_config
-from softrom.pipeline.schema import SCHEMA, FloatList, Int, SchemaError, validate_table
+from softrom.core.schema import FloatList, Int, SchemaError, validate_table
+from softrom.pipeline.config import ConfigError, builtin_configs, load_config, schema
+from softrom.pipeline.graph import default_graph
 
 SHARED_MESH = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "meshes" / \
     "diamond.vtu"
@@ -29,7 +30,7 @@ def error_of(path: Path) -> ConfigError:
 def test_defaults_are_the_papers_settings(tmp_path):
     config = load_config(write(tmp_path, ""))
     assert config.name == "diamond"
-    assert set(config.tables) == set(SCHEMA)
+    assert set(config.tables) == set(schema(default_graph()))
     assert config["pod"]["tolerance"] == 5e-5
     assert config["pod"]["snapshot"] == "velocity_increment"
     assert config["tpwl"]["threshold"] == 200.0
@@ -123,24 +124,28 @@ def test_unknown_config_name_lists_builtins():
         assert name in info.value.hint
 
 
-def test_builtin_config_by_name():
-    names = builtin_configs()
-    if not names:
-        pytest.skip("no built-in configs shipped yet")
-    name = names[0]
-    try:
-        config = load_config(name, validate_robot=False)
-    except ConfigError as exc:  # a built-in config may need data that is absent here
-        pytest.skip(f"built-in config {name} cannot be loaded here: {exc}")
-    assert config.name == name and config.path.name == f"{name}.toml"
-    assert config.path.parent.name == "configs"
+def test_builtin_configs_by_name():
+    assert {"diamond", "diamond-paper", "tiny"} <= set(builtin_configs())
+    for name in ("diamond", "tiny"):
+        config = load_config(name)
+        assert config.name == name and config.path.name == f"{name}.toml"
+        assert config.path.parent.name == "configs"
+        assert config.ref_name == name
+
+
+def test_refs_are_unique_per_config_file(tmp_path):
+    text = "[pod]\ntolerance = 1e-3\n"
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    a = load_config(write(tmp_path / "a", text, name="robot.toml"))
+    b = load_config(write(tmp_path / "b", text, name="robot.toml"))
+    assert a.name == b.name == "robot"
+    assert a.ref_name != b.ref_name and a.ref_name.startswith("robot-")
+    named = load_config(write(tmp_path, text + '[model]\nname = "mine"\n', name="c.toml"))
+    assert named.ref_name == "mine"
 
 
 def test_robot_errors_become_config_errors_with_the_file(tmp_path):
-    from softrom import fem
-
-    if not hasattr(fem, "load_robot"):
-        pytest.skip("softrom.fem.load_robot is not available yet")
     err = error_of(write(tmp_path, '[robot]\nname = "x"\nyoung_modulus = -5.0\n',
                          name="bad-robot.toml"))
     assert err.key.startswith("robot") and err.file == "bad-robot.toml"
@@ -150,10 +155,6 @@ def test_robot_errors_become_config_errors_with_the_file(tmp_path):
 def test_robot_is_loaded_relative_to_the_config(tmp_path):
     if not SHARED_MESH.is_file():
         pytest.skip(f"reference mesh not found at {SHARED_MESH} (../shared/data is absent)")
-    from softrom import fem
-
-    if not hasattr(fem, "load_robot"):
-        pytest.skip("softrom.fem.load_robot is not available yet")
     builtin = load_config("diamond-paper", validate_robot=False)
     text = builtin.path.read_text()
     # the same robot, with its mesh given relative to a config in another folder
@@ -167,10 +168,10 @@ def test_robot_is_loaded_relative_to_the_config(tmp_path):
     assert config.robot.digest == builtin.robot.digest
 
 
-def test_cli_reports_config_error_without_traceback(tmp_path, toy_env):
+def test_cli_reports_config_error_without_traceback(tmp_path):
     path = write(tmp_path, "[pod]\ntolerance = 2.0\n")
     out = subprocess.run([sys.executable, "-m", "softrom.pipeline.cli", "run", "--config",
-                          str(path), "--store", str(tmp_path / "store")], env=toy_env,
+                          str(path), "--store", str(tmp_path / "store")],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert "pod.tolerance: must be in (0, 1), got 2.0 (diamond.toml)" in out.stderr
@@ -178,14 +179,10 @@ def test_cli_reports_config_error_without_traceback(tmp_path, toy_env):
     assert not (tmp_path / "store").exists()  # nothing was computed
 
 
-def test_schema_is_extensible_by_one_line():
+def test_a_table_is_one_declaration():
     fields = {"n": Int(3, ge=1, help="a count"), "w": FloatList([1.0], min_length=1)}
-    SCHEMA["_probe"] = fields
-    try:
-        assert validate_table("_probe", {"n": 4}) == {"n": 4, "w": [1.0]}
-        with pytest.raises(SchemaError) as info:
-            validate_table("_probe", {"w": []})
-        assert info.value.key == "_probe.w" and info.value.message == \
-            "expected at least 1 items, got 0"
-    finally:
-        del SCHEMA["_probe"]
+    assert validate_table("probe", fields, {"n": 4}) == {"n": 4, "w": [1.0]}
+    with pytest.raises(SchemaError) as info:
+        validate_table("probe", fields, {"w": []})
+    assert info.value.key == "probe.w" and info.value.message == \
+        "expected at least 1 items, got 0"

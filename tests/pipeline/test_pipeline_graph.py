@@ -2,26 +2,17 @@
 
 from __future__ import annotations
 
-import hashlib
-import json
-
 import h5py
 import numpy as np
 import pytest
 import toy_stages
 import zarr
+from pipeline_testutil import contents, edited_code
+from softrom.core.schema import PathField
 from softrom.pipeline.config import load_config
-from softrom.pipeline.graph import (
-    Graph,
-    GraphError,
-    Stage,
-    StageFailed,
-    cache_key,
-    canonical_json,
-    rerun,
-    run,
-)
-from softrom.pipeline.store import Store
+from softrom.pipeline.graph import Graph, GraphError, StageFailed, rerun, run
+from softrom.stages.base import Stage
+from softrom.store import Store
 
 ALL = {"source", "segments", "reduce", "side", "final"}
 
@@ -33,38 +24,10 @@ def ran(results) -> set[str]:
 def config_with(tmp_path, text: str, name: str = "toy"):
     path = tmp_path / f"{name}.toml"
     path.write_text(text)
-    return load_config(path)
+    return load_config(path, graph=Graph(toy_stages.NOISY))
 
 
-BASE = "[sample]\npod_ramps = 23\n[simulate]\nchunk_steps = 5\n"
-
-
-def test_cache_key_is_sha256_of_canonical_json():
-    params = {"pod": {"tolerance": 5e-5, "rank": 0}}
-    key = cache_key("pod", "2", params, {"simulate": "ab" * 32})
-    payload = json.dumps({"stage": "pod", "version": "2", "parameters": params,
-                          "inputs": {"simulate": "ab" * 32}}, sort_keys=True,
-                         separators=(",", ":"))
-    assert key == hashlib.sha256(payload.encode()).hexdigest()
-    # key order and numpy types do not matter; values, version and inputs do
-    assert cache_key("pod", "2", {"pod": {"rank": np.int64(0), "tolerance": 5e-5}},
-                     {"simulate": "ab" * 32}) == key
-    assert cache_key("pod", "3", params, {"simulate": "ab" * 32}) != key
-    assert cache_key("pod", "2", {"pod": {"tolerance": 5e-5, "rank": 1}},
-                     {"simulate": "ab" * 32}) != key
-    assert cache_key("pod", "2", params, {"simulate": "cd" * 32}) != key
-
-
-def test_canonical_json_hashes_files_by_content(tmp_path):
-    a, b = tmp_path / "a", tmp_path / "sub"
-    b.mkdir()
-    (a).write_text("t,x\n0,1\n")
-    (b / "a").write_text("t,x\n0,1\n")
-    assert canonical_json({"csv": a}) == canonical_json({"csv": b / "a"})
-    (b / "a").write_text("t,x\n0,2\n")
-    assert canonical_json({"csv": a}) != canonical_json({"csv": b / "a"})
-    with pytest.raises(ValueError, match="finite"):
-        canonical_json({"x": float("nan")})
+BASE = "[source]\nn = 23\n[segments]\nchunk_steps = 5\n"
 
 
 def test_graph_declaration_errors():
@@ -90,49 +53,53 @@ def test_parameter_change_reruns_exactly_the_stage_and_its_descendants(tmp_path)
     assert ran(run(base, store, graph=graph)) == ALL
     assert ran(run(base, store, graph=graph)) == set()
 
-    # pod feeds reduce -> final; nothing upstream or on the side branch re-runs
-    changed = config_with(tmp_path, BASE + "[pod]\ntolerance = 0.25\n")
+    # [reduce] feeds reduce -> final; nothing upstream or on the side branch re-runs
+    changed = config_with(tmp_path, BASE + "[reduce]\nscale = 0.25\n")
     assert ran(run(changed, store, graph=graph)) == {"reduce", "final"}
-    # tpwl feeds side -> final
-    changed2 = config_with(tmp_path, BASE + "[pod]\ntolerance = 0.25\n[tpwl]\nthreshold = 7\n")
+    # [side] feeds side -> final
+    changed2 = config_with(tmp_path, BASE + "[reduce]\nscale = 0.25\n[side]\noffset = 7\n")
     assert ran(run(changed2, store, graph=graph)) == {"side", "final"}
-    # the sample table is at the root: everything re-runs
+    # the source table is at the root: everything re-runs
     changed3 = config_with(tmp_path, BASE.replace("23", "24"))
     assert ran(run(changed3, store, graph=graph)) == ALL
     # and back: every artifact of the original parameters is still there
     assert ran(run(base, store, graph=graph)) == set()
     # an explicitly equal value (here the default, written out) is the same key
-    same = config_with(tmp_path, BASE + "[lqr]\nq_weight = 100\n")
+    same = config_with(tmp_path, BASE + "[final]\nweight = 100\n")
     assert ran(run(same, store, graph=graph)) == set()
 
 
-def test_code_version_change_reruns_descendants(tmp_path):
+def test_code_change_reruns_the_stages_that_run_it(tmp_path):
     store, config = Store(tmp_path / "store"), config_with(tmp_path, BASE)
-    run(config, store, graph=Graph(toy_stages.STAGES))
-    bumped = [Stage(s.name, s.run, inputs=s.inputs, params=s.params,
-                    version="2" if s.name == "side" else s.version) for s in toy_stages.STAGES]
-    assert ran(run(config, store, graph=Graph(bumped))) == {"side", "final"}
+    graph = Graph(toy_stages.STAGES)
+    run(config, store, graph=graph)
+    docs = edited_code("toy_stages", lambda t: t.replace('"""One chunk of the toy simulation',
+                                                     '"""One chunk (reworded)'))
+    assert ran(run(config, store, graph=graph, code=docs)) == set()
+    body = edited_code("toy_stages", lambda t: t.replace("u.sum(axis=1) +", "u.sum(axis=1) * 1 +"))
+    # every toy stage lives in the module that changed
+    assert ran(run(config, store, graph=graph, code=body)) == ALL
 
 
 def test_selected_stages_run_with_their_ancestors_only(tmp_path):
     store, config = Store(tmp_path / "store"), config_with(tmp_path, BASE)
     results = run(config, store, ["side"], graph=Graph(toy_stages.STAGES))
     assert [r.stage for r in results] == ["source", "side"]
-    assert set(store.read_ref("toy")["stages"]) == {"source", "side"}
+    assert set(store.read_ref(config.ref_name)["stages"]) == {"source", "side"}
     run(config, store, graph=Graph(toy_stages.STAGES))
-    assert set(store.read_ref("toy")["stages"]) == ALL
+    assert set(store.read_ref(config.ref_name)["stages"]) == ALL
 
 
 def test_artifacts_are_plain_hdf5_and_zarr_with_units(tmp_path):
     store, config = Store(tmp_path / "store"), config_with(tmp_path, BASE)
     run(config, store, graph=Graph(toy_stages.STAGES))
-    keys = store.resolve("toy")
+    keys = store.resolve(config.ref_name)
     src = store.artifact_dir("source", keys["source"])
     with h5py.File(src / "data.h5", "r") as f:
         u = f["u"][...]
         assert f["u"].attrs["units"] == "mN" and "toy input" in f["u"].attrs["description"]
-        assert f.attrs["seed"] == config["sample"]["pod_seed"] == 1234
-    expected = np.random.default_rng(config["sample"]["pod_seed"]).uniform(0, 6000, (23, 2))
+        assert f.attrs["seed"] == config["source"]["seed"] == 1234
+    expected = np.random.default_rng(config["source"]["seed"]).uniform(0, 6000, (23, 2))
     np.testing.assert_array_equal(u, expected)
     seg = zarr.open_group(str(store.artifact_dir("segments", keys["segments"]) / "data.zarr"),
                           mode="r")
@@ -141,12 +108,15 @@ def test_artifacts_are_plain_hdf5_and_zarr_with_units(tmp_path):
     # chunked cumulative sums of 5 rows, exactly
     np.testing.assert_array_equal(x[5:10], np.cumsum(expected[5:10], axis=0))
     manifest = store.manifest("segments", keys["segments"])
-    for field in ("schema_version", "stage", "code_version", "parameters", "inputs",
-                  "package_version", "git_commit", "created_at", "wall_time_s", "files"):
+    for field in ("schema_version", "stage", "code_digest", "parameters", "inputs",
+                  "package_version", "git_commit", "created_at", "wall_time_s", "config",
+                  "config_digest", "files"):
         assert field in manifest
     assert manifest["inputs"] == {"source": keys["source"]}
-    assert manifest["parameters"] == {"simulate": config["simulate"]}
-    assert all(set(v) == {"sha256", "size"} for v in manifest["files"].values())
+    assert manifest["parameters"] == {"segments": config["segments"]}
+    assert manifest["config"] == str(config.path)
+    assert manifest["config_digest"] == config.digest
+    assert all(set(v) == {"sha256", "size", "mtime_ns"} for v in manifest["files"].values())
     assert "data.zarr/x/zarr.json" in manifest["files"]
 
 
@@ -155,8 +125,8 @@ def test_identical_inputs_give_byte_identical_artifacts(tmp_path):
     a, b = Store(tmp_path / "a"), Store(tmp_path / "b")
     run(config, a, graph=Graph(toy_stages.STAGES))
     run(config, b, graph=Graph(toy_stages.STAGES))
-    for stage, key in a.resolve("toy").items():
-        assert a.manifest(stage, key)["files"] == b.manifest(stage, key)["files"]
+    for stage, key in a.resolve(config.ref_name).items():
+        assert contents(a.manifest(stage, key)) == contents(b.manifest(stage, key))
 
 
 def test_failed_stage_leaves_no_artifact_and_resumes_from_finished_chunks(
@@ -168,11 +138,11 @@ def test_failed_stage_leaves_no_artifact_and_resumes_from_finished_chunks(
     monkeypatch.setenv("TOY_FAIL_AT", "segment-0003")
     with pytest.raises(StageFailed, match="stage 'segments' failed: RuntimeError: toy failure"):
         run(config, store, graph=graph)
-    key = graph.keys(config)["segments"][0]
+    key = graph.keys(config)["segments"].key
     assert not store.exists("segments", key)
     assert not list((store.root / "segments").glob(".tmp-*"))
     assert store.chunk_area("segments", key).names() == [f"segment-{i:04d}" for i in range(3)]
-    assert set(store.read_ref("toy")["stages"]) == {"source"}
+    assert set(store.read_ref(config.ref_name)["stages"]) == {"source"}
 
     monkeypatch.delenv("TOY_FAIL_AT")
     log.write_text("")
@@ -183,7 +153,7 @@ def test_failed_stage_leaves_no_artifact_and_resumes_from_finished_chunks(
     # resuming gave the same bytes as an uninterrupted run
     fresh = Store(tmp_path / "fresh")
     run(config, fresh, graph=graph)
-    assert fresh.manifest("segments", key)["files"] == store.manifest("segments", key)["files"]
+    assert contents(fresh.manifest("segments", key)) == contents(store.manifest("segments", key))
 
 
 def test_rerun_detects_a_non_reproducible_stage(tmp_path):
@@ -205,10 +175,11 @@ def test_missing_robot_table_is_a_config_error_before_anything_runs(tmp_path):
         ctx.write("x", [1.0], units="1", description="x")
 
     graph = Graph([Stage("first", nothing), Stage("needs_robot", nothing, inputs=("first",),
-                                                  params=("robot",))])
+                                                  uses=("robot",))])
     store = Store(tmp_path / "store")
+    (tmp_path / "toy.toml").write_text("")
     with pytest.raises(ConfigError, match=r"robot: missing table \(toy.toml\)"):
-        run(config_with(tmp_path, BASE), store, graph=graph)
+        run(load_config(tmp_path / "toy.toml", graph=graph), store, graph=graph)
     assert not store.root.exists()
 
 
@@ -239,16 +210,14 @@ def test_progress_bars_and_events_reach_the_caller(tmp_path):
     assert [s for kind, s in events if kind == "done"] == order
 
 
-def test_unusable_parameters_are_a_config_error_naming_the_stage(tmp_path):
+def test_a_missing_parameter_file_is_a_config_error_naming_the_stage(tmp_path):
     from softrom.pipeline.config import ConfigError
 
     def nothing(ctx):
         pass
 
-    graph = Graph([Stage("odd", nothing, params=lambda config: {"when": object()})])
-    with pytest.raises(ConfigError, match=r"odd: parameters of stage 'odd': cannot use object"):
-        run(config_with(tmp_path, BASE), Store(tmp_path / "s"), graph=graph)
-    missing = tmp_path / "gone.csv"
-    graph = Graph([Stage("csv", nothing, params=lambda config: {"file": missing})])
-    with pytest.raises(ConfigError, match="parameter file not found: .*gone.csv"):
-        run(config_with(tmp_path, BASE), Store(tmp_path / "s"), graph=graph)
+    graph = Graph([Stage("csv", nothing, table={"file": PathField("gone.csv", help="a file")})])
+    (tmp_path / "toy.toml").write_text("")
+    with pytest.raises(ConfigError, match="csv: parameters of stage 'csv': parameter file not "
+                                          "found: .*gone.csv"):
+        run(load_config(tmp_path / "toy.toml", graph=graph), Store(tmp_path / "s"), graph=graph)

@@ -7,10 +7,11 @@ import logging
 import numpy as np
 import pytest
 import toy_stages
+from pipeline_testutil import contents
 from softrom.pipeline.config import load_config
 from softrom.pipeline.graph import Graph, run
 from softrom.pipeline.parallel import LOOPBACK_HTTP, BackendError, Executor, map_tasks
-from softrom.pipeline.store import Store
+from softrom.store import Store
 
 distributed = pytest.importorskip("distributed", reason="dask[distributed] is not installed")
 
@@ -56,8 +57,8 @@ def test_local_cluster_started_on_demand():
 
 def test_graph_through_dask_matches_loky(tmp_path, cluster):
     path = tmp_path / "toy.toml"
-    path.write_text("[sample]\npod_ramps = 17\n[simulate]\nchunk_steps = 3\n")
-    config = load_config(path)
+    path.write_text("[source]\nn = 17\n[segments]\nchunk_steps = 3\n[model]\nname = \"toy\"\n")
+    config = load_config(path, graph=Graph(toy_stages.STAGES))
     loky, dask = Store(tmp_path / "loky"), Store(tmp_path / "dask")
     run(config, loky, graph=Graph(toy_stages.STAGES), jobs=2)
     run(config, dask, graph=Graph(toy_stages.STAGES), jobs=2, backend="dask",
@@ -65,7 +66,7 @@ def test_graph_through_dask_matches_loky(tmp_path, cluster):
     keys = loky.resolve("toy")
     assert dask.resolve("toy") == keys
     for stage, key in keys.items():
-        assert loky.manifest(stage, key)["files"] == dask.manifest(stage, key)["files"]
+        assert contents(loky.manifest(stage, key)) == contents(dask.manifest(stage, key))
 
 
 def test_bad_executor_arguments():

@@ -1,7 +1,7 @@
 """Toy stages that exercise the pipeline machinery (no FEM).
 
-Used in-process by the tests and, through ``SOFTROM_STAGES=toy_stages:STAGES`` (with this
-folder on PYTHONPATH), by ``softrom`` subprocesses. Graph::
+Used in-process by the tests and, through ``toy_cli`` (``python -m toy_cli`` with this
+folder on PYTHONPATH: the ``softrom`` CLI on this graph), by subprocesses. Graph::
 
     source ──► segments ──► reduce ──► final
        └─────► side ───────────────────┘
@@ -17,15 +17,16 @@ import os
 import time
 
 import numpy as np
-from softrom.pipeline.graph import Stage
+from softrom.core.schema import Float, Int
+from softrom.stages.base import Stage
 
 
 def run_source(ctx):
-    s = ctx.params["sample"]
-    rng = np.random.default_rng(s["pod_seed"])
-    u = rng.uniform(0.0, 6000.0, size=(s["pod_ramps"], 2))
+    s = ctx.params["source"]
+    rng = np.random.default_rng(s["seed"])
+    u = rng.uniform(0.0, 6000.0, size=(s["n"], 2))
     ctx.write("u", u, units="mN", description="toy input samples (n, 2)")
-    ctx.attrs["seed"] = s["pod_seed"]
+    ctx.attrs["seed"] = s["seed"]
     ctx.info["n"] = int(u.shape[0])
 
 
@@ -46,12 +47,14 @@ def segment(task):
 
 def run_segments(ctx):
     u = ctx.inputs["source"].read("u")
-    step = ctx.params["simulate"]["chunk_steps"]
+    step = ctx.params["segments"]["chunk_steps"]
     starts = range(0, len(u), step)
     names = [f"segment-{i:04d}" for i in range(len(starts))]
     tasks = [(n, u[a:a + step]) for n, a in zip(names, starts, strict=True)]
-    parts = ctx.map_chunks(segment, tasks, names)
-    x = np.concatenate([p["x"] for p in parts])
+    parts = {}
+    ctx.info["computed"] = ctx.map_chunks(segment, tasks, names,
+                                          lambda i, arrays: parts.__setitem__(i, arrays))
+    x = np.concatenate([parts[i]["x"] for i in range(len(tasks))])
     arr = ctx.create_zarr_array("x", x.shape, x.dtype, chunks=(max(step, 1), 2), units="mm",
                                 description="toy trajectory (n, 2)")
     arr[...] = x
@@ -59,20 +62,20 @@ def run_segments(ctx):
 
 def run_reduce(ctx):
     x = ctx.inputs["segments"].zarr()["x"][...]
-    ctx.write("y", x * ctx.params["pod"]["tolerance"], units="mm",
+    ctx.write("y", x * ctx.params["reduce"]["scale"], units="mm",
               description="toy reduced trajectory (n, 2)")
 
 
 def run_side(ctx):
     u = ctx.inputs["source"].read("u")
-    ctx.write("z", u.sum(axis=1) + ctx.params["tpwl"]["threshold"], units="mN",
+    ctx.write("z", u.sum(axis=1) + ctx.params["side"]["offset"], units="mN",
               description="toy side branch (n,)")
 
 
 def run_final(ctx):
     y = ctx.inputs["reduce"].read("y")
     z = ctx.inputs["side"].read("z")
-    ctx.write("w", y[:, 0] * ctx.params["lqr"]["q_weight"] + z, units="1",
+    ctx.write("w", y[:, 0] * ctx.params["final"]["weight"] + z, units="1",
               description="toy final (n,)")
 
 
@@ -81,12 +84,17 @@ def run_noisy(ctx):
 
 
 STAGES = [
-    Stage("source", run_source, params=("sample",), version="1"),
-    Stage("segments", run_segments, inputs=("source",), params=("simulate",), version="1"),
-    Stage("reduce", run_reduce, inputs=("segments",), params=("pod",), version="1"),
-    Stage("side", run_side, inputs=("source",), params=("tpwl",), version="1"),
-    Stage("final", run_final, inputs=("reduce", "side"), params=("lqr",), version="1"),
+    Stage("source", run_source, table={"n": Int(20, ge=1, help="samples"),
+                                       "seed": Int(1234, ge=0, help="seed")}),
+    Stage("segments", run_segments, inputs=("source",),
+          table={"chunk_steps": Int(500, ge=1, unit="samples", help="samples per chunk")}),
+    Stage("reduce", run_reduce, inputs=("segments",),
+          table={"scale": Float(5e-5, gt=0, help="factor")}),
+    Stage("side", run_side, inputs=("source",),
+          table={"offset": Float(200.0, help="offset", unit="mN")}),
+    Stage("final", run_final, inputs=("reduce", "side"),
+          table={"weight": Float(100.0, ge=0, help="weight")}),
 ]
 
 #: The toy graph plus a stage that is not reproducible (for ``verify --rerun``).
-NOISY = [*STAGES, Stage("noisy", run_noisy, inputs=("source",), params=(), version="1")]
+NOISY = [*STAGES, Stage("noisy", run_noisy, inputs=("source",))]

@@ -35,13 +35,13 @@ def paper_model(data_dir):
 
 @pytest.fixture(scope="session")
 def rompc_model(data_dir):
-    """The ROMPC baseline's model (LQR R = 1e-4, method.md §8)."""
+    """The ROMPC baseline's model (LQR R = 1e-4, docs/method.md, linear stage)."""
     from softrom.runtime.reference_data import paper_linear_model
 
     return paper_linear_model(data_dir, r_weight=1e-4)
 
 
-def replicate(model: ReducedModel, points: np.ndarray, gain_scale=None) -> ReducedModel:
+def replicate(model: ReducedModel, points: np.ndarray) -> ReducedModel:
     """A PWA model whose points all carry ``model``'s (single) affine model.
 
     Its dynamics are exactly linear, so anything the SCP does on it must agree with one QP

@@ -61,8 +61,9 @@ def test_cli_exit_codes(tmp_path):
     assert res.exit_code == 2
     res = runner.invoke(main, ["control", "--config", "tiny", "--store", str(tmp_path / "empty"),
                                "--duration", "3"])
-    assert res.exit_code == 1
-    assert "softrom run --config tiny" in res.output
+    assert res.exit_code == 2
+    assert "pod is missing" in res.output and "softrom run --config tiny" in res.output
+    assert not (tmp_path / "empty").exists()
 
 
 def test_the_papers_figure8_needs_no_warning(recwarn):

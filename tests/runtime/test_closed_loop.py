@@ -22,6 +22,7 @@ from softrom.runtime.settings import ControlSettings
 from softrom.runtime.tasks import make_task
 
 PAPER_NOISE = 0.1 ** 0.5  # the recorded runs' noise: variance 0.1 (std 0.316)
+LIMITS = [6000.0] * 4  # the paper's Diamond: 4 cables limited to 6000 mN each
 
 
 def _rompc_gain(m):
@@ -48,7 +49,7 @@ def test_metrics_reproduce_table_one_from_the_recorded_runs(data_dir, name, mse,
 def test_rompc_on_its_own_linear_model(rompc_model, tmp_path):
     # Plant = the controller's model: only noise and constraints separate it from the
     # target, so the paper's figure-8 is tracked to a few hundredths of a mm².
-    s = ControlSettings(noise_std=PAPER_NOISE)
+    s = ControlSettings(noise_std=PAPER_NOISE).for_robot(LIMITS)
     ref = make_task("figure8")
     ctrl = rompc_controller(rompc_model, s, ref, _rompc_gain(rompc_model))
     run = run_closed_loop(ModelPlant(rompc_model, 0.01, s.noise_std, 0), ctrl, s, ref)
@@ -71,7 +72,8 @@ def test_rompc_on_its_own_linear_model(rompc_model, tmp_path):
 def test_tpwl_controller_on_a_linear_pwa_plant(linear_pwa):
     # Short run (settle 0.5 s, 2.5 s in all) on a PWA model with 120 points: SCP, EKF and
     # the scheduled gains in the loop, no fallback, real tracking.
-    s = ControlSettings(noise_std=PAPER_NOISE, settle_time=0.5, duration=3.0)
+    s = ControlSettings(noise_std=PAPER_NOISE, settle_time=0.5,
+                        duration=3.0).for_robot(LIMITS)
     ref = make_task("figure8", start=0.5)
     ctrl = tpwl_controller(linear_pwa, s, ref)
     run = run_closed_loop(ModelPlant(linear_pwa, 0.01, s.noise_std, 3), ctrl, s, ref)
@@ -97,7 +99,8 @@ def test_rompc_on_the_fem_diamond_tracks_like_the_paper(data_dir, rompc_model):
     robot = fem_mod.load_robot(cfg.robot_table, base_dir=cfg.path.parent, mesh=mesh)
     plant = FEMPlant(fem_mod.FEM(robot), robot.measured_nodes, robot.end_effector,
                      PAPER_NOISE, 0)
-    s = ControlSettings(noise_std=PAPER_NOISE, duration=7.0)
+    s = ControlSettings(noise_std=PAPER_NOISE, duration=7.0).for_robot(
+        [c.max_tension for c in robot.cables])
     ref = make_task("figure8")
     run = run_closed_loop(plant, rompc_controller(rompc_model, s, ref, _rompc_gain(rompc_model)),
                           s, ref)

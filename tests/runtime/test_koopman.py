@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from softrom.core.koopman import KoopmanModel
 from softrom.runtime.closed_loop import run_closed_loop, summarize
 from softrom.runtime.controller import KoopmanController
-from softrom.runtime.koopman import KoopmanModel
 from softrom.runtime.plant import ModelPlant
 from softrom.runtime.settings import ControlSettings
 from softrom.runtime.tasks import make_task
@@ -45,7 +45,7 @@ def test_lift_is_the_scaled_monomials(fitted):
 
 
 def test_koopman_mpc_tracks_on_the_linear_rom(fitted, rompc_model):
-    s = ControlSettings(noise_std=0.0, settle_time=1.0, duration=4.0)
+    s = ControlSettings(noise_std=0.0, settle_time=1.0, duration=4.0).for_robot([6000.0] * 4)
     ref = make_task("figure8", start=1.0)
     rows = 15 + np.arange(3)  # end effector = first measured node: y[3k:3k+3], k = 5
     ctrl = KoopmanController(fitted, s, ref, rows)

@@ -6,11 +6,11 @@ import time
 
 import numpy as np
 import pytest
-from softrom.pipeline.store import Store
 from softrom.runtime.experiment import ModelMismatch, build_controller
 from softrom.runtime.loader import LoadError, load, load_linear
 from softrom.runtime.settings import ControlSettings
 from softrom.runtime.tasks import make_task
+from softrom.store import Store
 
 
 @pytest.fixture()

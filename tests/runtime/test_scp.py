@@ -7,6 +7,9 @@ import pytest
 from softrom.runtime.scp import SCP, TrackingQP
 from softrom.runtime.settings import ControlSettings
 
+#: The paper's Diamond: 4 cables limited to 6000 mN each.
+LIMITS = [6000.0] * 4
+
 
 def _figure_targets(t0=0.0):
     t = t0 + 0.05 * np.arange(6)
@@ -44,7 +47,7 @@ def test_unconstrained_qp_is_the_least_squares_solution():
 
 
 def test_osqp_is_set_up_once_per_structure(linear_pwa):
-    s = ControlSettings()
+    s = ControlSettings().for_robot(LIMITS)
     scp = SCP(linear_pwa, s)
     x0 = np.zeros(42)
     guess = np.zeros((5, 4))
@@ -56,7 +59,7 @@ def test_osqp_is_set_up_once_per_structure(linear_pwa):
 
 
 def test_scp_on_a_linear_pwa_model_equals_one_qp(paper_model, linear_pwa):
-    s = ControlSettings()
+    s = ControlSettings().for_robot(LIMITS)
     target = np.tile([-25.0, 4.0], (6, 1))  # x beyond the -23 mm bound: constraint active
     one = SCP(paper_model, s, trust_region=False).solve(np.zeros(42), target,
                                                         np.zeros((5, 4)))
@@ -73,7 +76,7 @@ def test_scp_on_a_linear_pwa_model_equals_one_qp(paper_model, linear_pwa):
 
 
 def _first_step(model, mode, radius):
-    s = ControlSettings(trust_mode=mode)
+    s = ControlSettings(trust_mode=mode).for_robot(LIMITS)
     scp = SCP(model, s)
     A, B, d, _ = model.jacobians(np.zeros((5, 42)), s.dt)
     X_bar = model.rollout(np.zeros(42), np.zeros((5, 4)), s.dt)[0]
@@ -102,7 +105,7 @@ def test_trust_region_penalty_shrinks_the_step(linear_pwa):
 def test_infeasible_outputs_are_softened_and_reported(paper_model):
     # An output box the robot cannot reach in one step from rest: the QP stays feasible,
     # the slack carries the violation and the plan reports it.
-    s = ControlSettings(x_bounds=(5.0, 12.0))
+    s = ControlSettings(x_bounds=(5.0, 12.0)).for_robot(LIMITS)
     res = SCP(paper_model, s, trust_region=False).solve(np.zeros(42),
                                                         np.tile([8.0, 1.5], (6, 1)),
                                                         np.zeros((5, 4)))
@@ -113,7 +116,7 @@ def test_infeasible_outputs_are_softened_and_reported(paper_model):
 
 
 def test_failed_qp_falls_back_to_the_shifted_plan(linear_pwa):
-    s = ControlSettings(qp_max_iter=1)
+    s = ControlSettings(qp_max_iter=1).for_robot(LIMITS)
     guess = np.full((5, 4), 1234.0)
     res = SCP(linear_pwa, s).solve(np.zeros(42), _figure_targets(), guess)
     assert res.fallback and res.qp_failures == 1

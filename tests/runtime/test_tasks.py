@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from softrom.runtime.tasks import TaskError, make_task
+from softrom.runtime.tasks import TASK_TABLE, TaskError, make_task
 
 
 def test_figure8_is_the_papers():
@@ -53,3 +53,15 @@ def test_unknown_task():
         make_task("figure9")
     with pytest.raises(TaskError, match="no such file"):
         make_task("csv:/nonexistent/ref.csv")
+
+
+def test_setpoint_holds_the_centre_of_a_task_table():
+    # A [task] table as the config gives it: every key, the centre changed.
+    table = {k: f.default for k, f in TASK_TABLE.items() if not f.optional}
+    table.update(name="setpoint", center_x=3.0, center_y=-4.0, csv=None)
+    ref = make_task("setpoint", table, start=2.0)
+    assert ref.name == "setpoint"
+    t = np.r_[0.0, np.linspace(2.0, 2.0 + table["period"], 57), 30.0]
+    np.testing.assert_array_equal(ref(t), np.tile([3.0, -4.0], (t.size, 1)))
+    np.testing.assert_array_equal(ref.xy, np.tile([3.0, -4.0], (ref.t.size, 1)))
+    assert ref.t[0] == 2.0

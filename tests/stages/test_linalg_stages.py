@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 import scipy.linalg as sla
 from scipy.integrate import solve_ivp
-from softrom.runtime.koopman import KoopmanModel
-from softrom.runtime.riccati import dare_doubling
+from softrom.core.koopman import KoopmanModel
+from softrom.core.pwa import PointMetric, pwa_rollout
+from softrom.core.riccati import dare_doubling
 from softrom.stages import discretize, koopman, lqr, pod, sample, validate
 from softrom.stages.errors import StageError
 
@@ -28,7 +29,7 @@ def test_paper_run_lengths_and_segments():
     upper = np.full(4, 6000.0)
     kw = dict(interpolation_points=10, hold_steps=50, settle_steps=50)
     pod_run = sample.design_run(upper, ramps=50, steps=50, seed=1234, optimize=False, **kw)
-    # method.md: 3,152 and 30,602 states.
+    # docs/method.md: 3,152 and 30,602 states.
     assert pod_run.n_steps + 1 == 3152
     assert pod_run.segment_start.tolist() == [sample.START_REST] * 2
     cut_pod = sample.design_run(upper, ramps=50, steps=50, seed=1234, segment_steps=500,
@@ -281,7 +282,7 @@ def test_pwa_rollout_uses_nearest_point():
     A = np.stack([np.eye(2), np.eye(2)])
     B = np.zeros((2, 2, 1))
     d = np.array([[0.0, 1.0], [0.0, 0.0]])        # point 0 drifts up, point 1 stops
-    x, active = validate.pwa_rollout(np.zeros(2), np.zeros((10, 1)), pts, w, A, B, d)
+    x, active = pwa_rollout(np.zeros(2), np.zeros((10, 1)), PointMetric(pts, w), A, B, d)
     # Moves while nearer point 0 (q < 5), then point 1 (nearest from q = 6) holds it.
     assert x[-1, 1] == 6.0
     assert active.tolist() == [0] * 6 + [1] * 4

@@ -24,14 +24,14 @@ def paper():
 
 
 def test_equilibrium_linearization_matches_sofa(paper):
-    from softrom.pipeline.stage_graph import _fem, equilibrium
     from softrom.stages.discretize import zoh
+    from softrom.stages.simulate import equilibrium, make_fem
     from softrom.stages.tpwl import reduce_linearization
 
     cfg, basis, ref = paper
-    model = _fem(cfg.robot)
+    model = make_fem(cfg.robot)
     q_eq = equilibrium(model)
-    # fem.md §8: node 1354 at t = 2 s under gravity (settled to ~1e-7 mm by then).
+    # docs/fem.md: node 1354 at t = 2 s under gravity (settled to ~1e-7 mm by then).
     np.testing.assert_allclose(q_eq.reshape(-1, 3)[1354],
                                [-5.61416614, 1.48867085, 114.99146841], atol=2e-6)
     U, q_ref = basis["U"], basis["q_ref"]
@@ -51,7 +51,7 @@ def test_equilibrium_linearization_matches_sofa(paper):
     assert rel(p.d_c, ref["d_c"]) < 1e-4
     # At an equilibrium the reduced force is (nearly) zero, in both.
     assert np.linalg.norm(p.F) < 1e-3 and np.linalg.norm(ref["f"]) < 1e-3
-    # Stiff spectrum as method.md §5 says: -10 ... -7e5.
+    # Stiff spectrum as docs/method.md says: -10 ... -7e5.
     lam = np.linalg.eigvals(p.A_c).real
     assert -8e5 < lam.min() < -6e5 and -11 < lam.max() < -9
     # And the discrete model at 0.01 s predicts SOFA's recorded next state from its state.

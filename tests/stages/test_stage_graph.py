@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from softrom.pipeline import graph as G
-from softrom.pipeline import stage_graph
 from softrom.pipeline.config import load_config
-from softrom.pipeline.store import Store
+from softrom.stages import STAGES, simulate
 from softrom.stages.errors import StageError
+from softrom.store import Store
 
 CONFIG = """\
 [robot]
@@ -66,7 +66,7 @@ def built(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("build")
     cfg = load_config(_config(tmp))
     store = Store(tmp / "store")
-    results = G.run(cfg, store, graph=G.Graph(stage_graph.STAGES), jobs=1)
+    results = G.run(cfg, store, graph=G.default_graph(), jobs=1)
     return cfg, store, results, tmp
 
 
@@ -76,9 +76,9 @@ def _digests(store: Store, stage: str, key: str) -> dict[str, str]:
 
 def test_build_is_complete_and_consistent(built):
     cfg, store, results, _ = built
-    assert [r.status for r in results] == ["ran"] * len(stage_graph.STAGES)
+    assert [r.status for r in results] == ["ran"] * len(STAGES)
     keys = {r.stage: r.key for r in results}
-    assert store.read_ref("ci")["stages"] == keys
+    assert store.read_ref(cfg.ref_name)["stages"] == keys
     robot = cfg.robot
     with store.open("pod", keys["pod"]).h5() as f:
         U, q_ref, C_z, z_ref = f["basis"][()], f["q_ref"][()], f["C_z"][()], f["z_ref"][()]
@@ -141,16 +141,16 @@ def test_build_is_complete_and_consistent(built):
 
 def test_unchanged_rebuild_is_cached_and_lqr_change_reruns_only_lqr(built):
     cfg, store, results, tmp = built
-    again = G.run(cfg, store, graph=G.Graph(stage_graph.STAGES))
+    again = G.run(cfg, store, graph=G.default_graph())
     assert {r.status for r in again} == {"cached"}
     changed = load_config(_config(tmp, extra="\n[lqr]\nr_weight = 2e-5\n"))
-    res = {r.stage: r.status for r in G.run(changed, store, graph=G.Graph(stage_graph.STAGES))}
+    res = {r.stage: r.status for r in G.run(changed, store, graph=G.default_graph())}
     assert [s for s, status in res.items() if status == "ran"] == ["lqr"]
 
 
 def test_rerun_reproduces_every_digest(built):
     cfg, store, _, _ = built
-    out = G.rerun(cfg, store, graph=G.Graph(stage_graph.STAGES),
+    out = G.rerun(cfg, store, graph=G.default_graph(),
                   stages=["tpwl", "koopman"])
     assert [(r.stage, r.status) for r in out] == [(r.stage, "same") for r in out]
 
@@ -161,7 +161,7 @@ def test_jobs_two_is_bit_identical_and_simulation_resumes(built, tmp_path, monke
     ref = _digests(store, "simulate", keys["simulate"])
     # An interrupted simulation: segment 3 fails after segments 0-2 were finished.
     store2 = Store(tmp_path / "store2")
-    real = stage_graph._segment_task
+    real = simulate._segment
     calls: list[str] = []
     sample_art = store.open("sample", keys["sample"])
     n_pod = len(sample_art.read("pod/segment_start"))
@@ -170,18 +170,19 @@ def test_jobs_two_is_bit_identical_and_simulation_resumes(built, tmp_path, monke
     assert len(names) >= 5
 
     def flaky(task):
-        if task["name"] == names[3] and not calls.count("failed"):
+        name = f"{task['run']}-{task['segment']:05d}"
+        if name == names[3] and not calls.count("failed"):
             calls.append("failed")
             raise KeyboardInterrupt
-        calls.append(task["name"])
+        calls.append(name)
         return real(task)
 
-    monkeypatch.setattr(stage_graph, "_segment_task", flaky)
-    graph = G.Graph(stage_graph.STAGES)
+    monkeypatch.setattr(simulate, "_segment", flaky)
+    graph = G.default_graph()
     with pytest.raises(KeyboardInterrupt):
         G.run(cfg, store2, ["simulate"], graph=graph, jobs=1)
     assert calls[:3] == names[:3]
-    monkeypatch.setattr(stage_graph, "_segment_task", real)
+    monkeypatch.setattr(simulate, "_segment", real)
     # Resume with two worker processes: the three finished segments are not recomputed.
     res = G.run(cfg, store2, ["simulate"], graph=graph, jobs=2)
     assert res[-1].status == "ran"
@@ -194,7 +195,7 @@ def test_jobs_two_is_bit_identical_and_simulation_resumes(built, tmp_path, monke
 
 def test_bad_inputs_name_the_parameter(tmp_path, built):
     _, store, _, _ = built
-    graph = G.Graph(stage_graph.STAGES)
+    graph = G.default_graph()
     cases = [
         (dict(threshold=1e9), None, "tpwl", "tpwl.threshold"),
         (dict(pod_extra="rank = 5000"), None, "pod", "pod.rank"),
@@ -223,7 +224,7 @@ def test_bad_inputs_name_the_parameter(tmp_path, built):
 
 def test_status_summaries(built):
     cfg, store, results, _ = built
-    for stage in stage_graph.STAGES:
+    for stage in STAGES:
         if stage.summary is None:
             continue
         key = next(r.key for r in results if r.stage == stage.name)

@@ -50,7 +50,7 @@ def _trajectory(n=600, seed=0, segments=2):
 
 
 def _reference_selection(x, u, step_from, threshold, variant):
-    """The algorithm written plainly, one step at a time (method.md §4)."""
+    """The algorithm written plainly, one step at a time (docs/method.md)."""
     states = [int(step_from[0])]
     models = [zoh(*(lambda p: (p.A_c, p.B_c, p.d_c))(_point(x[states[0], R:],
                                                              x[states[0], :R])), DT)]

@@ -1,4 +1,4 @@
-"""The Koopman (EDMD) baseline's lifted linear model (method.md §8).
+"""The Koopman (EDMD) baseline's lifted linear model (docs/method.md).
 
 Lifted state psi(zeta) = all monomials of degree <= d of the scaled
 zeta = [p_k (3), p_{k-1} (3), u_{k-1} (m)], scaled to [-1, 1] by

@@ -10,6 +10,7 @@ Layout
     <store>/refs/<name>.json               {"stages": {stage: key, ...}, ...}
     <store>/<stage>/.tmp-<key>-...         an artifact being written (never read)
     <store>/.chunks/<stage>/<key>/*.npz    finished chunks of unfinished work (resumable)
+    <store>/.damaged/<stage>/<key>-<time>/ quarantined damaged artifacts (garbage for gc)
     <store>/.lock, <store>/.locks/...      advisory locks (fcntl)
 
 An artifact is *complete* exactly when ``<stage>/<key>/manifest.json`` exists: it is built
@@ -47,8 +48,18 @@ the kernel when a process dies.
 Maintenance
 -----------
 ``Store.verify() -> list[FileProblem]`` re-hashes every data file against its manifest;
-``Store.gc(dry_run=False) -> list[tuple[Path, int]]`` removes artifacts that no ref reaches
-(plus stale temporary directories and chunk areas).
+``Store.check(stage, key)`` is the quick version (re-hashes only files whose size or mtime
+differs from the manifest); ``Store.damaged(problems)`` names the damaged artifacts and
+``Store.quarantine(stage, key)`` moves one out of the way (into ``.damaged/``), so that it
+is rebuilt; ``Store.gc(dry_run=False) -> list[tuple[Path, int]]`` removes artifacts that
+no ref reaches (plus stale temporary directories, chunk areas and quarantined artifacts).
+
+Read-only stores
+----------------
+Everything that only reads (``resolve``, ``open``, ``verify``, ``check``, ``refs``,
+``manifest``, ``reading()``, ``shared_lock()``, ``gc(dry_run=True)``) works on a store this
+process cannot write to (read-only mount or no permission) and creates nothing there;
+``Store.writable()`` tells whether it can write.
 """
 
 from __future__ import annotations
@@ -63,6 +74,7 @@ import json
 import os
 import re
 import shutil
+import stat
 import subprocess
 import uuid
 from collections.abc import Callable, Iterator, Mapping
@@ -86,6 +98,9 @@ REF_SCHEMA_VERSION = 1
 MANIFEST = "manifest.json"
 _KEY_RE = re.compile(r"^[0-9a-f]{64}$")
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+DAMAGED = ".damaged"
+#: errno values of an ``open``/``mkdir`` refused because the store is not writable.
+_NOT_WRITABLE = frozenset({errno.EROFS, errno.EACCES, errno.EPERM})
 
 
 class StoreError(RuntimeError):
@@ -126,11 +141,17 @@ class FileProblem:
         not listed in the manifest) or ``"manifest"`` (unreadable manifest).
     detail : str
         Expected vs found values.
+    stage, key : str or None
+        The artifact the file belongs to, when it belongs to one that is in the store
+        (None for problems of refs, and for artifacts a ref names but the store lacks).
+        Group problems by artifact with :meth:`Store.damaged`.
     """
 
     path: Path
     kind: str
     detail: str = ""
+    stage: str | None = None
+    key: str | None = None
 
     def __str__(self) -> str:
         return f"{self.kind}: {self.path}" + (f" ({self.detail})" if self.detail else "")
@@ -169,6 +190,11 @@ def _data_files(root: Path) -> list[Path]:
     files = [p for p in root.rglob("*") if p.is_file() and p.relative_to(root).as_posix()
              != MANIFEST]
     return sorted(files, key=lambda p: p.relative_to(root).as_posix())
+
+
+def _utc_stamp() -> str:
+    """The current UTC time as ``20261215T203011Z``."""
+    return _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
 
 
 def _dir_size(path: Path) -> int:
@@ -283,7 +309,11 @@ class Artifact:
 
     @property
     def files(self) -> dict[str, dict[str, Any]]:
-        """``{relative path: {"sha256": ..., "size": ...}}`` of every data file."""
+        """``{relative path: {"sha256": ..., "size": ..., "mtime_ns": ...}}`` of every data file.
+
+        ``mtime_ns`` (the file's modification time when it was published) is missing in
+        manifests written by older versions.
+        """
         return self.manifest["files"]
 
     @property
@@ -297,27 +327,53 @@ class Artifact:
         return dict(self.manifest.get("inputs", {}))
 
     def verify(self) -> list[FileProblem]:
-        """Re-hash every data file against the manifest; empty list when intact."""
+        """Re-hash every data file against the manifest.
+
+        Returns
+        -------
+        list[FileProblem]
+            Corrupted, missing and unexpected (unlisted) files, each naming this
+            artifact's stage and key; empty when intact.
+        """
+        return self._problems(quick=False)
+
+    def check(self) -> list[FileProblem]:
+        """Like :meth:`verify`, re-hashing only files whose size or mtime changed.
+
+        See :meth:`Store.check` for what this can miss.
+        """
+        return self._problems(quick=True)
+
+    def _problems(self, quick: bool) -> list[FileProblem]:
         problems = []
+
+        def problem(path: Path, kind: str, detail: str = "") -> None:
+            problems.append(FileProblem(path, kind, detail, self.stage, self.key))
+
         for rel, info in self.files.items():
             path = self.path / rel
-            if not path.is_file():
-                problems.append(FileProblem(path, "missing"))
+            try:
+                st = path.stat()
+            except OSError:
+                st = None
+            if st is None or not stat.S_ISREG(st.st_mode):
+                problem(path, "missing")
                 continue
-            size = path.stat().st_size
-            if size != int(info["size"]):
-                problems.append(FileProblem(path, "corrupted",
-                                            f"size {size} bytes, manifest says {info['size']}"))
+            if st.st_size != int(info["size"]):
+                problem(path, "corrupted", f"size {st.st_size} bytes, manifest says "
+                                           f"{info['size']}")
+                continue
+            if quick and info.get("mtime_ns") is not None \
+                    and st.st_mtime_ns == int(info["mtime_ns"]):
                 continue
             digest = sha256_file(path)
             if digest != info["sha256"]:
-                problems.append(FileProblem(path, "corrupted", f"sha256 {digest[:12]}…, "
-                                                               f"manifest says "
-                                                               f"{info['sha256'][:12]}…"))
+                problem(path, "corrupted", f"sha256 {digest[:12]}…, manifest says "
+                                           f"{info['sha256'][:12]}…")
         listed = set(self.files)
         for path in _data_files(self.path):
             if path.relative_to(self.path).as_posix() not in listed:
-                problems.append(FileProblem(path, "unexpected", "not listed in the manifest"))
+                problem(path, "unexpected", "not listed in the manifest")
         return problems
 
     def h5(self, name: str = "data.h5") -> Any:
@@ -471,6 +527,10 @@ class ArtifactWriter:
     def publish(self, fields: Mapping[str, Any]) -> Artifact:
         """Hash and fsync every file, write the manifest, rename into place.
 
+        The manifest lists every data file with its ``sha256``, ``size`` and ``mtime_ns``
+        (``os.stat`` after the file's final fsync; renaming the directory into place does
+        not change the files' mtimes), which :meth:`Store.check` compares.
+
         Parameters
         ----------
         fields : Mapping
@@ -492,8 +552,9 @@ class ArtifactWriter:
         for path in _data_files(self.dir):
             with open(path, "rb+") as f:
                 os.fsync(f.fileno())
+            st = os.stat(path)
             files[path.relative_to(self.dir).as_posix()] = {
-                "sha256": sha256_file(path), "size": path.stat().st_size}
+                "sha256": sha256_file(path), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
         if not files:
             self.abort()
             raise StoreError(f"stage {self.stage!r} wrote no data file")
@@ -586,14 +647,48 @@ class ChunkArea:
 
 
 class _Lock:
+    """An ``flock`` lock on a file (created, with its folder, if needed).
+
+    Parameters
+    ----------
+    path : Path
+        The lock file.
+    mode : int
+        ``fcntl.LOCK_SH`` or ``fcntl.LOCK_EX``.
+    on_wait : callable, optional
+        Called with a message before blocking on a lock another process holds.
+    what : str
+        What the lock protects (for that message).
+    optional : bool
+        For locks of readers: when the lock file cannot be created or opened for writing
+        because the store is not writable (EROFS, EACCES, EPERM), open an existing lock
+        file read-only (``flock`` needs no write access), and if there is none take no
+        lock at all (``fd`` stays None): a store nobody can write here cannot be
+        collected by this process either. Creates nothing in that case.
+    """
+
     def __init__(self, path: Path, mode: int, on_wait: Callable[[str], None] | None,
-                 what: str) -> None:
+                 what: str, optional: bool = False) -> None:
         self.path, self.mode, self.on_wait, self.what = path, mode, on_wait, what
+        self.optional = optional
         self.fd: int | None = None
 
+    def _open(self) -> int | None:
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            return os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            if not self.optional or exc.errno not in _NOT_WRITABLE:
+                raise
+        try:
+            return os.open(self.path, os.O_RDONLY)
+        except FileNotFoundError:
+            return None
+
     def __enter__(self) -> _Lock:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        self.fd = self._open()
+        if self.fd is None:
+            return self
         try:
             fcntl.flock(self.fd, self.mode | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -672,15 +767,22 @@ class Store:
             version = int(manifest["schema_version"])
             if not isinstance(files, dict):
                 raise TypeError("files is not a table")
+            for rel, info in files.items():
+                if not (isinstance(info, dict) and isinstance(info.get("sha256"), str)
+                        and isinstance(info.get("size"), int)
+                        and isinstance(info.get("mtime_ns", 0), int)):
+                    raise TypeError(f"bad entry for {rel}: {info!r}")
         except (ValueError, KeyError, TypeError) as exc:
-            raise CorruptArtifact([FileProblem(path, "manifest", f"unreadable: {exc}")]) from None
+            raise CorruptArtifact([FileProblem(path, "manifest", f"unreadable: {exc}", stage,
+                                               key)]) from None
         if version > MANIFEST_SCHEMA_VERSION:
             raise StoreError(f"{path}: manifest schema version {version} is newer than this "
                              f"softrom understands ({MANIFEST_SCHEMA_VERSION}); upgrade softrom")
         if manifest.get("stage") != stage or manifest.get("key") != key:
             raise CorruptArtifact([FileProblem(path, "manifest",
                                                f"describes {manifest.get('stage')}/"
-                                               f"{manifest.get('key')}, not {stage}/{key}")])
+                                               f"{manifest.get('key')}, not {stage}/{key}",
+                                               stage, key)])
         return manifest
 
     def open(self, stage: str, key: str, *, verify: bool = True) -> Artifact:
@@ -868,16 +970,22 @@ class Store:
 
     # -- locks -------------------------------------------------------------------------
     def shared_lock(self, on_wait: Callable[[str], None] | None = None) -> _Lock:
-        """Lock held while running or reading; excludes only :meth:`exclusive_lock`."""
-        return _Lock(self.root / ".lock", fcntl.LOCK_SH, on_wait, "the store lock")
+        """Lock held while running or reading; excludes only :meth:`exclusive_lock`.
+
+        On a store this process cannot write to, an existing lock file is locked through
+        a read-only descriptor, and without one no lock is taken (nor anything created):
+        nobody who could collect the store meanwhile could then be running here.
+        """
+        return _Lock(self.root / ".lock", fcntl.LOCK_SH, on_wait, "the store lock",
+                     optional=True)
 
     def reading(self) -> contextlib.AbstractContextManager[Any]:
         """The shared lock for a reader outside a run, so that ``gc`` waits for it.
 
-        A store that does not exist, or that this process cannot write to, cannot be
-        collected by it either: there this takes no lock (and creates nothing).
+        A store that does not exist cannot be collected: there this takes no lock and
+        creates nothing; on a read-only store it behaves as :meth:`shared_lock`.
         """
-        if not self.root.is_dir() or not os.access(self.root, os.W_OK):
+        if not self.root.is_dir():
             return contextlib.nullcontext()
         return self.shared_lock()
 
@@ -891,6 +999,25 @@ class Store:
         return _Lock(self.root / ".locks" / stage / f"{key}.lock", fcntl.LOCK_EX, on_wait,
                      f"another process computing {stage}/{key[:12]}")
 
+    def writable(self) -> bool:
+        """True when this process can create files in the store.
+
+        Tried for real, by creating and removing a probe file in the store root or, if the
+        root does not exist yet, in its nearest existing ancestor (permission bits do not
+        tell: root ignores them, and a read-only mount does not show in them).
+        """
+        folder = self.root
+        while not folder.exists() and folder != folder.parent:
+            folder = folder.parent
+        probe = folder / f".writable-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        try:
+            os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+        except OSError:
+            return False
+        with contextlib.suppress(OSError):
+            os.unlink(probe)
+        return True
+
     # -- maintenance -------------------------------------------------------------------
     def verify(self, artifacts: list[tuple[str, str]] | None = None) -> list[FileProblem]:
         """Re-hash data files of ``artifacts`` (default: all) against their manifests.
@@ -898,15 +1025,17 @@ class Store:
         Returns
         -------
         list[FileProblem]
-            Corrupted, missing and unexpected files and unreadable manifests, by path; when
-            checking the whole store also artifact directories without manifest, unreadable
-            refs and artifacts a ref names but the store lacks.
+            Corrupted, missing and unexpected files and unreadable manifests, by path and
+            artifact (``stage``, ``key``); when checking the whole store also artifact
+            directories without manifest, unreadable refs and artifacts a ref names but the
+            store lacks.
         """
         problems: list[FileProblem] = []
         if artifacts is None:
             artifacts = list(self.artifacts())
             problems.extend(FileProblem(d / MANIFEST, "missing", "artifact directory without "
-                                                                "manifest")
+                                                                "manifest", d.parent.name,
+                                        d.name)
                             for d in self.incomplete())
             problems.extend(self._dangling_refs())
         for stage, key in artifacts:
@@ -917,11 +1046,125 @@ class Store:
                 continue
             except ArtifactNotFound:
                 problems.append(FileProblem(self.artifact_dir(stage, key) / MANIFEST,
-                                            "missing"))
+                                            "missing", "", stage, key))
                 continue
             problems.extend(Artifact(stage, key, self.artifact_dir(stage, key),
                                      manifest).verify())
         return problems
+
+    def check(self, stage: str, key: str) -> list[FileProblem]:
+        """Quick damage check of one artifact: re-hash only files that look changed.
+
+        Every listed file is stat'ed; only those whose size or ``mtime_ns`` differs from
+        the manifest (or whose manifest entry has no ``mtime_ns``, as in manifests of
+        older versions) are re-hashed. Missing listed files and unlisted files are
+        reported as by :meth:`verify`.
+
+        This finds what writers did to the files (a write changes the mtime) at the cost
+        of a few ``stat`` calls, but it trusts the mtime: a change that keeps the size and
+        the mtime (the mtime restored with ``os.utime``, bit rot on the medium, a write
+        within the same timestamp tick as the publish on a coarse-clock file system) goes
+        unnoticed. :meth:`verify` (and :meth:`open`) re-hash everything and catch those.
+
+        Parameters
+        ----------
+        stage, key : str
+            The artifact.
+
+        Returns
+        -------
+        list[FileProblem]
+            Problems naming ``stage`` and ``key``; empty when the artifact looks intact. An
+            unreadable manifest is a ``"manifest"`` problem and a directory without
+            manifest a ``"missing"`` one (neither raises).
+
+        Raises
+        ------
+        ArtifactNotFound
+            There is no directory ``stage/key`` at all.
+        StoreError
+            The manifest has a newer schema version than this softrom understands.
+        """
+        folder = self.artifact_dir(stage, key)
+        try:
+            manifest = self.manifest(stage, key)
+        except CorruptArtifact as exc:
+            return exc.problems
+        except ArtifactNotFound:
+            if not folder.is_dir():
+                raise
+            return [FileProblem(folder / MANIFEST, "missing",
+                                "artifact directory without manifest", stage, key)]
+        return Artifact(stage, key, folder, manifest).check()
+
+    @staticmethod
+    def damaged(problems: list[FileProblem]) -> list[tuple[str, str]]:
+        """The distinct artifacts ``(stage, key)`` that ``problems`` name, in order.
+
+        Problems that belong to no artifact in the store (unreadable refs, artifacts a
+        ref names but the store lacks) are left out.
+        """
+        seen: dict[tuple[str, str], None] = {}
+        for p in problems:
+            if p.stage is not None and p.key is not None:
+                seen.setdefault((p.stage, p.key), None)
+        return list(seen)
+
+    def quarantine(self, stage: str, key: str) -> Path:
+        """Move a (damaged) artifact directory out of the store, into ``.damaged/``.
+
+        The directory is renamed atomically to
+        ``<store>/.damaged/<stage>/<key>-<UTC time, e.g. 20261215T203011Z>`` (with ``-1``,
+        ``-2``, ... appended if that is taken), so ``stage/key`` no longer
+        :meth:`exists` and is rebuilt by the next run; :meth:`gc` removes quarantined
+        directories. Callers hold :meth:`key_lock` for ``stage/key``.
+
+        Parameters
+        ----------
+        stage, key : str
+            The artifact (complete, or a directory without manifest).
+
+        Returns
+        -------
+        Path
+            The new location of the directory.
+
+        Raises
+        ------
+        ArtifactNotFound
+            There is no directory ``stage/key``.
+        """
+        if not _NAME_RE.match(stage) or not _KEY_RE.match(key):
+            raise ValueError(f"bad artifact name {stage}/{key}")
+        source = self.artifact_dir(stage, key)
+        if not source.is_dir():
+            raise ArtifactNotFound(f"no artifact {stage}/{key} in {self.root}")
+        damaged = self.root / DAMAGED
+        folder = damaged / stage
+        created = not folder.is_dir()
+        folder.mkdir(parents=True, exist_ok=True)
+        base = f"{key}-{_utc_stamp()}"
+        n = 0
+        while True:
+            target = folder / (f"{base}-{n}" if n else base)
+            if not target.exists():
+                try:
+                    os.rename(source, target)
+                    break
+                except FileNotFoundError:
+                    raise ArtifactNotFound(f"no artifact {stage}/{key} in {self.root}") \
+                        from None
+                except OSError as exc:
+                    if exc.errno not in (errno.EEXIST, errno.ENOTEMPTY):
+                        raise
+            n += 1
+        self._verified.discard((stage, key))
+        _fsync_path(source.parent, directory=True)
+        _fsync_path(folder, directory=True)
+        if created:
+            _fsync_path(damaged, directory=True)
+            _fsync_path(self.root, directory=True)
+        return target
 
     def _dangling_refs(self) -> list[FileProblem]:
         problems = []
@@ -961,10 +1204,14 @@ class Store:
            on_wait: Callable[[str], None] | None = None) -> list[tuple[Path, int]]:
         """Remove artifacts no ref reaches, stale temporary directories and chunk areas.
 
+        Quarantined artifacts (``.damaged/``, see :meth:`quarantine`) are removed too.
+
         Parameters
         ----------
         dry_run : bool
-            Only report what would be removed.
+            Only report what would be removed. This takes the shared lock instead of the
+            exclusive one and writes nothing, so it works on read-only stores and beside
+            running builds (whose temporary directories it then lists too).
         on_wait : callable, optional
             Called with a message if another process holds the store.
 
@@ -975,23 +1222,25 @@ class Store:
         """
         if not self.root.is_dir():
             return []
-        with self.exclusive_lock(on_wait):
+        lock = self.shared_lock(on_wait) if dry_run else self.exclusive_lock(on_wait)
+        with lock:
             keep = self.reachable()
             doomed: list[Path] = [self.artifact_dir(s, k) for s, k in self.artifacts()
                                   if (s, k) not in keep]
             for folder in sorted(self.root.iterdir()):
                 if folder.is_dir() and not folder.name.startswith(".") and folder.name != "refs":
                     doomed.extend(sorted(folder.glob(".tmp-*")))
-            chunks = self.root / ".chunks"
-            if chunks.is_dir():
-                doomed.extend(sorted(d for stage in chunks.iterdir() if stage.is_dir()
-                                     for d in stage.iterdir()))
+            areas = [self.root / ".chunks", self.root / DAMAGED]
+            for area in areas:
+                if area.is_dir():
+                    doomed.extend(sorted(d for stage in area.iterdir() if stage.is_dir()
+                                         for d in stage.iterdir()))
             removed = [(d, _dir_size(d)) for d in doomed]
             if not dry_run:
                 for d, _ in removed:
                     shutil.rmtree(d, ignore_errors=True)
-                # Empty stage folders (of artifacts and of the chunk area) go too.
-                nested = list(chunks.iterdir()) if chunks.is_dir() else []
+                # Empty stage folders (of artifacts, chunk areas and quarantine) go too.
+                nested = [f for area in areas if area.is_dir() for f in area.iterdir()]
                 for folder in [*nested, *self.root.iterdir()]:
                     if (folder.is_dir() and folder.name not in ("refs", ".locks")
                             and not any(folder.iterdir())):

@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.linalg
-from softrom.runtime.model import zoh
-from softrom.runtime.riccati import (
+from softrom.core.riccati import (
     RiccatiError,
     dare_doubling,
     dlqr,
@@ -14,6 +13,7 @@ from softrom.runtime.riccati import (
     observer_gain,
     solve_dare,
 )
+from softrom.runtime.model import zoh
 
 
 def _batch(N=4, n=6, m=2, dt=0.01, seed=0):

@@ -5,33 +5,20 @@ from __future__ import annotations
 import h5py
 import numpy as np
 import pytest
-import toy_stages
-from softrom.pipeline.config import load_config
-from softrom.pipeline.graph import Graph, run
-from softrom.pipeline.store import (
+from softrom.store import (
     ArtifactNotFound,
     CorruptArtifact,
     Store,
     StoreError,
     write_dataset,
 )
-
-KEY_A, KEY_B = "a" * 64, "b" * 64
-
-
-def publish(store: Store, stage: str, key: str, value: float, inputs=None):
-    writer = store.begin(stage, key)
-    writer.write("v", np.full(3, value), units="mm", description="test values (3,)")
-    writer.attrs["note"] = "hello"
-    return writer.publish({"inputs": inputs or {}, "parameters": {"value": value}})
+from store_helpers import KEY_A, KEY_B, build_toy_store, publish
 
 
 @pytest.fixture
 def toy_store(tmp_path):
-    path = tmp_path / "toy.toml"
-    path.write_text("[sample]\npod_ramps = 12\n[simulate]\nchunk_steps = 4\n")
     store = Store(tmp_path / "store")
-    run(load_config(path), store, graph=Graph(toy_stages.STAGES))
+    build_toy_store(store)
     return store
 
 
@@ -172,20 +159,20 @@ def test_chunk_area_publishes_atomically(tmp_path):
         area.save("../escape", {"x": np.zeros(1)})
 
 
-def test_artifact_without_manifest_is_reported_and_rebuilt(tmp_path):
-    path = tmp_path / "toy.toml"
-    path.write_text("[sample]\npod_ramps = 12\n[simulate]\nchunk_steps = 4\n")
-    config, graph = load_config(path), Graph(toy_stages.STAGES)
-    store = Store(tmp_path / "store")
-    run(config, store, graph=graph)
-    key = store.resolve("toy")["side"]
-    manifest = store.artifact_dir("side", key) / "manifest.json"
+def test_artifact_without_manifest_is_reported_and_can_be_rebuilt(toy_store):
+    keys = toy_store.resolve("toy")
+    key = keys["side"]
+    folder = toy_store.artifact_dir("side", key)
+    manifest = folder / "manifest.json"
     manifest.unlink()
-    assert [(p.kind, p.path) for p in store.verify()] == [("missing", manifest)]
-    results = {r.stage: r.status for r in run(config, store, graph=graph)}
-    assert results == {"source": "cached", "segments": "cached", "reduce": "cached",
-                       "side": "ran", "final": "cached"}
-    assert store.verify() == [] and manifest.is_file()
+    assert [(p.kind, p.path) for p in toy_store.verify()] == [("missing", manifest)]
+    assert not toy_store.exists("side", key) and toy_store.incomplete() == [folder]
+    # the leftover directory blocks the atomic rename until clean_tmp removes it
+    with pytest.raises(StoreError, match="already exists"):
+        publish(toy_store, "side", key, 1.0)
+    assert toy_store.clean_tmp("side", key) == [folder]
+    publish(toy_store, "side", key, 1.0, inputs={"source": keys["source"]})
+    assert toy_store.verify() == [] and manifest.is_file()
 
 
 def test_verify_reports_an_artifact_a_ref_names_but_the_store_lacks(toy_store):

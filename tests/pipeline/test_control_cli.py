@@ -1,0 +1,243 @@
+"""`softrom control` / `softrom compare` end to end on the tiny robot's real model.
+
+The model is built once (the tiny config: a coarse generated Diamond, a few seconds); every
+test then checks that the commands run exactly the model the config's current keys name,
+store what they say, and refuse stale, damaged or foreign models.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+from softrom.pipeline.cli import main
+from softrom.pipeline.config import load_config
+from softrom.pipeline.graph import default_graph
+from softrom.runtime.closed_loop import SUMMARY_KEYS, load_run
+from softrom.store import Store
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "store"))
+from readonly import run_read_only  # noqa: E402
+
+TINY = Path(__file__).resolve().parents[2] / "pipeline" / "configs" / "tiny.toml"
+MODEL = {"tpwl": ("pod", "tpwl", "discretize", "lqr"), "rompc": ("pod", "linear"),
+         "koopman": ("pod", "koopman")}
+
+
+def cli(*args: str):
+    return CliRunner().invoke(main, [str(a) for a in args])
+
+
+def tiny_variant(folder: Path, extra: str = "", name: str = "robot.toml",
+                 keep_model_name: bool = False, threshold: float | None = None) -> Path:
+    """The tiny config in ``folder`` (optionally without its [model] name, with another TPWL
+    threshold) plus ``extra``."""
+    text = TINY.read_text()
+    if threshold is not None:
+        text = text.replace("threshold = 200.0", f"threshold = {threshold}")
+    if not keep_model_name:
+        text = text[:text.index("[model]")]
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / name
+    path.write_text(text + "\n" + extra)
+    return path
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("control") / "store"
+    res = cli("run", "--config", "tiny", "--store", root, "--jobs", "2", "--quiet")
+    assert res.exit_code == 0, res.output
+    return root
+
+
+def current_keys(config: str | Path) -> dict[str, str]:
+    cfg = load_config(config)
+    return {name: k.key for name, k in default_graph().keys(cfg).items()}
+
+
+def test_control_json_says_what_it_is_and_stores_the_run(store, tmp_path):
+    res = cli("control", "--config", "tiny", "--store", store, "--duration", "2.5", "--json",
+              "--plot", tmp_path / "png")
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout[res.stdout.index("{"):])
+    keys = current_keys("tiny")
+    assert out["config"] == str(TINY) and out["config_digest"] == load_config("tiny").digest
+    assert out["task"] == "figure8" and out["seed"] == 0 and out["package_version"]
+    assert out["model"] == {s: keys[s] for s in MODEL["tpwl"]}
+    assert set(SUMMARY_KEYS) <= set(out) and out["calls"] == 6
+    assert sorted(p.name for p in (tmp_path / "png").iterdir()) == [
+        "controller_time.png", "tensions.png", "xy.png", "xy_time.png"]
+    s = Store(store)
+    assert s.resolve("run-tiny-figure8-tpwl")["control"] == out["run_key"]
+    run = load_run(s.open("control", out["run_key"]).path / "data.h5")
+    assert run["summary"]["calls"] == 6 and run["u"].shape == (251, 4)
+    # One manifest dialect: a stored run says what a stage artifact says.
+    manifest = s.manifest("control", out["run_key"])
+    stage = s.manifest("pod", keys["pod"])
+    assert set(manifest) == set(stage)
+    assert manifest["config"] == str(TINY) and manifest["created_at"]
+    assert manifest["inputs"] == out["model"]
+    shown = cli("show", f"control/{out['run_key']}", "--store", store)
+    assert shown.exit_code == 0, shown.output
+    assert "None" not in shown.output and f"config: {TINY}" in shown.output
+
+
+def test_compare_reports_and_reuses_identical_runs(store, tmp_path):
+    res = cli("compare", "--config", "tiny", "--store", store, "--duration", "2.5", "--quiet",
+              "--out", tmp_path)
+    assert res.exit_code == 0, res.output
+    data = json.loads((tmp_path / "comparison.json").read_text())
+    assert data["config"] == str(TINY) and data["task"] == "figure8" and data["seed"] == 0
+    keys = current_keys("tiny")
+    for kind in ("tpwl", "rompc", "koopman"):
+        assert set(SUMMARY_KEYS) <= set(data[kind])
+        assert data[kind]["model"] == {s: keys[s] for s in MODEL[kind]}
+    assert data["koopman"]["calls"] == 11 and data["rompc"]["calls"] == 6
+    md = (tmp_path / "comparison.md").read_text()
+    assert "| ROMPC |" in md and "| TPWL + SCP |" in md
+    assert "Table I" not in md and "5.80" not in md   # the paper's table: diamond-paper only
+    assert (tmp_path / "comparison.png").stat().st_size > 10_000
+    again = cli("compare", "--config", "tiny", "--store", store, "--duration", "2.5",
+                "--out", tmp_path / "again")
+    assert again.exit_code == 0, again.output
+    assert again.output.count("(stored run control/") == 3
+    assert json.loads((tmp_path / "again" / "comparison.json").read_text()) == data
+
+
+def test_a_changed_csv_or_task_table_is_a_new_run(store, tmp_path):
+    path = tmp_path / "path.csv"
+    path.write_text("t,x,y\n0,-5,0\n1,-5,2\n3,-5,2\n")
+    args = ("--config", "tiny", "--store", store, "--duration", "2.5", "--task", f"csv:{path}")
+    first = cli("compare", *args, "--out", tmp_path / "a")
+    assert first.exit_code == 0, first.output
+    same = cli("compare", *args, "--out", tmp_path / "b")
+    assert same.output.count("(stored run control/") == 3
+    path.write_text("t,x,y\n0,-5,0\n1,-5,-2\n3,-5,-2\n")      # same name, new contents
+    changed = cli("compare", *args, "--out", tmp_path / "c")
+    assert changed.exit_code == 0, changed.output
+    assert "(stored run" not in changed.output
+    a = json.loads((tmp_path / "a" / "comparison.json").read_text())
+    c = json.loads((tmp_path / "c" / "comparison.json").read_text())
+    assert all(a[k]["run_key"] != c[k]["run_key"] for k in MODEL)
+    assert a["tpwl"]["mse_mm2"] != c["tpwl"]["mse_mm2"]
+    # A changed [task] table (same task name) is a new run too.
+    wider = tiny_variant(tmp_path / "wide", "[task]\namplitude_x = 15.0\n", name="tiny.toml",
+                         keep_model_name=True)
+    runs = [json.loads(cli("control", "--config", cfg, "--store", store, "--duration", "2.5",
+                           "--json").stdout) for cfg in ("tiny", wider)]
+    assert runs[0]["model"] == runs[1]["model"] and runs[0]["run_key"] != runs[1]["run_key"]
+
+
+def test_refs_are_per_config_and_a_stale_model_is_refused(store, tmp_path):
+    a = tiny_variant(tmp_path / "cfgA", threshold=150.0)
+    b = tiny_variant(tmp_path / "cfgB", threshold=250.0)
+    for cfg in (a, b):
+        assert cli("run", "--config", cfg, "--store", store, "--quiet").exit_code == 0
+    ref_a, ref_b = load_config(a).ref_name, load_config(b).ref_name
+    assert ref_a != ref_b and ref_a.startswith("robot-") and ref_b.startswith("robot-")
+    s = Store(store)
+    assert s.read_ref(ref_a)["stages"]["tpwl"] == current_keys(a)["tpwl"]
+    assert s.read_ref(ref_b)["stages"]["tpwl"] == current_keys(b)["tpwl"] != \
+        current_keys(a)["tpwl"]
+    out = json.loads(cli("control", "--config", a, "--store", store, "--duration", "2.5",
+                         "--json").stdout)
+    assert out["model"]["tpwl"] == current_keys(a)["tpwl"]
+
+    # Edited and not rebuilt: status says stale, control says which stage and stops.
+    a.write_text(a.read_text().replace("threshold = 150.0", "threshold = 175.0"))
+    status = json.loads(cli("status", "--config", a, "--store", store, "--json").stdout)
+    assert {r["stage"]: r["state"] for r in status["stages"]}["tpwl"] == "stale"
+    res = cli("control", "--config", a, "--store", store, "--duration", "2.5")
+    assert res.exit_code == 2
+    assert "tpwl is stale" in res.output and f"softrom run --config {a}" in res.output
+    built = cli("control", "--config", a, "--store", store, "--duration", "2.5", "--build",
+                "--json")
+    assert built.exit_code == 0, built.output
+    out = json.loads(built.stdout[built.stdout.index("{"):])
+    assert out["model"]["tpwl"] == current_keys(a)["tpwl"]
+
+    # A config that names another config's ref does not take it over.
+    thief = tiny_variant(tmp_path / "other", keep_model_name=True, name="tiny.toml")
+    res = cli("run", "--config", thief, "--store", store)
+    assert res.exit_code == 2
+    assert "the ref 'tiny'" in res.output and "belongs to another config" in res.output
+
+
+def test_a_damaged_model_is_refused_then_repaired(store, tmp_path):
+    keys = current_keys("tiny")
+    victim = Store(store).artifact_dir("lqr", keys["lqr"]) / "data.h5"
+    original = victim.read_bytes()
+    data = bytearray(original)
+    data[len(data) // 2] ^= 0xFF
+    victim.write_bytes(bytes(data))
+    res = cli("control", "--config", "tiny", "--store", store, "--duration", "2.5")
+    assert res.exit_code == 2 and "lqr is damaged" in res.output
+    res = cli("control", "--config", "tiny", "--store", store, "--duration", "2.5", "--build")
+    assert res.exit_code == 0, res.output
+    assert victim.read_bytes() == original            # rebuilt bit-identically
+    assert Store(store).verify() == []
+    assert any((store / ".damaged" / "lqr").iterdir())
+
+
+def test_u_max_above_a_cable_limit_is_refused_before_the_loop(store, tmp_path):
+    cfg = tiny_variant(tmp_path, "[control]\nu_max = 9000.0\n", keep_model_name=True,
+                       name="tiny.toml")
+    res = cli("control", "--config", cfg, "--store", store)
+    assert res.exit_code == 2
+    assert "control.u_max" in res.output and "robot.cables[0].max_tension" in res.output
+
+
+def test_a_read_only_store_is_read_and_results_go_to_out(store, tmp_path):
+    out = tmp_path / "reports"
+    code = f"""
+import json, sys
+from click.testing import CliRunner
+from softrom.pipeline.cli import main
+store = {str(store)!r}
+results = {{}}
+for name, args in [
+        ("status", ["status", "--config", "tiny", "--store", store]),
+        ("show", ["show", "tiny", "--store", store]),
+        ("verify", ["verify", "--store", store]),
+        ("run", ["run", "--config", "tiny", "--store", store]),
+        ("gc", ["gc", "--dry-run", "--store", store]),
+        ("control", ["control", "--config", "tiny", "--store", store, "--duration", "2.5",
+                     "--out", {str(out / "control")!r}]),
+        ("control_bad_out", ["control", "--config", "tiny", "--store", store,
+                             "--duration", "2.5", "--out", store + "/reports"]),
+        ("compare", ["compare", "--config", "tiny", "--store", store, "--duration", "2.5",
+                     "--seed", "3", "--quiet", "--out", {str(out / "compare")!r}])]:
+    r = CliRunner().invoke(main, args)
+    results[name] = {{"code": r.exit_code, "output": r.output,
+                     "exc": repr(r.exception) if r.exit_code not in (0, 1, 2) else ""}}
+print(json.dumps(results))
+"""
+    proc = run_read_only(store, code)
+    assert proc.returncode == 0, proc.stderr
+    results = json.loads(proc.stdout.strip().splitlines()[-1])
+    for name in ("status", "show", "verify", "run", "gc", "control", "compare"):
+        assert results[name]["code"] == 0, (name, results[name])
+        assert "Traceback" not in results[name]["output"], name
+    assert "up to date" in results["status"]["output"]
+    assert "9 cached" in results["run"]["output"]
+    assert "is read-only" in results["control"]["output"]
+    assert (out / "control" / "run-tpwl.h5").is_file()
+    assert json.loads((out / "compare" / "comparison.json").read_text())["seed"] == 3
+    bad = results["control_bad_out"]
+    assert bad["code"] == 2 and "cannot write to" in bad["output"]
+    # Nothing of the read-only runs reached the store.
+    assert not any(k.startswith("run-") and "seed" in k for k in Store(store).refs())
+
+
+@pytest.fixture(autouse=True)
+def _restore_refs(store):
+    """Tests that write refs of other configs leave the tiny ref as the fixture built it."""
+    saved = (store / "refs" / "tiny.json").read_bytes()
+    yield
+    (store / "refs" / "tiny.json").write_bytes(saved)
+    shutil.rmtree(store / ".damaged", ignore_errors=True)
