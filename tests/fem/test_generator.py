@@ -368,7 +368,8 @@ def test_builtin_config_robot_table() -> None:
 
 @pytest.fixture(scope="module")
 def coarse_fem():
-    fem = pytest.importorskip("softrom.fem")
+    from softrom import fem
+
     table = tomllib.loads(CONFIG.read_text())["robot"]
     table["generator_options"] = {**table["generator_options"], **COARSE}
     robot = fem.load_robot(table, base_dir=CONFIG.parent)

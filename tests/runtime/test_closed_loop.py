@@ -90,7 +90,7 @@ def test_rompc_on_the_fem_diamond_tracks_like_the_paper(data_dir, rompc_model):
     # half of the figure-8 (2 s settle + 5 s, which includes the stretch beyond the x bound):
     # MSE, violation and time outside must match the paper's recorded SOFA run over the
     # same window within a factor of 2.
-    fem_mod = pytest.importorskip("softrom.fem")
+    from softrom import fem as fem_mod
     from softrom.pipeline.config import load_config
     from softrom.runtime.plant import FEMPlant
 

@@ -14,7 +14,8 @@ from softrom.runtime.tasks import make_task
 
 @pytest.fixture(scope="module")
 def fitted(rompc_model):
-    stage = pytest.importorskip("softrom.stages.koopman")
+    from softrom.stages import koopman as stage
+
     m = rompc_model
     rng = np.random.default_rng(7)
     # Random held tensions (0.25 s each) on the linear ROM, sampled at 0.01 s.
