@@ -135,10 +135,7 @@ class FEM:
         self._ks = robot.fixed_stiffness
         self._gravity_force = np.tile(self.mass * robot.gravity, self.n_nodes)
 
-        m = self.n_inputs
-        self._cable_nodes = np.array([c.nodes for c in robot.cables], dtype=np.int64)  # (m,4)
-        self._cable_weights = np.array([c.weights for c in robot.cables])             # (m,4)
-        self._pull = np.array([c.pull_point for c in robot.cables]).reshape(m, 3)
+        self._setup_cables(robot)
 
         h, a, b = self.dt, robot.rayleigh_mass, robot.rayleigh_stiffness
         self._c_mass = (1.0 + h * a) * self.mass
@@ -153,6 +150,54 @@ class FEM:
         extent = np.linalg.norm(pts.max(axis=0) - pts.min(axis=0))
         self.divergence_mm = float(divergence_mm) if divergence_mm else 10.0 * extent
         self.timings = {"forces": 0.0, "assembly": 0.0, "solve": 0.0}
+
+    def _setup_cables(self, robot: Robot) -> None:
+        """Index arrays of the cable force (docs/fem.md §7), built once.
+
+        All cable points of all cables are stacked (P points in all). The vertices of the
+        cable paths are the P current points followed by the fixed pull points; segment s runs
+        from vertex ``_seg_a[s]`` (the pull end) to ``_seg_b[s]``. Point p's row of J is
+        ``t[_back[p]] − t[_fwd[p]]`` with t the segments' unit vectors from b towards a and an
+        extra zero row standing for a missing segment.
+        """
+        cables = robot.cables
+        counts = np.array([c.n_points for c in cables], dtype=np.int64)
+        first = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        n_points = int(counts.sum())
+        self._pt_nodes = np.ascontiguousarray(
+            np.concatenate([c.point_nodes for c in cables]), dtype=np.int64)      # (P, 4)
+        self._pt_weights = np.ascontiguousarray(
+            np.concatenate([c.point_weights for c in cables]), dtype=np.float64)  # (P, 4)
+        self._pt_cable = np.repeat(np.arange(len(cables)), counts)                  # (P,)
+        pulled = [k for k, c in enumerate(cables) if c.pull_point is not None]
+        self._pull = np.array([cables[k].pull_point for k in pulled],
+                              dtype=np.float64).reshape(len(pulled), 3)
+        seg_a: list[int] = []
+        seg_b: list[int] = []
+        seg_cable: list[int] = []
+        for j, k in enumerate(pulled):          # pull point → first point
+            seg_a.append(n_points + j)
+            seg_b.append(int(first[k]))
+            seg_cable.append(k)
+        for k in range(len(cables)):            # consecutive points
+            for i in range(int(counts[k]) - 1):
+                seg_a.append(int(first[k]) + i)
+                seg_b.append(int(first[k]) + i + 1)
+                seg_cable.append(k)
+        n_seg = len(seg_a)
+        self._seg_a = np.array(seg_a, dtype=np.int64)
+        self._seg_b = np.array(seg_b, dtype=np.int64)
+        self._seg_cable = np.array(seg_cable, dtype=np.int64)
+        back = np.full(n_points, n_seg, dtype=np.int64)
+        fwd = np.full(n_points, n_seg, dtype=np.int64)
+        s = np.arange(n_seg)
+        back[self._seg_b] = s
+        body = self._seg_a < n_points
+        fwd[self._seg_a[body]] = s[body]
+        self._back, self._fwd = back, fwd
+        self._n_points = n_points
+        self._vertices = np.concatenate([np.zeros((n_points, 3)), self._pull])
+        self._unit = np.zeros((n_seg + 1, 3))
 
     # ------------------------------------------------------------------ pickling
     def __getstate__(self) -> dict[str, Any]:
@@ -177,30 +222,100 @@ class FEM:
             self._kdata[self._fixed_diag] += self._ks
         return f
 
-    def _cable_directions(self, q: np.ndarray) -> np.ndarray:
-        """Unit directions (m, 3) from each current attachment point towards its pull point."""
+    def _cable_geometry(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Segment vectors g = vertex a − vertex b (S, 3) and their lengths (S, 1) at q, mm."""
         x = q.reshape(-1, 3)
-        p = np.einsum("kj,kjd->kd", self._cable_weights, x[self._cable_nodes])
-        d = self._pull - p
-        return d / np.linalg.norm(d, axis=1, keepdims=True)
+        vertices = self._vertices               # the pull points stay in its last rows
+        vertices[:self._n_points] = np.einsum("kj,kjd->kd", self._pt_weights,
+                                              x[self._pt_nodes])
+        g = vertices[self._seg_a] - vertices[self._seg_b]
+        # np.linalg.norm(g, axis=1, keepdims=True) operation for operation, without its
+        # argument handling (this runs every step)
+        return g, np.sqrt(np.add.reduce(g * g, axis=1, keepdims=True))
+
+    def _cable_rows(self, q: np.ndarray) -> np.ndarray:
+        """J at q: one 3-vector per cable point, (P, 3), −∂L/∂p of its cable's length L."""
+        g, length = self._cable_geometry(q)
+        t = self._unit                          # its last row stays 0: "no segment"
+        np.divide(g, length, out=t[:-1])
+        # Each segment pulls its later end towards the pull end and its earlier end the other
+        # way. For a single point with a pull point this is (P − p)/|P − p| − 0: exactly the
+        # direction of the one-point cable.
+        return t[self._back] - t[self._fwd]
 
     def cable_force(self, q: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """H(q) max(u, 0): nodal force of the cable tensions u (m,) mN, shape (3N,)."""
-        d = self._cable_directions(q)
+        """H(q) max(u, 0): nodal force of the cable tensions, mN.
+
+        Parameters
+        ----------
+        q : ndarray, shape (3N,)
+            Positions, mm (the directions are taken there).
+        u : ndarray, shape (m,)
+            Tensions, mN; negative values act as 0 (a cable cannot push).
+
+        Returns
+        -------
+        ndarray, shape (3N,)
+        """
+        J = self._cable_rows(q)
         up = np.maximum(np.asarray(u, dtype=np.float64), 0.0)
         out = np.zeros((self.n_nodes, 3))
-        np.add.at(out, self._cable_nodes.ravel(),
-                  ((self._cable_weights * up[:, None])[:, :, None] * d[:, None, :]).reshape(-1, 3))
+        np.add.at(out, self._pt_nodes.ravel(),
+                  ((self._pt_weights * up[self._pt_cable][:, None])[:, :, None]
+                   * J[:, None, :]).reshape(-1, 3))
         return out.ravel()
 
     def input_matrix(self, q: np.ndarray) -> np.ndarray:
-        """H(q), shape (3N, m): column k is the nodal force of 1 mN tension in cable k."""
-        d = self._cable_directions(q)
+        """H(q), shape (3N, m): column k is the nodal force of 1 mN tension in cable k.
+
+        Column k is −∂L_k/∂q, minus the gradient of cable k's length (:meth:`cable_lengths`).
+        """
+        J = self._cable_rows(q)
         H = np.zeros((self.n_nodes, 3, self.n_inputs))
-        for k in range(self.n_inputs):
-            for j in range(4):
-                H[self._cable_nodes[k, j], :, k] += self._cable_weights[k, j] * d[k]
+        np.add.at(H, (self._pt_nodes, slice(None), self._pt_cable[:, None]),
+                  self._pt_weights[:, :, None] * J[:, None, :])
         return H.reshape(self.n_dof, self.n_inputs)
+
+    def cable_lengths(self, q: np.ndarray) -> np.ndarray:
+        """Length of every cable, L = |P − p_0| + Σ_i |p_{i+1} − p_i| (docs/fem.md §7).
+
+        The first term only for a cable with a pull point; a single-point cable's length is
+        its distance to the pull point.
+
+        Parameters
+        ----------
+        q : ndarray, shape (3N,)
+            Positions, mm.
+
+        Returns
+        -------
+        ndarray, shape (m,)
+            Lengths, mm.
+        """
+        _, length = self._cable_geometry(self._check_state(q, "q"))
+        return np.bincount(self._seg_cable, weights=length[:, 0], minlength=self.n_inputs)
+
+    def cable_length_rates(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Rate dL/dt of every cable's length.
+
+        Since H(q) = −∂L/∂q, this is −H(q)ᵀ v: per cable, minus Σ_i J_i · ṗ_i over its points.
+
+        Parameters
+        ----------
+        q, v : ndarray, shape (3N,)
+            Positions (mm) and velocities (mm/s).
+
+        Returns
+        -------
+        ndarray, shape (m,)
+            Length rates, mm/s (negative while the cable is being pulled in).
+        """
+        q = self._check_state(q, "q")
+        v = self._check_state(v, "v")
+        J = self._cable_rows(q)
+        pdot = np.einsum("kj,kjd->kd", self._pt_weights, v.reshape(-1, 3)[self._pt_nodes])
+        return -np.bincount(self._pt_cable, weights=np.einsum("kd,kd->k", J, pdot),
+                            minlength=self.n_inputs)
 
     def _check_input(self, u: Any, where: str) -> np.ndarray:
         u = np.asarray(u, dtype=np.float64)

@@ -11,7 +11,7 @@ import json
 import math
 import os
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,9 +45,12 @@ ROBOT_DEFAULTS: dict[str, Any] = {
     "measured_nodes": [],
 }
 
-#: Keys of one ``[[robot.cables]]`` entry (``None``: required).
+#: Keys of one ``[[robot.cables]]`` entry (none has a default). ``name`` and
+#: ``max_tension`` are required, and exactly one of ``attachment`` (a single point, then
+#: ``pull_point`` is required) or ``points`` (the cable's path through the body; ``pull_point``
+#: optional, required for a single point).
 CABLE_DEFAULTS: dict[str, Any] = {
-    "name": None, "attachment": None, "pull_point": None, "max_tension": None,
+    "name": None, "attachment": None, "points": None, "pull_point": None, "max_tension": None,
 }
 
 _ENV = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
@@ -55,33 +58,66 @@ _ENV = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 
 @dataclass(frozen=True, eq=False)
 class Cable:
-    """One cable: a force of tension u (mN) at a point tied to the mesh, towards a fixed point.
+    """One cable: a tension u (mN) along a path through the body (docs/fem.md §7).
+
+    The cable runs from its pull point P (fixed in space; optional) through the points
+    p_0 … p_{n−1}, each tied to the mesh by fixed barycentric weights, and slides freely
+    through them. A single-point cable (``attachment`` in the config) has n = 1 and a pull
+    point.
 
     Attributes
     ----------
     name : str
     attachment : ndarray, shape (3,)
-        Attachment point at rest, mm (scene coordinates).
-    pull_point : ndarray, shape (3,)
-        Fixed point the cable pulls towards, mm.
+        First cable point p_0 at rest, mm (scene coordinates): the attachment of a
+        single-point cable.
+    pull_point : ndarray, shape (3,), or None
+        Fixed point the cable is pulled from, mm; None when the cable starts on the body.
     max_tension : float
         Largest tension the actuator gives, mN (a bound for planners; the plant does not clip).
     tet : int
-        Tet the attachment is tied to.
+        Tet the first point is tied to.
     nodes : ndarray, shape (4,), int64
         Nodes of that tet.
     weights : ndarray, shape (4,)
-        Barycentric weights of the attachment in that tet at rest (may be negative when the
+        Barycentric weights of the first point in that tet at rest (may be negative when the
         point lies outside the mesh); they sum to 1.
+    points : ndarray, shape (n, 3)
+        All cable points at rest, mm, in order from the pull end; default ``attachment``.
+    point_tets : ndarray, shape (n,), int64
+        Tet each point is tied to.
+    point_nodes : ndarray, shape (n, 4), int64
+        Nodes of those tets.
+    point_weights : ndarray, shape (n, 4)
+        Barycentric weights of each point in its tet at rest (rows sum to 1).
     """
 
     name: str
     attachment: np.ndarray
-    pull_point: np.ndarray
+    pull_point: np.ndarray | None
     max_tension: float
     tet: int
     nodes: np.ndarray
     weights: np.ndarray
+    points: np.ndarray = None          # type: ignore[assignment]
+    point_tets: np.ndarray = None      # type: ignore[assignment]
+    point_nodes: np.ndarray = None     # type: ignore[assignment]
+    point_weights: np.ndarray = None   # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        # A cable built from the single-point attributes alone is the one-point cable.
+        defaults = {"points": np.asarray(self.attachment, dtype=np.float64).reshape(1, 3),
+                    "point_tets": np.array([self.tet], dtype=np.int64),
+                    "point_nodes": np.asarray(self.nodes, dtype=np.int64).reshape(1, 4),
+                    "point_weights": np.asarray(self.weights, dtype=np.float64).reshape(1, 4)}
+        for key, value in defaults.items():
+            if getattr(self, key) is None:
+                object.__setattr__(self, key, value)
+
+    @property
+    def n_points(self) -> int:
+        """Number n of cable points on the body."""
+        return len(self.points)
 
 
 @dataclass(frozen=True, eq=False)
@@ -156,12 +192,25 @@ class Robot:
             "rayleigh_stiffness": self.rayleigh_stiffness, "dt": self.dt,
             "gravity": self.gravity.tolist(), "fixed_stiffness": self.fixed_stiffness,
             "end_effector": self.end_effector, "measured_nodes": self.measured_nodes.tolist(),
-            "cables": [{"name": c.name, "attachment": c.attachment.tolist(),
-                        "pull_point": c.pull_point.tolist(), "max_tension": c.max_tension,
-                        "tet": c.tet, "weights": c.weights.tolist()} for c in self.cables],
+            "cables": [_cable_digest(c) for c in self.cables],
         }
         h.update(json.dumps(params, sort_keys=True, separators=(",", ":")).encode())
         return h.hexdigest()
+
+
+def _cable_digest(c: Cable) -> dict[str, Any]:
+    """What of a cable the robot digest covers."""
+    # A single-point cable with a pull point keeps the entry it always had, so that the
+    # digest of a robot with only such cables does not change; every other cable adds its
+    # whole path.
+    entry: dict[str, Any] = {
+        "name": c.name, "attachment": c.attachment.tolist(),
+        "pull_point": None if c.pull_point is None else c.pull_point.tolist(),
+        "max_tension": c.max_tension, "tet": c.tet, "weights": c.weights.tolist()}
+    if c.n_points > 1 or c.pull_point is None:
+        entry.update(points=c.points.tolist(), point_tets=c.point_tets.tolist(),
+                     point_weights=c.point_weights.tolist())
+    return entry
 
 
 # ----------------------------------------------------------------------------- parsing
@@ -219,21 +268,56 @@ def _expand_mesh_path(value: str, base_dir: Path) -> Path:
     return path if path.is_absolute() else base_dir / path
 
 
-def _attach(points: np.ndarray, tets: np.ndarray, p: np.ndarray) -> tuple[int, np.ndarray]:
-    """Tet and barycentric weights tying point p to the mesh, as SOFA chooses them.
+def _attacher(points: np.ndarray, tets: np.ndarray
+              ) -> Callable[[np.ndarray], tuple[int, np.ndarray]]:
+    """A function tying a point p (3,) to the mesh as SOFA does: (tet, barycentric weights).
 
-    The first tet containing p (all weights >= −1e-12), else the tet whose centroid is nearest.
+    The first tet containing p (all weights >= −1e-12), else the tet whose centroid is nearest
+    (SOFA's BarycentricMapping rule for a mesh topology), with its extrapolated weights.
     """
     x = points[tets]                                     # (E, 4, 3)
     d = np.stack([x[:, 1] - x[:, 0], x[:, 2] - x[:, 0], x[:, 3] - x[:, 0]], axis=2)
-    lam = np.linalg.solve(d, (p - x[:, 0])[:, :, None])[:, :, 0]   # (E, 3)
-    w = np.column_stack([1.0 - lam.sum(axis=1), lam])
-    inside = np.flatnonzero((w >= -1e-12).all(axis=1))
-    if inside.size:
-        e = int(inside[0])
-    else:
-        e = int(np.argmin(np.linalg.norm(x.mean(axis=1) - p, axis=1)))
-    return e, w[e]
+    centroids = x.mean(axis=1)
+
+    def attach(p: np.ndarray) -> tuple[int, np.ndarray]:
+        lam = np.linalg.solve(d, (p - x[:, 0])[:, :, None])[:, :, 0]   # (E, 3)
+        w = np.column_stack([1.0 - lam.sum(axis=1), lam])
+        inside = np.flatnonzero((w >= -1e-12).all(axis=1))
+        if inside.size:
+            e = int(inside[0])
+        else:
+            e = int(np.argmin(np.linalg.norm(centroids - p, axis=1)))
+        return e, w[e]
+
+    return attach
+
+
+def _cable_points(entry: Mapping[str, Any], key: str) -> tuple[np.ndarray, list[str]]:
+    """The cable's points (n, 3) and the key path of each, from ``attachment`` or ``points``."""
+    has_attachment, has_points = "attachment" in entry, "points" in entry
+    if has_attachment and has_points:
+        raise RobotConfigError(f"{key}.points", "give either attachment (a single point) or "
+                               "points (the cable's path), not both")
+    if not (has_attachment or has_points):
+        raise RobotConfigError(f"{key}.attachment", "missing: give attachment (a single point "
+                               "pulled towards pull_point) or points (the cable's path "
+                               "through the body)")
+    if has_attachment:
+        if "pull_point" not in entry:
+            raise RobotConfigError(f"{key}.pull_point", "missing")
+        return _vector(entry["attachment"], f"{key}.attachment", 3)[None, :], [f"{key}.attachment"]
+    raw = entry["points"]
+    if not isinstance(raw, list | tuple):
+        raise RobotConfigError(f"{key}.points", f"must be a list of [x, y, z] points, "
+                               f"got {raw!r}")
+    if not raw:
+        raise RobotConfigError(f"{key}.points", "is empty: a cable needs at least one point")
+    keys = [f"{key}.points[{j}]" for j in range(len(raw))]
+    pts = np.array([_vector(v, k, 3) for v, k in zip(raw, keys, strict=True)])
+    if len(pts) == 1 and "pull_point" not in entry:
+        raise RobotConfigError(f"{key}.pull_point", "missing: a cable with a single point "
+                               "needs a pull point")
+    return pts, keys
 
 
 def _cables(raw: Any, points: np.ndarray, tets: np.ndarray, max_distance: float
@@ -242,6 +326,7 @@ def _cables(raw: Any, points: np.ndarray, tets: np.ndarray, max_distance: float
         raise RobotConfigError("robot.cables", f"must be a list of tables, got {raw!r}")
     cables: list[Cable] = []
     names: set[str] = set()
+    attach = _attacher(points, tets)
     for i, entry in enumerate(raw):
         key = f"robot.cables[{i}]"
         if not isinstance(entry, Mapping):
@@ -250,7 +335,7 @@ def _cables(raw: Any, points: np.ndarray, tets: np.ndarray, max_distance: float
         if unknown:
             raise RobotConfigError(f"{key}.{unknown[0]}", "unknown key (allowed: "
                                    + ", ".join(CABLE_DEFAULTS) + ")")
-        for k in CABLE_DEFAULTS:
+        for k in ("name", "max_tension"):
             if k not in entry:
                 raise RobotConfigError(f"{key}.{k}", "missing")
         name = entry["name"]
@@ -259,20 +344,34 @@ def _cables(raw: Any, points: np.ndarray, tets: np.ndarray, max_distance: float
         if name in names:
             raise RobotConfigError(f"{key}.name", f"duplicate cable name {name!r}")
         names.add(name)
-        p = _vector(entry["attachment"], f"{key}.attachment", 3)
-        pull = _vector(entry["pull_point"], f"{key}.pull_point", 3)
+        pts, keys = _cable_points(entry, key)
+        pull = (_vector(entry["pull_point"], f"{key}.pull_point", 3) if "pull_point" in entry
+                else None)
         tension = _number(entry, "max_tension", key, positive=True)
-        if np.linalg.norm(pull - p) < 1e-9:
-            raise RobotConfigError(f"{key}.pull_point", "coincides with the attachment point")
-        nearest = int(np.argmin(np.linalg.norm(points - p, axis=1)))
-        dist = float(np.linalg.norm(points[nearest] - p))
-        if dist > max_distance:
-            raise RobotConfigError(f"{key}.attachment", f"{p.tolist()} is {dist:.3g} mm from "
-                                   f"the nearest mesh node ({nearest}), more than "
-                                   f"robot.cable_max_distance = {max_distance:g} mm")
-        e, w = _attach(points, tets, p)
-        cables.append(Cable(name=name, attachment=p, pull_point=pull, max_tension=tension,
-                            tet=e, nodes=tets[e].copy(), weights=w))
+        # A zero-length segment has no direction: its force would be 0/0.
+        if pull is not None and np.linalg.norm(pull - pts[0]) < 1e-9:
+            what = "attachment" if "attachment" in entry else "first point (points[0])"
+            raise RobotConfigError(f"{key}.pull_point", f"coincides with the {what}")
+        for j in range(1, len(pts)):
+            if np.linalg.norm(pts[j] - pts[j - 1]) < 1e-9:
+                raise RobotConfigError(keys[j], f"{pts[j].tolist()} coincides with the "
+                                       f"previous point")
+        tied = []
+        for p, k in zip(pts, keys, strict=True):
+            nearest = int(np.argmin(np.linalg.norm(points - p, axis=1)))
+            dist = float(np.linalg.norm(points[nearest] - p))
+            if dist > max_distance:
+                raise RobotConfigError(k, f"{p.tolist()} is {dist:.3g} mm from the nearest "
+                                       f"mesh node ({nearest}), more than "
+                                       f"robot.cable_max_distance = {max_distance:g} mm")
+            tied.append(attach(p))
+        point_tets = np.array([e for e, _ in tied], dtype=np.int64)
+        point_weights = np.array([w for _, w in tied])
+        e, w = tied[0]
+        cables.append(Cable(name=name, attachment=pts[0], pull_point=pull, max_tension=tension,
+                            tet=e, nodes=tets[e].copy(), weights=w, points=pts,
+                            point_tets=point_tets, point_nodes=tets[point_tets],
+                            point_weights=point_weights))
     if not cables:
         raise RobotConfigError("robot.cables", "at least one cable is needed")
     return tuple(cables)

@@ -1,11 +1,19 @@
-"""Fixtures of the fem tests: the paper's robot (skipping when ../shared/data is absent)."""
+"""Fixtures of the fem tests: the paper's robot and the SoftRobots scenes (skipping when
+../shared/data is absent)."""
 
 from __future__ import annotations
 
 import tomllib
 
 import pytest
-from femtest_helpers import DIAMOND_MESH, PAPER_CONFIG
+from femtest_helpers import (
+    DIAMOND_MESH,
+    FINGER_CONFIG,
+    FINGER_MESH,
+    PAPER_CONFIG,
+    TRUNK_CONFIG,
+    TRUNK_MESH,
+)
 
 
 @pytest.fixture(scope="session")
@@ -31,3 +39,24 @@ def paper_fem(paper_robot):
     from softrom.fem import FEM
 
     return FEM(paper_robot)
+
+
+def _scene_table(config, mesh) -> dict:
+    if not mesh.is_file():
+        pytest.skip(f"SoftRobots meshes absent: {mesh} not found")
+    with open(config, "rb") as fh:
+        table = tomllib.load(fh)["robot"]
+    table["mesh"] = str(mesh)
+    return table
+
+
+@pytest.fixture(scope="session")
+def trunk_table() -> dict:
+    """The [robot] table of pipeline/configs/trunk.toml with the mesh from ../shared/data."""
+    return _scene_table(TRUNK_CONFIG, TRUNK_MESH)
+
+
+@pytest.fixture(scope="session")
+def finger_table() -> dict:
+    """The [robot] table of pipeline/configs/finger.toml with the mesh from ../shared/data."""
+    return _scene_table(FINGER_CONFIG, FINGER_MESH)

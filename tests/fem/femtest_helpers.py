@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -57,3 +58,55 @@ def sofa_file(name: str) -> Path:
     if not path.is_file():
         pytest.skip(f"SOFA reference data absent: {path} not found")
     return path
+
+
+# ----------------------------------------------------------------- SoftRobots scenes
+
+TRUNK_MESH = SHARED / "meshes" / "trunk.vtk"
+FINGER_MESH = SHARED / "meshes" / "finger.vtk"
+TRUNK_CONFIG = REPO / "pipeline" / "configs" / "trunk.toml"
+FINGER_CONFIG = REPO / "pipeline" / "configs" / "finger.toml"
+
+
+def _quat_product(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
+    """splib3's ``Quat.product`` (x, y, z, w), operation for operation."""
+    ra, rb = float(qa[3]), float(qb[3])
+    ia, ib = np.array(qa[:3]), np.array(qb[:3])
+    return np.hstack((ra * ib + rb * ia + np.cross(ia, ib), [ra * rb - np.dot(ia, ib)]))
+
+
+def _rotate_from_quat(v: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """splib3's ``Vec3.rotateFromQuat``: the imaginary part of q (v, 0) q⁻¹."""
+    conj = np.array([-q[0], -q[1], -q[2], q[3]])
+    inverse = conj / np.linalg.norm(q) ** 2
+    return _quat_product(q, _quat_product(np.hstack((v, [0.0])), inverse))[:3]
+
+
+def trunk_cable_points() -> dict[str, np.ndarray]:
+    """The 8 cable paths of SoftRobots' Trunk scene, in the scene's order L0–L3, S0–S3.
+
+    The scene's construction (a = 10, b = 2, length 195, d = normalise(0, b − a, 195), cable
+    i rotated about z by θ = 1.57 i rad through splib3's quaternions) evaluated with the
+    scene's own floating-point operations. Long cables have 21 points, short ones 10; the
+    first point is on the body (no pull point).
+
+    Returns
+    -------
+    dict of name → ndarray, shape (n, 3), mm
+    """
+    a, b, length = 10.0, 2.0, 195.0
+    first = [[0.0, a, 0.0], [-a, 0.0, 0.0], [0.0, -a, 0.0], [a, 0.0, 0.0]]
+    d = np.array([0.0, b - a, length])
+    d = d / math.sqrt(float(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]))
+    cables: dict[str, np.ndarray] = {}
+    for kind, count in (("L", 20), ("S", 9)):
+        for i in range(4):
+            theta = 1.57 * i
+            q = np.array([0.0, 0.0, math.sin(theta / 2.0), math.cos(theta / 2.0)])
+            path = []
+            for k in range(0, 20, 2):
+                for z0 in (21, 27):
+                    v = np.array([d[0], d[1] * 17.5 * (k / 2) + a, d[2] * 17.5 * (k / 2) + z0])
+                    path.append(_rotate_from_quat(v, q))
+            cables[f"cable{kind}{i}"] = np.vstack([first[i], *path[:count]])
+    return cables
