@@ -56,7 +56,7 @@ def _unit(a: np.ndarray) -> np.ndarray:
 
 
 def reference_rows(cable, x: np.ndarray) -> np.ndarray:
-    """The row J of ../shared/docs/actuators.md §1, point by point, (n, 3)."""
+    """The row J of SoftRobots' sliding cable (docs/fem.md), point by point, (n, 3)."""
     p = [w @ x[nodes] for w, nodes in zip(cable.point_weights, cable.point_nodes, strict=True)]
     n = len(p)
     J = np.zeros((n, 3))

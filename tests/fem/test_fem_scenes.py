@@ -1,4 +1,4 @@
-"""SoftRobots' Trunk and Finger scenes (../shared/docs/actuators.md §4); skip without the meshes.
+"""SoftRobots' Trunk and Finger scenes as SoftRobots defines them; skip without the meshes.
 
 The mirrored quantity of the Trunk: the trajectory of the tip node 51 over 1 s, as its
 displacement from the gravity-only run, under 300 mN in cableL0 (at +y) and in cableL2
