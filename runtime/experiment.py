@@ -20,16 +20,23 @@ from softrom.runtime.controller import (
     rompc_controller,
     tpwl_controller,
 )
-from softrom.runtime.loader import load, load_basis_metadata, load_koopman, load_linear
+from softrom.runtime.loader import (
+    load,
+    load_basis_metadata,
+    load_koopman,
+    load_linear,
+    load_ssm,
+)
 from softrom.runtime.model import ReducedModel
 from softrom.runtime.settings import ControlSettings
+from softrom.runtime.ssmr import SSMRController
 from softrom.runtime.tasks import Reference, TaskError
 
 __all__ = ["CONTROLLERS", "ModelMismatch", "build_controller", "check_reference",
            "check_robot", "end_effector_rows"]
 
-#: The controllers of the paper's comparison, in its Table I order.
-CONTROLLERS = ("rompc", "koopman", "tpwl")
+#: The controllers of the comparison: the paper's Table I order, then SSMR.
+CONTROLLERS = ("rompc", "koopman", "tpwl", "ssmr")
 
 
 class ModelMismatch(ValueError):
@@ -107,11 +114,11 @@ def check_reference(reference: Reference, settings: ControlSettings,
 def build_controller(kind: str, store: Any, ref: Any, settings: ControlSettings,
                      reference: Reference, plant_digest: str | None = None
                      ) -> MPCController | KoopmanController:
-    """One of the three controllers from the artifacts of ``ref``.
+    """One of the controllers from the artifacts of ``ref``.
 
     Parameters
     ----------
-    kind : {"tpwl", "rompc", "koopman"}
+    kind : {"tpwl", "rompc", "koopman", "ssmr"}
     store : Store or path
     ref : str or mapping
         Ref name, artifact key, or the ``{stage: key}`` mapping of the model's artifacts.
@@ -140,5 +147,12 @@ def build_controller(kind: str, store: Any, ref: Any, settings: ControlSettings,
         if abs(koop.dt - settings.dt) > 1e-12:
             settings = dataclasses.replace(settings, dt=koop.dt)
         return KoopmanController(koop, settings, reference, rows)
+    if kind == "ssmr":
+        ssm, meta = load_ssm(store, ref)
+        check_robot(meta.get("robot_digest"), plant_digest, "the SSM model")
+        basis = load_basis_metadata(store, ref)
+        k = len(np.atleast_1d(basis.get("measured_nodes", [])))
+        return SSMRController(ssm, settings, reference, end_effector_rows(basis, k),
+                              meta["ee_equilibrium"])
     raise ValueError(f"unknown controller {kind!r}; known: {', '.join(CONTROLLERS)}")
 

@@ -20,10 +20,12 @@ from typing import Any
 
 import numpy as np
 from softrom.core.koopman import KoopmanModel
+from softrom.core.ssm import SSMModel
 from softrom.runtime.model import ModelError, ReducedModel
 from softrom.store import Artifact, Store, StoreError
 
-__all__ = ["LoadError", "load", "load_basis_metadata", "load_koopman", "load_linear"]
+__all__ = ["LoadError", "load", "load_basis_metadata", "load_koopman", "load_linear",
+           "load_ssm"]
 
 
 class LoadError(RuntimeError):
@@ -205,7 +207,9 @@ def load_koopman(store: Store | str | os.PathLike[str], ref_or_key: ModelRef) ->
     with art.h5() as f:
         arrays = {k: _read(art, f, k) for k in ("A", "B", "exponents", "scale_center",
                                                 "scale_half_range", "position_index")}
-        dt = float(f.attrs["dt"]) if "dt" in f.attrs else 0.05
+        if "dt" not in f.attrs:
+            raise LoadError(f"koopman/{art.key[:12]}: no 'dt' attribute; incompatible artifact")
+        dt = float(f.attrs["dt"])
         scaled = bool(f.attrs.get("input_scaled", False))
         # the held-out fit errors the stage stored next to the model (mm, sample counts)
         errors = {k: float(v) for k, v in f.attrs.items()
@@ -215,6 +219,40 @@ def load_koopman(store: Store | str | os.PathLike[str], ref_or_key: ModelRef) ->
                             metadata={"koopman": art.key, "ref": ref_or_key})
     except ValueError as exc:
         raise LoadError(f"koopman/{art.key[:12]}: {exc}") from None
+
+
+@_reading
+def load_ssm(store: Store | str | os.PathLike[str], ref_or_key: ModelRef
+             ) -> tuple[SSMModel, dict[str, Any]]:
+    """Load the SSMR model (``ssm`` artifact) and its metadata.
+
+    Returns
+    -------
+    model : SSMModel
+        Positions relative to the end effector's equilibrium.
+    metadata : dict
+        ``ee_equilibrium`` (3,) mm, ``robot_digest``, ``end_effector``, ``inputs`` (names),
+        ``ssm`` (the artifact key).
+    """
+    keys = _resolve(store, ref_or_key)
+    art = _open(store, keys, "ssm", ref_or_key)
+    with art.h5() as f:
+        arrays = {k: _read(art, f, k) for k in ("V", "W", "R", "B", "exponents", "y_eq")}
+        ee_eq = _read(art, f, "ee_equilibrium")
+        attrs = dict(f.attrs)
+    try:
+        errors = {k: float(v) for k, v in attrs.items()
+                  if k.endswith(("_mm", "_s")) or k in ("n_train", "n_test")}
+        model = SSMModel(**arrays, delays=int(attrs["delays"]), n_out=int(attrs["n_out"]),
+                         dt=float(attrs["dt"]), state_bound=float(attrs["state_bound"]),
+                         errors=errors)
+    except (KeyError, ValueError, TypeError) as exc:
+        raise LoadError(f"ssm/{art.key[:12]}: incompatible artifact ({exc})") from None
+    meta = {"ee_equilibrium": ee_eq, "robot_digest": str(attrs.get("robot_digest", "")),
+            "end_effector": int(attrs.get("end_effector", -1)),
+            "inputs": [str(n) for n in np.atleast_1d(attrs.get("inputs", []))],
+            "ssm": art.key}
+    return model, meta
 
 
 @_reading

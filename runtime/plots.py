@@ -10,8 +10,8 @@ from softrom.runtime.closed_loop import Run
 
 __all__ = ["plot_comparison", "plot_run"]
 
-_COLOURS = {"tpwl": "tab:blue", "rompc": "tab:green", "koopman": "tab:orange"}
-_LABELS = {"tpwl": "TPWL + SCP", "rompc": "ROMPC", "koopman": "Koopman"}
+_COLOURS = {"tpwl": "tab:blue", "rompc": "tab:green", "koopman": "tab:orange", "ssmr": "tab:red"}
+_LABELS = {"tpwl": "TPWL + SCP", "rompc": "ROMPC", "koopman": "Koopman", "ssmr": "SSMR"}
 
 
 def _plt():

@@ -181,7 +181,8 @@ class TrackingQP:
 
     def solve(self, x0: np.ndarray, A: np.ndarray, B: np.ndarray, d: np.ndarray,
               target: np.ndarray, x_bar: np.ndarray | None = None, radius: float | None = None,
-              u_warm: np.ndarray | None = None) -> QPResult:
+              u_warm: np.ndarray | None = None,
+              output: tuple[np.ndarray, np.ndarray] | None = None) -> QPResult:
         """Build the QP from the affine models along the horizon and solve it.
 
         Parameters
@@ -197,6 +198,9 @@ class TrackingQP:
             Trust-region radius in state-scale units; ``None`` leaves the states free.
         u_warm : ndarray, shape (T, m), optional
             Warm start of the inputs.
+        output : (ndarray (T, 2, n), ndarray (T, 2)), optional
+            A tracked output linearised per knot, p_j = C_j x_j + c_j for j = 1..T (a
+            nonlinear output map); default: the fixed ``C_p``, ``p_ref``.
         """
         T, n, m, nu, ns = self.T, self.n, self.m, self.nu, self.ns
         G, f = self._G, self._free
@@ -207,8 +211,13 @@ class TrackingQP:
             G[j + 1] = A[j] @ G[j]
             G[j + 1][:, j * m:(j + 1) * m] = Bs[j]
             f[j + 1] = A[j] @ f[j] + d[j]
-        E = np.einsum("pi,jiu->jpu", self.C_p, G[1:]).reshape(2 * T, nu)
-        e = (f[1:] @ self.C_p.T + self.p_ref).reshape(2 * T)
+        if output is None:
+            E = np.einsum("pi,jiu->jpu", self.C_p, G[1:]).reshape(2 * T, nu)
+            e = (f[1:] @ self.C_p.T + self.p_ref).reshape(2 * T)
+        else:
+            C, c = output
+            E = np.einsum("jpi,jiu->jpu", C, G[1:]).reshape(2 * T, nu)
+            e = (np.einsum("jpi,ji->jp", C, f[1:]) + c).reshape(2 * T)
         P = 2.0 * self.Q * (E.T @ E)
         P[np.diag_indices(nu)] += self.R_w
         self._q[:nu] = 2.0 * self.Q * (E.T @ (e - np.asarray(target)[1:].reshape(2 * T)))

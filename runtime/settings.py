@@ -87,6 +87,11 @@ class ControlSettings:
     scp_time_limit: float = setting(Float(0.08, gt=0, unit="s",
                                           help="wall-time cap of one SCP call; the next plan is "
                                                "due after replan_steps x dt"))
+    ssmr_dt: float = setting(Float(0.02, gt=0, unit="s",
+                                   help="SSMR controller: OCP step and replanning period; a "
+                                        "multiple of feedback_dt"))
+    ssmr_horizon: int = setting(Int(10, ge=1, unit="steps",
+                                    help="SSMR controller: horizon (steps of ssmr_dt)"))
     qp_eps: float = setting(Float(1e-4, gt=0, unit="1",
                                   help="OSQP absolute and relative tolerance"))
     qp_max_iter: int = setting(Int(4000, ge=1, help="OSQP iterations per QP, at most"))

@@ -6,7 +6,19 @@ its graph, config schema, ``softrom status`` and the config reference from; addi
 is its module plus one line here.
 """
 
-from softrom.stages import discretize, koopman, linear, lqr, pod, sample, simulate, tpwl, validate
+from softrom.stages import (
+    decay,
+    discretize,
+    koopman,
+    linear,
+    lqr,
+    pod,
+    sample,
+    simulate,
+    ssm,
+    tpwl,
+    validate,
+)
 from softrom.stages.base import Stage
 
 __all__ = ["STAGES", "Stage"]
@@ -22,4 +34,6 @@ STAGES: tuple[Stage, ...] = (
     linear.STAGE,
     koopman.STAGE,
     validate.STAGE,
+    decay.STAGE,
+    ssm.STAGE,
 )

@@ -33,11 +33,14 @@ from softrom.pipeline.options import (
     current_graph,
 )
 
-_KINDS = ("tpwl", "rompc", "koopman")
+_KINDS = ("tpwl", "rompc", "koopman", "ssmr")
 
 #: The stages each controller's model is made of.
 MODEL_STAGES = {"tpwl": ("pod", "tpwl", "discretize", "lqr"), "rompc": ("pod", "linear"),
-                "koopman": ("pod", "koopman")}
+                "koopman": ("pod", "koopman"), "ssmr": ("pod", "ssm")}
+
+#: The order of the comparison: the paper's Table I, then SSMR.
+_ORDER = ("rompc", "koopman", "tpwl", "ssmr")
 
 #: The code that runs a closed loop (its digest is part of a run's key).
 LOOP_CODE = ("softrom.runtime.experiment", "softrom.runtime.closed_loop",
@@ -385,7 +388,7 @@ def control_cmd(opts: Options, task: str | None, kind: str, duration: float | No
 
 _PAPER = {"rompc": (5.80, 10, 9, 18, 2.44, 0.42), "koopman": (0.17, 21, 17, 38, 0.53, 0.34),
           "tpwl": (0.07, 17, 10, 34, 0.18, 0.058)}
-_LABEL = {"rompc": "ROMPC", "koopman": "Koopman", "tpwl": "TPWL + SCP"}
+_LABEL = {"rompc": "ROMPC", "koopman": "Koopman", "tpwl": "TPWL + SCP", "ssmr": "SSMR"}
 
 
 def comparison_markdown(results: dict[str, dict[str, Any]], config: str, task: str,
@@ -395,7 +398,7 @@ def comparison_markdown(results: dict[str, dict[str, Any]], config: str, task: s
              "| method | MSE (mm²) | QP time mean / min / max (ms) | max violation (mm) "
              "| time outside (%) | controller mean (ms) | calls | fallbacks |",
              "|---|---|---|---|---|---|---|---|"]
-    for kind in ("rompc", "koopman", "tpwl"):
+    for kind in _ORDER:
         if kind not in results:
             continue
         r = results[kind]
@@ -440,7 +443,7 @@ def _is_paper_setup(ctx: dict[str, Any]) -> bool:
 @_guard
 def compare_cmd(opts: Options, task: str | None, duration: float | None, seed: int | None,
                 noise_std: float | None, build: bool, out_dir: Path | None) -> None:
-    """Run ROMPC, Koopman and TPWL + SCP on the same plant, noise and task."""
+    """Run ROMPC, Koopman, TPWL + SCP and SSMR on the same plant, noise and task."""
     from softrom.runtime.closed_loop import summarize
     from softrom.runtime.plots import plot_comparison
 
@@ -449,7 +452,7 @@ def compare_cmd(opts: Options, task: str | None, duration: float | None, seed: i
     _check_outputs(ctx, out_dir, needed=True)
     require_model(opts, ctx, _KINDS, build)
     runs, results = {}, {}
-    for kind in ("rompc", "koopman", "tpwl"):
+    for kind in _ORDER:
         run = _run_one(opts, ctx, kind, reuse=True)
         runs[kind] = run
         stored = getattr(run, "stored_key", None)
@@ -463,7 +466,7 @@ def compare_cmd(opts: Options, task: str | None, duration: float | None, seed: i
         if not opts.json and not opts.quiet:
             note = f"  (stored run control/{stored[:12]})" if stored else ""
             click.echo(_fmt_summary(kind, results[kind]) + note, err=True)
-    report = {**_describe(ctx), **{k: results[k] for k in ("tpwl", "rompc", "koopman")}}
+    report = {**_describe(ctx), **{k: results[k] for k in _ORDER}}
     (out_dir / "comparison.json").write_text(json.dumps(report, indent=2) + "\n")
     md = comparison_markdown(results, ctx["config"].ref_name, ctx["task"],
                              paper=_is_paper_setup(ctx))

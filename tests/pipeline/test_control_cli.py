@@ -18,6 +18,7 @@ from softrom.pipeline.cli import main
 from softrom.pipeline.config import load_config
 from softrom.pipeline.graph import default_graph
 from softrom.runtime.closed_loop import SUMMARY_KEYS, load_run
+from softrom.stages import STAGES
 from softrom.store import Store
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "store"))
@@ -25,7 +26,7 @@ from readonly import run_read_only  # noqa: E402
 
 TINY = Path(__file__).resolve().parents[2] / "pipeline" / "configs" / "tiny.toml"
 MODEL = {"tpwl": ("pod", "tpwl", "discretize", "lqr"), "rompc": ("pod", "linear"),
-         "koopman": ("pod", "koopman")}
+         "koopman": ("pod", "koopman"), "ssmr": ("pod", "ssm")}
 
 
 def cli(*args: str):
@@ -94,18 +95,20 @@ def test_compare_reports_and_reuses_identical_runs(store, tmp_path):
     data = json.loads((tmp_path / "comparison.json").read_text())
     assert data["config"] == str(TINY) and data["task"] == "figure8" and data["seed"] == 0
     keys = current_keys("tiny")
-    for kind in ("tpwl", "rompc", "koopman"):
+    for kind in MODEL:
         assert set(SUMMARY_KEYS) <= set(data[kind])
         assert data[kind]["model"] == {s: keys[s] for s in MODEL[kind]}
-    assert data["koopman"]["calls"] == 11 and data["rompc"]["calls"] == 6
+    # 0.5 s of control: OCP steps of 0.05 s (Koopman), 0.1 s (ROMPC), 0.02 s (SSMR)
+    assert (data["koopman"]["calls"], data["rompc"]["calls"], data["ssmr"]["calls"]) == \
+        (11, 6, 26)
     md = (tmp_path / "comparison.md").read_text()
-    assert "| ROMPC |" in md and "| TPWL + SCP |" in md
+    assert "| ROMPC |" in md and "| TPWL + SCP |" in md and "| SSMR |" in md
     assert "Table I" not in md and "5.80" not in md   # the paper's table: diamond-paper only
     assert (tmp_path / "comparison.png").stat().st_size > 10_000
     again = cli("compare", "--config", "tiny", "--store", store, "--duration", "2.5",
                 "--out", tmp_path / "again")
     assert again.exit_code == 0, again.output
-    assert again.output.count("(stored run control/") == 3
+    assert again.output.count("(stored run control/") == 4
     assert json.loads((tmp_path / "again" / "comparison.json").read_text()) == data
 
 
@@ -116,7 +119,7 @@ def test_a_changed_csv_or_task_table_is_a_new_run(store, tmp_path):
     first = cli("compare", *args, "--out", tmp_path / "a")
     assert first.exit_code == 0, first.output
     same = cli("compare", *args, "--out", tmp_path / "b")
-    assert same.output.count("(stored run control/") == 3
+    assert same.output.count("(stored run control/") == 4
     path.write_text("t,x,y\n0,-5,0\n1,-5,-2\n3,-5,-2\n")      # same name, new contents
     changed = cli("compare", *args, "--out", tmp_path / "c")
     assert changed.exit_code == 0, changed.output
@@ -224,7 +227,7 @@ print(json.dumps(results))
         assert results[name]["code"] == 0, (name, results[name])
         assert "Traceback" not in results[name]["output"], name
     assert "up to date" in results["status"]["output"]
-    assert "9 cached" in results["run"]["output"]
+    assert f"{len(STAGES)} cached" in results["run"]["output"]
     assert "is read-only" in results["control"]["output"]
     assert (out / "control" / "run-tpwl.h5").is_file()
     assert json.loads((out / "compare" / "comparison.json").read_text())["seed"] == 3

@@ -81,7 +81,8 @@ def test_docstrings_and_comments_do_not_change_keys():
 def test_the_fem_is_part_of_every_simulating_stage():
     before = digests(CodeIndex())
     index = edited_code("softrom.fem.solver", lambda t: t + "\nEXTRA = 2\n")
-    assert changed(before, digests(index)) == {"simulate", "tpwl", "linear", "validate"}
+    assert changed(before, digests(index)) == {"simulate", "tpwl", "linear", "validate",
+                                               "decay"}
 
 
 def test_stage_keys_follow_the_code_through_their_inputs():

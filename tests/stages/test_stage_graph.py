@@ -50,6 +50,11 @@ dt = 0.02
 
 [validate]
 duration = 0.5
+
+[decay]
+trajectories = 8
+hold_s = 0.3
+duration_s = 1.2
 """
 
 
@@ -220,6 +225,28 @@ def test_bad_inputs_name_the_parameter(tmp_path, built):
         G.run(load_config(diverge), Store(tmp_path / "s3"), ["simulate"], graph=graph)
     assert info.value.cause.key == "simulate.divergence_mm"
     assert "diverged in segment 0" in str(info.value.cause)
+
+
+def test_ssm_data_and_model(built):
+    cfg, store, results, _ = built
+    keys = {r.stage: r.key for r in results}
+    decay = store.open("decay", keys["decay"])
+    with decay.h5() as f:
+        ee, u = f["ee"][()], f["u_hold"][()]
+    limits = np.array([c.max_tension for c in cfg.robot.cables])
+    assert ee.shape == (8, 121, 3) and u.shape == (8, limits.size)
+    assert np.all((u >= 0) & (u <= limits))
+    # Released from a deformed state, every decay comes back towards the equilibrium.
+    start, end = np.linalg.norm(ee[:, 0], axis=1), np.linalg.norm(ee[:, -1], axis=1)
+    assert np.all(start > 0.5) and np.all(end < 0.5 * start)
+    ssm = store.open("ssm", keys["ssm"])
+    assert ssm.inputs == {"decay": keys["decay"], "simulate": keys["simulate"]}
+    with ssm.h5() as f:
+        V, eig = f["V"][()], f["eigenvalues"][()]
+        np.testing.assert_allclose(V.T @ V, np.eye(V.shape[1]), atol=1e-10)
+        assert f.attrs["delays"] == 4 and V.shape == (15, 6)
+        assert np.all(eig[:, 0] < 0)          # the fitted free motion decays
+        assert 0 < f.attrs["one_step_rms_mm"] < 5.0
 
 
 def test_status_summaries(built):

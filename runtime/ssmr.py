@@ -1,0 +1,133 @@
+"""The SSMR controller: MPC on the spectral-submanifold model (docs/method.md, SSMR).
+
+Every ``ssmr_dt`` the reduced state is the chart of the delay-embedded measured end-effector
+positions, x̂ = Vᵀ(y_delays − y_eq). The polynomial flow ẋ = R φ(x) + B u is linearised
+along the shifted previous plan (its states one knot on, starting from x̂; no rollout, so
+a call costs one linearisation, one batched ZOH and one QP), each knot's affine model
+discretised by the exact ZOH, the
+output (the manifold's newest tip sample, nonlinear in x) linearised per knot, and one QP
+(the same condensed tracking QP and soft output box as the other controllers) gives the
+next plan; its first input is held over the step. A QP that fails keeps the shifted plan
+(a fallback, counted).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+
+import numpy as np
+from softrom.core.ssm import SSMModel
+from softrom.core.zoh import zoh
+from softrom.runtime.controller import CallRecord, Plan, _Base
+from softrom.runtime.scp import TrackingQP
+from softrom.runtime.settings import ControlSettings
+from softrom.runtime.tasks import Reference
+
+__all__ = ["SSMRController"]
+
+
+class SSMRController(_Base):
+    """MPC on an SSM of the end effector.
+
+    Parameters
+    ----------
+    model : SSMModel
+        Positions relative to the end effector's equilibrium.
+    settings : ControlSettings
+        Weights and bounds as for the other controllers; ``ssmr_dt`` and ``ssmr_horizon``.
+    reference : Reference
+    end_effector_rows : ndarray of int, shape (3,)
+        Rows of the measurement y holding the end effector's position.
+    ee_equilibrium : ndarray, shape (3,)
+        The end effector's position at the unactuated equilibrium (mm).
+    """
+
+    name = "ssmr"
+
+    def __init__(self, model: SSMModel, settings: ControlSettings, reference: Reference,
+                 end_effector_rows: np.ndarray, ee_equilibrium: np.ndarray) -> None:
+        super().__init__(settings, reference, model.B.shape[1])
+        self.model = model
+        self.rows = np.asarray(end_effector_rows, dtype=np.intp)
+        self.ee_eq = np.asarray(ee_equilibrium, dtype=float)
+        s = settings
+        ratio = s.ssmr_dt / s.feedback_dt
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ValueError(f"control.ssmr_dt = {s.ssmr_dt:g} s is not a multiple of "
+                             f"control.feedback_dt = {s.feedback_dt:g} s")
+        self.hold = int(round(ratio))
+        self.dt = float(s.ssmr_dt)
+        self.T = int(s.ssmr_horizon)
+        r = model.V.shape[1]
+        self.qp = TrackingQP(
+            r, self.m, self.T, np.zeros((2, r)), np.zeros(2), q_weight=s.q_weight,
+            r_weight=s.r_weight, u_min=s.u_min, u_max=s.u_upper,
+            p_lo=np.array([s.x_bounds[0], s.y_bounds[0]]),
+            p_hi=np.array([s.x_bounds[1], s.y_bounds[1]]), slack_penalty=s.slack_penalty,
+            eps=s.qp_eps, max_iter=s.qp_max_iter)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the measurement history, the plan and the statistics."""
+        self.calls, self.plans = [], []
+        self._history: deque[np.ndarray] = deque(maxlen=self.model.delays + 1)
+        self._u_hold = np.zeros(self.m)
+        self._U = np.zeros((self.T, self.m))
+        self._x = np.zeros(self.model.V.shape[1])
+        self._X: np.ndarray | None = None
+
+    @property
+    def estimate(self) -> np.ndarray:
+        """The reduced state of the last plan's start (r,)."""
+        return self._x
+
+    def _observe(self) -> np.ndarray:
+        # Until the delay window is full the oldest sample stands in for the missing ones.
+        hist = list(self._history)
+        hist = [hist[0]] * (self._history.maxlen - len(hist)) + hist
+        return self.model.reduce(np.concatenate(hist))
+
+    def _output_maps(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        C = self.model.output_jacobian(X)[:, :2, :]
+        c = self.model.output(X)[:, :2] + self.ee_eq[:2] - np.einsum("jpi,ji->jp", C, X)
+        return C, c
+
+    def __call__(self, t: float, y: np.ndarray) -> np.ndarray:
+        """Input over [t, t + feedback_dt]; a new plan every ``ssmr_dt``."""
+        s = self.settings
+        k = self._tick(t)
+        self._history.append(np.asarray(y)[self.rows] - self.ee_eq)
+        if k < self._start_tick:
+            self._u_hold = np.zeros(self.m)
+            return self._u_hold
+        if (k - self._start_tick) % self.hold != 0:
+            return self._u_hold
+        t_call = time.perf_counter()
+        self._x = x0 = self._observe()
+        U_guess = self._shift(self._U, 1)
+        fallback = False
+        if self._X is None:
+            X_bar = np.repeat(x0[None], self.T + 1, axis=0)
+        else:
+            X_bar = self._shift(self._X, 1)
+            X_bar[0] = x0
+        A_c, B_c, d_c = self.model.linearize(X_bar[:-1], U_guess)
+        Ad, Bd, dd = zoh(A_c, B_c, d_c, self.dt)
+        target = self.reference(t + self.dt * np.arange(self.T + 1))
+        res = self.qp.solve(x0, Ad, Bd, dd, target, u_warm=U_guess,
+                            output=self._output_maps(X_bar[1:]))
+        if res.ok:
+            self._U = res.u
+        else:
+            self._U, fallback = U_guess, True
+        X = res.X if res.ok else X_bar
+        self._X = X
+        xy = self.model.output(X)[:, :2] + self.ee_eq[:2]
+        self.plans.append(Plan(t, self.dt, X, self._U, xy))
+        viol = float(np.max(res.slack)) if res.ok else 0.0
+        self.calls.append(CallRecord(t, 1, res.iterations, res.seconds,
+                                     time.perf_counter() - t_call, res.ok, fallback,
+                                     int(not res.ok), 0, viol))
+        self._u_hold = np.clip(self._U[0], s.u_min, s.u_upper)
+        return self._u_hold

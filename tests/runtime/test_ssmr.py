@@ -1,0 +1,112 @@
+"""The SSMR controller on an exact SSM plant: the plan, the delays, the limits."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from softrom.core.ssm import SSMModel, monomial_exponents
+from softrom.runtime.closed_loop import run_closed_loop, tracking_error
+from softrom.runtime.scp import TrackingQP
+from softrom.runtime.settings import ControlSettings
+from softrom.runtime.ssmr import SSMRController
+from softrom.runtime.tasks import make_task
+
+EE_EQ = np.array([-5.0, 1.0, 100.0])
+
+
+def oscillator_ssm() -> SSMModel:
+    """A linear one-mode SSM (r = 2, no delays) whose chart is exact: the tip is y = V x."""
+    rng = np.random.default_rng(3)
+    A = np.array([[-2.0, 12.0], [-12.0, -2.0]])
+    B = rng.standard_normal((2, 2)) * 0.5
+    V, _ = np.linalg.qr(rng.standard_normal((3, 2)))
+    return SSMModel(V=V, W=V.copy(), R=A, B=B, exponents=monomial_exponents(2, 1),
+                    y_eq=np.zeros(3), delays=0, n_out=3, dt=0.01, state_bound=1e6)
+
+
+class SSMPlant:
+    """The model itself as the plant: measures the newest tip sample of the manifold."""
+
+    dt = 0.01
+
+    def __init__(self, model: SSMModel) -> None:
+        self.model = model
+
+    def reset(self) -> None:
+        self.x = np.zeros(2)
+
+    def step(self, u: np.ndarray) -> None:
+        self.x = self.model.rollout(self.x, np.asarray(u)[None], self.dt)[-1]
+
+    def measure(self) -> np.ndarray:
+        return self.model.output(self.x) + EE_EQ
+
+    def end_effector(self) -> np.ndarray:
+        return np.r_[np.zeros(3), self.model.output(self.x) + EE_EQ]
+
+
+def test_per_knot_output_equals_the_fixed_output_when_it_is_constant():
+    rng = np.random.default_rng(0)
+    n, m, T = 4, 2, 6
+    C, c = rng.standard_normal((2, n)), rng.standard_normal(2)
+    A = np.repeat((np.eye(n) + 0.01 * rng.standard_normal((n, n)))[None], T, 0)
+    B = rng.standard_normal((T, n, m))
+    d = rng.standard_normal((T, n))
+    kw = dict(q_weight=100.0, r_weight=1e-5, u_min=0.0, u_max=10.0,
+              p_lo=np.array([-50.0, -50.0]), p_hi=np.array([50.0, 50.0]), slack_penalty=1e4)
+    target = rng.standard_normal((T + 1, 2))
+    fixed = TrackingQP(n, m, T, C, c, **kw).solve(np.ones(n), A, B, d, target)
+    knots = TrackingQP(n, m, T, np.zeros((2, n)), np.zeros(2), **kw).solve(
+        np.ones(n), A, B, d, target,
+        output=(np.repeat(C[None], T, 0), np.repeat(c[None], T, 0)))
+    assert fixed.ok and knots.ok
+    np.testing.assert_allclose(knots.u, fixed.u, atol=1e-6)
+
+
+@pytest.mark.parametrize("limits", [(6000.0, 6000.0), (6000.0, 1500.0)])
+def test_ssmr_tracks_a_setpoint_within_the_input_limits(limits):
+    # (The chart of a delay window is exact only on the manifold; with no delays the plant's
+    # tip is the observable itself.)
+    model = oscillator_ssm()
+    # A reachable set-point: the steady state of an admissible input (1000, 1200) mN.
+    x_ss = -np.linalg.solve(model.R, model.B @ np.array([1000.0, 1200.0]))
+    target = (model.output(x_ss) + EE_EQ)[:2]
+    assert np.linalg.norm(target - EE_EQ[:2]) > 1.0
+    table = {"name": "setpoint", "center_x": target[0], "center_y": target[1],
+             "amplitude_x": 0.0, "amplitude_y": 0.0, "period": 10.0}
+    s = ControlSettings(noise_std=0.0, settle_time=0.2, duration=3.0,
+                        x_bounds=(-60.0, 60.0), y_bounds=(-60.0, 60.0)).for_robot(limits)
+    ctrl = SSMRController(model, s, make_task("setpoint", table, start=0.2), np.arange(3),
+                          EE_EQ)
+    run = run_closed_loop(SSMPlant(model), ctrl, s, make_task("setpoint", table, start=0.2))
+    err = tracking_error(run)
+    # one plan every ssmr_dt = 0.02 s from the settle time to the last sample (t = 3 s)
+    assert len(ctrl.calls) == int(round((3.0 - 0.2) / 0.02)) + 1
+    assert not any(c.fallback for c in ctrl.calls)
+    final = run.z[-1, 3:5]
+    assert np.linalg.norm(final - target) < 0.05 * np.linalg.norm(target - EE_EQ[:2])
+    assert np.all(run.u >= -1e-9) and np.all(run.u <= np.asarray(limits) + 1e-9)
+    assert err["mse_mm2"] < 5.0
+
+
+def test_ssmr_never_exceeds_a_binding_input_limit():
+    model = oscillator_ssm()
+    x_ss = -np.linalg.solve(model.R, model.B @ np.array([1000.0, 1200.0]))
+    target = (model.output(x_ss) + EE_EQ)[:2]
+    table = {"name": "setpoint", "center_x": target[0], "center_y": target[1],
+             "amplitude_x": 0.0, "amplitude_y": 0.0, "period": 10.0}
+    ref = make_task("setpoint", table, start=0.2)
+
+    def peak(limit: float) -> float:
+        s = ControlSettings(noise_std=0.0, settle_time=0.2, duration=2.0,
+                            x_bounds=(-60.0, 60.0), y_bounds=(-60.0, 60.0)
+                            ).for_robot((6000.0, limit))
+        run = run_closed_loop(SSMPlant(model), SSMRController(model, s, ref, np.arange(3),
+                                                              EE_EQ), s, ref)
+        return float(run.u[:, 1].max())
+
+    free = peak(6000.0)
+    limit = 0.5 * free
+    limited = peak(limit)
+    # Half of what it would use: the input rides its limit and never exceeds it.
+    assert limited <= limit + 1e-9 and limited > limit - 1e-6
