@@ -32,8 +32,8 @@ from softrom.runtime.settings import ControlSettings
 from softrom.runtime.ssmr import SSMRController
 from softrom.runtime.tasks import Reference, TaskError
 
-__all__ = ["CONTROLLERS", "ModelMismatch", "build_controller", "check_reference",
-           "check_robot", "end_effector_rows"]
+__all__ = ["CONTROLLERS", "ModelMismatch", "build_controller", "check_data_range",
+           "check_reference", "check_robot", "end_effector_rows"]
 
 #: The controllers of the comparison: the paper's Table I order, then SSMR.
 CONTROLLERS = ("rompc", "koopman", "tpwl", "ssmr")
@@ -111,6 +111,30 @@ def check_reference(reference: Reference, settings: ControlSettings,
     return out
 
 
+def check_data_range(reference: Reference, settings: ControlSettings, xy_range: np.ndarray,
+                     what: str) -> list[str]:
+    """Warn when the target, clipped to the constraint box, leaves ``xy_range`` (2, 2)
+    ([[x_lo, y_lo], [x_hi, y_hi]], mm) by more than 10 % of its size: a model fitted on data
+    extrapolates there (returns the warnings, also emitted as :class:`UserWarning`)."""
+    s = settings
+    lo, hi = np.asarray(xy_range[0], float), np.asarray(xy_range[1], float)
+    margin = 0.1 * (hi - lo)
+    t = np.arange(s.settle_time, s.duration, s.feedback_dt)
+    target = np.clip(reference(t), [s.x_bounds[0], s.y_bounds[0]],
+                     [s.x_bounds[1], s.y_bounds[1]])
+    excess = np.maximum(np.maximum(lo - margin - target, target - hi - margin), 0)
+    worst = int(np.argmax(excess.max(axis=1)))
+    out = []
+    if excess[worst].max() > 0:
+        out.append(f"task {reference.name}: at t = {t[worst]:.2f} s the target "
+                   f"({target[worst, 0]:.1f}, {target[worst, 1]:.1f}) mm lies outside "
+                   f"{what} (x {lo[0]:.1f}..{hi[0]:.1f}, y {lo[1]:.1f}..{hi[1]:.1f} mm); "
+                   f"the model extrapolates there")
+    for msg in out:
+        warnings.warn(msg, UserWarning, stacklevel=2)
+    return out
+
+
 def build_controller(kind: str, store: Any, ref: Any, settings: ControlSettings,
                      reference: Reference, plant_digest: str | None = None
                      ) -> MPCController | KoopmanController:
@@ -150,6 +174,7 @@ def build_controller(kind: str, store: Any, ref: Any, settings: ControlSettings,
     if kind == "ssmr":
         ssm, meta = load_ssm(store, ref)
         check_robot(meta.get("robot_digest"), plant_digest, "the SSM model")
+        check_data_range(reference, settings, meta["ee_range"][:, :2], "the SSM's data")
         basis = load_basis_metadata(store, ref)
         k = len(np.atleast_1d(basis.get("measured_nodes", [])))
         return SSMRController(ssm, settings, reference, end_effector_rows(basis, k),

@@ -231,7 +231,8 @@ def load_ssm(store: Store | str | os.PathLike[str], ref_or_key: ModelRef
     model : SSMModel
         Positions relative to the end effector's equilibrium.
     metadata : dict
-        ``ee_equilibrium`` (3,) mm, ``robot_digest``, ``end_effector``, ``inputs`` (names),
+        ``ee_equilibrium`` (3,) mm, ``ee_range`` (2, 3) mm (lowest and highest end-effector
+        position in the data), ``robot_digest``, ``end_effector``, ``inputs`` (names),
         ``ssm`` (the artifact key).
     """
     keys = _resolve(store, ref_or_key)
@@ -239,6 +240,7 @@ def load_ssm(store: Store | str | os.PathLike[str], ref_or_key: ModelRef
     with art.h5() as f:
         arrays = {k: _read(art, f, k) for k in ("V", "W", "R", "B", "exponents", "y_eq")}
         ee_eq = _read(art, f, "ee_equilibrium")
+        ee_range = _read(art, f, "ee_range")
         attrs = dict(f.attrs)
     try:
         errors = {k: float(v) for k, v in attrs.items()
@@ -248,7 +250,8 @@ def load_ssm(store: Store | str | os.PathLike[str], ref_or_key: ModelRef
                          errors=errors)
     except (KeyError, ValueError, TypeError) as exc:
         raise LoadError(f"ssm/{art.key[:12]}: incompatible artifact ({exc})") from None
-    meta = {"ee_equilibrium": ee_eq, "robot_digest": str(attrs.get("robot_digest", "")),
+    meta = {"ee_equilibrium": ee_eq, "ee_range": ee_range,
+            "robot_digest": str(attrs.get("robot_digest", "")),
             "end_effector": int(attrs.get("end_effector", -1)),
             "inputs": [str(n) for n in np.atleast_1d(attrs.get("inputs", []))],
             "ssm": art.key}

@@ -104,6 +104,10 @@ def run(ctx: StageContext) -> None:
                           f"relative to ee_equilibrium")
     ctx.write("ee_equilibrium", ee_eq, units="mm",
               description="end-effector position at the unactuated equilibrium (3,)")
+    seen = np.vstack([*decays, *(p for p, _ in controlled)]) + ee_eq
+    ctx.write("ee_range", np.stack([seen.min(axis=0), seen.max(axis=0)]), units="mm",
+              description="lowest and highest end-effector position in the data (2, 3): "
+                          "the polynomial model extrapolates badly beyond it")
     eig = np.asarray(model.errors.get("eigenvalues", []), dtype=float).reshape(-1, 2)
     ctx.write("eigenvalues", eig, units="1/s",
               description="eigenvalues [re, im] of the linear part of the flow (r, 2)")

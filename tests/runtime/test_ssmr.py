@@ -110,3 +110,15 @@ def test_ssmr_never_exceeds_a_binding_input_limit():
     limited = peak(limit)
     # Half of what it would use: the input rides its limit and never exceeds it.
     assert limited <= limit + 1e-9 and limited > limit - 1e-6
+
+
+def test_a_target_beyond_the_data_is_warned_about():
+    from softrom.runtime.experiment import check_data_range
+
+    s = ControlSettings(settle_time=2.0, duration=12.0)
+    figure8 = make_task("figure8")                       # x in [-25.5, 14.5] mm, clipped
+    inside = np.array([[-30.0, -12.0], [15.0, 15.0]])
+    assert check_data_range(figure8, s, inside, "the data") == []
+    narrow = np.array([[-10.0, -12.0], [15.0, 15.0]])
+    with pytest.warns(UserWarning, match=r"outside the data \(x -10.0..15.0"):
+        assert len(check_data_range(figure8, s, narrow, "the data")) == 1
