@@ -93,22 +93,29 @@ def check_reference(reference: Reference, settings: ControlSettings,
     if model is not None and model.n_points > 1:
         xy = model.output(model.points)[:, 3:5]
         lo, hi = xy.min(axis=0), xy.max(axis=0)
-        margin = 0.1 * (hi - lo)
-        t = np.arange(s.settle_time, s.duration, s.feedback_dt)
-        box_lo = np.array([s.x_bounds[0], s.y_bounds[0]])
-        box_hi = np.array([s.x_bounds[1], s.y_bounds[1]])
-        target = np.clip(reference(t), box_lo, box_hi)
-        excess = np.maximum(np.maximum(lo - margin - target, target - hi - margin), 0)
-        worst = int(np.argmax(excess.max(axis=1)))
-        if excess[worst].max() > 0:
+        beyond = _beyond(reference, s, lo, hi)
+        if beyond is not None:
+            t, (x, y) = beyond
             out.append(
-                f"task {reference.name}: at t = {t[worst]:.2f} s the target "
-                f"({target[worst, 0]:.1f}, {target[worst, 1]:.1f}) mm lies outside the "
-                f"workspace the model was built on (x {lo[0]:.1f}..{hi[0]:.1f}, "
-                f"y {lo[1]:.1f}..{hi[1]:.1f} mm); expect the robot to stop short of it")
+                f"task {reference.name}: at t = {t:.2f} s the target ({x:.1f}, {y:.1f}) mm "
+                f"lies outside the workspace the model was built on (x {lo[0]:.1f}..{hi[0]:.1f}"
+                f", y {lo[1]:.1f}..{hi[1]:.1f} mm); expect the robot to stop short of it")
     for msg in out:
         warnings.warn(msg, UserWarning, stacklevel=2)
     return out
+
+
+def _beyond(reference: Reference, s: ControlSettings, lo: np.ndarray, hi: np.ndarray
+            ) -> tuple[float, np.ndarray] | None:
+    """(time, target) where the target, clipped to the constraint box, leaves [lo, hi] by the
+    most, if it leaves it by more than 10 % of its size; else None."""
+    margin = 0.1 * (hi - lo)
+    t = np.arange(s.settle_time, s.duration, s.feedback_dt)
+    target = np.clip(reference(t), [s.x_bounds[0], s.y_bounds[0]],
+                     [s.x_bounds[1], s.y_bounds[1]])
+    excess = np.maximum(np.maximum(lo - margin - target, target - hi - margin), 0)
+    worst = int(np.argmax(excess.max(axis=1)))
+    return (float(t[worst]), target[worst]) if excess[worst].max() > 0 else None
 
 
 def check_data_range(reference: Reference, settings: ControlSettings, xy_range: np.ndarray,
@@ -116,20 +123,14 @@ def check_data_range(reference: Reference, settings: ControlSettings, xy_range: 
     """Warn when the target, clipped to the constraint box, leaves ``xy_range`` (2, 2)
     ([[x_lo, y_lo], [x_hi, y_hi]], mm) by more than 10 % of its size: a model fitted on data
     extrapolates there (returns the warnings, also emitted as :class:`UserWarning`)."""
-    s = settings
     lo, hi = np.asarray(xy_range[0], float), np.asarray(xy_range[1], float)
-    margin = 0.1 * (hi - lo)
-    t = np.arange(s.settle_time, s.duration, s.feedback_dt)
-    target = np.clip(reference(t), [s.x_bounds[0], s.y_bounds[0]],
-                     [s.x_bounds[1], s.y_bounds[1]])
-    excess = np.maximum(np.maximum(lo - margin - target, target - hi - margin), 0)
-    worst = int(np.argmax(excess.max(axis=1)))
+    beyond = _beyond(reference, settings, lo, hi)
     out = []
-    if excess[worst].max() > 0:
-        out.append(f"task {reference.name}: at t = {t[worst]:.2f} s the target "
-                   f"({target[worst, 0]:.1f}, {target[worst, 1]:.1f}) mm lies outside "
-                   f"{what} (x {lo[0]:.1f}..{hi[0]:.1f}, y {lo[1]:.1f}..{hi[1]:.1f} mm); "
-                   f"the model extrapolates there")
+    if beyond is not None:
+        t, (x, y) = beyond
+        out.append(f"task {reference.name}: at t = {t:.2f} s the target ({x:.1f}, {y:.1f}) mm "
+                   f"lies outside {what} (x {lo[0]:.1f}..{hi[0]:.1f}, y {lo[1]:.1f}.."
+                   f"{hi[1]:.1f} mm); the model extrapolates there")
     for msg in out:
         warnings.warn(msg, UserWarning, stacklevel=2)
     return out
