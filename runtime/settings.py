@@ -92,6 +92,13 @@ class ControlSettings:
                                         "multiple of feedback_dt"))
     ssmr_horizon: int = setting(Int(10, ge=1, unit="steps",
                                     help="SSMR controller: horizon (steps of ssmr_dt)"))
+    ssmr_observer: str = setting(Str("ekf", choices=("ekf", "chart"),
+                                     help="SSMR state: an EKF on the SSM fed the measured "
+                                          "tip every feedback step, or the chart of the "
+                                          "delay window of measurements"))
+    ssmr_process_std: float = setting(Float(0.05, gt=0, unit="mm",
+                                            help="SSMR EKF: process noise per feedback step "
+                                                 "on each reduced coordinate"))
     qp_eps: float = setting(Float(1e-4, gt=0, unit="1",
                                   help="OSQP absolute and relative tolerance"))
     qp_max_iter: int = setting(Int(4000, ge=1, help="OSQP iterations per QP, at most"))

@@ -1,7 +1,10 @@
 """The SSMR controller: MPC on the spectral-submanifold model (docs/method.md, SSMR).
 
-Every ``ssmr_dt`` the reduced state is the chart of the delay-embedded measured end-effector
-positions, x̂ = Vᵀ(y_delays − y_eq). The polynomial flow ẋ = R φ(x) + B u is linearised
+The reduced state comes from an EKF on the SSM (``control.ssmr_observer = "ekf"``: the
+model's flow predicts over every feedback step with the input applied, the measured tip
+position corrects it through the manifold's output map) or, without a filter (``"chart"``),
+from the chart of the delay-embedded measured end-effector positions, x̂ = Vᵀ(y_delays −
+y_eq); the EKF starts from the chart. The polynomial flow ẋ = R φ(x) + B u is linearised
 along the shifted previous plan (its states one knot on, starting from x̂; no rollout, so
 a call costs one linearisation, one batched ZOH and one QP), each knot's affine model
 discretised by the exact ZOH, the
@@ -76,10 +79,11 @@ class SSMRController(_Base):
         self._U = np.zeros((self.T, self.m))
         self._x = np.zeros(self.model.V.shape[1])
         self._X: np.ndarray | None = None
+        self._P: np.ndarray | None = None     # EKF covariance; None until it starts
 
     @property
     def estimate(self) -> np.ndarray:
-        """The reduced state of the last plan's start (r,)."""
+        """The current reduced-state estimate (r,)."""
         return self._x
 
     def _observe(self) -> np.ndarray:
@@ -87,6 +91,27 @@ class SSMRController(_Base):
         hist = list(self._history)
         hist = [hist[0]] * (self._history.maxlen - len(hist)) + hist
         return self.model.reduce(np.concatenate(hist))
+
+    def _filter(self, p: np.ndarray) -> None:
+        """One EKF step: predict over the last feedback step with the held input, correct
+        with the measured tip ``p`` (relative to the equilibrium)."""
+        s, r = self.settings, self.model.V.shape[1]
+        if self._P is None:
+            if len(self._history) < self._history.maxlen:
+                return
+            self._x = self._observe()
+            self._P = np.eye(r) * s.noise_std ** 2 + np.eye(r) * 1e-12
+            return
+        A_c, B_c, d_c = self.model.linearize(self._x, self._u_hold)
+        A, B, d = zoh(A_c, B_c, d_c, s.feedback_dt)
+        x = A @ self._x + B @ self._u_hold + d
+        P = A @ self._P @ A.T + np.eye(r) * s.ssmr_process_std ** 2
+        H = self.model.output_jacobian(x)
+        innovation = p - self.model.output(x)
+        S = H @ P @ H.T + np.eye(H.shape[0]) * max(s.noise_std ** 2, 1e-12)
+        K = np.linalg.solve(S, H @ P).T
+        self._x = x + K @ innovation
+        self._P = (np.eye(r) - K @ H) @ P
 
     def _output_maps(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         C = self.model.output_jacobian(X)[:, :2, :]
@@ -97,14 +122,19 @@ class SSMRController(_Base):
         """Input over [t, t + feedback_dt]; a new plan every ``ssmr_dt``."""
         s = self.settings
         k = self._tick(t)
-        self._history.append(np.asarray(y)[self.rows] - self.ee_eq)
+        p = np.asarray(y)[self.rows] - self.ee_eq
+        self._history.append(p)
+        if s.ssmr_observer == "ekf":
+            self._filter(p)
         if k < self._start_tick:
             self._u_hold = np.zeros(self.m)
             return self._u_hold
         if (k - self._start_tick) % self.hold != 0:
             return self._u_hold
         t_call = time.perf_counter()
-        self._x = x0 = self._observe()
+        if s.ssmr_observer == "chart" or self._P is None:
+            self._x = self._observe()
+        x0 = self._x
         U_guess = self._shift(self._U, 1)
         fallback = False
         if self._X is None:

@@ -122,3 +122,37 @@ def test_a_target_beyond_the_data_is_warned_about():
     narrow = np.array([[-10.0, -12.0], [15.0, 15.0]])
     with pytest.warns(UserWarning, match=r"outside the data \(x -10.0..15.0"):
         assert len(check_data_range(figure8, s, narrow, "the data")) == 1
+
+
+class NoisySSMPlant(SSMPlant):
+    """The exact plant with seeded measurement noise (mm)."""
+
+    def __init__(self, model: SSMModel, std: float) -> None:
+        super().__init__(model)
+        self.std = std
+
+    def reset(self) -> None:
+        super().reset()
+        self.rng = np.random.default_rng(11)
+
+    def measure(self) -> np.ndarray:
+        return super().measure() + self.rng.normal(0.0, self.std, 3)
+
+
+def test_the_ekf_filters_measurement_noise_better_than_the_chart():
+    model = oscillator_ssm()
+    x_ss = -np.linalg.solve(model.R, model.B @ np.array([1000.0, 1200.0]))
+    target = (model.output(x_ss) + EE_EQ)[:2]
+    table = {"name": "setpoint", "center_x": target[0], "center_y": target[1],
+             "amplitude_x": 0.0, "amplitude_y": 0.0, "period": 10.0}
+    ref = make_task("setpoint", table, start=0.2)
+    mse = {}
+    for observer in ("chart", "ekf"):
+        s = ControlSettings(noise_std=0.3, settle_time=0.2, duration=3.0,
+                            x_bounds=(-60.0, 60.0), y_bounds=(-60.0, 60.0),
+                            ssmr_observer=observer).for_robot((6000.0, 6000.0))
+        run = run_closed_loop(NoisySSMPlant(model, 0.3),
+                              SSMRController(model, s, ref, np.arange(3), EE_EQ), s, ref)
+        # the last second, once at the set-point: what the noise leaves
+        mse[observer] = float(np.mean(np.sum((run.z[-100:, 3:5] - target) ** 2, axis=1)))
+    assert mse["ekf"] < 0.8 * mse["chart"], mse      # measured: 0.19 against 0.28 mm²
