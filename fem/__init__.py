@@ -11,10 +11,19 @@ from softrom.fem.errors import (
     SimulationDiverged,
 )
 from softrom.fem.model import FEM, Linearization
-from softrom.fem.robot import CABLE_DEFAULTS, ROBOT_DEFAULTS, Cable, Robot, load_robot
+from softrom.fem.robot import (
+    CABLE_DEFAULTS,
+    MATERIAL_DEFAULTS,
+    ROBOT_DEFAULTS,
+    Cable,
+    Material,
+    Robot,
+    load_robot,
+    select_tets,
+)
 
 __all__ = [
-    "CABLE_DEFAULTS", "EquilibriumNotReached", "FEM", "ROBOT_DEFAULTS", "Cable",
-    "Linearization", "MeshError", "Robot", "RobotConfigError", "SimulationDiverged",
-    "load_robot",
+    "CABLE_DEFAULTS", "EquilibriumNotReached", "FEM", "MATERIAL_DEFAULTS", "Material",
+    "ROBOT_DEFAULTS", "Cable", "Linearization", "MeshError", "Robot", "RobotConfigError",
+    "SimulationDiverged", "load_robot", "select_tets",
 ]

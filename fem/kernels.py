@@ -118,6 +118,32 @@ def corotational(x: np.ndarray, tets: np.ndarray, grads: np.ndarray, volume: np.
     f[:] = 0.0
     if with_tangent:
         kdata[:] = 0.0
+    _add_elements(x, tets, grads, volume, p_local, lam, mu, base, row_len, f, kdata,
+                  with_tangent)
+
+
+@nb.njit(cache=True)
+def corotational_add(x: np.ndarray, tets: np.ndarray, grads: np.ndarray, volume: np.ndarray,
+                     p_local: np.ndarray, lam: float, mu: float, base: np.ndarray,
+                     row_len: np.ndarray, f: np.ndarray, kdata: np.ndarray,
+                     with_tangent: bool) -> None:
+    """:func:`corotational` for a subset of the tets, *added* to ``f`` and ``kdata``.
+
+    A material layer (docs/fem.md §4, material layers) is a second force field on the tets
+    its box selects: the arguments are the per-element arrays of those tets only (``tets``,
+    ``grads``, ``volume``, ``p_local``, ``base`` indexed by the selection) and the layer's
+    Lamé constants; ``x``, ``row_len``, ``f`` and ``kdata`` are the model's own.
+    """
+    _add_elements(x, tets, grads, volume, p_local, lam, mu, base, row_len, f, kdata,
+                  with_tangent)
+
+
+@nb.njit(cache=True, inline="always")
+def _add_elements(x: np.ndarray, tets: np.ndarray, grads: np.ndarray, volume: np.ndarray,
+                  p_local: np.ndarray, lam: float, mu: float, base: np.ndarray,
+                  row_len: np.ndarray, f: np.ndarray, kdata: np.ndarray,
+                  with_tangent: bool) -> None:
+    """The element loop of :func:`corotational`, adding into ``f`` and ``kdata``."""
     r = np.empty((3, 3))
     u = np.empty((4, 3))
     gh = np.empty((4, 3))

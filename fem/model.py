@@ -10,7 +10,14 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 from softrom.fem.errors import EquilibriumNotReached, SimulationDiverged
-from softrom.fem.kernels import corotational, lame, local_rest, rest_frames, shape_gradients
+from softrom.fem.kernels import (
+    corotational,
+    corotational_add,
+    lame,
+    local_rest,
+    rest_frames,
+    shape_gradients,
+)
 from softrom.fem.robot import Robot
 from softrom.fem.solver import MODES, StepSolver
 
@@ -125,6 +132,17 @@ class FEM:
         self._lam, self._mu = lame(robot.young_modulus, robot.poisson_ratio)
         self._indptr, self._indices, self._base, self._row_len = _csr_pattern(tets,
                                                                               self.n_nodes)
+        # Each stiffness layer is a second force field on its own tets: the per-element arrays
+        # of those tets, and the layer's Lamé constants (docs/fem.md §4, material layers).
+        self._layers = []
+        for m in robot.materials:
+            sel = np.asarray(m.tets, dtype=np.int64)
+            lam_l, mu_l = lame(m.young_modulus, m.poisson_ratio)
+            self._layers.append((np.ascontiguousarray(tets[sel]),
+                                 np.ascontiguousarray(self._grads[sel]),
+                                 np.ascontiguousarray(self._volume[sel]),
+                                 np.ascontiguousarray(self._p_local[sel]), lam_l, mu_l,
+                                 np.ascontiguousarray(self._base[sel])))
         nnz = len(self._indices)
         rows = np.repeat(np.arange(self.n_dof), np.diff(self._indptr))
         self._diag = np.flatnonzero(rows == self._indices)
@@ -220,6 +238,11 @@ class FEM:
         f[fd] -= self._ks * (q[fd] - self.X0[fd])
         if with_tangent:
             self._kdata[self._fixed_diag] += self._ks
+        # Layers last, as SOFA visits the force field of the layer's child node after the
+        # robot node's own.
+        for tets, grads, volume, p_local, lam, mu, base in self._layers:
+            corotational_add(x, tets, grads, volume, p_local, lam, mu, base, self._row_len, f,
+                             self._kdata, with_tangent)
         return f
 
     def _cable_geometry(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

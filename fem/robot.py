@@ -1,4 +1,4 @@
-"""The robot description: placed mesh, material, mass, fixed base, cables, sensors.
+"""The robot description: placed mesh, materials, mass, fixed base, cables, sensors.
 
 :func:`load_robot` turns a ``[robot]`` TOML table into a validated, immutable :class:`Robot`.
 Every bad value raises :class:`~softrom.fem.errors.RobotConfigError` naming its key path.
@@ -43,6 +43,7 @@ ROBOT_DEFAULTS: dict[str, Any] = {
     "cable_max_distance": 10.0,
     "end_effector": None,
     "measured_nodes": [],
+    "materials": [],
 }
 
 #: Keys of one ``[[robot.cables]]`` entry (none has a default). ``name`` and
@@ -51,6 +52,13 @@ ROBOT_DEFAULTS: dict[str, Any] = {
 #: optional, required for a single point).
 CABLE_DEFAULTS: dict[str, Any] = {
     "name": None, "attachment": None, "points": None, "pull_point": None, "max_tension": None,
+}
+
+#: Keys of one ``[[robot.materials]]`` entry, a stiffness layer on the tets a box selects
+#: (docs/fem.md §4, material layers). ``name``, ``box`` and ``young_modulus`` are required;
+#: ``poisson_ratio`` defaults to the base material's (``robot.poisson_ratio``).
+MATERIAL_DEFAULTS: dict[str, Any] = {
+    "name": None, "box": None, "young_modulus": None, "poisson_ratio": None, "strict": True,
 }
 
 _ENV = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
@@ -121,6 +129,40 @@ class Cable:
 
 
 @dataclass(frozen=True, eq=False)
+class Material:
+    """A stiffness layer: a second corotational force field on the tets a box selects.
+
+    The selected tets carry both the base material and this one: their element stiffness
+    (and force) is the sum of the two (docs/fem.md §4, material layers).
+
+    Attributes
+    ----------
+    name : str
+    box : ndarray, shape (6,)
+        ``[xmin, ymin, zmin, xmax, ymax, zmax]``, mm, placed coordinates, bounds inclusive.
+    young_modulus : float
+        The layer's own modulus, kPa (added to the base material's).
+    poisson_ratio : float
+    strict : bool
+        True: a tet is selected when all four of its nodes are in the box; False: when its
+        centroid is (SOFA's ``BoxROI`` ``strict``).
+    tets : ndarray, shape (k,), int64
+        Indices into :attr:`Robot.tets` of the selected tets, ascending (k ≥ 1).
+    """
+
+    name: str
+    box: np.ndarray
+    young_modulus: float
+    poisson_ratio: float
+    strict: bool
+    tets: np.ndarray
+
+    def __post_init__(self) -> None:
+        for arr in (self.box, self.tets):
+            arr.setflags(write=False)
+
+
+@dataclass(frozen=True, eq=False)
 class Robot:
     """A validated robot, everything in scene coordinates and SI-mm units.
 
@@ -151,6 +193,8 @@ class Robot:
     cables : tuple of Cable
     source : str
         Mesh file or generator the geometry came from.
+    materials : tuple of Material
+        Stiffness layers added on subsets of the tets, in config order (empty: one material).
     """
 
     name: str
@@ -169,6 +213,7 @@ class Robot:
     measured_nodes: np.ndarray
     cables: tuple[Cable, ...]
     source: str = ""
+    materials: tuple[Material, ...] = ()
     digest: str = field(init=False)
 
     def __post_init__(self) -> None:
@@ -194,6 +239,11 @@ class Robot:
             "end_effector": self.end_effector, "measured_nodes": self.measured_nodes.tolist(),
             "cables": [_cable_digest(c) for c in self.cables],
         }
+        if self.materials:      # absent without layers: those digests stay what they were
+            params["materials"] = [
+                {"name": m.name, "box": m.box.tolist(), "young_modulus": m.young_modulus,
+                 "poisson_ratio": m.poisson_ratio, "strict": m.strict, "tets": m.tets.tolist()}
+                for m in self.materials]
         h.update(json.dumps(params, sort_keys=True, separators=(",", ":")).encode())
         return h.hexdigest()
 
@@ -377,6 +427,90 @@ def _cables(raw: Any, points: np.ndarray, tets: np.ndarray, max_distance: float
     return tuple(cables)
 
 
+def select_tets(points: np.ndarray, tets: np.ndarray, box: np.ndarray, strict: bool = True
+                ) -> np.ndarray:
+    """Indices of the tets a box selects, as SOFA's ``BoxROI`` does (bounds inclusive).
+
+    Parameters
+    ----------
+    points : ndarray, shape (N, 3)
+        Node positions, mm.
+    tets : ndarray, shape (E, 4)
+    box : array_like, shape (6,)
+        ``[xmin, ymin, zmin, xmax, ymax, zmax]``.
+    strict
+        True: all four nodes of the tet inside; False: its centroid inside.
+
+    Returns
+    -------
+    ndarray, shape (k,), int64, ascending
+    """
+    box = np.asarray(box, dtype=np.float64)
+    lo, hi = box[:3], box[3:]
+    if strict:
+        inside = ((points >= lo) & (points <= hi)).all(axis=1)
+        return np.flatnonzero(inside[tets].all(axis=1)).astype(np.int64)
+    p = points[tets]
+    centroid = (p[:, 0] + p[:, 1] + p[:, 2] + p[:, 3]) * 0.25
+    return np.flatnonzero(((centroid >= lo) & (centroid <= hi)).all(axis=1)).astype(np.int64)
+
+
+def _materials(raw: Any, points: np.ndarray, tets: np.ndarray, base_nu: float
+               ) -> tuple[Material, ...]:
+    if not isinstance(raw, list | tuple):
+        raise RobotConfigError("robot.materials", f"must be a list of tables, got {raw!r}")
+    out: list[Material] = []
+    names: set[str] = set()
+    for i, entry in enumerate(raw):
+        key = f"robot.materials[{i}]"
+        if not isinstance(entry, Mapping):
+            raise RobotConfigError(key, f"must be a table, got {entry!r}")
+        unknown = sorted(set(entry) - set(MATERIAL_DEFAULTS))
+        if unknown:
+            raise RobotConfigError(f"{key}.{unknown[0]}", "unknown key (allowed: "
+                                   + ", ".join(MATERIAL_DEFAULTS) + ")")
+        for k in ("name", "box", "young_modulus"):
+            if k not in entry:
+                raise RobotConfigError(f"{key}.{k}", "missing")
+        name = entry["name"]
+        if not isinstance(name, str) or not name:
+            raise RobotConfigError(f"{key}.name", f"must be a non-empty string, got {name!r}")
+        if name in names:
+            raise RobotConfigError(f"{key}.name", f"duplicate material name {name!r}")
+        names.add(name)
+        young = _number(entry, "young_modulus", key, positive=True)
+        nu = _number(entry, "poisson_ratio", key) if "poisson_ratio" in entry else base_nu
+        if not -1.0 < nu < 0.5:
+            raise RobotConfigError(f"{key}.poisson_ratio", f"must be in (-1, 0.5), got {nu:g}")
+        strict = entry.get("strict", MATERIAL_DEFAULTS["strict"])
+        if not isinstance(strict, bool):
+            raise RobotConfigError(f"{key}.strict", f"must be true/false, got {strict!r}")
+        box = _vector(entry["box"], f"{key}.box", 6)
+        if (box[:3] > box[3:]).any():
+            raise RobotConfigError(f"{key}.box", f"min corner {box[:3].tolist()} exceeds max "
+                                   f"corner {box[3:].tolist()}")
+        selected = select_tets(points, tets, box, strict)
+        if selected.size == 0:
+            in_box = ((points >= box[:3]) & (points <= box[3:])).all(axis=1)
+            most = int(in_box[tets].sum(axis=1).max())
+            centroids = select_tets(points, tets, box, strict=False).size
+            lo, hi = points.min(axis=0), points.max(axis=0)
+            if strict:
+                need = (f"strict = true needs all 4 nodes of a tet inside; the box holds "
+                        f"{int(in_box.sum())} nodes, at most {most} of any one tet, and "
+                        f"{centroids} tet centroids (strict = false would select "
+                        f"{centroids})")
+            else:
+                need = (f"strict = false needs a tet centroid inside; the box holds none "
+                        f"(and {int(in_box.sum())} nodes)")
+            raise RobotConfigError(f"{key}.box", f"{box.tolist()} selects no tetrahedron: "
+                                   f"{need}; the placed mesh spans {lo.round(3).tolist()} to "
+                                   f"{hi.round(3).tolist()}")
+        out.append(Material(name=name, box=box, young_modulus=young, poisson_ratio=nu,
+                            strict=strict, tets=selected))
+    return tuple(out)
+
+
 def load_robot(table: Mapping[str, Any], base_dir: str | Path = ".",
                mesh: str | Path | None = None) -> Robot:
     """Build a :class:`Robot` from a ``[robot]`` table.
@@ -385,7 +519,8 @@ def load_robot(table: Mapping[str, Any], base_dir: str | Path = ".",
     ----------
     table
         The ``[robot]`` TOML table: keys of :data:`ROBOT_DEFAULTS`, cables as a list of
-        tables with the keys of :data:`CABLE_DEFAULTS`.
+        tables with the keys of :data:`CABLE_DEFAULTS`, material layers as a list of tables
+        with the keys of :data:`MATERIAL_DEFAULTS`.
     base_dir
         Folder that a relative ``mesh`` path is resolved against (the config's folder).
     mesh
@@ -498,6 +633,9 @@ def load_robot(table: Mapping[str, Any], base_dir: str | Path = ".",
         raise RobotConfigError("robot.fixed_box", f"{box.tolist()} contains no node (the placed "
                                f"mesh spans {lo.round(3).tolist()} to {hi.round(3).tolist()})")
 
+    # -- stiffness layers
+    materials = _materials(t["materials"], points, tets, nu)
+
     # -- cables and sensors
     if "cables" not in t:
         raise RobotConfigError("robot.cables", "missing: at least one cable is needed")
@@ -523,4 +661,5 @@ def load_robot(table: Mapping[str, Any], base_dir: str | Path = ".",
     return Robot(name=name, points=points, tets=tets, young_modulus=young, poisson_ratio=nu,
                  total_mass=mass, rayleigh_mass=alpha, rayleigh_stiffness=beta, dt=dt,
                  gravity=gravity, fixed_nodes=fixed.astype(np.int64), fixed_stiffness=ks,
-                 end_effector=ee, measured_nodes=measured, cables=cables, source=source)
+                 end_effector=ee, measured_nodes=measured, cables=cables, source=source,
+                 materials=materials)
