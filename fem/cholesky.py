@@ -10,6 +10,16 @@ stores both L and U) this does half the flops on half the memory, and none of th
 symbolic work is repeated. docs/fem.md §9 describes its use; ``softrom bench fem`` measures
 it, and ``fem/README.md`` lists the measured times.
 
+Ordering: the candidates are SuperLU's minimum degree on A + Aᵀ (always available) and METIS
+nested dissection of the node graph (each node's three unknowns kept consecutive, also after
+the postorder when the pattern couples whole nodes, as the step matrix does), when pymetis
+is installed; the one with the fewest predicted multiply–adds Σ_j c_j² (column
+counts c_j of L, from the elimination tree: no trial factorisation) is used, minimum degree
+being kept unless another predicts more than :data:`ORDERING_MARGIN` fewer. Every candidate
+is deterministic, so the same pattern always gets the same permutation; the analysis
+records what it chose and what each candidate predicted (``ordering``, ``ordering_flops``,
+``ordering_unavailable``).
+
 Storage: supernode s owns columns ``c0 = first[s]`` … ``first[s+1] − 1`` (width w) and the
 sorted row list ``rows[rowptr[s]:rowptr[s+1]]`` (length m ≥ w, its first w entries are its
 own columns). Its block of L is a dense row-major (m, w) array at ``values[valptr[s]:]``;
@@ -18,13 +28,39 @@ the upper triangle of the leading w × w block is unused.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from functools import partial
+
 import numba as nb
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 from softrom.fem.kernels import uidx as _u
 
-__all__ = ["SymbolicCholesky", "CholeskyFactor", "NotPositiveDefinite"]
+try:                                     # optional: nested dissection is a candidate with it
+    import pymetis
+except ImportError:                      # pragma: no cover - depends on the environment
+    pymetis = None
+
+__all__ = ["SymbolicCholesky", "CholeskyFactor", "NotPositiveDefinite", "ORDERINGS",
+           "ORDERING_MARGIN", "METIS_SEEDS"]
+
+#: The fill-reducing orderings :class:`SymbolicCholesky` knows; ``"minimum-degree"`` is the
+#: incumbent (the only one before nested dissection was added) and always available.
+ORDERINGS = ("minimum-degree", "nested-dissection")
+
+#: Another ordering replaces minimum degree only when it predicts more than this fraction
+#: fewer multiply–adds: the count predicts the factorisation time no better than that, and a
+#: switch changes the trajectories (to round-off) of meshes that had minimum degree so far,
+#: such as the paper's and the built-in Diamond (~1,600 nodes), where nested dissection
+#: predicts 2 % more and 7 % fewer; it picks nested dissection on the generated Diamonds
+#: of 4,467, 6,948 and 12,459 nodes (17–30 % fewer).
+ORDERING_MARGIN = 0.10
+
+#: METIS random seeds of the nested-dissection candidates (one candidate per seed; METIS's
+#: other options are left at its defaults). Fixed, so that the candidates — and the choice —
+#: depend on the pattern only, for a given METIS (pymetis) build.
+METIS_SEEDS = (1, 2, 3, 4)
 
 
 class NotPositiveDefinite(RuntimeError):
@@ -72,14 +108,11 @@ def _postorder(parent: np.ndarray) -> np.ndarray:
 
 
 @nb.njit(cache=True)
-def _column_structure(indptr: np.ndarray, indices: np.ndarray, parent: np.ndarray,
-                      n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Row structure of every column of L (strictly below the diagonal), CSC-like.
-
-    struct(j) = {i > j : A_ij ≠ 0} ∪ ⋃_{children c} struct(c) ∖ {j}; computed from the row
-    subtrees: row i of L has a non-zero in column k for every k on the tree path from each
-    k0 (A_ik0 ≠ 0, k0 < i) up to i.
-    """
+def _column_counts(indptr: np.ndarray, indices: np.ndarray, parent: np.ndarray,
+                   n: int) -> np.ndarray:
+    """Non-zeros of every column of L strictly below the diagonal, by the row subtrees:
+    row i of L has a non-zero in column k for every k on the tree path from each k0
+    (A_ik0 ≠ 0, k0 < i) up to i. O(nnz(L)) time, O(n) memory."""
     mark = np.full(n, -1, np.int64)
     counts = np.zeros(n, np.int64)
     for i in range(n):
@@ -90,6 +123,19 @@ def _column_structure(indptr: np.ndarray, indices: np.ndarray, parent: np.ndarra
                 counts[k] += 1
                 mark[k] = i
                 k = parent[k]
+    return counts
+
+
+@nb.njit(cache=True)
+def _column_structure(indptr: np.ndarray, indices: np.ndarray, parent: np.ndarray,
+                      n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row structure of every column of L (strictly below the diagonal), CSC-like.
+
+    struct(j) = {i > j : A_ij ≠ 0} ∪ ⋃_{children c} struct(c) ∖ {j}; computed from the row
+    subtrees (see :func:`_column_counts`).
+    """
+    counts = _column_counts(indptr, indices, parent, n)
+    mark = np.full(n, -1, np.int64)
     colptr = np.zeros(n + 1, np.int64)
     for j in range(n):
         colptr[j + 1] = colptr[j] + counts[j]
@@ -108,17 +154,60 @@ def _column_structure(indptr: np.ndarray, indices: np.ndarray, parent: np.ndarra
     return colptr, rowind
 
 
-def _ordering(indptr: np.ndarray, indices: np.ndarray, n: int) -> np.ndarray:
-    """Fill-reducing ordering: SuperLU's minimum degree on A + Aᵀ (its perm_c).
-
-    Returns ``perm`` with new index ``perm[old]``.
-    """
+def _minimum_degree(indptr: np.ndarray, indices: np.ndarray, n: int) -> np.ndarray:
+    """SuperLU's minimum degree on A + Aᵀ (its perm_c). Returns ``perm``, new index
+    ``perm[old]``."""
     # the ordering depends on the pattern only, so any SPD matrix with it will do
     a = sp.csc_matrix((np.ones(len(indices)), indices, indptr), shape=(n, n))
     a = a + sp.diags(np.full(n, float(np.diff(indptr).max() + 1)))
     lu = splu(a.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
               options={"SymmetricMode": True})
     return np.asarray(lu.perm_c, dtype=np.int64)
+
+
+def _node_graph(indptr: np.ndarray, indices: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Adjacency (CSR, sorted, no self loops) of the nodes, unknowns 3k … 3k+2 being node k:
+    nodes a ≠ b are adjacent when any unknown of a couples with any unknown of b."""
+    rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(indptr)) // 3
+    cols = indices // 3
+    keep = rows != cols
+    nodes = n // 3
+    keys = np.unique(rows[keep] * nodes + cols[keep])
+    xadj = np.searchsorted(keys // nodes, np.arange(nodes + 1)).astype(np.int64)
+    return xadj, keys % nodes
+
+
+def _nested_dissection(xadj: np.ndarray, adjncy: np.ndarray, seed: int) -> np.ndarray:
+    """METIS nested dissection (``METIS_NodeND``) of the node graph with the given seed,
+    expanded to the unknowns: node k's new position q gives its unknowns 3q, 3q+1, 3q+2.
+    Returns ``perm``, new index ``perm[old]``."""
+    _, iperm = pymetis.nested_dissection(pymetis.CSRAdjacency(xadj, adjncy),
+                                         options=pymetis.Options(seed=seed))
+    q = np.asarray(iperm, dtype=np.int64)          # METIS's iperm: new position of node k
+    return (3 * q[:, None] + np.arange(3)).ravel()
+
+
+def _candidates(indptr: np.ndarray, indices: np.ndarray, n: int, orderings: tuple[str, ...]
+                ) -> tuple[list[tuple[str, Callable[[], np.ndarray]]], dict[str, str]]:
+    """The available candidates among ``orderings`` as (name, function returning perm), and
+    the reason for each one that is not available."""
+    cands: list[tuple[str, Callable[[], np.ndarray]]] = []
+    unavailable: dict[str, str] = {}
+    for name in orderings:
+        if name == "minimum-degree":
+            cands.append((name, partial(_minimum_degree, indptr, indices, n)))
+        elif name == "nested-dissection":
+            if pymetis is None:
+                unavailable[name] = "pymetis is not installed"
+            elif n % 3:
+                unavailable[name] = f"{n} unknowns are not whole nodes of 3"
+            else:
+                xadj, adjncy = _node_graph(indptr, indices, n)
+                cands += [(f"{name}(seed={seed})", partial(_nested_dissection, xadj, adjncy, seed))
+                          for seed in METIS_SEEDS]
+        else:
+            raise ValueError(f"unknown ordering {name!r}; known: {', '.join(ORDERINGS)}")
+    return cands, unavailable
 
 
 # ---------------------------------------------------------------------- numeric kernels
@@ -329,7 +418,14 @@ class SymbolicCholesky:
     Parameters
     ----------
     indptr, indices : ndarray
-        The CSR pattern (n × n, structurally symmetric, diagonal present).
+        The CSR pattern (n × n, structurally symmetric, diagonal present). For the
+        nested-dissection candidate unknowns 3k, 3k+1, 3k+2 are node k's.
+    orderings
+        Names from :data:`ORDERINGS` to consider (default all). Each available one is a
+        candidate (nested dissection: one per seed of :data:`METIS_SEEDS`); the candidate
+        with the fewest predicted multiply–adds is used, minimum degree's count being
+        discounted by :data:`ORDERING_MARGIN` (another ordering must beat it by more).
+        Ties go to the earlier candidate.
 
     Attributes
     ----------
@@ -339,17 +435,45 @@ class SymbolicCholesky:
     flops : float
         Σ_j c_j², c_j the column counts of L: the multiply–adds of one factorisation.
     n_supernodes : int
+    ordering : str
+        The candidate used, e.g. ``"minimum-degree"`` or ``"nested-dissection(seed=2)"``.
+    ordering_flops : dict[str, float]
+        Σ_j c_j² predicted for every candidate evaluated (in evaluation order).
+    ordering_unavailable : dict[str, str]
+        Orderings asked for that were not candidates, with the reason (e.g. pymetis is not
+        installed).
+
+    Raises
+    ------
+    ValueError
+        An unknown ordering name, or none of those asked for is available.
     """
 
-    def __init__(self, indptr: np.ndarray, indices: np.ndarray) -> None:
+    def __init__(self, indptr: np.ndarray, indices: np.ndarray,
+                 orderings: tuple[str, ...] = ORDERINGS) -> None:
         n = len(indptr) - 1
         self.n = n
         indptr = np.asarray(indptr, np.int64)
         indices = np.asarray(indices, np.int64)
-        perm = _ordering(indptr, indices, n)
+        cands, self.ordering_unavailable = _candidates(indptr, indices, n, tuple(orderings))
+        if not cands:
+            raise ValueError("no fill-reducing ordering available: " + "; ".join(
+                f"{k}: {v}" for k, v in self.ordering_unavailable.items()))
+        # predicted multiply–adds of each candidate from its elimination tree (postordering
+        # it, below, renumbers L without changing its column counts)
+        self.ordering_flops: dict[str, float] = {}
+        best = None
+        for name, make in cands:
+            cand = make()
+            pp, pi = _permuted(indptr, indices, cand)
+            tree = _etree(pp, pi, n)
+            flops = int(((_column_counts(pp, pi, tree, n) + 1) ** 2).sum())
+            self.ordering_flops[name] = float(flops)
+            score = flops * (1.0 - ORDERING_MARGIN) if name == "minimum-degree" else flops
+            if best is None or score < best[0]:
+                best = (score, name, cand, tree)
+        _, self.ordering, perm, parent = best
         # postorder the elimination tree so that supernodes are runs of consecutive columns
-        pp, pi = _permuted(indptr, indices, perm)
-        parent = _etree(pp, pi, n)
         post = _postorder(parent)
         renumber = np.argsort(post)          # position in the postorder of each column
         perm = renumber[perm]
