@@ -62,6 +62,15 @@ class SSMRController(_Base):
         self.hold = int(round(ratio))
         self.dt = float(s.ssmr_dt)
         self.T = int(s.ssmr_horizon)
+        # A model of order 1 is linear: its ZOH models (at the plan step and at the
+        # feedback step) are the same at every state, so they are computed once.
+        self._linear = int(model.exponents.sum(axis=1).max()) == 1
+        if self._linear:
+            r = model.V.shape[1]
+            lin = model.linearize(np.zeros(r), np.zeros(self.m))
+            self._plan_zoh = tuple(np.broadcast_to(a, (self.T,) + a.shape)
+                                   for a in zoh(*lin, self.dt))
+            self._step_zoh = zoh(*lin, s.feedback_dt)
         r = model.V.shape[1]
         self.qp = TrackingQP(
             r, self.m, self.T, np.zeros((2, r)), np.zeros(2), q_weight=s.q_weight,
@@ -102,8 +111,10 @@ class SSMRController(_Base):
             self._x = self._observe()
             self._P = np.eye(r) * s.noise_std ** 2 + np.eye(r) * 1e-12
             return
-        A_c, B_c, d_c = self.model.linearize(self._x, self._u_hold)
-        A, B, d = zoh(A_c, B_c, d_c, s.feedback_dt)
+        if self._linear:
+            A, B, d = self._step_zoh
+        else:
+            A, B, d = zoh(*self.model.linearize(self._x, self._u_hold), s.feedback_dt)
         x = A @ self._x + B @ self._u_hold + d
         P = A @ self._P @ A.T + np.eye(r) * s.ssmr_process_std ** 2
         H = self.model.output_jacobian(x)
@@ -142,8 +153,10 @@ class SSMRController(_Base):
         else:
             X_bar = self._shift(self._X, 1)
             X_bar[0] = x0
-        A_c, B_c, d_c = self.model.linearize(X_bar[:-1], U_guess)
-        Ad, Bd, dd = zoh(A_c, B_c, d_c, self.dt)
+        if self._linear:
+            Ad, Bd, dd = self._plan_zoh
+        else:
+            Ad, Bd, dd = zoh(*self.model.linearize(X_bar[:-1], U_guess), self.dt)
         target = self.reference(t + self.dt * np.arange(self.T + 1))
         res = self.qp.solve(x0, Ad, Bd, dd, target, u_warm=U_guess,
                             output=self._output_maps(X_bar[1:]))

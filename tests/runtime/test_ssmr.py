@@ -156,3 +156,23 @@ def test_the_ekf_filters_measurement_noise_better_than_the_chart():
         # the last second, once at the set-point: what the noise leaves
         mse[observer] = float(np.mean(np.sum((run.z[-100:, 3:5] - target) ** 2, axis=1)))
     assert mse["ekf"] < 0.8 * mse["chart"], mse      # measured: 0.19 against 0.28 mm²
+
+
+def test_the_general_path_agrees_with_the_linear_fast_path():
+    """An order-3 model whose nonlinear coefficients are zero is the linear model: the
+    per-knot linearisation and ZOH give the inputs the precomputed ones give."""
+    lin = oscillator_ssm()
+    exps = monomial_exponents(2, 3)
+    p = exps.shape[0]
+    cubic = SSMModel(V=lin.V, W=np.c_[lin.W, np.zeros((3, p - 2))],
+                     R=np.c_[lin.R, np.zeros((2, p - 2))], B=lin.B, exponents=exps,
+                     y_eq=lin.y_eq, delays=0, n_out=3, dt=0.01, state_bound=1e6)
+    ref = make_task("figure8", start=0.2)
+    s = ControlSettings(noise_std=0.1, settle_time=0.2, duration=1.5,
+                        x_bounds=(-60.0, 60.0), y_bounds=(-60.0, 60.0)).for_robot((6e3, 6e3))
+    runs = [run_closed_loop(NoisySSMPlant(m, 0.1), SSMRController(m, s, ref, np.arange(3),
+                                                                  EE_EQ), s, ref)
+            for m in (lin, cubic)]
+    assert SSMRController(lin, s, ref, np.arange(3), EE_EQ)._linear
+    assert not SSMRController(cubic, s, ref, np.arange(3), EE_EQ)._linear
+    np.testing.assert_allclose(runs[1].u, runs[0].u, atol=1e-6 * 6e3)
