@@ -51,6 +51,7 @@ bench: $(STAMP)
 	$(BIN)/softrom bench pipeline --config $(CONFIG) --json
 	$(BIN)/softrom bench control --config $(CONFIG) --json
 	$(BIN)/softrom bench store --json
+	$(BIN)/softrom bench scale --json
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -19,7 +19,8 @@ from scipy.sparse.linalg import splu
 from softrom.fem.model import FEM
 from softrom.fem.robot import Robot
 
-__all__ = ["bench_fem", "measure_memory", "synthetic_inputs"]
+__all__ = ["SCALE_RESOLUTIONS", "ScaleError", "bench_fem", "bench_scale", "bench_scale_size",
+           "default_scale_steps", "growth_exponents", "measure_memory", "synthetic_inputs"]
 
 
 def synthetic_inputs(robot: Robot, steps: int, seed: int = 0, settle: int = 200,
@@ -185,3 +186,302 @@ def measure_memory(robot: Robot, steps: int, every: int = 1000,
     model.simulate(u, nodes=[robot.end_effector], callback=callback)
     growth = samples[-1] - samples[1] if len(samples) > 2 else 0.0
     return {"steps": steps, "rss_mb": samples, "rss_growth_mb": growth}
+
+
+# ---------------------------------------------------------------------- bench scale
+#: Resolutions (mm) of the generated Diamonds of ``softrom bench scale``: about 1.6k, 7k,
+#: 12k and 21k nodes (1,587, 6,948, 12,459 and 20,929 with the built-in ``diamond``).
+SCALE_RESOLUTIONS = (9.1, 4.45, 3.45, 2.8)
+
+#: Timed quantities whose growth with the node count ``bench_scale`` fits.
+SCALE_EXPONENT_KEYS = ("analysis_s", "factor_ms", "step_ms_median", "splu_factor_ms")
+
+#: Steps simulated (untimed) before the step matrix is taken and the steps are timed.
+SCALE_WARMUP = 10
+
+#: Rows of q, v and dv written to the Zarr probe of the stored snapshot size.
+_SNAPSHOT_ROWS = 8
+
+
+def default_scale_steps(nodes: int) -> int:
+    """Timed steps of one size when none are asked for: fewer on the larger meshes, so that
+    the default sizes take about 4 minutes on 2 cores (of it ~30 s the analysis at 21k
+    nodes)."""
+    if nodes <= 3000:
+        return 600
+    if nodes <= 9000:
+        return 200
+    if nodes <= 15000:
+        return 120
+    return 80
+
+
+def _peak_rss_mib() -> float:
+    """Peak resident set size of this process so far, MiB (ru_maxrss is KiB on Linux)."""
+    import resource
+    import sys
+
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / (2**20 if sys.platform == "darwin" else 2**10)
+
+
+def _zstd_bytes_per_row(arrays: list[np.ndarray]) -> float | None:
+    """Bytes per row of the chunks of ``arrays`` (each (rows, n) float64) written as Zarr v3
+    arrays with the simulate stage's compressor (zstd level 3, one chunk of all rows)."""
+    try:
+        import zarr
+    except ImportError:                  # pragma: no cover - zarr is a pipeline dependency
+        return None
+    import tempfile
+    from pathlib import Path
+
+    rows = len(arrays[0])
+    with tempfile.TemporaryDirectory() as tmp:
+        group = zarr.open_group(tmp, mode="w", zarr_format=3)
+        for i, a in enumerate(arrays):
+            group.create_array(f"a{i}", shape=a.shape, dtype=a.dtype, chunks=a.shape,
+                               compressors=zarr.codecs.ZstdCodec(level=3))[...] = a
+        size = sum(f.stat().st_size for f in Path(tmp).rglob("*")
+                   if f.is_file() and f.name != "zarr.json")
+    return size / rows
+
+
+def bench_scale_size(table: dict[str, Any], base_dir: str = ".", steps: int | None = None, *,
+                     warmup: int = SCALE_WARMUP, fraction: float = 0.3) -> dict[str, Any]:
+    """Measure one size of ``softrom bench scale`` in this process.
+
+    Run it in a fresh process (as :func:`bench_scale` does) for ``peak_rss_mib`` to be this
+    size's: the peak resident memory of the process since it started.
+
+    Parameters
+    ----------
+    table
+        The ``[robot]`` table (with its generator options, e.g. the resolution).
+    base_dir
+        Folder the table's relative paths resolve against.
+    steps
+        Timed steps (default :func:`default_scale_steps` of the node count).
+    warmup
+        Untimed steps before the step matrix is taken and the steps are timed.
+    fraction
+        The first cable pulls with this fraction of its maximum tension, constantly, from
+        the rest state; the other cables are slack.
+
+    Returns
+    -------
+    dict
+        ``nodes``, ``tets``, ``dofs``, ``mesh_s`` (generation and loading), ``analysis_s``
+        (the :class:`~softrom.fem.cholesky.SymbolicCholesky` of the step pattern that the
+        model's step solver builds, its compiled kernels loaded beforehand), ``ordering``,
+        ``ordering_flops`` (that ordering's predicted multiply–adds), ``ordering_candidates``
+        (every candidate's),
+        ``nnz_l``, ``factor_ms`` (best of 3 numeric factorisations of the step matrix after
+        the warm-up), ``splu_factor_ms`` (one default ``splu`` of the same matrix, between
+        them), ``factor_over_splu``, ``steps``, ``step_ms_median``, ``step_ms_mean``,
+        ``step_ms_min``, ``step_over_splu`` (median step / splu), ``factorizations`` (by
+        the step solver during the timed steps), ``peak_rss_mib``, ``model_rss_mib`` (peak
+        after building the model), ``snapshot_bytes_per_step`` (q, v and dv rows in raw
+        float64: 3 × 3N × 8), ``snapshot_zstd_bytes_per_step`` (the same rows written to
+        Zarr with the simulate stage's zstd level 3, measured on the last timed steps).
+    """
+    import softrom.fem.solver as solver_module
+    from softrom.fem.cholesky import SymbolicCholesky
+    from softrom.fem.model import _csr_pattern
+    from softrom.fem.robot import load_robot
+
+    t0 = time.perf_counter()
+    robot = load_robot(table, base_dir=base_dir)
+    mesh_s = time.perf_counter() - t0
+    # Load the compiled analysis kernels on a small piece of the mesh, then time the
+    # analysis the model's step solver does itself (one analysis: at 21k nodes it takes
+    # tens of seconds).
+    piece = np.asarray(robot.tets[:64], dtype=np.int64)
+    used, local = np.unique(piece, return_inverse=True)
+    SymbolicCholesky(*_csr_pattern(local.reshape(piece.shape), len(used))[:2])
+    analysis: list[float] = []
+
+    def timed_analysis(*args: Any, **kwargs: Any) -> SymbolicCholesky:
+        t = time.perf_counter()
+        out = SymbolicCholesky(*args, **kwargs)
+        analysis.append(time.perf_counter() - t)
+        return out
+
+    gc.collect()
+    solver_module.SymbolicCholesky = timed_analysis
+    try:
+        model = FEM(robot)
+    finally:
+        solver_module.SymbolicCholesky = SymbolicCholesky
+    analysis_s = analysis[0]
+    model_rss = _peak_rss_mib()
+    symbolic = model._solver.symbolic
+    n = model.n_dof
+    u = np.zeros(len(robot.cables))
+    u[0] = fraction * robot.cables[0].max_tension
+    q, v = model.X0.copy(), np.zeros(n)
+    for _ in range(warmup):
+        q, v = model.step(q, v, u)
+    # the step matrix at the current state, as the step builds it
+    model._forces(q, with_tangent=True)
+    a = model._kdata * model._c_stiff
+    a[model._diag] += model._c_mass
+    A = sp.csc_matrix((a, model._indices, model._indptr), shape=(n, n))  # symmetric: Aᵀ = A
+    factor_times = []
+    splu_s = 0.0
+    for k in range(3):
+        gc.collect()
+        t0 = time.perf_counter()
+        factor = symbolic.factor(a)
+        factor_times.append(time.perf_counter() - t0)
+        del factor
+        if k == 0:                       # the baseline between the factorisations
+            gc.collect()
+            t0 = time.perf_counter()
+            lu = splu(A)
+            splu_s = time.perf_counter() - t0
+            del lu
+    del A
+    if steps is None:
+        steps = default_scale_steps(model.n_nodes)
+    before = model._solver.stats["factorizations"]
+    times = np.empty(steps)
+    keep = min(_SNAPSHOT_ROWS, steps)
+    rows_q, rows_v, rows_dv = (np.empty((keep, n)) for _ in range(3))
+    gc.collect()
+    for k in range(steps):
+        t0 = time.perf_counter()
+        q1, v1 = model.step(q, v, u)
+        times[k] = time.perf_counter() - t0
+        j = k - (steps - keep)
+        if j >= 0:
+            rows_q[j], rows_v[j], rows_dv[j] = q1, v1, v1 - v
+        q, v = q1, v1
+    peak = _peak_rss_mib()
+    factor_ms = 1e3 * min(factor_times)
+    step_med = 1e3 * float(np.median(times))
+    chosen = symbolic.ordering
+    return {
+        "nodes": model.n_nodes,
+        "tets": len(robot.tets),
+        "dofs": n,
+        "mesh_s": mesh_s,
+        "analysis_s": analysis_s,
+        "ordering": chosen,
+        "ordering_flops": symbolic.ordering_flops[chosen],
+        "ordering_candidates": dict(symbolic.ordering_flops),
+        "nnz_l": symbolic.nnz_l,
+        "factor_ms": factor_ms,
+        "splu_factor_ms": 1e3 * splu_s,
+        "factor_over_splu": factor_ms / (1e3 * splu_s),
+        "steps": steps,
+        "warmup_steps": warmup,
+        "tension_mn": u.tolist(),
+        "step_ms_median": step_med,
+        "step_ms_mean": 1e3 * float(times.mean()),
+        "step_ms_min": 1e3 * float(times.min()),
+        "step_over_splu": step_med / (1e3 * splu_s),
+        "factorizations": model._solver.stats["factorizations"] - before,
+        "peak_rss_mib": peak,
+        "model_rss_mib": model_rss,
+        "snapshot_bytes_per_step": 3 * n * 8,
+        "snapshot_zstd_bytes_per_step": _zstd_bytes_per_row([rows_q, rows_v, rows_dv]),
+    }
+
+
+class ScaleError(RuntimeError):
+    """One size of ``bench_scale`` failed; ``usage`` when its robot table was rejected."""
+
+    def __init__(self, message: str, usage: bool = False) -> None:
+        super().__init__(message)
+        self.usage = usage
+
+
+def growth_exponents(sizes: list[dict[str, Any]],
+                     keys: tuple[str, ...] = SCALE_EXPONENT_KEYS) -> dict[str, float | None]:
+    """Slope of the least-squares line of log(value) on log(nodes) for every key (None with
+    fewer than two distinct node counts)."""
+    x = np.log([s["nodes"] for s in sizes])
+    out: dict[str, float | None] = {}
+    for key in keys:
+        y = np.log([s[key] for s in sizes])
+        out[key] = float(np.polyfit(x, y, 1)[0]) if len(set(x)) > 1 else None
+    return out
+
+
+def bench_scale(table: dict[str, Any], resolutions: tuple[float, ...] = SCALE_RESOLUTIONS,
+                steps: int | None = None, *, base_dir: str = ".",
+                progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """:func:`bench_scale_size` at each resolution of a generated robot, each in a fresh
+    Python process (so that every ``peak_rss_mib`` is that size's), and the growth
+    exponents of the times with the node count.
+
+    Parameters
+    ----------
+    table
+        A ``[robot]`` table with a ``generator``; ``generator_options.resolution`` is set to
+        each of ``resolutions`` in turn.
+    steps
+        Timed steps of every size (default: :func:`default_scale_steps`).
+    progress
+        Called with a line after each size.
+
+    Returns
+    -------
+    dict
+        ``sizes`` (one :func:`bench_scale_size` dict per resolution, plus ``resolution``),
+        ``exponents`` (:func:`growth_exponents`).
+
+    Raises
+    ------
+    ScaleError
+        A size failed (``usage`` set when the generator rejected its resolution).
+    """
+    import json
+    import subprocess
+    import sys
+
+    sizes = []
+    for res in resolutions:
+        t = dict(table)
+        t["generator_options"] = {**dict(table.get("generator_options", {})), "resolution": res}
+        job = json.dumps({"table": t, "base_dir": str(base_dir), "steps": steps})
+        proc = subprocess.run([sys.executable, "-m", "softrom.fem.bench"], input=job,
+                              capture_output=True, text=True, check=False)
+        try:
+            answer = json.loads(proc.stdout.strip().splitlines()[-1])
+        except (IndexError, ValueError):
+            tail = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+            raise ScaleError(f"resolution {res:g}: the measuring process failed "
+                             f"(exit {proc.returncode}): {tail}") from None
+        if "error" in answer:
+            raise ScaleError(f"resolution {res:g}: {answer['error']}", answer.get("usage", False))
+        sizes.append({"resolution": res, **answer})
+        if progress is not None:
+            progress(f"resolution {res:g}: {answer['nodes']} nodes, step "
+                     f"{answer['step_ms_median']:.2f} ms median")
+    return {"sizes": sizes, "exponents": growth_exponents(sizes)}
+
+
+def _scale_child() -> int:
+    """``python -m softrom.fem.bench``: one :func:`bench_scale_size` of the JSON job on stdin
+    (``table``, ``base_dir``, ``steps``), its result as one JSON line on stdout."""
+    import json
+    import sys
+
+    from softrom.fem.errors import RobotConfigError
+
+    job = json.loads(sys.stdin.read())
+    try:
+        result = bench_scale_size(job["table"], job.get("base_dir", "."), job.get("steps"))
+    except RobotConfigError as exc:
+        print(json.dumps({"error": str(exc), "usage": True}))
+        return 2
+    except Exception as exc:  # reported by the parent with the resolution
+        print(json.dumps({"error": f"{type(exc).__name__}: {exc}", "usage": False}))
+        return 1
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(_scale_child())

@@ -1,4 +1,5 @@
-"""CLI: ``softrom replay`` (open-loop simulation of recorded tensions) and ``softrom bench fem``.
+"""CLI: ``softrom replay`` (open-loop simulation of recorded tensions), ``softrom bench fem``
+and ``softrom bench scale``.
 
 ``softrom replay --config C --inputs U.npz --out OUT.npz [--vtu-every n --vtu-dir DIR]``
     Simulates the robot of config C from its undeformed mesh at rest with the per-step
@@ -16,6 +17,11 @@
     step matrix, measured in the same run. Without an explicit ``--config`` it benchmarks
     ``diamond-paper`` when its mesh is found (the paper's 1628-node Diamond), else the
     built-in ``diamond``.
+``softrom bench scale [--resolutions 9.1,4.45,3.45,2.8] [--steps N]``
+    The FEM at several sizes of a generated robot (default the built-in ``diamond``: about
+    1.6k, 7k, 12k and 21k nodes), each in a fresh process: analysis, factorisation, median
+    step and peak memory, every time next to one ``splu`` of the same step matrix, and the
+    growth exponents of the times with the node count.
 
 Exit codes: 0 ok, 1 the simulation diverged or a file cannot be written, 2 bad config or
 bad inputs (the message names the file, key and index).
@@ -266,6 +272,95 @@ def bench_fem_cmd(opts: Options, steps: int, memory_steps: int) -> None:
                    f"{mem['rss_growth_mb']:.1f} MiB (samples {mem['rss_mb'][:1]}...)")
 
 
+def parse_resolutions(text: str) -> tuple[float, ...]:
+    """``"9.1,4.45"`` → (9.1, 4.45); ValueError says which entry is wrong and why."""
+    from softrom.fem.generator import _MIN_RESOLUTION
+
+    values = []
+    for i, word in enumerate(text.split(",")):
+        word = word.strip()
+        try:
+            value = float(word)
+        except ValueError:
+            raise ValueError(f"entry {i + 1} {word!r} is not a number (give mm, comma "
+                             f"separated, e.g. 9.1,4.45,3.45,2.8)") from None
+        if not np.isfinite(value) or value < _MIN_RESOLUTION:
+            raise ValueError(f"entry {i + 1} {word!r} must be a resolution >= "
+                             f"{_MIN_RESOLUTION:g} mm")
+        if value in values:
+            raise ValueError(f"entry {i + 1} {word!r} is given twice")
+        values.append(value)
+    if len(values) < 2:
+        raise ValueError(f"give at least two resolutions to fit a growth exponent, got {text!r}")
+    return tuple(values)
+
+
+def _scale_table(report: dict[str, Any]) -> list[str]:
+    """The markdown table of a ``bench scale`` report."""
+    lines = ["| resolution (mm) | nodes | steps | analysis (s) | factor (ms) | step median (ms) "
+             "| splu (ms) | step / splu | factor / splu | ordering | predicted flops "
+             "| peak RSS (MiB) | snapshot (B/step) |",
+             "|" + "---|" * 13]
+    for s in report["sizes"]:
+        lines.append(
+            f"| {s['resolution']:g} | {s['nodes']:,} | {s['steps']} | {s['analysis_s']:.2f} "
+            f"| {s['factor_ms']:.1f} | {s['step_ms_median']:.2f} | {s['splu_factor_ms']:.1f} "
+            f"| {s['step_over_splu']:.3f} | {s['factor_over_splu']:.3f} | {s['ordering']} "
+            f"| {s['ordering_flops']:.3g} | {s['peak_rss_mib']:.0f} "
+            f"| {s['snapshot_bytes_per_step']:,} |")
+    e = report["exponents"]
+    lines += ["", "growth exponents (least squares, log value on log nodes): "
+              + ", ".join(f"{k} {v:.2f}" for k, v in e.items() if v is not None),
+              "snapshot: q, v and dv rows in raw float64 (3 × 3N × 8 bytes); zstd-3 in Zarr: "
+              + ", ".join(f"{s['snapshot_zstd_bytes_per_step']:,.0f}" for s in report["sizes"]
+                          if s.get("snapshot_zstd_bytes_per_step") is not None)]
+    return lines
+
+
+@click.command("scale")
+@common_options
+@click.option("--resolutions", default="9.1,4.45,3.45,2.8",   # fem.bench.SCALE_RESOLUTIONS
+              show_default=True,
+              help="Generator resolutions (mm), comma separated: one mesh size each "
+                   "(default: about 1.6k, 7k, 12k and 21k nodes).")
+@click.option("--steps", type=click.IntRange(min=1), default=None,
+              help="Timed steps at every size [default by node count: 600 up to 3k, 200 up "
+                   "to 9k, 120 up to 15k, else 80].")
+def bench_scale_cmd(opts: Options, resolutions: str, steps: int | None) -> None:
+    """Scaling of the FEM with the mesh size on generated robots, each size in a fresh process."""
+    from softrom.fem.bench import ScaleError, bench_scale
+    from softrom.pipeline.config import ConfigError, load_config
+
+    try:
+        values = parse_resolutions(resolutions)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="'--resolutions'") from None
+    try:
+        config = load_config(opts.config, mesh=opts.mesh, validate_robot=False)
+    except ConfigError as exc:
+        _fail(str(exc), EXIT_USAGE)
+    table = config.robot_table
+    if not table or "generator" not in table or opts.mesh is not None:
+        _fail(f"{opts.config}: bench scale needs a robot with robot.generator (it sets "
+              f"generator_options.resolution), e.g. --config diamond", EXIT_USAGE)
+
+    def say(line: str) -> None:
+        if not opts.quiet and not opts.json:
+            click.echo(line, err=True)
+
+    try:
+        report = bench_scale(table, values, steps, base_dir=str(config.base_dir), progress=say)
+    except ScaleError as exc:
+        if exc.usage:
+            _fail(f"--resolutions: {exc}", EXIT_USAGE)
+        _fail(str(exc), EXIT_FAILURE)
+    report = {**bench_provenance(), "config": opts.config, **report}
+    if opts.json:
+        click.echo(json.dumps(report, indent=2))
+        return
+    click.echo("\n".join(_scale_table(report)))
+
+
 def _quiet_robot(name: str, mesh: Path | None) -> Any:
     from softrom.pipeline.config import load_config
 
@@ -273,6 +368,7 @@ def _quiet_robot(name: str, mesh: Path | None) -> Any:
 
 
 def register(main: click.Group) -> None:
-    """Add ``replay`` and ``bench fem`` to the softrom group."""
+    """Add ``replay``, ``bench fem`` and ``bench scale`` to the softrom group."""
     main.add_command(replay_cmd, "replay")
     main.commands["bench"].add_command(bench_fem_cmd, "fem")
+    main.commands["bench"].add_command(bench_scale_cmd, "scale")

@@ -225,3 +225,55 @@ def test_replay_clipping_warns_without_json_too(tmp_path, config):
     assert res.stdout == ""
     assert res.stderr == ("warning: clipped 4 of 4 tensions of cable 'tip' (robot.cables[0]) "
                           "to [0, 100] mN; worst 1000 mN at step 0\n")
+
+
+def test_bench_scale_json_two_coarse_diamonds():
+    res = _run("bench", "scale", "--resolutions", "30,20", "--steps", 3, "--json")
+    assert res.exit_code == 0, res.output
+    report = json.loads(res.stdout)
+    assert {"command", "machine", "sizes", "exponents"} <= set(report)
+    assert "--resolutions 30,20" in report["command"]
+    sizes = report["sizes"]
+    assert [s["resolution"] for s in sizes] == [30.0, 20.0]
+    assert sizes[0]["nodes"] < sizes[1]["nodes"]
+    for s in sizes:
+        assert s["steps"] == 3
+        for key in ("analysis_s", "factor_ms", "step_ms_median", "splu_factor_ms",
+                    "step_over_splu", "factor_over_splu", "peak_rss_mib", "ordering_flops"):
+            assert np.isfinite(s[key]) and s[key] > 0, (key, s[key])
+        assert s["step_over_splu"] == pytest.approx(s["step_ms_median"] / s["splu_factor_ms"])
+        assert s["ordering"] in s["ordering_candidates"]
+        assert s["ordering_flops"] == s["ordering_candidates"][s["ordering"]]
+        assert s["snapshot_bytes_per_step"] == 3 * 3 * s["nodes"] * 8
+        assert 0 < s["snapshot_zstd_bytes_per_step"] <= 1.1 * s["snapshot_bytes_per_step"]
+    exponents = report["exponents"]
+    assert set(exponents) == {"analysis_s", "factor_ms", "step_ms_median", "splu_factor_ms"}
+    assert all(np.isfinite(v) for v in exponents.values())
+
+
+def test_bench_scale_markdown_table():
+    res = _run("bench", "scale", "--resolutions", "30,25", "--steps", 2, "--quiet")
+    assert res.exit_code == 0, res.output
+    lines = res.stdout.splitlines()
+    assert lines[0].startswith("| resolution (mm) | nodes |") and "step / splu" in lines[0]
+    assert lines[2].startswith("| 30 |") and lines[3].startswith("| 25 |")
+    assert any(line.startswith("growth exponents") for line in lines)
+
+
+@pytest.mark.parametrize("value,fragment", [
+    ("30,abc", "'abc' is not a number"),
+    ("30,-1", "'-1' must be a resolution"),
+    ("30", "at least two"),
+    ("30,30", "given twice"),
+])
+def test_bench_scale_bad_resolutions(value, fragment):
+    res = _run("bench", "scale", "--resolutions", value, "--json")
+    assert res.exit_code == 2
+    assert "--resolutions" in res.output and fragment in res.output
+    assert "Traceback" not in res.output
+
+
+def test_bench_scale_needs_a_generated_robot(config):
+    res = _run("bench", "scale", "--config", config, "--resolutions", "30,20")
+    assert res.exit_code == 2
+    assert "robot.generator" in res.output
