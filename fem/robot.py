@@ -11,7 +11,7 @@ import json
 import math
 import os
 import re
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -370,30 +370,40 @@ def _cable_points(entry: Mapping[str, Any], key: str) -> tuple[np.ndarray, list[
     return pts, keys
 
 
-def _cables(raw: Any, points: np.ndarray, tets: np.ndarray, max_distance: float
-            ) -> tuple[Cable, ...]:
+def _named_entries(raw: Any, path: str, allowed: Mapping[str, Any], required: tuple[str, ...],
+                   what: str) -> Iterator[tuple[str, Mapping[str, Any], str]]:
+    """``(key path, entry, name)`` of every table of an array of tables such as
+    ``[[robot.cables]]``: each a table of known keys with the required ones and a unique,
+    non-empty ``name``."""
     if not isinstance(raw, list | tuple):
-        raise RobotConfigError("robot.cables", f"must be a list of tables, got {raw!r}")
-    cables: list[Cable] = []
+        raise RobotConfigError(path, f"must be a list of tables, got {raw!r}")
     names: set[str] = set()
-    attach = _attacher(points, tets)
     for i, entry in enumerate(raw):
-        key = f"robot.cables[{i}]"
+        key = f"{path}[{i}]"
         if not isinstance(entry, Mapping):
             raise RobotConfigError(key, f"must be a table, got {entry!r}")
-        unknown = sorted(set(entry) - set(CABLE_DEFAULTS))
+        unknown = sorted(set(entry) - set(allowed))
         if unknown:
             raise RobotConfigError(f"{key}.{unknown[0]}", "unknown key (allowed: "
-                                   + ", ".join(CABLE_DEFAULTS) + ")")
-        for k in ("name", "max_tension"):
+                                   + ", ".join(allowed) + ")")
+        for k in required:
             if k not in entry:
                 raise RobotConfigError(f"{key}.{k}", "missing")
         name = entry["name"]
         if not isinstance(name, str) or not name:
             raise RobotConfigError(f"{key}.name", f"must be a non-empty string, got {name!r}")
         if name in names:
-            raise RobotConfigError(f"{key}.name", f"duplicate cable name {name!r}")
+            raise RobotConfigError(f"{key}.name", f"duplicate {what} name {name!r}")
         names.add(name)
+        yield key, entry, name
+
+
+def _cables(raw: Any, points: np.ndarray, tets: np.ndarray, max_distance: float
+            ) -> tuple[Cable, ...]:
+    cables: list[Cable] = []
+    attach = _attacher(points, tets)
+    for key, entry, name in _named_entries(raw, "robot.cables", CABLE_DEFAULTS,
+                                           ("name", "max_tension"), "cable"):
         pts, keys = _cable_points(entry, key)
         pull = (_vector(entry["pull_point"], f"{key}.pull_point", 3) if "pull_point" in entry
                 else None)
@@ -457,27 +467,9 @@ def select_tets(points: np.ndarray, tets: np.ndarray, box: np.ndarray, strict: b
 
 def _materials(raw: Any, points: np.ndarray, tets: np.ndarray, base_nu: float
                ) -> tuple[Material, ...]:
-    if not isinstance(raw, list | tuple):
-        raise RobotConfigError("robot.materials", f"must be a list of tables, got {raw!r}")
     out: list[Material] = []
-    names: set[str] = set()
-    for i, entry in enumerate(raw):
-        key = f"robot.materials[{i}]"
-        if not isinstance(entry, Mapping):
-            raise RobotConfigError(key, f"must be a table, got {entry!r}")
-        unknown = sorted(set(entry) - set(MATERIAL_DEFAULTS))
-        if unknown:
-            raise RobotConfigError(f"{key}.{unknown[0]}", "unknown key (allowed: "
-                                   + ", ".join(MATERIAL_DEFAULTS) + ")")
-        for k in ("name", "box", "young_modulus"):
-            if k not in entry:
-                raise RobotConfigError(f"{key}.{k}", "missing")
-        name = entry["name"]
-        if not isinstance(name, str) or not name:
-            raise RobotConfigError(f"{key}.name", f"must be a non-empty string, got {name!r}")
-        if name in names:
-            raise RobotConfigError(f"{key}.name", f"duplicate material name {name!r}")
-        names.add(name)
+    for key, entry, name in _named_entries(raw, "robot.materials", MATERIAL_DEFAULTS,
+                                           ("name", "box", "young_modulus"), "material"):
         young = _number(entry, "young_modulus", key, positive=True)
         nu = _number(entry, "poisson_ratio", key) if "poisson_ratio" in entry else base_nu
         if not -1.0 < nu < 0.5:
