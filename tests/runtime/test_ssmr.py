@@ -24,6 +24,15 @@ def oscillator_ssm() -> SSMModel:
                     y_eq=np.zeros(3), delays=0, n_out=3, dt=0.01, state_bound=1e6)
 
 
+def reachable_setpoint(model: SSMModel) -> tuple[np.ndarray, dict]:
+    """The (x, y) the tip settles at under the admissible input (1000, 1200) mN, and the
+    [task] table of a set-point there."""
+    x_ss = -np.linalg.solve(model.R, model.B @ np.array([1000.0, 1200.0]))
+    target = (model.output(x_ss) + EE_EQ)[:2]
+    return target, {"name": "setpoint", "center_x": target[0], "center_y": target[1],
+                    "amplitude_x": 0.0, "amplitude_y": 0.0, "period": 10.0}
+
+
 class SSMPlant:
     """The model itself as the plant: measures the newest tip sample of the manifold."""
 
@@ -68,12 +77,8 @@ def test_ssmr_tracks_a_setpoint_within_the_input_limits(limits):
     # (The chart of a delay window is exact only on the manifold; with no delays the plant's
     # tip is the observable itself.)
     model = oscillator_ssm()
-    # A reachable set-point: the steady state of an admissible input (1000, 1200) mN.
-    x_ss = -np.linalg.solve(model.R, model.B @ np.array([1000.0, 1200.0]))
-    target = (model.output(x_ss) + EE_EQ)[:2]
+    target, table = reachable_setpoint(model)
     assert np.linalg.norm(target - EE_EQ[:2]) > 1.0
-    table = {"name": "setpoint", "center_x": target[0], "center_y": target[1],
-             "amplitude_x": 0.0, "amplitude_y": 0.0, "period": 10.0}
     s = ControlSettings(noise_std=0.0, settle_time=0.2, duration=3.0,
                         x_bounds=(-60.0, 60.0), y_bounds=(-60.0, 60.0)).for_robot(limits)
     ctrl = SSMRController(model, s, make_task("setpoint", table, start=0.2), np.arange(3),
@@ -91,10 +96,7 @@ def test_ssmr_tracks_a_setpoint_within_the_input_limits(limits):
 
 def test_ssmr_never_exceeds_a_binding_input_limit():
     model = oscillator_ssm()
-    x_ss = -np.linalg.solve(model.R, model.B @ np.array([1000.0, 1200.0]))
-    target = (model.output(x_ss) + EE_EQ)[:2]
-    table = {"name": "setpoint", "center_x": target[0], "center_y": target[1],
-             "amplitude_x": 0.0, "amplitude_y": 0.0, "period": 10.0}
+    target, table = reachable_setpoint(model)
     ref = make_task("setpoint", table, start=0.2)
 
     def peak(limit: float) -> float:
@@ -141,10 +143,7 @@ class NoisySSMPlant(SSMPlant):
 
 def test_the_ekf_filters_measurement_noise_better_than_the_chart():
     model = oscillator_ssm()
-    x_ss = -np.linalg.solve(model.R, model.B @ np.array([1000.0, 1200.0]))
-    target = (model.output(x_ss) + EE_EQ)[:2]
-    table = {"name": "setpoint", "center_x": target[0], "center_y": target[1],
-             "amplitude_x": 0.0, "amplitude_y": 0.0, "period": 10.0}
+    target, table = reachable_setpoint(model)
     ref = make_task("setpoint", table, start=0.2)
     mse = {}
     for observer in ("chart", "ekf"):
