@@ -102,6 +102,12 @@ def _rates(art: Artifact, f: Any) -> dict[float, tuple[np.ndarray, np.ndarray, n
     return out
 
 
+def _fit_errors(attrs: Any) -> dict[str, float]:
+    """The held-out fit errors a stage stored next to its model (mm, s, sample counts)."""
+    return {k: float(v) for k, v in attrs.items()
+            if k.endswith(("_mm", "_s")) or k in ("n_train", "n_test")}
+
+
 def _build(art_names: str, **kwargs: Any) -> ReducedModel:
     try:
         return ReducedModel.from_arrays(**kwargs)
@@ -211,9 +217,7 @@ def load_koopman(store: Store | str | os.PathLike[str], ref_or_key: ModelRef) ->
             raise LoadError(f"koopman/{art.key[:12]}: no 'dt' attribute; incompatible artifact")
         dt = float(f.attrs["dt"])
         scaled = bool(f.attrs.get("input_scaled", False))
-        # the held-out fit errors the stage stored next to the model (mm, sample counts)
-        errors = {k: float(v) for k, v in f.attrs.items()
-                  if k.endswith(("_mm", "_s")) or k in ("n_train", "n_test")}
+        errors = _fit_errors(f.attrs)
     try:
         return KoopmanModel(**arrays, dt=dt, input_scaled=scaled, errors=errors,
                             metadata={"koopman": art.key, "ref": ref_or_key})
@@ -243,8 +247,7 @@ def load_ssm(store: Store | str | os.PathLike[str], ref_or_key: ModelRef
         ee_range = _read(art, f, "ee_range")
         attrs = dict(f.attrs)
     try:
-        errors = {k: float(v) for k, v in attrs.items()
-                  if k.endswith(("_mm", "_s")) or k in ("n_train", "n_test")}
+        errors = _fit_errors(attrs)
         model = SSMModel(**arrays, delays=int(attrs["delays"]), n_out=int(attrs["n_out"]),
                          dt=float(attrs["dt"]), state_bound=float(attrs["state_bound"]),
                          errors=errors)

@@ -19,12 +19,7 @@ from femtest_helpers import (
 @pytest.fixture(scope="session")
 def paper_table() -> dict:
     """The [robot] table of diamond-paper with the mesh from ../shared/data."""
-    if not DIAMOND_MESH.is_file():
-        pytest.skip(f"paper data absent: {DIAMOND_MESH} not found")
-    with open(PAPER_CONFIG, "rb") as fh:
-        table = tomllib.load(fh)["robot"]
-    table["mesh"] = str(DIAMOND_MESH)
-    return table
+    return _robot_table(PAPER_CONFIG, DIAMOND_MESH)
 
 
 @pytest.fixture(scope="session")
@@ -41,9 +36,10 @@ def paper_fem(paper_robot):
     return FEM(paper_robot)
 
 
-def _scene_table(config, mesh) -> dict:
+def _robot_table(config, mesh) -> dict:
+    """A config's [robot] table with its mesh from ../shared/data; skip when it is absent."""
     if not mesh.is_file():
-        pytest.skip(f"SoftRobots meshes absent: {mesh} not found")
+        pytest.skip(f"reference mesh absent: {mesh} not found")
     with open(config, "rb") as fh:
         table = tomllib.load(fh)["robot"]
     table["mesh"] = str(mesh)
@@ -53,10 +49,10 @@ def _scene_table(config, mesh) -> dict:
 @pytest.fixture(scope="session")
 def trunk_table() -> dict:
     """The [robot] table of pipeline/configs/trunk.toml with the mesh from ../shared/data."""
-    return _scene_table(TRUNK_CONFIG, TRUNK_MESH)
+    return _robot_table(TRUNK_CONFIG, TRUNK_MESH)
 
 
 @pytest.fixture(scope="session")
 def finger_table() -> dict:
     """The [robot] table of pipeline/configs/finger.toml with the mesh from ../shared/data."""
-    return _scene_table(FINGER_CONFIG, FINGER_MESH)
+    return _robot_table(FINGER_CONFIG, FINGER_MESH)
