@@ -49,7 +49,7 @@ def _setup(opts: Options) -> tuple[Any, Any, Any]:
 
     graph = current_graph()
     config = load_config(opts.config, mesh=opts.mesh, graph=graph)
-    return graph, config, Store(opts.store)
+    return graph.for_config(config), config, Store(opts.store)
 
 
 def repair_hint(store: Any, stage: str, key: str) -> str:

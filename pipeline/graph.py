@@ -37,7 +37,7 @@ from softrom.pipeline import __version__
 from softrom.pipeline.config import Config, ConfigError
 from softrom.pipeline.keys import CODE, CodeIndex, ParameterError, cache_key, canonical_json
 from softrom.pipeline.parallel import Executor, ProgressFactory, progress_factory
-from softrom.stages import STAGES
+from softrom.stages import FROM_LOG, STAGES
 from softrom.stages.base import Stage, StageContext
 from softrom.store import ArtifactWriter, ChunkArea, Store, git_commit, git_dirty, sha256_file
 
@@ -87,6 +87,10 @@ class Graph:
     ----------
     stages : iterable of Stage
         Every input must name a stage of the set.
+    from_log : mapping of str to Stage, optional
+        Declarations that replace a stage of the set when the config's table of that
+        stage names a ``log`` (a model fitted on a measured log instead of FEM data); see
+        :meth:`for_config`.
 
     Raises
     ------
@@ -94,7 +98,9 @@ class Graph:
         Duplicate names, unknown inputs or a cycle.
     """
 
-    def __init__(self, stages: Iterable[Stage]) -> None:
+    def __init__(self, stages: Iterable[Stage],
+                 from_log: Mapping[str, Stage] | None = None) -> None:
+        self.from_log = dict(from_log or {})
         self.stages: dict[str, Stage] = {}
         for stage in stages:
             if not isinstance(stage, Stage):
@@ -131,6 +137,30 @@ class Graph:
             cyclic = sorted(set(self.stages) - set(order))
             raise GraphError(f"stage inputs form a cycle among: {', '.join(cyclic)}")
         return order
+
+    def for_config(self, config: Config) -> Graph:
+        """The stages ``config`` builds.
+
+        A stage whose table names a ``log`` is replaced by its declaration in ``from_log``.
+        If then the config has no ``[robot]`` table, the stages that need the robot (``uses``
+        it, or read a stage that does) are left out, so a config holding only logs builds
+        its models and nothing else.
+        """
+        logged = {name for name in self.from_log
+                  if config.tables.get(name, {}).get("log") is not None}
+        stages = [self.from_log[s.name] if s.name in logged else s
+                  for s in self.stages.values()]
+        if logged and config.robot_table is None:
+            needs_robot: set[str] = set()
+            for name in self._order:
+                stage = next(s for s in stages if s.name == name)
+                if "robot" in stage.uses or needs_robot.intersection(stage.inputs):
+                    needs_robot.add(name)
+            stages = [s for s in stages if s.name not in needs_robot]
+        if all(a is b for a, b in zip(stages, self.stages.values(), strict=False)) \
+                and len(stages) == len(self.stages):
+            return self
+        return Graph(stages, self.from_log)
 
     def __contains__(self, name: str) -> bool:
         return name in self.stages
@@ -195,7 +225,7 @@ class Graph:
 
 def default_graph() -> Graph:
     """The project's stage graph: the registry :data:`softrom.stages.STAGES`."""
-    return Graph(STAGES)
+    return Graph(STAGES, FROM_LOG)
 
 
 @dataclass(frozen=True)
@@ -368,7 +398,7 @@ def run(config: Config, store: Store, stages: Sequence[str] | None = None, *,
     """
     from softrom.store import StoreError
 
-    graph = graph if graph is not None else default_graph()
+    graph = (graph if graph is not None else default_graph()).for_config(config)
     for name in stages or ():
         graph[name]  # noqa: B018 - raises GraphError naming the unknown stage
     emit = on_event or (lambda kind, info: None)
@@ -465,7 +495,7 @@ def rerun(config: Config, store: Store, stages: Sequence[str] | None = None, *,
         One per stage in dependency order; ``"missing"`` for stages without an artifact
         at their current key (run them first).
     """
-    graph = graph if graph is not None else default_graph()
+    graph = (graph if graph is not None else default_graph()).for_config(config)
     emit = on_event or (lambda kind, info: None)
     factory = progress if callable(progress) else progress_factory(bool(progress))
     all_keys = graph.keys(config)

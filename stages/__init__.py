@@ -21,7 +21,7 @@ from softrom.stages import (
 )
 from softrom.stages.base import Stage
 
-__all__ = ["STAGES", "Stage"]
+__all__ = ["FROM_LOG", "STAGES", "Stage"]
 
 #: Every stage of the offline pipeline, in the order ``softrom status`` lists them.
 STAGES: tuple[Stage, ...] = (
@@ -37,3 +37,11 @@ STAGES: tuple[Stage, ...] = (
     decay.STAGE,
     ssm.STAGE,
 )
+
+#: Stages that can be built from a measured robot log instead of FEM data: when the stage's
+#: table names a ``log``, this declaration replaces the registered one (same name, same
+#: table, no input stages, no ``[robot]``).
+FROM_LOG: dict[str, Stage] = {
+    "koopman": koopman.LOG_STAGE,
+    "ssm": ssm.LOG_STAGE,
+}

@@ -10,6 +10,9 @@ regression on the POD-run snapshots resampled at ``dt`` (the input of a resample
 the mean of the fine inputs it spans). The fit is done with scaled inputs and converted to
 raw mN, the input offset going into the column of the constant observable, so A and B act
 on unscaled u.
+
+From a measured log instead (``koopman.log``, :mod:`softrom.stages.log`; no FEM, no
+``[robot]``): the same fit on the log's tip trajectory and inputs, resampled at ``dt``.
 """
 
 from __future__ import annotations
@@ -19,9 +22,10 @@ import itertools
 
 import numpy as np
 from softrom.core.koopman import KoopmanModel
-from softrom.core.schema import Float, Int
+from softrom.core.schema import Float, Int, PathField
 from softrom.stages.base import Stage, StageContext
 from softrom.stages.errors import StageError
+from softrom.stages.log import LogError, read_log
 from softrom.stages.snapshots import rows
 from softrom.store import Artifact
 
@@ -216,19 +220,41 @@ TABLE = {
     "regularization": Float(1e-6, ge=0, unit="1", help="ridge weight of the least-squares fit"),
     "holdout_fraction": Float(0.2, ge=0, lt=1, unit="1",
                               help="share of the data kept out of the fit to report its error"),
+    "log": PathField(optional=True,
+                     help="a measured robot log (CSV: t in s, x, y, z in mm, one column per "
+                          "input) to fit the model on instead of FEM data; needs no [robot]"),
 }
+
+
+def _stride(model_dt: float, data_dt: float, source: str) -> int:
+    stride = model_dt / data_dt
+    if abs(stride - round(stride)) > 1e-6 or round(stride) < 1:
+        raise StageError("koopman.dt", f"must be a whole multiple of the {source} "
+                         f"{data_dt:g} s, got {model_dt:g}")
+    return int(round(stride))
+
+
+def _log_reads(tables: dict) -> str | None:
+    """A log that cannot be read is a config error, before anything runs."""
+    path = tables["koopman"]["log"]
+    if path is None:
+        return None
+    try:
+        log = read_log(path)
+    except LogError as exc:
+        return f"koopman.log: {exc}"
+    stride = tables["koopman"]["dt"] / log.dt
+    if abs(stride - round(stride)) > 1e-6 or round(stride) < 1:
+        return (f"koopman.dt: must be a whole multiple of the log's sample interval "
+                f"{log.dt:g} s, got {tables['koopman']['dt']:g}")
+    return None
 
 
 def run(ctx: StageContext) -> None:
     """Fit the lifted model on the POD run's end-effector trajectory."""
     p = ctx.params["koopman"]
     robot = ctx.config.robot
-    dt = float(robot.dt)
-    stride = p["dt"] / dt
-    if abs(stride - round(stride)) > 1e-9 or round(stride) < 1:
-        raise StageError("koopman.dt", f"must be a whole multiple of the FEM step {dt:g} s, "
-                         f"got {p['dt']:g}")
-    stride = int(round(stride))
+    stride = _stride(p["dt"], float(robot.dt), "FEM step")
     z = ctx.inputs["simulate"].zarr()
     ee = int(robot.end_effector)
     pos = np.vstack([block[:, 3 * ee:3 * ee + 3] for block in rows(z["pod/q"])])
@@ -241,6 +267,23 @@ def run(ctx: StageContext) -> None:
         us = u[step0:step0 + zs.shape[0] - 1]
         step0 += zs.shape[0] - 1
         segments.append(resample(zs, us, stride))
+    _fit_and_write(ctx, segments)
+
+
+def run_from_log(ctx: StageContext) -> None:
+    """Fit the lifted model on a measured log's tip trajectory and inputs."""
+    p = ctx.params["koopman"]
+    try:
+        log = read_log(ctx.config.tables["koopman"]["log"])
+    except LogError as exc:
+        raise StageError("koopman.log", str(exc)) from exc
+    stride = _stride(p["dt"], log.dt, "log's sample interval")
+    _fit_and_write(ctx, [resample(log.p, log.u[:-1], stride)])
+    ctx.attrs.update(robot_digest=f"log:{log.digest}", inputs=list(log.input_names))
+
+
+def _fit_and_write(ctx: StageContext, segments: list[tuple[np.ndarray, np.ndarray]]) -> None:
+    p = ctx.params["koopman"]
     model = fit_koopman(segments, dt=p["dt"], degree=p["degree"],
                         regularization=p["regularization"],
                         holdout_fraction=p["holdout_fraction"])
@@ -270,4 +313,7 @@ def summary(art: Artifact) -> str:
 
 
 STAGE = Stage("koopman", run, inputs=("simulate",), table=TABLE, uses=("robot",),
-              summary=summary, description="EDMD baseline model")
+              checks=(_log_reads,), summary=summary, description="EDMD baseline model")
+
+LOG_STAGE = Stage("koopman", run_from_log, table=TABLE, checks=(_log_reads,), summary=summary,
+                  description="EDMD baseline model, from a measured log")

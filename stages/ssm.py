@@ -6,6 +6,11 @@ y_k = [p_{k−d}; …; p_k] (newest last). Chart, manifold and flow are fitted o
 run (``ssm.controlled``: the POD or the TPWL input run), so no FEM step is simulated twice.
 The numerics are :func:`softrom.core.ssm.fit_ssm`; the held-out errors are stored with the
 model.
+
+From a measured log instead (``ssm.log``, :mod:`softrom.stages.log`; no FEM, no
+``[robot]``): the decays are the log's releases, the controlled data the whole log, the
+equilibrium the log's rest position, and the model is fitted for the log's robot (its
+digest) and inputs (its column names).
 """
 
 from __future__ import annotations
@@ -13,14 +18,15 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from softrom.core.schema import Float, Int, Str
+from softrom.core.schema import Float, Int, PathField, Str
 from softrom.core.ssm import SSMDiverged, fit_ssm
 from softrom.stages.base import Stage, StageContext
 from softrom.stages.errors import StageError
+from softrom.stages.log import LogError, read_log
 from softrom.stages.snapshots import rows
 from softrom.store import Artifact
 
-__all__ = ["controlled_segments", "STAGE"]
+__all__ = ["controlled_segments", "STAGE", "LOG_STAGE"]
 
 
 def controlled_segments(z: object, run: str, end_effector: int, ee_eq: np.ndarray
@@ -60,6 +66,9 @@ TABLE = {
                                    "to report the model's errors"),
     "controlled": Str("pod", choices=("pod", "tpwl"),
                       help="simulated input run the input term is fitted on"),
+    "log": PathField(optional=True,
+                     help="a measured robot log (CSV: t in s, x, y, z in mm, one column per "
+                          "input) to fit the model on instead of FEM data; needs no [robot]"),
 }
 
 
@@ -69,16 +78,63 @@ def _even_fd(tables: dict) -> str | None:
     return None
 
 
+def _log_fits(tables: dict) -> str | None:
+    """A log that cannot give the model is a config error, before anything runs."""
+    t = tables["ssm"]
+    if t["log"] is None:
+        return None
+    try:
+        log = read_log(t["log"])
+        ranges = log.decays()
+        log.equilibrium()
+    except LogError as exc:
+        return f"ssm.log: {exc}"
+    cut = int(round(t["cut_start"] / log.dt))
+    longest = max(stop - start for start, stop in ranges) - cut
+    need = t["delays"] + t["fd_order"] + 1
+    if longest < need:
+        return (f"ssm.log: {log.path.name}: the longest release has {max(longest, 0)} samples "
+                f"after ssm.cut_start = {t['cut_start']:g} s; the fit needs at least "
+                f"ssm.delays + ssm.fd_order + 1 = {need}: record longer releases")
+    return None
+
+
 def run(ctx: StageContext) -> None:
-    """Fit the SSM and store it with its held-out errors."""
-    p = ctx.params["ssm"]
+    """Fit the SSM on the FEM's decays and controlled run, and store it."""
     robot = ctx.config.robot
-    dt = float(robot.dt)
     with ctx.inputs["decay"].h5() as f:
         decays = list(f["ee"][()])
         ee_eq = f["ee_equilibrium"][()]
-    controlled = controlled_segments(ctx.inputs["simulate"].zarr(), p["controlled"],
+    controlled = controlled_segments(ctx.inputs["simulate"].zarr(),
+                                     ctx.params["ssm"]["controlled"],
                                      int(robot.end_effector), ee_eq)
+    _fit_and_write(ctx, decays, controlled, float(robot.dt), ee_eq,
+                   robot_digest=robot.digest, end_effector=int(robot.end_effector),
+                   inputs=[c.name for c in robot.cables])
+
+
+def run_from_log(ctx: StageContext) -> None:
+    """Fit the SSM on a measured log's releases and its whole trajectory, and store it."""
+    try:
+        log = read_log(ctx.config.tables["ssm"]["log"])
+        ee_eq = log.equilibrium()
+    except LogError as exc:
+        raise StageError("ssm.log", str(exc)) from exc
+    p = log.p - ee_eq
+    decays = [p[start:stop] for start, stop in log.decays()]
+    controlled = [(p, log.u[:-1])]
+    ctx.info["log_rows"] = int(log.t.size)
+    ctx.info["log_decays"] = len(decays)
+    _fit_and_write(ctx, decays, controlled, log.dt, ee_eq, robot_digest=f"log:{log.digest}",
+                   end_effector=-1, inputs=list(log.input_names),
+                   input_unit="the log's input unit")
+
+
+def _fit_and_write(ctx: StageContext, decays: list[np.ndarray],
+                   controlled: list[tuple[np.ndarray, np.ndarray]], dt: float,
+                   ee_eq: np.ndarray, *, robot_digest: str, end_effector: int,
+                   inputs: list[str], input_unit: str = "mN") -> None:
+    p = ctx.params["ssm"]
     started = time.perf_counter()
     try:
         model = fit_ssm(decays, controlled, dt=dt, dim=p["dim"], order=p["order"],
@@ -96,7 +152,8 @@ def run(ctx: StageContext) -> None:
     ctx.write("V", model.V, units="1", description="chart: x = V^T (y - y_eq) (n_y, r)")
     ctx.write("W", model.W, units="mm", description="manifold: y = y_eq + W phi(x) (n_y, p)")
     ctx.write("R", model.R, units="1/s", description="reduced flow: x' = R phi(x) + B u (r, p)")
-    ctx.write("B", model.B, units="1/(s mN)", description="input matrix (r, m), u in mN")
+    ctx.write("B", model.B, units=f"1/(s {input_unit})",
+              description=f"input matrix (r, m), u in {input_unit}")
     ctx.write("exponents", model.exponents, units="1",
               description="monomial exponents of phi over the r coordinates (p, r)")
     ctx.write("y_eq", model.y_eq, units="mm",
@@ -112,9 +169,8 @@ def run(ctx: StageContext) -> None:
     ctx.write("eigenvalues", eig, units="1/s",
               description="eigenvalues [re, im] of the linear part of the flow (r, 2)")
     ctx.attrs.update(dt=dt, delays=int(model.delays), n_out=int(model.n_out),
-                     state_bound=float(model.state_bound), robot_digest=robot.digest,
-                     end_effector=int(robot.end_effector),
-                     inputs=[c.name for c in robot.cables])
+                     state_bound=float(model.state_bound), robot_digest=robot_digest,
+                     end_effector=end_effector, inputs=inputs)
     scalars = {k: v for k, v in model.errors.items() if isinstance(v, int | float)}
     ctx.attrs.update(scalars)
     ctx.info.update(scalars)
@@ -128,5 +184,9 @@ def summary(art: Artifact) -> str:
 
 
 STAGE = Stage("ssm", run, inputs=("decay", "simulate"), table=TABLE, uses=("robot",),
-              checks=(_even_fd,), summary=summary,
+              checks=(_even_fd, _log_fits), summary=summary,
               description="spectral-submanifold model of the end effector (SSMR)")
+
+LOG_STAGE = Stage("ssm", run_from_log, table=TABLE, checks=(_even_fd, _log_fits),
+                  summary=summary,
+                  description="spectral-submanifold model of the tip, from a measured log")
