@@ -37,8 +37,8 @@ class Run:
         The controller's estimate (6 for TPWL/ROMPC, 3 for Koopman's measured position).
     u : ndarray, shape (K, m)
         Applied tensions over [t_k, t_k + dt] (mN).
-    target : ndarray, shape (K, 2)
-        Reference (x, y) (mm), unclipped.
+    target : ndarray, shape (K, k)
+        Reference of the tracked coordinates (mm, ``settings.track``), unclipped.
     calls : list of CallRecord
     plans : list of Plan
     wall_seconds : float
@@ -119,18 +119,18 @@ def run_closed_loop(plant: Any, controller: Any, settings: ControlSettings,
 def tracking_error(run: Run) -> dict[str, np.ndarray | float]:
     """The metrics of docs/method.md (Metrics) over t in [settle_time, duration).
 
-    MSE of the end effector's (x, y) against the target clipped to the constraint box;
-    violation = distance of the true (x, y) outside the box.
+    MSE of the end effector's tracked coordinates (``settings.track``) against the target
+    clipped to the constraint box; violation = the largest excess of a tracked coordinate
+    outside its bounds.
     """
     s = run.settings
     eps = 1e-9
     win = (run.t >= s.settle_time - eps) & (run.t < s.duration - eps)
-    lo = np.array([s.x_bounds[0], s.y_bounds[0]])
-    hi = np.array([s.x_bounds[1], s.y_bounds[1]])
-    xy = run.z[win, 3:5]
+    lo, hi = s.box
+    p = run.z[win][:, 3 + s.axes]
     target = np.clip(run.target[win], lo, hi)
-    err2 = np.sum((xy - target) ** 2, axis=1)
-    excess = np.maximum(np.maximum(lo - xy, xy - hi), 0.0).max(axis=1)
+    err2 = np.sum((p - target) ** 2, axis=1)
+    excess = np.maximum(np.maximum(lo - p, p - hi), 0.0).max(axis=1)
     return {"mse_mm2": float(err2.mean()), "max_violation_mm": float(excess.max()),
             "violation_fraction": float(np.mean(excess > 1e-9)), "samples": int(win.sum())}
 
@@ -169,10 +169,14 @@ def _ds(group: h5py.Group, name: str, data: Any, units: str, description: str) -
 def save_run(run: Run, path: Path, attrs: dict[str, Any] | None = None) -> Path:
     """Write a run as HDF5 (readable with plain h5py: every dataset has units/description).
 
-    Layout: ``t z z_hat u target`` at the feedback rate; group ``calls`` with one dataset
-    per statistic; group ``plans`` with ``t0`` (C,), ``xy`` (C, T+1, 2), ``u`` (C, T, m),
-    ``x`` (C, T+1, n); attributes ``controller``, ``settings`` (JSON), ``summary`` (JSON).
+    Layout: ``t z z_hat u target`` at the feedback rate (``target`` (K, k): the tracked
+    coordinates, named by its ``columns`` attribute); group ``calls`` with one dataset per
+    statistic; group ``plans`` with ``t0`` (C,), ``position`` (C, T+1, k), ``u`` (C, T, m),
+    ``x`` (C, T+1, n); attributes ``controller``, ``track`` (the tracked coordinates, e.g.
+    ``"x,y"``), ``settings`` (JSON), ``summary`` (JSON).
     """
+    track = ",".join(run.settings.track)
+    named = ", ".join(run.settings.track)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
@@ -181,7 +185,8 @@ def save_run(run: Run, path: Path, attrs: dict[str, Any] | None = None) -> Path:
         _ds(f, "z", run.z, "mm/s, mm", "true end effector [v; q]")
         _ds(f, "z_hat", run.z_hat, "mm/s, mm", "controller's end-effector estimate")
         _ds(f, "u", run.u, "mN", "applied cable tensions")
-        _ds(f, "target", run.target, "mm", "reference (x, y), unclipped")
+        _ds(f, "target", run.target, "mm", f"reference ({named}), unclipped")
+        f["target"].attrs["columns"] = track
         g = f.create_group("calls")
         names = list(CallRecord.__dataclass_fields__)
         for name in names:
@@ -192,12 +197,14 @@ def save_run(run: Run, path: Path, attrs: dict[str, Any] | None = None) -> Path:
         if run.plans:
             p = f.create_group("plans")
             _ds(p, "t0", [pl.t0 for pl in run.plans], "s", "plan start times")
-            _ds(p, "xy", np.stack([pl.xy for pl in run.plans]), "mm",
-                "planned end-effector (x, y) at the knots")
+            _ds(p, "position", np.stack([pl.position for pl in run.plans]), "mm",
+                f"planned end-effector ({named}) at the knots")
+            p["position"].attrs["columns"] = track
             _ds(p, "u", np.stack([pl.U for pl in run.plans]), "mN", "planned inputs")
             _ds(p, "x", np.stack([pl.X for pl in run.plans]), "1",
                 "planned (reduced or lifted) states at the knots")
         f.attrs["controller"] = run.controller
+        f.attrs["track"] = track
         f.attrs["settings"] = json.dumps(run.settings.__dict__, default=list)
         f.attrs["summary"] = json.dumps(summarize(run))
         f.attrs["wall_seconds"] = run.wall_seconds
@@ -208,9 +215,12 @@ def save_run(run: Run, path: Path, attrs: dict[str, Any] | None = None) -> Path:
 
 
 def load_run(path: Path) -> dict[str, Any]:
-    """Read a stored run back as plain arrays and dicts."""
+    """Read a stored run back as plain arrays and dicts (``track``: the tracked coordinates,
+    one per column of ``target``)."""
     with h5py.File(path, "r") as f:
         out: dict[str, Any] = {k: f[k][()] for k in ("t", "z", "z_hat", "u", "target")}
+        track = f.attrs.get("track", "x,y")
+        out["track"] = tuple((track.decode() if isinstance(track, bytes) else track).split(","))
         out["calls"] = {k: v[()] for k, v in f["calls"].items()}
         if "plans" in f:
             out["plans"] = {k: v[()] for k, v in f["plans"].items()}

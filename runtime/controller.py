@@ -54,15 +54,15 @@ class Plan:
     dt : float
     X : ndarray, shape (T + 1, n) (Koopman: lifted states)
     U : ndarray, shape (T, m)
-    xy : ndarray, shape (T + 1, 2)
-        Planned end-effector position (mm).
+    position : ndarray, shape (T + 1, k)
+        Planned tracked end-effector coordinates (mm), in the order of ``control.track``.
     """
 
     t0: float
     dt: float
     X: np.ndarray
     U: np.ndarray
-    xy: np.ndarray
+    position: np.ndarray
 
 
 class _Base:
@@ -140,8 +140,7 @@ class MPCController(_Base):
             x0 = self.plan.X[s.replan_steps]
             guess = self._shift(self.plan.U, s.replan_steps)
         res = self.scp.solve(x0, self._targets(t), guess)
-        xy = self.model.output(res.X)[:, 3:5]
-        self.plan = Plan(t, s.dt, res.X, res.U, xy)
+        self.plan = Plan(t, s.dt, res.X, res.U, self.model.output(res.X)[:, self.scp.rows])
         self.calls.append(CallRecord.from_scp(t, res, time.perf_counter() - t_call))
         self.plans.append(self.plan)
 
@@ -212,14 +211,16 @@ class KoopmanController(_Base):
             raise ValueError(f"koopman dt = {model.dt:g} s is not a multiple of feedback_dt")
         self.hold = int(round(ratio))
         C, c = model.position_map()
+        # The tracked rows of the lifted position map (x, y, z).
+        self.C_p, self.p_ref = C[settings.axes], c[settings.axes]
         self.A, self.B, self.d = model.affine()
         s = settings
+        lo, hi = s.box
         self.qp = TrackingQP(
-            model.n_lifted, model.n_inputs, s.horizon, C[:2], c[:2], q_weight=s.q_weight,
-            r_weight=s.r_weight, u_min=s.u_min, u_max=s.u_upper,
-            p_lo=np.array([s.x_bounds[0], s.y_bounds[0]]),
-            p_hi=np.array([s.x_bounds[1], s.y_bounds[1]]), slack_penalty=s.slack_penalty,
-            eps=s.qp_eps, max_iter=s.qp_max_iter)
+            model.n_lifted, model.n_inputs, s.horizon, self.C_p, self.p_ref,
+            q_weight=s.q_weight, r_weight=s.r_weight, u_min=s.u_min, u_max=s.u_upper,
+            p_lo=lo, p_hi=hi, slack_penalty=s.slack_penalty, eps=s.qp_eps,
+            max_iter=s.qp_max_iter)
         T = s.horizon
         self._As = np.broadcast_to(self.A, (T,) + self.A.shape)
         self._Bs = np.broadcast_to(self.B, (T,) + self.B.shape)
@@ -261,8 +262,7 @@ class KoopmanController(_Base):
             else:
                 self._U = self._shift(self._U, 1)
             X = res.X
-            C, c = self.model.position_map()
-            self.plans.append(Plan(t, self.model.dt, X, self._U, X @ C[:2].T + c[:2]))
+            self.plans.append(Plan(t, self.model.dt, X, self._U, X @ self.C_p.T + self.p_ref))
             viol = float(np.max(res.slack)) if res.ok else 0.0
             self.calls.append(CallRecord(t, 1, res.iterations, res.seconds,
                                          time.perf_counter() - t_call, res.ok, fallback,

@@ -33,7 +33,7 @@ from softrom.runtime.ssmr import SSMRController
 from softrom.runtime.tasks import Reference, TaskError
 
 __all__ = ["CONTROLLERS", "ModelMismatch", "build_controller", "check_data_range",
-           "check_reference", "check_robot", "end_effector_rows"]
+           "check_reachable", "check_reference", "check_robot", "end_effector_rows"]
 
 #: The controllers of the comparison: the paper's Table I order, then SSMR.
 CONTROLLERS = ("rompc", "koopman", "tpwl", "ssmr")
@@ -71,14 +71,19 @@ def end_effector_rows(metadata: dict[str, Any], n_measured: int) -> np.ndarray:
 
 def check_reference(reference: Reference, settings: ControlSettings,
                     model: ReducedModel | None = None) -> list[str]:
-    """Check a reference against the horizon and the model's workspace.
+    """Check a reference against the horizon, the tracked coordinates and the model's workspace.
 
-    Raises :class:`TaskError` if the reference is shorter than one OCP horizon; returns
-    (and emits as :class:`UserWarning`) warnings when it ends before the run does or when
-    the target, clipped to the constraint box, leaves the range of end-effector positions
-    the model's linearisation points cover by more than 10 % of that range.
+    Raises :class:`TaskError` if the reference is shorter than one OCP horizon or its columns
+    are not the tracked coordinates; returns (and emits as :class:`UserWarning`) warnings
+    when it ends before the run does or when the target, clipped to the constraint box,
+    leaves the range of end-effector positions the model's linearisation points cover by
+    more than 10 % of that range.
     """
     s = settings
+    if tuple(reference.coords) != tuple(s.track):
+        raise TaskError(f"task {reference.name}: the reference gives {', '.join(reference.coords)}"
+                        f" but control.track = {list(s.track)}; make the task with "
+                        f"track = settings.track")
     span = reference.end - float(reference.t[0])
     out: list[str] = []
     if span < s.horizon * s.dt - 1e-9:
@@ -91,49 +96,133 @@ def check_reference(reference: Reference, settings: ControlSettings,
                    f"before the run (control.duration = {s.duration:g} s); its last point "
                    f"is held")
     if model is not None and model.n_points > 1:
-        xy = model.output(model.points)[:, 3:5]
-        lo, hi = xy.min(axis=0), xy.max(axis=0)
-        beyond = _beyond(reference, s, lo, hi)
-        if beyond is not None:
-            t, (x, y) = beyond
-            out.append(
-                f"task {reference.name}: at t = {t:.2f} s the target ({x:.1f}, {y:.1f}) mm "
-                f"lies outside the workspace the model was built on (x {lo[0]:.1f}..{hi[0]:.1f}"
-                f", y {lo[1]:.1f}..{hi[1]:.1f} mm); expect the robot to stop short of it")
+        p = model.output(model.points)[:, 3:6]
+        msg = _outside(reference, s, np.stack([p.min(axis=0), p.max(axis=0)]),
+                       "the workspace the model was built on",
+                       "expect the robot to stop short of it")
+        if msg:
+            out.append(msg)
     for msg in out:
         warnings.warn(msg, UserWarning, stacklevel=2)
     return out
 
 
+def _window(s: ControlSettings) -> np.ndarray:
+    """The feedback samples the metrics use (s)."""
+    return np.arange(s.settle_time, s.duration, s.feedback_dt)
+
+
 def _beyond(reference: Reference, s: ControlSettings, lo: np.ndarray, hi: np.ndarray
             ) -> tuple[float, np.ndarray] | None:
-    """(time, target) where the target, clipped to the constraint box, leaves [lo, hi] by the
-    most, if it leaves it by more than 10 % of its size; else None."""
+    """(time, target) where the target, clipped to the constraint box, leaves [lo, hi] (the
+    tracked coordinates' range, shape (k,) each) by the most, if it leaves it by more than
+    10 % of its size; else None."""
     margin = 0.1 * (hi - lo)
-    t = np.arange(s.settle_time, s.duration, s.feedback_dt)
-    target = np.clip(reference(t), [s.x_bounds[0], s.y_bounds[0]],
-                     [s.x_bounds[1], s.y_bounds[1]])
+    t = _window(s)
+    target = np.clip(reference(t), *s.box)
     excess = np.maximum(np.maximum(lo - margin - target, target - hi - margin), 0)
     worst = int(np.argmax(excess.max(axis=1)))
     return (float(t[worst]), target[worst]) if excess[worst].max() > 0 else None
 
 
-def check_data_range(reference: Reference, settings: ControlSettings, xy_range: np.ndarray,
+def _outside(reference: Reference, s: ControlSettings, data_range: np.ndarray, what: str,
+             consequence: str) -> str | None:
+    """The warning for a target beyond ``data_range`` (2, 3) in a tracked coordinate."""
+    data_range = np.asarray(data_range, dtype=float)
+    if data_range.shape != (2, 3):
+        raise ValueError(f"{what}: expected the lowest and highest x, y, z, shape (2, 3), "
+                         f"got {data_range.shape}")
+    lo, hi = data_range[0, s.axes], data_range[1, s.axes]
+    beyond = _beyond(reference, s, lo, hi)
+    if beyond is None:
+        return None
+    t, target = beyond
+    point = ", ".join(f"{v:.1f}" for v in target)
+    ranges = ", ".join(f"{c} {a:.1f}..{b:.1f}" for c, a, b in zip(s.track, lo, hi, strict=True))
+    return (f"task {reference.name}: at t = {t:.2f} s the target ({point}) mm lies outside "
+            f"{what} ({ranges} mm); {consequence}")
+
+
+def check_data_range(reference: Reference, settings: ControlSettings, data_range: np.ndarray,
                      what: str) -> list[str]:
-    """Warn when the target, clipped to the constraint box, leaves ``xy_range`` (2, 2)
-    ([[x_lo, y_lo], [x_hi, y_hi]], mm) by more than 10 % of its size: a model fitted on data
-    extrapolates there (returns the warnings, also emitted as :class:`UserWarning`)."""
-    lo, hi = np.asarray(xy_range[0], float), np.asarray(xy_range[1], float)
-    beyond = _beyond(reference, settings, lo, hi)
-    out = []
-    if beyond is not None:
-        t, (x, y) = beyond
-        out.append(f"task {reference.name}: at t = {t:.2f} s the target ({x:.1f}, {y:.1f}) mm "
-                   f"lies outside {what} (x {lo[0]:.1f}..{hi[0]:.1f}, y {lo[1]:.1f}.."
-                   f"{hi[1]:.1f} mm); the model extrapolates there")
+    """Warn when the target leaves the range of the data a model was fitted on.
+
+    Parameters
+    ----------
+    reference : Reference
+    settings : ControlSettings
+        ``track`` picks the coordinates compared; the target is clipped to the box first.
+    data_range : ndarray, shape (2, 3)
+        Lowest and highest end-effector x, y, z in the data (mm).
+    what : str
+        Names the data in the message.
+
+    Returns
+    -------
+    list of str
+        A warning (also emitted as :class:`UserWarning`) when a tracked coordinate of the
+        target leaves the range by more than 10 % of its size: the model extrapolates there.
+    """
+    msg = _outside(reference, settings, data_range, what, "the model extrapolates there")
+    out = [msg] if msg else []
     for msg in out:
         warnings.warn(msg, UserWarning, stacklevel=2)
     return out
+
+
+def check_reachable(reference: Reference, settings: ControlSettings, n_inputs: int,
+                    what: str = "the robot") -> list[str]:
+    """Refuse a reference that needs more independent inputs than the robot has.
+
+    At rest each input moves the end effector along one direction, so ``m`` inputs reach an
+    (at most) ``m``-dimensional set of positions: a reference that moves in ``k > m``
+    tracked coordinates (an x-y figure for a one-cable finger) cannot be followed.
+
+    Parameters
+    ----------
+    reference : Reference
+    settings : ControlSettings
+    n_inputs : int
+        The robot's (and model's) number of inputs m.
+    what : str
+        Names the robot or model in the message.
+
+    Returns
+    -------
+    list of str
+        For a constant reference (a set-point) in ``k > m`` coordinates, a warning (also
+        emitted as :class:`UserWarning`): only set-points on the reachable set can be held.
+
+    Raises
+    ------
+    TaskError
+        ``k > m`` and the reference moves over the run.
+    """
+    k = len(settings.track)
+    if n_inputs >= k:
+        return []
+    track = ", ".join(settings.track)
+    inputs = f"{n_inputs} input" + ("s" if n_inputs != 1 else "")
+    target = reference(_window(settings))
+    if bool(np.any(np.ptp(target, axis=0) > 1e-9)):
+        raise TaskError(f"task {reference.name}: {what} has {inputs} but control.track = "
+                        f"{list(settings.track)} asks it to follow {k} coordinates ({track}) "
+                        f"along a moving reference; {inputs} reach at most a "
+                        f"{n_inputs}-dimensional set of positions: track at most {n_inputs} "
+                        f"(e.g. control.track = {list(settings.track[-n_inputs:])}) or use "
+                        f"a robot with more inputs")
+    msg = (f"task {reference.name}: {what} has {inputs} for {k} tracked coordinates "
+           f"({track}): only set-points on the {n_inputs}-dimensional set its inputs reach "
+           f"can be held")
+    warnings.warn(msg, UserWarning, stacklevel=2)
+    return [msg]
+
+
+def _koopman_range(koop: Any) -> np.ndarray:
+    """The end-effector positions the Koopman model was fitted on, (2, 3) (mm): its inputs
+    are scaled to [-1, 1] over the training data."""
+    centre, half = koop.scale_center[:3], koop.scale_half_range[:3]
+    return np.stack([centre - half, centre + half])
 
 
 def build_controller(kind: str, store: Any, ref: Any, settings: ControlSettings,
@@ -151,31 +240,46 @@ def build_controller(kind: str, store: Any, ref: Any, settings: ControlSettings,
     reference : Reference
     plant_digest : str, optional
         The plant robot's digest; a model of another robot raises :class:`ModelMismatch`.
+
+    Raises
+    ------
+    TaskError
+        The reference cannot be run: shorter than the horizon, or it moves in more tracked
+        coordinates than the model has inputs (:func:`check_reachable`). A target beyond the
+        model's workspace or data is a warning.
     """
     if kind == "tpwl":
         model = load(store, ref)
         check_robot(model.metadata.get("robot_digest"), plant_digest,
                     f"model pod/{model.provenance.get('pod', '?')[:12]}")
+        check_reachable(reference, settings, model.n_inputs)
         check_reference(reference, settings, model)
         return tpwl_controller(model, settings, reference)
     if kind == "rompc":
         model, L = load_linear(store, ref)
         check_robot(model.metadata.get("robot_digest"), plant_digest, "the linear model")
+        check_reachable(reference, settings, model.n_inputs)
+        check_reference(reference, settings)
         return rompc_controller(model, settings, reference, L)
     if kind == "koopman":
         koop = load_koopman(store, ref)
         # The measurement layout comes from the basis metadata (same robot, same nodes).
         meta = load_basis_metadata(store, ref)
         check_robot(meta.get("robot_digest"), plant_digest, "the Koopman model")
+        check_reachable(reference, settings, koop.n_inputs)
         k = len(np.atleast_1d(meta.get("measured_nodes", [])))
         rows = end_effector_rows(meta, k)
         if abs(koop.dt - settings.dt) > 1e-12:
             settings = dataclasses.replace(settings, dt=koop.dt)
+        check_reference(reference, settings)
+        check_data_range(reference, settings, _koopman_range(koop), "the Koopman model's data")
         return KoopmanController(koop, settings, reference, rows)
     if kind == "ssmr":
         ssm, meta = load_ssm(store, ref)
         check_robot(meta.get("robot_digest"), plant_digest, "the SSM model")
-        check_data_range(reference, settings, meta["ee_range"][:, :2], "the SSM's data")
+        check_reachable(reference, settings, ssm.B.shape[1])
+        check_reference(reference, settings)
+        check_data_range(reference, settings, meta["ee_range"], "the SSM's data")
         basis = load_basis_metadata(store, ref)
         k = len(np.atleast_1d(basis.get("measured_nodes", [])))
         return SSMRController(ssm, settings, reference, end_effector_rows(basis, k),

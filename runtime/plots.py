@@ -23,11 +23,40 @@ def _plt():
     return plt
 
 
+def _coords(run: Run) -> tuple[str, ...]:
+    return tuple(run.settings.track)
+
+
+def _measured(run: Run) -> np.ndarray:
+    """The true tracked coordinates of the run, shape (K, k) (mm)."""
+    return run.z[:, 3 + run.settings.axes]
+
+
 def _box(ax, run: Run) -> None:
-    s = run.settings
-    (x0, x1), (y0, y1) = s.x_bounds, s.y_bounds
+    """The constraint box of the tracked coordinates in a 2-D path plot (finite bounds)."""
+    lo, hi = run.settings.box
+    if not np.all(np.isfinite(np.r_[lo, hi])):
+        return
+    (x0, y0), (x1, y1) = lo, hi
     ax.plot([x0, x1, x1, x0, x0], [y0, y0, y1, y1, y0], color="tab:red", lw=1.2,
             label="constraints")
+
+
+def _path_axes(plt, run: Run, size: tuple[float, float]):
+    """A figure and axes for the path of 2 (plane) or 3 (3-D) tracked coordinates."""
+    coords = _coords(run)
+    if len(coords) == 3:
+        fig = plt.figure(figsize=size)
+        ax = fig.add_subplot(projection="3d")
+        ax.set(xlabel="x (mm)", ylabel="y (mm)", zlabel="z (mm)")
+        return fig, ax
+    fig, ax = plt.subplots(figsize=size)
+    ax.set(xlabel=f"{coords[0]} (mm)", ylabel=f"{coords[1]} (mm)", aspect="equal")
+    return fig, ax
+
+
+def _path(ax, values: np.ndarray, *args, **kwargs) -> None:
+    ax.plot(*(values[:, i] for i in range(values.shape[1])), *args, **kwargs)
 
 
 def _window(run: Run) -> np.ndarray:
@@ -35,7 +64,11 @@ def _window(run: Run) -> np.ndarray:
 
 
 def plot_run(run: Run, folder: Path) -> list[Path]:
-    """Write ``xy.png``, ``xy_time.png``, ``tensions.png``, ``controller_time.png``.
+    """Write the path, the tracked coordinates over time, the tensions and the controller time.
+
+    The files are named after the tracked coordinates (``control.track``): ``xy.png`` (the
+    path; ``xyz.png`` a 3-D path; none for one coordinate), ``xy_time.png`` (each tracked
+    coordinate against time), ``tensions.png``, ``controller_time.png``.
 
     Parameters
     ----------
@@ -55,27 +88,36 @@ def plot_run(run: Run, folder: Path) -> list[Path]:
     label = _LABELS.get(run.controller, run.controller)
     paths = []
 
-    fig, ax = plt.subplots(figsize=(6, 5))
-    ax.plot(run.target[w, 0], run.target[w, 1], "k--", lw=1, label="target")
-    ax.plot(run.z[w, 3], run.z[w, 4], color=colour, lw=1.5, label=label)
-    _box(ax, run)
-    ax.set(xlabel="x (mm)", ylabel="y (mm)", title="end-effector path", aspect="equal")
-    ax.legend(loc="best", fontsize=8)
-    paths.append(folder / "xy.png")
-    fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
-    plt.close(fig)
+    coords = _coords(run)
+    stem = "".join(coords)
+    measured = _measured(run)
+    if len(coords) >= 2:
+        fig, ax = _path_axes(plt, run, (6, 5))
+        _path(ax, run.target[w], "k--", lw=1, label="target")
+        _path(ax, measured[w], color=colour, lw=1.5, label=label)
+        if len(coords) == 2:
+            _box(ax, run)
+        ax.set_title("end-effector path")
+        ax.legend(loc="best", fontsize=8)
+        paths.append(folder / f"{stem}.png")
+        fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
+        plt.close(fig)
 
-    fig, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
     s = run.settings
-    for ax, i, name, bounds in ((axes[0], 0, "x", s.x_bounds), (axes[1], 1, "y", s.y_bounds)):
+    lo, hi = s.box
+    fig, axes = plt.subplots(len(coords), 1, figsize=(8, 2.5 * len(coords)), sharex=True,
+                             squeeze=False)
+    axes = axes[:, 0]
+    for i, (ax, name) in enumerate(zip(axes, coords, strict=True)):
         ax.plot(run.t, run.target[:, i], "k--", lw=1, label="target")
-        ax.plot(run.t, run.z[:, 3 + i], color=colour, lw=1.2, label=label)
-        for b in bounds:
-            ax.axhline(b, color="tab:red", lw=1)
+        ax.plot(run.t, measured[:, i], color=colour, lw=1.2, label=label)
+        for b in (lo[i], hi[i]):
+            if np.isfinite(b):
+                ax.axhline(b, color="tab:red", lw=1)
         ax.set_ylabel(f"{name} (mm)")
     axes[0].legend(loc="best", fontsize=8)
-    axes[1].set_xlabel("t (s)")
-    paths.append(folder / "xy_time.png")
+    axes[-1].set_xlabel("t (s)")
+    paths.append(folder / f"{stem}_time.png")
     fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
     plt.close(fig)
 
@@ -103,23 +145,44 @@ def plot_run(run: Run, folder: Path) -> list[Path]:
     return paths
 
 
-def plot_comparison(runs: Mapping[str, Run], path: Path) -> Path:
-    """x–y paths of several controllers with the target and constraint box (the paper's Fig. 3).
+def plot_comparison(runs: Mapping[str, Run], path: Path, task: str = "figure8") -> Path:
+    """Paths of several controllers with the target and constraint box (the paper's Fig. 3).
+
+    Two tracked coordinates: their plane; three: a 3-D path; one: the coordinate against
+    time.
+
+    Parameters
+    ----------
+    runs : mapping of controller name to Run
+        Runs of the same task and tracked coordinates.
+    path : Path
+    task : str
+        Names the task in the title.
     """
     plt = _plt()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig, ax = plt.subplots(figsize=(7, 6))
     first = next(iter(runs.values()))
+    coords = _coords(first)
     w = _window(first)
-    ax.plot(first.target[w, 0], first.target[w, 1], "k--", lw=1, label="target")
-    for name, run in runs.items():
-        w = _window(run)
-        ax.plot(run.z[w, 3], run.z[w, 4], color=_COLOURS.get(name), lw=1.4,
-                label=_LABELS.get(name, name))
-    _box(ax, first)
-    ax.set(xlabel="x (mm)", ylabel="y (mm)", aspect="equal",
-           title="end-effector paths, figure-8 tracking")
+    if len(coords) == 1:
+        fig, ax = plt.subplots(figsize=(8, 4))
+        ax.plot(first.t[w], first.target[w, 0], "k--", lw=1, label="target")
+        for name, run in runs.items():
+            w = _window(run)
+            ax.plot(run.t[w], _measured(run)[w, 0], color=_COLOURS.get(name), lw=1.4,
+                    label=_LABELS.get(name, name))
+        ax.set(xlabel="t (s)", ylabel=f"{coords[0]} (mm)")
+    else:
+        fig, ax = _path_axes(plt, first, (7, 6))
+        _path(ax, first.target[w], "k--", lw=1, label="target")
+        for name, run in runs.items():
+            w = _window(run)
+            _path(ax, _measured(run)[w], color=_COLOURS.get(name), lw=1.4,
+                  label=_LABELS.get(name, name))
+        if len(coords) == 2:
+            _box(ax, first)
+    ax.set_title(f"end-effector {', '.join(coords)}, {task} tracking")
     ax.legend(loc="best", fontsize=8)
     fig.savefig(path, dpi=130, bbox_inches="tight")
     plt.close(fig)

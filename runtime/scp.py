@@ -8,10 +8,11 @@ The OCP (docs/method.md, condensed QP and SCP) over a horizon of T steps::
          lo - s_j <= p_j <= hi + s_j,  s_j >= 0          (j = 1..T, exact-penalty slacks)
          |x_j - xbar_j| <= radius * scale                (trust region, SCP only)
 
-with p_j = C_p x_j + p_ref the end effector's (x, y). The states are eliminated (the
-"condensed" form): x_j is affine in the inputs, so the QP has only T m inputs and 2T
-slacks as variables. The sparsity pattern is fixed by causality, so one OSQP object is
-set up once and then only updated by values (``Px``, ``Ax``, ``q``, ``l``, ``u``).
+with p_j = C_p x_j + p_ref the end effector's k tracked coordinates (``control.track``). The
+states are eliminated (the "condensed" form): x_j is affine in the inputs, so the QP has only
+T m inputs and k T slacks as variables. The sparsity pattern is fixed by causality, so one
+OSQP object is set up once and then only updated by values (``Px``, ``Ax``, ``q``, ``l``,
+``u``).
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ class QPResult:
         Inputs (mN).
     X : ndarray, shape (T + 1, n)
         States predicted by the affine models the QP was built on.
-    slack : ndarray, shape (T, 2)
+    slack : ndarray, shape (T, k)
         Output-constraint violation the QP needed (mm).
     ok : bool
         OSQP reported "solved" (inaccurate counts as failed).
@@ -67,17 +68,17 @@ class TrackingQP:
     ----------
     n, m, horizon : int
         State size, number of inputs, horizon T.
-    C_p : ndarray, shape (2, n)
-    p_ref : ndarray, shape (2,)
-        Tracked output p = C_p x + p_ref (mm).
+    C_p : ndarray, shape (k, n)
+    p_ref : ndarray, shape (k,)
+        Tracked output p = C_p x + p_ref (mm), one row per tracked coordinate.
     q_weight : float
-        Weight on both tracked outputs (per mm²).
+        Weight on every tracked output (per mm²).
     r_weight : float
         Input weight (per mN²).
     u_min, u_max : float or ndarray, shape (m,)
         Input box (mN).
-    p_lo, p_hi : ndarray, shape (2,)
-        Output box (mm), softened with exact-penalty slacks.
+    p_lo, p_hi : ndarray, shape (k,)
+        Output box (mm), softened with exact-penalty slacks; ``-inf`` / ``inf``: unbounded.
     slack_penalty : float
         l1 penalty per mm of violation per knot.
     state_scale : ndarray, shape (n,), optional
@@ -103,8 +104,12 @@ class TrackingQP:
             raise ValueError(f"trust_mode: 'penalty' or 'constraint', got {trust_mode!r}")
         T = horizon
         self.n, self.m, self.T = n, m, T
-        self.C_p = np.asarray(C_p, dtype=float)
-        self.p_ref = np.asarray(p_ref, dtype=float)
+        self.C_p = np.atleast_2d(np.asarray(C_p, dtype=float))
+        self.p_ref = np.atleast_1d(np.asarray(p_ref, dtype=float))
+        self.k = k = self.C_p.shape[0]
+        if self.p_ref.shape != (k,) or np.shape(p_lo) != (k,) or np.shape(p_hi) != (k,):
+            raise ValueError(f"C_p has {k} rows (tracked outputs) but p_ref, p_lo, p_hi have "
+                             f"shapes {self.p_ref.shape}, {np.shape(p_lo)}, {np.shape(p_hi)}")
         self.Q = float(q_weight)
         self.u_min = np.broadcast_to(np.asarray(u_min, float), (m,)).copy()
         self.u_max = np.broadcast_to(np.asarray(u_max, float), (m,)).copy()
@@ -124,7 +129,7 @@ class TrackingQP:
         self.trust_states = np.asarray(trust_states, dtype=np.intp)
         self.scale = (None if state_scale is None
                       else np.asarray(state_scale, float)[self.trust_states])
-        nu, ns = T * m, 2 * T
+        nu, ns = T * m, k * T
         self.nu, self.ns = nu, ns
         self.nv = nu + ns
         n_tr = self.trust_states.size * T if self.trust_rows else 0
@@ -141,7 +146,7 @@ class TrackingQP:
         A_mask[r0:r0 + ns, nu:] = np.eye(ns, dtype=bool)
         r0 += ns
         for _side in range(2):
-            A_mask[r0:r0 + ns, :nu] = np.repeat(causal, 2, axis=0)
+            A_mask[r0:r0 + ns, :nu] = np.repeat(causal, k, axis=0)
             A_mask[r0:r0 + ns, nu:] = np.eye(ns, dtype=bool)
             r0 += ns
         if self.trust_rows:
@@ -190,19 +195,19 @@ class TrackingQP:
         x0 : ndarray, shape (n,)
         A, B, d : ndarrays, shapes (T, n, n), (T, n, m), (T, n)
             Affine model of every step.
-        target : ndarray, shape (T + 1, 2)
-            Desired (x, y) at the knots (mm); knot 0 is fixed by x0 and ignored.
+        target : ndarray, shape (T + 1, k)
+            Desired tracked coordinates at the knots (mm); knot 0 is fixed by x0 and ignored.
         x_bar : ndarray, shape (T + 1, n), optional
             Current guess (trust-region centre).
         radius : float, optional
             Trust-region radius in state-scale units; ``None`` leaves the states free.
         u_warm : ndarray, shape (T, m), optional
             Warm start of the inputs.
-        output : (ndarray (T, 2, n), ndarray (T, 2)), optional
+        output : (ndarray (T, k, n), ndarray (T, k)), optional
             A tracked output linearised per knot, p_j = C_j x_j + c_j for j = 1..T (a
             nonlinear output map); default: the fixed ``C_p``, ``p_ref``.
         """
-        T, n, m, nu, ns = self.T, self.n, self.m, self.nu, self.ns
+        T, n, m, nu, ns, k = self.T, self.n, self.m, self.nu, self.ns, self.k
         G, f = self._G, self._free
         G[0] = 0.0
         f[0] = x0
@@ -212,15 +217,15 @@ class TrackingQP:
             G[j + 1][:, j * m:(j + 1) * m] = Bs[j]
             f[j + 1] = A[j] @ f[j] + d[j]
         if output is None:
-            E = np.einsum("pi,jiu->jpu", self.C_p, G[1:]).reshape(2 * T, nu)
-            e = (f[1:] @ self.C_p.T + self.p_ref).reshape(2 * T)
+            E = np.einsum("pi,jiu->jpu", self.C_p, G[1:]).reshape(k * T, nu)
+            e = (f[1:] @ self.C_p.T + self.p_ref).reshape(k * T)
         else:
             C, c = output
-            E = np.einsum("jpi,jiu->jpu", C, G[1:]).reshape(2 * T, nu)
-            e = (np.einsum("jpi,ji->jp", C, f[1:]) + c).reshape(2 * T)
+            E = np.einsum("jpi,jiu->jpu", C, G[1:]).reshape(k * T, nu)
+            e = (np.einsum("jpi,ji->jp", C, f[1:]) + c).reshape(k * T)
         P = 2.0 * self.Q * (E.T @ E)
         P[np.diag_indices(nu)] += self.R_w
-        self._q[:nu] = 2.0 * self.Q * (E.T @ (e - np.asarray(target)[1:].reshape(2 * T)))
+        self._q[:nu] = 2.0 * self.Q * (E.T @ (e - np.asarray(target)[1:].reshape(k * T)))
         if self.trust and self.trust_mode == "penalty" and radius is not None \
                 and x_bar is not None:
             # GuSTO's penalised trust region: mu / radius^2 * |(x - xbar) / scale|^2 on the
@@ -280,7 +285,7 @@ class TrackingQP:
         X = np.empty((T + 1, n))
         X[0] = x0
         X[1:] = np.einsum("jiu,u->ji", G[1:], w[:nu]) + f[1:]
-        return QPResult(u=u, X=X, slack=np.maximum(w[nu:], 0.0).reshape(T, 2), ok=bool(ok),
+        return QPResult(u=u, X=X, slack=np.maximum(w[nu:], 0.0).reshape(T, k), ok=bool(ok),
                         status=str(res.info.status), iterations=int(res.info.iter),
                         seconds=seconds)
 
@@ -353,11 +358,14 @@ class SCP:
         self.trust_states = np.flatnonzero(model.metric_weights > 0)
         if self.trust_states.size == 0:
             self.trust_states = np.arange(model.n_state)
+        # The tracked rows of the end effector's [v; q]: its positions x, y, z are rows 3..5.
+        self.rows = 3 + s.axes
+        self.C_p, self.p_ref = model.C_z[self.rows], model.z_ref[self.rows]
+        self.lo, self.hi = s.box
         self.qp = TrackingQP(
-            model.n_state, model.n_inputs, s.horizon, model.C_z[3:5], model.z_ref[3:5],
+            model.n_state, model.n_inputs, s.horizon, self.C_p, self.p_ref,
             q_weight=s.q_weight, r_weight=s.r_weight, u_min=s.u_min, u_max=s.u_upper,
-            p_lo=np.array([s.x_bounds[0], s.y_bounds[0]]),
-            p_hi=np.array([s.x_bounds[1], s.y_bounds[1]]), slack_penalty=s.slack_penalty,
+            p_lo=self.lo, p_hi=self.hi, slack_penalty=s.slack_penalty,
             state_scale=model.state_scale if trust_region else None,
             trust_states=self.trust_states, trust_mode=s.trust_mode,
             trust_weight=s.trust_weight, eps=s.qp_eps,
@@ -367,19 +375,14 @@ class SCP:
     def cost(self, X: np.ndarray, U: np.ndarray, target: np.ndarray) -> float:
         """The OCP's objective of a trajectory: tracking + input + exact penalty."""
         s = self.settings
-        p = X[1:] @ self.model.C_z[3:5].T + self.model.z_ref[3:5]
-        lo = np.array([s.x_bounds[0], s.y_bounds[0]])
-        hi = np.array([s.x_bounds[1], s.y_bounds[1]])
-        excess = np.maximum(np.maximum(lo - p, p - hi), 0.0)
+        p = X[1:] @ self.C_p.T + self.p_ref
+        excess = np.maximum(np.maximum(self.lo - p, p - self.hi), 0.0)
         return float(s.q_weight * np.sum((p - target[1:]) ** 2) + s.r_weight * np.sum(U ** 2)
                      + s.slack_penalty * np.sum(excess))
 
     def _violation(self, X: np.ndarray) -> float:
-        s = self.settings
-        p = X[1:] @ self.model.C_z[3:5].T + self.model.z_ref[3:5]
-        lo = np.array([s.x_bounds[0], s.y_bounds[0]])
-        hi = np.array([s.x_bounds[1], s.y_bounds[1]])
-        return float(np.max(np.maximum(np.maximum(lo - p, p - hi), 0.0)))
+        p = X[1:] @ self.C_p.T + self.p_ref
+        return float(np.max(np.maximum(np.maximum(self.lo - p, p - self.hi), 0.0)))
 
     def solve(self, x0: np.ndarray, target: np.ndarray, u_guess: np.ndarray) -> SCPResult:
         """Plan from ``x0``.
@@ -387,8 +390,8 @@ class SCP:
         Parameters
         ----------
         x0 : ndarray, shape (n,)
-        target : ndarray, shape (T + 1, 2)
-            Desired end-effector (x, y) at the knots (mm).
+        target : ndarray, shape (T + 1, k)
+            Desired tracked end-effector coordinates at the knots (mm).
         u_guess : ndarray, shape (T, m)
             Warm start (the shifted previous plan), clipped to the input box.
         """

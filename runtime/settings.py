@@ -8,9 +8,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from softrom.core.schema import Float, FloatList, Int, Str, setting, settings_table
+from softrom.core.schema import Field, Float, FloatList, Int, Str, setting, settings_table
 
-__all__ = ["CONTROL_TABLE", "ControlSettings", "SettingsError"]
+__all__ = ["AXES", "CONTROL_TABLE", "ControlSettings", "SettingsError"]
+
+#: The end effector's coordinates a controller can track, in the order of its position.
+AXES = ("x", "y", "z")
 
 
 class SettingsError(ValueError):
@@ -36,8 +39,12 @@ class ControlSettings:
     feedback_dt: float = setting(Float(0.01, gt=0, unit="s",
                                        help="feedback and estimator step; the robot's dt"))
     replan_steps: int = setting(Int(2, ge=1, unit="steps", help="OCP steps between two solves"))
+    track: tuple[str, ...] = setting(Field(
+        "list", ["x", "y"], item="str", choices=AXES, min_length=1,
+        help="end-effector coordinates the controllers track, each once, in the order x, y, "
+             "z (e.g. [\"x\", \"y\", \"z\"] or [\"y\"])"))
     q_weight: float = setting(Float(100.0, ge=0, unit="1/mm^2",
-                                    help="weight on end-effector x and y"))
+                                    help="weight on each tracked end-effector coordinate"))
     r_weight: float = setting(Float(1e-5, gt=0, unit="1/mN^2", help="input weight"))
     u_min: float = setting(Float(0.0, ge=0, unit="mN", help="lowest cable tension"))
     u_max: float | tuple[float, ...] | None = setting(Float(
@@ -48,6 +55,10 @@ class ControlSettings:
                                                       help="end-effector x range"))
     y_bounds: tuple[float, float] = setting(FloatList([-18.5, 21.5], length=2, unit="mm",
                                                       help="end-effector y range"))
+    z_bounds: tuple[float, float] | None = setting(FloatList(
+        None, optional=True, length=2, unit="mm",
+        help="end-effector z range; unset: z is not bounded. Only the bounds of tracked "
+             "coordinates constrain the plan and count in the metrics"))
     settle_time: float = setting(Float(2.0, ge=0, unit="s",
                                        help="time before the controller starts"))
     duration: float = setting(Float(12.0, gt=0, unit="s", help="length of the closed-loop run"))
@@ -114,6 +125,12 @@ class ControlSettings:
              f"must exceed u_min = {self.u_min}"),
             ("x_bounds", self.x_bounds[0] < self.x_bounds[1], "lower bound must be below upper"),
             ("y_bounds", self.y_bounds[0] < self.y_bounds[1], "lower bound must be below upper"),
+            ("z_bounds", self.z_bounds is None or self.z_bounds[0] < self.z_bounds[1],
+             "lower bound must be below upper"),
+            ("track", len(self.track) >= 1 and all(a in AXES for a in self.track)
+             and list(self.track) == sorted(set(self.track), key=AXES.index),
+             f"must list some of {', '.join(map(repr, AXES))}, each once and in that order, "
+             f"got {list(self.track)}"),
             ("duration", self.duration > self.settle_time,
              f"must exceed settle_time = {self.settle_time}"),
             ("trust_region", self.trust_region_min <= self.trust_region <= self.trust_region_max,
@@ -129,6 +146,23 @@ class ControlSettings:
         if abs(ratio - round(ratio)) > 1e-9:
             raise SettingsError("control.feedback_dt",
                                 f"dt = {self.dt:g} must be a whole multiple of feedback_dt")
+
+    @property
+    def axes(self) -> np.ndarray:
+        """Indices (0 = x, 1 = y, 2 = z) of the tracked coordinates, shape (k,)."""
+        return np.array([AXES.index(a) for a in self.track], dtype=np.intp)
+
+    @property
+    def box(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper bounds of the tracked coordinates, each shape (k,) (mm).
+
+        An unset ``z_bounds`` is ``(-inf, inf)``: the coordinate is free.
+        """
+        bounds = {"x": self.x_bounds, "y": self.y_bounds,
+                  "z": self.z_bounds if self.z_bounds is not None else (-np.inf, np.inf)}
+        lo = np.array([float(bounds[a][0]) for a in self.track])
+        hi = np.array([float(bounds[a][1]) for a in self.track])
+        return lo, hi
 
     @property
     def substeps(self) -> int:
@@ -150,9 +184,11 @@ class ControlSettings:
         names = {f.name for f in dataclasses.fields(cls)}
         values = {k: v for k, v in dict(table or {}).items() if k in names}
         values.update(overrides)
-        for key in ("x_bounds", "y_bounds"):
-            if key in values:
+        for key in ("x_bounds", "y_bounds", "z_bounds"):
+            if values.get(key) is not None:
                 values[key] = tuple(float(v) for v in values[key])
+        if "track" in values:
+            values["track"] = tuple(str(v) for v in values["track"])
         if isinstance(values.get("u_max"), list | tuple):
             values["u_max"] = tuple(float(v) for v in values["u_max"])
         return cls(**values)

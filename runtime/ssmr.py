@@ -72,12 +72,17 @@ class SSMRController(_Base):
                                    for a in zoh(*lin, self.dt))
             self._step_zoh = zoh(*lin, s.feedback_dt)
         r = model.V.shape[1]
+        # The tracked coordinates among the manifold's tip output (x, y, z).
+        self.axes = s.axes
+        if model.n_out < int(self.axes.max()) + 1:
+            raise ValueError(f"the SSM's output has {model.n_out} coordinates; control.track "
+                             f"= {list(s.track)} needs {int(self.axes.max()) + 1}")
+        k = self.axes.size
+        lo, hi = s.box
         self.qp = TrackingQP(
-            r, self.m, self.T, np.zeros((2, r)), np.zeros(2), q_weight=s.q_weight,
-            r_weight=s.r_weight, u_min=s.u_min, u_max=s.u_upper,
-            p_lo=np.array([s.x_bounds[0], s.y_bounds[0]]),
-            p_hi=np.array([s.x_bounds[1], s.y_bounds[1]]), slack_penalty=s.slack_penalty,
-            eps=s.qp_eps, max_iter=s.qp_max_iter)
+            r, self.m, self.T, np.zeros((k, r)), np.zeros(k), q_weight=s.q_weight,
+            r_weight=s.r_weight, u_min=s.u_min, u_max=s.u_upper, p_lo=lo, p_hi=hi,
+            slack_penalty=s.slack_penalty, eps=s.qp_eps, max_iter=s.qp_max_iter)
         self.reset()
 
     def reset(self) -> None:
@@ -125,8 +130,9 @@ class SSMRController(_Base):
         self._P = (np.eye(r) - K @ H) @ P
 
     def _output_maps(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        C = self.model.output_jacobian(X)[:, :2, :]
-        c = self.model.output(X)[:, :2] + self.ee_eq[:2] - np.einsum("jpi,ji->jp", C, X)
+        C = self.model.output_jacobian(X)[:, self.axes, :]
+        c = (self.model.output(X)[:, self.axes] + self.ee_eq[self.axes]
+             - np.einsum("jpi,ji->jp", C, X))
         return C, c
 
     def __call__(self, t: float, y: np.ndarray) -> np.ndarray:
@@ -166,8 +172,8 @@ class SSMRController(_Base):
             self._U, fallback = U_guess, True
         X = res.X if res.ok else X_bar
         self._X = X
-        xy = self.model.output(X)[:, :2] + self.ee_eq[:2]
-        self.plans.append(Plan(t, self.dt, X, self._U, xy))
+        position = self.model.output(X)[:, self.axes] + self.ee_eq[self.axes]
+        self.plans.append(Plan(t, self.dt, X, self._U, position))
         viol = float(np.max(res.slack)) if res.ok else 0.0
         self.calls.append(CallRecord(t, 1, res.iterations, res.seconds,
                                      time.perf_counter() - t_call, res.ok, fallback,

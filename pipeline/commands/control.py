@@ -86,7 +86,7 @@ def _setup(opts: Options, task: str | None, duration: float | None, seed: int | 
         settings = cfg.control_settings(**overrides)
         spec = task or cfg["task"]["name"]
         reference = make_task(spec, cfg["task"], start=settings.settle_time,
-                              sample_dt=settings.feedback_dt)
+                              sample_dt=settings.feedback_dt, track=settings.track)
         robot = cfg.robot
         keys = graph.keys(cfg)
     except (ConfigError, TaskError) as exc:
@@ -94,8 +94,26 @@ def _setup(opts: Options, task: str | None, duration: float | None, seed: int | 
     if abs(robot.dt - settings.feedback_dt) > 1e-12:
         raise _Fail(f"control.feedback_dt = {settings.feedback_dt:g} s differs from the "
                     f"robot's step robot.dt = {robot.dt:g} s", EXIT_USAGE)
+    _check_inputs(robot, reference, settings)
     return {"config": cfg, "graph": graph, "keys": keys, "settings": settings,
             "reference": reference, "robot": robot, "task": spec, "store": Store(opts.store)}
+
+
+def _check_inputs(robot: Any, reference: Any, settings: Any) -> None:
+    """Before any model is built or run: a moving reference in more tracked coordinates than
+    the robot has inputs cannot be followed (exit 2). The set-point warning comes later,
+    once, from the controller's own check."""
+    from softrom.runtime.experiment import check_reachable
+    from softrom.runtime.tasks import TaskError
+
+    # Robots with cavities count them as inputs too; a cables-only robot has no n_inputs.
+    n_inputs = int(getattr(robot, "n_inputs", len(robot.cables)))
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            check_reachable(reference, settings, n_inputs, f"robot {robot.name!r}")
+    except TaskError as exc:
+        raise _Fail(str(exc), EXIT_USAGE) from None
 
 
 def _task_parameters(ctx: dict[str, Any]) -> dict[str, Any]:
@@ -288,7 +306,8 @@ def _describe(ctx: dict[str, Any]) -> dict[str, Any]:
 
     cfg = ctx["config"]
     return {"config": str(cfg.path), "config_digest": cfg.digest, "task": ctx["task"],
-            "seed": ctx["settings"].seed, "package_version": __version__}
+            "track": list(ctx["settings"].track), "seed": ctx["settings"].seed,
+            "package_version": __version__}
 
 
 def _fmt_summary(name: str, out: dict[str, Any]) -> str:
@@ -317,8 +336,9 @@ def _guard(func):  # noqa: ANN001, ANN202 - a click callback wrapper
 
 
 _task_opt = click.option("--task", default=None,
-                         help="figure8, circle, setpoint or csv:PATH (columns t, x, y); "
-                              "default: task.name of the config.")
+                         help="figure8, circle, setpoint or csv:PATH (columns t and each "
+                              "tracked coordinate of control.track, e.g. x, y); default: "
+                              "task.name of the config.")
 _duration_opt = click.option("--duration", type=click.FloatRange(min=0, min_open=True),
                              default=None, help="Run length in s (default control.duration).")
 _seed_opt = click.option("--seed", type=int, default=None,
@@ -351,7 +371,8 @@ def _check_outputs(ctx: dict[str, Any], out_dir: Path, needed: bool) -> None:
 @_noise_opt
 @_build_opt
 @click.option("--plot", "plot_dir", type=click.Path(path_type=Path), default=None,
-              help="Write PNGs (x-y path, x(t)/y(t), tensions, controller time) here.")
+              help="Write PNGs (path and time course of the tracked coordinates, tensions, "
+                   "controller time) here.")
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), default=None,
               help="Folder for the run when the store is read-only (default: "
                    "reports/<model>-<task>).")
@@ -392,9 +413,13 @@ _LABEL = {"rompc": "ROMPC", "koopman": "Koopman", "tpwl": "TPWL + SCP", "ssmr": 
 
 
 def comparison_markdown(results: dict[str, dict[str, Any]], config: str, task: str,
-                        paper: bool = False) -> str:
-    """The comparison table; with ``paper``, the paper's Table I beside it."""
-    lines = [f"# Controller comparison: config `{config}`, task `{task}`", "",
+                        paper: bool = False, track: tuple[str, ...] = ("x", "y")) -> str:
+    """The comparison table; with ``paper``, the paper's Table I beside it.
+
+    ``track`` names the tracked coordinates the MSE and violations are over.
+    """
+    lines = [f"# Controller comparison: config `{config}`, task `{task}`, tracking "
+             f"{', '.join(track)}", "",
              "| method | MSE (mm²) | QP time mean / min / max (ms) | max violation (mm) "
              "| time outside (%) | controller mean (ms) | calls | fallbacks |",
              "|---|---|---|---|---|---|---|---|"]
@@ -427,7 +452,7 @@ def _is_paper_setup(ctx: dict[str, Any]) -> bool:
     """The paper's robot and task: the built-in ``diamond-paper`` config on the figure-8."""
     from softrom.pipeline.config import _locate
 
-    return (ctx["task"] == "figure8"
+    return (ctx["task"] == "figure8" and tuple(ctx["settings"].track) == ("x", "y")
             and ctx["config"].path == _locate("diamond-paper"))
 
 
@@ -469,9 +494,9 @@ def compare_cmd(opts: Options, task: str | None, duration: float | None, seed: i
     report = {**_describe(ctx), **{k: results[k] for k in _ORDER}}
     (out_dir / "comparison.json").write_text(json.dumps(report, indent=2) + "\n")
     md = comparison_markdown(results, ctx["config"].ref_name, ctx["task"],
-                             paper=_is_paper_setup(ctx))
+                             paper=_is_paper_setup(ctx), track=tuple(ctx["settings"].track))
     (out_dir / "comparison.md").write_text(md)
-    plot_comparison(runs, out_dir / "comparison.png")
+    plot_comparison(runs, out_dir / "comparison.png", task=ctx["task"])
     if opts.json:
         click.echo(json.dumps(report, indent=2))
     else:

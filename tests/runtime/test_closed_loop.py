@@ -65,7 +65,8 @@ def test_rompc_on_its_own_linear_model(rompc_model, tmp_path):
     back = load_run(path)
     np.testing.assert_array_equal(back["u"], run.u)
     assert back["summary"]["calls"] == 101
-    assert back["plans"]["xy"].shape == (101, 6, 2)
+    assert back["plans"]["position"].shape == (101, 6, 2)
+    assert back["track"] == ("x", "y")
     json.dumps(out)
 
 

@@ -119,11 +119,20 @@ def test_a_target_beyond_the_data_is_warned_about():
 
     s = ControlSettings(settle_time=2.0, duration=12.0)
     figure8 = make_task("figure8")                       # x in [-25.5, 14.5] mm, clipped
-    inside = np.array([[-30.0, -12.0], [15.0, 15.0]])
+    inside = np.array([[-30.0, -12.0, 90.0], [15.0, 15.0, 91.0]])
     assert check_data_range(figure8, s, inside, "the data") == []
-    narrow = np.array([[-10.0, -12.0], [15.0, 15.0]])
-    with pytest.warns(UserWarning, match=r"outside the data \(x -10.0..15.0"):
+    narrow = np.array([[-10.0, -12.0, 90.0], [15.0, 15.0, 91.0]])
+    with pytest.warns(UserWarning, match=r"outside the data \(x -10.0..15.0, y -12.0..15.0 mm\)"):
         assert len(check_data_range(figure8, s, narrow, "the data")) == 1
+    # Tracking y alone: x leaving the data does not matter, y within it does not warn.
+    only_y = ControlSettings(settle_time=2.0, duration=12.0, track=("y",))
+    assert check_data_range(make_task("figure8", track=("y",)), only_y, narrow, "d") == []
+    # Tracking z too: a z target beyond the data's z warns, naming z.
+    xyz = ControlSettings(settle_time=2.0, duration=12.0, track=("x", "y", "z"))
+    high = make_task("setpoint", {"center_z": 120.0}, track=("x", "y", "z"))
+    with pytest.warns(UserWarning, match=r"target \(-5.5, 1.5, 120.0\) mm lies outside the "
+                                         r"data \(x -30.0..15.0, y -12.0..15.0, z 90.0..91.0"):
+        assert len(check_data_range(high, xyz, inside, "the data")) == 1
 
 
 class NoisySSMPlant(SSMPlant):
