@@ -4,7 +4,7 @@ Pipeline commands defined here: ``run [STAGE…]``, ``status``, ``show KEY|REF``
 ``verify [--rerun]``, ``gc [--dry-run]``, ``config --defaults|--reference``, and the
 ``bench`` group with ``bench store``.
 Other rooms add their commands (and ``bench fem|pipeline|control`` to the same group)
-through ``softrom.pipeline.commands.{fem,build,control}.register(main)``; they may use
+through ``softrom.pipeline.commands.{fem,build,control,draw}.register(main)``; they may use
 :func:`handle_errors` for the same error reporting.
 
 Exit codes: 0 ok, 1 failure (a stage failed, a corrupted artifact, verify found problems),
@@ -349,9 +349,9 @@ def bench_store_cmd(megabytes: float, repeat: int, as_json: bool) -> None:
 
 
 def _register_commands() -> None:
-    from softrom.pipeline.commands import build, control, fem
+    from softrom.pipeline.commands import build, control, draw, fem
 
-    for module in (fem, build, control):
+    for module in (fem, build, control, draw):
         module.register(main)
 
 
