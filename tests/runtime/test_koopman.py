@@ -58,3 +58,27 @@ def test_koopman_mpc_tracks_on_the_linear_rom(fitted, rompc_model):
     k0 = 100
     np.testing.assert_array_equal(run.u[k0:k0 + 5], np.repeat(run.u[k0:k0 + 1], 5, axis=0))
     assert out["mse_mm2"] < 0.05  # 0.010 mm² when written
+
+
+def test_koopman_mpc_tracks_a_raised_setpoint_in_x_y_z(fitted, rompc_model):
+    # Where cables A and C (3000 mN each) hold the tip of the ROM: z 9.4 mm above its rest.
+    dm = rompc_model.rate(0.01)
+    u = np.array([3000.0, 0.0, 3000.0, 0.0])
+    target = rompc_model.output(np.linalg.solve(np.eye(42) - dm.A[0],
+                                                dm.B[0] @ u + dm.d[0]))[3:6]
+    table = {"center_x": target[0], "center_y": target[1], "center_z": target[2]}
+    rows = 15 + np.arange(3)
+    final = {}
+    for track in (("x", "y"), ("x", "y", "z")):
+        s = ControlSettings(noise_std=0.0, settle_time=0.5, duration=4.0,
+                            track=track).for_robot([6000.0] * 4)
+        ref = make_task("setpoint", table, start=0.5, track=track)
+        ctrl = KoopmanController(fitted, s, ref, rows)
+        run = run_closed_loop(ModelPlant(rompc_model, 0.01, 0.0, 0), ctrl, s, ref)
+        assert ctrl.qp.k == len(track) and run.target.shape == (run.t.size, len(track))
+        assert run.plans[-1].position.shape == (s.horizon + 1, len(track))
+        assert summarize(run)["fallbacks"] == 0
+        final[len(track)] = run.z[-1, 3:6] - target
+    assert np.all(np.abs(final[3]) < 0.3), final[3]
+    # Tracking x and y alone leaves the tip far below the target.
+    assert final[2][2] < -4.0, final[2]

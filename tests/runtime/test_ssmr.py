@@ -184,3 +184,26 @@ def test_the_general_path_agrees_with_the_linear_fast_path():
     assert SSMRController(lin, s, ref, np.arange(3), EE_EQ)._linear
     assert not SSMRController(cubic, s, ref, np.arange(3), EE_EQ)._linear
     np.testing.assert_allclose(runs[1].u, runs[0].u, atol=1e-6 * 6e3)
+
+
+@pytest.mark.parametrize("track", [("x", "y", "z"), ("y",)])
+def test_ssmr_tracks_the_chosen_coordinates(track):
+    model = oscillator_ssm()
+    x_ss = -np.linalg.solve(model.R, model.B @ np.array([1000.0, 1200.0]))
+    target = model.output(x_ss) + EE_EQ
+    table = {"center_x": target[0], "center_y": target[1], "center_z": target[2]}
+    s = ControlSettings(noise_std=0.0, settle_time=0.2, duration=3.0, x_bounds=(-60.0, 60.0),
+                        y_bounds=(-60.0, 60.0), track=track).for_robot((6000.0, 6000.0))
+    ref = make_task("setpoint", table, start=0.2, track=track)
+    ctrl = SSMRController(model, s, ref, np.arange(3), EE_EQ)
+    run = run_closed_loop(SSMPlant(model), ctrl, s, ref)
+    axes = s.axes
+    assert ctrl.qp.k == len(track) and run.plans[-1].position.shape == (s.ssmr_horizon + 1,
+                                                                        len(track))
+    err = run.z[-1, 3:6] - target
+    start = np.linalg.norm((EE_EQ - target)[axes])
+    assert np.linalg.norm(err[axes]) < 0.05 * start, err
+    if track == ("y",):
+        # One tracked coordinate, two inputs: the plan reaches y with the cheapest inputs,
+        # not at the set-point's x.
+        assert abs(err[0]) > 0.1 * abs(EE_EQ[0] - target[0]), err
