@@ -44,6 +44,25 @@ The mesh is deterministic: the same options give identical arrays, in this proce
 another one, for a given gmsh version (gmsh runs single-threaded with every option that
 affects the mesh set explicitly). Meshing is cheap next to a simulation, which is why the
 mesh is made at run time instead of being stored.
+
+The pneumatic finger
+--------------------
+``generator = "pneufinger"``: a PneuNet-like finger along −x from its fixed base block at
+x = 0 (height along +y, width along z), after SoftRobots' PneuNet finger. A bottom slab
+(its lowest ``layer_thickness`` a stiffer layer) carries a row of ``chambers`` blocks
+separated by gaps; each block holds a box chamber, and a channel in the slab joins the
+chambers into one closed cavity. The cavity's surface is the mesh's own inner boundary (its
+vertices are mesh nodes), given to the robot as the generated surface ``"cavity"``.
+Pressurised, the chamber walls push the blocks apart along the top while the stiff bottom
+layer resists, so the finger curls towards −y::
+
+    y ^   ____   ____   ____   ____
+      |  | __ | | __ | | __ | | __ |  base
+      |  ||  || ||  || ||  || ||  ||______
+      |  ||__||_||__||_||__||_||__||      |
+      |  |  ==========channel=====        |
+      |  |________stiff layer_____________|
+      +--------------------------------------> x (tip at x = -length, base at 0)
 """
 
 from __future__ import annotations
@@ -66,6 +85,10 @@ __all__ = [
     "DIAMOND_OPTION_HELP",
     "diamond",
     "diamond_outline",
+    "PNEUFINGER_DEFAULTS",
+    "PNEUFINGER_OPTION_HELP",
+    "pneufinger",
+    "boundary_faces",
     "mean_ratio",
     "generate",
     "GENERATORS",
@@ -115,6 +138,39 @@ DIAMOND_OPTION_HELP: dict[str, str] = {
     "max_tension": "max_tension of every cable, mN",
 }
 
+#: Default options of the ``pneufinger`` generator (lengths mm, moduli kPa, pressure kPa).
+PNEUFINGER_DEFAULTS: dict[str, float] = {
+    "resolution": 3.5,
+    "length": 80.0,
+    "height": 20.0,
+    "width": 16.0,
+    "wall": 3.0,
+    "layer_thickness": 2.0,
+    "channel_height": 3.0,
+    "base_length": 8.0,
+    "chambers": 5.0,
+    "gap": 2.0,
+    "layer_young_modulus": 1500.0,
+    "max_pressure": 10.0,
+}
+
+#: One line per option of the ``pneufinger`` generator.
+PNEUFINGER_OPTION_HELP: dict[str, str] = {
+    "resolution": "target edge length of the tetrahedra (gmsh characteristic length), mm",
+    "length": "finger length along -x from the base face at x = 0, mm",
+    "height": "finger height along +y (bottom face at y = 0), mm",
+    "width": "finger width along z (centred on z = 0), mm",
+    "wall": "wall thickness around every chamber and around the channel, mm",
+    "layer_thickness": "thickness of the stiff bottom layer, below the slab's floor wall, mm",
+    "channel_height": "height of the channel joining the chambers, mm",
+    "base_length": "length of the fixed base block at the root (x in [-base_length, 0]), mm",
+    "chambers": "number of chamber blocks (an integer)",
+    "gap": "gap between two chamber blocks (and between the first and the base), mm",
+    "layer_young_modulus": "Young's modulus of the stiff bottom layer, added to the base "
+                           "material's, kPa",
+    "max_pressure": "max_pressure of the cavity, kPa",
+}
+
 # Options that may be zero or negative (a position, not a length).
 _SIGNED_OPTIONS = frozenset({"base_z"})
 
@@ -151,15 +207,18 @@ class GeneratedMesh:
         Node indices of every tetrahedron, positively oriented
         (det[p1 - p0, p2 - p0, p3 - p0] > 0). Every node is used by some tet.
     defaults : dict
-        ``[robot]`` keys that apply when the table does not give them: ``cables`` (list of
-        ``{name, attachment [x, y, z], pull_point [x, y, z], max_tension}``), ``fixed_box``
-        ``[xmin, ymin, zmin, xmax, ymax, zmax]``, ``end_effector`` (node index) and
-        ``measured_nodes`` (end effector first, then the elbow of every cable in cable
-        order).
+        ``[robot]`` keys that apply when the table does not give them, e.g. ``cables`` (list
+        of ``{name, attachment [x, y, z], pull_point [x, y, z], max_tension}``), ``cavities``,
+        ``materials``, ``fixed_box`` ``[xmin, ymin, zmin, xmax, ymax, zmax]``,
+        ``end_effector`` (node index) and ``measured_nodes`` (end effector first; the Diamond
+        then lists the elbow of every cable in cable order).
     name : str
         Generator name.
     options : dict
         The options actually used (the given ones with every default filled in).
+    surfaces : dict
+        Named surfaces a ``[[robot.cavities]]`` entry may give as its ``surface``: name ->
+        ``(vertices (n, 3) mm, triangles (t, 3))``, normals out of the cavity.
     """
 
     points: np.ndarray
@@ -167,6 +226,7 @@ class GeneratedMesh:
     defaults: dict[str, Any]
     name: str = ""
     options: dict[str, Any] = field(default_factory=dict)
+    surfaces: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------- options
@@ -577,9 +637,140 @@ def diamond(options: Mapping[str, Any] | None = None) -> GeneratedMesh:
     return GeneratedMesh(points=points, tets=tets, defaults=defaults, name="diamond", options=o)
 
 
+def boundary_faces(tets: np.ndarray) -> np.ndarray:
+    """The faces of a tet mesh used by one tet only, oriented out of the mesh.
+
+    Parameters
+    ----------
+    tets : ndarray, shape (E, 4)
+        Positively oriented tets.
+
+    Returns
+    -------
+    ndarray, shape (F, 3), int64
+        Node indices of every boundary triangle; its normal (p1 − p0) × (p2 − p0) points
+        out of the tet it belongs to.
+    """
+    tets = np.asarray(tets, dtype=np.int64)
+    faces = np.concatenate([tets[:, [1, 2, 3]], tets[:, [0, 3, 2]], tets[:, [0, 1, 3]],
+                            tets[:, [0, 2, 1]]])
+    _, inverse, counts = np.unique(np.sort(faces, axis=1), axis=0, return_inverse=True,
+                                   return_counts=True)
+    return np.ascontiguousarray(faces[counts[inverse.ravel()] == 1])
+
+
+def _pneufinger_boxes(o: Mapping[str, float]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Boxes of the body and of the cavity, each ``[xmin, ymin, zmin, xmax, ymax, zmax]``.
+
+    Body: the base block, the slab and every chamber block; cavity: every chamber and the
+    channel.
+    """
+    length, height, half, wall = o["length"], o["height"], o["width"] / 2, o["wall"]
+    n, gap, base = int(o["chambers"]), o["gap"], o["base_length"]
+    floor = o["layer_thickness"] + wall                     # bottom of channel and chambers
+    slab = floor + o["channel_height"] + wall
+    block = (length - base - n * gap) / n
+    body = [np.array([-base, 0.0, -half, 0.0, height, half]),
+            np.array([-length, 0.0, -half, -base, slab, half])]
+    cavity = []
+    for i in range(n):
+        right = -base - gap - i * (block + gap)
+        body.append(np.array([right - block, 0.0, -half, right, height, half]))
+        cavity.append(np.array([right - block + wall, floor, -half + wall, right - wall,
+                                height - wall, half - wall]))
+    cavity.append(np.array([cavity[-1][0], floor, -half + wall, cavity[0][3],
+                            floor + o["channel_height"], half - wall]))
+    return body, cavity
+
+
+def pneufinger(options: Mapping[str, Any] | None = None) -> GeneratedMesh:
+    """Mesh the built-in pneumatic finger: a box with an internal box cavity.
+
+    Parameters
+    ----------
+    options
+        ``[robot.generator_options]``; every key of :data:`PNEUFINGER_DEFAULTS` may be given,
+        the others take their default.
+
+    Returns
+    -------
+    GeneratedMesh
+        ``points`` (N, 3) mm and ``tets`` (E, 4); ``surfaces`` ``{"cavity": (vertices (n, 3),
+        triangles (t, 3))}``, the cavity's boundary with its normals into the material;
+        defaults: ``cavities`` (one, ``"cavity"``, on that surface), ``materials`` (the
+        stiff bottom layer, ``y <= layer_thickness``, selected by centroid), ``fixed_box``
+        (the base block), ``end_effector`` (the node at the centre of the tip face) and
+        ``measured_nodes`` (the end effector).
+
+    Raises
+    ------
+    RobotConfigError
+        For an unknown or non-positive option, or walls that leave no cavity.
+    """
+    o = _resolve_options(options, PNEUFINGER_DEFAULTS, frozenset())
+    if o["chambers"] != int(o["chambers"]):
+        raise _bad("chambers", f"must be an integer, got {o['chambers']:g}")
+    body, cavity = _pneufinger_boxes(o)
+    for box in [*body, *cavity]:
+        if (box[3:] - box[:3] <= o["resolution"] / 2).any():
+            raise _bad("length", "the walls, gaps and chambers leave a part thinner than half "
+                       f"a resolution ({box.round(3).tolist()}): make the finger longer or "
+                       "higher, or the walls thinner")
+    if o["height"] - o["wall"] <= body[1][4]:
+        raise _bad("height", f"{o['height']:g} mm leaves no chamber above the slab "
+                   f"({body[1][4]:g} mm high)")
+    tip = np.array([-o["length"], o["height"] / 2, 0.0])
+    with _gmsh_session(o["resolution"]) as gmsh:
+        occ = gmsh.model.occ
+        try:
+            boxes = [occ.addBox(*b[:3], *(b[3:] - b[:3])) for b in body]
+            outer, _ = occ.fuse([(3, boxes[0])], [(3, t) for t in boxes[1:]])
+            holes = [occ.addBox(*b[:3], *(b[3:] - b[:3])) for b in cavity]
+            inner, _ = occ.fuse([(3, holes[0])], [(3, t) for t in holes[1:]])
+            solid, _ = occ.cut(outer, inner)
+            occ.fragment(solid, [(0, occ.addPoint(*tip))])
+            occ.synchronize()
+            gmsh.model.mesh.generate(3)
+            node_tags, coords, _ = gmsh.model.mesh.getNodes()
+            tet_tags = gmsh.model.mesh.getElementsByType(4)[1]
+        except Exception as exc:  # gmsh raises bare Exception with its log message
+            raise RobotConfigError(_OPTIONS_KEY, f"gmsh could not mesh the pneumatic finger: "
+                                   f"{exc}") from exc
+    points, tets = _compact(np.asarray(node_tags, dtype=np.int64),
+                            np.asarray(coords, dtype=np.float64).reshape(-1, 3),
+                            np.asarray(tet_tags, dtype=np.int64).reshape(-1, 4))
+    faces = boundary_faces(tets)
+    centroid = points[faces].mean(axis=1)
+    tol = 1e-6 * o["length"]
+    on_cavity = np.zeros(len(faces), dtype=bool)
+    for box in cavity:
+        on_cavity |= ((centroid >= box[:3] - tol) & (centroid <= box[3:] + tol)).all(axis=1)
+    # out of the mesh is into the cavity: reversed, the normals point into the material
+    cavity_faces = faces[on_cavity][:, [0, 2, 1]]
+    used, triangles = np.unique(cavity_faces, return_inverse=True)
+    surface = (points[used], triangles.reshape(-1, 3).astype(np.int64))
+    end_effector = int(np.argmin(np.linalg.norm(points - tip, axis=1)))
+    if np.linalg.norm(points[end_effector] - tip) > 1e-6 * o["length"]:
+        raise RuntimeError("gmsh did not keep the tip point as a node")
+    half = o["width"] / 2
+    defaults = {
+        "cavities": [{"name": "cavity", "surface": "cavity", "max_pressure": o["max_pressure"]}],
+        "materials": [{"name": "layer", "young_modulus": o["layer_young_modulus"],
+                       "strict": False,
+                       "box": [-o["length"] - 1.0, -1.0, -half - 1.0, 1.0,
+                               o["layer_thickness"], half + 1.0]}],
+        "fixed_box": [-o["base_length"], -1.0, -half - 1.0, 1.0, o["height"] + 1.0, half + 1.0],
+        "end_effector": end_effector,
+        "measured_nodes": [end_effector],
+    }
+    return GeneratedMesh(points=points, tets=tets, defaults=defaults, name="pneufinger",
+                         options=o, surfaces={"cavity": surface})
+
+
 #: Generator name -> function(options) -> GeneratedMesh.
 GENERATORS: dict[str, Callable[[Mapping[str, Any] | None], GeneratedMesh]] = {
     "diamond": diamond,
+    "pneufinger": pneufinger,
 }
 
 

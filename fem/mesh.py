@@ -38,6 +38,12 @@ def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     ------
     MeshError
         If the file is missing, unreadable or holds no tetrahedra.
+
+    Warns
+    -----
+    UserWarning
+        When the file holds other cells too (vertices, lines, triangles, ...), listing them:
+        they are ignored.
     """
     import meshio
 
@@ -53,6 +59,16 @@ def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         kinds = sorted({c.type for c in mesh.cells}) or ["none"]
         raise MeshError(f"mesh has no tetrahedra (cell types: {', '.join(kinds)})", str(path))
     tets = np.concatenate(blocks).astype(np.int64)
+    ignored: dict[str, int] = {}
+    for c in mesh.cells:
+        if c.type != "tetra":
+            ignored[c.type] = ignored.get(c.type, 0) + len(c.data)
+    if ignored:
+        # Gmsh writes its boundary and point entities into legacy VTK files too; only the
+        # tetrahedra are the FEM.
+        listed = ", ".join(f"{n} {kind}" for kind, n in ignored.items())
+        warnings.warn(f"{path}: using the {len(tets)} tetrahedra; ignoring the other cells "
+                      f"({listed})", stacklevel=2)
     points = np.asarray(mesh.points)
     if points.ndim != 2 or points.shape[1] not in (2, 3):
         raise MeshError(f"points must have shape (N, 3), got {points.shape}", str(path))

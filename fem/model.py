@@ -1,4 +1,9 @@
-"""The full-order model: linearised backward Euler on the corotational FEM (docs/fem.md §3–§11)."""
+"""The full-order model: linearised backward Euler on the corotational FEM (docs/fem.md §3–§11).
+
+The inputs u are the robot's cables (tension, mN) then its cavities (pressure, kPa), each in
+config order (:attr:`softrom.fem.Robot.inputs`); both act through explicit nodal forces
+taken at the state at the start of the step.
+"""
 
 from __future__ import annotations
 
@@ -39,7 +44,8 @@ class Linearization:
     D : scipy.sparse.csr_matrix, shape (3N, 3N)
         Rayleigh damping α M + β K, mN·s/mm.
     H : ndarray, shape (3N, m)
-        Cable input matrix: force per mN of tension.
+        Input matrix: force per mN of cable tension (cable columns), per kPa of cavity
+        pressure (cavity columns).
     M : scipy.sparse.csr_matrix, shape (3N, 3N)
         Lumped mass, kg (diagonal).
     """
@@ -77,7 +83,8 @@ def _csr_pattern(tets: np.ndarray, n_nodes: int
 
 
 class FEM:
-    """Corotational linear-tetrahedron FEM of a cable-driven robot, SOFA's scene exactly.
+    """Corotational linear-tetrahedron FEM of a cable- or pressure-driven robot, SOFA's scene
+    exactly.
 
     Parameters
     ----------
@@ -97,7 +104,9 @@ class FEM:
     Attributes
     ----------
     n_nodes, n_dof, n_inputs : int
-        N, 3N and the number of cables m.
+        N, 3N and the number of inputs m (cables + cavities).
+    n_cables, n_cavities : int
+        The inputs of each kind: u[:n_cables] are tensions, u[n_cables:] pressures.
     dt : float
         Time step, s.
     X0 : ndarray, shape (3N,)
@@ -117,7 +126,9 @@ class FEM:
         tets = np.ascontiguousarray(robot.tets, dtype=np.int64)
         self.n_nodes = len(pts)
         self.n_dof = 3 * self.n_nodes
-        self.n_inputs = len(robot.cables)
+        self.n_cables = len(robot.cables)
+        self.n_cavities = len(robot.cavities)
+        self.n_inputs = self.n_cables + self.n_cavities
         self.dt = float(robot.dt)
         self.X0 = pts.ravel().copy()
         self.X0.setflags(write=False)
@@ -154,6 +165,7 @@ class FEM:
         self._gravity_force = np.tile(self.mass * robot.gravity, self.n_nodes)
 
         self._setup_cables(robot)
+        self._setup_cavities(robot)
 
         h, a, b = self.dt, robot.rayleigh_mass, robot.rayleigh_stiffness
         self._c_mass = (1.0 + h * a) * self.mass
@@ -179,13 +191,17 @@ class FEM:
         extra zero row standing for a missing segment.
         """
         cables = robot.cables
+        if not cables:                          # a cavity-only robot
+            cables = ()
         counts = np.array([c.n_points for c in cables], dtype=np.int64)
         first = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
         n_points = int(counts.sum())
         self._pt_nodes = np.ascontiguousarray(
-            np.concatenate([c.point_nodes for c in cables]), dtype=np.int64)      # (P, 4)
+            np.concatenate([c.point_nodes for c in cables] or [np.zeros((0, 4))]),
+            dtype=np.int64)                                                          # (P, 4)
         self._pt_weights = np.ascontiguousarray(
-            np.concatenate([c.point_weights for c in cables]), dtype=np.float64)  # (P, 4)
+            np.concatenate([c.point_weights for c in cables] or [np.zeros((0, 4))]),
+            dtype=np.float64)                                                        # (P, 4)
         self._pt_cable = np.repeat(np.arange(len(cables)), counts)                  # (P,)
         pulled = [k for k, c in enumerate(cables) if c.pull_point is not None]
         self._pull = np.array([cables[k].pull_point for k in pulled],
@@ -216,6 +232,34 @@ class FEM:
         self._n_points = n_points
         self._vertices = np.concatenate([np.zeros((n_points, 3)), self._pull])
         self._unit = np.zeros((n_seg + 1, 3))
+
+    def _setup_cavities(self, robot: Robot) -> None:
+        """Stacked vertices and triangles of all cavities (docs/fem.md §7, cavities)."""
+        cavities = robot.cavities
+        counts = np.array([c.n_vertices for c in cavities], dtype=np.int64)
+        first = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        self._cv_nodes = np.ascontiguousarray(
+            np.concatenate([c.nodes for c in cavities] or [np.zeros((0, 4))]), dtype=np.int64)
+        self._cv_weights = np.ascontiguousarray(
+            np.concatenate([c.weights for c in cavities] or [np.zeros((0, 4))]),
+            dtype=np.float64)
+        self._cv_cavity = np.repeat(np.arange(len(cavities)), counts)               # (V,)
+        self._tri = np.ascontiguousarray(
+            np.concatenate([c.triangles + first[k] for k, c in enumerate(cavities)]
+                           or [np.zeros((0, 3))]), dtype=np.int64)                   # (T, 3)
+        self._tri_cavity = np.repeat(np.arange(len(cavities)),
+                                     [len(c.triangles) for c in cavities])          # (T,)
+        self._cavity_area = np.array([c.rest_area for c in cavities], dtype=np.float64)
+        # Sparse maps, so that a step costs a few sparse products: W takes node positions
+        # to vertex positions (V, N), its transpose vertex forces to nodal forces; A adds
+        # every triangle's term to its three vertices (V, T).
+        n_v, n_t = len(self._cv_nodes), len(self._tri)
+        self._W = sp.csr_matrix((self._cv_weights.ravel(), self._cv_nodes.ravel(),
+                                 np.arange(0, 4 * n_v + 1, 4)), shape=(n_v, self.n_nodes))
+        self._Wt = self._W.T.tocsr()
+        self._A = sp.csr_matrix((np.ones(3 * n_t), (self._tri.T.ravel(),
+                                                    np.tile(np.arange(n_t), 3))),
+                                shape=(n_v, n_t))
 
     # ------------------------------------------------------------------ pickling
     def __getstate__(self) -> dict[str, Any]:
@@ -266,22 +310,45 @@ class FEM:
         # direction of the one-point cable.
         return t[self._back] - t[self._fwd]
 
+    def input_force(self, q: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """H(q) max(u, 0): nodal force of all inputs, cables and cavities, mN.
+
+        Parameters
+        ----------
+        q : ndarray, shape (3N,)
+            Positions, mm (the directions and the cavity surfaces are taken there).
+        u : ndarray, shape (m,)
+            Cable tensions (mN), then cavity pressures (kPa); negative values act as 0.
+
+        Returns
+        -------
+        ndarray, shape (3N,)
+        """
+        if not self.n_cavities:
+            return self.cable_force(q, u)
+        if not self.n_cables:
+            return self.cavity_force(q, u)
+        return self.cable_force(q, u) + self.cavity_force(q, u)
+
     def cable_force(self, q: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """H(q) max(u, 0): nodal force of the cable tensions, mN.
+        """Nodal force of the cable tensions, mN (the cavities' pressures are not applied).
 
         Parameters
         ----------
         q : ndarray, shape (3N,)
             Positions, mm (the directions are taken there).
         u : ndarray, shape (m,)
-            Tensions, mN; negative values act as 0 (a cable cannot push).
+            Inputs; its first ``n_cables`` entries are the tensions, mN, negative values
+            acting as 0 (a cable cannot push).
 
         Returns
         -------
         ndarray, shape (3N,)
         """
+        if not self.n_cables:
+            return np.zeros(self.n_dof)
         J = self._cable_rows(q)
-        up = np.maximum(np.asarray(u, dtype=np.float64), 0.0)
+        up = np.maximum(np.asarray(u, dtype=np.float64)[:self.n_cables], 0.0)
         out = np.zeros((self.n_nodes, 3))
         np.add.at(out, self._pt_nodes.ravel(),
                   ((self._pt_weights * up[self._pt_cable][:, None])[:, :, None]
@@ -289,15 +356,80 @@ class FEM:
         return out.ravel()
 
     def input_matrix(self, q: np.ndarray) -> np.ndarray:
-        """H(q), shape (3N, m): column k is the nodal force of 1 mN tension in cable k.
+        """H(q), shape (3N, m): the nodal force of a unit input.
 
-        Column k is −∂L_k/∂q, minus the gradient of cable k's length (:meth:`cable_lengths`).
+        Column k < n_cables is the force of 1 mN tension in cable k, −∂L_k/∂q, minus the
+        gradient of its length (:meth:`cable_lengths`); column n_cables + j is the force of
+        1 kPa in cavity j, ∂V_j/∂q, the gradient of its volume (:meth:`cavity_volumes`).
         """
-        J = self._cable_rows(q)
         H = np.zeros((self.n_nodes, 3, self.n_inputs))
-        np.add.at(H, (self._pt_nodes, slice(None), self._pt_cable[:, None]),
-                  self._pt_weights[:, :, None] * J[:, None, :])
+        if self.n_cables:
+            J = self._cable_rows(q)
+            np.add.at(H, (self._pt_nodes, slice(None), self._pt_cable[:, None]),
+                      self._pt_weights[:, :, None] * J[:, None, :])
+        if self.n_cavities:
+            g = self._cavity_gradient(q)
+            np.add.at(H, (self._cv_nodes, slice(None),
+                          self.n_cables + self._cv_cavity[:, None]),
+                      self._cv_weights[:, :, None] * g[:, None, :])
         return H.reshape(self.n_dof, self.n_inputs)
+
+    def _cavity_vertices(self, q: np.ndarray) -> np.ndarray:
+        """Positions of all cavity vertices at q, (V, 3), mm."""
+        return self._W @ q.reshape(-1, 3)
+
+    def _cavity_gradient(self, q: np.ndarray) -> np.ndarray:
+        """∂V/∂p of every cavity vertex p at q, (V, 3), mm² (its own cavity's volume V)."""
+        x = self._cavity_vertices(q)
+        tri = self._tri
+        p0 = x[tri[:, 0]]
+        n = np.cross(x[tri[:, 1]] - p0, x[tri[:, 2]] - p0) / 6.0
+        # each triangle adds area · normal / 3 to each of its vertices (see
+        # softrom.fem.cavity.volume_gradient: the exact gradient on a closed surface)
+        return self._A @ n
+
+    def cavity_force(self, q: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Nodal force of the cavity pressures, Σ_j p_j ∂V_j/∂q, mN (no cable force).
+
+        Parameters
+        ----------
+        q : ndarray, shape (3N,)
+            Positions, mm (the surfaces are taken there).
+        u : ndarray, shape (m,)
+            Inputs; its entries from ``n_cables`` on are the pressures, kPa, negative values
+            acting as 0 (the bounds of a cavity are [0, max_pressure]).
+
+        Returns
+        -------
+        ndarray, shape (3N,)
+        """
+        if not self.n_cavities:
+            return np.zeros(self.n_dof)
+        up = np.maximum(np.asarray(u, dtype=np.float64)[self.n_cables:], 0.0)
+        g = self._cavity_gradient(q) * up[self._cv_cavity][:, None]
+        return (self._Wt @ g).ravel()
+
+    def cavity_volumes(self, q: np.ndarray) -> np.ndarray:
+        """Volume of every cavity at q, SOFA's formula (docs/fem.md §7, cavities).
+
+        V = Σ_t ((p1 − p0) × (p2 − p0))ₓ (p0ₓ + p1ₓ + p2ₓ) / 6 over the cavity's triangles.
+
+        Parameters
+        ----------
+        q : ndarray, shape (3N,)
+            Positions, mm.
+
+        Returns
+        -------
+        ndarray, shape (n_cavities,)
+            Volumes, mm³.
+        """
+        x = self._cavity_vertices(self._check_state(q, "q"))
+        tri = self._tri
+        p0, p1, p2 = x[tri[:, 0]], x[tri[:, 1]], x[tri[:, 2]]
+        e1, e2 = p1 - p0, p2 - p0
+        per = (e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]) * (p0[:, 0] + p1[:, 0] + p2[:, 0])
+        return np.bincount(self._tri_cavity, weights=per, minlength=self.n_cavities) / 6.0
 
     def cable_lengths(self, q: np.ndarray) -> np.ndarray:
         """Length of every cable, L = |P − p_0| + Σ_i |p_{i+1} − p_i| (docs/fem.md §7).
@@ -312,11 +444,11 @@ class FEM:
 
         Returns
         -------
-        ndarray, shape (m,)
+        ndarray, shape (n_cables,)
             Lengths, mm.
         """
         _, length = self._cable_geometry(self._check_state(q, "q"))
-        return np.bincount(self._seg_cable, weights=length[:, 0], minlength=self.n_inputs)
+        return np.bincount(self._seg_cable, weights=length[:, 0], minlength=self.n_cables)
 
     def cable_length_rates(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Rate dL/dt of every cable's length.
@@ -330,7 +462,7 @@ class FEM:
 
         Returns
         -------
-        ndarray, shape (m,)
+        ndarray, shape (n_cables,)
             Length rates, mm/s (negative while the cable is being pulled in).
         """
         q = self._check_state(q, "q")
@@ -338,7 +470,7 @@ class FEM:
         J = self._cable_rows(q)
         pdot = np.einsum("kj,kjd->kd", self._pt_weights, v.reshape(-1, 3)[self._pt_nodes])
         return -np.bincount(self._pt_cable, weights=np.einsum("kd,kd->k", J, pdot),
-                            minlength=self.n_inputs)
+                            minlength=self.n_cables)
 
     def _check_input(self, u: Any, where: str) -> np.ndarray:
         u = np.asarray(u, dtype=np.float64)
@@ -362,7 +494,7 @@ class FEM:
         adata = self._adata
         np.multiply(self._kdata, self._c_stiff, out=adata)
         adata[self._diag] += self._c_mass
-        b = f - (alpha * self.mass) * v - (h + beta) * (self._K @ v) + self.cable_force(q, u)
+        b = f - (alpha * self.mass) * v - (h + beta) * (self._K @ v) + self.input_force(q, u)
         b *= h
         t2 = time.perf_counter()
         if not np.isfinite(b.sum()):
@@ -387,7 +519,8 @@ class FEM:
         q, v : ndarray, shape (3N,)
             Positions (mm) and velocities (mm/s) at the start of the step, node-major.
         u : ndarray, shape (m,)
-            Cable tensions during the step, mN (negative values act as 0).
+            Inputs during the step: cable tensions (mN), then cavity pressures (kPa);
+            negative values act as 0.
 
         Returns
         -------
@@ -426,12 +559,12 @@ class FEM:
                  *, nodes: np.ndarray | None = None,
                  callback: Callable[[int, np.ndarray, np.ndarray], Any] | None = None
                  ) -> tuple[np.ndarray, np.ndarray]:
-        """Simulate a sequence of cable tensions.
+        """Simulate a sequence of inputs.
 
         Parameters
         ----------
         u : ndarray, shape (T, m)
-            Tension during each step, mN.
+            Inputs during each step: cable tensions (mN), then cavity pressures (kPa).
         q0, v0 : ndarray, shape (3N,), optional
             Initial state; default the rest positions X0 and zero velocity.
         nodes : array_like of int, shape (k,), optional
@@ -533,18 +666,22 @@ class FEM:
                            tol: float = 1e-10, max_iter: int = 100) -> np.ndarray:
         """Positions q with f(q) + H(q) max(u, 0) = 0, by Newton with a backtracking line search.
 
+        The cavity force p ∂V/∂q is a follower load whose derivative is left out of the Newton
+        matrix as well; the contraction test below still converges with it.
+
         The Newton matrix is the corotational tangent K(q) (no rotation-derivative term), so
         convergence is linear with a small rate rather than quadratic.
 
         Parameters
         ----------
         u : ndarray, shape (m,), optional
-            Cable tensions, mN; default none.
+            Cable tensions (mN), then cavity pressures (kPa); default none.
         q0 : ndarray, shape (3N,), optional
             Start, default X0.
         tol
             Stop when ‖f‖ over the free (not spring-held) nodes ≤ tol · (total weight + total
-            tension), or tol · 1 mN when both are zero; or when the Newton correction is below
+            tension + Σ pressure · rest surface area of its cavity), or tol · 1 mN when all are
+            zero; or when the Newton correction is below
             1e-10 of the robot's size (or 1e-7 of it and no longer contracting: round-off).
         max_iter
             Newton iterations before giving up.
@@ -565,11 +702,13 @@ class FEM:
         # load on the robot.
         free = np.ones(self.n_dof, dtype=bool)
         free[self._fixed_dof] = False
+        up = np.maximum(u, 0.0)
         scale = max(self.robot.total_mass * np.linalg.norm(self.robot.gravity)
-                    + np.maximum(u, 0.0).sum(), 1.0)
+                    + up[:self.n_cables].sum()
+                    + float(np.dot(up[self.n_cables:], self._cavity_area)), 1.0)
 
         def residual(q: np.ndarray, tangent: bool) -> tuple[np.ndarray, float]:
-            r = self._forces(q, tangent) + self.cable_force(q, u)
+            r = self._forces(q, tangent) + self.input_force(q, u)
             return r, float(np.linalg.norm(r[free]))
 
         extent = float(np.linalg.norm(np.ptp(self._points, axis=0)))

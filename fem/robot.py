@@ -1,4 +1,4 @@
-"""The robot description: placed mesh, materials, mass, fixed base, cables, sensors.
+"""The robot description: placed mesh, materials, mass, fixed base, actuators, sensors.
 
 :func:`load_robot` turns a ``[robot]`` TOML table into a validated, immutable :class:`Robot`.
 Every bad value raises :class:`~softrom.fem.errors.RobotConfigError` naming its key path.
@@ -11,12 +11,21 @@ import json
 import math
 import os
 import re
+import warnings
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from softrom.fem.cavity import (
+    INSIDE_TOLERANCE,
+    Cavity,
+    check_surface,
+    read_surface,
+    surface_volume,
+    tie_points,
+)
 from softrom.fem.errors import MeshError, RobotConfigError
 from softrom.fem.mesh import check_mesh, place, read_mesh
 
@@ -39,7 +48,8 @@ ROBOT_DEFAULTS: dict[str, Any] = {
     "dt": None,
     "fixed_box": None,
     "fixed_stiffness": 1e12,
-    "cables": None,
+    "cables": [],
+    "cavities": [],
     "cable_max_distance": 10.0,
     "end_effector": None,
     "measured_nodes": [],
@@ -60,6 +70,11 @@ CABLE_DEFAULTS: dict[str, Any] = {
 MATERIAL_DEFAULTS: dict[str, Any] = {
     "name": None, "box": None, "young_modulus": None, "poisson_ratio": None, "strict": True,
 }
+
+#: Keys of one ``[[robot.cavities]]`` entry, all required: ``surface`` is a surface file
+#: (resolved like ``robot.mesh``; ``${MESH_DIR}`` stands for the folder of the robot's mesh
+#: file) or, for a generated robot, the name of a surface the generator makes.
+CAVITY_DEFAULTS: dict[str, Any] = {"name": None, "surface": None, "max_pressure": None}
 
 _ENV = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 
@@ -162,6 +177,29 @@ class Material:
             arr.setflags(write=False)
 
 
+@dataclass(frozen=True)
+class Input:
+    """One input of a robot: a cable tension or a cavity pressure.
+
+    Attributes
+    ----------
+    name : str
+        The cable's or cavity's name.
+    unit : str
+        ``"mN"`` (cable tension) or ``"kPa"`` (cavity pressure).
+    lower, upper : float
+        Admissible range [lower, upper] in ``unit``: [0, max_tension] or [0, max_pressure].
+    kind : str
+        ``"cable"`` or ``"cavity"``.
+    """
+
+    name: str
+    unit: str
+    lower: float
+    upper: float
+    kind: str
+
+
 @dataclass(frozen=True, eq=False)
 class Robot:
     """A validated robot, everything in scene coordinates and SI-mm units.
@@ -195,6 +233,13 @@ class Robot:
         Mesh file or generator the geometry came from.
     materials : tuple of Material
         Stiffness layers added on subsets of the tets, in config order (empty: one material).
+    cavities : tuple of Cavity
+        Pneumatic cavities, in config order.
+
+    Notes
+    -----
+    The inputs u of the robot (:attr:`inputs`) are its cables, then its cavities, each
+    group in config order: u = [tension of every cable (mN); pressure of every cavity (kPa)].
     """
 
     name: str
@@ -214,6 +259,7 @@ class Robot:
     cables: tuple[Cable, ...]
     source: str = ""
     materials: tuple[Material, ...] = ()
+    cavities: tuple[Cavity, ...] = ()
     digest: str = field(init=False)
 
     def __post_init__(self) -> None:
@@ -225,6 +271,23 @@ class Robot:
     def n_nodes(self) -> int:
         """Number of nodes N."""
         return len(self.points)
+
+    @property
+    def inputs(self) -> tuple[Input, ...]:
+        """The m inputs: every cable (mN), then every cavity (kPa), each in config order."""
+        return (tuple(Input(c.name, "mN", 0.0, c.max_tension, "cable") for c in self.cables)
+                + tuple(Input(c.name, "kPa", 0.0, c.max_pressure, "cavity")
+                        for c in self.cavities))
+
+    @property
+    def input_upper(self) -> np.ndarray:
+        """Upper bound of every input, shape (m,): max_tension (mN) or max_pressure (kPa)."""
+        return np.array([i.upper for i in self.inputs], dtype=np.float64)
+
+    @property
+    def n_inputs(self) -> int:
+        """Number m of inputs (cables + cavities)."""
+        return len(self.cables) + len(self.cavities)
 
     def _compute_digest(self) -> str:
         h = hashlib.sha256()
@@ -244,6 +307,14 @@ class Robot:
                 {"name": m.name, "box": m.box.tolist(), "young_modulus": m.young_modulus,
                  "poisson_ratio": m.poisson_ratio, "strict": m.strict, "tets": m.tets.tolist()}
                 for m in self.materials]
+        if self.cavities:       # likewise absent without cavities
+            params["cavities"] = [
+                {"name": c.name, "max_pressure": c.max_pressure, "flipped": c.flipped,
+                 "tets": c.tets.tolist()} for c in self.cavities]
+            for c in self.cavities:
+                h.update(np.ascontiguousarray(c.vertices, dtype="<f8").tobytes())
+                h.update(np.ascontiguousarray(c.triangles, dtype="<i8").tobytes())
+                h.update(np.ascontiguousarray(c.weights, dtype="<f8").tobytes())
         h.update(json.dumps(params, sort_keys=True, separators=(",", ":")).encode())
         return h.hexdigest()
 
@@ -421,7 +492,9 @@ def _cables(raw: Any, points: np.ndarray, tets: np.ndarray, max_distance: float
             nearest = int(np.argmin(np.linalg.norm(points - p, axis=1)))
             dist = float(np.linalg.norm(points[nearest] - p))
             if dist > max_distance:
-                raise RobotConfigError(k, f"{p.tolist()} is {dist:.3g} mm from the nearest "
+                which = k.rsplit(".", 1)[1]
+                raise RobotConfigError(k, f"cable {name!r} {which} {p.tolist()} lies in no "
+                                       f"tetrahedron and is {dist:.3g} mm from the nearest "
                                        f"mesh node ({nearest}), more than "
                                        f"robot.cable_max_distance = {max_distance:g} mm")
             tied.append(attach(p))
@@ -432,9 +505,75 @@ def _cables(raw: Any, points: np.ndarray, tets: np.ndarray, max_distance: float
                             tet=e, nodes=tets[e].copy(), weights=w, points=pts,
                             point_tets=point_tets, point_nodes=tets[point_tets],
                             point_weights=point_weights))
-    if not cables:
-        raise RobotConfigError("robot.cables", "at least one cable is needed")
     return tuple(cables)
+
+
+def _surface_path(value: Any, key: str, base_dir: Path, mesh_path: Path | None) -> Path:
+    """The file of a cavity's ``surface``: ``${MESH_DIR}`` expanded, then as ``robot.mesh``."""
+    if not isinstance(value, str) or not value:
+        raise RobotConfigError(key, f"must be a surface file path, got {value!r}")
+    if "${MESH_DIR}" in value:
+        if mesh_path is None:
+            raise RobotConfigError(key, "uses ${MESH_DIR}, but the robot has no mesh file "
+                                   "(it is generated)")
+        value = value.replace("${MESH_DIR}", str(mesh_path.resolve().parent))
+    try:
+        return _expand_mesh_path(value, base_dir)
+    except RobotConfigError as exc:
+        raise RobotConfigError(key, exc.message.replace("--mesh PATH", "an absolute path")
+                               .replace("mesh file", "surface file")) from None
+
+
+def _cavities(raw: Any, points: np.ndarray, tets: np.ndarray, base_dir: Path,
+              mesh_path: Path | None, generated: Mapping[str, Any], generator: str | None
+              ) -> tuple[Cavity, ...]:
+    out: list[Cavity] = []
+    for key, entry, name in _named_entries(raw, "robot.cavities", CAVITY_DEFAULTS,
+                                           ("name", "surface", "max_pressure"), "cavity"):
+        pressure = _number(entry, "max_pressure", key, positive=True)
+        value = entry["surface"]
+        if isinstance(value, str) and value in generated:
+            vertices, triangles = (np.asarray(a) for a in generated[value])
+            source = f"generator:{generator}/{value}"
+        else:
+            path = _surface_path(value, f"{key}.surface", base_dir, mesh_path)
+            try:
+                vertices, triangles = read_surface(path)
+            except MeshError as exc:
+                raise RobotConfigError(f"{key}.surface", str(exc)) from exc
+            source = str(path)
+        vertices = np.ascontiguousarray(vertices, dtype=np.float64)
+        if not np.isfinite(vertices).all():
+            bad = int(np.flatnonzero(~np.isfinite(vertices).all(axis=1))[0])
+            raise RobotConfigError(f"{key}.surface", f"{source}: vertex {bad} has non-finite "
+                                   f"coordinates {vertices[bad].tolist()}")
+        where = f"cavity {name!r} ({source})"
+        try:
+            triangles, flipped = check_surface(vertices, triangles, where)
+        except ValueError as exc:
+            raise RobotConfigError(f"{key}.surface", str(exc)) from None
+        if flipped:
+            warnings.warn(f"{key}.surface: {where} is oriented inwards (its volume is "
+                          f"negative); its triangles have been reversed so that the normals "
+                          f"point out of the cavity", stacklevel=3)
+        tet, weights, inside = tie_points(points, tets, vertices)
+        outside = np.flatnonzero(inside < -INSIDE_TOLERANCE)
+        if outside.size:
+            j = int(outside[0])
+            dist = float(np.linalg.norm(points - vertices[j], axis=1).min())
+            raise RobotConfigError(f"{key}.surface", f"{where}: vertex {j} "
+                                   f"{vertices[j].round(6).tolist()} lies in no tetrahedron "
+                                   f"of the mesh ({dist:.3g} mm from the nearest node; "
+                                   f"{outside.size} such vertices): a cavity must lie inside "
+                                   f"the body, in the mesh's placed coordinates")
+        x = vertices[triangles]
+        area = 0.5 * float(np.linalg.norm(np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]),
+                                          axis=1).sum())
+        out.append(Cavity(name=name, surface=source, max_pressure=pressure, vertices=vertices,
+                          triangles=triangles, flipped=flipped, tets=tet,
+                          nodes=np.ascontiguousarray(tets[tet]), weights=weights,
+                          rest_volume=surface_volume(vertices, triangles), rest_area=area))
+    return tuple(out)
 
 
 def select_tets(points: np.ndarray, tets: np.ndarray, box: np.ndarray, strict: bool = True
@@ -498,6 +637,8 @@ def _materials(raw: Any, points: np.ndarray, tets: np.ndarray, base_nu: float
             raise RobotConfigError(f"{key}.box", f"{box.tolist()} selects no tetrahedron: "
                                    f"{need}; the placed mesh spans {lo.round(3).tolist()} to "
                                    f"{hi.round(3).tolist()}")
+        # Layers may overlap: a tet in two boxes carries three force fields, as the same
+        # SOFA scene would (docs/fem.md §4).
         out.append(Material(name=name, box=box, young_modulus=young, poisson_ratio=nu,
                             strict=strict, tets=selected))
     return tuple(out)
@@ -512,9 +653,11 @@ def load_robot(table: Mapping[str, Any], base_dir: str | Path = ".",
     table
         The ``[robot]`` TOML table: keys of :data:`ROBOT_DEFAULTS`, cables as a list of
         tables with the keys of :data:`CABLE_DEFAULTS`, material layers as a list of tables
-        with the keys of :data:`MATERIAL_DEFAULTS`.
+        with the keys of :data:`MATERIAL_DEFAULTS`, cavities as a list of tables with the
+        keys of :data:`CAVITY_DEFAULTS`. At least one cable or cavity is needed.
     base_dir
-        Folder that a relative ``mesh`` path is resolved against (the config's folder).
+        Folder that a relative ``mesh`` or cavity ``surface`` path is resolved against (the
+        config's folder).
     mesh
         Mesh file overriding ``robot.mesh`` (the ``--mesh`` option).
 
@@ -539,6 +682,9 @@ def load_robot(table: Mapping[str, Any], base_dir: str | Path = ".",
 
     # -- geometry: a file or a built-in generator
     defaults: dict[str, Any] = {}
+    mesh_path: Path | None = None
+    surfaces: Mapping[str, Any] = {}
+    gen: str | None = None
     drop = t["drop_unused_nodes"]
     if not isinstance(drop, bool):
         raise RobotConfigError("robot.drop_unused_nodes", f"must be true/false, got {drop!r}")
@@ -557,6 +703,7 @@ def load_robot(table: Mapping[str, Any], base_dir: str | Path = ".",
             raise RobotConfigError("robot.mesh", str(exc)) from exc
         source = str(path)
         default_name = path.stem
+        mesh_path = path
     elif "generator" in t:
         gen = t["generator"]
         options = t["generator_options"]
@@ -578,6 +725,7 @@ def load_robot(table: Mapping[str, Any], base_dir: str | Path = ".",
         raw_points = np.asarray(generated.points, dtype=np.float64)
         tets = np.asarray(generated.tets)
         defaults = dict(getattr(generated, "defaults", {}) or {})
+        surfaces = dict(getattr(generated, "surfaces", {}) or {})
         source = f"generator:{gen}"
         default_name = gen
     else:
@@ -628,10 +776,18 @@ def load_robot(table: Mapping[str, Any], base_dir: str | Path = ".",
     # -- stiffness layers
     materials = _materials(t["materials"], points, tets, nu)
 
-    # -- cables and sensors
-    if "cables" not in t:
-        raise RobotConfigError("robot.cables", "missing: at least one cable is needed")
+    # -- actuators and sensors
     cables = _cables(t["cables"], points, tets, max_dist)
+    cavities = _cavities(t["cavities"], points, tets, base_dir, mesh_path, surfaces, gen)
+    cable_names = {c.name: i for i, c in enumerate(cables)}
+    for i, c in enumerate(cavities):
+        if c.name in cable_names:
+            raise RobotConfigError(f"robot.cavities[{i}].name", f"{c.name!r} is also the name "
+                                   f"of robot.cables[{cable_names[c.name]}]: input names must "
+                                   f"be unique")
+    if not cables and not cavities:
+        raise RobotConfigError("robot.cables", "missing: at least one actuator is needed "
+                               "(a [[robot.cables]] or a [[robot.cavities]] entry)")
     if "end_effector" not in t:
         raise RobotConfigError("robot.end_effector", "missing")
     ee = _index(t["end_effector"], "robot.end_effector", n)
@@ -654,4 +810,4 @@ def load_robot(table: Mapping[str, Any], base_dir: str | Path = ".",
                  total_mass=mass, rayleigh_mass=alpha, rayleigh_stiffness=beta, dt=dt,
                  gravity=gravity, fixed_nodes=fixed.astype(np.int64), fixed_stiffness=ks,
                  end_effector=ee, measured_nodes=measured, cables=cables, source=source,
-                 materials=materials)
+                 materials=materials, cavities=cavities)

@@ -115,7 +115,7 @@ def run(ctx: StageContext) -> None:
     z = ctx.inputs["simulate"].zarr()
     q_eq = np.asarray(z["q_equilibrium"][...])
     ee = int(robot.end_effector)
-    limits = np.array([c.max_tension for c in robot.cables], dtype=np.float64)
+    limits = robot.input_upper
     steps = int(math.ceil(p["duration_s"] / dt - 1e-9))
     hold = int(math.ceil(p["hold_s"] / dt - 1e-9))
     base = {"robot": robot, "divergence_mm": ctx.params["simulate"]["divergence_mm"],
@@ -152,8 +152,8 @@ def run(ctx: StageContext) -> None:
                           "every FEM step (n, T+1, 3)")
     ctx.write("ee_equilibrium", ee_eq, units="mm",
               description="end-effector position at the unactuated equilibrium (3,)")
-    ctx.write("u_hold", inputs, units="mN", description="input held before each release "
-                                                         "(n, m); zeros for the modes recipe")
+    ctx.write("u_hold", inputs, units="/".join(dict.fromkeys(i.unit for i in robot.inputs)),
+              description="input held before each release (n, m); zeros for the modes recipe")
     ctx.attrs.update(dt=dt, recipe=p["recipe"], end_effector=ee)
     travel = np.linalg.norm(traj[:, 0] - ee_eq, axis=1)
     ctx.info.update(trajectories=n, steps=steps, recipe=p["recipe"],

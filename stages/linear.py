@@ -100,7 +100,8 @@ def run(ctx: StageContext) -> None:
                       output_weight(p["control"]["q_weight"]), p["linear"]["lqr_r_weight"],
                       p["linear"]["observer_r_weight"])
     ctx.write("x", point.x, units="mm/s, mm", description="equilibrium point [v; q] (2r,)")
-    ctx.write("u", np.zeros(len(robot.cables)), units="mN",
+    ctx.write("u", np.zeros(len(robot.inputs)),
+              units="/".join(dict.fromkeys(i.unit for i in robot.inputs)),
               description="input at the equilibrium (m,)")
     ctx.write("A_c", point.A_c, units="1/s", description="continuous state matrix (2r, 2r)")
     ctx.write("B_c", point.B_c, units="1/(kg s)", description="continuous input matrix (2r, m)")

@@ -261,15 +261,17 @@ def run(ctx: StageContext) -> None:
     """Write both runs' input sequences and segment bounds."""
     p = ctx.params["sample"]
     robot = ctx.config.robot
-    upper = np.array([c.max_tension for c in robot.cables], dtype=np.float64)
+    upper = robot.input_upper             # cables (mN), then cavities (kPa)
+    units = "/".join(dict.fromkeys(i.unit for i in robot.inputs))
     for name in RUNS:
         design = design_run(
             upper, ramps=p[f"{name}_ramps"], steps=p[f"{name}_steps"],
             interpolation_points=p["interpolation_points"], hold_steps=p["hold_steps"],
             settle_steps=p["settle_steps"], seed=p[f"{name}_seed"],
             segment_steps=p["segment_steps"], key="sample")
-        ctx.write(f"{name}/u", design.u, units="mN",
-                  description=f"cable tensions of the {name} run, one row per step (T, m)",
+        ctx.write(f"{name}/u", design.u, units=units,
+                  description=f"inputs (cable tensions, then cavity pressures) of the {name} "
+                              f"run, one row per step (T, m)",
                   compress=True)
         ctx.write(f"{name}/segment_bounds", design.segment_bounds, units="step",
                   description="[start, stop) steps of each independently simulated segment "
@@ -279,7 +281,8 @@ def run(ctx: StageContext) -> None:
                               "1 static equilibrium (S,)")
         ctx.info[f"{name}_steps"] = design.n_steps
         ctx.info[f"{name}_segments"] = int(design.segment_bounds.shape[0])
-    ctx.attrs["upper_bounds_mN"] = upper
+    ctx.attrs["upper_bounds_mN"] = upper  # the name predates cavities: see input_units
+    ctx.attrs["input_units"] = [i.unit for i in robot.inputs]
     ctx.attrs["dt"] = float(robot.dt)
     ctx.attrs["pod_seed"] = p["pod_seed"]
     ctx.attrs["tpwl_seed"] = p["tpwl_seed"]

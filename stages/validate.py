@@ -60,7 +60,7 @@ def run(ctx: StageContext) -> None:
     robot = ctx.config.robot
     dt = float(robot.dt)
     n = int(math.ceil(p["duration"] / dt - 1e-9))
-    upper = np.array([c.max_tension for c in robot.cables])
+    upper = robot.input_upper
     u = smooth_random_inputs(upper, n, dt, p["seed"])
     z = ctx.inputs["simulate"].zarr()
     q_eq = np.asarray(z["q_equilibrium"][...])
@@ -88,7 +88,8 @@ def run(ctx: StageContext) -> None:
     ee_rom = (x @ C_z.T + z_ref)[:, 3:6]
     res = compare(np.arange(n + 1) * dt, ee_fem, ee_rom)
     ctx.write("t", res.t, units="s", description="time of every state (T + 1,)")
-    ctx.write("u", u, units="mN", description="validation input (T, m), seeded random smooth")
+    ctx.write("u", u, units="/".join(dict.fromkeys(i.unit for i in robot.inputs)),
+              description="validation input (T, m), seeded random smooth")
     ctx.write("ee_fem", res.ee_fem, units="mm", description="FEM end-effector position (T+1, 3)")
     ctx.write("ee_rom", res.ee_rom, units="mm",
               description="PWA ROM open-loop end-effector position (T+1, 3)")

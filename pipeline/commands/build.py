@@ -39,11 +39,11 @@ def _shared_sofa() -> Path:
 
 
 def baseline_step_ms(robot: Any, steps: int) -> float:
-    """Mean wall time (ms) of one FEM step of ``robot`` under a moderate constant tension."""
+    """Mean wall time (ms) of one FEM step of ``robot`` under 30 % of every input's bound."""
     from softrom.stages.simulate import make_fem
 
     model = make_fem(robot)
-    u = np.tile(0.3 * np.array([c.max_tension for c in robot.cables]), (steps, 1))
+    u = np.tile(0.3 * robot.input_upper, (steps, 1))
     model.simulate(u[:2])                                  # warm-up (JIT, first factorisation)
     start = time.perf_counter()
     model.simulate(u)

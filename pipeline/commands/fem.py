@@ -5,10 +5,12 @@ and ``softrom bench scale``.
     Simulates the robot of config C from its undeformed mesh at rest with the per-step
     tensions ``U.npz["u"]`` (shape (T, m), mN) and writes OUT.npz with ``t`` (T+1,) s,
     ``ee_q``, ``ee_v`` (T+1, 3) mm, mm/s, ``measured_q``, ``measured_v`` (T+1, k, 3),
-    ``measured_nodes`` (k,) and ``u``, the tensions applied. Every tension is clipped to its
-    cable's [0, max_tension] (a cable cannot push, its actuator gives no more than
-    ``max_tension``); each clipped cable gets a warning on stderr with the count and the
-    worst value, and ``--json`` reports the counts per cable under ``clipped``. With
+    ``measured_nodes`` (k,) and ``u``, the inputs applied. The columns of u are the robot's
+    inputs, its cables (tension, mN) then its cavities (pressure, kPa); every value is
+    clipped to its input's [0, max_tension] or [0, max_pressure] (a cable cannot push, an
+    actuator gives no more than its bound); each clipped input gets a warning on stderr with
+    the count and the worst value, and ``--json`` reports the counts per input under
+    ``clipped``. With
     ``--vtu-every n`` every n-th state of the whole mesh goes to DIR as ``mesh_<step>.vtu``
     (point data ``displacement``, ``velocity``) plus ``mesh.pvd``, a time series ParaView
     opens.
@@ -60,7 +62,7 @@ def _robot(opts: Options) -> Any:
         _fail(str(exc), EXIT_USAGE)
 
 
-def read_inputs(path: Path, n_cables: int) -> np.ndarray:
+def read_inputs(path: Path, n_inputs: int) -> np.ndarray:
     """Read and check ``u`` (T, m) from an .npz file; ValueError names file and index."""
     name = str(path)
     if not path.is_file():
@@ -73,9 +75,9 @@ def read_inputs(path: Path, n_cables: int) -> np.ndarray:
         raise ValueError(f"{name}: not a readable .npz file ({exc})") from None
     if u is None:
         raise ValueError(f"{name}: no array 'u' (arrays: {', '.join(files) or 'none'})")
-    if u.ndim != 2 or u.shape[1] != n_cables:
-        raise ValueError(f"{name}: u must have shape (T, {n_cables}) for this robot's "
-                         f"{n_cables} cables, got {u.shape}")
+    if u.ndim != 2 or u.shape[1] != n_inputs:
+        raise ValueError(f"{name}: u must have shape (T, {n_inputs}) for this robot's "
+                         f"{n_inputs} inputs (cables, then cavities), got {u.shape}")
     if len(u) == 0:
         raise ValueError(f"{name}: u has no steps")
     if not np.issubdtype(u.dtype, np.number) or np.iscomplexobj(u):
@@ -84,36 +86,44 @@ def read_inputs(path: Path, n_cables: int) -> np.ndarray:
     bad = np.argwhere(~np.isfinite(u))
     if bad.size:
         k, c = bad[0]
-        raise ValueError(f"{name}: u[{k}, {c}] is {u[k, c]} (step {k}, cable {c}); "
+        raise ValueError(f"{name}: u[{k}, {c}] is {u[k, c]} (step {k}, input {c}); "
                          f"{len(bad)} non-finite entries")
     return u
 
 
-def clip_inputs(u: np.ndarray, cables: Any) -> tuple[np.ndarray, list[dict[str, Any]]]:
-    """Clip every cable's tensions to [0, max_tension].
+def clip_inputs(u: np.ndarray, inputs: Any) -> tuple[np.ndarray, list[dict[str, Any]]]:
+    """Clip every input to its bounds [lower, upper].
 
     Parameters
     ----------
     u : ndarray, shape (T, m)
-        Tensions, mN.
-    cables : sequence of Cable
-        The robot's cables (``name``, ``max_tension``), in the order of u's columns.
+        Cable tensions (mN), then cavity pressures (kPa).
+    inputs : sequence of Input
+        The robot's inputs (:attr:`softrom.fem.Robot.inputs`: ``name``, ``unit``,
+        ``lower``, ``upper``, ``kind``), in the order of u's columns.
 
     Returns
     -------
     u : ndarray, shape (T, m)
-        The clipped tensions (a new array).
+        The clipped inputs (a new array).
     clipped : list of dict
-        One entry per cable: ``index``, ``name``, ``limit`` (mN), ``count`` (clipped steps)
-        and, when ``count > 0``, ``worst`` (the value farthest outside [0, limit], mN) and
-        ``step`` (its index).
+        One entry per input: ``index``, ``name``, ``kind``, ``key`` (its config entry, e.g.
+        ``robot.cavities[0]``), ``unit``, ``limit`` (its upper bound), ``count`` (clipped
+        steps) and, when ``count > 0``, ``worst`` (the value farthest outside its bounds)
+        and ``step`` (its index).
     """
-    limits = np.array([float(c.max_tension) for c in cables])
-    clipped = np.clip(u, 0.0, limits)
+    lower = np.array([float(i.lower) for i in inputs])
+    limits = np.array([float(i.upper) for i in inputs])
+    clipped = np.clip(u, lower, limits)
     report = []
-    for i, cable in enumerate(cables):
+    seen: dict[str, int] = {}
+    for i, item in enumerate(inputs):
+        j = seen[item.kind] = seen.get(item.kind, -1) + 1
+        kind = "cavities" if item.kind == "cavity" else "cables"
         excess = np.abs(u[:, i] - clipped[:, i])
-        entry: dict[str, Any] = {"index": i, "name": cable.name, "limit": float(limits[i]),
+        entry: dict[str, Any] = {"index": i, "name": item.name, "kind": item.kind,
+                                 "key": f"robot.{kind}[{j}]",
+                                 "unit": item.unit, "limit": float(limits[i]),
                                  "count": int(np.count_nonzero(excess))}
         if entry["count"]:
             k = int(np.argmax(excess))
@@ -123,10 +133,11 @@ def clip_inputs(u: np.ndarray, cables: Any) -> tuple[np.ndarray, list[dict[str, 
 
 
 def clip_warnings(report: list[dict[str, Any]], steps: int) -> list[str]:
-    """One line per clipped cable of a :func:`clip_inputs` report."""
-    return [f"clipped {c['count']} of {steps} tensions of cable {c['name']!r} "
-            f"(robot.cables[{c['index']}]) to [0, {c['limit']:g}] mN; worst {c['worst']:g} mN "
-            f"at step {c['step']}" for c in report if c["count"]]
+    """One line per clipped input of a :func:`clip_inputs` report."""
+    what = {"cable": "tensions of cable", "cavity": "pressures of cavity"}
+    return [f"clipped {c['count']} of {steps} {what[c['kind']]} {c['name']!r} "
+            f"({c['key']}) to [0, {c['limit']:g}] {c['unit']}; worst {c['worst']:g} "
+            f"{c['unit']} at step {c['step']}" for c in report if c["count"]]
 
 
 def _write_pvd(folder: Path, entries: list[tuple[float, str]]) -> None:
@@ -142,8 +153,8 @@ def _write_pvd(folder: Path, entries: list[tuple[float, str]]) -> None:
 @click.command("replay")
 @common_options
 @click.option("--inputs", "inputs", required=True, type=click.Path(path_type=Path),
-              help="NPZ file with u (T, m): tension of each cable during each step, mN; "
-                   "clipped to [0, max_tension] with a warning.")
+              help="NPZ file with u (T, m): each input during each step, cable tensions (mN) "
+                   "then cavity pressures (kPa); clipped to [0, max] with a warning.")
 @click.option("--out", "out", required=True, type=click.Path(path_type=Path),
               help="Output NPZ: t, ee_q, ee_v, measured_q, measured_v, u (as applied).")
 @click.option("--vtu-every", type=click.IntRange(min=1), default=None,
@@ -152,16 +163,16 @@ def _write_pvd(folder: Path, entries: list[tuple[float, str]]) -> None:
               help="Folder of the VTU series (default: OUT without suffix + '_vtu').")
 def replay_cmd(opts: Options, inputs: Path, out: Path, vtu_every: int | None,
                vtu_dir: Path | None) -> None:
-    """Simulate recorded cable tensions open loop from the robot at rest."""
+    """Simulate recorded inputs (cable tensions, cavity pressures) open loop from rest."""
     from softrom.fem import FEM, SimulationDiverged
 
     robot = _robot(opts)
     try:
-        u = read_inputs(inputs, len(robot.cables))
+        u = read_inputs(inputs, len(robot.inputs))
     except ValueError as exc:
         _fail(str(exc), EXIT_USAGE)
     T = len(u)
-    u, clipped = clip_inputs(u, robot.cables)
+    u, clipped = clip_inputs(u, robot.inputs)
     for line in clip_warnings(clipped, T):
         click.echo(f"warning: {line}", err=True)
     model = FEM(robot)
