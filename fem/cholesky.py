@@ -33,8 +33,7 @@ from functools import partial
 
 import numba as nb
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.linalg import splu
+from softrom.fem import _blas
 from softrom.fem.kernels import uidx as _u
 
 try:                                     # optional: nested dissection is a candidate with it
@@ -43,7 +42,7 @@ except ImportError:                      # pragma: no cover - depends on the env
     pymetis = None
 
 __all__ = ["SymbolicCholesky", "CholeskyFactor", "NotPositiveDefinite", "ORDERINGS",
-           "ORDERING_MARGIN", "METIS_SEEDS"]
+           "ORDERING_MARGIN", "METIS_SEEDS", "METIS_ALL_SEEDS_NODES", "BLAS_MIN_WORK"]
 
 #: The fill-reducing orderings :class:`SymbolicCholesky` knows; ``"minimum-degree"`` is the
 #: incumbent (the only one before nested dissection was added) and always available.
@@ -61,6 +60,16 @@ ORDERING_MARGIN = 0.10
 #: other options are left at its defaults). Fixed, so that the candidates — and the choice —
 #: depend on the pattern only, for a given METIS (pymetis) build.
 METIS_SEEDS = (1, 2, 3, 4)
+
+#: Node graphs larger than this get the nested-dissection candidate of the first seed only:
+#: METIS dominates the analysis there, and the seeds' predictions differ by a few per cent.
+METIS_ALL_SEEDS_NODES = 10_000
+
+
+#: Updates and diagonal blocks of at least this many multiply–adds (the product of their
+#: three dimensions) are computed by BLAS / LAPACK (dsyrk, dgemm, dpotrf, dtrsm), smaller
+#: ones by scalar loops. Read at each factorisation.
+BLAS_MIN_WORK = 4096
 
 
 class NotPositiveDefinite(RuntimeError):
@@ -84,27 +93,6 @@ def _etree(indptr: np.ndarray, indices: np.ndarray, n: int) -> np.ndarray:
                     parent[i] = j
                 i = nxt
     return parent
-
-
-def _postorder(parent: np.ndarray) -> np.ndarray:
-    """Depth-first postorder of a forest (children in increasing order)."""
-    n = len(parent)
-    children: list[list[int]] = [[] for _ in range(n)]
-    roots = []
-    for j in range(n):
-        (children[parent[j]] if parent[j] >= 0 else roots).append(j)
-    order = np.empty(n, np.int64)
-    k = 0
-    stack = [(r, 0) for r in reversed(roots)]
-    while stack:
-        node, child = stack.pop()
-        if child < len(children[node]):
-            stack.append((node, child + 1))
-            stack.append((children[node][child], 0))
-        else:
-            order[k] = node
-            k += 1
-    return order
 
 
 @nb.njit(cache=True)
@@ -154,27 +142,308 @@ def _column_structure(indptr: np.ndarray, indices: np.ndarray, parent: np.ndarra
     return colptr, rowind
 
 
-def _minimum_degree(indptr: np.ndarray, indices: np.ndarray, n: int) -> np.ndarray:
-    """SuperLU's minimum degree on A + Aᵀ (its perm_c). Returns ``perm``, new index
-    ``perm[old]``."""
-    # the ordering depends on the pattern only, so any SPD matrix with it will do
-    a = sp.csc_matrix((np.ones(len(indices)), indices, indptr), shape=(n, n))
-    a = a + sp.diags(np.full(n, float(np.diff(indptr).max() + 1)))
-    lu = splu(a.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-              options={"SymmetricMode": True})
-    return np.asarray(lu.perm_c, dtype=np.int64)
+@nb.njit(cache=True)
+def _graph(indptr: np.ndarray, indices: np.ndarray, n: int, group: int
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Adjacency (CSR, rows sorted, no self loops) of the groups of ``group`` consecutive
+    unknowns: groups a ≠ b are adjacent when any unknown of a couples with any of b."""
+    m = n // group
+    mark = np.full(m, -1, np.int64)
+    xadj = np.zeros(m + 1, np.int64)
+    for a in range(m):                          # count
+        mark[a] = a
+        for r in range(a * group, a * group + group):
+            for p in range(indptr[r], indptr[r + 1]):
+                b = indices[p] // group
+                if mark[b] != a:
+                    mark[b] = a
+                    xadj[a + 1] += 1
+    for a in range(m):
+        xadj[a + 1] += xadj[a]
+    adjncy = np.empty(xadj[m], np.int64)
+    mark[:] = -1
+    for a in range(m):                          # fill
+        mark[a] = a
+        q = xadj[a]
+        for r in range(a * group, a * group + group):
+            for p in range(indptr[r], indptr[r + 1]):
+                b = indices[p] // group
+                if mark[b] != a:
+                    mark[b] = a
+                    adjncy[q] = b
+                    q += 1
+        adjncy[xadj[a]:q].sort()
+    return xadj, adjncy
 
 
 def _node_graph(indptr: np.ndarray, indices: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Adjacency (CSR, sorted, no self loops) of the nodes, unknowns 3k … 3k+2 being node k:
     nodes a ≠ b are adjacent when any unknown of a couples with any unknown of b."""
-    rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(indptr)) // 3
-    cols = indices // 3
-    keep = rows != cols
-    nodes = n // 3
-    keys = np.unique(rows[keep] * nodes + cols[keep])
-    xadj = np.searchsorted(keys // nodes, np.arange(nodes + 1)).astype(np.int64)
-    return xadj, keys % nodes
+    return _graph(indptr, indices, n, 3)
+
+
+@nb.njit(cache=True)
+def _compact(iw: np.ndarray, pe: np.ndarray, ln: np.ndarray, live: np.ndarray,
+             need: int) -> tuple[np.ndarray, int]:
+    """The live lists of :func:`_amd`'s pool copied into a new pool with room for at least
+    ``need`` more entries; returns it and its first free slot (``pe`` updated)."""
+    total = 0
+    for i in range(pe.size):
+        if live[i]:
+            total += ln[i]
+    out = np.empty(2 * (total + need) + 16, np.int64)
+    q = 0
+    for i in range(pe.size):
+        if live[i]:
+            p0 = pe[i]
+            for k in range(ln[i]):
+                out[q + k] = iw[p0 + k]
+            pe[i] = q
+            q += ln[i]
+    return out, q
+
+
+@nb.njit(cache=True)
+def _amd(xadj: np.ndarray, adjncy: np.ndarray) -> np.ndarray:
+    """Approximate minimum degree ordering of a graph (CSR adjacency without self loops).
+
+    The quotient-graph elimination of Amestoy, Davis and Duff (SIAM J. Matrix Anal. Appl.
+    17, 1996): eliminated vertices become elements, the degree of each vertex next to the
+    pivot is bounded from above by the element sizes (the approximate external degree),
+    indistinguishable vertices are merged into supervariables, vertices that only touch
+    the pivot are eliminated with it, and elements covered by the pivot's are absorbed.
+    Ties go to the vertex inserted last into the degree bucket, so the order depends on the
+    graph only. Returns ``order``: vertex ``order[k]`` is eliminated k-th.
+    """
+    n = xadj.size - 1
+    # Every vertex's list in the pool: its elements (elen of them), then its variables;
+    # an element's list: its variables. New element lists are appended at pfree.
+    iw = np.empty(2 * adjncy.size + 4 * n + 16, np.int64)
+    iw[:adjncy.size] = adjncy
+    pfree = adjncy.size
+    pe = xadj[:-1].copy()
+    ln = xadj[1:] - xadj[:-1]
+    elen = np.zeros(n, np.int64)
+    nv = np.ones(n, np.int64)          # supervariable weight, 0 once merged or eliminated
+    status = np.zeros(n, np.int64)     # 0 variable, 1 element, 2 absorbed / merged
+    live = np.ones(n, np.bool_)        # has a list in the pool
+    esize = np.zeros(n, np.int64)      # weight of an element's variables
+    degree = ln.copy()
+    merged_into = np.full(n, -1, np.int64)
+    step_of = np.full(n, -1, np.int64)
+    head = np.full(n + 1, -1, np.int64)           # degree buckets, doubly linked
+    nxt = np.full(n, -1, np.int64)
+    prv = np.full(n, -1, np.int64)
+    for i in range(n - 1, -1, -1):
+        d = degree[i]
+        nxt[i] = head[d]
+        if head[d] != -1:
+            prv[head[d]] = i
+        head[d] = i
+    mark = np.zeros(n, np.int64)
+    wstamp = np.zeros(n, np.int64)
+    w = np.zeros(n, np.int64)
+    hval = np.zeros(n, np.int64)
+    hhead = np.full(n, -1, np.int64)
+    hnext = np.full(n, -1, np.int64)
+    ext = np.zeros(n, np.int64)
+    lp = np.empty(n, np.int64)
+    stamp = 0
+    mindeg = 0
+    nleft = n
+    k = 0
+    while nleft > 0:
+        while head[mindeg] == -1:
+            mindeg += 1
+        p = head[mindeg]
+        head[mindeg] = nxt[p]
+        if nxt[p] != -1:
+            prv[nxt[p]] = -1
+        step_of[p] = k
+        k += 1
+        npiv = nv[p]
+        nleft -= npiv
+        stamp += 1
+        mark[p] = stamp
+        # Lp: the variables of p's elements (which p absorbs) and p's own variables
+        nl = 0
+        degme = 0
+        p0 = pe[p]
+        for t in range(ln[p]):
+            e = iw[p0 + t]
+            if t < elen[p]:
+                if status[e] != 1:
+                    continue
+                q0 = pe[e]
+                for s in range(ln[e]):
+                    i = iw[q0 + s]
+                    if nv[i] > 0 and status[i] == 0 and mark[i] != stamp:
+                        mark[i] = stamp
+                        lp[nl] = i
+                        nl += 1
+                        degme += nv[i]
+                status[e] = 2
+                live[e] = False
+            elif nv[e] > 0 and status[e] == 0 and mark[e] != stamp:
+                mark[e] = stamp
+                lp[nl] = e
+                nl += 1
+                degme += nv[e]
+        status[p] = 1
+        live[p] = False
+        for t in range(nl):                       # out of the degree buckets
+            i = lp[t]
+            a, b = prv[i], nxt[i]
+            if a != -1:
+                nxt[a] = b
+            else:
+                head[degree[i]] = b
+            if b != -1:
+                prv[b] = a
+        # w(e) = |Le \ Lp| for every other element next to Lp
+        for t in range(nl):
+            i = lp[t]
+            q0 = pe[i]
+            for s in range(elen[i]):
+                e = iw[q0 + s]
+                if status[e] != 1:
+                    continue
+                if wstamp[e] != stamp:
+                    wstamp[e] = stamp
+                    w[e] = esize[e]
+                w[e] -= nv[i]
+        # prune the lists of Lp (p replaces what it covers), external degrees, hashes
+        for t in range(nl):
+            i = lp[t]
+            q0 = pe[i]
+            ne = elen[i]
+            dst = q0
+            de = 0
+            hs = p
+            for s in range(ne):
+                e = iw[q0 + s]
+                if status[e] != 1:
+                    continue
+                if w[e] == 0:                    # Le ⊆ Lp: absorbed (aggressively)
+                    status[e] = 2
+                    live[e] = False
+                    continue
+                iw[dst] = e
+                dst += 1
+                de += w[e]
+                hs += e
+            nel = dst - q0 + 1
+            da = 0
+            for s in range(ne, ln[i]):
+                j = iw[q0 + s]
+                if status[j] != 0 or nv[j] == 0 or mark[j] == stamp:
+                    continue
+                iw[dst] = j
+                dst += 1
+                da += nv[j]
+                hs += j
+            # p joins the elements, the first variable moving to the end: there is room,
+            # as p left i's variables or one of p's elements left i's elements
+            if dst > q0 + nel - 1:
+                iw[dst] = iw[q0 + nel - 1]
+            iw[q0 + nel - 1] = p
+            dst += 1
+            elen[i] = nel
+            ln[i] = dst - q0
+            ext[i] = de + da
+            if dst - q0 == 1:                    # i touches p only: eliminated with it
+                nleft -= nv[i]
+                degme -= nv[i]
+                nv[i] = 0
+                status[i] = 2
+                live[i] = False
+                merged_into[i] = p
+                continue
+            hval[i] = hs % n
+            hnext[i] = hhead[hval[i]]
+            hhead[hval[i]] = i
+        # supervariables: vertices of Lp with the same elements and variables
+        for t in range(nl):
+            i = lp[t]
+            if nv[i] == 0 or hhead[hval[i]] == -1:
+                continue
+            ii = hhead[hval[i]]
+            hhead[hval[i]] = -1
+            while ii != -1:
+                stamp += 1
+                q0 = pe[ii]
+                for s in range(ln[ii]):
+                    mark[iw[q0 + s]] = stamp
+                prev = ii
+                jj = hnext[ii]
+                while jj != -1:
+                    same = ln[jj] == ln[ii] and elen[jj] == elen[ii]
+                    if same:
+                        r0 = pe[jj]
+                        for s in range(ln[jj]):
+                            if mark[iw[r0 + s]] != stamp:
+                                same = False
+                                break
+                    if same:
+                        nv[ii] += nv[jj]
+                        nv[jj] = 0
+                        status[jj] = 2
+                        live[jj] = False
+                        merged_into[jj] = ii
+                        hnext[prev] = hnext[jj]
+                    else:
+                        prev = jj
+                    jj = hnext[jj]
+                ii = hnext[ii]
+        stamp += 1
+        # the new element's list; degrees bounded and the vertices back in the buckets
+        if pfree + nl > iw.size:
+            iw, pfree = _compact(iw, pe, ln, live, nl)
+        pe[p] = pfree
+        cnt = 0
+        for t in range(nl):
+            i = lp[t]
+            if nv[i] == 0:
+                continue
+            iw[pfree + cnt] = i
+            cnt += 1
+            d = max(0, min(nleft - nv[i], degree[i] + degme - nv[i], ext[i] + degme - nv[i]))
+            degree[i] = d
+            nxt[i] = head[d]
+            prv[i] = -1
+            if head[d] != -1:
+                prv[head[d]] = i
+            head[d] = i
+            mindeg = min(mindeg, d)
+        ln[p] = cnt
+        pfree += cnt
+        esize[p] = degme
+        if cnt > 0:
+            live[p] = True
+        else:
+            status[p] = 2
+    # every vertex takes the step of the pivot it was eliminated with (stable: by index)
+    key = np.empty(n, np.int64)
+    for i in range(n):
+        r = i
+        while step_of[r] == -1:
+            r = merged_into[r]
+        key[i] = step_of[r]
+    return np.argsort(key, kind="mergesort")
+
+
+def _expand(order: np.ndarray, group: int) -> np.ndarray:
+    """``perm`` (new index ``perm[old]``) of the unknowns from an elimination order of their
+    groups of ``group`` consecutive unknowns (kept consecutive and in order)."""
+    q = np.empty(len(order), np.int64)
+    q[order] = np.arange(len(order))
+    return (group * q[:, None] + np.arange(group)).ravel()
+
+
+def _minimum_degree(xadj: np.ndarray, adjncy: np.ndarray, group: int) -> np.ndarray:
+    """Approximate minimum degree (:func:`_amd`) of the group graph, expanded to the
+    unknowns. Returns ``perm``, new index ``perm[old]``."""
+    return _expand(_amd(xadj, adjncy), group)
 
 
 def _nested_dissection(xadj: np.ndarray, adjncy: np.ndarray, seed: int) -> np.ndarray:
@@ -187,27 +456,204 @@ def _nested_dissection(xadj: np.ndarray, adjncy: np.ndarray, seed: int) -> np.nd
     return (3 * q[:, None] + np.arange(3)).ravel()
 
 
+@nb.njit(cache=True)
+def _permuted(indptr: np.ndarray, indices: np.ndarray, perm: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pattern of P A Pᵀ (new index perm[old]) by columns (CSC, rows unsorted; for the
+    structurally symmetric A it is also the CSR pattern), and the position in A's CSR
+    arrays of each of its entries."""
+    n = indptr.size - 1
+    nnz = indptr[n]
+    pp = np.zeros(n + 1, np.int64)
+    for p in range(nnz):
+        pp[perm[indices[p]] + 1] += 1
+    for c in range(n):
+        pp[c + 1] += pp[c]
+    fill = pp[:-1].copy()
+    pi = np.empty(nnz, np.int64)
+    src = np.empty(nnz, np.int64)
+    for r in range(n):
+        pr = perm[r]
+        for p in range(indptr[r], indptr[r + 1]):
+            c = perm[indices[p]]
+            pi[fill[c]] = pr
+            src[fill[c]] = p
+            fill[c] += 1
+    return pp, pi, src
+
+
+def _group_counts(xadj: np.ndarray, adjncy: np.ndarray, q: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Elimination tree and column counts (groups strictly below the diagonal) of the
+    group graph in the order ``q`` (new position q[g] of group g), and its permuted
+    pattern (from :func:`_permuted`)."""
+    pp, pi, _ = _permuted(xadj, adjncy, q)
+    m = len(xadj) - 1
+    parent = _etree(pp, pi, m)
+    return parent, _column_counts(pp, pi, parent, m), (pp, pi)
+
+
+def _unknown_counts(counts: np.ndarray, group: int) -> np.ndarray:
+    """Column counts of L (diagonal included) of the unknowns from those of the groups.
+
+    Every coupled pair of groups couples all their unknowns (dense blocks), so L has the
+    same dense blocks: the t-th unknown of a group with c groups below it has
+    group · c + group − t non-zeros, t = 0 … group − 1.
+    """
+    return (group * counts[:, None] + np.arange(group, 0, -1)).ravel()
+
+
+def _predicted_flops(xadj: np.ndarray, adjncy: np.ndarray, group: int,
+                     perm: np.ndarray) -> float:
+    """Σ_j c_j² over the columns of L for the ordering ``perm`` of the unknowns (each
+    group's unknowns consecutive), c_j the column counts (diagonal included), from the
+    elimination tree of the group graph."""
+    _, counts, _ = _group_counts(xadj, adjncy, perm[::group] // group)
+    return float((_unknown_counts(counts, group).astype(np.float64) ** 2).sum())
+
+
 def _candidates(indptr: np.ndarray, indices: np.ndarray, n: int, orderings: tuple[str, ...]
-                ) -> tuple[list[tuple[str, Callable[[], np.ndarray]]], dict[str, str]]:
-    """The available candidates among ``orderings`` as (name, function returning perm), and
-    the reason for each one that is not available."""
+                ) -> tuple[list[tuple[str, Callable[[], np.ndarray]]], dict[str, str],
+                           tuple[np.ndarray, np.ndarray, int]]:
+    """The available candidates among ``orderings`` as (name, function returning perm), the
+    reason for each one that is not available, and the graph the symbolic analysis works
+    on: (xadj, adjncy, group), the nodes (group 3) when every coupled pair of nodes couples
+    all their unknowns, as in the step matrix, else the unknowns (group 1)."""
+    group = 3 if n % 3 == 0 else 1
+    xadj, adjncy = _graph(indptr, indices, n, group)
+    if len(indices) == group * group * (len(adjncy) + n // group):
+        analysis = (xadj, adjncy, group)
+    else:
+        analysis = (*_graph(indptr, indices, n, 1), 1)
     cands: list[tuple[str, Callable[[], np.ndarray]]] = []
     unavailable: dict[str, str] = {}
     for name in orderings:
         if name == "minimum-degree":
-            cands.append((name, partial(_minimum_degree, indptr, indices, n)))
+            cands.append((name, partial(_minimum_degree, xadj, adjncy, group)))
         elif name == "nested-dissection":
             if pymetis is None:
                 unavailable[name] = "pymetis is not installed"
-            elif n % 3:
+            elif group != 3:
                 unavailable[name] = f"{n} unknowns are not whole nodes of 3"
             else:
-                xadj, adjncy = _node_graph(indptr, indices, n)
+                seeds = METIS_SEEDS if n // 3 <= METIS_ALL_SEEDS_NODES else METIS_SEEDS[:1]
                 cands += [(f"{name}(seed={seed})", partial(_nested_dissection, xadj, adjncy, seed))
-                          for seed in METIS_SEEDS]
+                          for seed in seeds]
         else:
             raise ValueError(f"unknown ordering {name!r}; known: {', '.join(ORDERINGS)}")
-    return cands, unavailable
+    return cands, unavailable, analysis
+
+
+@nb.njit(cache=True)
+def _postorder(parent: np.ndarray) -> np.ndarray:
+    """Depth-first postorder of a forest (children in increasing order)."""
+    n = parent.size
+    head = np.full(n, -1, np.int64)               # children lists, increasing
+    nxt = np.full(n, -1, np.int64)
+    roots = np.empty(n, np.int64)
+    nroots = 0
+    for j in range(n - 1, -1, -1):
+        if parent[j] >= 0:
+            nxt[j] = head[parent[j]]
+            head[parent[j]] = j
+    for j in range(n):
+        if parent[j] < 0:
+            roots[nroots] = j
+            nroots += 1
+    order = np.empty(n, np.int64)
+    stack = np.empty(n, np.int64)
+    k = 0
+    for r in range(nroots):
+        top = 0
+        stack[0] = roots[r]
+        while top >= 0:
+            node = stack[top]
+            child = head[node]
+            if child != -1:
+                head[node] = nxt[child]           # next time: the following child
+                top += 1
+                stack[top] = child
+            else:
+                order[k] = node
+                k += 1
+                top -= 1
+    return order
+
+
+@nb.njit(cache=True)
+def _relax(widths: np.ndarray, heights: np.ndarray, sparent: np.ndarray) -> np.ndarray:
+    """Relaxed supernodes: which fundamental supernodes to merge with their parent.
+
+    Supernode j joins the (possibly already merged) supernode after it when that is its
+    parent, its block then storing explicit zeros in the rows of the parent that j's
+    columns lack. CHOLMOD's rule decides (its default ``nrelax`` 4, 16, 48 and ``zrelax``
+    0.8, 0.1, 0.05): a merged block of at most 4 columns always, of at most 16 / 48 / more
+    columns while zeros are below 80 / 10 / 5 % of its entries. Wider blocks make the
+    dense kernels efficient; the zeros cost a little more work and memory. Top-down, so each
+    decision sees the parent's merged block. Returns ``start`` (bool per fundamental
+    supernode): true where a relaxed supernode begins.
+    """
+    ns = widths.size
+    start = np.ones(ns, np.bool_)
+    gw = widths.copy()              # width, height and zeros of the block starting at j
+    gh = heights.copy()
+    gz = np.zeros(ns, np.float64)
+    for j in range(ns - 2, -1, -1):
+        if sparent[j] != j + 1:
+            continue
+        w = widths[j] + gw[j + 1]
+        h = widths[j] + gh[j + 1]
+        zeros = gz[j + 1] + widths[j] * (widths[j] + gh[j + 1] - heights[j])
+        total = w * (w + 1) / 2.0 + w * (h - w)
+        if (w <= 4 or (w <= 16 and zeros < 0.8 * total) or (w <= 48 and zeros < 0.1 * total)
+                or zeros < 0.05 * total):
+            start[j + 1] = False
+            gw[j] = w
+            gh[j] = h
+            gz[j] = zeros
+    return start
+
+
+@nb.njit(cache=True)
+def _supernode_rows(first: np.ndarray, rowptr: np.ndarray, colptr: np.ndarray,
+                    rowind: np.ndarray, group: int) -> np.ndarray:
+    """Row lists of the supernodes: each one's own columns, then the structure of its last
+    column. ``colptr, rowind``: the structure of L by groups of ``group`` unknowns (each
+    group row r standing for the rows group·r … group·r + group − 1)."""
+    rows = np.empty(rowptr[-1], np.int64)
+    for s in range(first.size - 1):
+        c0, c1 = first[s], first[s + 1]
+        q = rowptr[s]
+        for c in range(c0, c1):
+            rows[q] = c
+            q += 1
+        last = (c1 - 1) // group
+        for t in range(colptr[last], colptr[last + 1]):
+            for k in range(group):
+                rows[q] = group * rowind[t] + k
+                q += 1
+    return rows
+
+
+@nb.njit(cache=True)
+def _value_map(pp: np.ndarray, pi: np.ndarray, src: np.ndarray, first: np.ndarray,
+               rowptr: np.ndarray, rows: np.ndarray, valptr: np.ndarray) -> np.ndarray:
+    """Position in the supernode blocks of each CSR entry of A in the lower triangle of
+    P A Pᵀ (−1 for the upper-triangle entries, which the symmetric factorisation ignores).
+    ``pp, pi, src``: the columns of P A Pᵀ from :func:`_permuted`."""
+    amap = np.full(pi.size, -1, np.int64)
+    relmap = np.zeros(pp.size - 1, np.int64)
+    for s in range(first.size - 1):
+        c0, c1 = first[s], first[s + 1]
+        w = c1 - c0
+        for a in range(rowptr[s], rowptr[s + 1]):
+            relmap[rows[a]] = a - rowptr[s]
+        for c in range(c0, c1):
+            for t in range(pp[c], pp[c + 1]):
+                r = pi[t]
+                if r >= c:
+                    amap[src[t]] = valptr[s] + relmap[r] * w + (c - c0)
+    return amap
 
 
 # ---------------------------------------------------------------------- numeric kernels
@@ -220,12 +666,84 @@ def _assemble(data: np.ndarray, amap: np.ndarray, values: np.ndarray) -> None:
             values[_u(t)] = data[_u(p)]
 
 
+@nb.njit(cache=True, inline="always")
+def _update_scalar(values: np.ndarray, rows: np.ndarray, relmap: np.ndarray, buf: np.ndarray,
+                   rK: int, mK: int, wK: int, VK: int, p: int, q: int, V: int, w: int,
+                   c0: int) -> None:
+    """L_J −= L_K[p:mK] · L_K[p:q]ᵀ (lower part), scattered into L_J, by scalar loops."""
+    for b in range(p, q):
+        cb = rows[_u(rK + b)] - c0
+        for j in range(wK):
+            buf[_u(j)] = values[_u(VK + b * wK + j)]
+        for a in range(b, mK):
+            s = 0.0
+            base = VK + a * wK
+            for j in range(wK):
+                s += values[_u(base + j)] * buf[_u(j)]
+            values[_u(V + relmap[_u(rows[_u(rK + a)])] * w + cb)] -= s
+
+
+@nb.njit(cache=True, inline="always")
+def _update_blas(values: np.ndarray, rows: np.ndarray, relmap: np.ndarray, cbuf: np.ndarray,
+                 fns: np.ndarray, cw: np.ndarray, iw: np.ndarray, dw: np.ndarray,
+                 rK: int, mK: int, wK: int, VK: int, p: int, q: int, V: int, w: int,
+                 c0: int) -> None:
+    """As :func:`_update_scalar`, the product by dsyrk (the square top) and dgemm (the rows
+    below) into ``cbuf``, then scattered."""
+    nr = mK - p
+    nc = q - p
+    # K's block rows are the columns of a column-major (wK × mK) matrix
+    _blas.dsyrk_lt(fns, cw, iw, dw, nc, wK, 1.0, values, VK + p * wK, wK, 0.0, cbuf, 0, nr)
+    if nr > nc:
+        _blas.dgemm_tn(fns, cw, iw, dw, nr - nc, nc, wK, 1.0, values, VK + q * wK, wK,
+                       values, VK + p * wK, wK, 0.0, cbuf, nc, nr)
+    for b in range(nc):
+        cb = rows[_u(rK + p + b)] - c0
+        for a in range(b, nr):
+            values[_u(V + relmap[_u(rows[_u(rK + p + a)])] * w + cb)] -= cbuf[_u(a + b * nr)]
+
+
+@nb.njit(cache=True, inline="always")
+def _diagonal_scalar(values: np.ndarray, V: int, w: int, m: int) -> int:
+    """Dense Cholesky of the diagonal block (row-major, lower), then X L_diagᵀ = B for the
+    rows below, by scalar loops; returns −1 or the block column of a non-positive pivot."""
+    for j in range(w):
+        d = values[_u(V + j * w + j)]
+        for k in range(j):
+            d -= values[_u(V + j * w + k)] ** 2
+        if not d > 0.0:
+            return j
+        d = np.sqrt(d)
+        values[_u(V + j * w + j)] = d
+        for i in range(j + 1, w):
+            s = values[_u(V + i * w + j)]
+            for k in range(j):
+                s -= values[_u(V + i * w + k)] * values[_u(V + j * w + k)]
+            values[_u(V + i * w + j)] = s / d
+    for a in range(w, m):
+        base = V + a * w
+        for j in range(w):
+            s = values[_u(base + j)]
+            for k in range(j):
+                s -= values[_u(base + k)] * values[_u(V + j * w + k)]
+            values[_u(base + j)] = s / values[_u(V + j * w + j)]
+    return -1
+
+
 @nb.njit(cache=True, nogil=True)
 def _factor(first: np.ndarray, rowptr: np.ndarray, rows: np.ndarray, valptr: np.ndarray,
             snode_of: np.ndarray, values: np.ndarray, relmap: np.ndarray,
-            head: np.ndarray, link: np.ndarray, pos: np.ndarray, buf: np.ndarray) -> int:
+            head: np.ndarray, link: np.ndarray, pos: np.ndarray, buf: np.ndarray,
+            cbuf: np.ndarray, fns: np.ndarray, cw: np.ndarray, iw: np.ndarray,
+            dw: np.ndarray, min_work: int) -> int:
     """Left-looking supernodal Cholesky in place on ``values``; returns −1 or the column of
-    the first non-positive pivot."""
+    the first non-positive pivot.
+
+    An update, or a supernode's own factorisation, of at least ``min_work`` multiply–adds
+    (estimated as the product of its three dimensions) goes to BLAS / LAPACK (``fns``,
+    from :func:`softrom.fem._blas.addresses`, with the workspace ``cw, iw, dw``); smaller
+    ones run as scalar loops, which beat a library call on a few dozen numbers.
+    """
     ns = first.size - 1
     head[:] = -1
     for J in range(ns):
@@ -249,45 +767,29 @@ def _factor(first: np.ndarray, rowptr: np.ndarray, rows: np.ndarray, valptr: np.
             q = p
             while q < mK and rows[_u(rK + q)] < c1:
                 q += 1
-            # C = L_K[p:mK] · L_K[p:q]ᵀ, lower part, scattered into L_J
-            for b in range(p, q):
-                cb = rows[_u(rK + b)] - c0
-                for j in range(wK):
-                    buf[_u(j)] = values[_u(VK + b * wK + j)]
-                for a in range(b, mK):
-                    s = 0.0
-                    base = VK + a * wK
-                    for j in range(wK):
-                        s += values[_u(base + j)] * buf[_u(j)]
-                    values[_u(V + relmap[_u(rows[_u(rK + a)])] * w + cb)] -= s
+            if (mK - p) * (q - p) * wK >= min_work:
+                _update_blas(values, rows, relmap, cbuf, fns, cw, iw, dw, rK, mK, wK, VK,
+                             p, q, V, w, c0)
+            else:
+                _update_scalar(values, rows, relmap, buf, rK, mK, wK, VK, p, q, V, w, c0)
             pos[_u(K)] = q
             if q < mK:
                 J2 = snode_of[_u(rows[_u(rK + q)])]
                 link[_u(K)] = head[_u(J2)]
                 head[_u(J2)] = K
             K = nextK
-        # dense Cholesky of the diagonal block (row-major, lower)
-        for j in range(w):
-            d = values[_u(V + j * w + j)]
-            for k in range(j):
-                d -= values[_u(V + j * w + k)] ** 2
-            if not d > 0.0:
-                return c0 + j
-            d = np.sqrt(d)
-            values[_u(V + j * w + j)] = d
-            for i in range(j + 1, w):
-                s = values[_u(V + i * w + j)]
-                for k in range(j):
-                    s -= values[_u(V + i * w + k)] * values[_u(V + j * w + k)]
-                values[_u(V + i * w + j)] = s / d
-        # rows below: X L_diagᵀ = B, one row at a time
-        for a in range(w, m):
-            base = V + a * w
-            for j in range(w):
-                s = values[_u(base + j)]
-                for k in range(j):
-                    s -= values[_u(base + k)] * values[_u(V + j * w + k)]
-                values[_u(base + j)] = s / values[_u(V + j * w + j)]
+        # the supernode's own block: L_diag, then the rows below
+        if w * w * m >= min_work:
+            # row-major (m × w) is column-major (w × m): L_diag is Uᵀ of dpotrf's 'U'
+            info = _blas.dpotrf_u(fns, cw, iw, w, values, V, w)
+            if info != 0:
+                return c0 + info - 1
+            if m > w:
+                _blas.dtrsm_lutn(fns, cw, iw, dw, w, m - w, values, V, w, values, V + w * w, w)
+        else:
+            bad = _diagonal_scalar(values, V, w, m)
+            if bad >= 0:
+                return c0 + bad
         pos[_u(J)] = w
         if m > w:
             J2 = snode_of[_u(rows[_u(r0 + w)])]
@@ -450,12 +952,13 @@ class SymbolicCholesky:
     """
 
     def __init__(self, indptr: np.ndarray, indices: np.ndarray,
-                 orderings: tuple[str, ...] = ORDERINGS) -> None:
+                 orderings: tuple[str, ...] = ORDERINGS, relax: bool = True) -> None:
         n = len(indptr) - 1
         self.n = n
         indptr = np.asarray(indptr, np.int64)
         indices = np.asarray(indices, np.int64)
-        cands, self.ordering_unavailable = _candidates(indptr, indices, n, tuple(orderings))
+        cands, self.ordering_unavailable, (xg, ag, g) = _candidates(indptr, indices, n,
+                                                                    tuple(orderings))
         if not cands:
             raise ValueError("no fill-reducing ordering available: " + "; ".join(
                 f"{k}: {v}" for k, v in self.ordering_unavailable.items()))
@@ -465,49 +968,61 @@ class SymbolicCholesky:
         best = None
         for name, make in cands:
             cand = make()
-            pp, pi = _permuted(indptr, indices, cand)
-            tree = _etree(pp, pi, n)
-            flops = int(((_column_counts(pp, pi, tree, n) + 1) ** 2).sum())
-            self.ordering_flops[name] = float(flops)
+            flops = _predicted_flops(xg, ag, g, cand)
+            self.ordering_flops[name] = flops
             score = flops * (1.0 - ORDERING_MARGIN) if name == "minimum-degree" else flops
             if best is None or score < best[0]:
-                best = (score, name, cand, tree)
-        _, self.ordering, perm, parent = best
-        # postorder the elimination tree so that supernodes are runs of consecutive columns
+                best = (score, name, cand)
+        _, self.ordering, perm = best
+        # The structure of L by groups (nodes of the step matrix: L has their dense blocks),
+        # in the postorder of the elimination tree so that supernodes are runs of
+        # consecutive columns.
+        q = perm[::g] // g
+        parent, _, _ = _group_counts(xg, ag, q)
         post = _postorder(parent)
-        renumber = np.argsort(post)          # position in the postorder of each column
-        perm = renumber[perm]
+        renumber = np.argsort(post)          # position in the postorder of each group
+        q = renumber[q]
         parent = np.where(parent[post] >= 0, renumber[parent[post]], -1)
-        pp, pi = _permuted(indptr, indices, perm)
-        colptr, rowind = _column_structure(pp, pi, parent, n)
-        counts = np.diff(colptr)
-        # fundamental supernodes: column j+1 continues j's when L_{j+1,j} ≠ 0 and
-        # struct(j) = {j+1} ∪ struct(j+1). (Relaxed supernodes, wider blocks with explicit
-        # zeros as in CHOLMOD, are not used: on these meshes the extra zeros cost more than
-        # the wider blocks save.)
-        joins = (parent[:-1] == np.arange(1, n)) & (counts[:-1] == counts[1:] + 1)
-        first = np.r_[np.flatnonzero(np.r_[True, ~joins]), n].astype(np.int64)
+        _, _, (pp, pi) = _group_counts(xg, ag, q)
+        m = len(q)
+        colptr, rowind = _column_structure(pp, pi, parent, m)
+        gcounts = np.diff(colptr)
+        # fundamental supernodes: group j+1 continues j's when L_{j+1,j} ≠ 0 and
+        # struct(j) = {j+1} ∪ struct(j+1); a group's own unknowns always form one
+        joins = (parent[:-1] == np.arange(1, m)) & (gcounts[:-1] == gcounts[1:] + 1)
+        gfirst = np.r_[np.flatnonzero(np.r_[True, ~joins]), m].astype(np.int64)
+        counts = _unknown_counts(gcounts, g) - 1          # strictly below the diagonal
+        if relax:
+            # the parent of a fundamental supernode: the one holding its first row below
+            gwidths = np.diff(gfirst)
+            last = gfirst[1:] - 1
+            up = parent[last]
+            sparent = np.where(up >= 0, np.repeat(np.arange(len(gwidths)), gwidths)[up], -1)
+            start = _relax(g * gwidths, g * (gwidths + gcounts[last]), sparent)
+            gfirst = np.r_[gfirst[:-1][start], m]
+        first = g * gfirst
         widths = np.diff(first)
-        # a supernode's rows: its columns, then the structure of its last column
+        # a supernode's rows: its columns, then the structure of its last column (for a
+        # relaxed one, the structure of every earlier column is a subset of these)
         heights = widths + counts[first[1:] - 1]
         self.first = first
         self.rowptr = np.r_[0, np.cumsum(heights)].astype(np.int64)
         self.valptr = np.r_[0, np.cumsum(heights * widths)].astype(np.int64)
-        rows = np.empty(self.rowptr[-1], np.int64)
-        for s in range(len(widths)):
-            c0, c1 = first[s], first[s + 1]
-            rows[self.rowptr[s]:self.rowptr[s] + c1 - c0] = np.arange(c0, c1)
-            rows[self.rowptr[s] + c1 - c0:self.rowptr[s + 1]] = rowind[colptr[c1 - 1]:colptr[c1]]
-        self.rows = rows
+        self.rows = _supernode_rows(first, self.rowptr, colptr, rowind, g)
+        del colptr, rowind, pp, pi
         self.snode_of = np.repeat(np.arange(len(widths), dtype=np.int64), widths)
-        self.perm = perm
-        self.amap = _value_map(indptr, indices, perm, first, self.rowptr, rows, self.valptr,
-                               self.snode_of)
+        self.perm = _expand(np.argsort(q), g)
+        self.amap = _value_map(*_permuted(indptr, indices, self.perm), first, self.rowptr,
+                               self.rows, self.valptr)
         cl = counts + 1.0
         self.nnz_l = int(cl.sum())
+        self.nnz_stored = int(self.valptr[-1] - (widths * (widths - 1) // 2).sum())
         self.flops = float((cl**2).sum())
         self.n_supernodes = len(widths)
         self.max_width = int(widths.max())
+        # the largest update block: (rows of K below its own columns) × (columns of J)
+        below = heights - widths
+        self.update_size = int((below * np.minimum(below, self.max_width)).max())
 
     def factor(self, data: np.ndarray) -> CholeskyFactor:
         """Factorise the matrix with CSR values ``data`` (shape (nnz,)).
@@ -523,10 +1038,13 @@ class SymbolicCholesky:
         values = np.empty(self.valptr[-1])
         _assemble(data, self.amap, values)
         ns = self.n_supernodes
-        bad = _factor(self.first, self.rowptr, self.rows, self.valptr, self.snode_of, values,
-                      np.zeros(self.n, np.int64), np.empty(ns, np.int64),
-                      np.empty(ns, np.int64), np.empty(ns, np.int64),
-                      np.empty(self.max_width))
+        cw, iw, dw = _blas.workspace()
+        with _blas.single_threaded():
+            bad = _factor(self.first, self.rowptr, self.rows, self.valptr, self.snode_of,
+                          values, np.zeros(self.n, np.int64), np.empty(ns, np.int64),
+                          np.empty(ns, np.int64), np.empty(ns, np.int64),
+                          np.empty(self.max_width), np.empty(self.update_size),
+                          _blas.addresses(), cw, iw, dw, BLAS_MIN_WORK)
         if bad >= 0:
             row = int(np.flatnonzero(self.perm == bad)[0])
             raise NotPositiveDefinite(f"matrix not positive definite: pivot of row {row} "
@@ -579,34 +1097,3 @@ class CholeskyFactor:
                     s.first, s.rowptr, s.rows, s.valptr, self.values, s.perm, goal, max_iter,
                     x, w[0], w[1], w[2], w[3], self._y, self._xs)
         return x, uses
-
-
-def _permuted(indptr: np.ndarray, indices: np.ndarray, perm: np.ndarray
-              ) -> tuple[np.ndarray, np.ndarray]:
-    """CSR pattern of P A Pᵀ (new index perm[old])."""
-    n = len(indptr) - 1
-    rows = np.repeat(np.arange(n), np.diff(indptr))
-    a = sp.csr_matrix((np.ones(len(indices)), (perm[rows], perm[indices])), shape=(n, n))
-    a.sort_indices()
-    return a.indptr.astype(np.int64), a.indices.astype(np.int64)
-
-
-def _value_map(indptr: np.ndarray, indices: np.ndarray, perm: np.ndarray, first: np.ndarray,
-               rowptr: np.ndarray, rows: np.ndarray, valptr: np.ndarray,
-               snode_of: np.ndarray) -> np.ndarray:
-    """Position in the supernode blocks of each CSR entry of A in the lower triangle of
-    P A Pᵀ (−1 for the upper-triangle entries, which the symmetric factorisation ignores)."""
-    n = len(indptr) - 1
-    r = perm[np.repeat(np.arange(n), np.diff(indptr))]
-    c = perm[indices]
-    amap = np.full(len(indices), -1, np.int64)
-    low = r >= c
-    r, c = r[low], c[low]
-    s = snode_of[c]
-    # the row's position within supernode s's sorted row list: (supernode, row) keys are
-    # sorted over the concatenated lists
-    keys = np.repeat(np.arange(len(first) - 1), np.diff(rowptr)) * n + rows
-    a = np.searchsorted(keys, s * n + r) - rowptr[s]
-    w = first[s + 1] - first[s]
-    amap[np.flatnonzero(low)] = valptr[s] + a * w + (c - first[s])
-    return amap

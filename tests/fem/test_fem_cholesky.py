@@ -1,14 +1,22 @@
-"""The supernodal Cholesky against SciPy's LU on matrices with the step matrix's structure,
-and the choice of its fill-reducing ordering."""
+"""The supernodal Cholesky against SciPy's LU on matrices with the step matrix's structure
+(random ones, and the step matrices of a generated Diamond), its BLAS path, and the choice
+of its fill-reducing ordering."""
 
 from __future__ import annotations
+
+import tomllib
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
+import scipy.sparse.linalg
+from femtest_helpers import REPO
 from scipy.sparse.linalg import splu
 from softrom.fem import cholesky
 from softrom.fem.cholesky import METIS_SEEDS, ORDERING_MARGIN, NotPositiveDefinite, SymbolicCholesky
+
+#: A BLAS threshold that sends every update and diagonal block to the scalar loops.
+SCALAR_ONLY = 1 << 62
 
 needs_pymetis = pytest.mark.skipif(
     cholesky.pymetis is None,
@@ -55,12 +63,8 @@ def test_solve_matches_lu(matrix):
     ref = splu(matrix.tocsc()).solve(b)
     assert np.linalg.norm(x - ref) <= 1e-12 * np.linalg.norm(ref)
     assert np.linalg.norm(matrix @ x - b) <= 1e-12 * np.linalg.norm(b)
-    # supernodes exist (the 3 unknowns of a node share structure) and the ordering's fill
-    # is SuperLU's own: L has the non-zeros of SuperLU's symmetric-mode L
+    # supernodes exist (the 3 unknowns of a node share structure)
     assert sym.n_supernodes < matrix.shape[0] / 3 + 1
-    lu = splu(matrix.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-              options={"SymmetricMode": True})
-    assert sym.nnz_l <= lu.L.nnz
 
 
 def test_same_pattern_new_values_and_forests():
@@ -136,7 +140,7 @@ def test_nested_dissection_keeps_node_triples_and_solves():
 @needs_pymetis
 @pytest.mark.parametrize("dims, expected", [
     ((10, 10, 10), "nested-dissection"),     # nested dissection predicts > 10 % fewer flops
-    ((16, 16, 4), "minimum-degree"),         # it predicts fewer, but within the margin
+    ((20, 8, 4), "minimum-degree"),          # it predicts fewer, but within the margin
     ((7, 6, 5), "minimum-degree"),           # minimum degree predicts fewer flops outright
 ])
 def test_the_ordering_with_the_fewest_predicted_flops_is_chosen(dims, expected):
@@ -150,14 +154,21 @@ def test_the_ordering_with_the_fewest_predicted_flops_is_chosen(dims, expected):
              for k, v in flops.items()}
     assert sym.ordering == min(score, key=score.get)
     assert sym.ordering.startswith(expected)
-    # the prediction is the count of the factor actually built: Σ c_j² of its columns
+    # the prediction (on the node graph) is the count of the factor actually built: Σ c_j²
+    # of the columns of its fundamental supernodes
     assert sym.flops == flops[sym.ordering]
-    heights = np.diff(sym.rowptr)
-    widths = np.diff(sym.first)
+    exact = SymbolicCholesky(a.indptr, a.indices, relax=False)
+    assert np.array_equal(exact.perm, sym.perm)
+    heights = np.diff(exact.rowptr)
+    widths = np.diff(exact.first)
     counts = np.concatenate([h - np.arange(w) for h, w in zip(heights, widths, strict=True)])
-    assert sym.flops == float((counts.astype(np.int64) ** 2).sum())
-    assert sym.nnz_l == counts.sum()
+    assert sym.flops == exact.flops == float((counts.astype(np.int64) ** 2).sum())
+    assert sym.nnz_l == exact.nnz_l == exact.nnz_stored == counts.sum()
+    # relaxed supernodes: fewer, wider blocks holding some explicit zeros
+    assert sym.n_supernodes < exact.n_supernodes
+    assert sym.nnz_l < sym.nnz_stored < 1.2 * sym.nnz_l
     assert relative_solve_error(a, sym) <= 1e-12
+    assert relative_solve_error(a, exact) <= 1e-12
 
 
 @needs_pymetis
@@ -197,3 +208,166 @@ def test_ordering_names_and_patterns_not_made_of_nodes():
         assert sym.ordering_unavailable == {
             "nested-dissection": "80 unknowns are not whole nodes of 3"}
     assert relative_solve_error(a, sym) <= 1e-12
+
+
+# ---------------------------------------------------------------- the generated Diamond
+@pytest.fixture(scope="module")
+def diamond_matrices() -> list[sp.csr_matrix]:
+    """Step matrices of a generated Diamond (624 nodes): at rest, and after 20 steps with
+    one cable pulling (the matrix the reuse solver factorises mid-run)."""
+    from softrom.fem import FEM, load_robot
+
+    config = REPO / "pipeline" / "configs" / "diamond.toml"
+    with open(config, "rb") as fh:
+        table = tomllib.load(fh)["robot"]
+    table["generator_options"] = {**table.get("generator_options", {}), "resolution": 14.0}
+    robot = load_robot(table, base_dir=config.parent)
+    model = FEM(robot)
+    q, v = model.X0.copy(), np.zeros(model.n_dof)
+    u = np.zeros(len(robot.cables))
+    u[0] = 0.5 * robot.cables[0].max_tension
+    out = []
+    for steps in (0, 20):
+        for _ in range(steps):
+            q, v = model.step(q, v, u)
+        model._forces(q, with_tangent=True)
+        a = model._kdata * model._c_stiff
+        a[model._diag] += model._c_mass
+        out.append(sp.csr_matrix((a, model._indices, model._indptr), shape=(model.n_dof,) * 2))
+    return out
+
+
+@pytest.mark.parametrize("min_work", [0, cholesky.BLAS_MIN_WORK, SCALAR_ONLY],
+                         ids=["blas-everywhere", "default", "scalar-only"])
+def test_fem_matrices_factor_and_solve_like_scipy(diamond_matrices, monkeypatch, min_work):
+    monkeypatch.setattr(cholesky, "BLAS_MIN_WORK", min_work)
+    rest = diamond_matrices[0]
+    sym = SymbolicCholesky(rest.indptr, rest.indices)
+    # supernodes wide enough for the dense kernels to matter (the default threshold sends
+    # blocks of 16 × 16 × 16 multiply–adds and more to BLAS)
+    assert sym.max_width >= 64
+    rng = np.random.default_rng(3)
+    for a in diamond_matrices:
+        f = sym.factor(a.data)
+        # L Lᵀ is P A Pᵀ, entry by entry
+        lower = _dense_l(sym, f)
+        pa = a.toarray()[np.argsort(sym.perm)][:, np.argsort(sym.perm)]
+        assert np.abs(lower @ lower.T - pa).max() <= 1e-13 * np.abs(pa).max()
+        b = rng.standard_normal(a.shape[0])
+        ref = splu(a.tocsc()).solve(b)
+        assert np.linalg.norm(f.solve(b) - ref) <= 1e-11 * np.linalg.norm(ref)
+
+
+def _dense_l(sym: SymbolicCholesky, f) -> np.ndarray:  # noqa: ANN001
+    """L as a dense array from the supernode blocks."""
+    lower = np.zeros((sym.n, sym.n))
+    for s in range(sym.n_supernodes):
+        c0, c1 = sym.first[s], sym.first[s + 1]
+        rows = sym.rows[sym.rowptr[s]:sym.rowptr[s + 1]]
+        block = f.values[sym.valptr[s]:sym.valptr[s + 1]].reshape(len(rows), c1 - c0)
+        lower[rows, c0:c1] = block
+    return np.tril(lower)
+
+
+def test_blas_and_scalar_kernels_agree_to_round_off(diamond_matrices, monkeypatch):
+    a = diamond_matrices[1]
+    sym = SymbolicCholesky(a.indptr, a.indices)
+    monkeypatch.setattr(cholesky, "BLAS_MIN_WORK", SCALAR_ONLY)
+    scalar = sym.factor(a.data).values
+    monkeypatch.setattr(cholesky, "BLAS_MIN_WORK", 0)
+    blas = sym.factor(a.data).values
+    # different summation orders (so the BLAS path did run), same factor to round-off
+    assert not np.array_equal(blas, scalar)
+    assert np.abs(blas - scalar).max() <= 1e-12 * np.abs(scalar).max()
+
+
+def test_factorisations_are_bit_identical(diamond_matrices, monkeypatch):
+    a = diamond_matrices[1]
+    one = SymbolicCholesky(a.indptr, a.indices)
+    two = SymbolicCholesky(a.indptr.copy(), a.indices.copy())
+    assert one.ordering == two.ordering and np.array_equal(one.perm, two.perm)
+    assert np.array_equal(one.first, two.first) and np.array_equal(one.rows, two.rows)
+    for min_work in (0, cholesky.BLAS_MIN_WORK):
+        monkeypatch.setattr(cholesky, "BLAS_MIN_WORK", min_work)
+        x = one.factor(a.data).values
+        assert np.array_equal(x, one.factor(a.data).values)
+        assert np.array_equal(x, two.factor(a.data.copy()).values)
+
+
+def test_not_positive_definite_on_the_blas_path(diamond_matrices, monkeypatch):
+    monkeypatch.setattr(cholesky, "BLAS_MIN_WORK", 0)
+    a = diamond_matrices[0].copy()
+    sym = SymbolicCholesky(a.indptr, a.indices)
+    # the unknown eliminated last sits in the widest (root) block, factorised by dpotrf
+    row = int(np.flatnonzero(sym.perm == sym.n - 1)[0])
+    diag = np.flatnonzero(np.repeat(np.arange(a.shape[0]), np.diff(a.indptr)) == a.indices)
+    a.data[diag[row]] = -a.data[diag[row]]
+    with pytest.raises(NotPositiveDefinite, match=f"pivot of row {row} "):
+        sym.factor(a.data)
+
+
+@pytest.fixture(scope="module")
+def diamond_pattern() -> tuple[np.ndarray, np.ndarray]:
+    """CSR pattern of the step matrix of the built-in Diamond (~1,600 nodes)."""
+    from softrom.fem import load_robot
+    from softrom.fem.model import _csr_pattern
+
+    config = REPO / "pipeline" / "configs" / "diamond.toml"
+    with open(config, "rb") as fh:
+        table = tomllib.load(fh)["robot"]
+    robot = load_robot(table, base_dir=config.parent)
+    indptr, indices, _, _ = _csr_pattern(np.asarray(robot.tets, np.int64), len(robot.points))
+    return indptr.astype(np.int64), indices.astype(np.int64)
+
+
+def test_analysis_needs_no_trial_factorisation(diamond_pattern, monkeypatch):
+    """No LU (SuperLU) runs in the analysis, and on the built-in Diamond its approximate
+    minimum degree predicts fewer flops than SuperLU's minimum degree (the candidate it
+    replaces, which took a trial factorisation) and than nested dissection."""
+    indptr, indices = diamond_pattern
+    n = len(indptr) - 1
+    a = sp.csc_matrix((np.ones(len(indices)), indices, indptr), shape=(n, n))
+    a = a + sp.diags(np.full(n, 100.0))
+    lu = splu(a.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+              options={"SymmetricMode": True})
+    superlu = cholesky._predicted_flops(*cholesky._graph(indptr, indices, n, 1), 1,
+                                        np.asarray(lu.perm_c, np.int64))
+
+    def refuse(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        raise AssertionError("the analysis called splu")
+
+    monkeypatch.setattr(scipy.sparse.linalg, "splu", refuse)
+    monkeypatch.setattr(scipy.sparse.linalg._dsolve.linsolve, "splu", refuse)
+    sym = SymbolicCholesky(indptr, indices)
+    assert sym.ordering == "minimum-degree"
+    assert sym.flops < 0.97 * superlu
+    assert sym.flops < min(v for k, v in sym.ordering_flops.items() if k != "minimum-degree")
+
+
+# ---------------------------------------------------------------- minimum degree
+def test_minimum_degree_of_a_tree_has_no_fill():
+    """Eliminating leaves first never fills a tree: L has the pattern of A's lower part."""
+    rng = np.random.default_rng(7)
+    m = 300
+    parent = np.array([rng.integers(0, k) for k in range(1, m)])      # vertex k+1's parent
+    child = np.arange(1, m)
+    g = sp.coo_matrix((np.ones(m - 1), (child, parent)), shape=(m, m))
+    g = (g + g.T).tocsr()
+    xadj, adjncy = g.indptr.astype(np.int64), g.indices.astype(np.int64)
+    order = cholesky._amd(xadj, adjncy)
+    assert np.array_equal(np.sort(order), np.arange(m))
+    perm = np.empty(m, np.int64)
+    perm[order] = np.arange(m)
+    # columns: the diagonal and the parent, the root's the diagonal only
+    assert cholesky._predicted_flops(xadj, adjncy, 1, perm) == 4 * (m - 1) + 1
+    assert np.array_equal(cholesky._amd(xadj, adjncy), order)
+
+
+def test_minimum_degree_on_a_grid_beats_a_random_order():
+    a = grid_spd(12, 12, 12, block=1)
+    xadj, adjncy = cholesky._graph(a.indptr.astype(np.int64), a.indices.astype(np.int64),
+                                   a.shape[0], 1)
+    shuffled = np.random.default_rng(0).permutation(a.shape[0])
+    random = cholesky._predicted_flops(xadj, adjncy, 1, shuffled)
+    amd = cholesky._predicted_flops(xadj, adjncy, 1, cholesky._minimum_degree(xadj, adjncy, 1))
+    assert amd < 0.2 * random
