@@ -6,8 +6,9 @@ A stage module declares, next to its pure functions, one ``STAGE = Stage(...)``:
     TABLE = {"tolerance": Float(5e-5, gt=0, lt=1, unit="1", help="discarded energy")}
 
     def run(ctx: StageContext) -> None:
-        S = ctx.inputs["simulate"].zarr()["pod/dv"][...]
-        ctx.write("basis", pod(S, ctx.params["pod"]["tolerance"]), units="1",
+        z = ctx.inputs["simulate"].zarr()
+        U = pod(snapshot_blocks(z, "pod"), ctx.params["pod"]["tolerance"])  # chunk by chunk
+        ctx.write("basis", U, units="1",
                   description="POD basis (3N, r)")
 
     STAGE = Stage("pod", run, inputs=("simulate",), table=TABLE, uses=("robot",))
@@ -152,10 +153,15 @@ class StageContext:
 
     def create_zarr_array(self, name: str, shape: tuple[int, ...], dtype: Any, *,
                           chunks: tuple[int, ...], units: str, description: str,
-                          attrs: Mapping[str, Any] | None = None) -> Any:
-        """Create an empty chunked Zarr v3 array to fill piece by piece."""
+                          attrs: Mapping[str, Any] | None = None, filters: Any = None,
+                          compressors: Any = None) -> Any:
+        """Create an empty chunked Zarr v3 array to fill piece by piece.
+
+        ``filters`` and ``compressors`` are lossless Zarr v3 codecs (default: zstd level 3).
+        """
         return self.output.create_zarr_array(name, shape, dtype, chunks=chunks, units=units,
-                                             description=description, attrs=attrs)
+                                             description=description, attrs=attrs,
+                                             filters=filters, compressors=compressors)
 
     def progress(self, total: int | None = None, desc: str = "") -> Any:
         """A progress bar (``update(n)``, ``close()``); silent unless the run shows progress."""

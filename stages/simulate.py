@@ -5,9 +5,17 @@ resumably (a finished segment survives a crash); each depends only on its inputs
 start state, so the result does not depend on how segments are spread over workers.
 
 The artifact is a Zarr group (``data.zarr``) with ``q_equilibrium`` (3N,) and, per run
-``pod`` and ``tpwl``: ``q``, ``v`` (n_states, 3N), ``dv`` (n_steps, 3N) velocity increments,
-``u`` (n_steps, m), ``step_from`` (n_steps,) (step j goes from state ``step_from[j]`` to the
-next), ``state_offset`` (S + 1,) (first state of every segment) and ``segment_start`` (S,).
+``pod`` and ``tpwl``: ``q``, ``v`` (n_states, 3N), ``u`` (n_steps, m), ``step_from``
+(n_steps,) (step j goes from state ``step_from[j]`` to the next), ``state_offset`` (S + 1,)
+(first state of every segment) and ``segment_start`` (S,). The velocity increments
+v_{k+1} - v_k (the paper's "acceleration" snapshots) are exact differences of stored rows,
+so they are not stored: :func:`softrom.stages.snapshots.velocity_increments` forms them
+chunk by chunk.
+
+Snapshots stay float64 and are stored losslessly (:func:`snapshot_codecs`): each chunk is
+transposed so that every dof's history is contiguous, then byte-shuffled and zstd
+compressed by Blosc. Successive states of a dof share their sign, exponent and leading
+mantissa bytes, which the shuffle puts side by side for the compressor.
 """
 
 from __future__ import annotations
@@ -17,6 +25,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import zarr
 from softrom.core.schema import Float, Int
 from softrom.stages.base import Stage, StageContext
 from softrom.stages.errors import StageError
@@ -44,13 +53,10 @@ class Segment:
     ----------
     q, v : ndarray, shape (L + 1, 3N)
         Full-order positions (mm) and velocities (mm/s) at every state, start included.
-    dv : ndarray, shape (L, 3N)
-        Velocity increments v_{k+1} - v_k, mm/s (the paper's "acceleration" snapshots).
     """
 
     q: np.ndarray
     v: np.ndarray
-    dv: np.ndarray
 
 
 def start_state(model: Any, start: int, q_equilibrium: np.ndarray) -> tuple[np.ndarray,
@@ -104,9 +110,7 @@ def simulate_segment(model: Any, u: np.ndarray, q0: np.ndarray, v0: np.ndarray, 
                          f"{exc.step} of the segment (run time {t:.2f} s): {exc.reason}; "
                          f"check the robot parameters and input bounds, or raise "
                          f"simulate.divergence_mm if the motion is genuine") from exc
-    return Segment(q=q, v=v, dv=np.diff(v, axis=0))
-
-
+    return Segment(q=q, v=v)
 
 def make_fem(robot: Any, divergence_mm: float | None = None) -> Any:
     """The ``softrom.fem.FEM`` every stage simulates with (one fresh model per segment).
@@ -151,6 +155,22 @@ def equilibrium(model: Any) -> np.ndarray:
         # The settled state is within the speed bound of the equilibrium; the polish only
         # stops at the residual's round-off floor.
         return q
+
+
+def snapshot_codecs() -> dict[str, Any]:
+    """Lossless Zarr v3 codecs of the (states, 3N) float64 snapshot arrays.
+
+    Returns
+    -------
+    dict
+        ``filters`` and ``compressors`` for :meth:`StageContext.create_zarr_array`: a
+        transpose of every (chunk_steps, 3N) chunk to dof-major order, then Blosc with
+        byte shuffle and zstd. Every codec is exact, and for a given zarr/numcodecs
+        version the compressed bytes depend on the values only.
+    """
+    return {"filters": [zarr.codecs.TransposeCodec(order=(1, 0))],
+            "compressors": zarr.codecs.BloscCodec(cname="zstd", clevel=5, shuffle="shuffle",
+                                                  typesize=8)}
 
 
 # ----------------------------------------------------------------------------- the stage
@@ -207,29 +227,25 @@ def run(ctx: StageContext) -> None:
         arrays[name] = {
             "q": ctx.create_zarr_array(f"{name}/q", (n_states, n_dof), "float64",
                                        chunks=(chunk, n_dof), units="mm",
-                                       description="full-order positions at every state"),
+                                       description="full-order positions at every state",
+                                       **snapshot_codecs()),
             "v": ctx.create_zarr_array(f"{name}/v", (n_states, n_dof), "float64",
                                        chunks=(chunk, n_dof), units="mm/s",
-                                       description="full-order velocities at every state"),
-            "dv": ctx.create_zarr_array(f"{name}/dv", (n_steps, n_dof), "float64",
-                                        chunks=(chunk, n_dof), units="mm/s",
-                                        description="velocity increments v_{k+1} - v_k of "
-                                                    "every step (the paper's 'acceleration' "
-                                                    "snapshots)"),
+                                       description="full-order velocities at every state",
+                                       **snapshot_codecs()),
         }
         for s, ((a, b), start) in enumerate(zip(bounds, starts, strict=True)):
             tasks.append({"robot": robot, "divergence_mm": p["divergence_mm"],
                           "start": int(start), "q_equilibrium": q_eq, "u": u[a:b],
                           "segment": s, "t0": float(a * dt), "run": name})
             names.append(f"{name}-{s:05d}")
-            places.append((name, int(state_offset[s]), int(a)))
+            places.append((name, int(state_offset[s])))
 
     def store_segment(i: int, seg: dict[str, np.ndarray]) -> None:
-        name, s0, j0 = places[i]
+        name, s0 = places[i]
         q, v = seg["q"], seg["v"]
         arrays[name]["q"][s0:s0 + q.shape[0]] = q
         arrays[name]["v"][s0:s0 + v.shape[0]] = v
-        arrays[name]["dv"][j0:j0 + v.shape[0] - 1] = np.diff(v, axis=0)
 
     started = time.perf_counter()
     ctx.info["simulated_segments"] = ctx.map_chunks(_segment, tasks, names, store_segment,

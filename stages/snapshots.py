@@ -1,7 +1,9 @@
 """Reading the ``simulate`` artifact's snapshot arrays block by block.
 
 Snapshot arrays are chunked Zarr arrays of one row per state; these helpers read them one
-chunk of rows at a time, so no stage needs the whole array in memory at once.
+chunk of rows at a time, so no stage needs the whole array in memory at once. The velocity
+increments v_{k+1} - v_k are not stored (they are exact differences of stored rows):
+:func:`velocity_increments` forms them from the velocity chunks as they are read.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from typing import Any
 import numpy as np
 from softrom.core.outputs import project
 
-__all__ = ["rows", "RowReader", "project_run"]
+__all__ = ["rows", "velocity_increments", "RowReader", "project_run"]
 
 
 def rows(array: Any, block: int | None = None) -> Iterator[np.ndarray]:
@@ -22,10 +24,56 @@ def rows(array: Any, block: int | None = None) -> Iterator[np.ndarray]:
         yield np.asarray(array[a:a + block])
 
 
+def velocity_increments(z: Any, run: str) -> Iterator[np.ndarray]:
+    """The velocity increments of a run's steps, in step order, one chunk of ``v`` at a time.
+
+    Step j goes from state ``step_from[j]`` to the next, so its increment is
+    ``v[step_from[j] + 1] - v[step_from[j]]``, computed here exactly as the simulation's
+    ``np.diff`` of a segment would (same operands, same rounding).
+
+    Parameters
+    ----------
+    z : zarr.Group
+        The ``simulate`` artifact's group.
+    run : str
+        ``"pod"`` or ``"tpwl"``.
+
+    Yields
+    ------
+    ndarray, shape (b, 3N)
+        Consecutive blocks of rows, mm/s; together the (n_steps, 3N) increments.
+    """
+    v = z[f"{run}/v"]
+    step_from = np.asarray(z[f"{run}/step_from"][...], dtype=np.int64)
+    n_states = int(v.shape[0])
+    if step_from.size and (np.any(np.diff(step_from) <= 0) or step_from[0] < 0
+                           or step_from[-1] + 1 >= n_states):
+        raise ValueError(f"{run}/step_from is not an increasing list of states below "
+                         f"{n_states - 1}: the simulate artifact is inconsistent")
+    # starts[s]: a step leaves state s (false for the last state of every segment).
+    starts = np.zeros(n_states, dtype=bool)
+    starts[step_from] = True
+    previous, first = None, 0           # the last row read, and the state of block row 0
+    for block in rows(v):
+        if previous is None:
+            diff, origin = block[1:] - block[:-1], first
+        else:
+            diff = np.concatenate([block[:1] - previous, block[1:] - block[:-1]])
+            origin = first - 1
+        keep = starts[origin:origin + diff.shape[0]]
+        previous = block[-1:].copy()
+        first += block.shape[0]
+        if keep.all() and keep.size:
+            yield diff
+        elif keep.any():
+            yield diff[keep]
+
+
 class RowReader:
     """Single rows of a chunked Zarr array, keeping the last decompressed chunk.
 
     Cheap for sequential or clustered access (TPWL linearises at states in run order).
+    A row is returned as a copy, so keeping it does not keep its whole chunk in memory.
     """
 
     def __init__(self, array: Any) -> None:
@@ -37,7 +85,7 @@ class RowReader:
         if start != self._start:
             self._rows = np.asarray(self.array[start:start + self.block])
             self._start = start
-        return self._rows[i - start]
+        return self._rows[i - start].copy()
 
 
 def project_run(z: Any, run: str, basis: np.ndarray, q_ref: np.ndarray) -> np.ndarray:

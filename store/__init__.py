@@ -486,7 +486,8 @@ class ArtifactWriter:
 
     def create_zarr_array(self, name: str, shape: tuple[int, ...], dtype: Any, *,
                           chunks: tuple[int, ...], units: str, description: str,
-                          attrs: Mapping[str, Any] | None = None) -> Any:
+                          attrs: Mapping[str, Any] | None = None, filters: Any = None,
+                          compressors: Any = None) -> Any:
         """Create an empty chunked Zarr v3 array to fill piece by piece (e.g. snapshots).
 
         Parameters
@@ -499,6 +500,9 @@ class ArtifactWriter:
         units, description : str
             Required attributes.
         attrs : Mapping, optional
+        filters, compressors : zarr codecs, optional
+            Zarr v3 array-to-array filters and bytes-to-bytes compressors; lossless ones
+            only, since artifacts are exact. Default: no filter, zstd level 3.
 
         Returns
         -------
@@ -508,8 +512,10 @@ class ArtifactWriter:
 
         if not units or not description:
             raise ValueError(f"array {name!r}: units and description are required")
+        if compressors is None:
+            compressors = zarr.codecs.ZstdCodec(level=3)
         arr = self.zarr().create_array(name, shape=shape, dtype=dtype, chunks=chunks,
-                                       compressors=zarr.codecs.ZstdCodec(level=3))
+                                       filters=filters or (), compressors=compressors)
         arr.attrs.update({"units": units, "description": description, **(attrs or {})})
         return arr
 

@@ -11,6 +11,7 @@ from softrom.pipeline import graph as G
 from softrom.pipeline.config import load_config
 from softrom.stages import STAGES, simulate
 from softrom.stages.errors import StageError
+from softrom.stages.snapshots import velocity_increments
 from softrom.store import Store
 
 CONFIG = """\
@@ -116,12 +117,14 @@ def test_build_is_complete_and_consistent(built):
     exact = qf[3 * ee:3 * ee + 3]
     assert np.linalg.norm(approx - exact) < 0.5
     # The simulate artifact's snapshots: first segment starts at rest, the velocity
-    # increments are differences of the stored velocities within segments.
+    # increments (not stored) are differences of the stored velocities within segments.
     X0 = np.asarray(robot.points, dtype=np.float64).ravel()
     np.testing.assert_array_equal(z["pod/q"][0], X0)
+    assert "dv" not in z["pod"]
     sf = z["pod/step_from"][...]
     v_all = z["pod/v"][...]
-    np.testing.assert_array_equal(z["pod/dv"][...], v_all[sf + 1] - v_all[sf])
+    np.testing.assert_array_equal(np.vstack(list(velocity_increments(z, "pod"))),
+                                  v_all[sf + 1] - v_all[sf])
     with store.open("discretize", keys["discretize"]).h5() as f:
         assert set(f) == {"dt_0.05", "dt_0.01"}
         A01, B01 = f["dt_0.01/A"][()], f["dt_0.01/B"][()]
