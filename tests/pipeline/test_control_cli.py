@@ -12,6 +12,7 @@ import shutil
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
 from softrom.pipeline.cli import main
@@ -103,7 +104,9 @@ def test_compare_reports_and_reuses_identical_runs(store, tmp_path):
         (11, 6, 26)
     md = (tmp_path / "comparison.md").read_text()
     assert "| ROMPC |" in md and "| TPWL + SCP |" in md and "| SSMR |" in md
-    assert "Table I" not in md and "5.80" not in md   # the paper's table: diamond-paper only
+    # The paper's table: diamond-paper only. (Its numbers are no test: a timing column can
+    # show the same digits.)
+    assert "Table I" not in md and "The paper's" not in md
     assert (tmp_path / "comparison.png").stat().st_size > 10_000
     again = cli("compare", "--config", "tiny", "--store", store, "--duration", "2.5",
                 "--out", tmp_path / "again")
@@ -244,3 +247,89 @@ def _restore_refs(store):
     yield
     (store / "refs" / "tiny.json").write_bytes(saved)
     shutil.rmtree(store / ".damaged", ignore_errors=True)
+
+
+#: A small figure-8 about the tiny Diamond's rest position (x, y near 0, z 120.8 mm), in its
+#: plane z = 122 mm (the TPWL points reach z 121..130 mm).
+SMALL_FIGURE = "[task]\ncenter_x = 0.0\ncenter_y = 0.0\ncenter_z = 122.0\n" \
+               "amplitude_x = 3.0\namplitude_y = 2.0\n"
+
+
+def test_compare_tracks_x_y_z_with_every_controller(store, tmp_path):
+    cfg = tiny_variant(tmp_path / "xyz", '[control]\ntrack = ["x", "y", "z"]\n' + SMALL_FIGURE,
+                       keep_model_name=True, name="tiny.toml")
+    res = cli("compare", "--config", cfg, "--store", store, "--duration", "2.5", "--quiet",
+              "--out", tmp_path / "out")
+    assert res.exit_code == 0, res.output
+    data = json.loads((tmp_path / "out" / "comparison.json").read_text())
+    assert data["track"] == ["x", "y", "z"]
+    s = Store(store)
+    for kind in MODEL:
+        # The same model as the x-y runs, a run of its own.
+        assert data[kind]["model"] == {st: current_keys("tiny")[st] for st in MODEL[kind]}
+        run = load_run(s.open("control", data[kind]["run_key"]).path / "data.h5")
+        assert run["track"] == ("x", "y", "z") and run["target"].shape == (251, 3)
+        assert run["plans"]["position"].shape[2] == 3
+        # z of the target is the figure's plane; the end effector's z is tracked in the MSE.
+        assert abs(run["target"][-1, 2] - 122.0) < 1e-12
+        assert 0.0 < data[kind]["mse_mm2"] < 50.0
+    md = (tmp_path / "out" / "comparison.md").read_text()
+    assert "tracking x, y, z" in md
+    # One controller's pictures: the 3-D path and x, y, z over time.
+    one = cli("control", "--config", cfg, "--store", store, "--duration", "2.5", "--plot",
+              tmp_path / "png")
+    assert one.exit_code == 0, one.output
+    assert sorted(p.name for p in (tmp_path / "png").iterdir()) == [
+        "controller_time.png", "tensions.png", "xyz.png", "xyz_time.png"]
+
+
+def test_control_tracks_one_coordinate(store, tmp_path):
+    cfg = tiny_variant(tmp_path / "y", '[control]\ntrack = ["y"]\n' + SMALL_FIGURE,
+                       keep_model_name=True, name="tiny.toml")
+    res = cli("control", "--config", cfg, "--store", store, "--duration", "2.5", "--json",
+              "--plot", tmp_path / "png")
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout[res.stdout.index("{"):])
+    assert out["track"] == ["y"] and out["calls"] == 6
+    run = load_run(Path(out["run"]))
+    assert run["target"].shape == (251, 1) and run["track"] == ("y",)
+    # The metric is y's alone: recomputed here from the stored trajectory.
+    win = (run["t"] >= 2.0 - 1e-9) & (run["t"] < 2.5 - 1e-9)
+    mse = np.mean((run["z"][win, 4] - np.clip(run["target"][win, 0], -18.5, 21.5)) ** 2)
+    assert out["mse_mm2"] == pytest.approx(mse, rel=1e-12)
+    assert sorted(p.name for p in (tmp_path / "png").iterdir()) == [
+        "controller_time.png", "tensions.png", "y_time.png"]
+
+
+def test_a_csv_without_a_tracked_column_is_refused(store, tmp_path):
+    cfg = tiny_variant(tmp_path / "xyz", '[control]\ntrack = ["x", "y", "z"]\n',
+                       keep_model_name=True, name="tiny.toml")
+    path = tmp_path / "flat.csv"
+    path.write_text("t,x,y\n0,0,0\n1,1,1\n")
+    res = cli("control", "--config", cfg, "--store", store, "--task", f"csv:{path}")
+    assert res.exit_code == 2
+    assert f"task file {path}, line 1: no column z" in res.output
+    assert "Traceback" not in res.output
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,x,y,z\n0,0,0,120\n1,1,,121\n")
+    res = cli("control", "--config", cfg, "--store", store, "--task", f"csv:{bad}")
+    assert res.exit_code == 2 and "line 3, column y: not a number" in res.output
+
+
+def test_a_robot_with_fewer_inputs_than_tracked_coordinates_is_refused(tmp_path):
+    cable = load_config("tiny").robot.cables[0]
+    one = ("[[robot.cables]]\nname = \"A\"\n"
+           f"attachment = {cable.attachment.tolist()}\npull_point = {cable.pull_point.tolist()}\n"
+           f"max_tension = {cable.max_tension}\n")
+    cfg = tiny_variant(tmp_path / "one", one)
+    empty = tmp_path / "store"
+    res = cli("control", "--config", cfg, "--store", empty)
+    assert res.exit_code == 2
+    assert ("robot 'tiny' has 1 input but control.track = ['x', 'y'] asks it to follow 2 "
+            "coordinates (x, y)") in res.output
+    assert "pod is missing" not in res.output            # refused before the model is looked at
+    # Tracking one coordinate passes the check (and stops at the model it has not built).
+    cfg_y = tiny_variant(tmp_path / "one_y", one + '[control]\ntrack = ["y"]\n')
+    res = cli("control", "--config", cfg_y, "--store", empty)
+    assert res.exit_code == 2 and "has 1 input" not in res.output
+    assert "pod is missing" in res.output
