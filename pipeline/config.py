@@ -205,16 +205,17 @@ class Config:
         return self._robot
 
     def control_settings(self, **overrides: Any) -> ControlSettings:
-        """The ``[control]`` settings with ``u_max`` resolved against the robot's cables.
+        """The ``[control]`` settings with ``u_max`` resolved against the robot's inputs.
 
         Raises
         ------
         ConfigError
-            Inconsistent settings, or ``control.u_max`` above a cable's ``max_tension``.
+            Inconsistent settings, or ``control.u_max`` above an input's upper bound (a
+            cable's ``max_tension``, a cavity's ``max_pressure``).
         """
         try:
             settings = ControlSettings.from_table(self.tables["control"], **overrides)
-            return settings.for_robot([c.max_tension for c in self.robot.cables])
+            return settings.for_robot(list(self.robot.input_upper))
         except SettingsError as exc:
             key, _, problem = str(exc).partition(": ")
             raise ConfigError(key, problem, self.path.name) from None

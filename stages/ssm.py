@@ -110,7 +110,7 @@ def run(ctx: StageContext) -> None:
                                      int(robot.end_effector), ee_eq)
     _fit_and_write(ctx, decays, controlled, float(robot.dt), ee_eq,
                    robot_digest=robot.digest, end_effector=int(robot.end_effector),
-                   inputs=[c.name for c in robot.cables])
+                   inputs=[i.name for i in robot.inputs])
 
 
 def run_from_log(ctx: StageContext) -> None:
