@@ -130,7 +130,8 @@ def _control_rate(tables: dict[str, dict[str, Any]]) -> str | None:
 def _task_csv(tables: dict[str, dict[str, Any]]) -> str | None:
     task = tables["task"]
     if task["name"] == "csv" and task["csv"] is None:
-        return "task.csv: missing; task.name = 'csv' needs a CSV file with columns t, x, y"
+        return ("task.csv: missing; task.name = 'csv' needs a CSV file with a header row: t "
+                "and one column per tracked coordinate (control.track)")
     if task["csv"] is not None and not task["csv"].is_file():
         return f"task.csv: file not found: {task['csv']}"
     return None
