@@ -96,9 +96,9 @@ def run(ctx: StageContext) -> None:
         U, q_ref, C_z, C_y = f["basis"][()], f["q_ref"][()], f["C_z"][()], f["C_y"][()]
     model = make_fem(robot)
     point = reduce_linearization(model.linearize(q_eq), U, q_eq, np.zeros_like(q_eq), q_ref)
+    Q = output_weight(p["control"]["q_weight"], tuple(p["control"]["track"]))
     lm = linear_model(point, p["discretize"]["rates"], p["control"]["feedback_dt"], C_z, C_y,
-                      output_weight(p["control"]["q_weight"]), p["linear"]["lqr_r_weight"],
-                      p["linear"]["observer_r_weight"])
+                      Q, p["linear"]["lqr_r_weight"], p["linear"]["observer_r_weight"])
     ctx.write("x", point.x, units="mm/s, mm", description="equilibrium point [v; q] (2r,)")
     ctx.write("u", np.zeros(len(robot.inputs)),
               units="/".join(dict.fromkeys(i.unit for i in robot.inputs)),
@@ -122,6 +122,7 @@ def run(ctx: StageContext) -> None:
 
 
 STAGE = Stage("linear", run, inputs=("simulate", "pod"), table=TABLE,
-              uses=("discretize.rates", "control.feedback_dt", "control.q_weight", "robot"),
+              uses=("discretize.rates", "control.feedback_dt", "control.q_weight", "control.track",
+                    "robot"),
               checks=(rate_check("control", "feedback_dt"),),
               description="single equilibrium ROM of the ROMPC baseline")

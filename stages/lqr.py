@@ -2,8 +2,9 @@
 
 For every linearisation point i the discrete model (A_d, B_d) at the feedback rate gets the
 infinite-horizon gain ``G_i = -(B_d^T P B_d + R)^{-1} B_d^T P A_d`` with P the stabilising
-solution of the discrete algebraic Riccati equation (DARE) for ``Q_G = C_z^T Q C_z`` and
-``R_G = R``. Online the feedback is ``u = u* + G_i (x_hat - x*)``.
+solution of the discrete algebraic Riccati equation (DARE) for ``Q_G = C_z^T Q C_z`` (Q on
+the tracked coordinates, ``control.track``) and ``R_G = R``. Online the feedback is
+``u = u* + G_i (x_hat - x*)``.
 """
 
 from __future__ import annotations
@@ -22,10 +23,19 @@ from softrom.stages.errors import StageError
 __all__ = ["dare_gain", "gain_schedule", "observer_gain", "output_weight", "STAGE"]
 
 
-def output_weight(q_weight: float, axes: tuple[int, ...] = (3, 4)) -> np.ndarray:
-    """Weight Q (6, 6) on the end-effector [v; q]: ``q_weight`` on positions x, y."""
+def output_weight(q_weight: float, track: tuple[str, ...] = ("x", "y")) -> np.ndarray:
+    """Weight Q (6, 6) on the end-effector [v; q]: ``q_weight`` on the tracked positions.
+
+    Parameters
+    ----------
+    q_weight : float
+        1/mm².
+    track : tuple of str
+        The tracked coordinates (``control.track``), some of "x", "y", "z".
+    """
+    rows = [3 + "xyz".index(a) for a in track]
     Q = np.zeros((6, 6))
-    Q[list(axes), list(axes)] = q_weight
+    Q[rows, rows] = q_weight
     return Q
 
 
@@ -129,7 +139,7 @@ def run(ctx: StageContext) -> None:
         A, B = f[f"{g}/A"][()], f[f"{g}/B"][()]
     with ctx.inputs["pod"].h5() as f:
         C_z = f["C_z"][()]
-    Q = output_weight(p["q_weight"])
+    Q = output_weight(p["q_weight"], tuple(ctx.params["control"]["track"]))
     R = p["r_weight"] * np.eye(B.shape[2])
     gains = gain_schedule(A, B, C_z, Q, R)
     ctx.write("gain", gains, units="mN per state unit",
@@ -139,5 +149,5 @@ def run(ctx: StageContext) -> None:
     ctx.attrs["dt"] = float(p["rate"])
 
 
-STAGE = Stage("lqr", run, inputs=("discretize", "pod"), table=TABLE,
+STAGE = Stage("lqr", run, inputs=("discretize", "pod"), table=TABLE, uses=("control.track",),
               checks=(rate_check("lqr", "rate"),), description="DARE gain schedule")
