@@ -187,6 +187,7 @@ def pod_randomized(source: BlockSource, n_dof: int, *, tolerance: float = 5e-5,
     for block in source():
         total += float(np.sum(np.square(block)))
         n += block.shape[1]
+        del block                      # (every loop over blocks: not kept during the next read)
     _check_snapshots(n, total)
     k = max(rank, initial_rank)
     while True:
@@ -220,11 +221,17 @@ def _randomized_range_svd(source: BlockSource, n_dof: int, n: int, ell: int, q: 
         for block in source():
             out += block @ Z[j:j + block.shape[1]]
             j += block.shape[1]
+            del block
         return out
 
     def transpose_times(Y: np.ndarray) -> np.ndarray:  # S.T @ Y, Y (3N, ell)
-        parts = [block.T @ Y for block in source()]
-        return np.vstack(parts)
+        out = np.empty((n, Y.shape[1]))
+        j = 0
+        for block in source():
+            out[j:j + block.shape[1]] = block.T @ Y
+            j += block.shape[1]
+            del block
+        return out
 
     Y, _ = np.linalg.qr(times(omega))
     for _ in range(q):
@@ -323,6 +330,7 @@ def pod_snapshots(z: Any, kind: str, q_ref: np.ndarray,
             if on_block is not None:
                 on_block(block.shape[0])
             yield (block - q_ref).T if kind == "position" else block.T
+            del block                   # not kept while the next chunk is read
     return source, n
 
 

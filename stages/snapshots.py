@@ -12,7 +12,6 @@ from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
-from softrom.core.outputs import project
 
 __all__ = ["rows", "velocity_increments", "RowReader", "project_run"]
 
@@ -55,18 +54,29 @@ def velocity_increments(z: Any, run: str) -> Iterator[np.ndarray]:
     starts[step_from] = True
     previous, first = None, 0           # the last row read, and the state of block row 0
     for block in rows(v):
-        if previous is None:
-            diff, origin = block[1:] - block[:-1], first
-        else:
-            diff = np.concatenate([block[:1] - previous, block[1:] - block[:-1]])
-            origin = first - 1
-        keep = starts[origin:origin + diff.shape[0]]
+        # Candidate increments of this block: from state `origin` on, ending in block rows
+        # `upper` (row 0 pairs with the previous block's last row).
+        origin = first if previous is None else first - 1
+        n = block.shape[0] - (previous is None)
+        upper = np.flatnonzero(starts[origin:origin + n]) + (origin + 1 - first)
+        out = np.empty((upper.size, block.shape[1]))
+        # One subtraction per run of consecutive rows, written in place: no chunk-sized
+        # temporaries besides the output.
+        breaks = np.flatnonzero(np.diff(upper) != 1) + 1
+        firsts = np.concatenate([[0], breaks]).astype(np.int64) if upper.size else ()
+        for k0, rows_run in zip(firsts, np.split(upper, breaks) if upper.size else (),
+                                strict=True):
+            u0, u1 = int(rows_run[0]), int(rows_run[-1]) + 1
+            if u0 == 0:
+                np.subtract(block[0], previous[0], out=out[k0])
+                u0, k0 = 1, k0 + 1
+            np.subtract(block[u0:u1], block[u0 - 1:u1 - 1], out=out[k0:k0 + u1 - u0])
         previous = block[-1:].copy()
         first += block.shape[0]
-        if keep.all() and keep.size:
-            yield diff
-        elif keep.any():
-            yield diff[keep]
+        del block                       # not kept while the next chunk is read
+        if out.shape[0]:
+            yield out
+        del out
 
 
 class RowReader:
@@ -89,7 +99,17 @@ class RowReader:
 
 
 def project_run(z: Any, run: str, basis: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
-    """Reduced states [Uᵀ v; Uᵀ (q − q_ref)] of every state of a run (n_states, 2r)."""
-    q_arr, v_arr = z[f"{run}/q"], z[f"{run}/v"]
-    return np.vstack([project(basis, q, v, q_ref)
-                      for q, v in zip(rows(q_arr), rows(v_arr), strict=True)])
+    """Reduced states [Uᵀ v; Uᵀ (q − q_ref)] of every state of a run (n_states, 2r).
+
+    Velocities and positions are projected one chunk at a time, one array after the other,
+    with the products of :func:`softrom.core.outputs.project`.
+    """
+    r = basis.shape[1]
+    x = np.empty((z[f"{run}/q"].shape[0], 2 * r))
+    for name, cols, shift in (("v", slice(0, r), None), ("q", slice(r, 2 * r), q_ref)):
+        a = 0
+        for block in rows(z[f"{run}/{name}"]):
+            x[a:a + block.shape[0], cols] = (block if shift is None else block - shift) @ basis
+            a += block.shape[0]
+            del block                   # not kept while the next chunk is read
+    return x
