@@ -167,7 +167,7 @@ def pod_randomized(source: BlockSource, n_dof: int, *, tolerance: float = 5e-5,
     relative error of sigma_j and the angle of mode j shrink like
     (sigma_{l+1} / sigma_j)^(2q+1) (Halko et al. 2011, Sec. 10.4). On real builds'
     snapshots, q = 2 and oversampling 10 give the retained singular values to a relative
-    1e-12 or better, and a largest principal angle to LAPACK's basis below 1e-7 rad on the
+    1e-11 or better, and a largest principal angle to LAPACK's basis below 1e-7 rad on the
     ``tiny`` config (checked by tests/stages/test_streaming.py) and about 4e-6 rad on the
     ``diamond`` config, whose last retained modes are close (sigma_r / sigma_{r+1} = 1.1).
 
