@@ -11,6 +11,9 @@ from femtest_helpers import (
     FINGER_CONFIG,
     FINGER_MESH,
     PAPER_CONFIG,
+    PNEUNET_CAVITY,
+    PNEUNET_CONFIG,
+    PNEUNET_VOLUME_MESH,
     TRUNK_CONFIG,
     TRUNK_MESH,
 )
@@ -56,3 +59,12 @@ def trunk_table() -> dict:
 def finger_table() -> dict:
     """The [robot] table of pipeline/configs/finger.toml with the mesh from ../shared/data."""
     return _robot_table(FINGER_CONFIG, FINGER_MESH)
+
+
+@pytest.fixture(scope="session")
+def pneunet_table() -> dict:
+    """The [robot] table of pipeline/configs/pneunet.toml with the mesh from ../shared/data
+    (the cavity surface is read beside it)."""
+    if not PNEUNET_CAVITY.is_file():
+        pytest.skip(f"reference cavity surface absent: {PNEUNET_CAVITY} not found")
+    return _robot_table(PNEUNET_CONFIG, PNEUNET_VOLUME_MESH)

@@ -64,7 +64,10 @@ def sofa_file(name: str) -> Path:
 
 TRUNK_MESH = SHARED / "meshes" / "trunk.vtk"
 FINGER_MESH = SHARED / "meshes" / "finger.vtk"
+PNEUNET_VOLUME_MESH = SHARED / "meshes" / "pneunet.vtk"
+PNEUNET_CAVITY = SHARED / "meshes" / "pneunet_cavity.stl"
 TRUNK_CONFIG = REPO / "pipeline" / "configs" / "trunk.toml"
+PNEUNET_CONFIG = REPO / "pipeline" / "configs" / "pneunet.toml"
 FINGER_CONFIG = REPO / "pipeline" / "configs" / "finger.toml"
 
 

@@ -18,6 +18,8 @@ from softrom.fem.generator import (
     DIAMOND_DEFAULTS,
     DIAMOND_OPTION_HELP,
     GENERATORS,
+    PNEUFINGER_DEFAULTS,
+    PNEUFINGER_OPTION_HELP,
     GeneratedMesh,
     diamond_outline,
     generate,
@@ -299,12 +301,13 @@ def test_bad_options_name_the_key(options: dict, key: str, fragment: str) -> Non
 
 def test_unknown_generator() -> None:
     with pytest.raises(RobotConfigError, match=r"robot\.generator: unknown generator 'trunk' "
-                                               r"\(known: diamond\)"):
+                                               r"\(known: diamond, pneufinger\)"):
         generate("trunk", {})
     with pytest.raises(RobotConfigError, match="must be a table"):
         generate("diamond", [1, 2])  # type: ignore[arg-type]
-    assert set(GENERATORS) == {"diamond"}
+    assert set(GENERATORS) == {"diamond", "pneufinger"}
     assert set(DIAMOND_OPTION_HELP) == set(DIAMOND_DEFAULTS)
+    assert set(PNEUFINGER_OPTION_HELP) == set(PNEUFINGER_DEFAULTS)
 
 
 def test_a_gmsh_failure_is_a_config_error(monkeypatch: pytest.MonkeyPatch) -> None:
