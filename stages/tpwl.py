@@ -15,6 +15,11 @@ step) and adds a point when ``W_q |q_k - q_hat_k| + W_v |v_k - v_hat_k| > thresh
 Variant ``"code"`` (the paper's code) adds the state where the prediction ended (k) and
 skips steps whose previous input is exactly zero; ``"text"`` (the paper's Algorithm 1)
 adds the state where it started (k - 1). The first state of the run is always a point.
+
+Memory: the run's snapshots are read one Zarr chunk at a time, to project them (the
+(n_states, 2r) reduced states are kept) and to fetch the full-order state of each new
+point (one decompressed chunk of ``q`` and of ``v`` is kept); nothing of size
+n_states x 3N is formed.
 """
 
 from __future__ import annotations
