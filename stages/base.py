@@ -7,7 +7,7 @@ A stage module declares, next to its pure functions, one ``STAGE = Stage(...)``:
 
     def run(ctx: StageContext) -> None:
         z = ctx.inputs["simulate"].zarr()
-        U = pod(snapshot_blocks(z, "pod"), ctx.params["pod"]["tolerance"])  # chunk by chunk
+        U = pod(velocity_increments(z, "pod"), ctx.params["pod"]["tolerance"])  # streamed
         ctx.write("basis", U, units="1",
                   description="POD basis (3N, r)")
 
