@@ -205,8 +205,7 @@ _SNAPSHOT_ROWS = 8
 
 def default_scale_steps(nodes: int) -> int:
     """Timed steps of one size when none are asked for: fewer on the larger meshes, so that
-    the default sizes take about 4 minutes on 2 cores (of it ~30 s the analysis at 21k
-    nodes)."""
+    the default sizes take a few minutes on 2 cores."""
     if nodes <= 3000:
         return 600
     if nodes <= 9000:
@@ -275,11 +274,18 @@ def bench_scale_size(table: dict[str, Any], base_dir: str = ".", steps: int | No
         model's step solver builds, its compiled kernels loaded beforehand), ``ordering``,
         ``ordering_flops`` (that ordering's predicted multiply–adds), ``ordering_candidates``
         (every candidate's),
-        ``nnz_l``, ``factor_ms`` (best of 3 numeric factorisations of the step matrix after
-        the warm-up), ``splu_factor_ms`` (one default ``splu`` of the same matrix, between
-        them), ``factor_over_splu``, ``steps``, ``step_ms_median``, ``step_ms_mean``,
-        ``step_ms_min``, ``step_over_splu`` (median step / splu), ``factorizations`` (by
-        the step solver during the timed steps), ``peak_rss_mib``, ``model_rss_mib`` (peak
+        ``nnz_l``, ``nnz_stored`` (with the explicit zeros of relaxed supernodes),
+        ``factor_cost`` (the analysis's counted cost of a factorisation, in applications of
+        the factor), ``factor_ms`` (best of 3 numeric factorisations of the step matrix
+        after the warm-up), ``splu_factor_ms`` (one default ``splu`` of the same matrix,
+        between them), ``factor_over_splu``, ``steps``, ``step_ms_median``,
+        ``step_ms_mean``, ``step_ms_min``, ``step_over_splu`` (median step / splu), the
+        same in CPU time of the process (``factor_cpu_ms``, ``splu_cpu_ms``,
+        ``factor_cpu_over_splu``, ``step_cpu_ms_median``, ``step_cpu_over_splu``: less
+        sensitive to other processes on a shared machine), ``factorizations`` and
+        ``pcg_iterations_per_step`` (by the step solver during the timed steps: applications
+        of the factor in PCG), ``breakdown_ms`` (mean per timed step: forces, assembly,
+        solve), ``peak_rss_mib``, ``model_rss_mib`` (peak
         after building the model), ``snapshot_bytes_per_step`` (q, v and dv rows in raw
         float64: 3 × 3N × 8), ``snapshot_zstd_bytes_per_step`` (the same rows written to
         Zarr with the simulate stage's zstd level 3, measured on the last timed steps).
@@ -293,8 +299,7 @@ def bench_scale_size(table: dict[str, Any], base_dir: str = ".", steps: int | No
     robot = load_robot(table, base_dir=base_dir)
     mesh_s = time.perf_counter() - t0
     # Load the compiled analysis kernels on a small piece of the mesh, then time the
-    # analysis the model's step solver does itself (one analysis: at 21k nodes it takes
-    # tens of seconds).
+    # analysis the model's step solver does itself.
     piece = np.asarray(robot.tets[:64], dtype=np.int64)
     used, local = np.unique(piece, return_inverse=True)
     SymbolicCholesky(*_csr_pattern(local.reshape(piece.shape), len(used))[:2])
@@ -327,31 +332,38 @@ def bench_scale_size(table: dict[str, Any], base_dir: str = ".", steps: int | No
     a[model._diag] += model._c_mass
     A = sp.csc_matrix((a, model._indices, model._indptr), shape=(n, n))  # symmetric: Aᵀ = A
     factor_times = []
-    splu_s = 0.0
+    factor_cpu = []
+    splu_s = splu_cpu = 0.0
     for k in range(3):
         gc.collect()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         factor = symbolic.factor(a)
         factor_times.append(time.perf_counter() - t0)
+        factor_cpu.append(time.process_time() - c0)
         del factor
         if k == 0:                       # the baseline between the factorisations
             gc.collect()
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             lu = splu(A)
             splu_s = time.perf_counter() - t0
+            splu_cpu = time.process_time() - c0
             del lu
     del A
     if steps is None:
         steps = default_scale_steps(model.n_nodes)
-    before = model._solver.stats["factorizations"]
+    stats = model._solver.stats
+    before = stats["factorizations"], stats["iterations"]
+    timings_before = dict(model.timings)
     times = np.empty(steps)
+    cpu = np.empty(steps)
     keep = min(_SNAPSHOT_ROWS, steps)
     rows_q, rows_v, rows_dv = (np.empty((keep, n)) for _ in range(3))
     gc.collect()
     for k in range(steps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         q1, v1 = model.step(q, v, u)
         times[k] = time.perf_counter() - t0
+        cpu[k] = time.process_time() - c0
         j = k - (steps - keep)
         if j >= 0:
             rows_q[j], rows_v[j], rows_dv[j] = q1, v1, v1 - v
@@ -359,6 +371,7 @@ def bench_scale_size(table: dict[str, Any], base_dir: str = ".", steps: int | No
     peak = _peak_rss_mib()
     factor_ms = 1e3 * min(factor_times)
     step_med = 1e3 * float(np.median(times))
+    step_cpu_med = 1e3 * float(np.median(cpu))
     chosen = symbolic.ordering
     return {
         "nodes": model.n_nodes,
@@ -370,9 +383,14 @@ def bench_scale_size(table: dict[str, Any], base_dir: str = ".", steps: int | No
         "ordering_flops": symbolic.ordering_flops[chosen],
         "ordering_candidates": dict(symbolic.ordering_flops),
         "nnz_l": symbolic.nnz_l,
+        "nnz_stored": symbolic.nnz_stored,
+        "factor_cost": symbolic.factor_cost,
         "factor_ms": factor_ms,
         "splu_factor_ms": 1e3 * splu_s,
         "factor_over_splu": factor_ms / (1e3 * splu_s),
+        "factor_cpu_ms": 1e3 * min(factor_cpu),
+        "splu_cpu_ms": 1e3 * splu_cpu,
+        "factor_cpu_over_splu": min(factor_cpu) / splu_cpu,
         "steps": steps,
         "warmup_steps": warmup,
         "tension_mn": u.tolist(),
@@ -380,7 +398,12 @@ def bench_scale_size(table: dict[str, Any], base_dir: str = ".", steps: int | No
         "step_ms_mean": 1e3 * float(times.mean()),
         "step_ms_min": 1e3 * float(times.min()),
         "step_over_splu": step_med / (1e3 * splu_s),
-        "factorizations": model._solver.stats["factorizations"] - before,
+        "step_cpu_ms_median": step_cpu_med,
+        "step_cpu_over_splu": step_cpu_med / (1e3 * splu_cpu),
+        "factorizations": stats["factorizations"] - before[0],
+        "pcg_iterations_per_step": (stats["iterations"] - before[1]) / steps,
+        "breakdown_ms": {key: 1e3 * (val - timings_before[key]) / steps
+                         for key, val in model.timings.items()},
         "peak_rss_mib": peak,
         "model_rss_mib": model_rss,
         "snapshot_bytes_per_step": 3 * n * 8,

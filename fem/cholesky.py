@@ -10,15 +10,24 @@ stores both L and U) this does half the flops on half the memory, and none of th
 symbolic work is repeated. docs/fem.md §9 describes its use; ``softrom bench fem`` measures
 it, and ``fem/README.md`` lists the measured times.
 
-Ordering: the candidates are SuperLU's minimum degree on A + Aᵀ (always available) and METIS
-nested dissection of the node graph (each node's three unknowns kept consecutive, also after
-the postorder when the pattern couples whole nodes, as the step matrix does), when pymetis
-is installed; the one with the fewest predicted multiply–adds Σ_j c_j² (column
-counts c_j of L, from the elimination tree: no trial factorisation) is used, minimum degree
-being kept unless another predicts more than :data:`ORDERING_MARGIN` fewer. Every candidate
-is deterministic, so the same pattern always gets the same permutation; the analysis
-records what it chose and what each candidate predicted (``ordering``, ``ordering_flops``,
-``ordering_unavailable``).
+Ordering: the candidates are an approximate minimum degree of the node graph (in numba,
+:func:`_amd`; always available) and METIS nested dissection of the node graph when pymetis
+is installed, each expanded to the unknowns with a node's three kept consecutive. The one
+with the fewest predicted multiply–adds Σ_j c_j² (column counts c_j of L, from the
+elimination tree of the node graph: no trial factorisation) is used, minimum degree being
+kept unless another predicts more than :data:`ORDERING_MARGIN` fewer. Every candidate is
+deterministic, so the same pattern always gets the same permutation; the analysis records
+what it chose and what each candidate predicted (``ordering``, ``ordering_flops``,
+``ordering_unavailable``). The structure of L is computed on the node graph as well (L has
+the step matrix's dense 3 × 3 node blocks), then expanded.
+
+Numeric factorisation: supernodes are relaxed (merged with their parent while the explicit
+zeros stay few, as in CHOLMOD), and every update of one supernode by another, and every
+supernode's own dense Cholesky and triangular solve, that is large enough
+(:data:`BLAS_MIN_WORK`) runs in BLAS / LAPACK (dsyrk, dgemm, dpotrf, dtrsm from SciPy's
+``cython_blas`` / ``cython_lapack``, :mod:`softrom.fem._blas`), the rest in scalar loops.
+The BLAS runs on one thread during a factorisation (threadpoolctl), so a factorisation is
+bit-for-bit reproducible on a given machine and BLAS build.
 
 Storage: supernode s owns columns ``c0 = first[s]`` … ``first[s+1] − 1`` (width w) and the
 sorted row list ``rows[rowptr[s]:rowptr[s+1]]`` (length m ≥ w, its first w entries are its
@@ -42,7 +51,8 @@ except ImportError:                      # pragma: no cover - depends on the env
     pymetis = None
 
 __all__ = ["SymbolicCholesky", "CholeskyFactor", "NotPositiveDefinite", "ORDERINGS",
-           "ORDERING_MARGIN", "METIS_SEEDS", "METIS_ALL_SEEDS_NODES", "BLAS_MIN_WORK"]
+           "ORDERING_MARGIN", "METIS_SEEDS", "METIS_ALL_SEEDS_NODES", "BLAS_MIN_WORK",
+           "FACTOR_COST_BLAS_MADD", "FACTOR_COST_BLAS_CALL"]
 
 #: The fill-reducing orderings :class:`SymbolicCholesky` knows; ``"minimum-degree"`` is the
 #: incumbent (the only one before nested dissection was added) and always available.
@@ -70,6 +80,18 @@ METIS_ALL_SEEDS_NODES = 10_000
 #: three dimensions) are computed by BLAS / LAPACK (dsyrk, dgemm, dpotrf, dtrsm), smaller
 #: ones by scalar loops. Read at each factorisation.
 BLAS_MIN_WORK = 4096
+
+
+#: Counted cost of a factorisation (:attr:`SymbolicCholesky.factor_cost`), in applications
+#: of the factor, each costing about one unit per stored entry of L (two sweeps) and of A
+#: (the product in PCG): scalar multiply–adds and scattered update entries cost one unit, a
+#: multiply–add in BLAS this fraction of one, and each library call this many units (its
+#: fixed overhead and the low efficiency of the small blocks just above the threshold).
+#: Fitted once to the measured ratio of factorisation to application time on the
+#: generated Diamonds (1.6k–21k nodes, one BLAS thread); it only steers how often the step
+#: solver refactorises, never what a solve returns.
+FACTOR_COST_BLAS_MADD = 0.09
+FACTOR_COST_BLAS_CALL = 6000.0
 
 
 class NotPositiveDefinite(RuntimeError):
@@ -798,6 +820,60 @@ def _factor(first: np.ndarray, rowptr: np.ndarray, rows: np.ndarray, valptr: np.
     return -1
 
 
+@nb.njit(cache=True)
+def _work(first: np.ndarray, rowptr: np.ndarray, rows: np.ndarray, snode_of: np.ndarray,
+          min_work: int) -> np.ndarray:
+    """What one :func:`_factor` does, counted from the structure alone (its loop without
+    the numbers): multiply–adds in scalar loops, multiply–adds in BLAS / LAPACK, entries
+    scattered from the update buffer, and library calls, float64 (4,)."""
+    ns = first.size - 1
+    head = np.full(ns, -1, np.int64)
+    link = np.empty(ns, np.int64)
+    pos = np.empty(ns, np.int64)
+    out = np.zeros(4)
+    for J in range(ns):
+        c1 = first[J + 1]
+        w = c1 - first[J]
+        m = rowptr[J + 1] - rowptr[J]
+        K = head[J]
+        while K != -1:
+            nextK = link[K]
+            rK = rowptr[K]
+            mK = rowptr[K + 1] - rK
+            wK = first[K + 1] - first[K]
+            p = pos[K]
+            q = p
+            while q < mK and rows[rK + q] < c1:
+                q += 1
+            nr = mK - p
+            nc = q - p
+            entries = nc * nr - nc * (nc - 1) / 2.0
+            if nr * nc * wK >= min_work:
+                out[1] += wK * entries
+                out[2] += entries
+                out[3] += 2.0 if nr > nc else 1.0
+            else:
+                out[0] += wK * entries
+            pos[K] = q
+            if q < mK:
+                J2 = snode_of[rows[rK + q]]
+                link[K] = head[J2]
+                head[J2] = K
+            K = nextK
+        own = w * w * w / 6.0 + (m - w) * w * w / 2.0
+        if w * w * m >= min_work:
+            out[1] += own
+            out[3] += 2.0 if m > w else 1.0
+        else:
+            out[0] += own
+        pos[J] = w
+        if m > w:
+            J2 = snode_of[rows[rowptr[J] + w]]
+            link[J] = head[J2]
+            head[J2] = J
+    return out
+
+
 @nb.njit(cache=True, inline="always")
 def _block(first: np.ndarray, rowptr: np.ndarray, valptr: np.ndarray,
            s: int) -> tuple[int, int, int, int, int]:
@@ -920,22 +996,38 @@ class SymbolicCholesky:
     Parameters
     ----------
     indptr, indices : ndarray
-        The CSR pattern (n × n, structurally symmetric, diagonal present). For the
-        nested-dissection candidate unknowns 3k, 3k+1, 3k+2 are node k's.
+        The CSR pattern (n × n, structurally symmetric, diagonal present). When n is a
+        multiple of 3, unknowns 3k, 3k+1, 3k+2 are node k's: the orderings work on the node
+        graph, and so does the rest of the analysis when every coupled pair of nodes
+        couples all their unknowns (as in the step matrix).
     orderings
         Names from :data:`ORDERINGS` to consider (default all). Each available one is a
-        candidate (nested dissection: one per seed of :data:`METIS_SEEDS`); the candidate
-        with the fewest predicted multiply–adds is used, minimum degree's count being
-        discounted by :data:`ORDERING_MARGIN` (another ordering must beat it by more).
-        Ties go to the earlier candidate.
+        candidate (nested dissection: one per seed of :data:`METIS_SEEDS`, the first only
+        above :data:`METIS_ALL_SEEDS_NODES` nodes); the candidate with the fewest predicted
+        multiply–adds is used, minimum degree's count being discounted by
+        :data:`ORDERING_MARGIN` (another ordering must beat it by more). Ties go to the
+        earlier candidate.
+    relax
+        Merge fundamental supernodes into relaxed ones (CHOLMOD's rule, :func:`_relax`):
+        wider dense blocks with a few explicit zeros.
 
     Attributes
     ----------
     n : int
     nnz_l : int
         Non-zeros of L (diagonal included).
+    nnz_stored : int
+        Entries of L stored (the lower trapezoids of the blocks): nnz_l plus the explicit
+        zeros of relaxed supernodes.
+    nnz_a : int
+        Entries of the pattern of A.
     flops : float
         Σ_j c_j², c_j the column counts of L: the multiply–adds of one factorisation.
+    factor_cost : float
+        Counted cost of one factorisation in applications of the factor (one application:
+        an L and an Lᵀ sweep and a product with A, as in an iteration of
+        :meth:`CholeskyFactor.pcg`); see :data:`FACTOR_COST_BLAS_MADD`. Deterministic: a
+        function of the pattern only.
     n_supernodes : int
     ordering : str
         The candidate used, e.g. ``"minimum-degree"`` or ``"nested-dissection(seed=2)"``.
@@ -1020,6 +1112,11 @@ class SymbolicCholesky:
         self.flops = float((cl**2).sum())
         self.n_supernodes = len(widths)
         self.max_width = int(widths.max())
+        self.nnz_a = len(indices)
+        work = _work(first, self.rowptr, self.rows, self.snode_of, BLAS_MIN_WORK)
+        self.factor_cost = float(
+            (work[0] + work[2] + FACTOR_COST_BLAS_MADD * work[1]
+             + FACTOR_COST_BLAS_CALL * work[3]) / (2.0 * self.nnz_stored + self.nnz_a))
         # the largest update block: (rows of K below its own columns) × (columns of J)
         below = heights - widths
         self.update_size = int((below * np.minimum(below, self.max_width)).max())

@@ -371,3 +371,29 @@ def test_minimum_degree_on_a_grid_beats_a_random_order():
     random = cholesky._predicted_flops(xadj, adjncy, 1, shuffled)
     amd = cholesky._predicted_flops(xadj, adjncy, 1, cholesky._minimum_degree(xadj, adjncy, 1))
     assert amd < 0.2 * random
+
+
+# ---------------------------------------------------------------- counted cost
+def test_counted_work_is_the_multiply_adds_of_the_factorisation(diamond_matrices):
+    """The structural traversal behind ``factor_cost`` counts the factorisation's
+    multiply–adds: Σ_j b_j (b_j + 1) / 2 over the columns, b_j the non-zeros below the
+    diagonal (the own blocks' share is counted by a formula exact to O(w²) per block)."""
+    a = diamond_matrices[0]
+    sym = SymbolicCholesky(a.indptr, a.indices, relax=False)
+    below = np.concatenate([h - 1 - np.arange(w) for h, w in
+                            zip(np.diff(sym.rowptr), np.diff(sym.first), strict=True)])
+    exact = float((below * (below + 1) / 2).sum())
+    scalar = cholesky._work(sym.first, sym.rowptr, sym.rows, sym.snode_of, SCALAR_ONLY)
+    blas = cholesky._work(sym.first, sym.rowptr, sym.rows, sym.snode_of, 0)
+    assert scalar[0] == pytest.approx(exact, rel=0.02)
+    assert scalar[1] == scalar[3] == 0.0
+    assert blas[0] == 0.0 and blas[1] == pytest.approx(scalar[0])
+    assert blas[3] >= sym.n_supernodes             # at least one call per supernode
+    # the cost counts a BLAS multiply–add as a fraction of a scalar one
+    default = SymbolicCholesky(a.indptr, a.indices)
+    work = cholesky._work(default.first, default.rowptr, default.rows, default.snode_of,
+                          cholesky.BLAS_MIN_WORK)
+    units = (work[0] + work[2] + cholesky.FACTOR_COST_BLAS_MADD * work[1]
+             + cholesky.FACTOR_COST_BLAS_CALL * work[3]) / (2 * default.nnz_stored + a.nnz)
+    assert default.factor_cost == pytest.approx(units)
+    assert 1.0 < default.factor_cost < default.flops / (2 * default.nnz_l)
