@@ -143,13 +143,37 @@ def _merge_vertices(points: np.ndarray, triangles: np.ndarray
     """Merge exactly equal vertices and drop unused ones, numbering by first use."""
     used = triangles.ravel()
     _, first, inverse = np.unique(points[used], axis=0, return_index=True,
-                                  return_inverse=True)
+                                  return_inverse=True)    # floats: few, np.unique is fine
     # renumber the unique vertices in the order of their first use
     order = np.argsort(first, kind="stable")
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))
     vertices = points[used[first[order]]]
     return np.ascontiguousarray(vertices), rank[inverse.ravel()].reshape(-1, 3)
+
+
+def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``np.unique(a, axis=0, return_inverse=True, return_counts=True)`` by one lexsort.
+
+    Parameters
+    ----------
+    a : ndarray, shape (n, k), integer
+
+    Returns
+    -------
+    rows : ndarray, shape (u, k)
+        The distinct rows, in lexicographic order.
+    inverse : ndarray, shape (n,)
+        Index into ``rows`` of every row of ``a``.
+    counts : ndarray, shape (u,)
+    """
+    order = np.lexsort(a.T[::-1])
+    s = a[order]
+    new = np.concatenate([[True], (s[1:] != s[:-1]).any(axis=1)])
+    group = np.cumsum(new) - 1
+    inverse = np.empty(len(a), dtype=np.int64)
+    inverse[order] = group
+    return s[new], inverse, np.bincount(group)
 
 
 def check_surface(vertices: np.ndarray, triangles: np.ndarray, where: str
@@ -195,8 +219,7 @@ def check_surface(vertices: np.ndarray, triangles: np.ndarray, where: str
     # every undirected edge exactly twice, once in each direction.
     a = triangles.ravel()
     b = np.roll(triangles, -1, axis=1).ravel()
-    undirected, counts = np.unique(np.sort(np.column_stack([a, b]), axis=1), axis=0,
-                                   return_counts=True)
+    undirected, _, counts = unique_rows(np.sort(np.column_stack([a, b]), axis=1))
     open_edges = undirected[counts == 1]
     if open_edges.size:
         raise ValueError(f"{where}: the surface is not closed: {len(open_edges)} of its "
@@ -206,7 +229,7 @@ def check_surface(vertices: np.ndarray, triangles: np.ndarray, where: str
     if shared.size:
         raise ValueError(f"{where}: {len(shared)} edges are shared by more than two "
                          f"triangles (first: vertices {shared[0].tolist()})")
-    directed, dcounts = np.unique(np.column_stack([a, b]), axis=0, return_counts=True)
+    directed, _, dcounts = unique_rows(np.column_stack([a, b]))
     twice = directed[dcounts > 1]
     if twice.size:
         raise ValueError(f"{where}: the triangles are not consistently oriented: "

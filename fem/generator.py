@@ -77,6 +77,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from softrom.fem.cavity import unique_rows
 from softrom.fem.errors import RobotConfigError
 
 __all__ = [
@@ -654,9 +655,8 @@ def boundary_faces(tets: np.ndarray) -> np.ndarray:
     tets = np.asarray(tets, dtype=np.int64)
     faces = np.concatenate([tets[:, [1, 2, 3]], tets[:, [0, 3, 2]], tets[:, [0, 1, 3]],
                             tets[:, [0, 2, 1]]])
-    _, inverse, counts = np.unique(np.sort(faces, axis=1), axis=0, return_inverse=True,
-                                   return_counts=True)
-    return np.ascontiguousarray(faces[counts[inverse.ravel()] == 1])
+    _, inverse, counts = unique_rows(np.sort(faces, axis=1))
+    return np.ascontiguousarray(faces[counts[inverse] == 1])
 
 
 def _pneufinger_boxes(o: Mapping[str, float]) -> tuple[list[np.ndarray], list[np.ndarray]]:

@@ -73,7 +73,10 @@ def _csr_pattern(tets: np.ndarray, n_nodes: int
     cols = np.tile(dof, (1, 12)).ravel()
     n = 3 * n_nodes
     diag = np.arange(n)
-    keys = np.unique(np.concatenate([rows * n + cols, diag * n + diag]))
+    # sort, then drop repeats: np.unique's result, without its hash-table path that is
+    # tens of times slower on millions of keys
+    keys = np.sort(np.concatenate([rows * n + cols, diag * n + diag]))
+    keys = keys[np.concatenate([[True], keys[1:] != keys[:-1]])]
     indptr = np.searchsorted(keys // n, np.arange(n + 1)).astype(np.int32)
     indices = (keys % n).astype(np.int32)
     scatter = np.searchsorted(keys, rows * n + cols).reshape(e, 4, 3, 4, 3)

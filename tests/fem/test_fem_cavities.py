@@ -476,3 +476,20 @@ def test_overlapping_layers_add_their_stiffness(files):
     q = _deformed(two, seed=1)
     f2, f1 = two.forces(q), one.forces(q)
     assert np.linalg.norm(f2 - f1) <= 1e-12 * np.linalg.norm(f1)
+
+
+def test_replay_clips_every_input_to_its_own_bounds(mixed, tmp_path):
+    from softrom.pipeline.commands.fem import clip_inputs, clip_warnings, read_inputs
+
+    u = np.array([[120.0, 10.0, 25.0], [-1.0, 60.0, 5.0], [50.0, 20.0, -3.0]])
+    clipped, report = clip_inputs(u, mixed.robot.inputs)
+    assert clipped.tolist() == [[100.0, 10.0, 20.0], [0.0, 50.0, 5.0], [50.0, 20.0, 0.0]]
+    assert [(c["key"], c["count"]) for c in report] == [
+        ("robot.cables[0]", 2), ("robot.cables[1]", 1), ("robot.cavities[0]", 2)]
+    assert clip_warnings(report, 3)[2] == (
+        "clipped 2 of 3 pressures of cavity 'bubble' (robot.cavities[0]) to [0, 20] kPa; "
+        "worst 25 kPa at step 0")
+    path = tmp_path / "u.npz"
+    np.savez(path, u=np.zeros((4, 2)))
+    with pytest.raises(ValueError, match=r"shape \(T, 3\) for this robot's 3 inputs"):
+        read_inputs(path, mixed.robot.n_inputs)
