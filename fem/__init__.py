@@ -1,9 +1,10 @@
-"""softrom.fem — the full-order corotational FEM of cable-driven soft robots.
+"""softrom.fem — the full-order corotational FEM of cable- and pressure-driven soft robots.
 
 Build a robot from a ``[robot]`` table with :func:`load_robot`, then simulate it with
 :class:`FEM`. The model reproduces SOFA's scene of the paper (see ``docs/fem.md``).
 """
 
+from softrom.fem.cavity import Cavity
 from softrom.fem.errors import (
     EquilibriumNotReached,
     MeshError,
@@ -13,9 +14,11 @@ from softrom.fem.errors import (
 from softrom.fem.model import FEM, Linearization
 from softrom.fem.robot import (
     CABLE_DEFAULTS,
+    CAVITY_DEFAULTS,
     MATERIAL_DEFAULTS,
     ROBOT_DEFAULTS,
     Cable,
+    Input,
     Material,
     Robot,
     load_robot,
@@ -23,7 +26,8 @@ from softrom.fem.robot import (
 )
 
 __all__ = [
-    "CABLE_DEFAULTS", "EquilibriumNotReached", "FEM", "MATERIAL_DEFAULTS", "Material",
+    "CABLE_DEFAULTS", "CAVITY_DEFAULTS", "Cavity", "EquilibriumNotReached", "FEM", "Input",
+    "MATERIAL_DEFAULTS", "Material",
     "ROBOT_DEFAULTS", "Cable", "Linearization", "MeshError", "Robot", "RobotConfigError",
     "SimulationDiverged", "load_robot", "select_tets",
 ]
