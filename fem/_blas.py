@@ -17,7 +17,10 @@ factorisation is bit-for-bit reproducible for a given machine, BLAS build and th
 from __future__ import annotations
 
 import ctypes
-from contextlib import AbstractContextManager
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
 
 import numba as nb
 import numpy as np
@@ -70,17 +73,33 @@ def workspace() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             np.zeros(2, np.float64))
 
 
-_controller = None
+_lock = threading.Lock()
+_state: dict[str, Any] = {"controller": None, "limit": None, "users": 0}
 
 
-def single_threaded() -> AbstractContextManager:
-    """Context in which every BLAS of the process runs on one thread (threadpoolctl)."""
-    global _controller
+@contextmanager
+def single_threaded() -> Iterator[None]:
+    """Context in which every BLAS of the process runs on one thread (threadpoolctl).
+
+    The setting is process-wide: overlapping contexts (in several threads) share one limit,
+    set by the first to enter and restored by the last to leave.
+    """
     from threadpoolctl import ThreadpoolController
 
-    if _controller is None:
-        _controller = ThreadpoolController()
-    return _controller.limit(limits=1, user_api="blas")
+    with _lock:
+        if _state["users"] == 0:
+            if _state["controller"] is None:
+                _state["controller"] = ThreadpoolController()
+            _state["limit"] = _state["controller"].limit(limits=1, user_api="blas")
+        _state["users"] += 1
+    try:
+        yield
+    finally:
+        with _lock:
+            _state["users"] -= 1
+            if _state["users"] == 0:
+                _state["limit"].restore_original_limits()
+                _state["limit"] = None
 
 
 @intrinsic

@@ -1125,7 +1125,9 @@ class SymbolicCholesky:
         """Factorise the matrix with CSR values ``data`` (shape (nnz,)).
 
         Safe to call from a worker thread (the kernel releases the GIL and keeps its
-        scratch local).
+        scratch local). The BLAS is held to one thread for the call (threadpoolctl, a
+        process-wide setting, restored when the last factorisation running returns), which
+        makes the result bit-for-bit reproducible on a given machine and BLAS build.
 
         Raises
         ------

@@ -397,3 +397,20 @@ def test_counted_work_is_the_multiply_adds_of_the_factorisation(diamond_matrices
              + cholesky.FACTOR_COST_BLAS_CALL * work[3]) / (2 * default.nnz_stored + a.nnz)
     assert default.factor_cost == pytest.approx(units)
     assert 1.0 < default.factor_cost < default.flops / (2 * default.nnz_l)
+
+
+def test_blas_is_held_to_one_thread_and_restored(matrix):
+    from softrom.fem import _blas
+    from threadpoolctl import threadpool_info
+
+    def threads() -> list[int]:
+        return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+
+    before = threads()
+    with _blas.single_threaded():
+        with _blas.single_threaded():              # nested (as from two threads)
+            assert set(threads()) == {1}
+        assert set(threads()) == {1}               # the outer context still holds it
+    assert threads() == before
+    SymbolicCholesky(matrix.indptr, matrix.indices).factor(matrix.data)
+    assert threads() == before
