@@ -216,7 +216,14 @@ class Config:
         """
         try:
             settings = ControlSettings.from_table(self.tables["control"], **overrides)
-            return settings.for_robot(list(self.robot.input_upper))
+            count = {"cable": 0, "cavity": 0}
+            keys = []
+            for i in self.robot.inputs:
+                table, limit = ("cables", "max_tension") if i.kind == "cable" else \
+                    ("cavities", "max_pressure")
+                keys.append(f"robot.{table}[{count[i.kind]}].{limit} ({i.unit})")
+                count[i.kind] += 1
+            return settings.for_robot(list(self.robot.input_upper), keys)
         except SettingsError as exc:
             key, _, problem = str(exc).partition(": ")
             raise ConfigError(key, problem, self.path.name) from None

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -225,6 +226,24 @@ def _koopman_range(koop: Any) -> np.ndarray:
     return np.stack([centre - half, centre + half])
 
 
+def _from_log(ref: Any) -> bool:
+    """A model fitted on a measured log: its artifacts include no POD basis."""
+    return isinstance(ref, Mapping) and "pod" not in ref
+
+
+def _tip_rows(store: Any, ref: Any) -> np.ndarray:
+    """Rows of the measurement holding the tip: from the basis's measured nodes, or, for a
+    model fitted on a log, the tip alone (y = [v (3); p (3)], as :class:`SSMPlant` gives)."""
+    if _from_log(ref):
+        return np.arange(3, 6)
+    basis = load_basis_metadata(store, ref)
+    return end_effector_rows(basis, len(np.atleast_1d(basis.get("measured_nodes", []))))
+
+
+def _basis_digest(store: Any, ref: Any) -> str | None:
+    return None if _from_log(ref) else load_basis_metadata(store, ref).get("robot_digest")
+
+
 def build_controller(kind: str, store: Any, ref: Any, settings: ControlSettings,
                      reference: Reference, plant_digest: str | None = None
                      ) -> MPCController | KoopmanController:
@@ -263,12 +282,10 @@ def build_controller(kind: str, store: Any, ref: Any, settings: ControlSettings,
         return rompc_controller(model, settings, reference, L)
     if kind == "koopman":
         koop = load_koopman(store, ref)
-        # The measurement layout comes from the basis metadata (same robot, same nodes).
-        meta = load_basis_metadata(store, ref)
-        check_robot(meta.get("robot_digest"), plant_digest, "the Koopman model")
+        check_robot(koop.metadata.get("robot_digest") or _basis_digest(store, ref),
+                    plant_digest, "the Koopman model")
         check_reachable(reference, settings, koop.n_inputs)
-        k = len(np.atleast_1d(meta.get("measured_nodes", [])))
-        rows = end_effector_rows(meta, k)
+        rows = _tip_rows(store, ref)
         if abs(koop.dt - settings.dt) > 1e-12:
             settings = dataclasses.replace(settings, dt=koop.dt)
         check_reference(reference, settings)
@@ -280,9 +297,7 @@ def build_controller(kind: str, store: Any, ref: Any, settings: ControlSettings,
         check_reachable(reference, settings, ssm.B.shape[1])
         check_reference(reference, settings)
         check_data_range(reference, settings, meta["ee_range"], "the SSM's data")
-        basis = load_basis_metadata(store, ref)
-        k = len(np.atleast_1d(basis.get("measured_nodes", [])))
-        return SSMRController(ssm, settings, reference, end_effector_rows(basis, k),
+        return SSMRController(ssm, settings, reference, _tip_rows(store, ref),
                               meta["ee_equilibrium"])
     raise ValueError(f"unknown controller {kind!r}; known: {', '.join(CONTROLLERS)}")
 

@@ -218,9 +218,12 @@ def load_koopman(store: Store | str | os.PathLike[str], ref_or_key: ModelRef) ->
         dt = float(f.attrs["dt"])
         scaled = bool(f.attrs.get("input_scaled", False))
         errors = _fit_errors(f.attrs)
+        # Only a model fitted on a log names its robot here (else the basis does).
+        digest = str(f.attrs["robot_digest"]) if "robot_digest" in f.attrs else None
     try:
         return KoopmanModel(**arrays, dt=dt, input_scaled=scaled, errors=errors,
-                            metadata={"koopman": art.key, "ref": ref_or_key})
+                            metadata={"koopman": art.key, "ref": ref_or_key,
+                                      "robot_digest": digest})
     except ValueError as exc:
         raise LoadError(f"koopman/{art.key[:12]}: {exc}") from None
 

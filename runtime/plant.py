@@ -2,7 +2,8 @@
 
 :class:`FEMPlant` wraps a ``softrom.fem.FEM`` (passed in, so the runtime does not import
 the FEM); :class:`ModelPlant` simulates a :class:`ReducedModel` (for tests and quick
-checks). Both add seeded Gaussian noise to the measurement.
+checks); :class:`SSMPlant` simulates an SSM model (the only plant of a robot known from a
+measured log). All add seeded Gaussian noise to the measurement.
 """
 
 from __future__ import annotations
@@ -10,9 +11,10 @@ from __future__ import annotations
 from typing import Any, Protocol
 
 import numpy as np
+from softrom.core.ssm import SSMModel
 from softrom.runtime.model import ReducedModel
 
-__all__ = ["FEMPlant", "ModelPlant", "Plant"]
+__all__ = ["FEMPlant", "ModelPlant", "Plant", "SSMPlant"]
 
 
 class Plant(Protocol):
@@ -127,3 +129,58 @@ class ModelPlant:
     def end_effector(self) -> np.ndarray:
         """``C_z x + z_ref``."""
         return self.model.output(self.x)
+
+
+class SSMPlant:
+    """An SSM model simulated as the plant, from rest, each input held over its step.
+
+    The measurement is the tip alone, ``[v (3); p (3)]`` (one measured node, the end
+    effector: rows 3..5 hold its position): p from the manifold, v its time derivative along
+    the flow.
+
+    Parameters
+    ----------
+    model : SSMModel
+        Positions relative to the equilibrium.
+    ee_equilibrium : ndarray, shape (3,)
+        The tip at rest, mm.
+    dt : float
+        Plant step, s.
+    noise_std : float
+        Standard deviation of the measurement noise (mm, mm/s).
+    seed : int
+    robot_digest : str, optional
+        Identifies the robot the model was fitted for.
+    """
+
+    def __init__(self, model: SSMModel, ee_equilibrium: np.ndarray, dt: float,
+                 noise_std: float, seed: int, robot_digest: str | None = None) -> None:
+        self.model = model
+        self.ee_eq = np.asarray(ee_equilibrium, dtype=float)
+        self.dt = float(dt)
+        self.noise_std = float(noise_std)
+        self.seed = int(seed)
+        self.robot_digest = robot_digest
+        self.reset()
+
+    def reset(self) -> None:
+        """At rest (reduced state 0, no input); noise re-seeded."""
+        self.x = np.zeros(self.model.dim)
+        self.u = np.zeros(self.model.n_inputs)
+        self.rng = np.random.default_rng(self.seed)
+
+    def step(self, u: np.ndarray) -> None:
+        """One step of the flow under ``u`` (clipped at 0 like cables and cavities)."""
+        self.u = np.maximum(np.asarray(u, dtype=float), 0.0)
+        self.x = self.model.rollout(self.x, self.u[None], self.dt, what="SSM plant")[-1]
+
+    def end_effector(self) -> np.ndarray:
+        """True tip [v; p] (6,), mm/s and mm."""
+        p = self.model.output(self.x) + self.ee_eq
+        v = self.model.output_jacobian(self.x) @ self.model.flow(self.x, self.u)
+        return np.r_[v, p]
+
+    def measure(self) -> np.ndarray:
+        """Tip [v; p] plus N(0, noise_std²) noise."""
+        y = self.end_effector()
+        return y + self.noise_std * self.rng.standard_normal(y.size)

@@ -46,11 +46,13 @@ class ControlSettings:
     q_weight: float = setting(Float(100.0, ge=0, unit="1/mm^2",
                                     help="weight on each tracked end-effector coordinate"))
     r_weight: float = setting(Float(1e-5, gt=0, unit="1/mN^2", help="input weight"))
-    u_min: float = setting(Float(0.0, ge=0, unit="mN", help="lowest cable tension"))
+    u_min: float = setting(Float(0.0, ge=0, unit="mN",
+                                 help="lowest input (cable tension mN, cavity pressure kPa)"))
     u_max: float | tuple[float, ...] | None = setting(Float(
         None, optional=True, gt=0, unit="mN",
-        help="highest cable tension; default: each cable's robot.cables[i].max_tension, "
-             "which it may not exceed"))
+        help="highest input (cable tension mN, cavity pressure kPa); default: each input's "
+             "limit (robot.cables[i].max_tension, robot.cavities[j].max_pressure), which it "
+             "may not exceed"))
     x_bounds: tuple[float, float] = setting(FloatList([-23.0, 12.0], length=2, unit="mm",
                                                       help="end-effector x range"))
     y_bounds: tuple[float, float] = setting(FloatList([-18.5, 21.5], length=2, unit="mm",
@@ -193,13 +195,18 @@ class ControlSettings:
             values["u_max"] = tuple(float(v) for v in values["u_max"])
         return cls(**values)
 
-    def for_robot(self, limits: Sequence[float]) -> ControlSettings:
+    def for_robot(self, limits: Sequence[float], keys: Sequence[str] | None = None
+                  ) -> ControlSettings:
         """These settings with ``u_max`` resolved against the robot's input limits.
 
         Parameters
         ----------
         limits : sequence of float
-            Each input's largest admissible value (a cable's ``max_tension``, mN).
+            Each input's largest admissible value (a cable's ``max_tension``, mN; a cavity's
+            ``max_pressure``, kPa).
+        keys : sequence of str, optional
+            Where each limit comes from, for the message (default
+            ``robot.cables[i].max_tension``).
 
         Returns
         -------
@@ -212,15 +219,17 @@ class ControlSettings:
             ``control.u_max`` above an input's limit (naming that input's key).
         """
         limits = tuple(float(v) for v in limits)
+        keys = list(keys) if keys is not None else [f"robot.cables[{i}].max_tension"
+                                                    for i in range(len(limits))]
         if self.u_max is None:
             return dataclasses.replace(self, u_max=limits)
         u_max = np.broadcast_to(np.asarray(self.u_max, dtype=float), (len(limits),))
-        for i, (value, limit) in enumerate(zip(u_max, limits, strict=True)):
+        for value, limit, key in zip(u_max, limits, keys, strict=True):
             if value > limit:
                 raise SettingsError("control.u_max",
-                                    f"{value:g} mN exceeds robot.cables[{i}].max_tension = "
-                                    f"{limit:g} mN; lower control.u_max or leave it out (it "
-                                    f"then defaults to every cable's max_tension)")
+                                    f"{value:g} exceeds {key} = {limit:g}; lower "
+                                    f"control.u_max or leave it out (it then defaults to "
+                                    f"every input's limit)")
         return self
 
     @property

@@ -1,9 +1,12 @@
-"""CLI: ``softrom control``, ``softrom compare``, ``softrom bench control``.
+"""CLI: ``softrom control``, ``softrom compare``, ``softrom bench control``, ``softrom bench
+ssmr``.
 
 Each runs closed loops of the online controllers (``softrom.runtime``) against the FEM
-plant of the config's robot. The model is the one the config's *current* keys name (as
-``softrom status`` computes them), never a ref written earlier: a missing, stale or damaged
-stage is reported and the command stops (exit 2) unless ``--build`` brings it up to date.
+plant of the config's robot; a config without ``[robot]`` (models fitted on a measured
+log) runs them on the SSM fitted on its log instead, and says so. The model is the one the
+config's *current* keys name (as ``softrom status`` computes them), never a ref written
+earlier: a missing, stale or damaged stage is reported and the command stops (exit 2) unless
+``--build`` brings it up to date.
 
 A closed-loop run is stored like a stage artifact (``control/<key>``, the same manifest):
 its key covers the controller, the task (shape keys, or the CSV file's content), every
@@ -76,6 +79,7 @@ def _setup(opts: Options, task: str | None, duration: float | None, seed: int | 
     graph = current_graph()
     try:
         cfg = load_config(opts.config, mesh=opts.mesh, graph=graph)
+        graph = graph.for_config(cfg)
         overrides: dict[str, Any] = {}
         if duration is not None:
             overrides["duration"] = duration
@@ -83,20 +87,60 @@ def _setup(opts: Options, task: str | None, duration: float | None, seed: int | 
             overrides["seed"] = seed
         if noise_std is not None:
             overrides["noise_std"] = noise_std
-        settings = cfg.control_settings(**overrides)
+        if cfg.robot_table is None:
+            robot, settings = _logged_robot(cfg, overrides)
+        else:
+            robot, settings = cfg.robot, cfg.control_settings(**overrides)
         spec = task or cfg["task"]["name"]
         reference = make_task(spec, cfg["task"], start=settings.settle_time,
                               sample_dt=settings.feedback_dt, track=settings.track)
-        robot = cfg.robot
         keys = graph.keys(cfg)
     except (ConfigError, TaskError) as exc:
         raise _Fail(str(exc), EXIT_USAGE) from None
     if abs(robot.dt - settings.feedback_dt) > 1e-12:
-        raise _Fail(f"control.feedback_dt = {settings.feedback_dt:g} s differs from the "
-                    f"robot's step robot.dt = {robot.dt:g} s", EXIT_USAGE)
+        what = ("the log's sample interval" if isinstance(robot, _LoggedRobot)
+                else "the robot's step robot.dt")
+        raise _Fail(f"control.feedback_dt = {settings.feedback_dt:g} s differs from {what} = "
+                    f"{robot.dt:g} s", EXIT_USAGE)
     _check_inputs(robot, reference, settings)
     return {"config": cfg, "graph": graph, "keys": keys, "settings": settings,
             "reference": reference, "robot": robot, "task": spec, "store": Store(opts.store)}
+
+
+@dataclasses.dataclass(frozen=True)
+class _LoggedRobot:
+    """A robot known only from its log (a config with ``[ssm] log`` and no ``[robot]``)."""
+
+    name: str
+    digest: str
+    dt: float
+    inputs: tuple[str, ...]
+    log: Path
+
+
+def _logged_robot(cfg: Any, overrides: dict[str, Any]) -> tuple[_LoggedRobot, Any]:
+    """The log's robot and the settings; ``u_max`` defaults to each input's largest logged
+    value (the range the model has seen)."""
+    from softrom.pipeline.config import ConfigError
+    from softrom.runtime.settings import ControlSettings, SettingsError
+    from softrom.stages.log import LogError, read_log
+
+    path = cfg["ssm"].get("log")
+    if path is None:
+        raise ConfigError("ssm.log", "a config without [robot] runs its controllers on the "
+                          "SSM fitted on its log, and it has none", cfg.path.name,
+                          "add [ssm] log = \"run.csv\" (or a [robot] table for a FEM plant)")
+    try:
+        log = read_log(path)
+        settings = ControlSettings.from_table(cfg["control"], **overrides)
+        settings = settings.for_robot(list(np.max(log.u, axis=0)))
+    except LogError as exc:
+        raise ConfigError("ssm.log", str(exc), cfg.path.name) from None
+    except SettingsError as exc:
+        key, _, problem = str(exc).partition(": ")
+        raise ConfigError(key, problem, cfg.path.name) from None
+    return _LoggedRobot(name=log.path.stem, digest=f"log:{log.digest}", dt=log.dt,
+                        inputs=log.input_names, log=log.path), settings
 
 
 def _check_inputs(robot: Any, reference: Any, settings: Any) -> None:
@@ -106,14 +150,25 @@ def _check_inputs(robot: Any, reference: Any, settings: Any) -> None:
     from softrom.runtime.experiment import check_reachable
     from softrom.runtime.tasks import TaskError
 
-    # Robots with cavities count them as inputs too; a cables-only robot has no n_inputs.
-    n_inputs = int(getattr(robot, "n_inputs", len(robot.cables)))
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            check_reachable(reference, settings, n_inputs, f"robot {robot.name!r}")
+            check_reachable(reference, settings, len(robot.inputs), f"robot {robot.name!r}")
     except TaskError as exc:
         raise _Fail(str(exc), EXIT_USAGE) from None
+
+
+def _kinds(ctx: dict[str, Any], kinds: tuple[str, ...]) -> tuple[str, ...]:
+    """The controllers of ``kinds`` whose models the config builds (a log config: those
+    fitted on its log)."""
+    return tuple(k for k in kinds if all(s in ctx["graph"] for s in _stages(ctx, k)))
+
+
+def _stages(ctx: dict[str, Any], kind: str) -> tuple[str, ...]:
+    """The stages controller ``kind``'s model is made of; a model fitted on a log has no
+    basis."""
+    stages = MODEL_STAGES[kind]
+    return stages if "pod" in ctx["graph"] else tuple(s for s in stages if s != "pod")
 
 
 def _task_parameters(ctx: dict[str, Any]) -> dict[str, Any]:
@@ -136,7 +191,12 @@ def require_model(opts: Options, ctx: dict[str, Any], kinds: tuple[str, ...],
     from softrom.pipeline.graph import run
 
     store, keys, cfg = ctx["store"], ctx["keys"], ctx["config"]
-    needed = sorted({s for k in kinds for s in MODEL_STAGES[k]})
+    missing = [k for k in kinds if k not in _kinds(ctx, kinds)]
+    if missing:
+        raise _Fail(f"config {cfg.path.name} builds no model for {', '.join(missing)}: "
+                    f"without [robot] only the models fitted on a log exist "
+                    f"({', '.join(_kinds(ctx, _KINDS)) or 'none'})", EXIT_USAGE)
+    needed = sorted({s for k in kinds for s in _stages(ctx, k)})
     problems = []
     with store.reading():
         for stage in needed:
@@ -169,7 +229,7 @@ def require_model(opts: Options, ctx: dict[str, Any], kinds: tuple[str, ...],
 
 
 def _model_keys(ctx: dict[str, Any], kind: str) -> dict[str, str]:
-    return {s: ctx["keys"][s].key for s in MODEL_STAGES[kind]}
+    return {s: ctx["keys"][s].key for s in _stages(ctx, kind)}
 
 
 def _run_key(ctx: dict[str, Any], kind: str, settings: Any) -> Any:
@@ -232,8 +292,11 @@ def _run_one(opts: Options, ctx: dict[str, Any], kind: str, *, reuse: bool = Fal
                    desc=f"{kind} closed loop", unit="step", leave=False)
     progress = (lambda k, n: bar.update(1)) if bar is not None else None
     robot, s = ctx["robot"], controller.settings
-    plant = FEMPlant(FEM(robot), robot.measured_nodes, robot.end_effector, s.noise_std, s.seed,
-                     robot_digest=robot.digest)
+    if isinstance(robot, _LoggedRobot):
+        plant = _ssm_plant(ctx, s)
+    else:
+        plant = FEMPlant(FEM(robot), robot.measured_nodes, robot.end_effector, s.noise_std,
+                         s.seed, robot_digest=robot.digest)
     try:
         run = run_closed_loop(plant, controller, controller.settings, ctx["reference"],
                               progress)
@@ -244,6 +307,21 @@ def _run_one(opts: Options, ctx: dict[str, Any], kind: str, *, reuse: bool = Fal
     run.info["run_key"] = key.key
     run.stage_key = key
     return run
+
+
+def _ssm_plant(ctx: dict[str, Any], settings: Any) -> Any:
+    """The plant of a robot known from its log: the SSM fitted on it (said on stderr)."""
+    from softrom.runtime.loader import load_ssm
+    from softrom.runtime.plant import SSMPlant
+
+    model, meta = load_ssm(ctx["store"], {"ssm": ctx["keys"]["ssm"].key})
+    if not ctx.get("plant_said"):
+        click.echo(f"plant: the SSM fitted on {ctx['robot'].log.name} (the log's robot is not "
+                   f"simulated: a config without [robot] has no FEM), so the results measure "
+                   f"the controllers on that model, not on the robot", err=True)
+        ctx["plant_said"] = True
+    return SSMPlant(model, meta["ee_equilibrium"], settings.feedback_dt, settings.noise_std,
+                    settings.seed, robot_digest=meta["robot_digest"])
 
 
 def _stored_run(ctx: dict[str, Any], kind: str, settings: Any, key: Any) -> Any:
@@ -475,9 +553,10 @@ def compare_cmd(opts: Options, task: str | None, duration: float | None, seed: i
     ctx = _setup(opts, task, duration, seed, noise_std)
     out_dir = _out_dir(ctx, out_dir)
     _check_outputs(ctx, out_dir, needed=True)
-    require_model(opts, ctx, _KINDS, build)
+    kinds = _kinds(ctx, _ORDER)
+    require_model(opts, ctx, kinds, build)
     runs, results = {}, {}
-    for kind in _ORDER:
+    for kind in kinds:
         run = _run_one(opts, ctx, kind, reuse=True)
         runs[kind] = run
         stored = getattr(run, "stored_key", None)
@@ -491,7 +570,7 @@ def compare_cmd(opts: Options, task: str | None, duration: float | None, seed: i
         if not opts.json and not opts.quiet:
             note = f"  (stored run control/{stored[:12]})" if stored else ""
             click.echo(_fmt_summary(kind, results[kind]) + note, err=True)
-    report = {**_describe(ctx), **{k: results[k] for k in _ORDER}}
+    report = {**_describe(ctx), **{k: results[k] for k in kinds}}
     (out_dir / "comparison.json").write_text(json.dumps(report, indent=2) + "\n")
     md = comparison_markdown(results, ctx["config"].ref_name, ctx["task"],
                              paper=_is_paper_setup(ctx), track=tuple(ctx["settings"].track))
@@ -594,8 +673,105 @@ def bench_control_cmd(opts: Options, configs: str | None, task: str | None,
         sys.exit(EXIT_FAILURE)
 
 
+def open_loop_errors(t: np.ndarray, tip: np.ndarray, predicted: np.ndarray, start: float
+                     ) -> dict[str, float]:
+    """Open-loop tip errors over ``t >= start``.
+
+    Parameters
+    ----------
+    t : ndarray, shape (K,)
+        s.
+    tip, predicted : ndarray, shape (K, 3)
+        The plant's and the model's tip, mm.
+    start : float
+        s.
+
+    Returns
+    -------
+    dict
+        ``rmse_mm`` = sqrt(mean ||e||²) and ``mean_norm_over_sqrt3_mm`` = mean ||e|| / sqrt(3)
+        (the SSMR authors' open-loop "RMSE").
+    """
+    e = np.linalg.norm((predicted - tip)[t >= start - 1e-12], axis=1)
+    return {"rmse_mm": float(np.sqrt(np.mean(e ** 2))),
+            "mean_norm_over_sqrt3_mm": float(np.mean(e) / np.sqrt(3.0))}
+
+
+@click.command("ssmr")
+@common_options
+@_task_opt
+@_duration_opt
+@_guard
+def bench_ssmr_cmd(opts: Options, task: str | None, duration: float | None) -> None:
+    """SSMR against TPWL + SCP on one plant: open- and closed-loop tip errors and times.
+
+    The TPWL + SCP closed loop on the FEM gives the inputs of the open-loop test: both
+    models, started at the equilibrium, are driven by them and their tips compared with the
+    FEM's over the tracking window. Then the SSMR closed loop on the same plant, noise and
+    task. The model must be built (``softrom run``).
+    """
+    from softrom.runtime.closed_loop import summarize
+    from softrom.runtime.loader import load, load_ssm
+
+    ctx = _setup(opts, task, duration, None)
+    require_model(opts, ctx, ("tpwl", "ssmr"), build=False)
+    s = ctx["settings"]
+    started = time.perf_counter()
+    runs = {kind: _run_one(opts, ctx, kind) for kind in ("tpwl", "ssmr")}
+    loops_s = time.perf_counter() - started
+    tpwl_run = runs["tpwl"]
+    t, tip, u = tpwl_run.t, tpwl_run.z[:, 3:], tpwl_run.u
+    pwa = load(ctx["store"], _model_keys(ctx, "tpwl"))
+    X, _ = pwa.rollout(np.zeros(pwa.n_state), u[:-1], s.feedback_dt)
+    ssm, meta = load_ssm(ctx["store"], _model_keys(ctx, "ssmr"))
+    Xs = ssm.rollout(np.zeros(ssm.dim), u[:-1], s.feedback_dt, what="SSM open loop")
+    with ctx["store"].reading():
+        ssm_info = ctx["store"].manifest("ssm", ctx["keys"]["ssm"].key).get("info", {})
+        tpwl_info = ctx["store"].manifest("tpwl", ctx["keys"]["tpwl"].key).get("info", {})
+    closed = {kind: summarize(run) for kind, run in runs.items()}
+    report = {
+        **bench_provenance(), **_describe(ctx),
+        "open_loop": {"inputs": "the TPWL + SCP closed loop's, from the equilibrium",
+                      "window_s": [s.settle_time, float(t[-1])],
+                      "tpwl": open_loop_errors(t, tip, pwa.output(X)[:, 3:], s.settle_time),
+                      "ssmr": open_loop_errors(t, tip, ssm.output(Xs) + meta["ee_equilibrium"],
+                                               s.settle_time)},
+        "closed_loop": {kind: {k: out[k] for k in ("mse_mm2", "max_violation_mm",
+                                                   "violation_fraction", "qp_ms",
+                                                   "controller_ms", "calls", "fallbacks",
+                                                   "realtime_factor")}
+                        for kind, out in closed.items()},
+        "ssmr_mse_per_tpwl_mse": closed["ssmr"]["mse_mm2"] / max(closed["tpwl"]["mse_mm2"],
+                                                                 1e-300),
+        "ssmr_replan_hz": 1.0 / s.ssmr_dt,
+        "identification_s": {"ssm_fit": ssm_info.get("fit_s"),
+                             "tpwl_select": tpwl_info.get("select_s"),
+                             "tpwl_linearize": tpwl_info.get("linearize_s")},
+        "loops_s": loops_s,
+    }
+    if opts.json:
+        click.echo(json.dumps(report, indent=2))
+        return
+    ol, cl = report["open_loop"], report["closed_loop"]
+    lines = [f"# SSMR against TPWL + SCP: config `{ctx['config'].ref_name}`, task "
+             f"`{ctx['task']}`", "", f"command: `{report.get('command', '')}`", "",
+             "| model | open-loop tip RMSE (mm) | mean ‖e‖/√3 (mm) | closed-loop MSE (mm²) "
+             "| controller mean / max (ms) | calls |", "|---|---|---|---|---|---|"]
+    for kind, label in (("tpwl", "TPWL + SCP"), ("ssmr", "SSMR")):
+        lines.append(f"| {label} | {ol[kind]['rmse_mm']:.3f} | "
+                     f"{ol[kind]['mean_norm_over_sqrt3_mm']:.3f} | {cl[kind]['mse_mm2']:.4f} | "
+                     f"{cl[kind]['controller_ms']['mean']:.2f} / "
+                     f"{cl[kind]['controller_ms']['max']:.2f} | {cl[kind]['calls']} |")
+    lines += ["", f"SSMR / TPWL closed-loop MSE: {report['ssmr_mse_per_tpwl_mse']:.2f}; SSMR "
+              f"replans at {report['ssmr_replan_hz']:g} Hz; SSM fit "
+              f"{report['identification_s']['ssm_fit']} s."]
+    click.echo("\n".join(lines))
+
+
 def register(main: click.Group) -> None:
-    """Add ``control``, ``compare`` and ``bench control`` to the softrom group."""
+    """Add ``control``, ``compare``, ``bench control`` and ``bench ssmr`` to the softrom
+    group."""
     main.add_command(control_cmd, "control")
     main.add_command(compare_cmd, "compare")
+    main.commands["bench"].add_command(bench_ssmr_cmd, "ssmr")
     main.commands["bench"].add_command(bench_control_cmd, "control")

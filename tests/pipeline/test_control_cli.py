@@ -18,6 +18,7 @@ from click.testing import CliRunner
 from softrom.pipeline.cli import main
 from softrom.pipeline.config import load_config
 from softrom.pipeline.graph import default_graph
+from softrom.pipeline.graph import run as run_stages
 from softrom.runtime.closed_loop import SUMMARY_KEYS, load_run
 from softrom.stages import STAGES
 from softrom.store import Store
@@ -258,15 +259,20 @@ SMALL_FIGURE = "[task]\ncenter_x = 0.0\ncenter_y = 0.0\ncenter_z = 122.0\n" \
 def test_compare_tracks_x_y_z_with_every_controller(store, tmp_path):
     cfg = tiny_variant(tmp_path / "xyz", '[control]\ntrack = ["x", "y", "z"]\n' + SMALL_FIGURE,
                        keep_model_name=True, name="tiny.toml")
+    # Its gains weight z too: build them without taking over the fixture's ref.
+    run_stages(load_config(cfg), Store(store), ["lqr", "linear"], write_ref=False)
     res = cli("compare", "--config", cfg, "--store", store, "--duration", "2.5", "--quiet",
               "--out", tmp_path / "out")
     assert res.exit_code == 0, res.output
     data = json.loads((tmp_path / "out" / "comparison.json").read_text())
     assert data["track"] == ["x", "y", "z"]
     s = Store(store)
+    xy = current_keys("tiny")
     for kind in MODEL:
-        # The same model as the x-y runs, a run of its own.
-        assert data[kind]["model"] == {st: current_keys("tiny")[st] for st in MODEL[kind]}
+        # The same reduced models as the x-y runs; the gains weight the tracked coordinates,
+        # so the lqr and linear stages have keys of their own.
+        for st in MODEL[kind]:
+            assert (data[kind]["model"][st] == xy[st]) == (st not in ("lqr", "linear")), st
         run = load_run(s.open("control", data[kind]["run_key"]).path / "data.h5")
         assert run["track"] == ("x", "y", "z") and run["target"].shape == (251, 3)
         assert run["plans"]["position"].shape[2] == 3

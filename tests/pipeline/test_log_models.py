@@ -174,3 +174,39 @@ def test_a_log_without_releases_is_refused(tmp_path):
         f"{0.01 * k:.2f},{1.0 + k},1,2,3\n" for k in range(30)))
     with pytest.raises(LogError, match="no free decay"):
         read_log(tmp_path / "run.csv").equilibrium()
+
+
+def test_the_controllers_of_a_log_config_run_on_the_ssm_as_plant(tmp_path, log_config):
+    store = tmp_path / "store"
+    result = invoke("compare", "--config", log_config, "--store", store, "--task", "setpoint",
+                    "--duration", "4", "--build", "--json", "--out", tmp_path / "report")
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout[result.stdout.index("{"):])
+    assert {"koopman", "ssmr"} <= set(report) and "tpwl" not in report
+    assert "plant: the SSM fitted on run.csv" in result.output
+    # The SSMR controller on its own model holds the reachable default set-point closely.
+    assert report["ssmr"]["mse_mm2"] < 1.0
+    tpwl = invoke("control", "--config", log_config, "--store", store, "--controller", "tpwl")
+    assert tpwl.exit_code == 2
+    assert "builds no model for tpwl" in tpwl.output
+
+
+def test_the_ssm_plant_settles_where_the_flow_says(tmp_path, log_config):
+    from softrom.runtime.loader import load_ssm
+    from softrom.runtime.plant import SSMPlant
+
+    store = tmp_path / "store"
+    built = json.loads(invoke("run", "--config", log_config, "--store", store,
+                              "--json").stdout)
+    model, meta = load_ssm(store, {"ssm": next(r["key"] for r in built
+                                               if r["stage"] == "ssm")})
+    plant = SSMPlant(model, meta["ee_equilibrium"], 0.01, noise_std=0.0, seed=0)
+    np.testing.assert_allclose(plant.end_effector()[3:], meta["ee_equilibrium"])
+    u = np.full(model.n_inputs, 300.0)
+    for _ in range(2000):
+        plant.step(u)
+    # The model is linear (order 1): it settles at x = -R⁻¹ B u.
+    x_ss = -np.linalg.solve(model.R, model.B @ u)
+    np.testing.assert_allclose(plant.x, x_ss, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(plant.measure(), plant.end_effector())
+    assert np.linalg.norm(plant.end_effector()[:3]) < 1e-6

@@ -101,3 +101,12 @@ def test_rompc_controller_respects_each_cables_limit(rompc_model):
     # With 6000 mN on every cable the same target drives cable B beyond 2000 mN.
     u_free, _ = _limited_run(rompc, m, [6000.0] * 4)
     assert u_free[:, 1].max() > 3000.0
+
+
+def test_for_robot_names_a_cavity_limit_by_its_key():
+    keys = ["robot.cables[0].max_tension (mN)", "robot.cavities[0].max_pressure (kPa)"]
+    with pytest.raises(SettingsError) as info:
+        ControlSettings(u_max=(100.0, 12.0)).for_robot([500.0, 10.0], keys)
+    assert "12 exceeds robot.cavities[0].max_pressure (kPa) = 10" in str(info.value)
+    assert ControlSettings(u_max=(100.0, 9.0)).for_robot([500.0, 10.0], keys).u_upper \
+        == (100.0, 9.0)
