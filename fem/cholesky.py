@@ -54,16 +54,15 @@ __all__ = ["SymbolicCholesky", "CholeskyFactor", "NotPositiveDefinite", "ORDERIN
            "ORDERING_MARGIN", "METIS_SEEDS", "METIS_ALL_SEEDS_NODES", "BLAS_MIN_WORK",
            "FACTOR_COST_BLAS_MADD", "FACTOR_COST_BLAS_CALL"]
 
-#: The fill-reducing orderings :class:`SymbolicCholesky` knows; ``"minimum-degree"`` is the
-#: incumbent (the only one before nested dissection was added) and always available.
+#: The fill-reducing orderings :class:`SymbolicCholesky` knows; ``"minimum-degree"`` (the
+#: approximate minimum degree of :func:`_amd`) is the incumbent and always available.
 ORDERINGS = ("minimum-degree", "nested-dissection")
 
 #: Another ordering replaces minimum degree only when it predicts more than this fraction
-#: fewer multiply–adds: the count predicts the factorisation time no better than that, and a
-#: switch changes the trajectories (to round-off) of meshes that had minimum degree so far,
-#: such as the paper's and the built-in Diamond (~1,600 nodes), where nested dissection
-#: predicts 2 % more and 7 % fewer; it picks nested dissection on the generated Diamonds
-#: of 4,467, 6,948 and 12,459 nodes (17–30 % fewer).
+#: fewer multiply–adds: the count predicts the factorisation time no better than that, and
+#: the choice should not rest on a near tie. Minimum degree is kept on the small meshes
+#: (the built-in Diamond, ~1,600 nodes: nested dissection predicts more), nested
+#: dissection is picked on the generated Diamonds from ~7,000 nodes (27–46 % fewer).
 ORDERING_MARGIN = 0.10
 
 #: METIS random seeds of the nested-dissection candidates (one candidate per seed; METIS's
