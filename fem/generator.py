@@ -89,6 +89,10 @@ __all__ = [
     "PNEUFINGER_DEFAULTS",
     "PNEUFINGER_OPTION_HELP",
     "pneufinger",
+    "TRUNK_DEFAULTS",
+    "TRUNK_OPTION_HELP",
+    "trunk",
+    "trunk_cable_points",
     "boundary_faces",
     "mean_ratio",
     "generate",
@@ -767,10 +771,138 @@ def pneufinger(options: Mapping[str, Any] | None = None) -> GeneratedMesh:
                          options=o, surfaces={"cavity": surface})
 
 
+# ----------------------------------------------------------------------------- the Trunk
+
+#: Options of the built-in Trunk (``[robot.generator_options]``), mm unless noted. The
+#: defaults are SoftRobots' Trunk: a cone frustum 195 mm long from radius 13 to 5, eight
+#: cables in the scene's construction.
+TRUNK_DEFAULTS: dict[str, float] = {
+    "resolution": 4.5,
+    "length": 195.0,
+    "base_radius": 13.0,
+    "tip_radius": 5.0,
+    "cable_base_radius": 10.0,
+    "cable_tip_radius": 2.0,
+    "fixed_length": 20.0,
+    "max_tension": 800.0,
+}
+
+#: What every Trunk option means (for the config reference).
+TRUNK_OPTION_HELP: dict[str, str] = {
+    "resolution": "target edge length of the tetrahedra (gmsh characteristic length), mm",
+    "length": "from the fixed base (z = 0) to the tip face, along +z, mm",
+    "base_radius": "radius of the base face, mm",
+    "tip_radius": "radius of the tip face, mm",
+    "cable_base_radius": "distance of the cables from the axis at the base (the scene's a), mm",
+    "cable_tip_radius": "distance of the cables' line from the axis at full length (b), mm",
+    "fixed_length": "the base's first millimetres held by the base springs, mm",
+    "max_tension": "largest tension of every cable, mN",
+}
+
+
+def trunk_cable_points(length: float = 195.0, a: float = 10.0, b: float = 2.0
+                       ) -> list[tuple[str, np.ndarray]]:
+    """The Trunk's eight cables as SoftRobots' scene builds them, in its order.
+
+    Cable i of each group (θ = 1.57 i rad about z) starts at the base on the axis' side
+    ((0, a, 0), (−a, 0, 0), (0, −a, 0), (a, 0, 0), not rotated again) and runs through pairs
+    of points 6 mm apart along the line from radius a at the base towards radius b at full
+    length, one pair every 17.5 mm (scaled with ``length``) from z = 21: the long cables
+    (cableL0–3) through all ten pairs, the short ones (cableS0–3) through the first
+    four pairs and one more point.
+
+    Returns
+    -------
+    list of (name, points (n, 3) mm)
+    """
+    scale = length / 195.0
+    d = np.array([0.0, b - a, length]) / np.linalg.norm([0.0, b - a, length])
+    firsts = [(0.0, a, 0.0), (-a, 0.0, 0.0), (0.0, -a, 0.0), (a, 0.0, 0.0)]
+    out: dict[str, list[tuple[str, np.ndarray]]] = {"L": [], "S": []}
+    for i in range(4):
+        th = 1.57 * i
+        rot = np.array([[np.cos(th), -np.sin(th), 0.0], [np.sin(th), np.cos(th), 0.0],
+                        [0.0, 0.0, 1.0]])
+        path = [np.array(firsts[i])]
+        for k in range(0, 20, 2):
+            s = 17.5 * scale * k / 2
+            for z0 in (21.0, 27.0):
+                path.append(rot @ np.array([d[0], d[1] * s + a, d[2] * s + z0 * scale]))
+        out["L"].append((f"cableL{i}", np.array(path)))
+        out["S"].append((f"cableS{i}", np.array(path[:10])))
+    return out["L"] + out["S"]
+
+
+def trunk(options: Mapping[str, Any] | None = None) -> GeneratedMesh:
+    """Mesh the built-in Trunk: a cone frustum along +z with eight routed cables.
+
+    Parameters
+    ----------
+    options
+        ``[robot.generator_options]``; every key of :data:`TRUNK_DEFAULTS` may be given, the
+        others take their default.
+
+    Returns
+    -------
+    GeneratedMesh
+        ``points`` (N, 3) mm and ``tets`` (E, 4); defaults: ``cables`` (the scene's eight,
+        :func:`trunk_cable_points`), ``fixed_box`` (the first ``fixed_length`` mm),
+        ``end_effector`` (the node at the centre of the tip face) and ``measured_nodes``
+        (the end effector).
+
+    Raises
+    ------
+    RobotConfigError
+        For an unknown or non-positive option, or cables that leave the body.
+    """
+    o = _resolve_options(options, TRUNK_DEFAULTS, frozenset())
+    if o["tip_radius"] > o["base_radius"]:
+        raise _bad("tip_radius", f"{o['tip_radius']:g} mm exceeds base_radius "
+                   f"{o['base_radius']:g} mm: the Trunk tapers towards its tip")
+    cables = trunk_cable_points(o["length"], o["cable_base_radius"], o["cable_tip_radius"])
+    for name, pts in cables:
+        z = pts[:, 2]
+        body = o["base_radius"] + (o["tip_radius"] - o["base_radius"]) * z / o["length"]
+        if (np.hypot(pts[:, 0], pts[:, 1]) >= body - o["resolution"] / 4).any():
+            raise _bad("cable_base_radius", f"cable {name} leaves the body (or runs within a "
+                       f"quarter resolution of its surface): lower cable_base_radius / "
+                       f"cable_tip_radius or widen the Trunk")
+    tip = np.array([0.0, 0.0, o["length"]])
+    with _gmsh_session(o["resolution"]) as gmsh:
+        occ = gmsh.model.occ
+        try:
+            cone = occ.addCone(0.0, 0.0, 0.0, 0.0, 0.0, o["length"], o["base_radius"],
+                               o["tip_radius"])
+            occ.fragment([(3, cone)], [(0, occ.addPoint(*tip))])
+            occ.synchronize()
+            gmsh.model.mesh.generate(3)
+            node_tags, coords, _ = gmsh.model.mesh.getNodes()
+            tet_tags = gmsh.model.mesh.getElementsByType(4)[1]
+        except Exception as exc:  # gmsh raises bare Exception with its log message
+            raise RobotConfigError(_OPTIONS_KEY, f"gmsh could not mesh the Trunk: "
+                                   f"{exc}") from exc
+    points, tets = _compact(np.asarray(node_tags, dtype=np.int64),
+                            np.asarray(coords, dtype=np.float64).reshape(-1, 3),
+                            np.asarray(tet_tags, dtype=np.int64).reshape(-1, 4))
+    end_effector = int(np.argmin(np.linalg.norm(points - tip, axis=1)))
+    if np.linalg.norm(points[end_effector] - tip) > 1e-6 * o["length"]:
+        raise RuntimeError("gmsh did not keep the tip point as a node")
+    r = o["base_radius"] + 1.0
+    defaults = {
+        "cables": [{"name": name, "points": pts.tolist(), "max_tension": o["max_tension"]}
+                   for name, pts in cables],
+        "fixed_box": [-r, -r, -1.0, r, r, o["fixed_length"]],
+        "end_effector": end_effector,
+        "measured_nodes": [end_effector],
+    }
+    return GeneratedMesh(points=points, tets=tets, defaults=defaults, name="trunk", options=o)
+
+
 #: Generator name -> function(options) -> GeneratedMesh.
 GENERATORS: dict[str, Callable[[Mapping[str, Any] | None], GeneratedMesh]] = {
     "diamond": diamond,
     "pneufinger": pneufinger,
+    "trunk": trunk,
 }
 
 

@@ -418,3 +418,51 @@ def test_sags_a_few_mm_and_each_cable_moves_the_end_effector(coarse_fem) -> None
         moves.append(lateral)
     # The four arms are the same: so are their responses.
     assert np.ptp(moves) < 0.1 * abs(np.mean(moves))
+
+
+# ------------------------------------------------------------------------ the built-in Trunk
+
+
+def test_trunk_cables_are_the_scene_construction() -> None:
+    from softrom.fem.generator import trunk_cable_points
+
+    scene = tomllib.loads((Path(__file__).resolve().parents[2] / "pipeline" / "configs"
+                           / "trunk.toml").read_text())["robot"]["cables"]
+    built = trunk_cable_points()
+    assert [name for name, _ in built] == [c["name"] for c in scene]
+    for (_, points), cable in zip(built, scene, strict=True):
+        np.testing.assert_allclose(points, cable["points"], rtol=0, atol=1e-12)
+    assert [len(p) for _, p in built] == [21] * 4 + [10] * 4
+
+
+def test_built_in_trunk_is_the_tapered_body_with_its_cables_inside() -> None:
+    from softrom.fem import load_robot
+    from softrom.fem.generator import trunk
+
+    mesh = trunk()
+    p, t = mesh.points, mesh.tets
+    e = p[t]
+    volume = np.einsum("ij,ij->i", np.cross(e[:, 1] - e[:, 0], e[:, 2] - e[:, 0]),
+                       e[:, 3] - e[:, 0]).sum() / 6
+    frustum = np.pi * 195.0 * (13.0 ** 2 + 13.0 * 5.0 + 5.0 ** 2) / 3
+    assert abs(volume / frustum - 1) < 0.03      # the faceted cone is slightly smaller
+    np.testing.assert_allclose(p[mesh.defaults["end_effector"]], [0.0, 0.0, 195.0], atol=1e-9)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        robot = load_robot({"generator": "trunk", "young_modulus": 450.0,
+                            "poisson_ratio": 0.45, "total_mass": 0.042, "dt": 0.01})
+    assert [c.name for c in robot.cables][:2] == ["cableL0", "cableL1"]
+    # Every cable point lies inside its tet: all barycentric weights within [0, 1].
+    for cable in robot.cables:
+        assert cable.point_weights.min() > -1e-9 and cable.point_weights.max() < 1 + 1e-9
+    assert robot.input_upper.tolist() == [800.0] * 8
+    assert np.all(p[robot.fixed_nodes][:, 2] <= 20.0 + 1e-9)
+
+
+def test_trunk_options_are_checked() -> None:
+    from softrom.fem.generator import trunk
+
+    with pytest.raises(RobotConfigError, match="tip_radius"):
+        trunk({"tip_radius": 20.0})
+    with pytest.raises(RobotConfigError, match="cable cableL0 leaves the body"):
+        trunk({"cable_base_radius": 12.9})
