@@ -73,11 +73,13 @@ def actuator_geometry(robot: Any, q: np.ndarray | None = None
     return cables, cavities
 
 
-def robot_vtu(robot: Any, q: np.ndarray | None = None) -> Any:
+def robot_vtu(robot: Any, q: np.ndarray | None = None, v: np.ndarray | None = None) -> Any:
     """A meshio mesh of the body's tets, the cable paths and the cavity surfaces.
 
     Points are the nodes, then each cable's path, then each cavity's vertices; cell data
-    ``part`` is 0 for the tets, 1… for the cables, then the cavities (config order).
+    ``part`` is 0 for the tets, 1… for the cables, then the cavities (config order). With
+    ``q`` the point data ``displacement`` (mm) from rest, with ``v`` (mm/s) ``velocity``
+    (a pull point, fixed in space, has none).
     """
     import meshio
 
@@ -98,7 +100,23 @@ def robot_vtu(robot: Any, q: np.ndarray | None = None) -> Any:
         offset += len(vertices)
     part = [np.full(len(cells), p, dtype=np.int32) for (_, cells), p in zip(blocks, parts,
                                                                               strict=True)]
-    return meshio.Mesh(np.vstack(points), blocks, cell_data={"part": part})
+    point_data = {}
+    if q is not None:
+        rest = np.vstack([robot.points, *(p for _, p in actuator_geometry(robot)[0]),
+                          *(vx for _, vx, _ in actuator_geometry(robot)[1])])
+        point_data["displacement"] = np.vstack(points) - rest
+    if v is not None:
+        vel = np.asarray(v, dtype=float).reshape(-1, 3)
+        rows = [vel]
+        for c in robot.cables:
+            if c.pull_point is not None:
+                rows.append(np.zeros((1, 3)))
+            rows.append(np.einsum("pj,pjk->pk", c.point_weights, vel[c.point_nodes]))
+        rows += [np.einsum("pj,pjk->pk", cav.weights, vel[cav.nodes])
+                 for cav in getattr(robot, "cavities", ())]
+        point_data["velocity"] = np.vstack(rows)
+    return meshio.Mesh(np.vstack(points), blocks, point_data=point_data,
+                       cell_data={"part": part})
 
 
 def part_names(robot: Any) -> list[str]:

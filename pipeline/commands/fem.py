@@ -11,9 +11,10 @@ and ``softrom bench scale``.
     actuator gives no more than its bound); each clipped input gets a warning on stderr with
     the count and the worst value, and ``--json`` reports the counts per input under
     ``clipped``. With
-    ``--vtu-every n`` every n-th state of the whole mesh goes to DIR as ``mesh_<step>.vtu``
-    (point data ``displacement``, ``velocity``) plus ``mesh.pvd``, a time series ParaView
-    opens.
+    ``--vtu-every n`` every n-th state of the whole mesh, with the cable paths and cavity
+    surfaces where the deformed body carries them (``softrom draw``'s layout, cell data
+    ``part``), goes to DIR as ``mesh_<step>.vtu`` (point data ``displacement``,
+    ``velocity``) plus ``mesh.pvd``, a time series ParaView opens.
 ``softrom bench fem [--steps N] [--memory-steps N]``
     One step of the FEM against one ``scipy.sparse.linalg.splu`` factorisation of the same
     step matrix, measured in the same run. Without an explicit ``--config`` it benchmarks
@@ -191,17 +192,14 @@ def replay_cmd(opts: Options, inputs: Path, out: Path, vtu_every: int | None,
             vtu_dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             _fail(f"{vtu_dir}: cannot create folder ({exc.strerror})", EXIT_FAILURE)
-        cells = [("tetra", np.asarray(robot.tets))]
-        x0 = robot.points
+        from softrom.pipeline.commands.draw import robot_vtu
 
     def callback(k: int, q: np.ndarray, v: np.ndarray) -> None:
         if bar is not None and k:
             bar.update(1)
         if vtu_every is not None and (k % vtu_every == 0 or k == T):
-            x = q.reshape(-1, 3)
             name = f"mesh_{k:06d}.vtu"
-            meshio.write(vtu_dir / name, meshio.Mesh(
-                x, cells, point_data={"displacement": x - x0, "velocity": v.reshape(-1, 3)}))
+            meshio.write(vtu_dir / name, robot_vtu(robot, q, v))
             entries.append((k * model.dt, name))
 
     nodes = np.concatenate([[robot.end_effector], robot.measured_nodes]).astype(int)

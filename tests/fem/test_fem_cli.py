@@ -103,6 +103,13 @@ def test_replay_writes_trajectories_and_vtu_series(tmp_path, config):
     last = meshio.read(folder / files[-1])
     assert np.allclose(last.points[robot.end_effector], Q[-1, 0])
     assert np.allclose(last.point_data["velocity"][robot.end_effector], V[-1, 0])
+    # The cable's path travels with the body: its points follow the deformed tets.
+    n = robot.points.shape[0]
+    cable = robot.cables[0]
+    path = last.points[n + (cable.pull_point is not None):][:len(cable.points)]
+    assert np.abs(path - cable.points).max() > 0.1
+    assert np.allclose(last.point_data["displacement"][n:][-len(cable.points):],
+                       path - cable.points)
 
 
 @pytest.mark.parametrize("content,fragment", [
