@@ -882,6 +882,24 @@ def _block(first: np.ndarray, rowptr: np.ndarray, valptr: np.ndarray,
     return c0, first[_u(s + 1)] - c0, r0, rowptr[_u(s + 1)] - r0, valptr[_u(s)]
 
 
+@nb.njit(cache=True, inline="always")
+def _dot(values: np.ndarray, base: int, xs: np.ndarray, w: int) -> float:
+    """Σ_j values[base + j] · xs[j], j < w, in four interleaved partial sums (a fixed order,
+    so deterministic): one running sum would chain every addition to the previous one."""
+    s0 = s1 = s2 = s3 = 0.0
+    j = 0
+    while j + 4 <= w:
+        s0 += values[_u(base + j)] * xs[_u(j)]
+        s1 += values[_u(base + j + 1)] * xs[_u(j + 1)]
+        s2 += values[_u(base + j + 2)] * xs[_u(j + 2)]
+        s3 += values[_u(base + j + 3)] * xs[_u(j + 3)]
+        j += 4
+    while j < w:
+        s0 += values[_u(base + j)] * xs[_u(j)]
+        j += 1
+    return (s0 + s1) + (s2 + s3)
+
+
 @nb.njit(cache=True, nogil=True)
 def _solve_into(first: np.ndarray, rowptr: np.ndarray, rows: np.ndarray, valptr: np.ndarray,
                 values: np.ndarray, perm: np.ndarray, b: np.ndarray, out: np.ndarray,
@@ -900,11 +918,7 @@ def _solve_into(first: np.ndarray, rowptr: np.ndarray, rows: np.ndarray, valptr:
             xs[_u(j)] = t
             y[_u(c0 + j)] = t
         for a in range(w, m):
-            base = V + a * w
-            t = 0.0
-            for j in range(w):
-                t += values[_u(base + j)] * xs[_u(j)]
-            y[_u(rows[_u(r0 + a)])] -= t
+            y[_u(rows[_u(r0 + a)])] -= _dot(values, V + a * w, xs, w)
     for s in range(ns - 1, -1, -1):                   # Lᵀ x = y
         c0, w, r0, m, V = _block(first, rowptr, valptr, s)
         for j in range(w):
