@@ -21,15 +21,6 @@ __all__ = ["StepSolver", "MODES"]
 #: ``"direct"``: a fresh factorisation of every matrix.
 MODES = ("reuse", "direct")
 
-#: Cost of a factorisation per multiply–add, relative to one application of the factor in
-#: PCG (two triangular solves and a product with A) per multiply–add: the factorisation
-#: works on dense supernode blocks and does more per unit of memory traffic. Calibrated once
-#: on the paper's Diamond (factorisation time over application time, divided by their
-#: multiply–add ratio). As a constant it keeps the refactorisation policy deterministic; it
-#: only decides when to refactorise, and every solve meets its tolerance whatever its value
-#: (docs/fem.md §9).
-FACTOR_EFFICIENCY = 0.43
-
 
 class StepSolver:
     """Solves A x = b for a sequence of SPD matrices on one fixed CSR pattern.
@@ -53,7 +44,8 @@ class StepSolver:
     solve since the last factorisation (factorisation included), which is where the average
     stops decreasing. Costs are counted, not timed, so that results do not depend on the
     machine's load: one unit is one application of the factor, and a factorisation costs
-    :data:`FACTOR_EFFICIENCY` · Σ_j c_j² / (2 nnz(L)) units, c_j the column counts of L.
+    ``symbolic.factor_cost`` units (:attr:`softrom.fem.cholesky.SymbolicCholesky.factor_cost`,
+    counted from the structure of L).
     A solve right after a factorisation is the direct solve itself.
 
     The next factor is not computed ahead on a second core: adopting it a fixed number of
@@ -81,7 +73,7 @@ class StepSolver:
         self.tolerance = tolerance
         self.max_iter = max_iter
         self.symbolic = SymbolicCholesky(self.indptr, self.indices)
-        self.factor_units = FACTOR_EFFICIENCY * self.symbolic.flops / (2.0 * self.symbolic.nnz_l)
+        self.factor_units = self.symbolic.factor_cost
         self._factor: CholeskyFactor | None = None
         self._refactor = True
         self._since_cost = 0.0     # factorisation + solves since the last factorisation, units
