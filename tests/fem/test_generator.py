@@ -300,14 +300,17 @@ def test_bad_options_name_the_key(options: dict, key: str, fragment: str) -> Non
 
 
 def test_unknown_generator() -> None:
-    with pytest.raises(RobotConfigError, match=r"robot\.generator: unknown generator 'trunk' "
-                                               r"\(known: diamond, pneufinger\)"):
-        generate("trunk", {})
+    with pytest.raises(RobotConfigError, match=r"robot\.generator: unknown generator 'finger' "
+                                               r"\(known: diamond, pneufinger, trunk\)"):
+        generate("finger", {})
     with pytest.raises(RobotConfigError, match="must be a table"):
         generate("diamond", [1, 2])  # type: ignore[arg-type]
-    assert set(GENERATORS) == {"diamond", "pneufinger"}
+    assert set(GENERATORS) == {"diamond", "pneufinger", "trunk"}
     assert set(DIAMOND_OPTION_HELP) == set(DIAMOND_DEFAULTS)
     assert set(PNEUFINGER_OPTION_HELP) == set(PNEUFINGER_DEFAULTS)
+    from softrom.fem.generator import TRUNK_DEFAULTS, TRUNK_OPTION_HELP
+
+    assert set(TRUNK_OPTION_HELP) == set(TRUNK_DEFAULTS)
 
 
 def test_a_gmsh_failure_is_a_config_error(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -292,6 +292,8 @@ def test_compare_tracks_x_y_z_with_every_controller(store, tmp_path):
 def test_control_tracks_one_coordinate(store, tmp_path):
     cfg = tiny_variant(tmp_path / "y", '[control]\ntrack = ["y"]\n' + SMALL_FIGURE,
                        keep_model_name=True, name="tiny.toml")
+    # Its gains weight y alone: build them without taking over the fixture's ref.
+    run_stages(load_config(cfg), Store(store), ["lqr"], write_ref=False)
     res = cli("control", "--config", cfg, "--store", store, "--duration", "2.5", "--json",
               "--plot", tmp_path / "png")
     assert res.exit_code == 0, res.output
