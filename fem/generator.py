@@ -687,6 +687,27 @@ def _pneufinger_boxes(o: Mapping[str, float]) -> tuple[list[np.ndarray], list[np
     return body, cavity
 
 
+def _mesh_solid(build: Callable[[Any], None], resolution: float, what: str
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Tet mesh of the solid ``build(occ)`` makes with gmsh's OpenCASCADE kernel.
+
+    Returns ``points`` (N, 3) and positively oriented ``tets`` (E, 4) of the used nodes;
+    a gmsh failure is a :class:`RobotConfigError` naming ``what``.
+    """
+    with _gmsh_session(resolution) as gmsh:
+        try:
+            build(gmsh.model.occ)
+            gmsh.model.occ.synchronize()
+            gmsh.model.mesh.generate(3)
+            node_tags, coords, _ = gmsh.model.mesh.getNodes()
+            tet_tags = gmsh.model.mesh.getElementsByType(4)[1]
+        except Exception as exc:  # gmsh raises bare Exception with its log message
+            raise RobotConfigError(_OPTIONS_KEY, f"gmsh could not mesh {what}: {exc}") from exc
+    return _compact(np.asarray(node_tags, dtype=np.int64),
+                    np.asarray(coords, dtype=np.float64).reshape(-1, 3),
+                    np.asarray(tet_tags, dtype=np.int64).reshape(-1, 4))
+
+
 def pneufinger(options: Mapping[str, Any] | None = None) -> GeneratedMesh:
     """Mesh the built-in pneumatic finger: a box with an internal box cavity.
 
@@ -724,25 +745,15 @@ def pneufinger(options: Mapping[str, Any] | None = None) -> GeneratedMesh:
         raise _bad("height", f"{o['height']:g} mm leaves no chamber above the slab "
                    f"({body[1][4]:g} mm high)")
     tip = np.array([-o["length"], o["height"] / 2, 0.0])
-    with _gmsh_session(o["resolution"]) as gmsh:
-        occ = gmsh.model.occ
-        try:
-            boxes = [occ.addBox(*b[:3], *(b[3:] - b[:3])) for b in body]
-            outer, _ = occ.fuse([(3, boxes[0])], [(3, t) for t in boxes[1:]])
-            holes = [occ.addBox(*b[:3], *(b[3:] - b[:3])) for b in cavity]
-            inner, _ = occ.fuse([(3, holes[0])], [(3, t) for t in holes[1:]])
-            solid, _ = occ.cut(outer, inner)
-            occ.fragment(solid, [(0, occ.addPoint(*tip))])
-            occ.synchronize()
-            gmsh.model.mesh.generate(3)
-            node_tags, coords, _ = gmsh.model.mesh.getNodes()
-            tet_tags = gmsh.model.mesh.getElementsByType(4)[1]
-        except Exception as exc:  # gmsh raises bare Exception with its log message
-            raise RobotConfigError(_OPTIONS_KEY, f"gmsh could not mesh the pneumatic finger: "
-                                   f"{exc}") from exc
-    points, tets = _compact(np.asarray(node_tags, dtype=np.int64),
-                            np.asarray(coords, dtype=np.float64).reshape(-1, 3),
-                            np.asarray(tet_tags, dtype=np.int64).reshape(-1, 4))
+    def build(occ: Any) -> None:
+        boxes = [occ.addBox(*b[:3], *(b[3:] - b[:3])) for b in body]
+        outer, _ = occ.fuse([(3, boxes[0])], [(3, t) for t in boxes[1:]])
+        holes = [occ.addBox(*b[:3], *(b[3:] - b[:3])) for b in cavity]
+        inner, _ = occ.fuse([(3, holes[0])], [(3, t) for t in holes[1:]])
+        solid, _ = occ.cut(outer, inner)
+        occ.fragment(solid, [(0, occ.addPoint(*tip))])
+
+    points, tets = _mesh_solid(build, o["resolution"], "the pneumatic finger")
     faces = boundary_faces(tets)
     centroid = points[faces].mean(axis=1)
     tol = 1e-6 * o["length"]
@@ -868,22 +879,12 @@ def trunk(options: Mapping[str, Any] | None = None) -> GeneratedMesh:
                        f"quarter resolution of its surface): lower cable_base_radius / "
                        f"cable_tip_radius or widen the Trunk")
     tip = np.array([0.0, 0.0, o["length"]])
-    with _gmsh_session(o["resolution"]) as gmsh:
-        occ = gmsh.model.occ
-        try:
-            cone = occ.addCone(0.0, 0.0, 0.0, 0.0, 0.0, o["length"], o["base_radius"],
-                               o["tip_radius"])
-            occ.fragment([(3, cone)], [(0, occ.addPoint(*tip))])
-            occ.synchronize()
-            gmsh.model.mesh.generate(3)
-            node_tags, coords, _ = gmsh.model.mesh.getNodes()
-            tet_tags = gmsh.model.mesh.getElementsByType(4)[1]
-        except Exception as exc:  # gmsh raises bare Exception with its log message
-            raise RobotConfigError(_OPTIONS_KEY, f"gmsh could not mesh the Trunk: "
-                                   f"{exc}") from exc
-    points, tets = _compact(np.asarray(node_tags, dtype=np.int64),
-                            np.asarray(coords, dtype=np.float64).reshape(-1, 3),
-                            np.asarray(tet_tags, dtype=np.int64).reshape(-1, 4))
+    def build(occ: Any) -> None:
+        cone = occ.addCone(0.0, 0.0, 0.0, 0.0, 0.0, o["length"], o["base_radius"],
+                           o["tip_radius"])
+        occ.fragment([(3, cone)], [(0, occ.addPoint(*tip))])
+
+    points, tets = _mesh_solid(build, o["resolution"], "the Trunk")
     end_effector = int(np.argmin(np.linalg.norm(points - tip, axis=1)))
     if np.linalg.norm(points[end_effector] - tip) > 1e-6 * o["length"]:
         raise RuntimeError("gmsh did not keep the tip point as a node")
