@@ -50,6 +50,7 @@ bench: $(STAMP)
 	$(BIN)/softrom bench fem --json
 	$(BIN)/softrom bench pipeline --config $(CONFIG) --json
 	$(BIN)/softrom bench control --config $(CONFIG) --json
+	$(BIN)/softrom bench ssmr --config $(CONFIG) --json
 	$(BIN)/softrom bench store --json
 	$(BIN)/softrom bench scale --json
 
