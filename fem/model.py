@@ -136,7 +136,6 @@ class FEM:
         self.X0 = pts.ravel().copy()
         self.X0.setflags(write=False)
         self.mass = robot.total_mass / self.n_nodes
-        self._tets = tets
         self._points = pts
 
         grads, self._volume = shape_gradients(pts, tets)
@@ -151,12 +150,20 @@ class FEM:
         self._layers = []
         for m in robot.materials:
             sel = np.asarray(m.tets, dtype=np.int64)
+            sel = sel[np.argsort(tets[sel].min(axis=1), kind="stable")]
             lam_l, mu_l = lame(m.young_modulus, m.poisson_ratio)
             self._layers.append((np.ascontiguousarray(tets[sel]),
                                  np.ascontiguousarray(self._grads[sel]),
                                  np.ascontiguousarray(self._volume[sel]),
                                  np.ascontiguousarray(self._p_local[sel]), lam_l, mu_l,
                                  np.ascontiguousarray(self._base[sel])))
+        # The element loop scatters into the CSR rows of each tet's nodes: visiting the tets
+        # in the order of their lowest node keeps consecutive scatters close in memory, which
+        # matters once the tangent outgrows the cache (the sums differ only in their order).
+        visit = np.argsort(tets.min(axis=1), kind="stable")
+        self._tets, self._grads, self._volume, self._p_local, self._base = (
+            np.ascontiguousarray(a[visit]) for a in (tets, self._grads, self._volume,
+                                                      self._p_local, self._base))
         nnz = len(self._indices)
         rows = np.repeat(np.arange(self.n_dof), np.diff(self._indptr))
         self._diag = np.flatnonzero(rows == self._indices)
