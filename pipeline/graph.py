@@ -148,19 +148,17 @@ class Graph:
         """
         logged = {name for name in self.from_log
                   if config.tables.get(name, {}).get("log") is not None}
-        stages = [self.from_log[s.name] if s.name in logged else s
-                  for s in self.stages.values()]
-        if logged and config.robot_table is None:
+        if not logged:
+            return self
+        stages = {n: self.from_log[n] if n in logged else s for n, s in self.stages.items()}
+        if config.robot_table is None:
             needs_robot: set[str] = set()
             for name in self._order:
-                stage = next(s for s in stages if s.name == name)
+                stage = stages[name]
                 if "robot" in stage.uses or needs_robot.intersection(stage.inputs):
                     needs_robot.add(name)
-            stages = [s for s in stages if s.name not in needs_robot]
-        if all(a is b for a, b in zip(stages, self.stages.values(), strict=False)) \
-                and len(stages) == len(self.stages):
-            return self
-        return Graph(stages, self.from_log)
+            stages = {n: s for n, s in stages.items() if n not in needs_robot}
+        return Graph(stages.values(), self.from_log)
 
     def __contains__(self, name: str) -> bool:
         return name in self.stages

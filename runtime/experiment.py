@@ -231,17 +231,17 @@ def _from_log(ref: Any) -> bool:
     return isinstance(ref, Mapping) and "pod" not in ref
 
 
-def _tip_rows(store: Any, ref: Any) -> np.ndarray:
-    """Rows of the measurement holding the tip: from the basis's measured nodes, or, for a
-    model fitted on a log, the tip alone (y = [v (3); p (3)], as :class:`SSMPlant` gives)."""
+def _tip_rows(store: Any, ref: Any) -> tuple[np.ndarray, str | None]:
+    """Rows of the measurement holding the tip, and the robot digest of the basis.
+
+    From the basis's measured nodes; for a model fitted on a log (no basis) the tip alone,
+    y = [v (3); p (3)] as :class:`SSMPlant` gives, and no digest.
+    """
     if _from_log(ref):
-        return np.arange(3, 6)
+        return np.arange(3, 6), None
     basis = load_basis_metadata(store, ref)
-    return end_effector_rows(basis, len(np.atleast_1d(basis.get("measured_nodes", []))))
-
-
-def _basis_digest(store: Any, ref: Any) -> str | None:
-    return None if _from_log(ref) else load_basis_metadata(store, ref).get("robot_digest")
+    k = len(np.atleast_1d(basis.get("measured_nodes", [])))
+    return end_effector_rows(basis, k), basis.get("robot_digest")
 
 
 def build_controller(kind: str, store: Any, ref: Any, settings: ControlSettings,
@@ -282,10 +282,10 @@ def build_controller(kind: str, store: Any, ref: Any, settings: ControlSettings,
         return rompc_controller(model, settings, reference, L)
     if kind == "koopman":
         koop = load_koopman(store, ref)
-        check_robot(koop.metadata.get("robot_digest") or _basis_digest(store, ref),
-                    plant_digest, "the Koopman model")
+        rows, basis_digest = _tip_rows(store, ref)
+        check_robot(koop.metadata.get("robot_digest") or basis_digest, plant_digest,
+                    "the Koopman model")
         check_reachable(reference, settings, koop.n_inputs)
-        rows = _tip_rows(store, ref)
         if abs(koop.dt - settings.dt) > 1e-12:
             settings = dataclasses.replace(settings, dt=koop.dt)
         check_reference(reference, settings)
@@ -297,7 +297,7 @@ def build_controller(kind: str, store: Any, ref: Any, settings: ControlSettings,
         check_reachable(reference, settings, ssm.B.shape[1])
         check_reference(reference, settings)
         check_data_range(reference, settings, meta["ee_range"], "the SSM's data")
-        return SSMRController(ssm, settings, reference, _tip_rows(store, ref),
+        return SSMRController(ssm, settings, reference, _tip_rows(store, ref)[0],
                               meta["ee_equilibrium"])
     raise ValueError(f"unknown controller {kind!r}; known: {', '.join(CONTROLLERS)}")
 

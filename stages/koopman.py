@@ -243,10 +243,10 @@ def _log_reads(tables: dict) -> str | None:
         log = read_log(path)
     except LogError as exc:
         return f"koopman.log: {exc}"
-    stride = tables["koopman"]["dt"] / log.dt
-    if abs(stride - round(stride)) > 1e-6 or round(stride) < 1:
-        return (f"koopman.dt: must be a whole multiple of the log's sample interval "
-                f"{log.dt:g} s, got {tables['koopman']['dt']:g}")
+    try:
+        _stride(tables["koopman"]["dt"], log.dt, "log's sample interval")
+    except StageError as exc:
+        return str(exc)
     return None
 
 

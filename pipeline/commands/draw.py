@@ -102,8 +102,9 @@ def robot_vtu(robot: Any, q: np.ndarray | None = None, v: np.ndarray | None = No
                                                                               strict=True)]
     point_data = {}
     if q is not None:
-        rest = np.vstack([robot.points, *(p for _, p in actuator_geometry(robot)[0]),
-                          *(vx for _, vx, _ in actuator_geometry(robot)[1])])
+        rest_cables, rest_cavities = actuator_geometry(robot)
+        rest = np.vstack([robot.points, *(p for _, p in rest_cables),
+                          *(vx for _, vx, _ in rest_cavities)])
         point_data["displacement"] = np.vstack(points) - rest
     if v is not None:
         vel = np.asarray(v, dtype=float).reshape(-1, 3)
