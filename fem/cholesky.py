@@ -82,15 +82,16 @@ BLAS_MIN_WORK = 4096
 
 
 #: Counted cost of a factorisation (:attr:`SymbolicCholesky.factor_cost`), in applications
-#: of the factor, each costing about one unit per stored entry of L (two sweeps) and of A
-#: (the product in PCG): scalar multiply–adds and scattered update entries cost one unit, a
+#: of the factor in PCG, each costing about one unit per stored entry of L (two sweeps over
+#: its single-precision copy, half the bytes of one double-precision sweep) and of A (the
+#: product): scalar multiply–adds and scattered update entries cost one unit, a
 #: multiply–add in BLAS this fraction of one, and each library call this many units (its
 #: fixed overhead and the low efficiency of the small blocks just above the threshold).
 #: Fitted once to the measured ratio of factorisation to application time on the
-#: generated Diamonds (1.6k–21k nodes, one BLAS thread); it only steers how often the step
-#: solver refactorises, never what a solve returns.
-FACTOR_COST_BLAS_MADD = 0.09
-FACTOR_COST_BLAS_CALL = 6000.0
+#: generated Diamonds (1.6k–21k nodes, both with the two-way schedule, one BLAS thread per
+#: half); it only steers how often the step solver refactorises, never what a solve returns.
+FACTOR_COST_BLAS_MADD = 0.08
+FACTOR_COST_BLAS_CALL = 1550.0
 
 
 class NotPositiveDefinite(RuntimeError):
@@ -752,70 +753,117 @@ def _diagonal_scalar(values: np.ndarray, V: int, w: int, m: int) -> int:
 
 
 @nb.njit(cache=True, nogil=True)
-def _factor(first: np.ndarray, rowptr: np.ndarray, rows: np.ndarray, valptr: np.ndarray,
-            snode_of: np.ndarray, values: np.ndarray, relmap: np.ndarray,
-            head: np.ndarray, link: np.ndarray, pos: np.ndarray, buf: np.ndarray,
-            cbuf: np.ndarray, fns: np.ndarray, cw: np.ndarray, iw: np.ndarray,
-            dw: np.ndarray, min_work: int) -> int:
-    """Left-looking supernodal Cholesky in place on ``values``; returns −1 or the column of
-    the first non-positive pivot.
+def _factor_supernode(J: int, first: np.ndarray, rowptr: np.ndarray, rows: np.ndarray,
+                      valptr: np.ndarray, snode_of: np.ndarray, values: np.ndarray,
+                      relmap: np.ndarray, head: np.ndarray, link: np.ndarray, pos: np.ndarray,
+                      buf: np.ndarray, cbuf: np.ndarray, fns: np.ndarray, cw: np.ndarray,
+                      iw: np.ndarray, dw: np.ndarray, min_work: int) -> int:
+    """Left-looking step of supernode J: apply the updates of the supernodes queued in
+    ``head[J]``, factorise J's block, queue J (and the updaters) for the next supernode they
+    update. Returns −1 or the column of a non-positive pivot.
 
     An update, or a supernode's own factorisation, of at least ``min_work`` multiply–adds
     (estimated as the product of its three dimensions) goes to BLAS / LAPACK (``fns``,
     from :func:`softrom.fem._blas.addresses`, with the workspace ``cw, iw, dw``); smaller
     ones run as scalar loops, which beat a library call on a few dozen numbers.
     """
-    ns = first.size - 1
-    head[:] = -1
-    for J in range(ns):
-        c0 = first[_u(J)]
-        c1 = first[_u(J + 1)]
-        w = c1 - c0
-        r0 = rowptr[_u(J)]
-        m = rowptr[_u(J + 1)] - r0
-        V = valptr[_u(J)]
-        for a in range(m):
-            relmap[_u(rows[_u(r0 + a)])] = a
-        # updates from every earlier supernode K with a row in columns c0..c1-1
-        K = head[_u(J)]
-        while K != -1:
-            nextK = link[_u(K)]
-            rK = rowptr[_u(K)]
-            mK = rowptr[_u(K + 1)] - rK
-            wK = first[_u(K + 1)] - first[_u(K)]
-            VK = valptr[_u(K)]
-            p = pos[_u(K)]
-            q = p
-            while q < mK and rows[_u(rK + q)] < c1:
-                q += 1
-            if (mK - p) * (q - p) * wK >= min_work:
-                _update_blas(values, rows, relmap, cbuf, fns, cw, iw, dw, rK, mK, wK, VK,
-                             p, q, V, w, c0)
-            else:
-                _update_scalar(values, rows, relmap, buf, rK, mK, wK, VK, p, q, V, w, c0)
-            pos[_u(K)] = q
-            if q < mK:
-                J2 = snode_of[_u(rows[_u(rK + q)])]
-                link[_u(K)] = head[_u(J2)]
-                head[_u(J2)] = K
-            K = nextK
-        # the supernode's own block: L_diag, then the rows below
-        if w * w * m >= min_work:
-            # row-major (m × w) is column-major (w × m): L_diag is Uᵀ of dpotrf's 'U'
-            info = _blas.dpotrf_u(fns, cw, iw, w, values, V, w)
-            if info != 0:
-                return c0 + info - 1
-            if m > w:
-                _blas.dtrsm_lutn(fns, cw, iw, dw, w, m - w, values, V, w, values, V + w * w, w)
+    c0 = first[_u(J)]
+    c1 = first[_u(J + 1)]
+    w = c1 - c0
+    r0 = rowptr[_u(J)]
+    m = rowptr[_u(J + 1)] - r0
+    V = valptr[_u(J)]
+    for a in range(m):
+        relmap[_u(rows[_u(r0 + a)])] = a
+    # updates from every earlier supernode K with a row in columns c0..c1-1
+    K = head[_u(J)]
+    while K != -1:
+        nextK = link[_u(K)]
+        rK = rowptr[_u(K)]
+        mK = rowptr[_u(K + 1)] - rK
+        wK = first[_u(K + 1)] - first[_u(K)]
+        VK = valptr[_u(K)]
+        p = pos[_u(K)]
+        q = p
+        while q < mK and rows[_u(rK + q)] < c1:
+            q += 1
+        if (mK - p) * (q - p) * wK >= min_work:
+            _update_blas(values, rows, relmap, cbuf, fns, cw, iw, dw, rK, mK, wK, VK,
+                         p, q, V, w, c0)
         else:
-            bad = _diagonal_scalar(values, V, w, m)
-            if bad >= 0:
-                return c0 + bad
-        pos[_u(J)] = w
+            _update_scalar(values, rows, relmap, buf, rK, mK, wK, VK, p, q, V, w, c0)
+        pos[_u(K)] = q
+        if q < mK:
+            J2 = snode_of[_u(rows[_u(rK + q)])]
+            link[_u(K)] = head[_u(J2)]
+            head[_u(J2)] = K
+        K = nextK
+    # the supernode's own block: L_diag, then the rows below
+    if w * w * m >= min_work:
+        # row-major (m × w) is column-major (w × m): L_diag is Uᵀ of dpotrf's 'U'
+        info = _blas.dpotrf_u(fns, cw, iw, w, values, V, w)
+        if info != 0:
+            return c0 + info - 1
         if m > w:
-            J2 = snode_of[_u(rows[_u(r0 + w)])]
-            link[_u(J)] = head[_u(J2)]
-            head[_u(J2)] = J
+            _blas.dtrsm_lutn(fns, cw, iw, dw, w, m - w, values, V, w, values, V + w * w, w)
+    else:
+        bad = _diagonal_scalar(values, V, w, m)
+        if bad >= 0:
+            return c0 + bad
+    pos[_u(J)] = w
+    if m > w:
+        J2 = snode_of[_u(rows[_u(r0 + w)])]
+        link[_u(J)] = head[_u(J2)]
+        head[_u(J2)] = J
+    return -1
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _factor(first: np.ndarray, rowptr: np.ndarray, rows: np.ndarray, valptr: np.ndarray,
+            snode_of: np.ndarray, parts: np.ndarray, top: np.ndarray, values: np.ndarray,
+            relmap: np.ndarray, head: np.ndarray, link: np.ndarray, pos: np.ndarray,
+            buf: np.ndarray, cbuf: np.ndarray, fns: np.ndarray, cw: np.ndarray,
+            iw: np.ndarray, dw: np.ndarray, min_work: int) -> int:
+    """Supernodal Cholesky in place on ``values`` in the two-way schedule of
+    :func:`_two_way_schedule`; returns −1 or the column of the first non-positive pivot.
+
+    Every scratch array has a leading axis of 2, one per half. A half's subtrees are
+    updated only by their own supernodes, so the halves run side by side, each queueing the
+    updates it owes the top in its own lists; the top's queues are then half 0's followed by
+    half 1's, so the order of the updates — and the result — does not depend on whether the
+    halves ran on one thread or two.
+    """
+    head[:] = -1
+    bad = np.full(2, -1, np.int64)
+    if parts.shape[0] > 0:
+        for t in nb.prange(2):
+            for k in range(parts.shape[0]):
+                if parts[k, 2] != t or bad[t] >= 0:
+                    continue
+                for J in range(parts[k, 0], parts[k, 1]):
+                    b = _factor_supernode(J, first, rowptr, rows, valptr, snode_of, values,
+                                          relmap[t], head[t], link, pos, buf[t], cbuf[t],
+                                          fns, cw[t], iw[t], dw[t], min_work)
+                    if b >= 0:
+                        bad[t] = b
+                        break
+        if bad[0] >= 0 or bad[1] >= 0:         # a half's first failure; columns in postorder
+            return bad[0] if bad[1] < 0 or 0 <= bad[0] < bad[1] else bad[1]
+        for k in range(top.size):
+            J = top[k]
+            K = head[0, J]
+            if K == -1:
+                head[0, J] = head[1, J]
+            else:
+                while link[K] != -1:
+                    K = link[K]
+                link[K] = head[1, J]
+    for k in range(top.size):
+        b = _factor_supernode(top[k], first, rowptr, rows, valptr, snode_of, values,
+                              relmap[0], head[0], link, pos, buf[0], cbuf[0], fns, cw[0],
+                              iw[0], dw[0], min_work)
+        if b >= 0:
+            return b
     return -1
 
 
@@ -901,14 +949,10 @@ def _dot(values: np.ndarray, base: int, xs: np.ndarray, w: int) -> float:
 
 
 @nb.njit(cache=True, nogil=True)
-def _solve_into(first: np.ndarray, rowptr: np.ndarray, rows: np.ndarray, valptr: np.ndarray,
-                values: np.ndarray, perm: np.ndarray, b: np.ndarray, out: np.ndarray,
-                y: np.ndarray, xs: np.ndarray) -> None:
-    n = b.size
-    ns = first.size - 1
-    for i in range(n):
-        y[_u(perm[_u(i)])] = b[_u(i)]
-    for s in range(ns):                               # L y = P b
+def _forward(first: np.ndarray, rowptr: np.ndarray, rows: np.ndarray, valptr: np.ndarray,
+             values: np.ndarray, lo: int, hi: int, y: np.ndarray, xs: np.ndarray) -> None:
+    """L y = y restricted to supernodes lo … hi − 1 (their updates of later rows included)."""
+    for s in range(lo, hi):
         c0, w, r0, m, V = _block(first, rowptr, valptr, s)
         for j in range(w):
             t = y[_u(c0 + j)]
@@ -919,7 +963,13 @@ def _solve_into(first: np.ndarray, rowptr: np.ndarray, rows: np.ndarray, valptr:
             y[_u(c0 + j)] = t
         for a in range(w, m):
             y[_u(rows[_u(r0 + a)])] -= _dot(values, V + a * w, xs, w)
-    for s in range(ns - 1, -1, -1):                   # Lᵀ x = y
+
+
+@nb.njit(cache=True, nogil=True)
+def _backward(first: np.ndarray, rowptr: np.ndarray, rows: np.ndarray, valptr: np.ndarray,
+              values: np.ndarray, lo: int, hi: int, y: np.ndarray, xs: np.ndarray) -> None:
+    """Lᵀ x = y restricted to supernodes hi − 1 … lo (the later rows already solved)."""
+    for s in range(hi - 1, lo - 1, -1):
         c0, w, r0, m, V = _block(first, rowptr, valptr, s)
         for j in range(w):
             xs[_u(j)] = 0.0
@@ -933,19 +983,57 @@ def _solve_into(first: np.ndarray, rowptr: np.ndarray, rows: np.ndarray, valptr:
             for i in range(j + 1, w):
                 t -= values[_u(V + i * w + j)] * y[_u(c0 + i)]
             y[_u(c0 + j)] = t / values[_u(V + j * w + j)]
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _solve_into(first: np.ndarray, rowptr: np.ndarray, rows: np.ndarray, valptr: np.ndarray,
+                values: np.ndarray, perm: np.ndarray, parts: np.ndarray, top: np.ndarray,
+                owner: np.ndarray, b: np.ndarray, out: np.ndarray, y: np.ndarray,
+                xs: np.ndarray) -> None:
+    """out = (L Lᵀ)⁻¹ b in the two-way schedule of :func:`_two_way_schedule`.
+
+    ``y`` (2, n) and ``xs`` (2, max width) are the two halves' scratch. The halves' subtrees
+    run side by side; half 1 gathers its updates of the top rows in its own copy, added to
+    half 0's afterwards in a fixed order, so the result does not depend on whether the
+    halves ran on one thread or two.
+    """
+    n = b.size
+    y0 = y[0]
+    y1 = y[1]
     for i in range(n):
-        out[_u(i)] = y[_u(perm[_u(i)])]
-
-
-@nb.njit(cache=True, nogil=True)
-def _solve(first, rowptr, rows, valptr, values, perm, b, out, y, xs) -> None:  # noqa: ANN001
-    _solve_into(first, rowptr, rows, valptr, values, perm, b, out, y, xs)
+        y0[_u(perm[_u(i)])] = b[_u(i)]
+    if parts.shape[0] > 0:
+        for c in range(n):
+            y1[c] = y0[c] if owner[c] == 1 else 0.0
+        for t in nb.prange(2):
+            for k in range(parts.shape[0]):
+                if parts[k, 2] == t:
+                    _forward(first, rowptr, rows, valptr, values, parts[k, 0], parts[k, 1],
+                             y[t], xs[t])
+        for c in range(n):
+            if owner[c] == 1:
+                y0[c] = y1[c]
+            elif owner[c] == 2:
+                y0[c] += y1[c]
+    for k in range(top.size):
+        _forward(first, rowptr, rows, valptr, values, top[k], top[k] + 1, y0, xs[0])
+    for k in range(top.size - 1, -1, -1):
+        _backward(first, rowptr, rows, valptr, values, top[k], top[k] + 1, y0, xs[0])
+    if parts.shape[0] > 0:
+        for t in nb.prange(2):                        # both halves read the solved top rows
+            for k in range(parts.shape[0] - 1, -1, -1):
+                if parts[k, 2] == t:
+                    _backward(first, rowptr, rows, valptr, values, parts[k, 0], parts[k, 1],
+                              y0, xs[t])
+    for i in range(n):
+        out[_u(i)] = y0[_u(perm[_u(i)])]
 
 
 @nb.njit(cache=True, nogil=True)
 def _pcg(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, b: np.ndarray,
          first: np.ndarray, rowptr: np.ndarray, rows: np.ndarray, valptr: np.ndarray,
-         values: np.ndarray, perm: np.ndarray, goal: float, max_iter: int,
+         values: np.ndarray, perm: np.ndarray, parts: np.ndarray, top: np.ndarray,
+         owner: np.ndarray, goal: float, max_iter: int,
          x: np.ndarray, r: np.ndarray, z: np.ndarray, p: np.ndarray, ap: np.ndarray,
          y: np.ndarray, xs: np.ndarray) -> int:
     """Conjugate gradients on A x = b preconditioned by the factor (of an earlier matrix).
@@ -955,7 +1043,8 @@ def _pcg(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, b: np.ndarra
     ``max_iter`` is reached without convergence.
     """
     n = b.size
-    _solve_into(first, rowptr, rows, valptr, values, perm, b, x, y, xs)
+    _solve_into(first, rowptr, rows, valptr, values, perm, parts, top, owner, b, x, y,
+                xs)
     uses = 1
     rz = 1.0
     for it in range(max_iter + 1):
@@ -965,7 +1054,8 @@ def _pcg(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, b: np.ndarra
                 for k in range(indptr[_u(i)], indptr[_u(i + 1)]):
                     s += data[_u(k)] * x[_u(indices[_u(k)])]
                 r[_u(i)] = b[_u(i)] - s
-        _solve_into(first, rowptr, rows, valptr, values, perm, r, z, y, xs)
+        _solve_into(first, rowptr, rows, valptr, values, perm, parts, top, owner, r, z,
+                    y, xs)
         uses += 1
         zz = 0.0
         xx = 0.0
@@ -1000,6 +1090,90 @@ def _pcg(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, b: np.ndarra
             x[_u(i)] += alpha * p[_u(i)]
             r[_u(i)] -= alpha * ap[_u(i)]
     return -1
+
+
+#: The solves split the elimination tree between two threads when L stores at least this
+#: many entries; below, the sweeps take too little time for a second thread to pay.
+TWO_WAY_MIN_ENTRIES = 250_000
+
+
+def _two_way_schedule(first: np.ndarray, rowptr: np.ndarray, rows: np.ndarray,
+                      valptr: np.ndarray, snode_of: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Split the supernodal elimination tree into two halves of disjoint subtrees and a top.
+
+    A subtree's columns depend only on its own supernodes and, through their rows below,
+    update only its ancestors, so the two halves can be swept side by side, the top (every
+    supernode outside the halves: ancestors of the subtrees) before or after them. Starting
+    from the roots, the heaviest subtree is moved into the top (its root) and replaced by its
+    children while that lowers the predicted time max(half 0, half 1) + top, the weights
+    being stored entries of L; the subtrees go to the lighter half, heaviest first.
+
+    Returns
+    -------
+    parts : ndarray, shape (k, 3)
+        Subtrees as supernode ranges ``lo, hi`` (postorder: a subtree is a range) and the
+        half (0 or 1) that sweeps it, in increasing ``lo``; empty when not worth splitting.
+    top : ndarray
+        The other supernodes, increasing.
+    owner : ndarray of int8, shape (n,)
+        Each column's half, 2 for the top's columns.
+    """
+    ns = len(first) - 1
+    n = int(first[-1])
+    widths = np.diff(first)
+    heights = np.diff(rowptr)
+    weight = (valptr[1:] - valptr[:-1]).astype(np.float64)
+    below = heights > widths
+    sparent = np.full(ns, -1, np.int64)
+    sparent[below] = snode_of[rows[rowptr[:-1][below] + widths[below]]]
+    subtree = weight.copy()
+    size = np.ones(ns, np.int64)
+    for s in range(ns):                   # postorder: children before their parent
+        p = sparent[s]
+        if p >= 0:
+            subtree[p] += subtree[s]
+            size[p] += size[s]
+    children: dict[int, list[int]] = {}
+    for s in np.flatnonzero(sparent >= 0):
+        children.setdefault(int(sparent[s]), []).append(int(s))
+    empty = (np.zeros((0, 3), np.int64), np.arange(ns, dtype=np.int64),
+             np.full(n, 2, np.int8))
+    if weight.sum() < TWO_WAY_MIN_ENTRIES:
+        return empty
+
+    def halves(roots: list[int]) -> tuple[float, dict[int, int]]:
+        load = [0.0, 0.0]
+        half = {}
+        for r in sorted(roots, key=lambda r: (-subtree[r], r)):
+            h = 0 if load[0] <= load[1] else 1
+            half[r] = h
+            load[h] += subtree[r]
+        return max(load), half
+
+    roots = [int(s) for s in np.flatnonzero(sparent < 0)]
+    top_weight = 0.0
+    best = None
+    for _ in range(4 * ns):
+        span, half = halves(roots)
+        if best is None or span + top_weight < best[0]:
+            best = (span + top_weight, half)
+        heavy = max(roots, key=lambda r: (subtree[r], -r))
+        if heavy not in children or top_weight > weight.sum() / 2:
+            break
+        roots.remove(heavy)
+        roots.extend(children[heavy])
+        top_weight += weight[heavy]
+    _, half = best
+    parts = np.array(sorted((r - size[r] + 1, r + 1, h) for r, h in half.items()), np.int64)
+    if len(set(parts[:, 2].tolist())) < 2:
+        return empty
+    owner = np.full(n, 2, np.int8)
+    in_top = np.ones(ns, bool)
+    for lo, hi, h in parts:
+        owner[first[lo]:first[hi]] = h
+        in_top[lo:hi] = False
+    return parts, np.flatnonzero(in_top).astype(np.int64), owner
 
 
 class SymbolicCholesky:
@@ -1129,10 +1303,12 @@ class SymbolicCholesky:
         work = _work(first, self.rowptr, self.rows, self.snode_of, BLAS_MIN_WORK)
         self.factor_cost = float(
             (work[0] + work[2] + FACTOR_COST_BLAS_MADD * work[1]
-             + FACTOR_COST_BLAS_CALL * work[3]) / (2.0 * self.nnz_stored + self.nnz_a))
+             + FACTOR_COST_BLAS_CALL * work[3]) / (self.nnz_stored + self.nnz_a))
         # the largest update block: (rows of K below its own columns) × (columns of J)
         below = heights - widths
         self.update_size = int((below * np.minimum(below, self.max_width)).max())
+        self.parts, self.top, self.owner = _two_way_schedule(first, self.rowptr, self.rows,
+                                                             self.valptr, self.snode_of)
 
     def factor(self, data: np.ndarray) -> CholeskyFactor:
         """Factorise the matrix with CSR values ``data`` (shape (nnz,)).
@@ -1150,13 +1326,14 @@ class SymbolicCholesky:
         values = np.empty(self.valptr[-1])
         _assemble(data, self.amap, values)
         ns = self.n_supernodes
-        cw, iw, dw = _blas.workspace()
+        cw, iw, dw = (np.stack([a, a]) for a in _blas.workspace())
         with _blas.single_threaded():
             bad = _factor(self.first, self.rowptr, self.rows, self.valptr, self.snode_of,
-                          values, np.zeros(self.n, np.int64), np.empty(ns, np.int64),
-                          np.empty(ns, np.int64), np.empty(ns, np.int64),
-                          np.empty(self.max_width), np.empty(self.update_size),
-                          _blas.addresses(), cw, iw, dw, BLAS_MIN_WORK)
+                          self.parts, self.top, values, np.zeros((2, self.n), np.int64),
+                          np.empty((2, ns), np.int64), np.empty(ns, np.int64),
+                          np.empty(ns, np.int64), np.empty((2, self.max_width)),
+                          np.empty((2, self.update_size)), _blas.addresses(), cw, iw, dw,
+                          BLAS_MIN_WORK)
         if bad >= 0:
             row = int(np.flatnonzero(self.perm == bad)[0])
             raise NotPositiveDefinite(f"matrix not positive definite: pivot of row {row} "
@@ -1177,16 +1354,20 @@ class CholeskyFactor:
     def __init__(self, symbolic: SymbolicCholesky, values: np.ndarray) -> None:
         self.symbolic = symbolic
         self.values = values
-        self._y = np.empty(symbolic.n)
-        self._xs = np.empty(symbolic.max_width)
+        # The preconditioner of PCG only has to be close to A⁻¹, and the factor of an
+        # earlier matrix already differs from the current one far more than single-precision
+        # rounding does; its sweeps are memory-bound, so the copy halves their cost.
+        self.values32 = values.astype(np.float32)
+        self._y = np.empty((2, symbolic.n))
+        self._xs = np.empty((2, symbolic.max_width))
         self._work = np.empty((4, symbolic.n))
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """x = A⁻¹ b; b shape (n,)."""
         s = self.symbolic
         out = np.empty(s.n)
-        _solve(s.first, s.rowptr, s.rows, s.valptr, self.values, s.perm,
-               np.ascontiguousarray(b, dtype=np.float64), out, self._y, self._xs)
+        _solve_into(s.first, s.rowptr, s.rows, s.valptr, self.values, s.perm, s.parts, s.top,
+                    s.owner, np.ascontiguousarray(b, dtype=np.float64), out, self._y, self._xs)
         return out
 
     def pcg(self, indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, b: np.ndarray,
@@ -1206,6 +1387,7 @@ class CholeskyFactor:
         x = np.empty(s.n)
         w = self._work
         uses = _pcg(indptr, indices, data, np.ascontiguousarray(b, dtype=np.float64),
-                    s.first, s.rowptr, s.rows, s.valptr, self.values, s.perm, goal, max_iter,
+                    s.first, s.rowptr, s.rows, s.valptr, self.values32, s.perm, s.parts, s.top,
+                    s.owner, goal, max_iter,
                     x, w[0], w[1], w[2], w[3], self._y, self._xs)
         return x, uses

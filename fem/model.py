@@ -555,8 +555,9 @@ class FEM:
         return q1, v1
 
     def _diverged(self, q: np.ndarray, v: np.ndarray) -> str | None:
-        s = float(np.dot(q, q) + np.dot(v, v))
-        if not np.isfinite(s):
+        # no BLAS (np.dot) here: a threaded BLAS keeps spinning on the other core after the
+        # call, right when the solver's second thread needs it
+        if not (np.isfinite(q).all() and np.isfinite(v).all()):
             return "non-finite position or velocity"
         disp = np.abs(q - self.X0).max()
         if disp > self.divergence_mm:

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import sys
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any, Protocol
@@ -129,8 +130,12 @@ class Executor:
             if self.scheduler:
                 self._client = Client(self.scheduler, set_as_default=False)
             else:
+                # as loky does for its workers: the compiled kernels' threads share the
+                # cores with the other workers (the results do not depend on their number)
+                threads = str(max(1, (os.cpu_count() or 1) // self.jobs))
                 self._cluster = LocalCluster(n_workers=self.jobs, threads_per_worker=1,
                                              processes=True, host="127.0.0.1",
+                                             env={"NUMBA_NUM_THREADS": threads},
                                              dashboard_address=None,
                                              scheduler_kwargs=LOOPBACK_HTTP,
                                              silence_logs=logging.ERROR)

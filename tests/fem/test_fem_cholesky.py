@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import tomllib
 
+import numba as nb
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -248,14 +249,21 @@ def test_fem_matrices_factor_and_solve_like_scipy(diamond_matrices, monkeypatch,
     assert sym.max_width >= 64
     rng = np.random.default_rng(3)
     for a in diamond_matrices:
-        f = sym.factor(a.data)
-        # L Lᵀ is P A Pᵀ, entry by entry
-        lower = _dense_l(sym, f)
-        pa = a.toarray()[np.argsort(sym.perm)][:, np.argsort(sym.perm)]
-        assert np.abs(lower @ lower.T - pa).max() <= 1e-13 * np.abs(pa).max()
-        b = rng.standard_normal(a.shape[0])
-        ref = splu(a.tocsc()).solve(b)
-        assert np.linalg.norm(f.solve(b) - ref) <= 1e-11 * np.linalg.norm(ref)
+        _check_factor_and_solve(sym, a, rng)
+
+
+def _check_factor_and_solve(sym: SymbolicCholesky, a: sp.csr_matrix,
+                            rng: np.random.Generator) -> tuple:
+    """L Lᵀ is P A Pᵀ entry by entry, and a solve matches SciPy's LU; returns the factor,
+    a right-hand side and SciPy's solution."""
+    f = sym.factor(a.data)
+    lower = _dense_l(sym, f)
+    pa = a.toarray()[np.argsort(sym.perm)][:, np.argsort(sym.perm)]
+    assert np.abs(lower @ lower.T - pa).max() <= 1e-13 * np.abs(pa).max()
+    b = rng.standard_normal(a.shape[0])
+    ref = splu(a.tocsc()).solve(b)
+    assert np.linalg.norm(f.solve(b) - ref) <= 1e-11 * np.linalg.norm(ref)
+    return f, b, ref
 
 
 def _dense_l(sym: SymbolicCholesky, f) -> np.ndarray:  # noqa: ANN001
@@ -394,9 +402,9 @@ def test_counted_work_is_the_multiply_adds_of_the_factorisation(diamond_matrices
     work = cholesky._work(default.first, default.rowptr, default.rows, default.snode_of,
                           cholesky.BLAS_MIN_WORK)
     units = (work[0] + work[2] + cholesky.FACTOR_COST_BLAS_MADD * work[1]
-             + cholesky.FACTOR_COST_BLAS_CALL * work[3]) / (2 * default.nnz_stored + a.nnz)
+             + cholesky.FACTOR_COST_BLAS_CALL * work[3]) / (default.nnz_stored + a.nnz)
     assert default.factor_cost == pytest.approx(units)
-    assert 1.0 < default.factor_cost < default.flops / (2 * default.nnz_l)
+    assert 1.0 < default.factor_cost < default.flops / default.nnz_l
 
 
 def test_blas_is_held_to_one_thread_and_restored(matrix):
@@ -414,3 +422,79 @@ def test_blas_is_held_to_one_thread_and_restored(matrix):
     assert threads() == before
     SymbolicCholesky(matrix.indptr, matrix.indices).factor(matrix.data)
     assert threads() == before
+
+
+# ---------------------------------------------------------------- two-way schedule
+@pytest.fixture()
+def split_always(monkeypatch):
+    """Every analysis splits the tree in two, however small the matrix."""
+    monkeypatch.setattr(cholesky, "TWO_WAY_MIN_ENTRIES", 0)
+
+
+def test_two_way_schedule_covers_the_tree_with_independent_halves(diamond_matrices,
+                                                                  split_always):
+    a = diamond_matrices[0]
+    sym = SymbolicCholesky(a.indptr, a.indices)
+    parts, top = sym.parts, sym.top
+    assert set(parts[:, 2].tolist()) == {0, 1}
+    covered = np.zeros(sym.n_supernodes, int)
+    for lo, hi, _ in parts:
+        covered[lo:hi] += 1
+    covered[top] += 1
+    assert (covered == 1).all()                    # halves and top partition the tree
+    part_of = np.full(sym.n_supernodes, -1)
+    for k, (lo, hi, _) in enumerate(parts):
+        part_of[lo:hi] = k
+    widths, heights = np.diff(sym.first), np.diff(sym.rowptr)
+    for s in range(sym.n_supernodes):              # a subtree updates itself and the top only
+        rows = sym.rows[sym.rowptr[s] + widths[s]:sym.rowptr[s] + heights[s]]
+        targets = part_of[sym.snode_of[rows]]
+        assert ((targets == part_of[s]) | (targets == -1)).all()
+    load = [sum(sym.valptr[hi] - sym.valptr[lo] for lo, hi, h in parts if h == t)
+            for t in (0, 1)]
+    assert max(load) <= 0.6 * sum(load)
+    assert np.array_equal(sym.owner, np.repeat(
+        np.where(part_of >= 0, parts[np.maximum(part_of, 0), 2], 2), widths))
+
+
+def test_two_way_factor_solves_like_scipy(diamond_matrices, split_always):
+    rng = np.random.default_rng(5)
+    for a in diamond_matrices:
+        sym = SymbolicCholesky(a.indptr, a.indices)
+        f, b, ref = _check_factor_and_solve(sym, a, rng)
+        x, uses = f.pcg(a.indptr, a.indices, a.data, b, 1e-10, 30)
+        assert uses >= 2 and np.linalg.norm(x - ref) <= 1e-9 * np.linalg.norm(ref)
+
+
+@pytest.mark.skipif(nb.config.NUMBA_NUM_THREADS < 2, reason="numba has one thread here")
+def test_two_way_results_do_not_depend_on_the_thread_count(diamond_matrices, split_always):
+    a, later = diamond_matrices
+    sym = SymbolicCholesky(a.indptr, a.indices)
+    b = np.random.default_rng(2).standard_normal(a.shape[0])
+    runs = []
+    before = nb.get_num_threads()
+    try:
+        for threads in (1, 2):
+            nb.set_num_threads(threads)
+            f = sym.factor(a.data)
+            runs.append((f.values, f.solve(b),
+                         f.pcg(later.indptr, later.indices, later.data, b, 1e-10, 30)[0]))
+    finally:
+        nb.set_num_threads(before)
+    for one, two in zip(*runs, strict=True):
+        assert np.array_equal(one, two)
+
+
+def test_two_way_reports_the_first_failing_pivot(diamond_matrices, split_always):
+    a = diamond_matrices[0].copy()
+    sym = SymbolicCholesky(a.indptr, a.indices)
+    diag = np.flatnonzero(np.repeat(np.arange(a.shape[0]), np.diff(a.indptr)) == a.indices)
+    inv = np.argsort(sym.perm)                     # the original row of each column of L
+    col0 = int(np.flatnonzero(sym.owner == 0)[-1])
+    col1 = int(np.flatnonzero(sym.owner == 1)[-1])
+    for cols in ((col0,), (col1,), (col0, col1)):
+        bad = a.copy()
+        for c in cols:
+            bad.data[diag[inv[c]]] = -bad.data[diag[inv[c]]]
+        with pytest.raises(NotPositiveDefinite, match=f"pivot of row {inv[min(cols)]} "):
+            sym.factor(bad.data)
