@@ -175,6 +175,7 @@ class TrackingQP:
         self.settings = dict(eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=False,
                              warm_starting=True, verbose=False, adaptive_rho=True)
         self._solver: osqp.OSQP | None = None
+        self._Px = self._Ax = np.empty(0)      # the matrix values OSQP holds
         self.setups = 0
         self._w = np.zeros(self.nv)
         self._y = np.zeros(self.nc)
@@ -266,7 +267,12 @@ class TrackingQP:
                                l=self._l, u=self._u, **self.settings)
             self.setups += 1
         else:
-            self._solver.update(q=self._q, l=self._l, u=self._u, Px=Px, Ax=Ax)
+            # New matrix values make OSQP refactorise its KKT system; a linear model gives
+            # the same matrices at every call, and only the vectors change.
+            matrices = {} if np.array_equal(Px, self._Px) and np.array_equal(Ax, self._Ax) \
+                else {"Px": Px, "Ax": Ax}
+            self._solver.update(q=self._q, l=self._l, u=self._u, **matrices)
+        self._Px, self._Ax = Px, Ax
         if u_warm is not None:
             w = self._w.copy()
             w[:nu] = (np.asarray(u_warm) / self.u_scale).reshape(nu)

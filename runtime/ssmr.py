@@ -83,6 +83,8 @@ class SSMRController(_Base):
             r, self.m, self.T, np.zeros((k, r)), np.zeros(k), q_weight=s.q_weight,
             r_weight=s.r_weight, u_min=s.u_min, u_max=s.u_upper, p_lo=lo, p_hi=hi,
             slack_penalty=s.slack_penalty, eps=s.qp_eps, max_iter=s.qp_max_iter)
+        # ... and so is its output map: the QP's matrices are the same at every call.
+        self._plan_output = self._output_maps(np.zeros((self.T, r))) if self._linear else None
         self.reset()
 
     def reset(self) -> None:
@@ -164,8 +166,8 @@ class SSMRController(_Base):
         else:
             Ad, Bd, dd = zoh(*self.model.linearize(X_bar[:-1], U_guess), self.dt)
         target = self.reference(t + self.dt * np.arange(self.T + 1))
-        res = self.qp.solve(x0, Ad, Bd, dd, target, u_warm=U_guess,
-                            output=self._output_maps(X_bar[1:]))
+        output = self._plan_output if self._linear else self._output_maps(X_bar[1:])
+        res = self.qp.solve(x0, Ad, Bd, dd, target, u_warm=U_guess, output=output)
         if res.ok:
             self._U = res.u
         else:
