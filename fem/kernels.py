@@ -76,10 +76,10 @@ def local_rest(x: np.ndarray, tets: np.ndarray, r0: np.ndarray) -> np.ndarray:
     return out
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, parallel=True)
 def corotational(x: np.ndarray, tets: np.ndarray, grads: np.ndarray, volume: np.ndarray,
                  p_local: np.ndarray, lam: float, mu: float, base: np.ndarray,
-                 row_len: np.ndarray, f: np.ndarray, kdata: np.ndarray,
+                 row_len: np.ndarray, bounds: np.ndarray, f: np.ndarray, kdata: np.ndarray,
                  with_tangent: bool) -> None:
     """Elastic forces and (optionally) the R K Rᵀ tangent at positions x (docs/fem.md §4).
 
@@ -108,6 +108,11 @@ def corotational(x: np.ndarray, tets: np.ndarray, grads: np.ndarray, volume: np.
         CSR position of entry (3a, 3b) for node pair (a, b) = (j // 4, j % 4) of the element.
     row_len : ndarray, shape (N,), int32
         Length of the CSR rows of each node (its three rows are equally long).
+    bounds : ndarray, shape (4,), int64
+        The tets are in three groups, ``bounds[g]:bounds[g + 1]``: groups 0 and 1 share no
+        node, so they are summed side by side on two threads, group 2 afterwards. Each entry
+        of ``f`` and ``kdata`` then receives its terms in one fixed order, on one thread or
+        two.
     f : ndarray, shape (3N,)
         Output: elastic force, mN (overwritten).
     kdata : ndarray, shape (nnz,)
@@ -118,8 +123,11 @@ def corotational(x: np.ndarray, tets: np.ndarray, grads: np.ndarray, volume: np.
     f[:] = 0.0
     if with_tangent:
         kdata[:] = 0.0
-    _add_elements(x, tets, grads, volume, p_local, lam, mu, base, row_len, f, kdata,
-                  with_tangent)
+    for t in nb.prange(2):
+        _add_elements(x, tets, grads, volume, p_local, lam, mu, base, row_len, bounds[t],
+                      bounds[t + 1], f, kdata, with_tangent)
+    _add_elements(x, tets, grads, volume, p_local, lam, mu, base, row_len, bounds[2],
+                  bounds[3], f, kdata, with_tangent)
 
 
 @nb.njit(cache=True)
@@ -134,22 +142,23 @@ def corotational_add(x: np.ndarray, tets: np.ndarray, grads: np.ndarray, volume:
     ``grads``, ``volume``, ``p_local``, ``base`` indexed by the selection) and the layer's
     Lamé constants; ``x``, ``row_len``, ``f`` and ``kdata`` are the model's own.
     """
-    _add_elements(x, tets, grads, volume, p_local, lam, mu, base, row_len, f, kdata,
-                  with_tangent)
+    _add_elements(x, tets, grads, volume, p_local, lam, mu, base, row_len, 0, tets.shape[0],
+                  f, kdata, with_tangent)
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, nogil=True)
 def _add_elements(x: np.ndarray, tets: np.ndarray, grads: np.ndarray, volume: np.ndarray,
                   p_local: np.ndarray, lam: float, mu: float, base: np.ndarray,
-                  row_len: np.ndarray, f: np.ndarray, kdata: np.ndarray,
+                  row_len: np.ndarray, lo: int, hi: int, f: np.ndarray, kdata: np.ndarray,
                   with_tangent: bool) -> None:
-    """The element loop of :func:`corotational`, adding into ``f`` and ``kdata``."""
+    """The element loop of :func:`corotational` over tets lo … hi − 1, adding into ``f`` and
+    ``kdata`` (its scratch is its own, so two calls can run side by side)."""
     r = np.empty((3, 3))
     u = np.empty((4, 3))
     gh = np.empty((4, 3))
     eps = np.empty((3, 3))
     nodes = np.empty(4, dtype=np.int64)
-    for e in range(tets.shape[0]):
+    for e in range(lo, hi):
         for j in range(4):
             nodes[j] = tets[e, j]
         _frame(x, nodes[0], nodes[1], nodes[2], r)

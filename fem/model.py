@@ -157,10 +157,19 @@ class FEM:
                                  np.ascontiguousarray(self._volume[sel]),
                                  np.ascontiguousarray(self._p_local[sel]), lam_l, mu_l,
                                  np.ascontiguousarray(self._base[sel])))
-        # The element loop scatters into the CSR rows of each tet's nodes: visiting the tets
-        # in the order of their lowest node keeps consecutive scatters close in memory, which
-        # matters once the tangent outgrows the cache (the sums differ only in their order).
-        visit = np.argsort(tets.min(axis=1), kind="stable")
+        self._solver = StepSolver(self._indptr, self._indices, mode=solver,
+                                  tolerance=solve_tolerance)
+        # The solver's two halves of the unknowns are coupled by no tet (docs/fem.md §9), so
+        # the tets of each half are summed on their own thread, those touching the top (or
+        # every tet, when the solver does not split) afterwards. Within a group the tets are
+        # visited in the order of their lowest node: consecutive scatters into the CSR rows
+        # stay close in memory, which matters once the tangent outgrows the cache.
+        symbolic = self._solver.symbolic
+        node_half = symbolic.owner[symbolic.perm[3 * np.arange(self.n_nodes)]][tets]
+        group = np.where((node_half == 0).all(axis=1), 0,
+                         np.where((node_half == 1).all(axis=1), 1, 2))
+        visit = np.lexsort((tets.min(axis=1), group))
+        self._element_bounds = np.searchsorted(group[visit], np.arange(4)).astype(np.int64)
         self._tets, self._grads, self._volume, self._p_local, self._base = (
             np.ascontiguousarray(a[visit]) for a in (tets, self._grads, self._volume,
                                                       self._p_local, self._base))
@@ -185,8 +194,6 @@ class FEM:
         self._adata = np.empty(nnz)
         self._K = sp.csr_matrix((self._kdata, self._indices, self._indptr),
                                 shape=(self.n_dof, self.n_dof))
-        self._solver = StepSolver(self._indptr, self._indices, mode=solver,
-                                  tolerance=solve_tolerance)
         extent = np.linalg.norm(pts.max(axis=0) - pts.min(axis=0))
         self.divergence_mm = float(divergence_mm) if divergence_mm else 10.0 * extent
         self.timings = {"forces": 0.0, "assembly": 0.0, "solve": 0.0}
@@ -285,7 +292,8 @@ class FEM:
         """f(q) into self._f (and K(q) into self._kdata)."""
         x = q.reshape(-1, 3)
         corotational(x, self._tets, self._grads, self._volume, self._p_local, self._lam,
-                     self._mu, self._base, self._row_len, self._f, self._kdata, with_tangent)
+                     self._mu, self._base, self._row_len, self._element_bounds, self._f,
+                     self._kdata, with_tangent)
         f = self._f
         f += self._gravity_force
         fd = self._fixed_dof

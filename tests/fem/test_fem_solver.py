@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import meshio
+import numba as nb
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -66,3 +67,50 @@ def test_solver_falls_back_when_pcg_cannot_converge():
     assert solver.stats["fallbacks"] == 1 and solver.stats["factorizations"] == 2
     with pytest.raises(ValueError, match="tolerance"):
         StepSolver(A.indptr, A.indices, tolerance=2.0)
+
+
+@pytest.fixture(scope="module")
+def small_diamond():
+    import tomllib
+
+    from femtest_helpers import REPO
+
+    config = REPO / "pipeline" / "configs" / "diamond.toml"
+    with open(config, "rb") as fh:
+        table = tomllib.load(fh)["robot"]
+    table["generator_options"] = {**table.get("generator_options", {}), "resolution": 14.0}
+    return load_robot(table, base_dir=config.parent)
+
+
+@pytest.mark.skipif(nb.config.NUMBA_NUM_THREADS < 2, reason="numba has one thread here")
+def test_two_threads_give_the_same_trajectory_bit_for_bit(small_diamond, monkeypatch):
+    """The element loop and the Cholesky run two halves side by side; the halves share no
+    node, and a simulation is the same on one thread or two."""
+    from softrom.fem import cholesky
+
+    whole = FEM(small_diamond)                          # small: no split by default
+    assert whole._element_bounds[2] == 0
+    monkeypatch.setattr(cholesky, "TWO_WAY_MIN_ENTRIES", 0)
+    model = FEM(small_diamond)
+    lo0, hi0, hi1, end = model._element_bounds
+    assert 0 < hi0 < hi1 < end == len(model._tets)
+    first, second = model._tets[lo0:hi0], model._tets[hi0:hi1]
+    assert not set(first.ravel().tolist()) & set(second.ravel().tolist())
+    q = model.X0 + np.random.default_rng(0).standard_normal(model.n_dof)
+    model._forces(q, with_tangent=True)
+    whole._forces(q, with_tangent=True)
+    scale = np.abs(whole._kdata).max()
+    assert np.abs(model._kdata - whole._kdata).max() <= 1e-14 * scale
+    assert np.abs(model._f - whole._f).max() <= 1e-12 * np.abs(whole._f).max()
+    u = np.zeros((40, len(small_diamond.cables)))
+    u[:, 0] = 0.5 * small_diamond.cables[0].max_tension
+    before = nb.get_num_threads()
+    runs = []
+    try:
+        for threads in (1, 2):
+            nb.set_num_threads(threads)
+            runs.append(FEM(small_diamond).simulate(u, nodes=[small_diamond.end_effector]))
+    finally:
+        nb.set_num_threads(before)
+    for one, two in zip(runs[0], runs[1], strict=True):
+        assert np.array_equal(one, two)
