@@ -109,9 +109,7 @@ class ControlSettings:
                                      help="SSMR state: an EKF on the SSM fed the measured "
                                           "tip every feedback step, or the chart of the "
                                           "delay window of measurements"))
-    # The SSM errs far more on controlled motion than on the decays it was fitted to: an
-    # EKF that trusts it more (a smaller process noise) lags the measured tip.
-    ssmr_process_std: float = setting(Float(0.2, gt=0, unit="mm",
+    ssmr_process_std: float = setting(Float(0.05, gt=0, unit="mm",
                                             help="SSMR EKF: process noise per feedback step "
                                                  "on each reduced coordinate"))
     qp_eps: float = setting(Float(1e-4, gt=0, unit="1",
