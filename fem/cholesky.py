@@ -1121,9 +1121,14 @@ def _two_way_schedule(first: np.ndarray, rowptr: np.ndarray, rows: np.ndarray,
     """
     ns = len(first) - 1
     n = int(first[-1])
+    empty = (np.zeros((0, 3), np.int64), np.arange(ns, dtype=np.int64),
+             np.full(n, 2, np.int8))
+    weight = np.diff(valptr).astype(np.float64)
+    total = weight.sum()
+    if total < TWO_WAY_MIN_ENTRIES:
+        return empty
     widths = np.diff(first)
     heights = np.diff(rowptr)
-    weight = (valptr[1:] - valptr[:-1]).astype(np.float64)
     below = heights > widths
     sparent = np.full(ns, -1, np.int64)
     sparent[below] = snode_of[rows[rowptr[:-1][below] + widths[below]]]
@@ -1137,10 +1142,6 @@ def _two_way_schedule(first: np.ndarray, rowptr: np.ndarray, rows: np.ndarray,
     children: dict[int, list[int]] = {}
     for s in np.flatnonzero(sparent >= 0):
         children.setdefault(int(sparent[s]), []).append(int(s))
-    empty = (np.zeros((0, 3), np.int64), np.arange(ns, dtype=np.int64),
-             np.full(n, 2, np.int8))
-    if weight.sum() < TWO_WAY_MIN_ENTRIES:
-        return empty
 
     def halves(roots: list[int]) -> tuple[float, dict[int, int]]:
         load = [0.0, 0.0]
@@ -1154,12 +1155,12 @@ def _two_way_schedule(first: np.ndarray, rowptr: np.ndarray, rows: np.ndarray,
     roots = [int(s) for s in np.flatnonzero(sparent < 0)]
     top_weight = 0.0
     best = None
-    for _ in range(4 * ns):
+    while True:                           # each pass moves one supernode into the top
         span, half = halves(roots)
         if best is None or span + top_weight < best[0]:
             best = (span + top_weight, half)
         heavy = max(roots, key=lambda r: (subtree[r], -r))
-        if heavy not in children or top_weight > weight.sum() / 2:
+        if heavy not in children or top_weight > total / 2:
             break
         roots.remove(heavy)
         roots.extend(children[heavy])
@@ -1354,10 +1355,7 @@ class CholeskyFactor:
     def __init__(self, symbolic: SymbolicCholesky, values: np.ndarray) -> None:
         self.symbolic = symbolic
         self.values = values
-        # The preconditioner of PCG only has to be close to A⁻¹, and the factor of an
-        # earlier matrix already differs from the current one far more than single-precision
-        # rounding does; its sweeps are memory-bound, so the copy halves their cost.
-        self.values32 = values.astype(np.float32)
+        self._values32: np.ndarray | None = None
         self._y = np.empty((2, symbolic.n))
         self._xs = np.empty((2, symbolic.max_width))
         self._work = np.empty((4, symbolic.n))
@@ -1384,10 +1382,16 @@ class CholeskyFactor:
             Applications of the factor, −1 when ``max_iter`` iterations did not converge.
         """
         s = self.symbolic
+        if self._values32 is None:
+            # The preconditioner of PCG only has to be close to A⁻¹, and the factor of an
+            # earlier matrix already differs from the current one far more than
+            # single-precision rounding does; the sweeps are memory-bound, so the copy
+            # halves their cost. Made on first use: direct solves never need it.
+            self._values32 = self.values.astype(np.float32)
         x = np.empty(s.n)
         w = self._work
         uses = _pcg(indptr, indices, data, np.ascontiguousarray(b, dtype=np.float64),
-                    s.first, s.rowptr, s.rows, s.valptr, self.values32, s.perm, s.parts, s.top,
+                    s.first, s.rowptr, s.rows, s.valptr, self._values32, s.perm, s.parts, s.top,
                     s.owner, goal, max_iter,
                     x, w[0], w[1], w[2], w[3], self._y, self._xs)
         return x, uses
