@@ -117,7 +117,7 @@ def run_closed_loop(plant: Any, controller: Any, settings: ControlSettings,
 
 
 def tracking_error(run: Run) -> dict[str, np.ndarray | float]:
-    """The metrics of docs/method.md (Metrics) over t in [settle_time, duration).
+    """The metrics of docs/method.md (Metrics) over t in [settle_time + startup_time, duration).
 
     MSE of the end effector's tracked coordinates (``settings.track``) against the target
     clipped to the constraint box; violation = the largest excess of a tracked coordinate
@@ -125,7 +125,7 @@ def tracking_error(run: Run) -> dict[str, np.ndarray | float]:
     """
     s = run.settings
     eps = 1e-9
-    win = (run.t >= s.settle_time - eps) & (run.t < s.duration - eps)
+    win = (run.t >= s.settle_time + s.startup_time - eps) & (run.t < s.duration - eps)
     lo, hi = s.box
     p = run.z[win][:, 3 + s.axes]
     target = np.clip(run.target[win], lo, hi)

@@ -64,6 +64,11 @@ class ControlSettings:
     settle_time: float = setting(Float(2.0, ge=0, unit="s",
                                        help="time before the controller starts"))
     duration: float = setting(Float(12.0, gt=0, unit="s", help="length of the closed-loop run"))
+    startup_time: float = setting(Float(
+        0.0, ge=0, unit="s",
+        help="tracking time after settle_time left out of the metrics: the approach to a "
+             "reference that starts away from the robot (a circle starts on its rim); 0, the "
+             "paper's, counts every sample from settle_time"))
     # The paper's y + N(0, 0.1 I) is a covariance: std sqrt(0.1), as its recorded runs show.
     noise_std: float = setting(Float(0.31622776601683794, ge=0, unit="mm, mm/s",
                                      help="measurement noise standard deviation"))
@@ -133,8 +138,9 @@ class ControlSettings:
              and list(self.track) == sorted(set(self.track), key=AXES.index),
              f"must list some of {', '.join(map(repr, AXES))}, each once and in that order, "
              f"got {list(self.track)}"),
-            ("duration", self.duration > self.settle_time,
-             f"must exceed settle_time = {self.settle_time}"),
+            ("duration", self.duration > self.settle_time + self.startup_time,
+             f"must exceed settle_time + startup_time = "
+             f"{self.settle_time + self.startup_time:g}"),
             ("trust_region", self.trust_region_min <= self.trust_region <= self.trust_region_max,
              "must lie in [trust_region_min, trust_region_max]"),
             ("rho_grow", 0 <= self.rho_grow <= self.rho_reject, "must be in [0, rho_reject]"),

@@ -43,6 +43,7 @@ def test_target_outside_the_models_workspace_warns(linear_pwa):
     ({"feedback_dt": 0.03}, "control.feedback_dt"),
     ({"x_bounds": (3.0, -3.0)}, "control.x_bounds"),
     ({"settle_time": 20.0}, "control.duration"),
+    ({"startup_time": 10.0}, "control.duration"),
 ])
 def test_inconsistent_settings_name_the_key(kwargs, key):
     with pytest.raises(SettingsError) as info:

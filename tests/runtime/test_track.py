@@ -3,6 +3,8 @@ coordinate."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from softrom.runtime.closed_loop import Run, run_closed_loop, tracking_error
@@ -109,6 +111,16 @@ def test_metrics_are_over_the_tracked_coordinates():
     # Only z, target clipped to [0, 2.5]: (5 - 2.5)^2.
     err = tracking_error(_still_run(("z",), z_bounds=(0.0, 2.5)))
     assert err["mse_mm2"] == pytest.approx(6.25) and err["max_violation_mm"] == pytest.approx(2.5)
+
+
+def test_the_start_up_is_left_out_of_the_metrics():
+    # 3 mm off during the first 0.2 s of tracking, on target afterwards.
+    run = _still_run(("x", "y"))
+    run.z[:20, 3] += 3.0
+    assert tracking_error(run)["mse_mm2"] == pytest.approx(9.0 * 20 / 100)
+    run.settings = dataclasses.replace(run.settings, startup_time=0.2)
+    err = tracking_error(run)
+    assert err["mse_mm2"] == 0.0 and err["samples"] == 80
 
 
 def _rompc_gain(m):
