@@ -117,6 +117,11 @@ class ControlSettings:
     ssmr_process_std: float = setting(Float(0.05, gt=0, unit="mm",
                                             help="SSMR EKF: process noise per feedback step "
                                                  "on each reduced coordinate"))
+    ssmr_disturbance_std: float = setting(Float(
+        0.05, ge=0, unit="mm",
+        help="SSMR EKF: random-walk step per feedback step of an offset on each measured tip "
+             "coordinate, estimated beside the state and added to the planned output "
+             "(offset-free tracking of the model's bias); 0: no offset"))
     qp_eps: float = setting(Float(1e-4, gt=0, unit="1",
                                   help="OSQP absolute and relative tolerance"))
     qp_max_iter: int = setting(Int(4000, ge=1, help="OSQP iterations per QP, at most"))

@@ -4,14 +4,18 @@ The reduced state comes from an EKF on the SSM (``control.ssmr_observer = "ekf"`
 model's flow predicts over every feedback step with the input applied, the measured tip
 position corrects it through the manifold's output map) or, without a filter (``"chart"``),
 from the chart of the delay-embedded measured end-effector positions, x̂ = Vᵀ(y_delays −
-y_eq); the EKF starts from the chart. The polynomial flow ẋ = R φ(x) + B u is linearised
-along the shifted previous plan (its states one knot on, starting from x̂; no rollout, so
-a call costs one linearisation, one batched ZOH and one QP), each knot's affine model
-discretised by the exact ZOH, the
-output (the manifold's newest tip sample, nonlinear in x) linearised per knot, and one QP
-(the same condensed tracking QP and soft output box as the other controllers) gives the
-next plan; its first input is held over the step. A QP that fails keeps the shifted plan
-(a fallback, counted).
+y_eq); the EKF starts from the chart. The EKF also estimates an offset of the measured tip
+(a random walk, ``control.ssmr_disturbance_std``): the SSM is fitted on decays and errs
+most on slow, controlled motion, and the offset carried into the plan's output makes the
+tracking offset-free (the disturbance-model MPC).
+
+The polynomial flow ẋ = R φ(x) + B u is linearised along the shifted previous plan (its
+states one knot on, starting from x̂; no rollout, so a call costs one linearisation, one
+batched ZOH and one QP), each knot's affine model discretised by the exact ZOH, the output
+(the manifold's newest tip sample, nonlinear in x) linearised per knot, and one QP (the
+same condensed tracking QP and soft output box as the other controllers) gives the next
+plan; its first input is held over the step. A QP that fails keeps the shifted plan (a
+fallback, counted).
 """
 
 from __future__ import annotations
@@ -96,11 +100,17 @@ class SSMRController(_Base):
         self._x = np.zeros(self.model.V.shape[1])
         self._X: np.ndarray | None = None
         self._P: np.ndarray | None = None     # EKF covariance; None until it starts
+        self._offset = np.zeros(self.model.n_out)   # estimated tip offset (mm)
 
     @property
     def estimate(self) -> np.ndarray:
         """The current reduced-state estimate (r,)."""
         return self._x
+
+    @property
+    def offset(self) -> np.ndarray:
+        """The estimated offset of the measured tip from the model's output (n_out,), mm."""
+        return self._offset
 
     def _observe(self) -> np.ndarray:
         # Until the delay window is full the oldest sample stands in for the missing ones.
@@ -109,27 +119,39 @@ class SSMRController(_Base):
         return self.model.reduce(np.concatenate(hist))
 
     def _filter(self, p: np.ndarray) -> None:
-        """One EKF step: predict over the last feedback step with the held input, correct
-        with the measured tip ``p`` (relative to the equilibrium)."""
+        """One EKF step on [x; offset]: predict over the last feedback step with the held
+        input, correct with the measured tip ``p`` (relative to the equilibrium)."""
         s, r = self.settings, self.model.V.shape[1]
+        # One offset per tracked coordinate (as many as the outputs the plan controls).
+        tracked = self.axes if s.ssmr_disturbance_std > 0 else self.axes[:0]
+        n = r + tracked.size
         if self._P is None:
             if len(self._history) < self._history.maxlen:
                 return
             self._x = self._observe()
-            self._P = np.eye(r) * s.noise_std ** 2 + np.eye(r) * 1e-12
+            self._P = np.eye(n) * s.noise_std ** 2 + np.eye(n) * 1e-12
             return
         if self._linear:
             A, B, d = self._step_zoh
         else:
             A, B, d = zoh(*self.model.linearize(self._x, self._u_hold), s.feedback_dt)
         x = A @ self._x + B @ self._u_hold + d
-        P = A @ self._P @ A.T + np.eye(r) * s.ssmr_process_std ** 2
-        H = self.model.output_jacobian(x)
-        innovation = p - self.model.output(x)
-        S = H @ P @ H.T + np.eye(H.shape[0]) * max(s.noise_std ** 2, 1e-12)
-        K = np.linalg.solve(S, H @ P).T
-        self._x = x + K @ innovation
-        self._P = (np.eye(r) - K @ H) @ P
+        F = np.eye(n)
+        F[:r, :r] = A
+        W = np.r_[np.full(r, s.ssmr_process_std ** 2),
+                  np.full(tracked.size, s.ssmr_disturbance_std ** 2)]
+        P = F @ self._P @ F.T + np.diag(W)
+        H_x = self.model.output_jacobian(x)
+        H = np.hstack([H_x, np.eye(H_x.shape[0])[:, tracked]])
+        innovation = p - self.model.output(x) - self._offset
+        V = np.eye(H.shape[0]) * max(s.noise_std ** 2, 1e-12)
+        K = np.linalg.solve(H @ P @ H.T + V, H @ P).T
+        step = K @ innovation
+        self._x = x + step[:r]
+        self._offset[tracked] += step[r:]
+        # Joseph form: P stays symmetric positive definite in floating point.
+        IKH = np.eye(n) - K @ H
+        self._P = IKH @ P @ IKH.T + K @ V @ K.T
 
     def _output_maps(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         C = self.model.output_jacobian(X)[:, self.axes, :]
@@ -166,7 +188,8 @@ class SSMRController(_Base):
         else:
             Ad, Bd, dd = zoh(*self.model.linearize(X_bar[:-1], U_guess), self.dt)
         target = self.reference(t + self.dt * np.arange(self.T + 1))
-        output = self._plan_output if self._linear else self._output_maps(X_bar[1:])
+        C, c = self._plan_output if self._linear else self._output_maps(X_bar[1:])
+        output = (C, c + self._offset[self.axes])
         res = self.qp.solve(x0, Ad, Bd, dd, target, u_warm=U_guess, output=output)
         if res.ok:
             self._U = res.u
@@ -174,7 +197,8 @@ class SSMRController(_Base):
             self._U, fallback = U_guess, True
         X = res.X if res.ok else X_bar
         self._X = X
-        position = self.model.output(X)[:, self.axes] + self.ee_eq[self.axes]
+        position = (self.model.output(X)[:, self.axes] + self.ee_eq[self.axes]
+                    + self._offset[self.axes])
         self.plans.append(Plan(t, self.dt, X, self._U, position))
         viol = float(np.max(res.slack)) if res.ok else 0.0
         self.calls.append(CallRecord(t, 1, res.iterations, res.seconds,

@@ -6,8 +6,9 @@ scaled to [-1, 1] over the training data: ``(zeta - scale_center) / scale_half_r
 With degree 2 and m = 4 that is 66 observables, the first being the constant 1.
 
 The model ``psi_{k+1} = A psi_k + B u_k`` (u in mN, step ``dt``) is fitted by ridge
-regression on the POD-run snapshots resampled at ``dt`` (the input of a resampled step is
-the mean of the fine inputs it spans). The fit is done with scaled inputs and converted to
+regression on the snapshots of the simulated runs named by ``runs`` (the paper's: the POD
+run), resampled at ``dt`` (the input of a resampled step is the mean of the fine inputs it
+spans). The fit is done with scaled inputs and converted to
 raw mN, the input offset going into the column of the constant observable, so A and B act
 on unscaled u.
 
@@ -19,10 +20,11 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+from typing import Any
 
 import numpy as np
 from softrom.core.koopman import KoopmanModel
-from softrom.core.schema import Float, Int, PathField
+from softrom.core.schema import Field, Float, Int, PathField
 from softrom.stages.base import Stage, StageContext
 from softrom.stages.errors import StageError
 from softrom.stages.log import LogError, read_log
@@ -220,6 +222,10 @@ TABLE = {
     "regularization": Float(1e-6, ge=0, unit="1", help="ridge weight of the least-squares fit"),
     "holdout_fraction": Float(0.2, ge=0, lt=1, unit="1",
                               help="share of the data kept out of the fit to report its error"),
+    "runs": Field("list", ["pod"], item="str", choices=("pod", "tpwl"), min_length=1,
+                  help="simulated runs fitted on, in this order (the held-out share is the "
+                       "end of the last); the paper's: the POD run. A robot with many inputs "
+                       "has many observables and needs the TPWL run's samples too"),
     "log": PathField(optional=True,
                      help="a measured robot log (CSV: t in s, x, y, z in mm, one column per "
                           "input) to fit the model on instead of FEM data; needs no [robot]"),
@@ -250,23 +256,48 @@ def _log_reads(tables: dict) -> str | None:
     return None
 
 
+def run_segments(z: Any, runs: list[str], end_effector: int, stride: int
+                 ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The end effector's trajectory and inputs of every segment of ``runs``, resampled.
+
+    Parameters
+    ----------
+    z : zarr.Group
+        The ``simulate`` artifact's group (``<run>/q``, ``<run>/u``, ``<run>/state_offset``).
+    runs : list of str
+        ``"pod"`` and/or ``"tpwl"``, in the order their segments are returned.
+    end_effector : int
+        Node index.
+    stride : int
+        FEM steps per model step.
+
+    Returns
+    -------
+    list of (ndarray (n + 1, 3) mm, ndarray (n, m) mN)
+        Per segment, as :func:`resample` returns it.
+    """
+    segments = []
+    ee = int(end_effector)
+    for name in runs:
+        pos = np.vstack([block[:, 3 * ee:3 * ee + 3] for block in rows(z[f"{name}/q"])])
+        u = np.asarray(z[f"{name}/u"][...])
+        offsets = np.asarray(z[f"{name}/state_offset"][...])
+        step0 = 0
+        for s in range(offsets.size - 1):
+            zs = pos[offsets[s]:offsets[s + 1]]
+            us = u[step0:step0 + zs.shape[0] - 1]
+            step0 += zs.shape[0] - 1
+            segments.append(resample(zs, us, stride))
+    return segments
+
+
 def run(ctx: StageContext) -> None:
-    """Fit the lifted model on the POD run's end-effector trajectory."""
+    """Fit the lifted model on the end-effector trajectories of ``koopman.runs``."""
     p = ctx.params["koopman"]
     robot = ctx.config.robot
     stride = _stride(p["dt"], float(robot.dt), "FEM step")
-    z = ctx.inputs["simulate"].zarr()
-    ee = int(robot.end_effector)
-    pos = np.vstack([block[:, 3 * ee:3 * ee + 3] for block in rows(z["pod/q"])])
-    u = np.asarray(z["pod/u"][...])
-    offsets = np.asarray(z["pod/state_offset"][...])
-    segments = []
-    step0 = 0
-    for s in range(offsets.size - 1):
-        zs = pos[offsets[s]:offsets[s + 1]]
-        us = u[step0:step0 + zs.shape[0] - 1]
-        step0 += zs.shape[0] - 1
-        segments.append(resample(zs, us, stride))
+    segments = run_segments(ctx.inputs["simulate"].zarr(), list(p["runs"]),
+                            int(robot.end_effector), stride)
     _fit_and_write(ctx, segments)
 
 
@@ -291,11 +322,11 @@ def _fit_and_write(ctx: StageContext, segments: list[tuple[np.ndarray, np.ndarra
     ctx.write("B", model.B, units="1/mN", description="lifted input matrix (p, m), u in mN")
     ctx.write("exponents", model.exponents, units="1",
               description="monomial exponents of the observables over "
-                          "zeta = [z_k, z_{k-1}, u_{k-1}] (p, 10)")
+                          "zeta = [z_k, z_{k-1}, u_{k-1}] (p, 6 + m)")
     ctx.write("scale_center", model.scale_center, units="mm, mN",
               description="zeta scaling: (zeta - center) / half_range in [-1, 1]")
     ctx.write("scale_half_range", model.scale_half_range, units="mm, mN",
-              description="zeta scaling half ranges (10,)")
+              description="zeta scaling half ranges (6 + m,)")
     ctx.write("position_index", model.position_index, units="1",
               description="rows of the lifted state holding the scaled position (3,)")
     ctx.attrs["dt"] = float(p["dt"])

@@ -178,14 +178,17 @@ def test_a_log_without_releases_is_refused(tmp_path):
 
 def test_the_controllers_of_a_log_config_run_on_the_ssm_as_plant(tmp_path, log_config):
     store = tmp_path / "store"
+    # The metrics from 1 s after the start: the set-point held, not the approach to it.
+    log_config.write_text(log_config.read_text() + "\n[control]\nstartup_time = 1.0\n")
     result = invoke("compare", "--config", log_config, "--store", store, "--task", "setpoint",
                     "--duration", "4", "--build", "--json", "--out", tmp_path / "report")
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout[result.stdout.index("{"):])
     assert {"koopman", "ssmr"} <= set(report) and "tpwl" not in report
     assert "plant: the SSM fitted on run.csv" in result.output
-    # The SSMR controller on its own model holds the reachable default set-point closely.
-    assert report["ssmr"]["mse_mm2"] < 1.0
+    # The SSMR controller on its own model holds the reachable default set-point closely
+    # (to ~0.13 mm RMS under the 0.32 mm measurement noise).
+    assert report["ssmr"]["mse_mm2"] < 0.05
     tpwl = invoke("control", "--config", log_config, "--store", store, "--controller", "tpwl")
     assert tpwl.exit_code == 2
     assert "builds no model for tpwl" in tpwl.output

@@ -15,11 +15,15 @@ EE_EQ = np.array([-5.0, 1.0, 100.0])
 
 
 def oscillator_ssm() -> SSMModel:
-    """A linear one-mode SSM (r = 2, no delays) whose chart is exact: the tip is y = V x."""
+    """A linear one-mode SSM (r = 2, no delays) whose chart is exact: the tip is y = V x.
+
+    The tracked rows of V (x, y) are well conditioned: a nearly singular map would need
+    huge states for a small tip motion, and no short-horizon MPC holds such a plant.
+    """
     rng = np.random.default_rng(3)
     A = np.array([[-2.0, 12.0], [-12.0, -2.0]])
     B = rng.standard_normal((2, 2)) * 0.5
-    V, _ = np.linalg.qr(rng.standard_normal((3, 2)))
+    V, _ = np.linalg.qr(np.array([[1.0, 0.3], [0.2, 1.0], [0.5, -0.4]]))
     return SSMModel(V=V, W=V.copy(), R=A, B=B, exponents=monomial_exponents(2, 1),
                     y_eq=np.zeros(3), delays=0, n_out=3, dt=0.01, state_bound=1e6)
 
@@ -79,7 +83,7 @@ def test_ssmr_tracks_a_setpoint_within_the_input_limits(limits):
     model = oscillator_ssm()
     target, table = reachable_setpoint(model)
     assert np.linalg.norm(target - EE_EQ[:2]) > 1.0
-    s = ControlSettings(noise_std=0.0, settle_time=0.2, duration=3.0,
+    s = ControlSettings(noise_std=0.0, settle_time=0.2, duration=3.0, startup_time=1.0,
                         x_bounds=(-60.0, 60.0), y_bounds=(-60.0, 60.0)).for_robot(limits)
     ctrl = SSMRController(model, s, make_task("setpoint", table, start=0.2), np.arange(3),
                           EE_EQ)
@@ -89,9 +93,45 @@ def test_ssmr_tracks_a_setpoint_within_the_input_limits(limits):
     assert len(ctrl.calls) == int(round((3.0 - 0.2) / 0.02)) + 1
     assert not any(c.fallback for c in ctrl.calls)
     final = run.z[-1, 3:5]
-    assert np.linalg.norm(final - target) < 0.05 * np.linalg.norm(target - EE_EQ[:2])
+    # Within 1 % of the 34 mm move (the input weight keeps it a little short), and held
+    # there from 1 s after the start (the metrics' window).
+    assert np.linalg.norm(final - target) < 0.01 * np.linalg.norm(target - EE_EQ[:2])
     assert np.all(run.u >= -1e-9) and np.all(run.u <= np.asarray(limits) + 1e-9)
-    assert err["mse_mm2"] < 5.0
+    assert err["mse_mm2"] < 0.1
+
+
+class ShiftedSSMPlant(SSMPlant):
+    """The model's flow, its tip shifted by a constant: an equilibrium the model misses."""
+
+    shift = np.array([0.8, -0.6, 0.0])
+
+    def measure(self) -> np.ndarray:
+        return super().measure() + self.shift
+
+    def end_effector(self) -> np.ndarray:
+        return super().end_effector() + np.r_[np.zeros(3), self.shift]
+
+
+def test_the_estimated_offset_makes_tracking_offset_free():
+    model = oscillator_ssm()
+    target, table = reachable_setpoint(model)
+    ref = make_task("setpoint", table, start=0.2)
+
+    def final_error(offset_std: float) -> tuple[float, SSMRController]:
+        s = ControlSettings(noise_std=0.0, settle_time=0.2, duration=3.0,
+                            x_bounds=(-60.0, 60.0), y_bounds=(-60.0, 60.0), r_weight=1e-9,
+                            ssmr_disturbance_std=offset_std).for_robot((6000.0, 6000.0))
+        ctrl = SSMRController(model, s, ref, np.arange(3), EE_EQ)
+        run = run_closed_loop(ShiftedSSMPlant(model), ctrl, s, ref)
+        return float(np.linalg.norm(run.z[-1, 3:5] - target)), ctrl
+
+    biased, plain = final_error(0.0)
+    free, ctrl = final_error(0.05)
+    assert np.all(plain.offset == 0.0)
+    assert biased > 0.3                           # the shift (1 mm in x, y) stays in part
+    assert free < 0.01 * biased                   # the offset state removes it
+    # It estimates the shift in the tracked coordinates (x, y) only.
+    np.testing.assert_allclose(ctrl.offset, [0.8, -0.6, 0.0], atol=0.02)
 
 
 def test_ssmr_never_exceeds_a_binding_input_limit():

@@ -273,6 +273,28 @@ def test_resample_means_inputs():
     np.testing.assert_array_equal(uc[:, 0], [2, 7])
 
 
+def test_koopman_data_are_the_segments_of_the_named_runs_in_order():
+    import zarr
+    g = zarr.group()
+    n_nodes, ee = 4, 2
+    for name, sizes, base in (("pod", (11, 6), 0.0), ("tpwl", (21,), 1000.0)):
+        n_states = sum(sizes)
+        q = base + np.arange(n_states * 3 * n_nodes, dtype=float).reshape(n_states, -1)
+        g.create_array(f"{name}/q", data=q, chunks=(4, 3 * n_nodes))
+        g.create_array(f"{name}/u", data=base + np.arange(n_states - len(sizes))[:, None]
+                       * np.ones(2))
+        g.create_array(f"{name}/state_offset", data=np.cumsum((0,) + sizes))
+    pod_only = koopman.run_segments(g, ["pod"], ee, 5)
+    both = koopman.run_segments(g, ["pod", "tpwl"], ee, 5)
+    assert [s[0].shape[0] for s in pod_only] == [3, 2]       # 10 and 5 steps, stride 5
+    assert [s[0].shape[0] for s in both] == [3, 2, 5]
+    # The end effector's row of the first state of each segment; inputs stay in step.
+    np.testing.assert_array_equal(both[1][0][0], np.arange(3) + 11 * 12 + 3 * ee)
+    np.testing.assert_array_equal(both[2][0][0], 1000.0 + np.arange(3) + 3 * ee)
+    np.testing.assert_array_equal(both[1][1][0], [12.0, 12.0])  # mean of steps 10..14
+    np.testing.assert_array_equal(both[2][1][0], [1002.0, 1002.0])
+
+
 # ---------------------------------------------------------------- validate
 
 
