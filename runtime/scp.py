@@ -104,7 +104,8 @@ class TrackingQP:
             raise ValueError(f"trust_mode: 'penalty' or 'constraint', got {trust_mode!r}")
         T = horizon
         self.n, self.m, self.T = n, m, T
-        self.C_p = np.atleast_2d(np.asarray(C_p, dtype=float))
+        self.C_p = np.array(C_p, dtype=float, ndmin=2)
+        self.C_p.setflags(write=False)
         self.p_ref = np.atleast_1d(np.asarray(p_ref, dtype=float))
         self.k = k = self.C_p.shape[0]
         if self.p_ref.shape != (k,) or np.shape(p_lo) != (k,) or np.shape(p_hi) != (k,):
@@ -170,6 +171,7 @@ class TrackingQP:
         self._q[nu:] = slack_penalty
         self._G = np.zeros((T + 1, n, nu))
         self._free = np.zeros((T + 1, n))
+        self._condensed: tuple | None = None     # (A, B, C, E, P) of a frozen model
         # No polishing: it costs a second factorisation per solve and the inputs are
         # re-checked by the rollout anyway.
         self.settings = dict(eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=False,
@@ -210,22 +212,36 @@ class TrackingQP:
         """
         T, n, m, nu, ns, k = self.T, self.n, self.m, self.nu, self.ns, self.k
         G, f = self._G, self._free
-        G[0] = 0.0
+        C = self.C_p if output is None else output[0]
+        # A model that cannot change (read-only arrays, the same objects as at the last call:
+        # a linear model's broadcast ZOH) gives the same G, E and P: only the free response
+        # is new.
+        frozen = (not self.trust and not A.flags.writeable and not B.flags.writeable
+                  and not C.flags.writeable)
+        reuse = frozen and self._condensed is not None and all(
+            a is b for a, b in zip((A, B, C), self._condensed[:3], strict=True))
         f[0] = x0
-        Bs = B * self.u_scale
         for j in range(T):
-            G[j + 1] = A[j] @ G[j]
-            G[j + 1][:, j * m:(j + 1) * m] = Bs[j]
             f[j + 1] = A[j] @ f[j] + d[j]
-        if output is None:
-            E = np.einsum("pi,jiu->jpu", self.C_p, G[1:]).reshape(k * T, nu)
-            e = (f[1:] @ self.C_p.T + self.p_ref).reshape(k * T)
+        if reuse:
+            E, P = self._condensed[3], self._condensed[4].copy()
         else:
-            C, c = output
-            E = np.einsum("jpi,jiu->jpu", C, G[1:]).reshape(k * T, nu)
-            e = (np.einsum("jpi,ji->jp", C, f[1:]) + c).reshape(k * T)
-        P = 2.0 * self.Q * (E.T @ E)
-        P[np.diag_indices(nu)] += self.R_w
+            G[0] = 0.0
+            Bs = B * self.u_scale
+            for j in range(T):
+                G[j + 1] = A[j] @ G[j]
+                G[j + 1][:, j * m:(j + 1) * m] = Bs[j]
+            if output is None:
+                E = np.einsum("pi,jiu->jpu", C, G[1:]).reshape(k * T, nu)
+            else:
+                E = np.einsum("jpi,jiu->jpu", C, G[1:]).reshape(k * T, nu)
+            P = 2.0 * self.Q * (E.T @ E)
+            P[np.diag_indices(nu)] += self.R_w
+            self._condensed = (A, B, C, E, P.copy()) if frozen else None
+        if output is None:
+            e = (f[1:] @ C.T + self.p_ref).reshape(k * T)
+        else:
+            e = (np.einsum("jpi,ji->jp", C, f[1:]) + output[1]).reshape(k * T)
         self._q[:nu] = 2.0 * self.Q * (E.T @ (e - np.asarray(target)[1:].reshape(k * T)))
         if self.trust and self.trust_mode == "penalty" and radius is not None \
                 and x_bar is not None:
@@ -254,8 +270,11 @@ class TrackingQP:
                 centre = ((x_bar[1:, ts] - f[1:, ts]) / self.scale).reshape(T * ts.size)
                 self._l[r0:] = centre - radius
                 self._u[r0:] = centre + radius
-        Px = P[self._P_rows, self._P_cols]
-        Ax = self._A[self._A_rows, self._A_cols]
+        if reuse:
+            Px, Ax = self._Px, self._Ax
+        else:
+            Px = P[self._P_rows, self._P_cols]
+            Ax = self._A[self._A_rows, self._A_cols]
         # QP time = what the solver does (set-up or update + solve), like the paper's
         # Gurobi times; building the condensed matrices counts in the controller's time.
         t_qp = time.perf_counter()
@@ -269,7 +288,8 @@ class TrackingQP:
         else:
             # New matrix values make OSQP refactorise its KKT system; a linear model gives
             # the same matrices at every call, and only the vectors change.
-            matrices = {} if np.array_equal(Px, self._Px) and np.array_equal(Ax, self._Ax) \
+            matrices = {} if reuse or (np.array_equal(Px, self._Px)
+                                       and np.array_equal(Ax, self._Ax)) \
                 else {"Px": Px, "Ax": Ax}
             self._solver.update(q=self._q, l=self._l, u=self._u, **matrices)
         self._Px, self._Ax = Px, Ax

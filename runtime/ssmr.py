@@ -89,6 +89,8 @@ class SSMRController(_Base):
             slack_penalty=s.slack_penalty, eps=s.qp_eps, max_iter=s.qp_max_iter)
         # ... and so is its output map: the QP's matrices are the same at every call.
         self._plan_output = self._output_maps(np.zeros((self.T, r))) if self._linear else None
+        if self._plan_output is not None:
+            self._plan_output[0].setflags(write=False)   # the QP may keep its condensed form
         self.reset()
 
     def reset(self) -> None:
