@@ -46,6 +46,35 @@ def test_unconstrained_qp_is_the_least_squares_solution():
     np.testing.assert_allclose(res.X[1], A @ x0 + B[:, 0] * u_ls[0], atol=1e-8)
 
 
+def test_a_frozen_model_keeps_its_condensed_matrices_and_a_writable_one_does_not():
+    rng = np.random.default_rng(1)
+    n, m, T = 3, 2, 5
+    A = np.eye(n) + 0.05 * rng.standard_normal((n, n))
+    B = 0.1 * rng.standard_normal((n, m))
+    kw = dict(q_weight=10.0, r_weight=1e-3, u_min=-5.0, u_max=5.0, p_lo=np.full(2, -1e3),
+              p_hi=np.full(2, 1e3), slack_penalty=1e3, eps=1e-9, max_iter=20000)
+    C_p = rng.standard_normal((2, n))
+    d = np.zeros((T, n))
+    frozen = (np.broadcast_to(A, (T, n, n)), np.broadcast_to(B, (T, n, m)))
+    qp = TrackingQP(n, m, T, C_p, np.zeros(2), **kw)
+    targets = [rng.standard_normal((T + 1, 2)) for _ in range(3)]
+    x0s = [rng.standard_normal(n) for _ in range(3)]
+    kept = [qp.solve(x, *frozen, d, tg) for x, tg in zip(x0s, targets, strict=True)]
+    assert qp._condensed is not None and qp._condensed[0] is frozen[0]
+    for x, tg, res in zip(x0s, targets, kept, strict=True):
+        fresh = TrackingQP(n, m, T, C_p, np.zeros(2), **kw).solve(x, *frozen, d, tg)
+        np.testing.assert_allclose(res.u, fresh.u, atol=1e-7)
+        np.testing.assert_allclose(res.X, fresh.X, atol=1e-9)
+    # Writable arrays may change in place between calls: never reused.
+    As, Bs = np.repeat(A[None], T, 0), np.repeat(B[None], T, 0)
+    qp.solve(x0s[0], As, Bs, d, targets[0])
+    assert qp._condensed is None
+    As *= 0.5
+    changed = qp.solve(x0s[0], As, Bs, d, targets[0])
+    fresh = TrackingQP(n, m, T, C_p, np.zeros(2), **kw).solve(x0s[0], As, Bs, d, targets[0])
+    np.testing.assert_allclose(changed.u, fresh.u, atol=1e-7)
+
+
 def test_osqp_is_set_up_once_per_structure(linear_pwa):
     s = ControlSettings().for_robot(LIMITS)
     scp = SCP(linear_pwa, s)
