@@ -256,9 +256,10 @@ class TrackingQP:
         lo = np.tile(self.p_lo, T) - e
         hi = np.tile(self.p_hi, T) - e
         r = nu + ns
-        self._A[r:r + ns, :nu] = E
+        if not reuse:
+            self._A[r:r + ns, :nu] = E
+            self._A[r + ns:r + 2 * ns, :nu] = E
         self._l[r:r + ns] = lo
-        self._A[r + ns:r + 2 * ns, :nu] = E
         self._u[r + ns:r + 2 * ns] = hi
         if self.trust_rows:
             r0 = r + 2 * ns

@@ -155,6 +155,14 @@ class SSMRController(_Base):
         IKH = np.eye(n) - K @ H
         self._P = IKH @ P @ IKH.T + K @ V @ K.T
 
+    def _guess(self, x0: np.ndarray) -> np.ndarray:
+        """The shifted previous plan's states from ``x0`` (T + 1, r); x0 repeated at first."""
+        if self._X is None:
+            return np.repeat(x0[None], self.T + 1, axis=0)
+        X_bar = self._shift(self._X, 1)
+        X_bar[0] = x0
+        return X_bar
+
     def _output_maps(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         C = self.model.output_jacobian(X)[:, self.axes, :]
         c = (self.model.output(X)[:, self.axes] + self.ee_eq[self.axes]
@@ -180,24 +188,21 @@ class SSMRController(_Base):
         x0 = self._x
         U_guess = self._shift(self._U, 1)
         fallback = False
-        if self._X is None:
-            X_bar = np.repeat(x0[None], self.T + 1, axis=0)
-        else:
-            X_bar = self._shift(self._X, 1)
-            X_bar[0] = x0
         if self._linear:
             Ad, Bd, dd = self._plan_zoh
+            C, c = self._plan_output
         else:
+            X_bar = self._guess(x0)
             Ad, Bd, dd = zoh(*self.model.linearize(X_bar[:-1], U_guess), self.dt)
+            C, c = self._output_maps(X_bar[1:])
         target = self.reference(t + self.dt * np.arange(self.T + 1))
-        C, c = self._plan_output if self._linear else self._output_maps(X_bar[1:])
         output = (C, c + self._offset[self.axes])
         res = self.qp.solve(x0, Ad, Bd, dd, target, u_warm=U_guess, output=output)
         if res.ok:
             self._U = res.u
         else:
             self._U, fallback = U_guess, True
-        X = res.X if res.ok else X_bar
+        X = res.X if res.ok else self._guess(x0)
         self._X = X
         position = (self.model.output(X)[:, self.axes] + self.ee_eq[self.axes]
                     + self._offset[self.axes])
