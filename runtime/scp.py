@@ -224,7 +224,7 @@ class TrackingQP:
         for j in range(T):
             f[j + 1] = A[j] @ f[j] + d[j]
         if reuse:
-            E, P = self._condensed[3], self._condensed[4].copy()
+            E, P = self._condensed[3], self._condensed[4]
         else:
             G[0] = 0.0
             Bs = B * self.u_scale
@@ -237,7 +237,7 @@ class TrackingQP:
                 E = np.einsum("jpi,jiu->jpu", C, G[1:]).reshape(k * T, nu)
             P = 2.0 * self.Q * (E.T @ E)
             P[np.diag_indices(nu)] += self.R_w
-            self._condensed = (A, B, C, E, P.copy()) if frozen else None
+            self._condensed = (A, B, C, E, P) if frozen else None
         if output is None:
             e = (f[1:] @ C.T + self.p_ref).reshape(k * T)
         else:

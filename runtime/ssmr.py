@@ -91,6 +91,14 @@ class SSMRController(_Base):
         self._plan_output = self._output_maps(np.zeros((self.T, r))) if self._linear else None
         if self._plan_output is not None:
             self._plan_output[0].setflags(write=False)   # the QP may keep its condensed form
+        # The EKF's fixed parts: one offset per tracked coordinate (as many as the outputs the
+        # plan controls), its process and measurement covariances.
+        self._offset_axes = self.axes if s.ssmr_disturbance_std > 0 else self.axes[:0]
+        n_off = self._offset_axes.size
+        self._W = np.diag(np.r_[np.full(r, s.ssmr_process_std ** 2),
+                                np.full(n_off, s.ssmr_disturbance_std ** 2)])
+        self._V = np.eye(model.n_out) * max(s.noise_std ** 2, 1e-12)
+        self._offset_map = np.eye(model.n_out)[:, self._offset_axes]
         self.reset()
 
     def reset(self) -> None:
@@ -123,30 +131,26 @@ class SSMRController(_Base):
     def _filter(self, p: np.ndarray) -> None:
         """One EKF step on [x; offset]: predict over the last feedback step with the held
         input, correct with the measured tip ``p`` (relative to the equilibrium)."""
-        s, r = self.settings, self.model.V.shape[1]
-        # One offset per tracked coordinate (as many as the outputs the plan controls).
-        tracked = self.axes if s.ssmr_disturbance_std > 0 else self.axes[:0]
+        r, tracked = self.model.V.shape[1], self._offset_axes
         n = r + tracked.size
         if self._P is None:
             if len(self._history) < self._history.maxlen:
                 return
             self._x = self._observe()
-            self._P = np.eye(n) * s.noise_std ** 2 + np.eye(n) * 1e-12
+            self._P = np.eye(n) * self.settings.noise_std ** 2 + np.eye(n) * 1e-12
             return
         if self._linear:
             A, B, d = self._step_zoh
         else:
-            A, B, d = zoh(*self.model.linearize(self._x, self._u_hold), s.feedback_dt)
+            A, B, d = zoh(*self.model.linearize(self._x, self._u_hold),
+                          self.settings.feedback_dt)
         x = A @ self._x + B @ self._u_hold + d
         F = np.eye(n)
         F[:r, :r] = A
-        W = np.r_[np.full(r, s.ssmr_process_std ** 2),
-                  np.full(tracked.size, s.ssmr_disturbance_std ** 2)]
-        P = F @ self._P @ F.T + np.diag(W)
-        H_x = self.model.output_jacobian(x)
-        H = np.hstack([H_x, np.eye(H_x.shape[0])[:, tracked]])
+        P = F @ self._P @ F.T + self._W
+        H = np.hstack([self.model.output_jacobian(x), self._offset_map])
         innovation = p - self.model.output(x) - self._offset
-        V = np.eye(H.shape[0]) * max(s.noise_std ** 2, 1e-12)
+        V = self._V
         K = np.linalg.solve(H @ P @ H.T + V, H @ P).T
         step = K @ innovation
         self._x = x + step[:r]
