@@ -8,6 +8,7 @@ from softrom.fem.cavity import Cavity
 from softrom.fem.errors import (
     EquilibriumNotReached,
     MeshError,
+    MeshWarning,
     RobotConfigError,
     SimulationDiverged,
 )
@@ -27,7 +28,7 @@ from softrom.fem.robot import (
 
 __all__ = [
     "CABLE_DEFAULTS", "CAVITY_DEFAULTS", "Cavity", "EquilibriumNotReached", "FEM", "Input",
-    "MATERIAL_DEFAULTS", "Material",
-    "ROBOT_DEFAULTS", "Cable", "Linearization", "MeshError", "Robot", "RobotConfigError",
-    "SimulationDiverged", "load_robot", "select_tets",
+    "MATERIAL_DEFAULTS", "Material", "ROBOT_DEFAULTS", "Cable", "Linearization", "MeshError",
+    "MeshWarning", "Robot", "RobotConfigError", "SimulationDiverged", "load_robot",
+    "select_tets",
 ]

@@ -14,16 +14,12 @@ their normals out of the cavity (into the material), so that V > 0.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
-from softrom.fem.errors import MeshError
+from softrom.fem.surface import read_surface
 
 __all__ = ["Cavity", "read_surface", "check_surface", "surface_volume", "volume_gradient",
            "tie_points"]
-
-#: Cell types of a surface file that make up the cavity (quads are split in two triangles).
-_SURFACE_CELLS = ("triangle", "quad")
 
 #: A cavity vertex whose barycentric weights in its best tet are all above −this lies in
 #: that tet (the slack covers the float32 coordinates of STL files).
@@ -80,76 +76,6 @@ class Cavity:
     def n_vertices(self) -> int:
         """Number n of surface vertices."""
         return len(self.vertices)
-
-
-def read_surface(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a triangulated surface from any meshio-readable file (.stl, .obj, .vtk, ...).
-
-    Exactly equal vertices are merged (an STL file repeats every vertex per triangle), in
-    the order of their first use; quads are split along their 0–2 diagonal.
-
-    Parameters
-    ----------
-    path
-        Surface file.
-
-    Returns
-    -------
-    vertices : ndarray, shape (n, 3), float64
-        mm, as stored in the file.
-    triangles : ndarray, shape (t, 3), int64
-
-    Raises
-    ------
-    MeshError
-        The file is missing, meshio cannot read it (the message names the format meshio
-        took it for) or it holds no triangles.
-    """
-    import meshio
-
-    path = Path(path)
-    if not path.is_file():
-        raise MeshError("cavity surface file does not exist", str(path))
-    try:
-        mesh = meshio.read(path)
-    except (Exception, SystemExit) as exc:  # meshio raises many types, even SystemExit
-        fmt = path.suffix.lstrip(".").lower() or "unknown (no file extension)"
-        raise MeshError(f"cannot read the cavity surface as format {fmt!r}: {exc}",
-                        str(path)) from exc
-    faces = []
-    for block in mesh.cells:
-        data = np.asarray(block.data, dtype=np.int64)
-        if block.type == "triangle":
-            faces.append(data)
-        elif block.type == "quad":
-            faces.append(np.concatenate([data[:, [0, 1, 2]], data[:, [0, 2, 3]]]))
-    if not faces:
-        kinds = sorted({c.type for c in mesh.cells}) or ["none"]
-        raise MeshError(f"cavity surface has no triangles (cell types: {', '.join(kinds)})",
-                        str(path))
-    points = np.asarray(mesh.points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise MeshError(f"cavity surface points must have shape (n, 3), got {points.shape}",
-                        str(path))
-    triangles = np.concatenate(faces)
-    if triangles.min() < 0 or triangles.max() >= len(points):
-        raise MeshError(f"cavity surface triangles use vertex indices outside "
-                        f"0..{len(points) - 1}", str(path))
-    return _merge_vertices(points, triangles)
-
-
-def _merge_vertices(points: np.ndarray, triangles: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """Merge exactly equal vertices and drop unused ones, numbering by first use."""
-    used = triangles.ravel()
-    _, first, inverse = np.unique(points[used], axis=0, return_index=True,
-                                  return_inverse=True)    # floats: few, np.unique is fine
-    # renumber the unique vertices in the order of their first use
-    order = np.argsort(first, kind="stable")
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
-    vertices = points[used[first[order]]]
-    return np.ascontiguousarray(vertices), rank[inverse.ravel()].reshape(-1, 3)
 
 
 def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -41,6 +41,14 @@ class MeshError(ValueError):
         super().__init__(f"{path}: {message}" if path else message)
 
 
+class MeshWarning(UserWarning):
+    """Something about a mesh file the user should know, though it can be used.
+
+    E.g. cells other than tetrahedra that are ignored, or nodes used by no tet that are
+    dropped. The message is one line naming the file; the CLI prints it as such.
+    """
+
+
 class SimulationDiverged(RuntimeError):
     """A time step produced NaN/Inf or a displacement beyond the divergence bound.
 

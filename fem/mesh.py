@@ -9,11 +9,18 @@ differ by up to 1e-7 mm, which would show up as 1e-6 mm in a replay.
 
 from __future__ import annotations
 
+import hashlib
+import re
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-from softrom.fem.errors import MeshError
+from softrom.fem.errors import MeshError, MeshWarning
+
+if TYPE_CHECKING:
+    import meshio
 
 #: A tet whose |volume| is below this fraction of (mean edge length)³ counts as degenerate.
 DEGENERATE_VOLUME_FRACTION = 1e-10
@@ -37,23 +44,19 @@ def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     Raises
     ------
     MeshError
-        If the file is missing, unreadable or holds no tetrahedra.
+        If the file is missing, unreadable (the message names the format and why, see
+        :func:`read_meshio`) or holds no tetrahedra.
 
     Warns
     -----
-    UserWarning
+    MeshWarning
         When the file holds other cells too (vertices, lines, triangles, ...), listing them:
-        they are ignored.
+        they are ignored. Once per file content and process.
     """
-    import meshio
-
     path = Path(path)
     if not path.is_file():
         raise MeshError("mesh file does not exist", str(path))
-    try:
-        mesh = meshio.read(path)
-    except (Exception, SystemExit) as exc:  # meshio raises many types, even SystemExit
-        raise MeshError(f"cannot read mesh: {exc}", str(path)) from exc
+    mesh = read_meshio(path, "mesh")
     blocks = [np.asarray(c.data) for c in mesh.cells if c.type == "tetra"]
     if not blocks:
         kinds = sorted({c.type for c in mesh.cells}) or ["none"]
@@ -65,16 +68,158 @@ def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
             ignored[c.type] = ignored.get(c.type, 0) + len(c.data)
     if ignored:
         # Gmsh writes its boundary and point entities into legacy VTK files too; only the
-        # tetrahedra are the FEM.
-        listed = ", ".join(f"{n} {kind}" for kind, n in ignored.items())
-        warnings.warn(f"{path}: using the {len(tets)} tetrahedra; ignoring the other cells "
-                      f"({listed})", stacklevel=2)
+        # tetrahedra are the FEM. A command loads its mesh several times (the stages, the
+        # plant): the user needs to hear it once.
+        key = (str(path.resolve()), hashlib.sha256(path.read_bytes()).hexdigest())
+        if key not in _WARNED_IGNORED:
+            _WARNED_IGNORED.add(key)
+            listed = ", ".join(f"{n} {kind}" for kind, n in ignored.items())
+            warnings.warn(f"{path}: using the {len(tets)} tetrahedra; ignoring the other "
+                          f"cells ({listed})", MeshWarning, stacklevel=2)
     points = np.asarray(mesh.points)
     if points.ndim != 2 or points.shape[1] not in (2, 3):
         raise MeshError(f"points must have shape (N, 3), got {points.shape}", str(path))
     if points.shape[1] == 2:
         raise MeshError("mesh is two-dimensional; a tetrahedral robot needs 3-D points", str(path))
     return float32_decimal(points), tets
+
+
+#: (resolved path, SHA-256 of the content) of every mesh file whose ignored cells were reported.
+_WARNED_IGNORED: set[tuple[str, str]] = set()
+
+
+@dataclass(frozen=True)
+class _Signature:
+    """How the files of one meshio format begin (after a byte-order mark and white space)."""
+
+    kind: str
+    starts: tuple[bytes, ...]
+
+    def expected(self) -> str:
+        """``a Gmsh file (beginning with '$MeshFormat' or '$Comments')``"""
+        starts = " or ".join(repr(s.decode()) for s in self.starts)
+        return f"{self.kind} file (beginning with {starts})"
+
+
+#: Beginnings of the formats softrom's meshes come in, so that a file of another kind is named
+#: as such: meshio's readers mostly fail on one with an empty error (or ``sys.exit(1)``).
+_SIGNATURES = {
+    "vtk": _Signature("a legacy VTK", (b"# vtk DataFile Version",)),
+    "vtu": _Signature("a VTK XML", (b"<?xml", b"<VTKFile")),
+    "gmsh": _Signature("a Gmsh", (b"$MeshFormat", b"$Comments")),
+    "ansys": _Signature("an ANSYS/Fluent", (b"(",)),
+}
+
+
+def read_meshio(path: Path, what: str = "mesh") -> meshio.Mesh:
+    """Read a file with the meshio reader its extension names; say why when it cannot.
+
+    Parameters
+    ----------
+    path
+        An existing file.
+    what
+        What the file is (``"mesh"``, ``"surface"``), for the messages.
+
+    Returns
+    -------
+    meshio.Mesh
+
+    Raises
+    ------
+    MeshError
+        No format is known for the extension, or every reader meshio has for it failed. The
+        message names the format(s) and the reason in words: the file is empty, it does not
+        begin as files of that format do (and what it begins with), it is not well-formed
+        XML, or the reader's own message.
+    """
+    # meshio.read prints a failing reader's error and calls sys.exit(1); its readers, called
+    # one by one, raise instead
+    from meshio._helpers import reader_map
+
+    formats = _meshio_formats(path)
+    if not formats:
+        ext = path.suffix
+        unknown = (f"no mesh format is known for the extension {ext!r}" if ext else
+                   "the file name has no extension to tell its format by")
+        raise MeshError(f"cannot read {what}: {unknown} (meshio reads .vtu, .vtk, .msh, "
+                        f".mesh, .inp, .xdmf, ...)", str(path))
+    named = " or ".join(repr(f) for f in formats)
+    if path.stat().st_size == 0:
+        raise MeshError(f"cannot read {what} as format {named}: the file is empty",
+                        str(path))
+    failures = []
+    for fmt in formats:
+        try:
+            return reader_map[fmt](str(path))
+        except (Exception, SystemExit) as exc:  # meshio raises many types, even SystemExit
+            failures.append((fmt, exc))
+    with open(path, "rb") as fh:
+        head = fh.read(256)
+    # of several candidate formats, the ones the file begins like are the ones meant
+    like = [(fmt, exc) for fmt, exc in failures if _begins_like(fmt, head)]
+    if not like:
+        kinds = [_SIGNATURES[fmt].expected() for fmt, _ in failures]
+        detail = (f"it is {'not' if len(kinds) == 1 else 'neither'} {' nor '.join(kinds)}; "
+                  f"it begins with {_preview(head)}")
+    elif len(like) == 1:
+        detail = _why(path, *like[0])
+        named = repr(like[0][0])
+    else:
+        detail = "; ".join(f"as {fmt!r}, {_why(path, fmt, exc)}" for fmt, exc in like)
+    raise MeshError(f"cannot read {what} as format {named}: {detail}", str(path)) from (
+        failures[-1][1])
+
+
+def _meshio_formats(path: Path) -> list[str]:
+    """meshio's formats for the file's extension, longest extension first (``.vol.gz``)."""
+    import meshio
+
+    formats: list[str] = []
+    ext = ""
+    for suffix in reversed(path.suffixes):
+        ext = (suffix + ext).lower()
+        formats += meshio.extension_to_filetypes.get(ext, [])
+    return formats
+
+
+def _begins_like(fmt: str, head: bytes) -> bool:
+    """Whether ``head`` begins as files of ``fmt`` do (True when that is not known)."""
+    sig = _SIGNATURES.get(fmt)
+    return sig is None or head.removeprefix(b"\xef\xbb\xbf").lstrip().startswith(sig.starts)
+
+
+def _why(path: Path, fmt: str, exc: BaseException) -> str:
+    """Why meshio's ``fmt`` reader failed on a file that begins as that format's files do."""
+    if fmt == "vtu":
+        from xml.etree import ElementTree
+
+        raw = path.read_bytes()
+        # appended raw binary data is not XML; meshio reads it separately
+        if not re.search(rb'<AppendedData[^>]*encoding="raw"', raw):
+            try:
+                ElementTree.fromstring(raw)
+            except ElementTree.ParseError as err:
+                return f"it is not well-formed XML ({err}; the file may be cut short)"
+    if isinstance(exc, UnicodeDecodeError):
+        return (f"it holds bytes that are not text where meshio's {fmt} reader expects text "
+                f"(byte 0x{exc.object[exc.start]:02x})")
+    message = "" if isinstance(exc, SystemExit) else str(exc).strip()
+    if re.search(r"[A-Za-z]{3,}", message):
+        return f"meshio's {fmt} reader failed: {message} (the file may be cut short or damaged)"
+    # an empty or bare message (a KeyError's key) says nothing by itself
+    bare = f"; {type(exc).__name__} {message}" if message else ""
+    return (f"meshio's {fmt} reader found content it does not expect after the header (the "
+            f"file may be cut short or damaged{bare})")
+
+
+def _preview(head: bytes) -> str:
+    """The first line of a text file in quotes, else the first bytes in hex."""
+    text = head.removeprefix(b"\xef\xbb\xbf").lstrip()
+    line = text.split(b"\n", 1)[0].rstrip(b"\r")[:40]
+    if line and all(32 <= b < 127 or b == 9 for b in line):
+        return repr(line.decode("ascii"))
+    return "the bytes " + " ".join(f"{b:02x}" for b in head[:8]) + " (not text)"
 
 
 def float32_decimal(points: np.ndarray) -> np.ndarray:
@@ -164,7 +309,8 @@ def check_mesh(points: np.ndarray, tets: np.ndarray, source: str | None = None,
             raise MeshError(f"{unused.size} nodes are used by no tet: {listed} "
                             "(set robot.drop_unused_nodes = true to drop them)", source)
         warnings.warn(f"{source or 'mesh'}: dropping {unused.size} nodes used by no tet: "
-                      f"{listed}; node indices refer to the remaining nodes", stacklevel=2)
+                      f"{listed}; node indices refer to the remaining nodes", MeshWarning,
+                      stacklevel=2)
         new_index = np.cumsum(used) - 1
         points = points[used]
         tets = new_index[tets]

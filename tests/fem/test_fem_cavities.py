@@ -9,7 +9,7 @@ import meshio
 import numpy as np
 import pytest
 from femtest_helpers import REPO, beam_mesh, beam_table
-from softrom.fem import FEM, RobotConfigError, load_robot
+from softrom.fem import FEM, MeshWarning, RobotConfigError, load_robot
 from softrom.fem.bench import solve_accuracy
 from softrom.fem.cavity import surface_volume, volume_gradient
 from softrom.fem.generator import _compact, _gmsh_session, boundary_faces, generate
@@ -412,9 +412,28 @@ def test_unreadable_surface_names_the_file_and_format(files, tmp_path):
     path.write_bytes(b"solid nothing\n this is not an stl file\n")
     err = _error(files, [_cavity(path)])
     assert err.key == "robot.cavities[0].surface"
-    assert "garbage.stl" in str(err) and "format 'stl'" in str(err)
+    assert str(err) == (f"robot.cavities[0].surface: {path}: cannot read surface as format "
+                        "'stl' (ASCII): line 2: expected 'facet normal' or 'endsolid', got "
+                        "'this is not an stl file'")
     err = _error(files, [_cavity(tmp_path / "missing.obj")])
     assert "missing.obj" in str(err) and "does not exist" in str(err)
+
+
+def test_softrobots_obj_cavity_is_the_stl_cavity(files, tmp_path):
+    """The cavity as SoftRobots stores one (an OBJ with normals, faces a//b, in groups) is
+    the same cavity as the STL file of the same surface."""
+    verts, tris = octasphere(CENTRE, 1.6, 2)
+    lines = ["# cavity", "o bubble"] + [f"v {x!r} {y!r} {z!r}" for x, y, z in verts.tolist()]
+    lines += ["vn 0 0 1", "g inner", "s 1"]
+    lines += [f"f {a + 1}//1 {b + 1}//1 {c + 1}//1" for a, b, c in tris.tolist()]
+    path = tmp_path / "bubble.obj"
+    path.write_text("\n".join(lines) + "\n")
+    (from_obj,) = _robot(files, cavities=[_cavity(path)]).cavities
+    (from_stl,) = _robot(files).cavities
+    assert from_obj.surface == str(path) and len(from_obj.triangles) == len(tris) == 128
+    for name in ("vertices", "triangles", "tets", "nodes", "weights"):
+        assert np.array_equal(getattr(from_obj, name), getattr(from_stl, name)), name
+    assert from_obj.rest_volume == from_stl.rest_volume == surface_volume(verts, tris)
 
 
 def test_surface_without_triangles(files, tmp_path):
@@ -456,7 +475,7 @@ def test_mesh_with_other_cells_uses_the_tets_and_warns(tmp_path):
     faces = boundary_faces(t)
     meshio.write(path, meshio.Mesh(p, [("vertex", np.arange(3)[:, None]),
                                        ("triangle", faces), ("tetra", t)]), binary=False)
-    with pytest.warns(UserWarning, match=rf"using the {len(t)} tetrahedra; ignoring the other "
+    with pytest.warns(MeshWarning, match=rf"using the {len(t)} tetrahedra; ignoring the other "
                                          rf"cells \(3 vertex, {len(faces)} triangle\)"):
         robot = load_robot(beam_table(str(path)))
     assert np.array_equal(robot.tets, t)
