@@ -167,12 +167,12 @@ def read_meshio(path: Path, what: str = "mesh") -> meshio.Mesh:
         named = repr(like[0][0])
     else:
         detail = "; ".join(f"as {fmt!r}, {_why(path, fmt, exc)}" for fmt, exc in like)
-    raise MeshError(f"cannot read {what} as format {named}: {detail}", str(path)) from (
-        failures[-1][1])
+    last = failures[-1][1]
+    raise MeshError(f"cannot read {what} as format {named}: {detail}", str(path)) from last
 
 
 def _meshio_formats(path: Path) -> list[str]:
-    """meshio's formats for the file's extension, longest extension first (``.vol.gz``)."""
+    """meshio's formats for the file's extension (``.vtk``, also ``.vol.gz``), in its order."""
     import meshio
 
     formats: list[str] = []

@@ -13,6 +13,7 @@ from softrom.fem import FEM, MeshWarning, RobotConfigError, load_robot
 from softrom.fem.bench import solve_accuracy
 from softrom.fem.cavity import surface_volume, volume_gradient
 from softrom.fem.generator import _compact, _gmsh_session, boundary_faces, generate
+from softrom.fem.surface import read_surface
 from test_fem_cables import PULL, ROUTE, _deformed
 
 CENTRE = np.array([50.0, 0.2, -0.1])
@@ -394,7 +395,7 @@ def test_vertex_outside_the_mesh_names_the_cavity_and_vertex(files, tmp_path):
     err = _error(files, [_cavity(path)])
     assert err.key == "robot.cavities[0].surface"
     # STL merges vertices by position, in order of first use: find the index it got
-    read = meshio.read(path).points
+    read, _ = read_surface(path)
     j = int(np.argmin(np.linalg.norm(read - verts[7], axis=1)))
     assert "cavity 'bubble'" in str(err) and "lies in no tetrahedron" in str(err)
     assert f"vertex {j} " in str(err)
