@@ -161,7 +161,7 @@ def read_meshio(path: Path, what: str = "mesh") -> meshio.Mesh:
     if not like:
         kinds = [_SIGNATURES[fmt].expected() for fmt, _ in failures]
         detail = (f"it is {'not' if len(kinds) == 1 else 'neither'} {' nor '.join(kinds)}; "
-                  f"it begins with {_preview(head)}")
+                  f"it begins with {describe_beginning(head)}")
     elif len(like) == 1:
         detail = _why(path, *like[0])
         named = repr(like[0][0])
@@ -213,8 +213,14 @@ def _why(path: Path, fmt: str, exc: BaseException) -> str:
             f"file may be cut short or damaged{bare})")
 
 
-def _preview(head: bytes) -> str:
-    """The first line of a text file in quotes, else the first bytes in hex."""
+def describe_beginning(head: bytes) -> str:
+    """How a file begins, for messages: its first line in quotes, else its first bytes in hex.
+
+    Parameters
+    ----------
+    head
+        The file's first bytes (a few hundred).
+    """
     text = head.removeprefix(b"\xef\xbb\xbf").lstrip()
     line = text.split(b"\n", 1)[0].rstrip(b"\r")[:40]
     if line and all(32 <= b < 127 or b == 9 for b in line):

@@ -4,19 +4,20 @@ A cavity surface comes as the modeller exported it. SoftRobots' OBJ surfaces car
 coordinates and normals (``vt``, ``vn``, faces ``f a/b/c``, ``f a//c``), relative (negative)
 indices, polygons, objects, groups and materials; STL files are ASCII (one or several
 ``solid`` blocks) or binary (whose 80-byte header may itself begin with ``solid``) and repeat
-every vertex in every facet. meshio's OBJ reader refuses a file with fewer normals than
-vertices and takes negative indices for absolute ones, and its STL reader takes a binary file
-with a few trailing bytes for an empty ASCII one, so both formats are read here, with messages
-that name the line or the byte count at fault.
+every vertex in every facet. meshio's OBJ reader refuses a file whose normals or texture
+coordinates are not one per vertex (SoftRobots' are not) and misreads negative indices, and
+its STL reader takes a binary file with a few trailing bytes for an empty ASCII one, so both
+formats are read here, with messages that name the line or the byte count at fault.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 from softrom.fem.errors import MeshError
-from softrom.fem.mesh import _preview, read_meshio
+from softrom.fem.mesh import describe_beginning, read_meshio
 
 __all__ = ["read_surface", "read_obj", "read_stl", "merge_vertices"]
 
@@ -197,7 +198,7 @@ def read_stl(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         points = _ascii_stl(data, lambda message: fail(message, " (ASCII)"))
     elif b"\0" not in data:
         raise fail(f"it is neither an ASCII STL file (beginning with 'solid') nor a binary "
-                   f"one; it begins with {_preview(data[:256])}")
+                   f"one; it begins with {describe_beginning(data[:256])}")
     elif count < 0:
         raise fail(f"it has {len(data)} bytes, fewer than the 84 of a binary STL header",
                    " (binary)")
@@ -220,7 +221,7 @@ _STL_SAY = {"solid": "'solid'", "endsolid": "'endsolid'", "facet": "'facet norma
             "endfacet": "'endfacet'"}
 
 
-def _ascii_stl(data: bytes, fail) -> np.ndarray:
+def _ascii_stl(data: bytes, fail: Callable[[str], MeshError]) -> np.ndarray:
     """The facet vertices of an ASCII STL file, (3 t, 3) float64."""
     points: list[tuple[float, float, float]] = []
     last, in_loop = None, 0
