@@ -334,7 +334,7 @@ def bench() -> None:
 @handle_errors
 def bench_store_cmd(megabytes: float, repeat: int, as_json: bool) -> None:
     """Store overhead (hash, fsync, manifest, rename; verify on open) vs plain h5py/zarr."""
-    from softrom.pipeline.bench import bench_store
+    from softrom.bench.store import bench_store
 
     result = {**bench_provenance(), **bench_store(megabytes, repeat)}
     if as_json:

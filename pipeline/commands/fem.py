@@ -243,7 +243,7 @@ def replay_cmd(opts: Options, inputs: Path, out: Path, vtu_every: int | None,
               help="Also run this many steps (e.g. 30000) and report resident memory.")
 def bench_fem_cmd(opts: Options, steps: int, memory_steps: int) -> None:
     """Time one FEM step against one splu factorisation of the same step matrix."""
-    from softrom.fem.bench import bench_fem, measure_memory, synthetic_inputs
+    from softrom.bench.fem import bench_fem, measure_memory, synthetic_inputs
 
     ctx = click.get_current_context()
     if ctx.get_parameter_source("config") == click.core.ParameterSource.DEFAULT:
@@ -328,7 +328,7 @@ def _scale_table(report: dict[str, Any]) -> list[str]:
 
 @click.command("scale")
 @common_options
-@click.option("--resolutions", default="9.1,4.45,3.45,2.8",   # fem.bench.SCALE_RESOLUTIONS
+@click.option("--resolutions", default="9.1,4.45,3.45,2.8",   # bench.fem.SCALE_RESOLUTIONS
               show_default=True,
               help="Generator resolutions (mm), comma separated: one mesh size each "
                    "(default: about 1.6k, 7k, 12k and 21k nodes).")
@@ -337,7 +337,7 @@ def _scale_table(report: dict[str, Any]) -> list[str]:
                    "to 9k, 120 up to 15k, else 80].")
 def bench_scale_cmd(opts: Options, resolutions: str, steps: int | None) -> None:
     """Scaling of the FEM with the mesh size on generated robots, each size in a fresh process."""
-    from softrom.fem.bench import ScaleError, bench_scale
+    from softrom.bench.fem import ScaleError, bench_scale
     from softrom.pipeline.config import ConfigError, load_config
 
     try:

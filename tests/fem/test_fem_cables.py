@@ -8,8 +8,8 @@ import meshio
 import numpy as np
 import pytest
 from femtest_helpers import REPO, beam_mesh, beam_table
+from softrom.bench.fem import solve_accuracy
 from softrom.fem import FEM, RobotConfigError, load_robot
-from softrom.fem.bench import solve_accuracy
 
 #: A zig-zag path along the 100 × 6 × 5 beam: points off the centre line so that no two
 #: segments are collinear, the last one 0.4 mm outside the tip face (extrapolated weights).

@@ -9,8 +9,8 @@ import meshio
 import numpy as np
 import pytest
 from femtest_helpers import REPO, beam_mesh, beam_table
+from softrom.bench.fem import solve_accuracy
 from softrom.fem import FEM, RobotConfigError, load_robot
-from softrom.fem.bench import solve_accuracy
 from softrom.fem.cavity import surface_volume, volume_gradient
 from softrom.fem.generator import _compact, _gmsh_session, boundary_faces, generate
 from test_fem_cables import PULL, ROUTE, _deformed

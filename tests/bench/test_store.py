@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 
-from pipeline_testutil import softrom
-from softrom.pipeline.bench import bench_store
+from softrom.bench.store import bench_store
 
 
 def test_bench_store_measures_the_requested_size(tmp_path):
@@ -18,11 +19,15 @@ def test_bench_store_measures_the_requested_size(tmp_path):
     assert list(tmp_path.iterdir()) == []  # cleaned up
 
 
-def test_bench_store_cli_json(toy_env):
-    out = softrom("bench", "store", "--mb", "0.25", "--repeat", "1", "--json", env=toy_env)
+def test_bench_store_cli_json():
+    out = subprocess.run([sys.executable, "-m", "softrom.pipeline.cli", "bench", "store",
+                          "--mb", "0.25", "--repeat", "1", "--json"], capture_output=True,
+                         text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     report = json.loads(out.stdout)
     assert report["bytes"] == 2**18
     # the report names the command that re-runs it (options the user set, defaults left out)
     assert report["command"] == "softrom bench store --mb 0.25 --repeat 1 --json"
     assert report["machine"]["cpus"] >= 1
+    assert {"publish_h5", "publish_h5_vs_fsync", "publish_zarr", "open_verified",
+            "hash_mib_per_s", "repeat"} <= set(report)

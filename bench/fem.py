@@ -1,4 +1,5 @@
-"""Performance and memory measurements of :class:`~softrom.fem.FEM` (``softrom bench fem``).
+"""Performance and memory measurements of :class:`~softrom.fem.FEM` (``softrom bench fem``
+and ``softrom bench scale``).
 
 Every time is reported next to a baseline measured in the same run on the same matrices
 (the machine is shared and noisy, so only ratios mean something): one
@@ -20,7 +21,8 @@ from softrom.fem.model import FEM
 from softrom.fem.robot import Robot
 
 __all__ = ["SCALE_RESOLUTIONS", "ScaleError", "bench_fem", "bench_scale", "bench_scale_size",
-           "default_scale_steps", "growth_exponents", "measure_memory", "synthetic_inputs"]
+           "default_scale_steps", "growth_exponents", "measure_memory", "solve_accuracy",
+           "synthetic_inputs"]
 
 
 def synthetic_inputs(robot: Robot, steps: int, seed: int = 0, settle: int = 200,
@@ -468,7 +470,7 @@ def bench_scale(table: dict[str, Any], resolutions: tuple[float, ...] = SCALE_RE
         t = dict(table)
         t["generator_options"] = {**dict(table.get("generator_options", {})), "resolution": res}
         job = json.dumps({"table": t, "base_dir": str(base_dir), "steps": steps})
-        proc = subprocess.run([sys.executable, "-m", "softrom.fem.bench"], input=job,
+        proc = subprocess.run([sys.executable, "-m", "softrom.bench.fem"], input=job,
                               capture_output=True, text=True, check=False)
         try:
             answer = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -486,7 +488,7 @@ def bench_scale(table: dict[str, Any], resolutions: tuple[float, ...] = SCALE_RE
 
 
 def _scale_child() -> int:
-    """``python -m softrom.fem.bench``: one :func:`bench_scale_size` of the JSON job on stdin
+    """``python -m softrom.bench.fem``: one :func:`bench_scale_size` of the JSON job on stdin
     (``table``, ``base_dir``, ``steps``), its result as one JSON line on stdout."""
     import json
     import sys
