@@ -93,3 +93,15 @@ def test_a_rebuild_that_ran_a_stage_is_reported(tmp_path, robot):
 
 def test_paper_check_needs_the_recorded_data(tmp_path, robot):
     assert paper_check(Store(tmp_path / "store"), {}, robot, sofa=tmp_path) is None
+
+
+def test_the_command_refuses_a_store_that_is_not_empty(tmp_path):
+    from click.testing import CliRunner
+    from softrom.pipeline.cli import main
+
+    (tmp_path / "old").write_text("")
+    result = CliRunner().invoke(main, ["bench", "pipeline", "--config", "tiny", "--store",
+                                       str(tmp_path)])
+    assert result.exit_code == 2
+    assert f"--store {tmp_path}: must be empty" in result.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["old"]
