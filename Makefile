@@ -34,9 +34,10 @@ lock:
 	  .lock-venv/bin/python -m pip freeze --exclude-editable | grep -iv '^softrom'; } > constraints.txt
 	rm -rf .lock-venv
 
-# The config reference is generated from the declarations in the code.
+# The config reference and the artifact contents are generated from the declarations.
 docs: $(STAMP)
 	$(BIN)/softrom config --reference > docs/config.md
+	$(BIN)/python -m softrom.core.artifacts docs/design.md
 
 demo: $(STAMP)
 	$(BIN)/softrom run --config $(CONFIG) --store $(STORE) --jobs $(JOBS)

@@ -278,6 +278,7 @@ def _execute(stage: Stage, key: str, params: dict[str, Any], config: Config, sto
     start = time.perf_counter()
     try:
         stage.run(ctx)
+        ctx.check_outputs()
     except (KeyboardInterrupt, SystemExit):
         raise
     except ConfigError:

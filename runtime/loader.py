@@ -7,7 +7,10 @@
 
 Every artifact is opened through :class:`softrom.store.Store`, which checks the
 manifest's schema version and re-hashes every file against its digest; a missing,
-corrupt or inconsistent artifact raises :class:`LoadError` naming it.
+corrupt or inconsistent artifact raises :class:`LoadError` naming it. Datasets and
+attributes are read by their stage's contract (:data:`softrom.core.artifacts.CONTRACTS`):
+one that is missing, or of the wrong rank, is a :class:`LoadError` naming the artifact and
+the dataset; nothing is filled in by default.
 """
 
 from __future__ import annotations
@@ -19,8 +22,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from softrom.core.artifacts import CONTRACTS, shape_text
 from softrom.core.koopman import KoopmanModel
 from softrom.core.ssm import SSMModel
+from softrom.core.zoh import rate_group
 from softrom.runtime.model import ModelError, ReducedModel
 from softrom.store import Artifact, Store, StoreError
 
@@ -59,11 +64,37 @@ def _open(store: Store, keys: dict[str, str], stage: str, ref: ModelRef) -> Arti
         raise LoadError(f"{stage}/{keys[stage][:12]}: {exc}") from None
 
 
-def _read(art: Artifact, f: Any, name: str) -> np.ndarray:
-    if name not in f:
-        raise LoadError(f"{art.stage}/{art.key[:12]} ({art.path / 'data.h5'}): no dataset "
-                        f"{name!r}; the artifact is incompatible with this runtime")
-    return f[name][()]
+def _where(art: Artifact) -> str:
+    return f"{art.stage}/{art.key[:12]} ({art.path / CONTRACTS[art.stage].file})"
+
+
+def _dataset(art: Artifact, f: Any, path: str) -> Any:
+    """Dataset ``path`` of ``art``'s open data file, checked against its declaration."""
+    ds = CONTRACTS[art.stage].dataset(path)
+    if path not in f:
+        raise LoadError(f"{_where(art)}: no dataset {path!r}, which the {art.stage} contract "
+                        f"declares {shape_text(ds.shape)}; rebuild it with "
+                        f"`softrom run {art.stage}`")
+    problem = ds.problem(f[path].shape)
+    if problem:
+        raise LoadError(f"{_where(art)}: dataset {path!r} {problem}")
+    return f[path]
+
+
+def _read(art: Artifact, f: Any, path: str) -> np.ndarray:
+    return _dataset(art, f, path)[()]
+
+
+def _attr(art: Artifact, f: Any, name: str, group: str = "") -> Any:
+    """Attribute ``name`` of ``group`` (``""``: the root) of ``art``'s open data file."""
+    CONTRACTS[art.stage].attr(name, group)
+    node = f[group] if group else f
+    if name not in node.attrs:
+        where = f" of group {group!r}" if group else ""
+        raise LoadError(f"{_where(art)}: no attribute {name!r}{where}, which the {art.stage} "
+                        f"contract declares; rebuild it with `softrom run {art.stage}`")
+    value = node.attrs[name]
+    return value.decode() if isinstance(value, bytes) else value
 
 
 #: What names a model: a ref name, an artifact key (prefix) or ``"stage/key"``, or the
@@ -88,17 +119,16 @@ def _pod(store: Store, keys: dict[str, str], ref: ModelRef) -> tuple[dict[str, A
 
 
 def _rates(art: Artifact, f: Any) -> dict[float, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """``{dt: (A, B, d)}`` of every rate group (the groups carrying the declared ``dt``)."""
+    rate = CONTRACTS[art.stage].attr("dt", rate_group(1.0))
     out = {}
     for name, grp in f.items():
-        if not name.startswith("dt_") or not hasattr(grp, "keys"):
-            continue
-        if "dt" not in grp.attrs:
-            raise LoadError(f"{art.stage}/{art.key[:12]}: group {name} has no 'dt' attribute; "
-                            f"incompatible artifact")
-        dt = float(grp.attrs["dt"])
-        out[dt] = tuple(_read(art, grp, k) for k in ("A", "B", "d"))
+        if hasattr(grp, "keys") and rate.on(name):
+            dt = float(_attr(art, f, "dt", name))
+            out[dt] = tuple(_read(art, f, f"{name}/{k}") for k in ("A", "B", "d"))
     if not out:
-        raise LoadError(f"{art.stage}/{art.key[:12]}: no dt_* group; incompatible artifact")
+        raise LoadError(f"{_where(art)}: no rate group {rate.group!r}, which the {art.stage} "
+                        f"contract declares")
     return out
 
 
@@ -140,15 +170,14 @@ def load(store: Store | str | os.PathLike[str], ref_or_key: ModelRef) -> Reduced
     with tp.h5() as f:
         points = _read(tp, f, "x")
         point_inputs = _read(tp, f, "u")
-        weights = np.asarray(f.attrs["metric_weights"], float) if "metric_weights" in f.attrs \
-            else None
+        weights = np.asarray(_attr(tp, f, "metric_weights"), float)
     ds = _open(store, keys, "discretize", ref_or_key)
     with ds.h5() as f:
         discrete = _rates(ds, f)
     lq = _open(store, keys, "lqr", ref_or_key)
     with lq.h5() as f:
         gains = _read(lq, f, "gain")
-        gain_dt = float(f.attrs["dt"]) if "dt" in f.attrs else 0.01
+        gain_dt = float(_attr(lq, f, "dt"))
     provenance = {a.stage: a.key for a in (pod_art, tp, ds, lq)}
     provenance["ref"] = ref_or_key
     return _build("pod/tpwl/discretize/lqr", points=points, point_inputs=point_inputs,
@@ -157,15 +186,21 @@ def load(store: Store | str | os.PathLike[str], ref_or_key: ModelRef) -> Reduced
                   metric_weights=weights, metadata=_pod_meta(pod_art), provenance=provenance)
 
 
+#: The basis attributes the runtime relies on (the plant's robot, the Koopman controller's
+#: end-effector rows of y).
+_POD_META = ("snapshot", "robot_digest", "end_effector", "measured_nodes")
+
+
 def _pod_meta(art: Artifact) -> dict[str, Any]:
     with art.h5() as f:
+        for k in _POD_META:
+            _attr(art, f, k)
         meta = {}
         for k, v in f.attrs.items():
             v = v.decode() if isinstance(v, bytes) else v
             meta[k] = v.tolist() if isinstance(v, np.ndarray) else (
                 v.item() if isinstance(v, np.generic) else v)
-        if "basis" in f:
-            meta["rank"] = int(f["basis"].shape[1])
+        meta["rank"] = int(_dataset(art, f, "basis").shape[1])
     return meta
 
 
@@ -187,14 +222,10 @@ def load_linear(store: Store | str | os.PathLike[str], ref_or_key: ModelRef
         x = _read(ln, f, "x")
         u = _read(ln, f, "u")
         discrete = _rates(ln, f)
-        grp = next((g for n, g in f.items() if n.startswith("dt_") and "gain" in g), None)
-        if grp is None:
-            raise LoadError(f"linear/{ln.key[:12]}: no dt_*/gain dataset")
-        gain = grp["gain"][()]
-        gain_dt = float(grp.attrs["dt"]) if "dt" in grp.attrs else 0.01
-        if "observer_gain" not in grp:
-            raise LoadError(f"linear/{ln.key[:12]}: no observer_gain dataset")
-        L = grp["observer_gain"][()]
+        gain_dt = float(_attr(ln, f, "feedback_dt"))
+        g = rate_group(gain_dt)
+        gain = _read(ln, f, f"{g}/gain")
+        L = _read(ln, f, f"{g}/observer_gain")
     model = _build("pod/linear", points=x[None], point_inputs=u[None], discrete=discrete,
                    gains=gain, gain_dt=gain_dt, C_z=pod["C_z"], z_ref=pod["z_ref"],
                    C_y=pod["C_y"], y_ref=pod["y_ref"], metadata=_pod_meta(pod_art),
@@ -213,15 +244,11 @@ def load_koopman(store: Store | str | os.PathLike[str], ref_or_key: ModelRef) ->
     with art.h5() as f:
         arrays = {k: _read(art, f, k) for k in ("A", "B", "exponents", "scale_center",
                                                 "scale_half_range", "position_index")}
-        if "dt" not in f.attrs:
-            raise LoadError(f"koopman/{art.key[:12]}: no 'dt' attribute; incompatible artifact")
-        dt = float(f.attrs["dt"])
-        scaled = bool(f.attrs.get("input_scaled", False))
+        dt = float(_attr(art, f, "dt"))
+        digest = str(_attr(art, f, "robot_digest"))
         errors = _fit_errors(f.attrs)
-        # Only a model fitted on a log names its robot here (else the basis does).
-        digest = str(f.attrs["robot_digest"]) if "robot_digest" in f.attrs else None
     try:
-        return KoopmanModel(**arrays, dt=dt, input_scaled=scaled, errors=errors,
+        return KoopmanModel(**arrays, dt=dt, errors=errors,
                             metadata={"koopman": art.key, "ref": ref_or_key,
                                       "robot_digest": digest})
     except ValueError as exc:
@@ -248,19 +275,19 @@ def load_ssm(store: Store | str | os.PathLike[str], ref_or_key: ModelRef
         arrays = {k: _read(art, f, k) for k in ("V", "W", "R", "B", "exponents", "y_eq")}
         ee_eq = _read(art, f, "ee_equilibrium")
         ee_range = _read(art, f, "ee_range")
-        attrs = dict(f.attrs)
+        scalars = {k: _attr(art, f, k) for k in ("delays", "n_out", "dt", "state_bound")}
+        meta = {"ee_equilibrium": ee_eq, "ee_range": ee_range,
+                "robot_digest": str(_attr(art, f, "robot_digest")),
+                "end_effector": int(_attr(art, f, "end_effector")),
+                "inputs": [str(n) for n in np.atleast_1d(_attr(art, f, "inputs"))],
+                "ssm": art.key}
+        errors = _fit_errors(f.attrs)
     try:
-        errors = _fit_errors(attrs)
-        model = SSMModel(**arrays, delays=int(attrs["delays"]), n_out=int(attrs["n_out"]),
-                         dt=float(attrs["dt"]), state_bound=float(attrs["state_bound"]),
+        model = SSMModel(**arrays, delays=int(scalars["delays"]), n_out=int(scalars["n_out"]),
+                         dt=float(scalars["dt"]), state_bound=float(scalars["state_bound"]),
                          errors=errors)
-    except (KeyError, ValueError, TypeError) as exc:
-        raise LoadError(f"ssm/{art.key[:12]}: incompatible artifact ({exc})") from None
-    meta = {"ee_equilibrium": ee_eq, "ee_range": ee_range,
-            "robot_digest": str(attrs.get("robot_digest", "")),
-            "end_effector": int(attrs.get("end_effector", -1)),
-            "inputs": [str(n) for n in np.atleast_1d(attrs.get("inputs", []))],
-            "ssm": art.key}
+    except (ValueError, TypeError) as exc:
+        raise LoadError(f"{_where(art)}: inconsistent arrays ({exc})") from None
     return model, meta
 
 

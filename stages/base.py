@@ -4,19 +4,23 @@
 A stage module declares, next to its pure functions, one ``STAGE = Stage(...)``::
 
     TABLE = {"tolerance": Float(5e-5, gt=0, lt=1, unit="1", help="discarded energy")}
+    OUTPUTS = CONTRACTS["pod"]          # what the artifact holds: softrom.core.artifacts
 
     def run(ctx: StageContext) -> None:
         z = ctx.inputs["simulate"].zarr()
         U = pod(velocity_increments(z, "pod"), ctx.params["pod"]["tolerance"])  # streamed
-        ctx.write("basis", U, units="1",
-                  description="POD basis (3N, r)")
+        ctx.write("basis", U, units="1")   # checked against OUTPUTS; description from it
 
-    STAGE = Stage("pod", run, inputs=("simulate",), table=TABLE, uses=("robot",))
+    STAGE = Stage("pod", run, inputs=("simulate",), table=TABLE, outputs=OUTPUTS,
+                  uses=("robot",))
 
 The stage's parameters are its own table ``[pod]`` plus what ``uses`` names from other
 tables (``"robot"`` is the robot's digest: geometry, material and actuators, not file
 paths); they, the input artifacts' keys and the digest of the stage module's code (and of
-every softrom module it imports) make its cache key.
+every softrom module it imports) make its cache key. What it writes is its ``outputs``
+contract: writing an undeclared dataset, or one of the wrong rank or units, fails at once,
+and :meth:`StageContext.check_outputs` (run before the artifact is published) fails if a
+declared dataset or attribute was not written.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from softrom.core.artifacts import ArtifactContract, ContractError
 from softrom.core.schema import Table
 from softrom.store import Artifact, ArtifactWriter, ChunkArea, StoreError
 
@@ -58,6 +63,8 @@ class Stage:
         ``summary(artifact) -> str``: a one-line description for ``softrom status``.
     description : str
         What the stage computes (for listings).
+    outputs : ArtifactContract, optional
+        What its artifact holds; a stage without one cannot write.
     """
 
     name: str
@@ -68,6 +75,12 @@ class Stage:
     checks: tuple[Check, ...] = ()
     summary: Callable[[Artifact], str] | None = None
     description: str = ""
+    outputs: ArtifactContract | None = None
+
+    def __post_init__(self) -> None:
+        if self.outputs is not None and self.outputs.stage != self.name:
+            raise ValueError(f"stage {self.name!r}: its outputs are the contract of "
+                             f"{self.outputs.stage!r}")
 
     def parameters(self, config: Any) -> dict[str, Any]:
         """This stage's parameters under ``config`` (``{table: {key: value}}``).
@@ -139,29 +152,84 @@ class StageContext:
         """The output ``data.h5`` as an open, writable :class:`h5py.File`."""
         return self.output.h5()
 
-    def write(self, name: str, data: Any, *, units: str, description: str,
-              attrs: Mapping[str, Any] | None = None, compress: bool = False) -> Any:
-        """Write an HDF5 dataset with ``units`` and ``description`` attributes."""
-        return self.output.write(name, data, units=units, description=description,
-                                 attrs=attrs, compress=compress)
+    @property
+    def outputs(self) -> ArtifactContract:
+        """The stage's artifact contract (raises :class:`ContractError` if it has none)."""
+        if self.stage.outputs is None:
+            raise ContractError(f"stage {self.stage.name!r} declares no outputs: pass "
+                                f"outputs=ArtifactContract(...) to its Stage")
+        return self.stage.outputs
 
-    def write_zarr(self, name: str, data: Any, *, units: str, description: str,
+    def write(self, name: str, data: Any, *, units: str,
+              attrs: Mapping[str, Any] | None = None, compress: bool = False) -> Any:
+        """Write the declared HDF5 dataset ``name`` (its description is the declared one).
+
+        Raises
+        ------
+        ContractError
+            If ``name`` is not declared, or ``data`` or ``units`` disagree with the
+            declaration.
+        """
+        array = np.asarray(data)
+        ds = self.outputs.check(name, array.shape, units, "data.h5")
+        return self.output.write(name, array, units=units,
+                                 description=ds.description_for(name, units), attrs=attrs,
+                                 compress=compress)
+
+    def write_zarr(self, name: str, data: Any, *, units: str,
                    attrs: Mapping[str, Any] | None = None) -> Any:
-        """Write a Zarr v3 array with ``units`` and ``description`` attributes."""
-        return self.output.write_zarr(name, data, units=units, description=description,
-                                      attrs=attrs)
+        """Write the declared Zarr v3 array ``name`` (see :meth:`write`)."""
+        array = np.asarray(data)
+        ds = self.outputs.check(name, array.shape, units, "data.zarr")
+        return self.output.write_zarr(name, array, units=units,
+                                      description=ds.description_for(name, units), attrs=attrs)
 
     def create_zarr_array(self, name: str, shape: tuple[int, ...], dtype: Any, *,
-                          chunks: tuple[int, ...], units: str, description: str,
+                          chunks: tuple[int, ...], units: str,
                           attrs: Mapping[str, Any] | None = None, filters: Any = None,
                           compressors: Any = None) -> Any:
-        """Create an empty chunked Zarr v3 array to fill piece by piece.
+        """Create the declared Zarr v3 array ``name``, empty and chunked, to fill piece by
+        piece.
 
         ``filters`` and ``compressors`` are lossless Zarr v3 codecs (default: zstd level 3).
         """
+        ds = self.outputs.check(name, tuple(shape), units, "data.zarr")
         return self.output.create_zarr_array(name, shape, dtype, chunks=chunks, units=units,
-                                             description=description, attrs=attrs,
-                                             filters=filters, compressors=compressors)
+                                             description=ds.description_for(name, units),
+                                             attrs=attrs, filters=filters,
+                                             compressors=compressors)
+
+    def check_outputs(self) -> None:
+        """Check that the artifact holds every dataset and attribute its contract declares.
+
+        Raises
+        ------
+        ContractError
+            Naming the stage and everything missing.
+        """
+        contract = self.outputs
+        datasets: list[str] = []
+        attrs: dict[str, set[str]] = {"": set(self.attrs)}
+        if contract.file == "data.h5":
+            root = self.h5()
+            attrs[""] |= set(root.attrs)
+
+            def visit(path: str, node: Any) -> None:
+                if hasattr(node, "keys"):
+                    attrs[path] = set(node.attrs)
+                else:
+                    datasets.append(path)
+            root.visititems(visit)
+        else:
+            for path, node in self.output.zarr().members(max_depth=None):
+                if hasattr(node, "shape"):
+                    datasets.append(path)
+                else:
+                    attrs[path] = set(node.attrs)
+        missing = contract.missing(datasets, attrs)
+        if missing:
+            raise ContractError(f"{self.stage.name}: the artifact lacks what its contract "
+                                f"declares: {', '.join(missing)}")
 
     def progress(self, total: int | None = None, desc: str = "") -> Any:
         """A progress bar (``update(n)``, ``close()``); silent unless the run shows progress."""

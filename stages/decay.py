@@ -25,6 +25,7 @@ import time
 from typing import Any
 
 import numpy as np
+from softrom.core.artifacts import CONTRACTS
 from softrom.core.schema import Float, FloatList, Int, Str
 from softrom.stages.base import Stage, StageContext
 from softrom.stages.errors import StageError
@@ -92,6 +93,7 @@ TABLE = {
     "duration_s": Float(3.0, gt=0, unit="s", help="recorded time after the release"),
     "seed": Int(0, ge=0, help="seed of the release recipe's inputs"),
 }
+OUTPUTS = CONTRACTS["decay"]
 
 
 def _decay(task: dict[str, Any]) -> dict[str, np.ndarray]:
@@ -129,8 +131,7 @@ def run(ctx: StageContext) -> None:
         started = time.perf_counter()
         omega, phi = linear_modes(make_fem(robot), q_eq, p["modes"])
         ctx.info["modes_s"] = round(time.perf_counter() - started, 3)
-        ctx.write("omega", omega, units="rad/s", description="lowest linear modes' angular "
-                                                             "frequencies at q_eq (modes,)")
+        ctx.write("omega", omega, units="rad/s")
         starts = mode_starts(phi, ee, p["amplitudes_mm"])
         if not starts:
             raise StageError("decay.modes", "no mode moves the end effector")
@@ -147,13 +148,9 @@ def run(ctx: StageContext) -> None:
                                            keep, desc="decay")
     ctx.info["simulate_s"] = round(time.perf_counter() - started, 3)
     ee_eq = q_eq[3 * ee:3 * ee + 3]
-    ctx.write("ee", traj - ee_eq, units="mm",
-              description="end-effector position minus its equilibrium after each release, "
-                          "every FEM step (n, T+1, 3)")
-    ctx.write("ee_equilibrium", ee_eq, units="mm",
-              description="end-effector position at the unactuated equilibrium (3,)")
-    ctx.write("u_hold", inputs, units="/".join(dict.fromkeys(i.unit for i in robot.inputs)),
-              description="input held before each release (n, m); zeros for the modes recipe")
+    ctx.write("ee", traj - ee_eq, units="mm")
+    ctx.write("ee_equilibrium", ee_eq, units="mm")
+    ctx.write("u_hold", inputs, units="/".join(dict.fromkeys(i.unit for i in robot.inputs)))
     ctx.attrs.update(dt=dt, recipe=p["recipe"], end_effector=ee)
     travel = np.linalg.norm(traj[:, 0] - ee_eq, axis=1)
     ctx.info.update(trajectories=n, steps=steps, recipe=p["recipe"],
@@ -168,6 +165,6 @@ def summary(art: Artifact) -> str:
             f"{i.get('start_mm_max', float('nan')):.3g} mm from the equilibrium")
 
 
-STAGE = Stage("decay", run, inputs=("simulate",), table=TABLE,
+STAGE = Stage("decay", run, inputs=("simulate",), table=TABLE, outputs=OUTPUTS,
               uses=("simulate.divergence_mm", "robot"), summary=summary,
               description="free decays of the end effector (SSM data)")

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from softrom.core.artifacts import CONTRACTS
 from softrom.core.schema import FloatList
 from softrom.core.zoh import rate_group
 from softrom.core.zoh import zoh as exact_zoh
@@ -65,6 +66,7 @@ TABLE = {
     "rates": FloatList([0.05, 0.01], min_length=1, gt=0, unit="s",
                        help="zero-order-hold sampling times"),
 }
+OUTPUTS = CONTRACTS["discretize"]
 
 
 def _distinct_rates(tables: dict) -> str | None:
@@ -93,13 +95,13 @@ def run(ctx: StageContext) -> None:
     for h in rates:
         Ad, Bd, dd = zoh(A, B, d, h)
         g = rate_group(h)
-        ctx.write(f"{g}/A", Ad, units="1", description=f"ZOH state matrices at {h:g} s")
-        ctx.write(f"{g}/B", Bd, units="1/kg s", description=f"ZOH input matrices at {h:g} s")
-        ctx.write(f"{g}/d", dd, units="mm/s, mm", description=f"ZOH affine terms at {h:g} s")
+        ctx.write(f"{g}/A", Ad, units="1")
+        ctx.write(f"{g}/B", Bd, units="1/kg s")
+        ctx.write(f"{g}/d", dd, units="mm/s, mm")
         ctx.h5()[g].attrs["dt"] = float(h)
     ctx.info["rates"] = list(rates)
     ctx.info["n_points"] = int(A.shape[0])
 
 
-STAGE = Stage("discretize", run, inputs=("tpwl",), table=TABLE, checks=(_distinct_rates,),
-              description="exact ZOH of every point at every rate")
+STAGE = Stage("discretize", run, inputs=("tpwl",), table=TABLE, outputs=OUTPUTS,
+              checks=(_distinct_rates,), description="exact ZOH of every point at every rate")

@@ -23,6 +23,7 @@ import itertools
 from typing import Any
 
 import numpy as np
+from softrom.core.artifacts import CONTRACTS
 from softrom.core.koopman import KoopmanModel
 from softrom.core.schema import Field, Float, Int, PathField
 from softrom.stages.base import Stage, StageContext
@@ -230,6 +231,7 @@ TABLE = {
                      help="a measured robot log (CSV: t in s, x, y, z in mm, one column per "
                           "input) to fit the model on instead of FEM data; needs no [robot]"),
 }
+OUTPUTS = CONTRACTS["koopman"]
 
 
 def _stride(model_dt: float, data_dt: float, source: str) -> int:
@@ -299,6 +301,7 @@ def run(ctx: StageContext) -> None:
     segments = run_segments(ctx.inputs["simulate"].zarr(), list(p["runs"]),
                             int(robot.end_effector), stride)
     _fit_and_write(ctx, segments)
+    ctx.attrs["robot_digest"] = robot.digest
 
 
 def run_from_log(ctx: StageContext) -> None:
@@ -318,17 +321,12 @@ def _fit_and_write(ctx: StageContext, segments: list[tuple[np.ndarray, np.ndarra
     model = fit_koopman(segments, dt=p["dt"], degree=p["degree"],
                         regularization=p["regularization"],
                         holdout_fraction=p["holdout_fraction"])
-    ctx.write("A", model.A, units="1", description="lifted state matrix (p, p)")
-    ctx.write("B", model.B, units="1/mN", description="lifted input matrix (p, m), u in mN")
-    ctx.write("exponents", model.exponents, units="1",
-              description="monomial exponents of the observables over "
-                          "zeta = [z_k, z_{k-1}, u_{k-1}] (p, 6 + m)")
-    ctx.write("scale_center", model.scale_center, units="mm, mN",
-              description="zeta scaling: (zeta - center) / half_range in [-1, 1]")
-    ctx.write("scale_half_range", model.scale_half_range, units="mm, mN",
-              description="zeta scaling half ranges (6 + m,)")
-    ctx.write("position_index", model.position_index, units="1",
-              description="rows of the lifted state holding the scaled position (3,)")
+    ctx.write("A", model.A, units="1")
+    ctx.write("B", model.B, units="1/mN")
+    ctx.write("exponents", model.exponents, units="1")
+    ctx.write("scale_center", model.scale_center, units="mm, mN")
+    ctx.write("scale_half_range", model.scale_half_range, units="mm, mN")
+    ctx.write("position_index", model.position_index, units="1")
     ctx.attrs["dt"] = float(p["dt"])
     for k, v in model.errors.items():
         ctx.attrs[k] = v
@@ -343,8 +341,8 @@ def summary(art: Artifact) -> str:
             f"{i.get('open_loop_rms_mm', float('nan')):.3g} mm")
 
 
-STAGE = Stage("koopman", run, inputs=("simulate",), table=TABLE, uses=("robot",),
+STAGE = Stage("koopman", run, inputs=("simulate",), table=TABLE, outputs=OUTPUTS, uses=("robot",),
               checks=(_log_reads,), summary=summary, description="EDMD baseline model")
 
-LOG_STAGE = Stage("koopman", run_from_log, table=TABLE, checks=(_log_reads,), summary=summary,
-                  description="EDMD baseline model, from a measured log")
+LOG_STAGE = Stage("koopman", run_from_log, table=TABLE, outputs=OUTPUTS, checks=(_log_reads,),
+                  summary=summary, description="EDMD baseline model, from a measured log")

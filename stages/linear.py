@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from softrom.core.artifacts import CONTRACTS
 from softrom.core.schema import Float
 from softrom.core.zoh import rate_group
 from softrom.stages.base import Stage, StageContext
@@ -84,6 +85,7 @@ TABLE = {
                                help="measurement weight of the Luenberger observer "
                                     "(dual DARE)"),
 }
+OUTPUTS = CONTRACTS["linear"]
 
 
 def run(ctx: StageContext) -> None:
@@ -99,29 +101,25 @@ def run(ctx: StageContext) -> None:
     Q = output_weight(p["control"]["q_weight"], tuple(p["control"]["track"]))
     lm = linear_model(point, p["discretize"]["rates"], p["control"]["feedback_dt"], C_z, C_y,
                       Q, p["linear"]["lqr_r_weight"], p["linear"]["observer_r_weight"])
-    ctx.write("x", point.x, units="mm/s, mm", description="equilibrium point [v; q] (2r,)")
+    ctx.write("x", point.x, units="mm/s, mm")
     ctx.write("u", np.zeros(len(robot.inputs)),
-              units="/".join(dict.fromkeys(i.unit for i in robot.inputs)),
-              description="input at the equilibrium (m,)")
-    ctx.write("A_c", point.A_c, units="1/s", description="continuous state matrix (2r, 2r)")
-    ctx.write("B_c", point.B_c, units="1/(kg s)", description="continuous input matrix (2r, m)")
-    ctx.write("d_c", point.d_c, units="mm/s^2", description="continuous affine term (2r,)")
+              units="/".join(dict.fromkeys(i.unit for i in robot.inputs)))
+    ctx.write("A_c", point.A_c, units="1/s")
+    ctx.write("B_c", point.B_c, units="1/(kg s)")
+    ctx.write("d_c", point.d_c, units="mm/s^2")
     for h, (A, B, d) in lm.discrete.items():
         g = rate_group(h)
-        ctx.write(f"{g}/A", A, units="1", description=f"ZOH state matrix at {h:g} s")
-        ctx.write(f"{g}/B", B, units="1/kg s", description=f"ZOH input matrix at {h:g} s")
-        ctx.write(f"{g}/d", d, units="mm/s, mm", description=f"ZOH affine term at {h:g} s")
+        ctx.write(f"{g}/A", A, units="1")
+        ctx.write(f"{g}/B", B, units="1/kg s")
+        ctx.write(f"{g}/d", d, units="mm/s, mm")
         ctx.h5()[g].attrs["dt"] = float(h)
     g = rate_group(lm.feedback_dt)
-    ctx.write(f"{g}/gain", lm.gain, units="mN per state unit",
-              description="single LQR gain (m, 2r): u = u* + G (x - x*)")
-    ctx.write(f"{g}/observer_gain", lm.observer_gain, units="1",
-              description="Luenberger gain, filter form (2r, 6k): x = x- + "
-                          "L (y - C_y x- - y_ref)")
+    ctx.write(f"{g}/gain", lm.gain, units="mN per state unit")
+    ctx.write(f"{g}/observer_gain", lm.observer_gain, units="1")
     ctx.attrs["feedback_dt"] = lm.feedback_dt
 
 
-STAGE = Stage("linear", run, inputs=("simulate", "pod"), table=TABLE,
+STAGE = Stage("linear", run, inputs=("simulate", "pod"), table=TABLE, outputs=OUTPUTS,
               uses=("discretize.rates", "control.feedback_dt", "control.q_weight", "control.track",
                     "robot"),
               checks=(rate_check("control", "feedback_dt"),),

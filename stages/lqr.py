@@ -10,6 +10,7 @@ the tracked coordinates, ``control.track``) and ``R_G = R``. Online the feedback
 from __future__ import annotations
 
 import numpy as np
+from softrom.core.artifacts import CONTRACTS
 from softrom.core.riccati import RiccatiError, lqr_gain
 from softrom.core.riccati import observer_gain as _observer_gain
 from softrom.core.schema import Float
@@ -127,6 +128,7 @@ TABLE = {
     "q_weight": Float(100.0, ge=0, unit="1/mm^2", help="weight on end-effector x and y"),
     "r_weight": Float(1e-5, gt=0, unit="1/mN^2", help="input weight"),
 }
+OUTPUTS = CONTRACTS["lqr"]
 
 
 def run(ctx: StageContext) -> None:
@@ -142,12 +144,12 @@ def run(ctx: StageContext) -> None:
     Q = output_weight(p["q_weight"], tuple(ctx.params["control"]["track"]))
     R = p["r_weight"] * np.eye(B.shape[2])
     gains = gain_schedule(A, B, C_z, Q, R)
-    ctx.write("gain", gains, units="mN per state unit",
-              description="LQR gain per point (N, m, 2r): u = u* + G_i (x - x*)")
-    ctx.write("Q", Q, units="1/mm^2", description="end-effector weight Q (6, 6)")
-    ctx.write("R", R, units="1/mN^2", description="input weight R (m, m)")
+    ctx.write("gain", gains, units="mN per state unit")
+    ctx.write("Q", Q, units="1/mm^2")
+    ctx.write("R", R, units="1/mN^2")
     ctx.attrs["dt"] = float(p["rate"])
 
 
-STAGE = Stage("lqr", run, inputs=("discretize", "pod"), table=TABLE, uses=("control.track",),
-              checks=(rate_check("lqr", "rate"),), description="DARE gain schedule")
+STAGE = Stage("lqr", run, inputs=("discretize", "pod"), table=TABLE, outputs=OUTPUTS,
+              uses=("control.track",), checks=(rate_check("lqr", "rate"),),
+              description="DARE gain schedule")

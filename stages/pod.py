@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
+from softrom.core.artifacts import CONTRACTS
 from softrom.core.outputs import output_matrices, project
 from softrom.core.schema import Float, Int, Str
 from softrom.stages.base import Stage, StageContext
@@ -272,6 +273,7 @@ TABLE = {
                     "chunk; dense: LAPACK on all snapshots in memory (a reference for "
                     "small builds)"),
 }
+OUTPUTS = CONTRACTS["pod"]
 
 
 def _reference(p: dict, z: Any, dt: float) -> np.ndarray:
@@ -361,18 +363,14 @@ def run(ctx: StageContext) -> None:
     measured = np.asarray(robot.measured_nodes, dtype=np.int64)
     C_z, z_ref = output_matrices(U, q_ref, np.array([robot.end_effector]))
     C_y, y_ref = output_matrices(U, q_ref, measured)
-    ctx.write("basis", U, units="1", description="POD basis U (3N, r), orthonormal columns")
-    ctx.write("q_ref", q_ref, units="mm", description="reference positions q_ref (3N,)")
-    ctx.write("singular_values", res.singular_values, units="snapshot units",
-              description="singular values of the snapshot matrix, descending: all n "
-                          "(dense) or the l computed ones (randomized)")
-    ctx.write("energy_discarded", res.energy_discarded, units="1",
-              description="entry j: share of snapshot energy discarded keeping j modes (n,)")
-    ctx.write("C_z", C_z, units="1", description="z = C_z x + z_ref: end effector [v; q] (6, 2r)")
-    ctx.write("z_ref", z_ref, units="mm/s, mm", description="end-effector offset (6,)")
-    ctx.write("C_y", C_y, units="1",
-              description="y = C_y x + y_ref: measured nodes [v (3k); q (3k)] (6k, 2r)")
-    ctx.write("y_ref", y_ref, units="mm/s, mm", description="measured-node offset (6k,)")
+    ctx.write("basis", U, units="1")
+    ctx.write("q_ref", q_ref, units="mm")
+    ctx.write("singular_values", res.singular_values, units="snapshot units")
+    ctx.write("energy_discarded", res.energy_discarded, units="1")
+    ctx.write("C_z", C_z, units="1")
+    ctx.write("z_ref", z_ref, units="mm/s, mm")
+    ctx.write("C_y", C_y, units="1")
+    ctx.write("y_ref", y_ref, units="mm/s, mm")
     ctx.attrs.update(snapshot=kind, robot_digest=robot.digest,
                      end_effector=int(robot.end_effector), measured_nodes=measured,
                      svd=res.method, reference=p["reference"], rank=res.rank)
@@ -388,5 +386,5 @@ def summary(art: Artifact) -> str:
             f"discarded energy {i.get('energy_discarded', float('nan')):.2e}")
 
 
-STAGE = Stage("pod", run, inputs=("simulate",), table=TABLE, uses=("robot",), summary=summary,
-              description="POD basis and output matrices")
+STAGE = Stage("pod", run, inputs=("simulate",), table=TABLE, outputs=OUTPUTS, uses=("robot",),
+              summary=summary, description="POD basis and output matrices")

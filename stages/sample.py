@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.stats import qmc
+from softrom.core.artifacts import CONTRACTS
 from softrom.core.schema import Int
 from softrom.stages.base import Stage, StageContext
 from softrom.stages.errors import StageError
@@ -255,6 +256,7 @@ TABLE = {
                          help="cut the input sequences into independent segments of about "
                               "this many steps for parallel simulation (0: no cut)"),
 }
+OUTPUTS = CONTRACTS["sample"]
 
 
 def run(ctx: StageContext) -> None:
@@ -269,16 +271,9 @@ def run(ctx: StageContext) -> None:
             interpolation_points=p["interpolation_points"], hold_steps=p["hold_steps"],
             settle_steps=p["settle_steps"], seed=p[f"{name}_seed"],
             segment_steps=p["segment_steps"], key="sample")
-        ctx.write(f"{name}/u", design.u, units=units,
-                  description=f"inputs (cable tensions, then cavity pressures) of the {name} "
-                              f"run, one row per step (T, m)",
-                  compress=True)
-        ctx.write(f"{name}/segment_bounds", design.segment_bounds, units="step",
-                  description="[start, stop) steps of each independently simulated segment "
-                              "(S, 2)")
-        ctx.write(f"{name}/segment_start", design.segment_start, units="1",
-                  description="initial state of each segment: 0 undeformed rest, "
-                              "1 static equilibrium (S,)")
+        ctx.write(f"{name}/u", design.u, units=units, compress=True)
+        ctx.write(f"{name}/segment_bounds", design.segment_bounds, units="step")
+        ctx.write(f"{name}/segment_start", design.segment_start, units="1")
         ctx.info[f"{name}_steps"] = design.n_steps
         ctx.info[f"{name}_segments"] = int(design.segment_bounds.shape[0])
     ctx.attrs["upper_bounds_mN"] = upper  # the name predates cavities: see input_units
@@ -295,5 +290,5 @@ def summary(art: Artifact) -> str:
             f"TPWL run {i.get('tpwl_steps')} steps ({i.get('tpwl_segments')} segments)")
 
 
-STAGE = Stage("sample", run, table=TABLE, uses=("robot",), summary=summary,
+STAGE = Stage("sample", run, table=TABLE, outputs=OUTPUTS, uses=("robot",), summary=summary,
               description="seeded LHS input designs and segments")

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 import zarr
+from softrom.core.artifacts import CONTRACTS
 from softrom.core.schema import Float, Int
 from softrom.stages.base import Stage, StageContext
 from softrom.stages.errors import StageError
@@ -183,6 +184,7 @@ TABLE = {
                            help="stop with an error when any node moves farther than this "
                                 "from rest"),
 }
+OUTPUTS = CONTRACTS["simulate"]
 
 
 def _segment(task: dict[str, Any]) -> dict[str, np.ndarray]:
@@ -204,8 +206,7 @@ def run(ctx: StageContext) -> None:
     q_eq = equilibrium(make_fem(robot))
     ctx.info["equilibrium_s"] = round(time.perf_counter() - started, 3)
     n_dof, dt = 3 * int(robot.points.shape[0]), float(robot.dt)
-    ctx.write_zarr("q_equilibrium", q_eq, units="mm",
-                   description="unactuated static equilibrium positions (3N,)")
+    ctx.write_zarr("q_equilibrium", q_eq, units="mm")
     with ctx.inputs["sample"].h5() as f:
         runs = {name: (f[f"{name}/u"][()], f[f"{name}/segment_bounds"][()],
                        f[f"{name}/segment_start"][()]) for name in RUNS}
@@ -217,21 +218,16 @@ def run(ctx: StageContext) -> None:
         state_offset = np.concatenate([[0], np.cumsum(lengths + 1)])
         n_states, n_steps = int(state_offset[-1]), int(u.shape[0])
         step_from = np.arange(n_steps) + np.repeat(np.arange(len(lengths)), lengths)
-        ctx.write_zarr(f"{name}/u", u, units="mN", description="input of every step (T, m)")
-        ctx.write_zarr(f"{name}/step_from", step_from, units="1",
-                       description="step j goes from state step_from[j] to step_from[j]+1")
-        ctx.write_zarr(f"{name}/state_offset", state_offset, units="1",
-                       description="index of the first state of every segment (S + 1,)")
-        ctx.write_zarr(f"{name}/segment_start", starts, units="1",
-                       description="initial state per segment: 0 rest, 1 equilibrium (S,)")
+        ctx.write_zarr(f"{name}/u", u, units="/".join(dict.fromkeys(i.unit for i in robot.inputs)))
+        ctx.write_zarr(f"{name}/step_from", step_from, units="1")
+        ctx.write_zarr(f"{name}/state_offset", state_offset, units="1")
+        ctx.write_zarr(f"{name}/segment_start", starts, units="1")
         arrays[name] = {
             "q": ctx.create_zarr_array(f"{name}/q", (n_states, n_dof), "float64",
                                        chunks=(chunk, n_dof), units="mm",
-                                       description="full-order positions at every state",
                                        **snapshot_codecs()),
             "v": ctx.create_zarr_array(f"{name}/v", (n_states, n_dof), "float64",
                                        chunks=(chunk, n_dof), units="mm/s",
-                                       description="full-order velocities at every state",
                                        **snapshot_codecs()),
         }
         for s, ((a, b), start) in enumerate(zip(bounds, starts, strict=True)):
@@ -263,5 +259,5 @@ def summary(art: Artifact) -> str:
             f"(POD {steps.get('pod')}, TPWL {steps.get('tpwl')})")
 
 
-STAGE = Stage("simulate", run, inputs=("sample",), table=TABLE, uses=("robot",),
+STAGE = Stage("simulate", run, inputs=("sample",), table=TABLE, outputs=OUTPUTS, uses=("robot",),
               summary=summary, description="FEM snapshots of the input runs (Zarr)")

@@ -18,6 +18,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from softrom.core.artifacts import CONTRACTS
 from softrom.core.schema import Float, Int, PathField, Str
 from softrom.core.ssm import SSMDiverged, fit_ssm
 from softrom.stages.base import Stage, StageContext
@@ -70,6 +71,7 @@ TABLE = {
                      help="a measured robot log (CSV: t in s, x, y, z in mm, one column per "
                           "input) to fit the model on instead of FEM data; needs no [robot]"),
 }
+OUTPUTS = CONTRACTS["ssm"]
 
 
 def _even_fd(tables: dict) -> str | None:
@@ -148,26 +150,17 @@ def _fit_and_write(ctx: StageContext, decays: list[np.ndarray],
     except ValueError as exc:
         raise StageError("ssm", str(exc)) from exc
     ctx.info["fit_s"] = round(time.perf_counter() - started, 3)
-    n_y = model.V.shape[0]
-    ctx.write("V", model.V, units="1", description="chart: x = V^T (y - y_eq) (n_y, r)")
-    ctx.write("W", model.W, units="mm", description="manifold: y = y_eq + W phi(x) (n_y, p)")
-    ctx.write("R", model.R, units="1/s", description="reduced flow: x' = R phi(x) + B u (r, p)")
-    ctx.write("B", model.B, units=f"1/(s {input_unit})",
-              description=f"input matrix (r, m), u in {input_unit}")
-    ctx.write("exponents", model.exponents, units="1",
-              description="monomial exponents of phi over the r coordinates (p, r)")
-    ctx.write("y_eq", model.y_eq, units="mm",
-              description=f"observable at the equilibrium ({n_y},): zeros, positions are "
-                          f"relative to ee_equilibrium")
-    ctx.write("ee_equilibrium", ee_eq, units="mm",
-              description="end-effector position at the unactuated equilibrium (3,)")
+    ctx.write("V", model.V, units="1")
+    ctx.write("W", model.W, units="mm")
+    ctx.write("R", model.R, units="1/s")
+    ctx.write("B", model.B, units=f"1/(s {input_unit})")
+    ctx.write("exponents", model.exponents, units="1")
+    ctx.write("y_eq", model.y_eq, units="mm")
+    ctx.write("ee_equilibrium", ee_eq, units="mm")
     seen = np.vstack([*decays, *(p for p, _ in controlled)]) + ee_eq
-    ctx.write("ee_range", np.stack([seen.min(axis=0), seen.max(axis=0)]), units="mm",
-              description="lowest and highest end-effector position in the data (2, 3): "
-                          "the polynomial model extrapolates badly beyond it")
+    ctx.write("ee_range", np.stack([seen.min(axis=0), seen.max(axis=0)]), units="mm")
     eig = np.asarray(model.errors.get("eigenvalues", []), dtype=float).reshape(-1, 2)
-    ctx.write("eigenvalues", eig, units="1/s",
-              description="eigenvalues [re, im] of the linear part of the flow (r, 2)")
+    ctx.write("eigenvalues", eig, units="1/s")
     ctx.attrs.update(dt=dt, delays=int(model.delays), n_out=int(model.n_out),
                      state_bound=float(model.state_bound), robot_digest=robot_digest,
                      end_effector=end_effector, inputs=inputs)
@@ -183,10 +176,10 @@ def summary(art: Artifact) -> str:
             f"1 s open-loop RMS {i.get('open_loop_1s_rms_mm', float('nan')):.3g} mm")
 
 
-STAGE = Stage("ssm", run, inputs=("decay", "simulate"), table=TABLE, uses=("robot",),
-              checks=(_even_fd, _log_fits), summary=summary,
+STAGE = Stage("ssm", run, inputs=("decay", "simulate"), table=TABLE, outputs=OUTPUTS,
+              uses=("robot",), checks=(_even_fd, _log_fits), summary=summary,
               description="spectral-submanifold model of the end effector (SSMR)")
 
-LOG_STAGE = Stage("ssm", run_from_log, table=TABLE, checks=(_even_fd, _log_fits),
+LOG_STAGE = Stage("ssm", run_from_log, table=TABLE, outputs=OUTPUTS, checks=(_even_fd, _log_fits),
                   summary=summary,
                   description="spectral-submanifold model of the tip, from a measured log")

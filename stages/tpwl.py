@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from softrom.core.artifacts import CONTRACTS
 from softrom.core.schema import Float, Str
 from softrom.core.zoh import zoh
 from softrom.stages.base import Stage, StageContext
@@ -306,6 +307,7 @@ TABLE = {
                    help="'code': add the state where the prediction ended (paper's code); "
                         "'text': where it started (paper's Algorithm 1)"),
 }
+OUTPUTS = CONTRACTS["tpwl"]
 
 
 def run(ctx: StageContext) -> None:
@@ -344,24 +346,13 @@ def run(ctx: StageContext) -> None:
     r, m = U.shape[1], u.shape[1]
     trig = sel.trigger_steps
     u_pts = np.where(trig[:, None] >= 0, u[np.maximum(trig, 0)], 0.0).reshape(-1, m)
-    ctx.write("x", arrays["x"], units="mm/s, mm",
-              description="linearisation points [v; q] (N, 2r), reduced")
-    ctx.write("u", u_pts, units="mN", description="input of the step that added each point "
-                                                  "(N, m); 0 for the first point")
-    ctx.write("state_index", sel.states, units="1",
-              description="index of each point's state in the simulate artifact's tpwl run")
-    for name, units, desc in (
-            ("A_c", "1/s", "continuous state matrices (N, 2r, 2r)"),
-            ("B_c", "1/(kg s)", "continuous input matrices (N, 2r, m); u in mN"),
-            ("d_c", "mm/s^2", "continuous affine terms (N, 2r)"),
-            ("F", "mN", "reduced internal + gravity force U^T f(q_i) (N, r)"),
-            ("K", "mN/mm", "reduced tangent stiffness U^T K U (N, r, r)"),
-            ("D", "mN s/mm", "reduced damping U^T D U (N, r, r)"),
-            ("H", "1", "reduced input matrix U^T H(q_i) (N, r, m)"),
-            ("M", "kg", "reduced mass matrix U^T M U (r, r)")):
-        ctx.write(name, arrays[name], units=units, description=desc)
-    ctx.write("selection_errors", sel.errors, units="mm/s",
-              description="one-step error of every tested step during selection")
+    ctx.write("x", arrays["x"], units="mm/s, mm")
+    ctx.write("u", u_pts, units="/".join(dict.fromkeys(i.unit for i in robot.inputs)))
+    ctx.write("state_index", sel.states, units="1")
+    for name, units in (("A_c", "1/s"), ("B_c", "1/(kg s)"), ("d_c", "mm/s^2"), ("F", "mN"),
+                        ("K", "mN/mm"), ("D", "mN s/mm"), ("H", "1"), ("M", "kg")):
+        ctx.write(name, arrays[name], units=units)
+    ctx.write("selection_errors", sel.errors, units="mm/s")
     ctx.attrs["metric_weights"] = metric_weights(r)
     ctx.attrs["variant"] = p["variant"]
     ctx.attrs["threshold"] = p["threshold"]
@@ -378,5 +369,6 @@ def summary(art: Artifact) -> str:
             f"{i.get('error_max', float('nan')):.3g})")
 
 
-STAGE = Stage("tpwl", run, inputs=("simulate", "pod"), table=TABLE, uses=("robot",),
-              summary=summary, description="TPWL point selection and reduced affine models")
+STAGE = Stage("tpwl", run, inputs=("simulate", "pod"), table=TABLE, outputs=OUTPUTS,
+              uses=("robot",), summary=summary,
+              description="TPWL point selection and reduced affine models")

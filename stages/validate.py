@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from softrom.core.artifacts import CONTRACTS
 from softrom.core.outputs import project
 from softrom.core.pwa import PointMetric, pwa_rollout
 from softrom.core.schema import Float, Int
@@ -52,6 +53,7 @@ TABLE = {
     "duration": Float(10.0, gt=0, unit="s", help="length of the open-loop validation run"),
     "seed": Int(0, ge=0, help="seed of the random validation input"),
 }
+OUTPUTS = CONTRACTS["validate"]
 
 
 def run(ctx: StageContext) -> None:
@@ -87,13 +89,11 @@ def run(ctx: StageContext) -> None:
     x, active = pwa_rollout(x0, u, PointMetric(pts, weights), Ad, Bd, dd)
     ee_rom = (x @ C_z.T + z_ref)[:, 3:6]
     res = compare(np.arange(n + 1) * dt, ee_fem, ee_rom)
-    ctx.write("t", res.t, units="s", description="time of every state (T + 1,)")
-    ctx.write("u", u, units="/".join(dict.fromkeys(i.unit for i in robot.inputs)),
-              description="validation input (T, m), seeded random smooth")
-    ctx.write("ee_fem", res.ee_fem, units="mm", description="FEM end-effector position (T+1, 3)")
-    ctx.write("ee_rom", res.ee_rom, units="mm",
-              description="PWA ROM open-loop end-effector position (T+1, 3)")
-    ctx.write("active_point", active, units="1", description="point used at each ROM step")
+    ctx.write("t", res.t, units="s")
+    ctx.write("u", u, units="/".join(dict.fromkeys(i.unit for i in robot.inputs)))
+    ctx.write("ee_fem", res.ee_fem, units="mm")
+    ctx.write("ee_rom", res.ee_rom, units="mm")
+    ctx.write("active_point", active, units="1")
     ctx.attrs.update(rms_mm=res.rms_mm, max_mm=res.max_mm, duration=n * dt)
     ctx.info.update(rms_mm=res.rms_mm, max_mm=res.max_mm, duration_s=n * dt,
                     points_used=int(np.unique(active).size))
@@ -106,6 +106,6 @@ def summary(art: Artifact) -> str:
             f"{i.get('rms_mm', float('nan')):.3g} mm, max {i.get('max_mm', float('nan')):.3g} mm")
 
 
-STAGE = Stage("validate", run, inputs=("simulate", "pod", "tpwl"), table=TABLE,
+STAGE = Stage("validate", run, inputs=("simulate", "pod", "tpwl"), table=TABLE, outputs=OUTPUTS,
               uses=("simulate.divergence_mm", "robot"), summary=summary,
               description="open-loop ROM vs FEM on an unseen input")

@@ -114,7 +114,7 @@ def _publish_model(store, model, name: str = "toy", digest: str = "robot-a",
         lin.update({f"{g}/A": dm.A[0], f"{g}/B": dm.B[0], f"{g}/d": dm.d[0]})
     lin["dt_0.01/gain"] = model.gains[0]
     lin["dt_0.01/observer_gain"] = np.zeros((model.n_state, model.C_y.shape[0]))
-    ln = _publish(store, "linear", lin, {}, {"pod": pod})
+    ln = _publish(store, "linear", lin, {"feedback_dt": 0.01}, {"pod": pod})
     keys = {"lqr": lk, "linear": ln, **(extra or {})}
     store.write_ref(name, keys)
     return {"pod": pod, "tpwl": tpwl, "discretize": dk, "lqr": lk, "linear": ln}

@@ -75,8 +75,8 @@ def test_koopman_round_trip_keeps_the_fit_errors(tmp_path, publish_artifact):
     arrays = {"A": 0.5 * np.eye(p), "B": np.full((p, m), 1e-6), "exponents": exps,
               "scale_center": np.zeros(10), "scale_half_range": np.ones(10),
               "position_index": np.arange(1, 4)}
-    attrs = {"dt": 0.05, "one_step_rms_mm": 0.12, "open_loop_max_mm": 3.4,
-             "open_loop_horizon_s": 1.0, "n_train": 800, "n_test": 200}
+    attrs = {"dt": 0.05, "robot_digest": "robot-a", "one_step_rms_mm": 0.12,
+             "open_loop_max_mm": 3.4, "open_loop_horizon_s": 1.0, "n_train": 800, "n_test": 200}
     key = publish_artifact(s, "koopman", arrays, attrs, {})
     model = load_koopman(s, key)
     np.testing.assert_array_equal(model.A, arrays["A"])
