@@ -113,3 +113,104 @@ def test_loading_from_a_missing_store_creates_nothing(tmp_path):
     with pytest.raises(LoadError):
         load(tmp_path / "no-store", "toy")
     assert not (tmp_path / "no-store").exists()
+
+
+def _republish(s, publish_artifact, keys, stage, drop=(), attrs=None, **replace):
+    """The model's artifacts with ``stage`` re-published from its own data file, without the
+    datasets ``drop``, with ``replace`` arrays and root attrs ``attrs`` (default: its own)."""
+    import h5py
+
+    with h5py.File(s.artifact_dir(stage, keys[stage]) / "data.h5") as f:
+        arrays = {}
+        f.visititems(lambda p, o: arrays.__setitem__(p, o[()]) if hasattr(o, "shape") else None)
+        own = dict(f.attrs)
+    for p in drop:
+        del arrays[p]
+    arrays.update(replace)
+    key = publish_artifact(s, stage, arrays, own if attrs is None else attrs, {"drop": drop})
+    return {**keys, stage: key}
+
+
+def test_a_missing_dataset_is_named_with_its_artifact(store, publish_artifact):
+    s, keys = store
+    broken = _republish(s, publish_artifact, keys, "lqr", drop=("gain",))
+    with pytest.raises(LoadError, match=rf"^lqr/{broken['lqr'][:12]} \(.*data.h5\): no dataset "
+                                        r"'gain', which the lqr contract declares "
+                                        r"\(N, m, 2r\); rebuild it with `softrom run lqr`$"):
+        load(s, broken)
+    broken = _republish(s, publish_artifact, keys, "linear", drop=("dt_0.01/observer_gain",))
+    with pytest.raises(LoadError, match=rf"^linear/{broken['linear'][:12]} .*no dataset "
+                                        r"'dt_0.01/observer_gain'"):
+        load_linear(s, broken)
+
+
+def test_a_dataset_of_the_wrong_rank_is_named(store, publish_artifact):
+    s, keys = store
+    broken = _republish(s, publish_artifact, keys, "lqr", gain=np.zeros((120, 4)))
+    with pytest.raises(LoadError, match=r"lqr/.*dataset 'gain' has 2 dimension\(s\) \(120, 4\), "
+                                        r"the contract declares \(N, m, 2r\)"):
+        load(s, broken)
+    broken = _republish(s, publish_artifact, keys, "pod", C_z=np.zeros((5, 42)))
+    with pytest.raises(LoadError, match=r"pod/.*dataset 'C_z' has length 5 along axis 0"):
+        load(s, broken)
+
+
+@pytest.mark.parametrize(("stage", "attr", "loader"), [
+    ("lqr", "dt", load),                       # was 0.01
+    ("tpwl", "metric_weights", load),          # was the paper's W
+    ("pod", "robot_digest", load),
+    ("linear", "feedback_dt", load_linear),
+])
+def test_a_missing_attribute_is_an_error_not_a_default(store, publish_artifact, stage, attr,
+                                                       loader):
+    import h5py
+
+    s, keys = store
+    with h5py.File(s.artifact_dir(stage, keys[stage]) / "data.h5") as f:
+        attrs = {k: v for k, v in f.attrs.items() if k != attr}
+    broken = _republish(s, publish_artifact, keys, stage, attrs=attrs)
+    with pytest.raises(LoadError, match=rf"^{stage}/{broken[stage][:12]} \(.*data.h5\): no "
+                                        rf"attribute '{attr}', which the {stage} contract "
+                                        rf"declares"):
+        loader(s, broken)
+
+
+def test_a_rate_group_without_its_dt_is_named(store, publish_artifact):
+    import h5py
+
+    s, keys = store
+    w = s.begin("discretize", "d" * 64)
+    with h5py.File(s.artifact_dir("discretize", keys["discretize"]) / "data.h5") as f:
+        for g in f:
+            for k in f[g]:
+                w.write(f"{g}/{k}", f[g][k][()], units="1", description=k)
+            if g != "dt_0.05":
+                w.h5()[g].attrs["dt"] = f[g].attrs["dt"]
+    w.publish({"code_version": 1, "parameters": {}, "inputs": {}})
+    with pytest.raises(LoadError, match=r"discretize/dddddddddddd .*no attribute 'dt' of group "
+                                        r"'dt_0.05'"):
+        load(s, {**keys, "discretize": "d" * 64})
+
+
+def _ssm_artifact(s, publish_artifact, **attrs):
+    r, p, n_y = 2, 5, 3
+    arrays = {"V": np.eye(n_y, r), "W": np.zeros((n_y, p)), "R": np.zeros((r, p)),
+              "B": np.zeros((r, 4)), "exponents": np.zeros((p, r), dtype=np.int64),
+              "y_eq": np.zeros(n_y), "ee_equilibrium": np.zeros(3), "ee_range": np.zeros((2, 3))}
+    return publish_artifact(s, "ssm", arrays, attrs, {})
+
+
+def test_ssm_metadata_has_no_defaults(tmp_path, publish_artifact):
+    from softrom.runtime.loader import load_koopman, load_ssm
+
+    s = Store(tmp_path / "store")
+    key = _ssm_artifact(s, publish_artifact, dt=0.01, delays=0, n_out=3, state_bound=1.0,
+                        robot_digest="robot-a", inputs=["c0", "c1", "c2", "c3"])
+    with pytest.raises(LoadError, match=rf"ssm/{key[:12]} .*no attribute 'end_effector'"):
+        load_ssm(s, key)          # was -1
+    koop = {"A": np.eye(11), "B": np.zeros((11, 4)), "exponents": np.zeros((11, 10), int),
+            "scale_center": np.zeros(10), "scale_half_range": np.ones(10),
+            "position_index": np.arange(1, 4)}
+    key = publish_artifact(s, "koopman", koop, {"dt": 0.05}, {})
+    with pytest.raises(LoadError, match=rf"koopman/{key[:12]} .*no attribute 'robot_digest'"):
+        load_koopman(s, key)      # was None
