@@ -8,8 +8,8 @@ attribute is there; the runtime's loader reads by the same declaration and names
 artifact and the dataset when one is missing. The table "Artifact contents" of
 ``docs/design.md`` is generated from :data:`CONTRACTS` (``make docs``).
 
-Names and units may hold fields in braces, each matching one path component (or one unit
-word): ``dt_{dt}/A`` is the state matrix of every rate group ``dt_0.05``, ``dt_0.01``...;
+Names and units may hold fields in braces, each matching one path component (in units: any
+text): ``dt_{dt}/A`` is the state matrix of every rate group ``dt_0.05``, ``dt_0.01``...;
 ``{run}/u`` the input of every run; the units ``{input}`` are the robot's input units
 (``mN``, or ``mN/kPa`` with cavities). A description may use the same fields: the
 description written beside ``dt_0.05/A`` says ``at 0.05 s``.
@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 __all__ = ["ArtifactContract", "Attr", "CONTRACTS", "ContractError", "Dataset",
-           "markdown_table"]
+           "markdown_table", "shape_text"]
 
 #: An extent: a fixed length or a symbol (``"N"``, ``"2r"``, ``"T+1"``).
 Extent = int | str
@@ -38,7 +38,6 @@ Extent = int | str
 class ContractError(ValueError):
     """A dataset or an artifact disagrees with its stage's contract (the message names
     the stage, the dataset and the declaration)."""
-
 
 
 def _pattern(template: str, field: str) -> re.Pattern[str]:
@@ -54,13 +53,9 @@ def _match(template: str, text: str, field: str = "[^/]+") -> dict[str, str] | N
     return None if m is None else m.groupdict()
 
 
-def _extent(n: Extent) -> str:
-    return str(n)
-
-
 def shape_text(shape: Iterable[Extent]) -> str:
     """``(3N, r)``, ``(3N,)``: a declared shape as the docs write it."""
-    items = [_extent(n) for n in shape]
+    items = [str(n) for n in shape]
     return f"({items[0]},)" if len(items) == 1 else f"({', '.join(items)})"
 
 

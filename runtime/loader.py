@@ -188,7 +188,7 @@ def load(store: Store | str | os.PathLike[str], ref_or_key: ModelRef) -> Reduced
 
 #: The basis attributes the runtime relies on (the plant's robot, the Koopman controller's
 #: end-effector rows of y).
-_POD_META = ("snapshot", "robot_digest", "end_effector", "measured_nodes")
+_POD_META = ("robot_digest", "end_effector", "measured_nodes")
 
 
 def _pod_meta(art: Artifact) -> dict[str, Any]:

@@ -153,7 +153,7 @@ class StageContext:
         return self.output.h5()
 
     @property
-    def outputs(self) -> ArtifactContract:
+    def contract(self) -> ArtifactContract:
         """The stage's artifact contract (raises :class:`ContractError` if it has none)."""
         if self.stage.outputs is None:
             raise ContractError(f"stage {self.stage.name!r} declares no outputs: pass "
@@ -171,7 +171,7 @@ class StageContext:
             declaration.
         """
         array = np.asarray(data)
-        ds = self.outputs.check(name, array.shape, units, "data.h5")
+        ds = self.contract.check(name, array.shape, units, "data.h5")
         return self.output.write(name, array, units=units,
                                  description=ds.description_for(name, units), attrs=attrs,
                                  compress=compress)
@@ -180,7 +180,7 @@ class StageContext:
                    attrs: Mapping[str, Any] | None = None) -> Any:
         """Write the declared Zarr v3 array ``name`` (see :meth:`write`)."""
         array = np.asarray(data)
-        ds = self.outputs.check(name, array.shape, units, "data.zarr")
+        ds = self.contract.check(name, array.shape, units, "data.zarr")
         return self.output.write_zarr(name, array, units=units,
                                       description=ds.description_for(name, units), attrs=attrs)
 
@@ -193,7 +193,7 @@ class StageContext:
 
         ``filters`` and ``compressors`` are lossless Zarr v3 codecs (default: zstd level 3).
         """
-        ds = self.outputs.check(name, tuple(shape), units, "data.zarr")
+        ds = self.contract.check(name, tuple(shape), units, "data.zarr")
         return self.output.create_zarr_array(name, shape, dtype, chunks=chunks, units=units,
                                              description=ds.description_for(name, units),
                                              attrs=attrs, filters=filters,
@@ -207,7 +207,7 @@ class StageContext:
         ContractError
             Naming the stage and everything missing.
         """
-        contract = self.outputs
+        contract = self.contract
         datasets: list[str] = []
         attrs: dict[str, set[str]] = {"": set(self.attrs)}
         if contract.file == "data.h5":
