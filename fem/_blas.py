@@ -81,6 +81,10 @@ _state: dict[str, Any] = {"controller": None, "limit": None, "users": 0}
 def single_threaded() -> Iterator[None]:
     """Context in which every BLAS of the process runs on one thread (threadpoolctl).
 
+    The one guard of the package: the supernodal factorisation holds it so that a factor is
+    bit-for-bit reproducible, and the online control loop (and tests of its kernels) so that
+    products of small matrices do not wait for waking BLAS threads.
+
     The setting is process-wide: overlapping contexts (in several threads) share one limit,
     set by the first to enter and restored by the last to leave.
     """

@@ -11,10 +11,10 @@ from typing import Any
 
 import h5py
 import numpy as np
+from softrom.fem._blas import single_threaded
 from softrom.runtime.controller import CallRecord, Plan
 from softrom.runtime.settings import ControlSettings
 from softrom.runtime.tasks import Reference
-from softrom.runtime.threads import single_threaded_blas
 
 __all__ = ["Run", "load_run", "run_closed_loop", "save_run", "summarize", "tracking_error"]
 
@@ -90,7 +90,7 @@ def run_closed_loop(plant: Any, controller: Any, settings: ControlSettings,
     # Small dense kernels: threads only add latency (the FEM's sparse solves do not use BLAS
     # threads either).
     plant_s = control_s = 0.0
-    with single_threaded_blas():
+    with single_threaded():
         for k in range(K):
             z[k] = plant.end_effector()
             y = plant.measure()

@@ -19,34 +19,17 @@ From a measured log instead (``koopman.log``, :mod:`softrom.stages.log`; no FEM,
 from __future__ import annotations
 
 import dataclasses
-import itertools
 from typing import Any
 
 import numpy as np
 from softrom.core.koopman import KoopmanModel
+from softrom.core.monomials import monomial_exponents
 from softrom.core.schema import Field, Float, Int, PathField
 from softrom.stages.base import Stage, StageContext
 from softrom.stages.errors import StageError
 from softrom.stages.log import LogError, read_log
 from softrom.stages.snapshots import rows
 from softrom.store import Artifact
-
-
-def monomial_exponents(n_vars: int, degree: int) -> np.ndarray:
-    """Exponents of all monomials of total degree <= ``degree``, graded order.
-
-    Returns
-    -------
-    ndarray of int64, shape (C(n_vars + degree, degree), n_vars)
-        Row 0 is the constant; rows 1..n_vars the variables themselves.
-    """
-    rows = [np.zeros(n_vars, dtype=np.int64)]
-    for deg in range(1, degree + 1):
-        for combo in itertools.combinations_with_replacement(range(n_vars), deg):
-            e = np.zeros(n_vars, dtype=np.int64)
-            np.add.at(e, list(combo), 1)
-            rows.append(e)
-    return np.asarray(rows)
 
 
 def resample(z: np.ndarray, u: np.ndarray, stride: int) -> tuple[np.ndarray, np.ndarray]:
@@ -133,7 +116,7 @@ def fit_koopman(segments: list[tuple[np.ndarray, np.ndarray]], *, dt: float, deg
     if const.size:
         raise StageError("koopman", f"variable {int(const[0])} of zeta is constant over the "
                          "training data; the POD run does not excite it (check sample.pod_*)")
-    exps = monomial_exponents(n_vars, degree)
+    exps = monomial_exponents(n_vars, degree, min_degree=0)   # row 0: the constant
     p = exps.shape[0]
     # The lift needs only the observables and the scaling; A and B come from the fit.
     scaling = KoopmanModel(A=np.zeros((p, p)), B=np.zeros((p, m)), exponents=exps,

@@ -621,12 +621,12 @@ def _baseline_qp_ms(repeats: int = 200) -> float:
 def bench_control_cmd(opts: Options, configs: str | None, task: str | None,
                       duration: float | None, noise_std: float | None) -> None:
     """Measure the TPWL + SCP closed loop against its targets on each config."""
+    from softrom.fem._blas import single_threaded
     from softrom.runtime.closed_loop import summarize
-    from softrom.runtime.threads import single_threaded_blas
 
     names = (configs.split(",") if configs else ["diamond-paper", "diamond"])
     report: dict[str, Any] = {}
-    with single_threaded_blas():
+    with single_threaded():
         baseline = _baseline_qp_ms()
     report["baseline_qp_ms"] = baseline
     failed = False

@@ -8,16 +8,8 @@ import pickle
 import numpy as np
 import pytest
 import scipy.linalg
-from softrom.core.ssm import (
-    SSMDiverged,
-    SSMModel,
-    delay_embed,
-    derivative,
-    fit_ssm,
-    monomial_exponents,
-    monomial_jacobian,
-    monomials,
-)
+from softrom.core.monomials import monomial_exponents, monomial_jacobian, monomials
+from softrom.core.ssm import SSMDiverged, SSMModel, delay_embed, derivative, fit_ssm
 from softrom.core.zoh import zoh
 
 EIGS = np.array([-0.5 + 10j, -0.8 + 15j])

@@ -67,9 +67,9 @@ def linear_pwa(paper_model):
 @pytest.fixture(autouse=True)
 def _single_threaded_blas():
     """Tests call the online kernels directly: keep BLAS single-threaded as the loop does."""
-    from softrom.runtime.threads import single_threaded_blas
+    from softrom.fem._blas import single_threaded
 
-    with single_threaded_blas():
+    with single_threaded():
         yield
 
 
