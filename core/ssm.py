@@ -500,6 +500,24 @@ def _heldout(model: SSMModel, segments: list[tuple[np.ndarray, np.ndarray]], lab
     x_k with the recorded inputs, every predicted sample k+1..k+H against the measured one.
     Each number is sqrt(mean ||p̂ - p||²) over all predicted samples. H is the nominal
     horizon or, when no segment is that long, the longest segment's span (then reported).
+
+    Parameters
+    ----------
+    model : SSMModel
+        The fitted model.
+    segments : list of (p (T_i, n_out), u (T_i - 1, m))
+        Held-out tip positions (mm) and inputs; segments shorter than delays + 2 samples
+        are skipped.
+    label : str
+        Which data (named in the message of a diverging rollout).
+    prefix : str
+        Prefix of the keys (``""`` or ``"decay_"``).
+
+    Returns
+    -------
+    dict
+        ``<prefix>one_step_rms_mm``, ``<prefix>open_loop_{1s,long}_rms_mm`` (mm) and
+        ``<prefix>open_loop_{1s,long}_horizon_s`` (s); empty when no segment is usable.
     """
     d = model.delays
     usable = [(p, u) for p, u in segments if p.shape[0] >= d + 2]
@@ -530,6 +548,310 @@ def _heldout(model: SSMModel, segments: list[tuple[np.ndarray, np.ndarray]], lab
     return out
 
 
+def _check_arguments(dt: float, dim: int, order: int, delays: int, fd_order: int,
+                     ridges: dict[str, float], holdout_fraction: float, cut_start: float,
+                     cut_end: float | None) -> tuple[float, int, int, int, int]:
+    """Validate the scalar arguments of :func:`fit_ssm`.
+
+    Returns
+    -------
+    dt : float
+        Sample time (s).
+    dim, order, delays, fd_order : int
+        As given, as integers.
+
+    Raises
+    ------
+    ValueError
+        Naming the argument and its value.
+    """
+    dt = float(dt)
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt: must be a positive finite sample time, got {dt!r}")
+    for name, val, lo in (("dim", dim, 1), ("order", order, 1), ("delays", delays, 0)):
+        if int(val) != val or val < lo:
+            raise ValueError(f"{name}: must be an integer >= {lo}, got {val!r}")
+    _stencil(fd_order)
+    for name, val in ridges.items():
+        if not (np.isfinite(val) and val >= 0):
+            raise ValueError(f"{name}: must be a finite number >= 0, got {val!r}")
+    if not 0.0 <= holdout_fraction < 1.0:
+        raise ValueError(f"holdout_fraction: must be in [0, 1), got {holdout_fraction!r}")
+    if not (np.isfinite(cut_start) and cut_start >= 0):
+        raise ValueError(f"cut_start: must be >= 0 s, got {cut_start!r}")
+    if cut_end is not None and not cut_end > cut_start:
+        raise ValueError(f"cut_end: must be > cut_start ({cut_start:g} s), got {cut_end!r}")
+    return dt, int(dim), int(order), int(delays), int(fd_order)
+
+
+def _check_data(decays: Sequence[np.ndarray],
+                controlled: Sequence[tuple[np.ndarray, np.ndarray]]
+                ) -> tuple[list[np.ndarray], list[tuple[np.ndarray, np.ndarray]]]:
+    """Validate the trajectories of :func:`fit_ssm` (finite, consistent shapes).
+
+    Parameters
+    ----------
+    decays : sequence of array_like, shape (T_i, n_out)
+        Tip positions (mm).
+    controlled : sequence of (p (T_i, n_out), u (T_i - 1, m))
+        Tip positions (mm) and the inputs held over each step.
+
+    Returns
+    -------
+    decays : list of ndarray, shape (T_i, n_out)
+    controlled : list of (ndarray (T_i, n_out), ndarray (T_i - 1, m))
+        As float arrays.
+
+    Raises
+    ------
+    ValueError
+        Naming the trajectory (``decays[i]``, ``controlled[i] inputs``) and the numbers.
+    """
+    decays = [_finite_array(p, f"decays[{i}]", 2) for i, p in enumerate(decays)]
+    if not decays:
+        raise ValueError("decays: need at least one decay trajectory, got none")
+    n_out = decays[0].shape[1]
+    for i, p in enumerate(decays):
+        if p.shape[1] != n_out:
+            raise ValueError(f"decays[{i}]: {p.shape[1]} components per sample, decays[0] has "
+                             f"{n_out}")
+    if len(controlled) == 0:
+        raise ValueError("controlled: need at least one input-driven trajectory for B, got "
+                         "none")
+    ctrl = []
+    for i, pair in enumerate(controlled):
+        if len(pair) != 2:
+            raise ValueError(f"controlled[{i}]: expected a pair (p, u), got {len(pair)} items")
+        p = _finite_array(pair[0], f"controlled[{i}] positions", 2)
+        u = _finite_array(pair[1], f"controlled[{i}] inputs", 2)
+        if p.shape[1] != n_out:
+            raise ValueError(f"controlled[{i}] positions: {p.shape[1]} components per sample, "
+                             f"the decays have {n_out}")
+        if u.shape[0] != p.shape[0] - 1:
+            raise ValueError(f"controlled[{i}] inputs: {u.shape[0]} steps for {p.shape[0]} "
+                             f"samples (need T - 1 = {p.shape[0] - 1})")
+        if ctrl and u.shape[1] != ctrl[0][1].shape[1]:
+            raise ValueError(f"controlled[{i}] inputs: {u.shape[1]} inputs, controlled[0] has "
+                             f"{ctrl[0][1].shape[1]}")
+        ctrl.append((p, u))
+    return decays, ctrl
+
+
+def _split_decays(decays: list[np.ndarray], dt: float, cut_start: float,
+                  cut_end: float | None, holdout_fraction: float, need: int,
+                  what: str) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Cut every decay to its time window, then hold out the last trajectories.
+
+    Parameters
+    ----------
+    decays : list of ndarray, shape (T_i, n_out)
+        Tip positions (mm), every ``dt`` s.
+    dt, cut_start : float
+        Sample time and the window's start (s).
+    cut_end : float or None
+        The window's end (s); None keeps up to the end.
+    holdout_fraction : float
+        Share of the trajectories held out (:func:`_split_count`).
+    need : int
+        Samples a training decay needs after the cut.
+    what : str
+        Why it needs them (for the error message).
+
+    Returns
+    -------
+    train, test : list of ndarray, shape (T_i', n_out)
+        The cut training and held-out decays.
+    """
+    n_test = _split_count(len(decays), holdout_fraction)
+    cut = [_cut(p, dt, cut_start, cut_end) for p in decays]
+    for i, p in enumerate(cut[:len(cut) - n_test]):
+        if p.shape[0] < need:
+            raise ValueError(f"decays[{i}]: {p.shape[0]} samples left of {decays[i].shape[0]} "
+                             f"after cut_start = {cut_start:g} s / cut_end = {cut_end} s; "
+                             f"{what} need >= {need}")
+    return cut[:len(cut) - n_test], cut[len(cut) - n_test:]
+
+
+def _split_controlled(ctrl: list[tuple[np.ndarray, np.ndarray]], holdout_fraction: float,
+                      need: int, delays: int, what: str
+                      ) -> tuple[list[tuple[np.ndarray, np.ndarray]],
+                                 list[tuple[np.ndarray, np.ndarray]]]:
+    """Hold out the last samples of the concatenated input-driven trajectories.
+
+    The cut falls inside one trajectory, which is split in two pieces; pieces too short for
+    their use are dropped.
+
+    Parameters
+    ----------
+    ctrl : list of (p (T_i, n_out), u (T_i - 1, m))
+        Tip positions (mm) and held inputs.
+    holdout_fraction : float
+        Share of all samples held out (rounded).
+    need : int
+        Samples a training piece needs (delays + fd_order + 1).
+    delays : int
+        Past samples in the observable (a test piece needs delays + 2).
+    what : str
+        Why a training piece needs ``need`` samples (for the error message).
+
+    Returns
+    -------
+    train, test : list of (p (T', n_out), u (T' - 1, m))
+        The training and the held-out pieces.
+    """
+    n_ctrl = sum(p.shape[0] for p, _ in ctrl)
+    n_ctrl_test = int(round(holdout_fraction * n_ctrl))
+    train, test = [], []
+    start = 0
+    for p, u in ctrl:
+        s = min(max(n_ctrl - n_ctrl_test - start, 0), p.shape[0])  # first held-out sample
+        start += p.shape[0]
+        if s >= need:
+            train.append((p[:s], u[:s - 1]))
+        if p.shape[0] - s >= delays + 2:
+            test.append((p[s:], u[s:]))
+    if not train:
+        raise ValueError(f"controlled: no training piece has the {need} samples that {what} "
+                         f"need (lengths {[p.shape[0] for p, _ in ctrl]}, holdout_fraction "
+                         f"{holdout_fraction:g})")
+    return train, test
+
+
+def _fit_chart(Y: np.ndarray, dim: int) -> np.ndarray:
+    """The chart V: leading left singular vectors of the delay-embedded decay snapshots.
+
+    Uncentred SVD (the equilibrium is the origin); each column's sign makes its largest
+    entry positive, so the chart does not depend on the SVD routine's sign choice.
+
+    Parameters
+    ----------
+    Y : ndarray, shape (N, n_y)
+        Delay-embedded training decay snapshots (mm), one per row.
+    dim : int
+        Reduced dimension r.
+
+    Returns
+    -------
+    ndarray, shape (n_y, r)
+        Orthonormal columns; x = Vᵀ y in mm.
+    """
+    n_y = Y.shape[1]
+    if Y.shape[0] < dim:
+        raise ValueError(f"dim: {dim} exceeds the {Y.shape[0]} training decay snapshots")
+    U_svd, sv, _ = np.linalg.svd(Y.T, full_matrices=False)
+    if not sv[dim - 1] > sv[0] * 1e-12:
+        raise ValueError(f"dim: the training decays span only "
+                         f"{int(np.count_nonzero(sv > sv[0] * 1e-12))} directions of the "
+                         f"{n_y}-dim embedding, fewer than dim = {dim}")
+    V = U_svd[:, :dim]
+    return V * np.sign(V[np.argmax(np.abs(V), axis=0), np.arange(dim)])
+
+
+def _fit_manifold(X: np.ndarray, Y: np.ndarray, exponents: np.ndarray, ridge: float
+                  ) -> np.ndarray:
+    """The manifold W: ridge least squares of y ≈ W φ(x) over the training decays.
+
+    Parameters
+    ----------
+    X : ndarray, shape (N, r)
+        Reduced coordinates x = Vᵀ y of the snapshots (mm).
+    Y : ndarray, shape (N, n_y)
+        The delay-embedded snapshots (mm).
+    exponents : ndarray of int64, shape (p, r)
+        The monomials φ.
+    ridge : float
+        Ridge weight (>= 0).
+
+    Returns
+    -------
+    ndarray, shape (n_y, p)
+        mm per unit of each monomial.
+    """
+    return _ridge_lstsq(monomials(X, exponents), Y, ridge,
+                        "fit of W (manifold, training decays)", "ridge_manifold")
+
+
+def _fit_flow(X_dec: list[np.ndarray], exponents: np.ndarray, dt: float, fd_order: int,
+              ridge: float) -> np.ndarray:
+    """The autonomous flow R: ridge least squares of ẋ ≈ R φ(x) along the training decays.
+
+    ẋ are central differences of order ``fd_order`` at the interior samples of each decay.
+
+    Parameters
+    ----------
+    X_dec : list of ndarray, shape (T_i, r)
+        Reduced coordinates along each training decay (mm).
+    exponents : ndarray of int64, shape (p, r)
+        The monomials φ.
+    dt : float
+        Sample time (s).
+    fd_order : int
+        Accuracy order of the differences (2, 4, 6 or 8).
+    ridge : float
+        Ridge weight (>= 0).
+
+    Returns
+    -------
+    ndarray, shape (r, p)
+        1/s on the linear terms.
+    """
+    Xd, Xs = [], []
+    for Xi in X_dec:
+        xdot, idx = derivative(Xi, dt, fd_order)
+        Xd.append(xdot)
+        Xs.append(Xi[idx])
+    return _ridge_lstsq(monomials(np.vstack(Xs), exponents), np.vstack(Xd), ridge,
+                        "fit of R (reduced dynamics, training decays)", "ridge_flow")
+
+
+def _fit_input(X_ctrl: list[np.ndarray], u_ctrl: list[np.ndarray], R: np.ndarray,
+               exponents: np.ndarray, delays: int, dt: float, fd_order: int,
+               ridge: float) -> np.ndarray:
+    """The input term B: ridge least squares of ẋ - R φ(x) ≈ B ū on the controlled data.
+
+    ū_k is the input the difference quotient at sample k averages over
+    (:func:`_held_input`), equal to u_k where the input is constant across the stencil.
+
+    Parameters
+    ----------
+    X_ctrl : list of ndarray, shape (T_i - delays, r)
+        Reduced delay-embedded controlled trajectories (mm); row j is sample j + delays.
+    u_ctrl : list of ndarray, shape (T_i - 1, m)
+        Their inputs, ``u[k]`` held from sample k to k + 1.
+    R : ndarray, shape (r, p)
+        The autonomous flow.
+    exponents : ndarray of int64, shape (p, r)
+        The monomials φ.
+    delays : int
+        Past samples in the observable.
+    dt : float
+        Sample time (s).
+    fd_order : int
+        Accuracy order of the differences.
+    ridge : float
+        Ridge weight (>= 0).
+
+    Returns
+    -------
+    ndarray, shape (r, m)
+        mm/s per input unit.
+    """
+    res, Ub = [], []
+    for Xi, u in zip(X_ctrl, u_ctrl, strict=True):
+        xdot, idx = derivative(Xi, dt, fd_order)
+        res.append(xdot - monomials(Xi[idx], exponents) @ R.T)
+        Ub.append(_held_input(u, idx + delays, fd_order))
+    return _ridge_lstsq(np.vstack(Ub), np.vstack(res), ridge,
+                        "fit of B (input matrix, training controlled data)", "ridge_input")
+
+
+def _linear_spectrum(model: SSMModel) -> list[list[float]]:
+    """Eigenvalues of the flow's linear part, ``[[re, im], ...]`` (rad/s), ascending |im|."""
+    lam = np.linalg.eigvals(model.jacobian(np.zeros(model.V.shape[1])))
+    lam = lam[np.lexsort((-lam.imag, np.abs(lam.imag)))]
+    return [[float(z.real), float(z.imag)] for z in lam]
+
+
 def fit_ssm(decays: Sequence[np.ndarray],
             controlled: Sequence[tuple[np.ndarray, np.ndarray]], *,
             dt: float, dim: int = 6, order: int = 3, delays: int = 4,
@@ -538,17 +860,24 @@ def fit_ssm(decays: Sequence[np.ndarray],
             holdout_fraction: float = 0.2) -> SSMModel:
     """Fit a polynomial SSM model to free decays and input-driven tip trajectories.
 
-    Steps, on training data only:
+    Steps, on training data only (each a function of this module):
 
-    1. Chart: V = the first ``dim`` left singular vectors of the uncentred matrix of the
-       delay-embedded training decay snapshots (sign: largest entry of each positive).
-    2. Manifold: W by ridge least squares, y ≈ W φ(Vᵀ y), over the training decays.
-    3. Flow: R by ridge least squares, ẋ ≈ R φ(x), ẋ from central differences of order
-       ``fd_order`` of x = Vᵀ y along each training decay (interior samples).
-    4. Input: B by ridge least squares on the controlled training data,
-       ẋ - R φ(x) ≈ B ū, with x the reduced delay-embedded controlled trajectory (the
+    0. Splits (``_split_decays``, ``_split_controlled``): cut the decays to their window
+       and hold out the last trajectories and the last controlled samples.
+    1. Chart (``_fit_chart``): V = the first ``dim`` left singular vectors of the
+       uncentred matrix of the delay-embedded training decay snapshots (sign: largest
+       entry of each positive).
+    2. Manifold (``_fit_manifold``): W by ridge least squares, y ≈ W φ(Vᵀ y), over the
+       training decays.
+    3. Flow (``_fit_flow``): R by ridge least squares, ẋ ≈ R φ(x), ẋ from central
+       differences of order ``fd_order`` of x = Vᵀ y along each training decay (interior
+       samples).
+    4. Input term (``_fit_input``): B by ridge least squares on the controlled training
+       data, ẋ - R φ(x) ≈ B ū, with x the reduced delay-embedded controlled trajectory (the
        window ending at sample k) and ū_k the input the difference quotient at sample k
        averages over (equal to u_k where the input is constant across the stencil).
+    5. Held-out checks (``_heldout``) and the spectrum of the linear part
+       (``_linear_spectrum``).
 
     Each ridge λ minimises ||residual||² + λ ||coefficients||² (sums over samples, raw
     coefficients).
@@ -613,135 +942,40 @@ def fit_ssm(decays: Sequence[np.ndarray],
     after every input change, the more so the larger (highest frequency × delays × dt).
     Without delays the input term is exact up to the finite-difference error.
     """
-    # --------------------------------------------------------------- arguments
-    dt = float(dt)
-    if not (np.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt: must be a positive finite sample time, got {dt!r}")
-    for name, val, lo in (("dim", dim, 1), ("order", order, 1), ("delays", delays, 0)):
-        if int(val) != val or val < lo:
-            raise ValueError(f"{name}: must be an integer >= {lo}, got {val!r}")
-    dim, order, delays = int(dim), int(order), int(delays)
-    _stencil(fd_order)
-    fd_order = int(fd_order)
-    for name, val in (("ridge_manifold", ridge_manifold), ("ridge_flow", ridge_flow),
-                      ("ridge_input", ridge_input)):
-        if not (np.isfinite(val) and val >= 0):
-            raise ValueError(f"{name}: must be a finite number >= 0, got {val!r}")
-    if not 0.0 <= holdout_fraction < 1.0:
-        raise ValueError(f"holdout_fraction: must be in [0, 1), got {holdout_fraction!r}")
-    if not (np.isfinite(cut_start) and cut_start >= 0):
-        raise ValueError(f"cut_start: must be >= 0 s, got {cut_start!r}")
-    if cut_end is not None and not cut_end > cut_start:
-        raise ValueError(f"cut_end: must be > cut_start ({cut_start:g} s), got {cut_end!r}")
-
-    decays = [_finite_array(p, f"decays[{i}]", 2) for i, p in enumerate(decays)]
-    if not decays:
-        raise ValueError("decays: need at least one decay trajectory, got none")
-    n_out = decays[0].shape[1]
-    for i, p in enumerate(decays):
-        if p.shape[1] != n_out:
-            raise ValueError(f"decays[{i}]: {p.shape[1]} components per sample, decays[0] has "
-                             f"{n_out}")
-    if len(controlled) == 0:
-        raise ValueError("controlled: need at least one input-driven trajectory for B, got "
-                         "none")
-    ctrl = []
-    for i, pair in enumerate(controlled):
-        if len(pair) != 2:
-            raise ValueError(f"controlled[{i}]: expected a pair (p, u), got {len(pair)} items")
-        p = _finite_array(pair[0], f"controlled[{i}] positions", 2)
-        u = _finite_array(pair[1], f"controlled[{i}] inputs", 2)
-        if p.shape[1] != n_out:
-            raise ValueError(f"controlled[{i}] positions: {p.shape[1]} components per sample, "
-                             f"the decays have {n_out}")
-        if u.shape[0] != p.shape[0] - 1:
-            raise ValueError(f"controlled[{i}] inputs: {u.shape[0]} steps for {p.shape[0]} "
-                             f"samples (need T - 1 = {p.shape[0] - 1})")
-        if ctrl and u.shape[1] != ctrl[0][1].shape[1]:
-            raise ValueError(f"controlled[{i}] inputs: {u.shape[1]} inputs, controlled[0] has "
-                             f"{ctrl[0][1].shape[1]}")
-        ctrl.append((p, u))
-    m = ctrl[0][1].shape[1]
+    dt, dim, order, delays, fd_order = _check_arguments(
+        dt, dim, order, delays, fd_order,
+        {"ridge_manifold": ridge_manifold, "ridge_flow": ridge_flow, "ridge_input": ridge_input},
+        holdout_fraction, cut_start, cut_end)
+    decays, ctrl = _check_data(decays, controlled)
+    n_out, m = decays[0].shape[1], ctrl[0][1].shape[1]
     n_y = n_out * (delays + 1)
     if dim > n_y:
         raise ValueError(f"dim: {dim} exceeds the embedding dimension n_out (delays + 1) = "
                          f"{n_out} x {delays + 1} = {n_y}")
 
-    # ------------------------------------------------------------------ splits
-    n_dec_test = _split_count(len(decays), holdout_fraction)
-    cut = [_cut(p, dt, cut_start, cut_end) for p in decays]
     need = delays + fd_order + 1
-    for i, p in enumerate(cut[:len(cut) - n_dec_test]):
-        if p.shape[0] < need:
-            raise ValueError(f"decays[{i}]: {p.shape[0]} samples left of {decays[i].shape[0]} "
-                             f"after cut_start = {cut_start:g} s / cut_end = {cut_end} s; "
-                             f"delays {delays} and fd_order {fd_order} need >= {need}")
-    dec_train, dec_test = cut[:len(cut) - n_dec_test], cut[len(cut) - n_dec_test:]
+    why = f"delays {delays} and fd_order {fd_order}"
+    dec_train, dec_test = _split_decays(decays, dt, cut_start, cut_end, holdout_fraction,
+                                        need, why)
+    ctrl_train, ctrl_test = _split_controlled(ctrl, holdout_fraction, need, delays, why)
 
-    n_ctrl = sum(p.shape[0] for p, _ in ctrl)
-    n_ctrl_test = int(round(holdout_fraction * n_ctrl))
-    ctrl_train, ctrl_test = [], []
-    start = 0
-    for p, u in ctrl:
-        s = min(max(n_ctrl - n_ctrl_test - start, 0), p.shape[0])  # first held-out sample
-        start += p.shape[0]
-        if s >= need:
-            ctrl_train.append((p[:s], u[:s - 1]))
-        if p.shape[0] - s >= delays + 2:
-            ctrl_test.append((p[s:], u[s:]))
-    if not ctrl_train:
-        raise ValueError(f"controlled: no training piece has the {need} samples that delays "
-                         f"{delays} and fd_order {fd_order} need (lengths "
-                         f"{[p.shape[0] for p, _ in ctrl]}, holdout_fraction "
-                         f"{holdout_fraction:g})")
-
-    # ------------------------------------------------------------------- chart
     Y_dec = [delay_embed(p, delays) for p in dec_train]
     Y = np.vstack(Y_dec)
-    if Y.shape[0] < dim:
-        raise ValueError(f"dim: {dim} exceeds the {Y.shape[0]} training decay snapshots")
-    U_svd, sv, _ = np.linalg.svd(Y.T, full_matrices=False)
-    if not sv[dim - 1] > sv[0] * 1e-12:
-        raise ValueError(f"dim: the training decays span only "
-                         f"{int(np.count_nonzero(sv > sv[0] * 1e-12))} directions of the "
-                         f"{n_y}-dim embedding, fewer than dim = {dim}")
-    V = U_svd[:, :dim]
-    V = V * np.sign(V[np.argmax(np.abs(V), axis=0), np.arange(dim)])
+    V = _fit_chart(Y, dim)
     exps = monomial_exponents(dim, order)
-
-    # ---------------------------------------------------------- manifold, flow
     X_dec = [Yi @ V for Yi in Y_dec]
-    X = np.vstack(X_dec)
-    W = _ridge_lstsq(monomials(X, exps), Y, float(ridge_manifold),
-                     "fit of W (manifold, training decays)", "ridge_manifold")
-    Xd, Xs = [], []
-    for Xi in X_dec:
-        xdot, idx = derivative(Xi, dt, fd_order)
-        Xd.append(xdot)
-        Xs.append(Xi[idx])
-    R = _ridge_lstsq(monomials(np.vstack(Xs), exps), np.vstack(Xd), float(ridge_flow),
-                     "fit of R (reduced dynamics, training decays)", "ridge_flow")
-
-    # ------------------------------------------------------------------- input
-    res, Ub, X_ctrl = [], [], []
-    for p, u in ctrl_train:
-        Xi = delay_embed(p, delays) @ V                          # row j: sample j + delays
-        X_ctrl.append(Xi)
-        xdot, idx = derivative(Xi, dt, fd_order)
-        res.append(xdot - monomials(Xi[idx], exps) @ R.T)
-        Ub.append(_held_input(u, idx + delays, fd_order))
-    B = _ridge_lstsq(np.vstack(Ub), np.vstack(res), float(ridge_input),
-                     "fit of B (input matrix, training controlled data)", "ridge_input")
+    W = _fit_manifold(np.vstack(X_dec), Y, exps, float(ridge_manifold))
+    R = _fit_flow(X_dec, exps, dt, fd_order, float(ridge_flow))
+    X_ctrl = [delay_embed(p, delays) @ V for p, _ in ctrl_train]   # row j: sample j + delays
+    B = _fit_input(X_ctrl, [u for _, u in ctrl_train], R, exps, delays, dt, fd_order,
+                   float(ridge_input))
 
     x_max = max(float(np.max(np.linalg.norm(Xi, axis=1))) for Xi in X_dec + X_ctrl)
     model = SSMModel(V=V, W=W, R=R, B=B, exponents=exps, y_eq=np.zeros(n_y), delays=delays,
                      n_out=n_out, dt=dt, state_bound=1e3 * max(x_max, np.finfo(float).tiny))
 
-    # ---------------------------------------------------------------- errors
-    lam = np.linalg.eigvals(model.jacobian(np.zeros(dim)))
-    lam = lam[np.lexsort((-lam.imag, np.abs(lam.imag)))]
     errors: dict[str, Any] = {
-        "eigenvalues": [[float(z.real), float(z.imag)] for z in lam],
+        "eigenvalues": _linear_spectrum(model),
         "n_train": int(sum(p.shape[0] for p in dec_train)
                        + sum(p.shape[0] for p, _ in ctrl_train)),
         "n_test": int(sum(p.shape[0] for p in dec_test) + sum(p.shape[0] for p, _ in ctrl_test)),
