@@ -9,7 +9,9 @@ import re
 from pathlib import Path
 
 import pytest
-import softrom.store as store_module
+import softrom.store.maintenance
+import softrom.store.manifests
+import softrom.store.writers
 from softrom.store import ArtifactNotFound, FileProblem, Store, sha256_file
 from store_helpers import KEY_A, KEY_B, KEY_C, build_toy_store, publish
 
@@ -38,15 +40,16 @@ def toy(tmp_path: Path) -> tuple[Store, dict[str, str]]:
 
 @pytest.fixture
 def hash_calls(monkeypatch: pytest.MonkeyPatch) -> list[Path]:
-    """Every path the store module hashes from now on."""
+    """Every path the store hashes from now on (checking files, publishing them)."""
     calls: list[Path] = []
-    real = store_module.sha256_file
+    real = softrom.store.manifests.sha256_file
 
     def counting(path: Path, block: int = 1 << 20) -> str:
         calls.append(Path(path))
         return real(path, block)
 
-    monkeypatch.setattr(store_module, "sha256_file", counting)
+    monkeypatch.setattr(softrom.store.manifests, "sha256_file", counting)
+    monkeypatch.setattr(softrom.store.writers, "sha256_file", counting)
     return calls
 
 
@@ -204,7 +207,7 @@ def test_quarantine_moves_the_artifact_aside_and_gc_removes_it(tmp_path, monkeyp
     assert store.damaged(problems) == []
 
     # rebuilt and damaged again within the same second: the name gets a suffix
-    monkeypatch.setattr(store_module, "_utc_stamp", lambda: "20261215T203011Z")
+    monkeypatch.setattr(softrom.store.maintenance, "_utc_stamp", lambda: "20261215T203011Z")
     publish(store, "three", KEY_C, 3.0)
     first = store.quarantine("three", KEY_C)
     publish(store, "three", KEY_C, 3.0)
