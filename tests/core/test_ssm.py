@@ -8,6 +8,7 @@ import pickle
 import numpy as np
 import pytest
 import scipy.linalg
+from softrom.core import ssm
 from softrom.core.monomials import monomial_exponents, monomial_jacobian, monomials
 from softrom.core.ssm import SSMDiverged, SSMModel, delay_embed, derivative, fit_ssm
 from softrom.core.zoh import zoh
@@ -213,6 +214,29 @@ def linear_fit():
     dt = 0.002
     decays, controlled = _linear_data(dt)
     return fit_ssm(decays, controlled, dt=dt, dim=4, order=1, delays=4), controlled
+
+
+def test_the_fit_is_its_named_steps_and_the_chart_has_its_sign_convention():
+    """Chart, manifold, flow and input term one by one give fit_ssm's arrays exactly."""
+    dt = 0.01
+    decays, controlled = _linear_data(dt)
+    model = fit_ssm(decays, controlled, dt=dt, dim=4, order=2, delays=2, holdout_fraction=0.0,
+                    ridge_flow=1e-6)
+    Y_dec = [delay_embed(p, 2) for p in decays]
+    V = ssm._fit_chart(np.vstack(Y_dec), 4)
+    np.testing.assert_allclose(V.T @ V, np.eye(4), atol=1e-12)
+    assert np.all(V[np.argmax(np.abs(V), axis=0), np.arange(4)] > 0)
+    X_dec = [Y @ V for Y in Y_dec]
+    E = monomial_exponents(4, 2)
+    W = ssm._fit_manifold(np.vstack(X_dec), np.vstack(Y_dec), E, 0.0)
+    R = ssm._fit_flow(X_dec, E, dt, 4, 1e-6)
+    X_ctrl = [delay_embed(p, 2) @ V for p, _ in controlled]
+    B = ssm._fit_input(X_ctrl, [u for _, u in controlled], R, E, 2, dt, 4, 0.0)
+    for name, ours in (("V", V), ("W", W), ("R", R), ("B", B)):
+        assert np.array_equal(getattr(model, name), ours), name
+    # A linear truth has a linear manifold: W is V on the linear terms, ~0 on the quadratic.
+    np.testing.assert_allclose(W[:, :4], V, atol=1e-6)
+    assert np.abs(W[:, 4:]).max() < 1e-6 * np.abs(W[:, :4]).max()
 
 
 def _open_loop_rms(model, p, u, steps):
