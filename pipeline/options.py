@@ -19,6 +19,16 @@ import click
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
 
 
+def human_size(n: int) -> str:
+    """Bytes as text with a binary unit, e.g. ``"1.5 MiB"``."""
+    size = float(n)
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if size < 1024 or unit == "GiB":
+            return f"{size:.0f} {unit}" if unit == "B" else f"{size:.1f} {unit}"
+        size /= 1024
+    return f"{size:.1f} GiB"
+
+
 @dataclass(frozen=True)
 class Options:
     """What the common options of a command resolved to."""

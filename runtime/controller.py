@@ -1,14 +1,18 @@
 """Receding-horizon controllers: TPWL + SCP (the paper's), ROMPC and Koopman MPC baselines.
 
-A controller is called once per feedback step with the time and the (noisy) measurement
-and returns the cable tensions to apply over the next step. Before ``settle_time`` it
-applies zero input (the robot settles; the estimator already runs).
+A controller (:class:`Controller`) is called once per feedback step with the time and the
+(noisy) measurement and returns the cable tensions to apply over the next step. Before
+``settle_time`` it applies zero input (the robot settles; the estimator already runs).
+:class:`ControllerBase` holds what every controller shares (settings, reference, the
+statistics of its OCP calls, its plans, the feedback clock); the registry that names each
+controller and the model it needs is :mod:`softrom.runtime.controllers`.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 from softrom.core.koopman import KoopmanModel
@@ -18,8 +22,8 @@ from softrom.runtime.scp import SCP, SCPResult, TrackingQP
 from softrom.runtime.settings import ControlSettings
 from softrom.runtime.tasks import Reference
 
-__all__ = ["CallRecord", "KoopmanController", "MPCController", "Plan", "rompc_controller",
-           "tpwl_controller"]
+__all__ = ["CallRecord", "Controller", "ControllerBase", "KoopmanController", "MPCController",
+           "Plan", "rompc_controller", "tpwl_controller"]
 
 
 @dataclass
@@ -65,7 +69,53 @@ class Plan:
     position: np.ndarray
 
 
-class _Base:
+@runtime_checkable
+class Controller(Protocol):
+    """What the closed loop (:func:`~softrom.runtime.closed_loop.run_closed_loop`), the stored
+    runs and the plots need of a controller.
+
+    Attributes
+    ----------
+    name : str
+        The controller's kind (its registry name, :data:`softrom.runtime.controllers.CONTROLLERS`).
+    m : int
+        Number of inputs.
+    settings : ControlSettings
+        The settings it runs with (those of the run).
+    calls : list of CallRecord
+        One record per OCP solve since :meth:`reset`.
+    plans : list of Plan
+        One plan per OCP solve since :meth:`reset`.
+    """
+
+    name: str
+    m: int
+    settings: ControlSettings
+    calls: list[CallRecord]
+    plans: list[Plan]
+
+    @property
+    def estimate(self) -> np.ndarray:
+        """The controller's current state estimate, shape (e,)."""
+
+    def reset(self) -> None:
+        """Forget the estimate, the plans and the statistics (before a run)."""
+
+    def __call__(self, t: float, y: np.ndarray) -> np.ndarray:
+        """Input (m,) to apply over [t, t + feedback_dt] given the measurement ``y`` at t."""
+
+
+class ControllerBase:
+    """Shared state and helpers of the controllers: settings, reference, statistics, clock.
+
+    Parameters
+    ----------
+    settings : ControlSettings
+    reference : Reference
+    n_inputs : int
+        m, the number of inputs.
+    """
+
     name = "controller"
 
     def __init__(self, settings: ControlSettings, reference: Reference, n_inputs: int) -> None:
@@ -77,18 +127,21 @@ class _Base:
         self._start_tick = int(round(settings.settle_time / settings.feedback_dt))
 
     def _tick(self, t: float) -> int:
+        """The feedback step of time ``t`` (s)."""
         return int(round(t / self.settings.feedback_dt))
 
     def _targets(self, t0: float) -> np.ndarray:
+        """The reference at the OCP knots from ``t0``, shape (horizon + 1, k) (mm)."""
         s = self.settings
         return self.reference(t0 + s.dt * np.arange(s.horizon + 1))
 
     @staticmethod
     def _shift(U: np.ndarray, k: int) -> np.ndarray:
+        """``U`` advanced by ``k`` rows, its last row repeated."""
         return np.concatenate([U[k:], np.repeat(U[-1:], k, axis=0)])
 
 
-class MPCController(_Base):
+class MPCController(ControllerBase):
     """Output-feedback MPC on a reduced model (docs/method.md, receding horizon and feedback).
 
     OCP every ``replan_steps`` OCP steps (first from the estimate, then from the planned
@@ -184,7 +237,7 @@ def rompc_controller(model: ReducedModel, settings: ControlSettings, reference: 
     return MPCController(model, settings, reference, obs, trust_region=False, name="rompc")
 
 
-class KoopmanController(_Base):
+class KoopmanController(ControllerBase):
     """Koopman MPC baseline: lifted linear model, a QP every ``model.dt``, input held.
 
     The state is the measured (noisy) end-effector position; no estimator, no feedback.

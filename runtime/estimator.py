@@ -1,20 +1,123 @@
-"""State estimators at the feedback rate: the EKF on the PWA model and a Luenberger observer."""
+"""State estimators at the feedback rate: one extended Kalman filter, a Luenberger observer.
+
+:class:`ExtendedKalmanFilter` is the one EKF: it filters any :class:`FilterModel` (a
+prediction with its Jacobian, an innovation with its Jacobian). :class:`EKF` is it on the PWA
+model (the TPWL controller's); the SSMR controller runs it on its SSM with a tip offset
+(:mod:`softrom.runtime.ssmr`). The observer gain of the Luenberger observer is
+:func:`softrom.core.riccati.observer_gain`.
+"""
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import numpy as np
 import scipy.linalg
-from softrom.core.riccati import observer_gain
 from softrom.runtime.model import ReducedModel
 
-__all__ = ["EKF", "Luenberger", "observer_gain"]
+__all__ = ["EKF", "ExtendedKalmanFilter", "FilterModel", "Luenberger"]
 
 
-class EKF:
-    """Extended Kalman filter on the PWA model (docs/method.md, estimator).
+class FilterModel(Protocol):
+    """The model an :class:`ExtendedKalmanFilter` filters, linearised where it is asked.
 
-    The Jacobians of the PWA map are those of the nearest point, so the prediction is
-    ``x- = A_i x + B_i u + d_i`` and ``P- = A_i P A_i' + W``.
+    Attributes
+    ----------
+    n_state : int
+        n, the length of the filtered state.
+    """
+
+    n_state: int
+
+    def predict(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The state one filter step after ``x`` (n,) under input ``u`` (m,), and the
+        Jacobian F (n, n) of that map at ``x``."""
+
+    def innovation(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The measurement ``y`` (p,) minus its prediction at ``x``, and the Jacobian H
+        (p, n) of the prediction at ``x``."""
+
+
+class ExtendedKalmanFilter:
+    """Extended Kalman filter (docs/method.md, estimator).
+
+    Time update ``x- = f(x, u)``, ``P- = F P F' + W``; measurement update with the gain
+    ``K = P H' (H P H' + V)^-1`` (Cholesky; a least-squares gain if round-off made
+    ``H P H' + V`` indefinite) and the covariance in Joseph form, which keeps P symmetric
+    positive definite in floating point.
+
+    Parameters
+    ----------
+    model : FilterModel
+    process_covariance : ndarray, shape (n, n)
+        W.
+    measurement_covariance : ndarray, shape (p, p)
+        V.
+    """
+
+    def __init__(self, model: FilterModel, process_covariance: np.ndarray,
+                 measurement_covariance: np.ndarray) -> None:
+        self.system = model
+        self.W = np.asarray(process_covariance, dtype=float)
+        self.V = np.asarray(measurement_covariance, dtype=float)
+        self.reset()
+
+    def reset(self, x0: np.ndarray | None = None, P0: np.ndarray | None = None) -> None:
+        """Prior: ``x0`` (default 0) with covariance ``P0`` (default I)."""
+        n = self.system.n_state
+        self.x = np.zeros(n) if x0 is None else np.asarray(x0, dtype=float).copy()
+        self.P = np.eye(n) if P0 is None else np.asarray(P0, dtype=float).copy()
+
+    def predict(self, u: np.ndarray) -> None:
+        """Time update with the input applied over the last step."""
+        self.x, F = self.system.predict(self.x, u)
+        self.P = F @ self.P @ F.T + self.W
+
+    def correct(self, y: np.ndarray) -> np.ndarray:
+        """Measurement update; returns the estimate (shape (n,))."""
+        innovation, H = self.system.innovation(self.x, y)
+        PHt = self.P @ H.T
+        S = H @ PHt + self.V
+        try:
+            cho = scipy.linalg.cho_factor(S, check_finite=False)
+            K = scipy.linalg.cho_solve(cho, PHt.T, check_finite=False).T
+        except np.linalg.LinAlgError:
+            # Round-off made S indefinite: a least-squares gain keeps the loop running.
+            K = np.linalg.lstsq(S, PHt.T, rcond=None)[0].T
+        self.x = self.x + K @ innovation
+        IKH = np.eye(self.x.size) - K @ H
+        self.P = IKH @ self.P @ IKH.T + K @ self.V @ K.T
+        return self.x
+
+    def update(self, y: np.ndarray, u_prev: np.ndarray | None) -> np.ndarray:
+        """Predict with ``u_prev`` (skipped when ``None``: the first sample), then correct."""
+        if u_prev is not None:
+            self.predict(u_prev)
+        return self.correct(y)
+
+
+class _PWAFilterModel:
+    """The PWA model at one rate as a :class:`FilterModel`: the Jacobians of the PWA map are
+    those of the nearest point, the measurement ``y = C_y x + y_ref`` is linear."""
+
+    def __init__(self, model: ReducedModel, dt: float) -> None:
+        self.model = model
+        self.dm = model.rate(dt)
+        self.n_state = model.n_state
+
+    def predict(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        i = self.model.nearest(x)
+        A = self.dm.A[i]
+        return A @ x + self.dm.B[i] @ u + self.dm.d[i], A
+
+    def innovation(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        C = self.model.C_y
+        return y - C @ x - self.model.y_ref, C
+
+
+class EKF(ExtendedKalmanFilter):
+    """The extended Kalman filter on the PWA model: ``x- = A_i x + B_i u + d_i``,
+    ``P- = A_i P A_i' + W`` with i the point nearest to x.
 
     Parameters
     ----------
@@ -30,49 +133,10 @@ class EKF:
     def __init__(self, model: ReducedModel, dt: float, measurement_variance: float,
                  process_covariance: np.ndarray | None = None) -> None:
         self.model = model
-        self.dm = model.rate(dt)
         self.dt = dt
-        self.W = model.process_noise(dt) if process_covariance is None else process_covariance
-        p = model.C_y.shape[0]
-        self.V = max(float(measurement_variance), 1e-12) * np.eye(p)
-        self.reset()
-
-    def reset(self, x0: np.ndarray | None = None, P0: np.ndarray | None = None) -> None:
-        """Prior: ``x0`` (default 0, the reference) with covariance ``P0`` (default I)."""
-        n = self.model.n_state
-        self.x = np.zeros(n) if x0 is None else np.asarray(x0, dtype=float).copy()
-        self.P = np.eye(n) if P0 is None else np.asarray(P0, dtype=float).copy()
-
-    def predict(self, u: np.ndarray) -> None:
-        """Time update with the input applied over the last step (mN)."""
-        i = self.model.nearest(self.x)
-        A = self.dm.A[i]
-        self.x = A @ self.x + self.dm.B[i] @ u + self.dm.d[i]
-        self.P = A @ self.P @ A.T + self.W
-
-    def correct(self, y: np.ndarray) -> np.ndarray:
-        """Measurement update; returns the estimate (shape (n,))."""
-        C = self.model.C_y
-        PCt = self.P @ C.T
-        S = C @ PCt + self.V
-        try:
-            cho = scipy.linalg.cho_factor(S, check_finite=False)
-            K = scipy.linalg.cho_solve(cho, PCt.T, check_finite=False).T
-        except np.linalg.LinAlgError:
-            # Round-off made S indefinite: a least-squares gain keeps the loop running.
-            K = np.linalg.lstsq(S, PCt.T, rcond=None)[0].T
-        innovation = y - C @ self.x - self.model.y_ref
-        self.x = self.x + K @ innovation
-        # Joseph form: keeps P symmetric positive definite in floating point.
-        IKC = np.eye(self.x.size) - K @ C
-        self.P = IKC @ self.P @ IKC.T + K @ self.V @ K.T
-        return self.x
-
-    def update(self, y: np.ndarray, u_prev: np.ndarray | None) -> np.ndarray:
-        """Predict with ``u_prev`` (skipped when ``None``: the first sample), then correct."""
-        if u_prev is not None:
-            self.predict(u_prev)
-        return self.correct(y)
+        W = model.process_noise(dt) if process_covariance is None else process_covariance
+        V = max(float(measurement_variance), 1e-12) * np.eye(model.C_y.shape[0])
+        super().__init__(_PWAFilterModel(model, dt), W, V)
 
 
 class Luenberger:
@@ -84,7 +148,7 @@ class Luenberger:
         Uses point 0's discretisation at ``dt``.
     dt : float
     gain : ndarray, shape (n, p)
-        Observer gain L (filter form).
+        Observer gain L (filter form), :func:`softrom.core.riccati.observer_gain`.
     """
 
     def __init__(self, model: ReducedModel, dt: float, gain: np.ndarray) -> None:

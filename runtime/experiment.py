@@ -1,43 +1,27 @@
-"""Assemble the three controllers from a store and run them on one plant.
+"""Build a controller of the registry from a store, after the checks every run needs.
 
 >>> from softrom.runtime.experiment import build_controller, check_reference
 >>> ctrl = build_controller("tpwl", "artifacts", "diamond", settings, reference)
 
-The plant is passed in (the runtime does not import the FEM): build it with
+The controllers are those of :data:`softrom.runtime.controllers.CONTROLLERS`. The plant is
+passed in (the runtime does not import the FEM): build it with
 ``FEMPlant(FEM(robot), robot.measured_nodes, robot.end_effector, noise_std, seed)``.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import warnings
-from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
-from softrom.runtime.controller import (
-    KoopmanController,
-    MPCController,
-    rompc_controller,
-    tpwl_controller,
-)
-from softrom.runtime.loader import (
-    load,
-    load_basis_metadata,
-    load_koopman,
-    load_linear,
-    load_ssm,
-)
+from softrom.runtime.controller import Controller
+from softrom.runtime.controllers import CONTROLLERS, end_effector_rows
 from softrom.runtime.model import ReducedModel
 from softrom.runtime.settings import ControlSettings
-from softrom.runtime.ssmr import SSMRController
 from softrom.runtime.tasks import Reference, TaskError
 
-__all__ = ["CONTROLLERS", "ModelMismatch", "build_controller", "check_data_range",
+__all__ = ["CONTROLLERS", "ModelMismatch", "build_controller", "check_box", "check_data_range",
            "check_reachable", "check_reference", "check_robot", "end_effector_rows"]
-
-#: The controllers of the comparison: the paper's Table I order, then SSMR.
-CONTROLLERS = ("rompc", "koopman", "tpwl", "ssmr")
 
 
 class ModelMismatch(ValueError):
@@ -60,27 +44,46 @@ def check_robot(model_digest: str | None, plant_digest: str | None, what: str) -
                             f"rebuild the model with `softrom run` for this config")
 
 
-def end_effector_rows(metadata: dict[str, Any], n_measured: int) -> np.ndarray:
-    """Rows of y = [v (3k); q (3k)] holding the end effector's position."""
-    nodes = [int(n) for n in np.atleast_1d(metadata.get("measured_nodes", []))]
-    ee = int(metadata.get("end_effector", nodes[0] if nodes else 0))
-    if ee not in nodes:
-        raise ValueError(f"end effector {ee} is not among the measured nodes {nodes}")
-    e = nodes.index(ee)
-    return 3 * n_measured + 3 * e + np.arange(3)
-
-
 def check_reference(reference: Reference, settings: ControlSettings,
                     model: ReducedModel | None = None) -> list[str]:
-    """Check a reference against the horizon, the tracked coordinates and the model's workspace.
+    """Check a reference against the horizon, the tracked coordinates, the constraint box and
+    the model's workspace.
 
-    Raises :class:`TaskError` if the reference is shorter than one OCP horizon or its columns
-    are not the tracked coordinates; returns (and emits as :class:`UserWarning`) warnings
-    when it ends before the run does or when the target, clipped to the constraint box,
-    leaves the range of end-effector positions the model's linearisation points cover by
-    more than 10 % of that range.
+    Parameters
+    ----------
+    reference : Reference
+    settings : ControlSettings
+    model : ReducedModel, optional
+        A PWA model of more than one point: its linearisation points span the workspace.
+
+    Returns
+    -------
+    list of str
+        The warnings (also emitted as :class:`UserWarning`): the reference ends before the
+        run; it leaves the constraint box (:func:`check_box`); the target, clipped to the
+        box, leaves the range of end-effector positions the model's linearisation points
+        cover by more than 10 % of that range.
+
+    Raises
+    ------
+    TaskError
+        The reference is shorter than one OCP horizon, or its columns are not the tracked
+        coordinates.
     """
-    s = settings
+    workspace = None
+    if model is not None and model.n_points > 1:
+        p = model.output(model.points)[:, 3:6]
+        workspace = np.stack([p.min(axis=0), p.max(axis=0)])
+    out = _reference_warnings(reference, settings, workspace)
+    for msg in out:
+        warnings.warn(msg, UserWarning, stacklevel=2)
+    return out
+
+
+def _reference_warnings(reference: Reference, s: ControlSettings,
+                        workspace: np.ndarray | None) -> list[str]:
+    """:func:`check_reference`'s errors raised and warnings returned (not emitted);
+    ``workspace`` (2, 3) in mm, or None."""
     if tuple(reference.coords) != tuple(s.track):
         raise TaskError(f"task {reference.name}: the reference gives {', '.join(reference.coords)}"
                         f" but control.track = {list(s.track)}; make the task with "
@@ -96,13 +99,55 @@ def check_reference(reference: Reference, settings: ControlSettings,
         out.append(f"task {reference.name}: the reference ends at t = {reference.end:g} s, "
                    f"before the run (control.duration = {s.duration:g} s); its last point "
                    f"is held")
-    if model is not None and model.n_points > 1:
-        p = model.output(model.points)[:, 3:6]
-        msg = _outside(reference, s, np.stack([p.min(axis=0), p.max(axis=0)]),
-                       "the workspace the model was built on",
+    box = _box_warning(reference, s)
+    if box:
+        out.append(box)
+    if workspace is not None:
+        msg = _outside(reference, s, workspace, "the workspace the model was built on",
                        "expect the robot to stop short of it")
         if msg:
             out.append(msg)
+    return out
+
+
+def _box_warning(reference: Reference, s: ControlSettings) -> str | None:
+    """The warning for a target beyond the constraint box by more than 10 % of its size (a
+    target on the box's edge, as the paper's figure-8, makes the constraint active, which is
+    the point): the coordinate it leaves the box in by the most, from when, by how much."""
+    lo, hi = s.box
+    t = _window(s)
+    target = reference(t)
+    with np.errstate(invalid="ignore"):      # an unset bound is infinite
+        excess = np.maximum(np.maximum(lo - target, target - hi), 0.0)
+        far = excess > 0.1 * (hi - lo)
+    if not np.any(far):
+        return None
+    k, i = np.unravel_index(int(np.argmax(np.where(far, excess, 0.0))), excess.shape)
+    first = int(np.argmax(far[:, i]))
+    coord = s.track[i]
+    return (f"task {reference.name}: from t = {t[first]:.2f} s the target leaves the "
+            f"constraint box in {coord}, by up to {excess[k, i]:.1f} mm ({coord} = "
+            f"{target[k, i]:.1f} mm; control.{coord}_bounds = [{lo[i]:g}, {hi[i]:g}] mm); the "
+            f"plan trades tracking against the box's penalty (control.slack_penalty), so "
+            f"expect the robot outside the box there")
+
+
+def check_box(reference: Reference, settings: ControlSettings) -> list[str]:
+    """Warn when the target leaves the constraint box in a tracked coordinate by more than
+    10 % of the box's size there.
+
+    The box is soft (an exact penalty, ``control.slack_penalty``), so a target outside it
+    pulls the robot out of it. Checked over the samples the metrics use.
+
+    Returns
+    -------
+    list of str
+        One line (also emitted as :class:`UserWarning`) naming the task, the coordinate the
+        target leaves the box in by the most, the time it first does, by how much, and the
+        box; empty if the target stays inside.
+    """
+    msg = _box_warning(reference, settings)
+    out = [msg] if msg else []
     for msg in out:
         warnings.warn(msg, UserWarning, stacklevel=2)
     return out
@@ -219,39 +264,21 @@ def check_reachable(reference: Reference, settings: ControlSettings, n_inputs: i
     return [msg]
 
 
-def _koopman_range(koop: Any) -> np.ndarray:
-    """The end-effector positions the Koopman model was fitted on, (2, 3) (mm): its inputs
-    are scaled to [-1, 1] over the training data."""
-    centre, half = koop.scale_center[:3], koop.scale_half_range[:3]
-    return np.stack([centre - half, centre + half])
-
-
-def _from_log(ref: Any) -> bool:
-    """A model fitted on a measured log: its artifacts include no POD basis."""
-    return isinstance(ref, Mapping) and "pod" not in ref
-
-
-def _tip_rows(store: Any, ref: Any) -> tuple[np.ndarray, str | None]:
-    """Rows of the measurement holding the tip, and the robot digest of the basis.
-
-    From the basis's measured nodes; for a model fitted on a log (no basis) the tip alone,
-    y = [v (3); p (3)] as :class:`SSMPlant` gives, and no digest.
-    """
-    if _from_log(ref):
-        return np.arange(3, 6), None
-    basis = load_basis_metadata(store, ref)
-    k = len(np.atleast_1d(basis.get("measured_nodes", [])))
-    return end_effector_rows(basis, k), basis.get("robot_digest")
 
 
 def build_controller(kind: str, store: Any, ref: Any, settings: ControlSettings,
-                     reference: Reference, plant_digest: str | None = None
-                     ) -> MPCController | KoopmanController:
-    """One of the controllers from the artifacts of ``ref``.
+                     reference: Reference, plant_digest: str | None = None) -> Controller:
+    """Controller ``kind`` of :data:`~softrom.runtime.controllers.CONTROLLERS` from the
+    artifacts of ``ref``.
+
+    Loads its model, refuses a model of another robot (:func:`check_robot`), a reference
+    it cannot follow (:func:`check_reachable`, :func:`check_reference`), warns about a
+    target beyond the constraint box, the model's workspace or data, then makes it.
 
     Parameters
     ----------
-    kind : {"tpwl", "rompc", "koopman", "ssmr"}
+    kind : str
+        A registered controller (``"tpwl"``, ``"rompc"``, ``"koopman"``, ``"ssmr"`` ...).
     store : Store or path
     ref : str or mapping
         Ref name, artifact key, or the ``{stage: key}`` mapping of the model's artifacts.
@@ -262,42 +289,25 @@ def build_controller(kind: str, store: Any, ref: Any, settings: ControlSettings,
 
     Raises
     ------
+    ValueError
+        ``kind`` is not registered.
     TaskError
         The reference cannot be run: shorter than the horizon, or it moves in more tracked
-        coordinates than the model has inputs (:func:`check_reachable`). A target beyond the
-        model's workspace or data is a warning.
+        coordinates than the model has inputs.
     """
-    if kind == "tpwl":
-        model = load(store, ref)
-        check_robot(model.metadata.get("robot_digest"), plant_digest,
-                    f"model pod/{model.provenance.get('pod', '?')[:12]}")
-        check_reachable(reference, settings, model.n_inputs)
-        check_reference(reference, settings, model)
-        return tpwl_controller(model, settings, reference)
-    if kind == "rompc":
-        model, L = load_linear(store, ref)
-        check_robot(model.metadata.get("robot_digest"), plant_digest, "the linear model")
-        check_reachable(reference, settings, model.n_inputs)
-        check_reference(reference, settings)
-        return rompc_controller(model, settings, reference, L)
-    if kind == "koopman":
-        koop = load_koopman(store, ref)
-        rows, basis_digest = _tip_rows(store, ref)
-        check_robot(koop.metadata.get("robot_digest") or basis_digest, plant_digest,
-                    "the Koopman model")
-        check_reachable(reference, settings, koop.n_inputs)
-        if abs(koop.dt - settings.dt) > 1e-12:
-            settings = dataclasses.replace(settings, dt=koop.dt)
-        check_reference(reference, settings)
-        check_data_range(reference, settings, _koopman_range(koop), "the Koopman model's data")
-        return KoopmanController(koop, settings, reference, rows)
-    if kind == "ssmr":
-        ssm, meta = load_ssm(store, ref)
-        check_robot(meta.get("robot_digest"), plant_digest, "the SSM model")
-        check_reachable(reference, settings, ssm.B.shape[1])
-        check_reference(reference, settings)
-        check_data_range(reference, settings, meta["ee_range"], "the SSM's data")
-        return SSMRController(ssm, settings, reference, _tip_rows(store, ref)[0],
-                              meta["ee_equilibrium"])
-    raise ValueError(f"unknown controller {kind!r}; known: {', '.join(CONTROLLERS)}")
-
+    if kind not in CONTROLLERS:
+        raise ValueError(f"unknown controller {kind!r}; known: {', '.join(CONTROLLERS)}")
+    spec = CONTROLLERS[kind]
+    loaded = spec.load(store, ref, settings)
+    s = loaded.settings
+    check_robot(loaded.robot_digest, plant_digest, loaded.what)
+    check_reachable(reference, s, loaded.n_inputs)
+    out = _reference_warnings(reference, s, loaded.workspace)
+    if loaded.data_range is not None:
+        msg = _outside(reference, s, loaded.data_range, loaded.data_what,
+                       "the model extrapolates there")
+        if msg:
+            out.append(msg)
+    for msg in out:
+        warnings.warn(msg, UserWarning, stacklevel=2)
+    return spec.make(loaded, reference)

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 from softrom.core.pwa import PointMetric, pwa_rollout
 from softrom.core.riccati import dlqr
+from softrom.core.weights import output_weight
 from softrom.core.zoh import zoh
 
 __all__ = ["DiscreteModel", "ModelError", "ReducedModel", "dlqr", "zoh"]
@@ -190,13 +191,15 @@ class ReducedModel:
                         C_y: np.ndarray, y_ref: np.ndarray, *,
                         rates: Sequence[float] = (0.05, 0.01), gain_dt: float = 0.01,
                         q_weight: float = 100.0, r_weight: float = 1e-5,
+                        track: Sequence[str] = ("x", "y"),
                         metric_weights: np.ndarray | None = None,
                         metadata: Mapping[str, Any] | None = None,
                         provenance: Mapping[str, Any] | None = None) -> ReducedModel:
         """Discretise continuous affine models and design their LQR gains.
 
         The gain of every point is the DARE gain at ``gain_dt`` with
-        ``Q_G = C_z' Q C_z`` (Q = ``q_weight`` on the end effector's x and y) and
+        ``Q_G = C_z' Q C_z`` (Q = ``q_weight`` on the tracked end-effector coordinates
+        ``track``, :func:`softrom.core.weights.output_weight`, as the ``lqr`` stage) and
         ``R_G = r_weight I`` (docs/method.md, lqr stage). Handy for the one-point ROMPC
         model and for tests; the pipeline's ``discretize`` and ``lqr`` stages do the same
         offline.
@@ -206,6 +209,8 @@ class ReducedModel:
         points : ndarray, shape (N, n) or (n,)
         point_inputs : ndarray, shape (N, m) or (m,)
         A_c, B_c, d_c : ndarrays, shapes (N, n, n), (N, n, m), (N, n) (or without N)
+        track : sequence of str
+            The tracked end-effector coordinates the gains weight (``control.track``).
 
         Raises
         ------
@@ -218,9 +223,7 @@ class ReducedModel:
         all_rates = sorted(set(rates) | {gain_dt}, reverse=True)
         discrete = {dt: zoh(A_c, B_c, d_c, dt) for dt in all_rates}
         C_z = np.asarray(C_z, dtype=float)
-        Qz = np.zeros((6, 6))
-        Qz[3, 3] = Qz[4, 4] = q_weight
-        Q_G = C_z.T @ Qz @ C_z
+        Q_G = C_z.T @ output_weight(q_weight, track) @ C_z
         m = B_c.shape[-1]
         A_g, B_g, _ = discrete[gain_dt]
         gains = dlqr(A_g, B_g, Q_G, r_weight * np.eye(m))

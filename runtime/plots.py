@@ -1,4 +1,9 @@
-"""Pictures of closed-loop runs (matplotlib, Agg backend: no display needed)."""
+"""Pictures of closed-loop runs (matplotlib, Agg backend: no display needed).
+
+Each controller's colour and label are its registry entry's
+(:data:`softrom.runtime.controllers.CONTROLLERS`); the constraint box is drawn dashed in
+:data:`~softrom.runtime.controllers.BOX_COLOUR`, which no controller has.
+"""
 
 from __future__ import annotations
 
@@ -7,11 +12,18 @@ from pathlib import Path
 
 import numpy as np
 from softrom.runtime.closed_loop import Run
+from softrom.runtime.controllers import BOX_COLOUR, CONTROLLERS
 
-__all__ = ["plot_comparison", "plot_run"]
+__all__ = ["plot_comparison", "plot_run", "style"]
 
-_COLOURS = {"tpwl": "tab:blue", "rompc": "tab:green", "koopman": "tab:orange", "ssmr": "tab:red"}
-_LABELS = {"tpwl": "TPWL + SCP", "rompc": "ROMPC", "koopman": "Koopman", "ssmr": "SSMR"}
+_BOX = {"color": BOX_COLOUR, "ls": "--", "lw": 1.2}
+
+
+def style(kind: str) -> tuple[str, str]:
+    """The colour and the label of controller ``kind`` (a kind not registered: the default
+    colour and its own name)."""
+    spec = CONTROLLERS.get(kind)
+    return (spec.colour, spec.label) if spec is not None else ("tab:blue", kind)
 
 
 def _plt():
@@ -38,8 +50,7 @@ def _box(ax, run: Run) -> None:
     if not np.all(np.isfinite(np.r_[lo, hi])):
         return
     (x0, y0), (x1, y1) = lo, hi
-    ax.plot([x0, x1, x1, x0, x0], [y0, y0, y1, y1, y0], color="tab:red", lw=1.2,
-            label="constraints")
+    ax.plot([x0, x1, x1, x0, x0], [y0, y0, y1, y1, y0], label="constraint box", **_BOX)
 
 
 def _path_axes(plt, run: Run, size: tuple[float, float]):
@@ -84,8 +95,7 @@ def plot_run(run: Run, folder: Path) -> list[Path]:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     w = _window(run)
-    colour = _COLOURS.get(run.controller, "tab:blue")
-    label = _LABELS.get(run.controller, run.controller)
+    colour, label = style(run.controller)
     paths = []
 
     coords = _coords(run)
@@ -111,9 +121,8 @@ def plot_run(run: Run, folder: Path) -> list[Path]:
     for i, (ax, name) in enumerate(zip(axes, coords, strict=True)):
         ax.plot(run.t, run.target[:, i], "k--", lw=1, label="target")
         ax.plot(run.t, measured[:, i], color=colour, lw=1.2, label=label)
-        for b in (lo[i], hi[i]):
-            if np.isfinite(b):
-                ax.axhline(b, color="tab:red", lw=1)
+        for j, b in enumerate(b for b in (lo[i], hi[i]) if np.isfinite(b)):
+            ax.axhline(b, label="constraint box" if i == 0 and j == 0 else None, **_BOX)
         ax.set_ylabel(f"{name} (mm)")
     axes[0].legend(loc="best", fontsize=8)
     axes[-1].set_xlabel("t (s)")
@@ -133,9 +142,11 @@ def plot_run(run: Run, folder: Path) -> list[Path]:
 
     fig, ax = plt.subplots(figsize=(6, 4))
     ms = np.array([c.wall_seconds for c in run.calls]) * 1e3
-    budget = s.replan_steps * s.dt * 1e3 if run.controller != "koopman" else s.dt * 1e3
+    # The budget of a call is the time to the next one: the controller's own OCP period.
+    starts = np.array([c.t for c in run.calls])
+    budget = float(np.median(np.diff(starts))) * 1e3 if starts.size > 1 else s.dt * 1e3
     ax.hist(ms, bins=30, color=colour)
-    ax.axvline(budget, color="tab:red", lw=1.5, label=f"real-time budget {budget:g} ms")
+    ax.axvline(budget, color=BOX_COLOUR, lw=1.5, label=f"real-time budget {budget:.3g} ms")
     ax.set(xlabel="controller time per call (ms)", ylabel="calls", xscale="linear",
            title=f"{label}: {len(ms)} calls, mean {ms.mean():.2f} ms" if ms.size else label)
     ax.legend(fontsize=8)
@@ -170,16 +181,19 @@ def plot_comparison(runs: Mapping[str, Run], path: Path, task: str = "figure8") 
         ax.plot(first.t[w], first.target[w, 0], "k--", lw=1, label="target")
         for name, run in runs.items():
             w = _window(run)
-            ax.plot(run.t[w], _measured(run)[w, 0], color=_COLOURS.get(name), lw=1.4,
-                    label=_LABELS.get(name, name))
+            colour, label = style(name)
+            ax.plot(run.t[w], _measured(run)[w, 0], color=colour, lw=1.4, label=label)
+        lo, hi = first.settings.box
+        for j, b in enumerate(b for b in (lo[0], hi[0]) if np.isfinite(b)):
+            ax.axhline(b, label="constraint box" if j == 0 else None, **_BOX)
         ax.set(xlabel="t (s)", ylabel=f"{coords[0]} (mm)")
     else:
         fig, ax = _path_axes(plt, first, (7, 6))
         _path(ax, first.target[w], "k--", lw=1, label="target")
         for name, run in runs.items():
             w = _window(run)
-            _path(ax, _measured(run)[w], color=_COLOURS.get(name), lw=1.4,
-                  label=_LABELS.get(name, name))
+            colour, label = style(name)
+            _path(ax, _measured(run)[w], color=colour, lw=1.4, label=label)
         if len(coords) == 2:
             _box(ax, first)
     ax.set_title(f"end-effector {', '.join(coords)}, {task} tracking")

@@ -26,7 +26,8 @@ from collections import deque
 import numpy as np
 from softrom.core.ssm import SSMModel
 from softrom.core.zoh import zoh
-from softrom.runtime.controller import CallRecord, Plan, _Base
+from softrom.runtime.controller import CallRecord, ControllerBase, Plan
+from softrom.runtime.estimator import ExtendedKalmanFilter
 from softrom.runtime.scp import TrackingQP
 from softrom.runtime.settings import ControlSettings
 from softrom.runtime.tasks import Reference
@@ -34,7 +35,7 @@ from softrom.runtime.tasks import Reference
 __all__ = ["SSMRController"]
 
 
-class SSMRController(_Base):
+class SSMRController(ControllerBase):
     """MPC on an SSM of the end effector.
 
     Parameters
@@ -91,25 +92,25 @@ class SSMRController(_Base):
         self._plan_output = self._output_maps(np.zeros((self.T, r))) if self._linear else None
         if self._plan_output is not None:
             self._plan_output[0].setflags(write=False)   # the QP may keep its condensed form
-        # The EKF's fixed parts: one offset per tracked coordinate (as many as the outputs the
-        # plan controls), its process and measurement covariances.
+        # The EKF on [x; offset]: one offset per tracked coordinate (as many as the outputs
+        # the plan controls), its process and measurement covariances.
         self._offset_axes = self.axes if s.ssmr_disturbance_std > 0 else self.axes[:0]
         n_off = self._offset_axes.size
-        self._W = np.diag(np.r_[np.full(r, s.ssmr_process_std ** 2),
-                                np.full(n_off, s.ssmr_disturbance_std ** 2)])
-        self._V = np.eye(model.n_out) * max(s.noise_std ** 2, 1e-12)
-        self._offset_map = np.eye(model.n_out)[:, self._offset_axes]
+        W = np.diag(np.r_[np.full(r, s.ssmr_process_std ** 2),
+                          np.full(n_off, s.ssmr_disturbance_std ** 2)])
+        V = np.eye(model.n_out) * max(s.noise_std ** 2, 1e-12)
+        self._ekf = ExtendedKalmanFilter(_OffsetSSM(self), W, V)
         self.reset()
 
     def reset(self) -> None:
-        """Forget the measurement history, the plan and the statistics."""
+        """Forget the measurement history, the plan, the estimate and the statistics."""
         self.calls, self.plans = [], []
         self._history: deque[np.ndarray] = deque(maxlen=self.model.delays + 1)
         self._u_hold = np.zeros(self.m)
         self._U = np.zeros((self.T, self.m))
         self._x = np.zeros(self.model.V.shape[1])
         self._X: np.ndarray | None = None
-        self._P: np.ndarray | None = None     # EKF covariance; None until it starts
+        self._filtering = False                     # the EKF starts on a full delay window
         self._offset = np.zeros(self.model.n_out)   # estimated tip offset (mm)
 
     @property
@@ -130,34 +131,21 @@ class SSMRController(_Base):
 
     def _filter(self, p: np.ndarray) -> None:
         """One EKF step on [x; offset]: predict over the last feedback step with the held
-        input, correct with the measured tip ``p`` (relative to the equilibrium)."""
-        r, tracked = self.model.V.shape[1], self._offset_axes
-        n = r + tracked.size
-        if self._P is None:
+        input, correct with the measured tip ``p`` (relative to the equilibrium). The filter
+        starts from the chart once the delay window is full."""
+        ekf, r = self._ekf, self.model.V.shape[1]
+        if not self._filtering:
             if len(self._history) < self._history.maxlen:
                 return
-            self._x = self._observe()
-            self._P = np.eye(n) * self.settings.noise_std ** 2 + np.eye(n) * 1e-12
-            return
-        if self._linear:
-            A, B, d = self._step_zoh
+            n = ekf.system.n_state
+            ekf.reset(np.r_[self._observe(), np.zeros(n - r)],
+                      np.eye(n) * self.settings.noise_std ** 2 + np.eye(n) * 1e-12)
+            self._filtering = True
         else:
-            A, B, d = zoh(*self.model.linearize(self._x, self._u_hold),
-                          self.settings.feedback_dt)
-        x = A @ self._x + B @ self._u_hold + d
-        F = np.eye(n)
-        F[:r, :r] = A
-        P = F @ self._P @ F.T + self._W
-        H = np.hstack([self.model.output_jacobian(x), self._offset_map])
-        innovation = p - self.model.output(x) - self._offset
-        V = self._V
-        K = np.linalg.solve(H @ P @ H.T + V, H @ P).T
-        step = K @ innovation
-        self._x = x + step[:r]
-        self._offset[tracked] += step[r:]
-        # Joseph form: P stays symmetric positive definite in floating point.
-        IKH = np.eye(n) - K @ H
-        self._P = IKH @ P @ IKH.T + K @ V @ K.T
+            ekf.predict(self._u_hold)
+            ekf.correct(p)
+        self._x = ekf.x[:r]
+        self._offset[self._offset_axes] = ekf.x[r:]
 
     def _guess(self, x0: np.ndarray) -> np.ndarray:
         """The shifted previous plan's states from ``x0`` (T + 1, r); x0 repeated at first."""
@@ -187,7 +175,7 @@ class SSMRController(_Base):
         if (k - self._start_tick) % self.hold != 0:
             return self._u_hold
         t_call = time.perf_counter()
-        if s.ssmr_observer == "chart" or self._P is None:
+        if s.ssmr_observer == "chart" or not self._filtering:
             self._x = self._observe()
         x0 = self._x
         U_guess = self._shift(self._U, 1)
@@ -217,3 +205,33 @@ class SSMRController(_Base):
                                      int(not res.ok), 0, viol))
         self._u_hold = np.clip(self._U[0], s.u_min, s.u_upper)
         return self._u_hold
+
+
+class _OffsetSSM:
+    """The SSM with a random-walk offset of the tracked tip coordinates, as the EKF's
+    :class:`~softrom.runtime.estimator.FilterModel`: state [x (r); offset (n_off)], one step
+    of ``control.feedback_dt`` by the exact ZOH of the flow linearised at x, the measured tip
+    (relative to the equilibrium) predicted by the manifold's output plus the offset."""
+
+    def __init__(self, controller: SSMRController) -> None:
+        self.c = controller
+        model = controller.model
+        self.r = model.V.shape[1]
+        self.n_state = self.r + controller._offset_axes.size
+        self.offset_map = np.eye(model.n_out)[:, controller._offset_axes]
+
+    def predict(self, z: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        c, r = self.c, self.r
+        x = z[:r]
+        if c._linear:
+            A, B, d = c._step_zoh
+        else:
+            A, B, d = zoh(*c.model.linearize(x, u), c.settings.feedback_dt)
+        F = np.eye(self.n_state)
+        F[:r, :r] = A
+        return np.r_[A @ x + B @ u + d, z[r:]], F
+
+    def innovation(self, z: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        model, x = self.c.model, z[:self.r]
+        H = np.hstack([model.output_jacobian(x), self.offset_map])
+        return p - model.output(x) - self.offset_map @ z[self.r:], H

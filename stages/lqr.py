@@ -13,6 +13,7 @@ import numpy as np
 from softrom.core.riccati import RiccatiError, lqr_gain
 from softrom.core.riccati import observer_gain as _observer_gain
 from softrom.core.schema import Float
+from softrom.core.weights import output_weight
 from softrom.core.zoh import rate_group
 from softrom.stages.base import Stage, StageContext
 from softrom.stages.discretize import rate_check
@@ -21,22 +22,6 @@ from softrom.stages.errors import StageError
 # The Riccati solvers are softrom.core.riccati's (one implementation for the offline stages
 # and the online code); this stage adds the config keys to its errors.
 __all__ = ["dare_gain", "gain_schedule", "observer_gain", "output_weight", "STAGE"]
-
-
-def output_weight(q_weight: float, track: tuple[str, ...] = ("x", "y")) -> np.ndarray:
-    """Weight Q (6, 6) on the end-effector [v; q]: ``q_weight`` on the tracked positions.
-
-    Parameters
-    ----------
-    q_weight : float
-        1/mm².
-    track : tuple of str
-        The tracked coordinates (``control.track``), some of "x", "y", "z".
-    """
-    rows = [3 + "xyz".index(a) for a in track]
-    Q = np.zeros((6, 6))
-    Q[rows, rows] = q_weight
-    return Q
 
 
 def dare_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, *,

@@ -20,7 +20,8 @@ ALLOWED = {
     "core": {"fem", "store"},
     "stages": {"fem", "store", "core"},
     "runtime": {"fem", "store", "core"},
-    "pipeline": {"fem", "store", "core", "stages", "runtime"},
+    "bench": {"fem", "store", "core", "stages", "runtime"},
+    "pipeline": {"fem", "store", "core", "stages", "runtime", "bench"},
 }
 
 

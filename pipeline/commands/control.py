@@ -1,6 +1,11 @@
 """CLI: ``softrom control``, ``softrom compare``, ``softrom bench control``, ``softrom bench
 ssmr``.
 
+Every list of controllers here (``--controller``'s choices, the stages of each one's model,
+the comparison's order, labels and table) is the runtime's registry,
+:data:`softrom.runtime.controllers.CONTROLLERS`; the benchmarks' measurements are
+:mod:`softrom.bench.control`'s.
+
 Each runs closed loops of the online controllers (``softrom.runtime``) against the FEM
 plant of the config's robot; a config without ``[robot]`` (models fitted on a measured
 log) runs them on the SSM fitted on its log instead, and says so. The model is the one the
@@ -11,7 +16,8 @@ earlier: a missing, stale or damaged stage is reported and the command stops (ex
 A closed-loop run is stored like a stage artifact (``control/<key>``, the same manifest):
 its key covers the controller, the task (shape keys, or the CSV file's content), every
 controller setting, the robot, the model's artifact keys and the code that runs the loop.
-With a read-only store the results go to ``--out`` only.
+The loop is deterministic, so ``control`` and ``compare`` report a stored run of the same
+key instead of running it again. With a read-only store the results go to ``--out`` only.
 """
 
 from __future__ import annotations
@@ -34,16 +40,31 @@ from softrom.pipeline.options import (
     bench_provenance,
     common_options,
     current_graph,
+    human_size,
 )
 
-_KINDS = ("tpwl", "rompc", "koopman", "ssmr")
 
-#: The stages each controller's model is made of.
-MODEL_STAGES = {"tpwl": ("pod", "tpwl", "discretize", "lqr"), "rompc": ("pod", "linear"),
-                "koopman": ("pod", "koopman"), "ssmr": ("pod", "ssm")}
+def _registry() -> Any:
+    """The runtime's controllers (imported on use: ``softrom --help`` loads no runtime)."""
+    from softrom.runtime.controllers import CONTROLLERS
 
-#: The order of the comparison: the paper's Table I, then SSMR.
-_ORDER = ("rompc", "koopman", "tpwl", "ssmr")
+    return CONTROLLERS
+
+
+class _ControllerChoice(click.Choice):
+    """``--controller``: the registered controllers, read when the option is parsed (so a
+    controller registered after this module was imported is a choice too)."""
+
+    def __init__(self) -> None:
+        super().__init__(())
+
+    @property
+    def choices(self) -> tuple[str, ...]:
+        return tuple(_registry())
+
+    @choices.setter
+    def choices(self, value: Any) -> None:
+        pass
 
 #: The code that runs a closed loop (its digest is part of a run's key).
 LOOP_CODE = ("softrom.runtime.experiment", "softrom.runtime.closed_loop",
@@ -167,7 +188,7 @@ def _kinds(ctx: dict[str, Any], kinds: tuple[str, ...]) -> tuple[str, ...]:
 def _stages(ctx: dict[str, Any], kind: str) -> tuple[str, ...]:
     """The stages controller ``kind``'s model is made of; a model fitted on a log has no
     basis."""
-    stages = MODEL_STAGES[kind]
+    stages = _registry()[kind].model_stages
     return stages if "pod" in ctx["graph"] else tuple(s for s in stages if s != "pod")
 
 
@@ -195,7 +216,7 @@ def require_model(opts: Options, ctx: dict[str, Any], kinds: tuple[str, ...],
     if missing:
         raise _Fail(f"config {cfg.path.name} builds no model for {', '.join(missing)}: "
                     f"without [robot] only the models fitted on a log exist "
-                    f"({', '.join(_kinds(ctx, _KINDS)) or 'none'})", EXIT_USAGE)
+                    f"({', '.join(_kinds(ctx, tuple(_registry()))) or 'none'})", EXIT_USAGE)
     needed = sorted({s for k in kinds for s in _stages(ctx, k)})
     problems = []
     with store.reading():
@@ -216,8 +237,6 @@ def require_model(opts: Options, ctx: dict[str, Any], kinds: tuple[str, ...],
         raise _Fail(f"the model of config {cfg.path} is not up to date in {store.root}: "
                     + "; ".join(problems) + f"\nbuild it: softrom run --config {opts.config} "
                     f"--store {opts.store} (or pass --build)", EXIT_USAGE)
-    from softrom.pipeline.cli import human_size
-
     def on_event(kind: str, info: dict[str, Any]) -> None:
         if kind == "done" and not opts.quiet and not opts.json:
             r = info["result"]
@@ -257,7 +276,9 @@ def _run_one(opts: Options, ctx: dict[str, Any], kind: str, *, reuse: bool = Fal
     """Run controller ``kind`` in closed loop; with ``reuse``, a stored identical run instead.
 
     The loop is deterministic (seeded noise, deterministic FEM), so a run stored under the
-    same key has the same trajectory; only its timings are from the earlier run.
+    same key has the same trajectory; only its timings are from the earlier run. A stored
+    run says so: ``run.info["stored_key"]``, and ``run.info["summary"]`` is its summary.
+    The warnings of building the controller are said once per command.
     """
     from softrom.fem import FEM
     from softrom.runtime.closed_loop import run_closed_loop
@@ -272,8 +293,11 @@ def _run_one(opts: Options, ctx: dict[str, Any], kind: str, *, reuse: bool = Fal
             warnings.simplefilter("always")
             controller = build_controller(kind, store, _model_keys(ctx, kind), ctx["settings"],
                                           ctx["reference"], ctx["robot"].digest)
+        said = ctx.setdefault("warned", set())
         for w in caught:
-            click.echo(f"warning: {w.message}", err=True)
+            if str(w.message) not in said:
+                said.add(str(w.message))
+                click.echo(f"warning: {w.message}", err=True)
     except LoadError as exc:
         raise _Fail(f"{exc}\nrepair it: softrom run --config {opts.config} "
                     f"--store {opts.store}", EXIT_FAILURE) from None
@@ -325,23 +349,36 @@ def _ssm_plant(ctx: dict[str, Any], settings: Any) -> Any:
 
 
 def _stored_run(ctx: dict[str, Any], kind: str, settings: Any, key: Any) -> Any:
-    """The stored run of ``kind`` under ``key`` (digests checked), or None."""
-    from types import SimpleNamespace
+    """The stored run of ``kind`` under ``key`` (digests checked) as a :class:`Run`, or None.
 
-    from softrom.runtime.closed_loop import load_run
+    Its trajectory, calls and summary are the stored ones (its plans stay in the store);
+    ``info`` holds ``stored_key`` and ``summary``.
+    """
+    import h5py
+    from softrom.runtime.closed_loop import Run, load_run
+    from softrom.runtime.controller import CallRecord
 
     store = ctx["store"]
     with store.reading():
         if not store.exists("control", key.key) or store.check("control", key.key):
             return None
-        data = load_run(store.open("control", key.key).path / "data.h5")
+        path = store.open("control", key.key).path / "data.h5"
+        data = load_run(path)
+        with h5py.File(path, "r") as f:
+            wall = float(f.attrs.get("wall_seconds", 0.0))
     if store.writable():
         store.write_ref(_run_ref(ctx, kind), {"control": key.key},
                         config=str(ctx["config"].path))
-    return SimpleNamespace(controller=kind, t=data["t"], z=data["z"], target=data["target"],
-                           u=data["u"], settings=settings, summary=data["summary"],
-                           stored_key=key.key, info={"model": _model_keys(ctx, kind),
-                                                     "run_key": key.key})
+    columns = data["calls"]
+    n = len(columns["t"]) if "t" in columns else 0
+    calls = [CallRecord(**{name: columns[name][i].item()
+                           for name in CallRecord.__dataclass_fields__}) for i in range(n)]
+    run = Run(kind, data["t"], data["z"], data["z_hat"], data["u"], data["target"], calls, [],
+              wall, settings, {"model": _model_keys(ctx, kind), "run_key": key.key,
+                               "stored_key": key.key, "summary": data["summary"],
+                               "stored_path": path})
+    run.stage_key = key
+    return run
 
 
 def _store_run(ctx: dict[str, Any], run: Any, out_dir: Path | None) -> Path:
@@ -356,6 +393,11 @@ def _store_run(ctx: dict[str, Any], run: Any, out_dir: Path | None) -> Path:
     attrs = {"task": ctx["task"], "config": str(ctx["config"].path)}
     if not store.writable():
         path = Path(out_dir) / f"run-{run.controller}.h5"
+        if "stored_path" in run.info:
+            import shutil
+
+            shutil.copyfile(run.info["stored_path"], path)
+            return path
         return save_run(run, path, attrs=attrs)
     ref = _run_ref(ctx, run.controller)
     if store.exists("control", key.key) and not store.check("control", key.key):
@@ -442,7 +484,7 @@ def _check_outputs(ctx: dict[str, Any], out_dir: Path, needed: bool) -> None:
 @click.command("control")
 @common_options
 @_task_opt
-@click.option("--controller", "kind", type=click.Choice(_KINDS), default="tpwl",
+@click.option("--controller", "kind", type=_ControllerChoice(), default="tpwl",
               show_default=True, help="Which controller to run.")
 @_duration_opt
 @_seed_opt
@@ -467,8 +509,9 @@ def control_cmd(opts: Options, task: str | None, kind: str, duration: float | No
     if plot_dir is not None and not _writable_dir(plot_dir):
         raise _Fail(f"cannot write to {plot_dir} (--plot)", EXIT_USAGE)
     require_model(opts, ctx, (kind,), build)
-    run = _run_one(opts, ctx, kind)
-    out = summarize(run)
+    run = _run_one(opts, ctx, kind, reuse=True)
+    stored = run.info.get("stored_key")
+    out = run.info["summary"] if stored else summarize(run)
     path = _store_run(ctx, run, out_dir)
     if plot_dir is not None:
         from softrom.runtime.plots import plot_run
@@ -476,53 +519,57 @@ def control_cmd(opts: Options, task: str | None, kind: str, duration: float | No
         plot_run(run, plot_dir)
     if opts.json:
         click.echo(json.dumps({**_describe(ctx), "controller": kind, "model": run.info["model"],
-                               "run_key": run.info["run_key"], "run": str(path), **out},
-                              indent=2))
+                               "run_key": run.info["run_key"], "run": str(path),
+                               "stored": bool(stored), **out}, indent=2))
     else:
         click.echo(_fmt_summary(kind, out))
+        if stored:
+            click.echo(f"stored run control/{stored[:12]} (the same controller, model, "
+                       f"settings, task and seed: not run again; its timings are from its run)")
         where = "stored in" if ctx["store"].writable() else \
             f"written to (the store {ctx['store'].root} is read-only)"
         click.echo(f"run {where} {path}" + (f"; pictures in {plot_dir}" if plot_dir else ""))
-
-
-_PAPER = {"rompc": (5.80, 10, 9, 18, 2.44, 0.42), "koopman": (0.17, 21, 17, 38, 0.53, 0.34),
-          "tpwl": (0.07, 17, 10, 34, 0.18, 0.058)}
-_LABEL = {"rompc": "ROMPC", "koopman": "Koopman", "tpwl": "TPWL + SCP", "ssmr": "SSMR"}
 
 
 def comparison_markdown(results: dict[str, dict[str, Any]], config: str, task: str,
                         paper: bool = False, track: tuple[str, ...] = ("x", "y")) -> str:
     """The comparison table; with ``paper``, the paper's Table I beside it.
 
-    ``track`` names the tracked coordinates the MSE and violations are over.
+    ``track`` names the tracked coordinates the MSE and violations are over. The rows are
+    the registered controllers', in the registry's order, named by their labels.
     """
+    registry = _registry()
     lines = [f"# Controller comparison: config `{config}`, task `{task}`, tracking "
              f"{', '.join(track)}", "",
              "| method | MSE (mm²) | QP time mean / min / max (ms) | max violation (mm) "
              "| time outside (%) | controller mean (ms) | calls | fallbacks |",
              "|---|---|---|---|---|---|---|---|"]
-    for kind in _ORDER:
+    for kind, spec in registry.items():
         if kind not in results:
             continue
         r = results[kind]
         q = r["qp_ms"]
-        lines.append(f"| {_LABEL[kind]} | {r['mse_mm2']:.3f} | {q['mean']:.2f} / {q['min']:.2f}"
+        lines.append(f"| {spec.label} | {r['mse_mm2']:.3f} | {q['mean']:.2f} / {q['min']:.2f}"
                      f" / {q['max']:.2f} | {r['max_violation_mm']:.2f} | "
                      f"{100 * r['violation_fraction']:.1f} | {r['controller_ms']['mean']:.2f} | "
                      f"{r['calls']} | {r['fallbacks']} |")
-    if all(k in results for k in _KINDS):
-        order = sorted(_KINDS, key=lambda k: results[k]["mse_mm2"])
-        lines += ["", f"Ordering by MSE (best first): {', '.join(_LABEL[k] for k in order)}."]
+    if all(k in results for k in registry):
+        order = sorted(registry, key=lambda k: results[k]["mse_mm2"])
+        lines += ["", "Ordering by MSE (best first): "
+                  f"{', '.join(registry[k].label for k in order)}."]
     if paper:
-        lines += ["", "The paper's Table I (SOFA + Gurobi on a 2.5 GHz Core i5; recomputed "
-                  "from its recorded runs), same robot and task:", "",
-                  "| method | MSE (mm²) | QP time mean / min / max (ms) | max violation (mm) "
+        from softrom.bench.control import paper_table1
+
+        table = paper_table1()
+        lines += ["", f"The paper's Table I ({table['description']}), same robot and task:",
+                  "", "| method | MSE (mm²) | QP time mean / min / max (ms) | max violation (mm) "
                   "| time outside (%) |", "|---|---|---|---|---|"]
-        for kind in ("rompc", "koopman", "tpwl"):
-            p = _PAPER[kind]
-            lines.append(f"| {_LABEL[kind]} | {p[0]:.2f} | {p[1]} / {p[2]} / {p[3]} | "
-                         f"{p[4]:.2f} | {100 * p[5]:.1f} |")
-        lines += ["", "The paper's ordering by MSE: TPWL + SCP, Koopman, ROMPC."]
+        for kind, p in table["methods"].items():
+            lines.append(f"| {registry[kind].label} | {p['mse']:.2f} | {p['qp_mean']} / "
+                         f"{p['qp_min']} / {p['qp_max']} | {p['max_violation']:.2f} | "
+                         f"{100 * p['time_outside']:.1f} |")
+        lines += ["", "The paper's ordering by MSE: "
+                  f"{', '.join(registry[k].label for k in table['ordering_by_mse'])}."]
     return "\n".join(lines) + "\n"
 
 
@@ -546,25 +593,26 @@ def _is_paper_setup(ctx: dict[str, Any]) -> bool:
 @_guard
 def compare_cmd(opts: Options, task: str | None, duration: float | None, seed: int | None,
                 noise_std: float | None, build: bool, out_dir: Path | None) -> None:
-    """Run ROMPC, Koopman, TPWL + SCP and SSMR on the same plant, noise and task."""
+    """Run every controller (ROMPC, Koopman, TPWL + SCP, SSMR) on the same plant, noise and
+    task."""
     from softrom.runtime.closed_loop import summarize
     from softrom.runtime.plots import plot_comparison
 
     ctx = _setup(opts, task, duration, seed, noise_std)
     out_dir = _out_dir(ctx, out_dir)
     _check_outputs(ctx, out_dir, needed=True)
-    kinds = _kinds(ctx, _ORDER)
+    kinds = _kinds(ctx, tuple(_registry()))
     require_model(opts, ctx, kinds, build)
     runs, results = {}, {}
     for kind in kinds:
         run = _run_one(opts, ctx, kind, reuse=True)
         runs[kind] = run
-        stored = getattr(run, "stored_key", None)
+        stored = run.info.get("stored_key")
         if stored is None:
             results[kind] = summarize(run)
             _store_run(ctx, run, out_dir)
         else:
-            results[kind] = run.summary
+            results[kind] = run.info["summary"]
         results[kind] = {**results[kind], "model": run.info["model"],
                          "run_key": run.info["run_key"]}
         if not opts.json and not opts.quiet:
@@ -584,32 +632,6 @@ def compare_cmd(opts: Options, task: str | None, duration: float | None, seed: i
                    f"picture: {out_dir / 'comparison.png'}")
 
 
-_TARGETS = {"mse_mm2": 0.10, "max_violation_mm": 0.5, "qp_mean_ms": 2.0, "qp_max_ms": 8.0,
-            "controller_mean_ms": 5.0, "fallbacks": 0, "realtime_factor": 1.0}
-
-
-def _baseline_qp_ms(repeats: int = 200) -> float:
-    """Median time of one fixed small OSQP solve (the machine-speed baseline of this run)."""
-    import osqp
-    import scipy.sparse as sp
-
-    rng = np.random.default_rng(0)
-    n, m = 30, 60
-    M = rng.standard_normal((n, n))
-    P = sp.triu(sp.csc_matrix(M @ M.T + n * np.eye(n)), format="csc")
-    A = sp.csc_matrix(rng.standard_normal((m, n)))
-    q, lo, hi = rng.standard_normal(n), -np.ones(m), np.ones(m)
-    prob = osqp.OSQP()
-    prob.setup(P=P, q=q, A=A, l=lo, u=hi, verbose=False, warm_starting=False, polishing=False)
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        prob.update(q=q)
-        prob.solve()
-        times.append(time.perf_counter() - t)
-    return float(np.median(times)) * 1e3
-
-
 @click.command("control")
 @common_options
 @click.option("--configs", default=None,
@@ -621,13 +643,14 @@ def _baseline_qp_ms(repeats: int = 200) -> float:
 def bench_control_cmd(opts: Options, configs: str | None, task: str | None,
                       duration: float | None, noise_std: float | None) -> None:
     """Measure the TPWL + SCP closed loop against its targets on each config."""
+    from softrom.bench.control import baseline_qp_ms, control_report
     from softrom.runtime.closed_loop import summarize
     from softrom.runtime.threads import single_threaded_blas
 
     names = (configs.split(",") if configs else ["diamond-paper", "diamond"])
     report: dict[str, Any] = {}
     with single_threaded_blas():
-        baseline = _baseline_qp_ms()
+        baseline = baseline_qp_ms()
     report["baseline_qp_ms"] = baseline
     failed = False
     for name in names:
@@ -641,60 +664,17 @@ def bench_control_cmd(opts: Options, configs: str | None, task: str | None,
             failed = True
             continue
         out = summarize(run)
-        steps = run.info.get("steps", len(run.t))
-        fem_step_ms = 1e3 * run.info.get("plant_seconds", 0.0) / max(steps - 1, 1)
-        ctrl_step_ms = 1e3 * run.info.get("controller_seconds", 0.0) / steps
-        checks = {
-            "mse_mm2": out["mse_mm2"] <= _TARGETS["mse_mm2"],
-            "max_violation_mm": out["max_violation_mm"] <= _TARGETS["max_violation_mm"],
-            "qp_mean_ms": out["qp_ms"]["mean"] <= _TARGETS["qp_mean_ms"],
-            "qp_max_ms": out["qp_ms"]["max"] <= _TARGETS["qp_max_ms"],
-            "controller_mean_ms": out["controller_ms"]["mean"] <= _TARGETS["controller_mean_ms"],
-            "fallbacks": out["fallbacks"] == 0,
-            "realtime_factor": out["realtime_factor"] >= _TARGETS["realtime_factor"],
-        }
-        report[name] = {**out, "plant_step_ms": fem_step_ms,
-                        "controller_step_ms": ctrl_step_ms,
-                        "controller_realtime_factor":
-                            1e3 * run.settings.feedback_dt / max(ctrl_step_ms, 1e-9),
-                        "qp_mean_per_baseline_qp": out["qp_ms"]["mean"] / baseline,
-                        "controller_mean_per_baseline_qp":
-                            out["controller_ms"]["mean"] / baseline,
-                        "targets": _TARGETS, "meets": checks}
+        report[name] = control_report(run, out, baseline)
         if not opts.json:
             click.echo(_fmt_summary(name, out))
             click.echo("  targets: " + ", ".join(f"{k} {'ok' if v else 'MISSED'}"
-                                                 for k, v in checks.items()))
+                                                 for k, v in report[name]["meets"].items()))
     if opts.json:
         click.echo(json.dumps({**bench_provenance(), **report}, indent=2))
     else:
         click.echo(f"baseline: one fixed 30-variable OSQP solve takes {baseline:.3f} ms here")
     if failed:
         sys.exit(EXIT_FAILURE)
-
-
-def open_loop_errors(t: np.ndarray, tip: np.ndarray, predicted: np.ndarray, start: float
-                     ) -> dict[str, float]:
-    """Open-loop tip errors over ``t >= start``.
-
-    Parameters
-    ----------
-    t : ndarray, shape (K,)
-        s.
-    tip, predicted : ndarray, shape (K, 3)
-        The plant's and the model's tip, mm.
-    start : float
-        s.
-
-    Returns
-    -------
-    dict
-        ``rmse_mm`` = sqrt(mean ||e||²) and ``mean_norm_over_sqrt3_mm`` = mean ||e|| / sqrt(3)
-        (the SSMR authors' open-loop "RMSE").
-    """
-    e = np.linalg.norm((predicted - tip)[t >= start - 1e-12], axis=1)
-    return {"rmse_mm": float(np.sqrt(np.mean(e ** 2))),
-            "mean_norm_over_sqrt3_mm": float(np.mean(e) / np.sqrt(3.0))}
 
 
 @click.command("ssmr")
@@ -710,40 +690,25 @@ def bench_ssmr_cmd(opts: Options, task: str | None, duration: float | None) -> N
     FEM's over the tracking window. Then the SSMR closed loop on the same plant, noise and
     task. The model must be built (``softrom run``).
     """
+    from softrom.bench.control import ssmr_markdown, ssmr_report
     from softrom.runtime.closed_loop import summarize
     from softrom.runtime.loader import load, load_ssm
 
     ctx = _setup(opts, task, duration, None)
     require_model(opts, ctx, ("tpwl", "ssmr"), build=False)
-    s = ctx["settings"]
     started = time.perf_counter()
     runs = {kind: _run_one(opts, ctx, kind) for kind in ("tpwl", "ssmr")}
     loops_s = time.perf_counter() - started
-    tpwl_run = runs["tpwl"]
-    t, tip, u = tpwl_run.t, tpwl_run.z[:, 3:], tpwl_run.u
     pwa = load(ctx["store"], _model_keys(ctx, "tpwl"))
-    X, _ = pwa.rollout(np.zeros(pwa.n_state), u[:-1], s.feedback_dt)
     ssm, meta = load_ssm(ctx["store"], _model_keys(ctx, "ssmr"))
-    Xs = ssm.rollout(np.zeros(ssm.dim), u[:-1], s.feedback_dt, what="SSM open loop")
     with ctx["store"].reading():
         ssm_info = ctx["store"].manifest("ssm", ctx["keys"]["ssm"].key).get("info", {})
         tpwl_info = ctx["store"].manifest("tpwl", ctx["keys"]["tpwl"].key).get("info", {})
-    closed = {kind: summarize(run) for kind, run in runs.items()}
+    measured = ssmr_report(ctx["settings"], runs["tpwl"],
+                           {kind: summarize(run) for kind, run in runs.items()}, pwa, ssm,
+                           meta["ee_equilibrium"])
     report = {
-        **bench_provenance(), **_describe(ctx),
-        "open_loop": {"inputs": "the TPWL + SCP closed loop's, from the equilibrium",
-                      "window_s": [s.settle_time, float(t[-1])],
-                      "tpwl": open_loop_errors(t, tip, pwa.output(X)[:, 3:], s.settle_time),
-                      "ssmr": open_loop_errors(t, tip, ssm.output(Xs) + meta["ee_equilibrium"],
-                                               s.settle_time)},
-        "closed_loop": {kind: {k: out[k] for k in ("mse_mm2", "max_violation_mm",
-                                                   "violation_fraction", "qp_ms",
-                                                   "controller_ms", "calls", "fallbacks",
-                                                   "realtime_factor")}
-                        for kind, out in closed.items()},
-        "ssmr_mse_per_tpwl_mse": closed["ssmr"]["mse_mm2"] / max(closed["tpwl"]["mse_mm2"],
-                                                                 1e-300),
-        "ssmr_replan_hz": 1.0 / s.ssmr_dt,
+        **bench_provenance(), **_describe(ctx), **measured,
         "identification_s": {"ssm_fit": ssm_info.get("fit_s"),
                              "tpwl_select": tpwl_info.get("select_s"),
                              "tpwl_linearize": tpwl_info.get("linearize_s")},
@@ -752,20 +717,8 @@ def bench_ssmr_cmd(opts: Options, task: str | None, duration: float | None) -> N
     if opts.json:
         click.echo(json.dumps(report, indent=2))
         return
-    ol, cl = report["open_loop"], report["closed_loop"]
-    lines = [f"# SSMR against TPWL + SCP: config `{ctx['config'].ref_name}`, task "
-             f"`{ctx['task']}`", "", f"command: `{report.get('command', '')}`", "",
-             "| model | open-loop tip RMSE (mm) | mean ‖e‖/√3 (mm) | closed-loop MSE (mm²) "
-             "| controller mean / max (ms) | calls |", "|---|---|---|---|---|---|"]
-    for kind, label in (("tpwl", "TPWL + SCP"), ("ssmr", "SSMR")):
-        lines.append(f"| {label} | {ol[kind]['rmse_mm']:.3f} | "
-                     f"{ol[kind]['mean_norm_over_sqrt3_mm']:.3f} | {cl[kind]['mse_mm2']:.4f} | "
-                     f"{cl[kind]['controller_ms']['mean']:.2f} / "
-                     f"{cl[kind]['controller_ms']['max']:.2f} | {cl[kind]['calls']} |")
-    lines += ["", f"SSMR / TPWL closed-loop MSE: {report['ssmr_mse_per_tpwl_mse']:.2f}; SSMR "
-              f"replans at {report['ssmr_replan_hz']:g} Hz; SSM fit "
-              f"{report['identification_s']['ssm_fit']} s."]
-    click.echo("\n".join(lines))
+    labels = {kind: spec.label for kind, spec in _registry().items()}
+    click.echo(ssmr_markdown(report, ctx["config"].ref_name, ctx["task"], labels))
 
 
 def register(main: click.Group) -> None:

@@ -20,6 +20,8 @@ from softrom.pipeline.config import load_config
 from softrom.pipeline.graph import default_graph
 from softrom.pipeline.graph import run as run_stages
 from softrom.runtime.closed_loop import SUMMARY_KEYS, load_run
+from softrom.runtime.controller import ControllerBase
+from softrom.runtime.controllers import CONTROLLERS, ControllerSpec
 from softrom.stages import STAGES
 from softrom.store import Store
 
@@ -114,6 +116,111 @@ def test_compare_reports_and_reuses_identical_runs(store, tmp_path):
     assert again.exit_code == 0, again.output
     assert again.output.count("(stored run control/") == 4
     assert json.loads((tmp_path / "again" / "comparison.json").read_text()) == data
+
+
+def test_a_second_identical_control_reports_the_stored_run(store, monkeypatch):
+    args = ("control", "--config", "tiny", "--store", store, "--duration", "2.5", "--seed", "5")
+    first = cli(*args, "--json")
+    assert first.exit_code == 0, first.output
+    ran = json.loads(first.stdout[first.stdout.index("{"):])
+    assert ran["stored"] is False
+
+    def no_loop(*args, **kwargs):
+        raise AssertionError("an identical stored run was run again")
+
+    import softrom.runtime.closed_loop as closed_loop
+
+    monkeypatch.setattr(closed_loop, "run_closed_loop", no_loop)
+    again = cli(*args, "--json")
+    assert again.exit_code == 0, again.output
+    reused = json.loads(again.stdout[again.stdout.index("{"):])
+    assert reused["stored"] is True and reused["run_key"] == ran["run_key"]
+    # The stored summary, timings included: the numbers of the first run.
+    assert {k: reused[k] for k in SUMMARY_KEYS} == {k: ran[k] for k in SUMMARY_KEYS}
+    text = cli(*args)
+    assert text.exit_code == 0, text.output
+    assert f"stored run control/{ran['run_key'][:12]}" in text.output
+
+
+def test_a_target_outside_the_box_is_warned_before_the_loop(store, tmp_path, monkeypatch):
+    path = tmp_path / "far.csv"
+    path.write_text("t,x,y\n0,0,0\n0.3,0,0\n0.31,0,221.5\n3,0,221.5\n")  # 200 mm above the box
+
+    def stop(*args, **kwargs):
+        raise SystemExit(7)
+
+    import softrom.runtime.closed_loop as closed_loop
+
+    monkeypatch.setattr(closed_loop, "run_closed_loop", stop)
+    res = cli("control", "--config", "tiny", "--store", store, "--duration", "2.5", "--task",
+              f"csv:{path}")
+    assert res.exit_code == 7, res.output          # stopped where the loop would start
+    box = [line for line in res.output.splitlines() if "constraint box" in line]
+    assert box == [f"warning: task csv:{path.name}: from t = 2.31 s the target leaves the "
+                   "constraint box in y, by up to 200.0 mm (y = 221.5 mm; control.y_bounds = "
+                   "[-18.5, 21.5] mm); the plan trades tracking against the box's penalty "
+                   "(control.slack_penalty), so expect the robot outside the box there"]
+
+
+class _Hold(ControllerBase):
+    """A toy controller over the TPWL model: a constant input after the settling."""
+
+    name = "hold"
+
+    @property
+    def estimate(self):
+        return np.zeros(0)
+
+    def reset(self):
+        self.calls, self.plans = [], []
+
+    def __call__(self, t, y):
+        return np.full(self.m, 300.0 if self._tick(t) >= self._start_tick else 0.0)
+
+
+@pytest.fixture
+def hold_controller():
+    tpwl = CONTROLLERS["tpwl"]
+    CONTROLLERS.register(ControllerSpec(
+        "hold", "Hold (toy)", "tab:brown", tpwl.model_stages, tpwl.load,
+        lambda m, ref: _Hold(m.settings, ref, m.n_inputs)))
+    yield "hold"
+    CONTROLLERS.unregister("hold")
+
+
+def test_a_registered_controller_is_in_control_compare_and_the_plot(store, tmp_path,
+                                                                     hold_controller,
+                                                                     monkeypatch):
+    res = cli("control", "--config", "tiny", "--store", store, "--duration", "2.5",
+              "--controller", "hold", "--json")
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout[res.stdout.index("{"):])
+    keys = current_keys("tiny")
+    assert out["controller"] == "hold" and out["calls"] == 0
+    assert out["model"] == {s: keys[s] for s in MODEL["tpwl"]}
+    run = load_run(Path(out["run"]))
+    assert run["controller"] == "hold"
+    assert np.all(run["u"][run["t"] >= 2.0 - 1e-9] == 300.0) and np.all(run["u"][:200] == 0.0)
+    assert Store(store).resolve("run-tiny-figure8-hold")["control"] == out["run_key"]
+
+    from matplotlib.figure import Figure
+
+    legends = []
+    monkeypatch.setattr(Figure, "savefig", lambda fig, *a, **k: legends.append(
+        [t.get_text() for t in fig.axes[0].get_legend().get_texts()]))
+    res = cli("compare", "--config", "tiny", "--store", store, "--duration", "2.5", "--quiet",
+              "--out", tmp_path)
+    assert res.exit_code == 0, res.output
+    data = json.loads((tmp_path / "comparison.json").read_text())
+    assert data["hold"]["run_key"] == out["run_key"] and data["hold"]["calls"] == 0
+    md = (tmp_path / "comparison.md").read_text()
+    rows = [line.split(" | ")[0] for line in md.splitlines() if line.startswith("| ")][1:]
+    assert rows == ["| ROMPC", "| Koopman", "| TPWL + SCP", "| SSMR", "| Hold (toy)"]
+    assert "Hold (toy)" in md.split("Ordering by MSE (best first): ")[1]
+    assert legends == [["target", "ROMPC", "Koopman", "TPWL + SCP", "SSMR", "Hold (toy)",
+                        "constraint box"]]
+    bad = cli("control", "--config", "tiny", "--store", store, "--controller", "lqg")
+    assert bad.exit_code == 2 and "'hold'" in bad.output and "'tpwl'" in bad.output
 
 
 def test_a_changed_csv_or_task_table_is_a_new_run(store, tmp_path):

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from softrom.core.riccati import observer_gain
 from softrom.runtime.closed_loop import (
     SUMMARY_KEYS,
     Run,
@@ -16,7 +17,6 @@ from softrom.runtime.closed_loop import (
     tracking_error,
 )
 from softrom.runtime.controller import rompc_controller, tpwl_controller
-from softrom.runtime.estimator import observer_gain
 from softrom.runtime.plant import ModelPlant
 from softrom.runtime.settings import ControlSettings
 from softrom.runtime.tasks import make_task

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
-from softrom.runtime.estimator import EKF, Luenberger, observer_gain
+from softrom.core.riccati import observer_gain
+from softrom.runtime.estimator import EKF, Luenberger
 from softrom.runtime.plant import ModelPlant
 
 

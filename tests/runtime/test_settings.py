@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from softrom.core.riccati import observer_gain
 from softrom.runtime.closed_loop import run_closed_loop
 from softrom.runtime.controller import rompc_controller, tpwl_controller
-from softrom.runtime.estimator import observer_gain
 from softrom.runtime.plant import ModelPlant
 from softrom.runtime.settings import ControlSettings, SettingsError
 from softrom.runtime.tasks import make_task

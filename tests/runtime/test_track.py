@@ -7,9 +7,9 @@ import dataclasses
 
 import numpy as np
 import pytest
+from softrom.core.riccati import observer_gain
 from softrom.runtime.closed_loop import Run, run_closed_loop, tracking_error
 from softrom.runtime.controller import rompc_controller
-from softrom.runtime.estimator import observer_gain
 from softrom.runtime.experiment import build_controller, check_reachable, check_reference
 from softrom.runtime.plant import ModelPlant
 from softrom.runtime.scp import TrackingQP
