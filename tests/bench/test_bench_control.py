@@ -1,0 +1,63 @@
+"""``softrom.bench.control``: the numbers ``bench control`` and ``bench ssmr`` report."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from softrom.bench.control import (
+    TARGETS,
+    baseline_qp_ms,
+    control_report,
+    open_loop_errors,
+    paper_table1,
+)
+from softrom.runtime.settings import ControlSettings
+
+
+def _summary(**over):
+    out = {"mse_mm2": 0.05, "max_violation_mm": 0.2, "violation_fraction": 0.01,
+           "qp_ms": {"mean": 0.5, "min": 0.3, "max": 2.0},
+           "controller_ms": {"mean": 2.0, "max": 9.0}, "calls": 101,
+           "scp_iterations_mean": 2.0, "fallbacks": 0, "realtime_factor": 1.25}
+    out.update(over)
+    return out
+
+
+def test_control_report_derives_its_ratios_and_checks_each_target():
+    run = SimpleNamespace(t=np.arange(1201) * 0.01, settings=ControlSettings(),
+                          info={"steps": 1201, "plant_seconds": 8.4,
+                                "controller_seconds": 1.201})
+    rep = control_report(run, _summary(), baseline_ms=0.25)
+    assert rep["plant_step_ms"] == pytest.approx(7.0)            # 8.4 s / 1200 steps
+    assert rep["controller_step_ms"] == pytest.approx(1.0)       # 1.201 s / 1201 samples
+    assert rep["controller_realtime_factor"] == pytest.approx(10.0)
+    assert rep["qp_mean_per_baseline_qp"] == pytest.approx(2.0)
+    assert rep["controller_mean_per_baseline_qp"] == pytest.approx(8.0)
+    assert rep["targets"] == TARGETS and all(rep["meets"].values())
+    missed = control_report(run, _summary(mse_mm2=0.2, fallbacks=1, realtime_factor=0.9), 0.25)
+    assert {k for k, ok in missed["meets"].items() if not ok} == {
+        "mse_mm2", "fallbacks", "realtime_factor"}
+
+
+def test_open_loop_errors_are_over_the_window_only():
+    t = np.arange(5) * 0.5
+    tip = np.zeros((5, 3))
+    predicted = np.array([[9, 9, 9], [9, 9, 9], [3, 4, 0], [0, 0, 0], [0, 0, 5]], float)
+    err = open_loop_errors(t, tip, predicted, start=1.0)          # rows 2, 3, 4: |e| = 5, 0, 5
+    assert err["rmse_mm"] == pytest.approx(np.sqrt(50 / 3))
+    assert err["mean_norm_over_sqrt3_mm"] == pytest.approx(10 / 3 / np.sqrt(3))
+
+
+def test_the_papers_table_is_data_with_its_units():
+    table = paper_table1()
+    assert table["units"]["mse"] == "mm^2" and table["units"]["qp_mean"] == "ms"
+    assert table["methods"]["tpwl"]["mse"] == 0.07
+    assert table["methods"]["rompc"]["time_outside"] == 0.42
+    assert table["ordering_by_mse"] == sorted(table["methods"],
+                                              key=lambda k: table["methods"][k]["mse"])
+
+
+def test_the_baseline_solve_takes_a_positive_time():
+    assert 0.0 < baseline_qp_ms(repeats=5) < 1000.0
