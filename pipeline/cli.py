@@ -7,15 +7,21 @@ Other rooms add their commands (and ``bench fem|pipeline|control`` to the same g
 through ``softrom.pipeline.commands.{fem,build,control,draw}.register(main)``; they may use
 :func:`handle_errors` for the same error reporting.
 
-Exit codes: 0 ok, 1 failure (a stage failed, a corrupted artifact, verify found problems),
-2 usage or config error (message on stderr, no traceback). Set ``SOFTROM_TRACEBACK=1`` to
-see the traceback of a failing stage. ``main(obj={"graph": graph})`` runs the commands on
-another stage graph (tests, experiments).
+Exit codes: 0 ok, 1 failure (a stage failed, a corrupted artifact, verify found problems,
+no such ref or key), 2 usage or config error (message on stderr, no traceback), 130
+interrupted (Ctrl-C: one line; finished stages and chunks are kept). Set
+``SOFTROM_TRACEBACK=1`` to see the traceback of a failing stage. ``main(obj={"graph":
+graph})`` runs the commands on another stage graph (tests, experiments).
+
+Warnings are printed as one line ``warning: <message>``, each message once per process;
+those of other packages (matplotlib, numba, zarr, ...) only when Python is asked for
+warnings (``PYTHONWARNINGS=default`` or ``python -W default``).
 """
 
 from __future__ import annotations
 
 import json
+import re
 import sys
 from typing import Any
 
@@ -24,32 +30,33 @@ from softrom.pipeline import __version__
 from softrom.pipeline.options import (
     EXIT_FAILURE,
     Options,
+    UsageError,
     bench_provenance,
     common_options,
     current_graph,
     handle_errors,
+    human_size,
+    install_warning_format,
 )
 
 __all__ = ["main", "handle_errors", "human_size"]
 
 
-def human_size(n: int) -> str:
-    """Bytes as text with a binary unit, e.g. ``"1.5 MiB"``."""
-    size = float(n)
-    for unit in ("B", "KiB", "MiB", "GiB"):
-        if size < 1024 or unit == "GiB":
-            return f"{size:.0f} {unit}" if unit == "B" else f"{size:.1f} {unit}"
-        size /= 1024
-    return f"{size:.1f} GiB"
+def _store(opts: Options) -> Any:
+    """The ``--store`` of a command; a path that is not a folder is a usage error."""
+    from softrom.store import Store
+
+    if opts.store.exists() and not opts.store.is_dir():
+        raise UsageError(f"--store {opts.store}: not a directory")
+    return Store(opts.store)
 
 
 def _setup(opts: Options) -> tuple[Any, Any, Any]:
     from softrom.pipeline.config import load_config
-    from softrom.store import Store
 
     graph = current_graph()
     config = load_config(opts.config, mesh=opts.mesh, graph=graph)
-    return graph.for_config(config), config, Store(opts.store)
+    return graph.for_config(config), config, _store(opts)
 
 
 def repair_hint(store: Any, stage: str, key: str) -> str:
@@ -71,6 +78,7 @@ def repair_hint(store: Any, stage: str, key: str) -> str:
 @click.version_option(__version__, prog_name="softrom")
 def main() -> None:
     """softrom: reduced-order FEM models and real-time MPC for soft robots."""
+    install_warning_format()
 
 
 @main.command("run")
@@ -116,12 +124,14 @@ def status_rows(graph: Any, config: Any, store: Any) -> list[dict[str, Any]]:
     """Each stage of ``config``: ``state`` (up to date, damaged, stale or missing), key, size.
 
     Reads only: works on a read-only store. ``damaged`` means the stored artifact's files
-    changed size or time and no longer match their digests (``softrom run`` rebuilds it).
+    changed size or time and no longer match their digests (``softrom run`` rebuilds it);
+    ``stale`` that an older artifact of this config exists (``previous``, its key) and
+    ``why`` says what changed since (:meth:`Graph.explain`); ``missing`` that this config
+    never built the stage.
     """
     keys = graph.keys(config)
-    ref_stages: dict[str, str] = {}
-    if config.ref_name in store.refs():
-        ref_stages = store.read_ref(config.ref_name)["stages"]
+    stale = graph.explain(config, store, keys)
+    previous = graph.previous(config, store) if stale else {}
     rows = []
     for stage in graph.order():
         key = keys[stage.name].key
@@ -137,10 +147,10 @@ def status_rows(graph: Any, config: Any, store: Any) -> list[dict[str, Any]]:
                     row["summary"] = stage.summary(art)
                 except Exception as exc:  # a summary must never break status
                     row["summary"] = f"(summary failed: {exc})"
-        elif stage.name in ref_stages or any(True for _ in store.artifacts(stage.name)):
-            old = ref_stages.get(stage.name)
-            row.update(state="stale", previous=old)
-            if old and store.exists(stage.name, old):
+        elif stage.name in stale:
+            old = previous[stage.name]
+            row.update(state="stale", previous=old, why=stale[stage.name])
+            if store.exists(stage.name, old):
                 row["size"] = store.open(stage.name, old, verify=False).size
         else:
             row["state"] = "missing"
@@ -149,9 +159,11 @@ def status_rows(graph: Any, config: Any, store: Any) -> list[dict[str, Any]]:
 
 
 @main.command("status")
+@click.option("--why", is_flag=True, help="Say for each stale stage what changed since its "
+                                          "artifact: parameters, files, code, inputs.")
 @common_options
 @handle_errors
-def status_cmd(opts: Options) -> None:
+def status_cmd(why: bool, opts: Options) -> None:
     """Each stage of the config: up to date, stale or missing, with key and size."""
     graph, config, store = _setup(opts)
     with store.reading():
@@ -165,10 +177,16 @@ def status_cmd(opts: Options) -> None:
     for row in rows:
         size = human_size(row["size"]) if row["size"] is not None else "-"
         note = row["summary"]
-        if row["state"] == "stale" and row.get("previous"):
-            note = f"ref has {row['previous'][:12]}"
+        if row["state"] == "stale":
+            count = len(row["why"])
+            note = f"was {row['previous'][:12]}" + ("" if why else
+                                                    f"; {count} change{'s' * (count != 1)} "
+                                                    f"(--why)")
         click.echo(f"{row['stage']:<12} {row['state']:<11} {row['key'][:12]}  {size:>10}  "
                    f"{note}".rstrip())
+        if why and row["state"] == "stale":
+            for reason in row["why"]:
+                click.echo(f"    {reason}")
 
 
 @main.command("show")
@@ -177,15 +195,21 @@ def status_cmd(opts: Options) -> None:
 @handle_errors
 def show_cmd(what: str, opts: Options) -> None:
     """Manifest and dataset summary of an artifact (KEY, key prefix, stage/KEY) or a REF."""
-    from softrom.store import Store
-
-    store = Store(opts.store)
+    store = _store(opts)
     with store.reading():
         _show(store, what, opts)
 
 
+#: What ``show`` takes for an artifact: a key or key prefix, optionally after ``stage/``.
+_KEY_ARGUMENT = re.compile(r"(?:[A-Za-z0-9_.-]+/)?([0-9a-f]+)")
+
+
 def _show(store: Any, what: str, opts: Options) -> None:
     is_ref = what in store.refs()
+    hexa = _KEY_ARGUMENT.fullmatch(what)
+    if not is_ref and hexa and len(hexa.group(1)) < 6:
+        raise UsageError(f"{what!r}: a key prefix needs at least 6 hex characters "
+                         f"(or give a ref: {', '.join(store.refs()) or 'none'})")
     keys = store.resolve(what)
     if is_ref:
         ref = store.read_ref(what)
@@ -233,9 +257,8 @@ def _show(store: Any, what: str, opts: Options) -> None:
 def verify_cmd(rerun: bool, opts: Options) -> None:
     """Re-hash every data file against its manifest; report corrupted or missing files."""
     from softrom.pipeline.graph import rerun as rerun_stages
-    from softrom.store import Store
 
-    store = Store(opts.store)
+    store = _store(opts)
     with store.reading():
         artifacts = list(store.artifacts())
         problems = store.verify(artifacts)
@@ -283,9 +306,10 @@ def verify_cmd(rerun: bool, opts: Options) -> None:
 @handle_errors
 def gc_cmd(dry_run: bool, opts: Options) -> None:
     """Remove artifacts no ref reaches (and leftovers of crashed runs)."""
-    from softrom.store import Store
-
-    store = Store(opts.store)
+    store = _store(opts)
+    if not dry_run and store.root.is_dir() and not store.writable():
+        raise UsageError(f"store {store.root} is read-only: gc needs to write to it "
+                         f"(softrom gc --dry-run lists what it would remove)")
     removed = store.gc(dry_run=dry_run,
                        on_wait=lambda m: click.echo(m, err=True))
     total = sum(size for _, size in removed)

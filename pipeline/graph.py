@@ -20,6 +20,15 @@ modification time is re-hashed; if damaged it is moved to ``<store>/.damaged/`` 
 (status ``"repaired"``). The config's ref (:attr:`Config.ref_name`) then names the current
 key of every stage that has an artifact. ``rerun(...)`` recomputes existing artifacts in a
 scratch directory and compares digests (``softrom verify --rerun``).
+
+Stale
+-----
+A stage is *stale* when its current key has no artifact but an older one of the same config
+exists (the key the config's ref names, else the newest artifact built from the same config
+file); without either it is *missing*. :meth:`Graph.explain` says what changed against that
+older artifact's manifest: a parameter (``pod.tolerance: 0.001 → 0.01``), an input file
+(path and digests), a code module (``softrom.stages.pod``, from the per-module digests
+every manifest records under ``code_modules``), an input stage's key.
 """
 
 from __future__ import annotations
@@ -35,20 +44,40 @@ from typing import Any
 
 from softrom.pipeline import __version__
 from softrom.pipeline.config import Config, ConfigError
-from softrom.pipeline.keys import CODE, CodeIndex, ParameterError, cache_key, canonical_json
+from softrom.pipeline.keys import (
+    CODE,
+    CodeIndex,
+    ParameterError,
+    cache_key,
+    canonical_json,
+    closure_digest,
+)
 from softrom.pipeline.parallel import Executor, ProgressFactory, progress_factory
 from softrom.stages import FROM_LOG, STAGES
 from softrom.stages.base import Stage, StageContext
-from softrom.store import ArtifactWriter, ChunkArea, Store, git_commit, git_dirty, sha256_file
+from softrom.store import (
+    ArtifactWriter,
+    ChunkArea,
+    Store,
+    StoreError,
+    git_commit,
+    git_dirty,
+    sha256_file,
+)
 
 __all__ = [
-    "Graph", "GraphError", "StageFailed", "StageResult", "RerunResult", "StageKey",
-    "default_graph", "manifest_fields", "run", "rerun",
+    "Graph", "GraphError", "ReadOnlyStore", "StageFailed", "StageResult", "RerunResult",
+    "StageKey", "default_graph", "manifest_fields", "run", "rerun",
 ]
 
 
 class GraphError(ValueError):
     """The stage declarations are inconsistent (unknown input, cycle, duplicate name)."""
+
+
+class ReadOnlyStore(StoreError):
+    """A run must build stages but the store cannot be written (a usage error: another
+    ``--store`` is needed)."""
 
 
 class StageFailed(RuntimeError):
@@ -72,12 +101,16 @@ class StageKey:
         ``{stage: key}`` of the inputs.
     code : str
         Digest of the stage's code.
+    modules : dict
+        ``{module: digest}`` of every module the code digest covers (empty for keys made
+        elsewhere); lets :meth:`Graph.explain` name the module that changed.
     """
 
     key: str
     parameters: dict[str, Any]
     inputs: dict[str, str]
     code: str
+    modules: dict[str, str] = field(default_factory=dict)
 
 
 class Graph:
@@ -215,10 +248,144 @@ class Graph:
                 raise ConfigError(stage.name, f"parameters of stage {stage.name!r}: {exc}",
                                   config.path.name) from None
             inputs = {dep: out[dep].key for dep in stage.inputs}
-            digest = code.digest(stage.run.__module__)
+            modules = code.closure([stage.run.__module__])
+            digest = closure_digest(modules)
             out[stage.name] = StageKey(cache_key(stage.name, params, inputs, digest), params,
-                                       inputs, digest)
+                                       inputs, digest, modules)
         return out
+
+    def previous(self, config: Config, store: Store) -> dict[str, str]:
+        """``{stage: key}`` each stage of ``config`` had before its current key.
+
+        The key the config's ref names, else the newest artifact whose manifest names the
+        same config file; stages built from neither are left out (they are missing, not
+        stale). Reads only.
+        """
+        out: dict[str, str] = {}
+        if config.ref_name in store.refs():
+            ref = store.read_ref(config.ref_name)
+            if ref.get("config") in (None, str(config.path)):  # not another config's ref
+                out.update((s, k) for s, k in ref["stages"].items() if s in self.stages)
+        for name in self._order:
+            if name in out:
+                continue
+            built = []
+            for _, key in store.artifacts(name):
+                try:
+                    manifest = store.manifest(name, key)
+                except StoreError:
+                    continue  # a damaged manifest tells nothing of what changed
+                if manifest.get("config") == str(config.path):
+                    built.append((str(manifest.get("created_at", "")), key))
+            if built:
+                out[name] = max(built)[1]
+        return out
+
+    def explain(self, config: Config, store: Store,
+                keys: Mapping[str, StageKey] | None = None) -> dict[str, list[str]]:
+        """What changed for each stale stage of ``config``, as ``{stage: [reason, ...]}``.
+
+        A stage is stale when its current key has no artifact but :meth:`previous` names an
+        older one; up-to-date and missing stages are left out. Reasons compare the current
+        :class:`StageKey` with that artifact's manifest, one line per fact, e.g.
+        ``pod.tolerance: 0.001 → 0.01``, ``input file robot.mesh (/data/diamond.vtu):
+        sha256 1f0c2a9b → 77d3e410``, ``code of softrom.stages.pod changed``,
+        ``input simulate changed: key 3fa09c41b2de → 0b6e2d7a9f11``.
+
+        Parameters
+        ----------
+        config, store
+            The config and the store to compare.
+        keys : mapping, optional
+            :meth:`keys` of ``config`` if already computed.
+        """
+        keys = keys if keys is not None else self.keys(config)
+        out: dict[str, list[str]] = {}
+        for name, old in self.previous(config, store).items():
+            current = keys.get(name)
+            if current is None or old == current.key or store.exists(name, current.key):
+                continue
+            try:
+                manifest = store.manifest(name, old)
+            except StoreError:
+                out[name] = [f"the key changed from {old[:12]}, whose artifact cannot be read"]
+                continue
+            try:
+                raw = self.stages[name].parameters(config)
+            except Exception:  # only for naming files; keys() has checked the parameters
+                raw = {}
+            reasons = _parameter_changes(manifest.get("parameters", {}), current.parameters,
+                                         raw)
+            reasons += _code_changes(manifest, current)
+            old_inputs = manifest.get("inputs", {})
+            for dep in sorted(set(old_inputs) | set(current.inputs)):
+                before, after = old_inputs.get(dep), current.inputs.get(dep)
+                if before != after:
+                    reasons.append(f"input {dep} changed: key {_short(before)} → "
+                                   f"{_short(after)}")
+            out[name] = reasons or [f"the key changed from {old[:12]}"]
+        return out
+
+
+def _short(value: Any) -> str:
+    if value is None:
+        return "(none)"
+    if isinstance(value, str) and len(value) == 64:
+        return value[:12]  # a key or digest: its prefix names it
+    return json.dumps(value, ensure_ascii=False, separators=(", ", ": "))
+
+
+def _is_file(value: Any) -> bool:
+    return isinstance(value, dict) and set(value) == {"file", "sha256"}
+
+
+def _leaves(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in tree.items():
+        path = f"{prefix}{k}"
+        if isinstance(v, Mapping) and v and not _is_file(v):
+            out.update(_leaves(v, path + "."))
+        else:
+            out[path] = v
+    return out
+
+
+def _parameter_changes(old: Mapping[str, Any], new: Mapping[str, Any],
+                       raw: Mapping[str, Any]) -> list[str]:
+    before, after, given = _leaves(old), _leaves(new), _leaves(raw)
+    missing = object()
+    out = []
+    for path in sorted(set(before) | set(after)):
+        a, b = before.get(path, missing), after.get(path, missing)
+        if a == b:
+            continue
+        if _is_file(a) or _is_file(b):
+            where = given.get(path)
+            name = str(where) if where is not None else (b if _is_file(b) else a)["file"]
+            digest = [v["sha256"][:8] if _is_file(v) else "(none)" for v in (a, b)]
+            out.append(f"input file {path} ({name}): sha256 {digest[0]} → {digest[1]}")
+        else:
+            out.append(f"{path}: {'(unset)' if a is missing else _short(a)} → "
+                       f"{'(unset)' if b is missing else _short(b)}")
+    return out
+
+
+def _code_changes(manifest: Mapping[str, Any], current: StageKey) -> list[str]:
+    if manifest.get("code_digest") == current.code:
+        return []
+    old = manifest.get("code_modules")
+    if not isinstance(old, Mapping) or not current.modules:
+        return [f"the code changed (digest {_short(manifest.get('code_digest'))} → "
+                f"{_short(current.code)})"]
+    out = []
+    for module in sorted(set(old) | set(current.modules)):
+        if module not in old:
+            out.append(f"code: {module} is now imported")
+        elif module not in current.modules:
+            out.append(f"code: {module} is no longer imported")
+        elif old[module] != current.modules[module]:
+            out.append(f"code of {module} changed")
+    return out
 
 
 def default_graph() -> Graph:
@@ -292,11 +459,13 @@ def manifest_fields(key: StageKey, seconds: float, config: Config,
     """The manifest of every artifact (stage results and stored runs alike).
 
     Besides what :meth:`ArtifactWriter.publish` adds (schema version, stage, key, files):
-    code digest, parameters, input keys, package version, git commit, creation time, wall
-    time, the config's path and digest, Python version and the run's small facts.
+    code digest (and the digest of each module it covers), parameters, input keys, package
+    version, git commit, creation time, wall time, the config's path and digest, Python
+    version and the run's small facts.
     """
     return {
         "code_digest": key.code,
+        **({"code_modules": dict(key.modules)} if key.modules else {}),
         "parameters": key.parameters,
         "inputs": dict(key.inputs),
         "package_version": __version__,
@@ -389,13 +558,11 @@ def run(config: Config, store: Store, stages: Sequence[str] | None = None, *,
         belongs to another config.
     GraphError
         Unknown stage names.
-    StoreError
+    ReadOnlyStore
         The store is read-only and a stage must be built.
     StageFailed
         A stage raised; its partial output is discarded (finished chunks are kept).
     """
-    from softrom.store import StoreError
-
     graph = (graph if graph is not None else default_graph()).for_config(config)
     for name in stages or ():
         graph[name]  # noqa: B018 - raises GraphError naming the unknown stage
@@ -408,7 +575,7 @@ def run(config: Config, store: Store, stages: Sequence[str] | None = None, *,
         check_ref_owner(config, store)
     missing = [s.name for s in todo if not store.exists(s.name, all_keys[s.name].key)]
     if missing and not store.writable():
-        raise StoreError(f"{store.root} is read-only: cannot build {', '.join(missing)}; "
+        raise ReadOnlyStore(f"{store.root} is read-only: cannot build {', '.join(missing)}; "
                          f"use a writable --store")
 
     def log(message: str) -> None:

@@ -18,15 +18,25 @@ and a changed line changes the keys of exactly the stages whose code reaches it.
 ``softrom.a.b`` depends on the module ``softrom.a.b`` alone, not on the package
 ``softrom.a``'s ``__init__`` (packages whose ``__init__`` re-exports are imported by name
 and so included by name).
+
+Parsing every module is the slow part of computing keys, so :data:`CODE` keeps what it
+learnt of each module (the normalised digest and the imports) in a small JSON file,
+:func:`default_cache_path`, under the SHA-256 of the module's source text: an unchanged
+file is never parsed again, a changed one always is. Which imported names are modules is
+looked up anew every time, so adding a module never leaves a stale entry behind.
 """
 
 from __future__ import annotations
 
 import ast
+import contextlib
 import hashlib
 import importlib.util
 import json
 import math
+import os
+import sys
+import tempfile
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -34,7 +44,8 @@ from typing import Any
 import numpy as np
 from softrom.store import sha256_file
 
-__all__ = ["canonical_json", "cache_key", "CodeIndex", "CODE", "ParameterError"]
+__all__ = ["canonical_json", "cache_key", "CodeIndex", "CODE", "ParameterError",
+           "closure_digest", "default_cache_path"]
 
 #: The package whose modules enter code digests.
 PACKAGE = "softrom"
@@ -105,6 +116,58 @@ def _is_module(name: str) -> bool:
         return False
 
 
+#: Version of the cache file's layout; a file of another version is ignored.
+CACHE_FORMAT = 1
+_PYTHON = "{}.{}".format(*sys.version_info[:2])  # ast.unparse may print differently
+
+#: An import as written: ``(module, None)`` for ``import module``, ``(base, name)`` for
+#: ``from base import name`` (``name`` may be a submodule: decided when it is resolved).
+_Import = tuple[str, str | None]
+
+
+def default_cache_path() -> Path:
+    """Where :data:`CODE` caches module digests: ``$SOFTROM_CACHE_DIR/code-digests.json``,
+    else under ``$XDG_CACHE_HOME/softrom`` (``~/.cache/softrom``)."""
+    folder = os.environ.get("SOFTROM_CACHE_DIR")
+    if not folder:
+        base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+        folder = Path(base) / "softrom"
+    return Path(folder) / "code-digests.json"
+
+
+def _parse(module: str, text: str, file: str) -> tuple[str, list[_Import]]:
+    """Digest of the source without docstrings and comments, and its imports (absolute)."""
+    try:
+        tree = ast.parse(text, filename=file)
+    except SyntaxError as exc:
+        raise ParameterError(f"code digest: cannot parse {file}: {exc}") from None
+    package = module if file.endswith("__init__.py") else module.rpartition(".")[0]
+    imports: set[_Import] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            imports.update((a.name, None) for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parts = package.split(".")
+                anchor = ".".join(parts[:len(parts) - node.level + 1])
+                base = f"{anchor}.{base}" if base else anchor
+            imports.update((base, alias.name) for alias in node.names)
+    normal = ast.unparse(_strip_docstrings(tree))
+    digest = hashlib.sha256(normal.encode("utf-8")).hexdigest()
+    return digest, sorted(imports, key=lambda i: (i[0], i[1] or ""))
+
+
+def _resolve(module: str, imports: Iterable[_Import]) -> tuple[str, ...]:
+    deps: set[str] = set()
+    for base, name in imports:
+        sub = f"{base}.{name}" if name is not None else None
+        deps.add(sub if sub and base.startswith(PACKAGE) and _is_module(sub) else base)
+    deps = {d for d in deps if d == PACKAGE or d.startswith(PACKAGE + ".")}
+    deps.discard(module)
+    return tuple(sorted(deps))
+
+
 class CodeIndex:
     """Digests of modules and their transitive softrom imports (cached per instance).
 
@@ -112,38 +175,78 @@ class CodeIndex:
     ----------
     source : callable, optional
         ``source(module) -> (text, file)``; default: the module's file on disk.
+    cache : path, optional
+        JSON file remembering each module's digest and imports under the SHA-256 of its
+        source text (shared by processes; unreadable or unwritable means no cache). The
+        digests are the same with or without it.
     """
 
-    def __init__(self, source: Callable[[str], tuple[str, str]] | None = None) -> None:
+    def __init__(self, source: Callable[[str], tuple[str, str]] | None = None,
+                 cache: Path | None = None) -> None:
         self._source = source or _read_source
         self._own: dict[str, tuple[str, tuple[str, ...]]] = {}
+        self._cache_path = cache
+        self._cache: dict[str, Any] | None = None
+        self._cache_dirty = False
+
+    def _cached(self) -> dict[str, Any]:
+        if self._cache is None:
+            self._cache = {}
+            if self._cache_path is not None:
+                try:
+                    data = json.loads(self._cache_path.read_text(encoding="utf-8"))
+                    if data.get("format") == CACHE_FORMAT and data.get("python") == _PYTHON:
+                        self._cache = dict(data["modules"])
+                except (OSError, ValueError, KeyError, TypeError, AttributeError):
+                    self._cache = {}  # a damaged cache is only a slower start
+        return self._cache
+
+    def _save_cache(self) -> None:
+        if self._cache_path is None or not self._cache_dirty:
+            return
+        self._cache_dirty = False
+        data = {"format": CACHE_FORMAT, "python": _PYTHON, "modules": self._cached()}
+        folder = self._cache_path.parent
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=".code-digests-", dir=folder)
+        except OSError:
+            return  # a read-only home: the next process parses again
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as f:
+                json.dump(data, f, sort_keys=True, separators=(",", ":"))
+            os.replace(tmp, self._cache_path)  # readers see the old file or the new one
+        except OSError:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+
+    def _lookup(self, module: str, source: str, file: str
+                ) -> tuple[str, list[_Import]] | None:
+        entry = self._cached().get(module)
+        if not isinstance(entry, dict) or entry.get("source") != source \
+                or entry.get("file") != file:
+            return None
+        try:
+            return str(entry["digest"]), [(str(b), None if n is None else str(n))
+                                          for b, n in entry["imports"]]
+        except (KeyError, TypeError, ValueError):
+            return None
 
     def _analyse(self, module: str) -> tuple[str, tuple[str, ...]]:
         if module not in self._own:
             text, file = self._source(module)
-            try:
-                tree = ast.parse(text, filename=file)
-            except SyntaxError as exc:
-                raise ParameterError(f"code digest: cannot parse {file}: {exc}") from None
-            package = module if file.endswith("__init__.py") else module.rpartition(".")[0]
-            deps: set[str] = set()
-            for node in ast.walk(tree):
-                if isinstance(node, ast.Import):
-                    deps.update(a.name for a in node.names)
-                elif isinstance(node, ast.ImportFrom):
-                    base = node.module or ""
-                    if node.level:
-                        parts = package.split(".")
-                        anchor = ".".join(parts[:len(parts) - node.level + 1])
-                        base = f"{anchor}.{base}" if base else anchor
-                    for alias in node.names:
-                        sub = f"{base}.{alias.name}"
-                        deps.add(sub if base.startswith(PACKAGE) and _is_module(sub) else base)
-            deps = {d for d in deps if d == PACKAGE or d.startswith(PACKAGE + ".")}
-            deps.discard(module)
-            normal = ast.unparse(_strip_docstrings(tree))
-            digest = hashlib.sha256(normal.encode("utf-8")).hexdigest()
-            self._own[module] = (digest, tuple(sorted(deps)))
+            source = hashlib.sha256(text.encode("utf-8")).hexdigest()
+            cache = self._cached()
+            hit = self._lookup(module, source, file)
+            if hit is not None:
+                digest, imports = hit
+            else:
+                digest, imports = _parse(module, text, file)
+                if self._cache_path is not None:
+                    cache[module] = {"file": file, "source": source, "digest": digest,
+                                     "imports": [list(i) for i in imports]}
+                    self._cache_dirty = True
+            self._own[module] = (digest, _resolve(module, imports))
         return self._own[module]
 
     def closure(self, roots: Iterable[str]) -> dict[str, str]:
@@ -157,13 +260,20 @@ class CodeIndex:
             digest, deps = self._analyse(name)
             out[name] = digest
             todo.extend(deps)
+        self._save_cache()
         return dict(sorted(out.items()))
 
     def digest(self, *roots: str) -> str:
         """One SHA-256 over the closure of ``roots`` (module names)."""
-        blob = json.dumps(self.closure(roots), sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(blob.encode("utf-8")).hexdigest()
+        return closure_digest(self.closure(roots))
 
 
-#: The index of the code on disk, shared by the process.
-CODE = CodeIndex()
+def closure_digest(closure: Mapping[str, str]) -> str:
+    """The code digest of a :meth:`CodeIndex.closure` (``{module: digest}``)."""
+    blob = json.dumps(dict(closure), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(blob.encode("utf-8")).hexdigest()
+
+
+#: The index of the code on disk, shared by the process (cached in
+#: :func:`default_cache_path`).
+CODE = CodeIndex(cache=default_cache_path())

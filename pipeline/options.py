@@ -1,4 +1,12 @@
-"""Options shared by every ``softrom`` command that works on a config and a store."""
+"""Options shared by every ``softrom`` command that works on a config and a store, and the
+way every command reports: errors (:func:`handle_errors`), warnings
+(:func:`install_warning_format`), sizes (:func:`human_size`).
+
+Exit codes: :data:`EXIT_OK` 0, :data:`EXIT_FAILURE` 1 (something failed: a stage, a damaged
+artifact, a missing ref), :data:`EXIT_USAGE` 2 (the command was asked something it cannot
+do as given: a bad option or config, a key prefix too short, a read-only store that must be
+written), :data:`EXIT_INTERRUPTED` 130 (Ctrl-C; like a shell's 128 + SIGINT).
+"""
 
 from __future__ import annotations
 
@@ -8,6 +16,7 @@ import platform
 import shlex
 import sys
 import traceback
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,7 +25,67 @@ from typing import Any
 import click
 
 #: Exit codes of every softrom command.
-EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+class UsageError(Exception):
+    """A command cannot do what it was asked as given (exit 2); the message says why."""
+
+
+def human_size(n: int) -> str:
+    """Bytes as text with a binary unit, e.g. ``"1.5 MiB"``."""
+    size = float(n)
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if size < 1024 or unit == "GiB":
+            return f"{size:.0f} {unit}" if unit == "B" else f"{size:.1f} {unit}"
+        size /= 1024
+    return f"{size:.1f} GiB"
+
+
+def _warned_from_softrom() -> bool:
+    """Whether the code that issued the warning being shown is softrom's (the first frame
+    outside :mod:`warnings` and this module; for a warning raised in C, such as numpy's,
+    the Python code that called it)."""
+    frame = sys._getframe(1)
+    while frame is not None and frame.f_globals.get("__name__") in ("warnings", __name__):
+        frame = frame.f_back
+    name = frame.f_globals.get("__name__", "") if frame is not None else ""
+    return name == "softrom" or name.startswith("softrom.")
+
+
+def install_warning_format(show_foreign: bool | None = None) -> None:
+    """Print every warning as one line ``warning: <message>`` on stderr, each distinct
+    message once per process.
+
+    Parameters
+    ----------
+    show_foreign : bool, optional
+        Also show warnings that other packages (matplotlib, numba, zarr, ...) issue, with
+        their category and source location. Default: only when Python was asked for
+        warnings (``PYTHONWARNINGS`` or ``-W``), whose filters then apply as given.
+    """
+    if show_foreign is None:
+        show_foreign = bool(sys.warnoptions)
+    if not sys.warnoptions:
+        # Every softrom warning reaches the printer (which keeps one of each message),
+        # whatever the module it is attributed to.
+        warnings.simplefilter("default")
+    seen: set[str] = set()
+
+    def show(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+             file: Any = None, line: str | None = None) -> None:
+        ours = _warned_from_softrom()
+        if not ours and not show_foreign:
+            return
+        text = " ".join(str(message).split())
+        if not ours:
+            text = f"{text} ({category.__name__}, {filename}:{lineno})"
+        if text in seen:
+            return
+        seen.add(text)
+        click.echo(f"warning: {text}", err=True)
+
+    warnings.showwarning = show
 
 
 @dataclass(frozen=True)
@@ -124,7 +193,7 @@ def handle_errors(func: Callable[..., Any]) -> Callable[..., Any]:
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         from softrom.pipeline.config import ConfigError
-        from softrom.pipeline.graph import GraphError, StageFailed
+        from softrom.pipeline.graph import GraphError, ReadOnlyStore, StageFailed
         from softrom.pipeline.parallel import BackendError
         from softrom.store import StoreError
 
@@ -140,10 +209,15 @@ def handle_errors(func: Callable[..., Any]) -> Callable[..., Any]:
             hint = "" if os.environ.get("SOFTROM_TRACEBACK") else \
                 " (set SOFTROM_TRACEBACK=1 for the traceback)"
             _fail(f"{exc}{hint}", EXIT_FAILURE)
+        except (UsageError, ReadOnlyStore) as exc:
+            _fail(str(exc), EXIT_USAGE)
         except StoreError as exc:
             _fail(str(exc), EXIT_FAILURE)
         except KeyboardInterrupt:
-            _fail("interrupted", EXIT_FAILURE)
+            # Finished chunks and stages are on disk already; the workers are gone with
+            # the executor. One line, not a traceback.
+            click.echo("interrupted; finished segments are kept", err=True)
+            raise SystemExit(EXIT_INTERRUPTED) from None
         except OSError as exc:  # e.g. an unwritable store or a full disk
             _fail(f"{exc.filename or ''}: {exc.strerror or exc}".lstrip(": "), EXIT_FAILURE)
 

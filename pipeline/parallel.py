@@ -22,6 +22,11 @@ With ``backend="dask"`` and no ``scheduler`` address, a ``distributed.LocalClust
 lifetime of the :class:`Executor`; with an address (``tcp://host:8786``) the tasks go to
 that cluster's workers. Either way joblib talks to it through
 ``joblib.parallel_config(backend="dask")``.
+
+More jobs than the cores this process may use (:func:`available_cores`) only makes the
+workers compete for them: :class:`Executor` warns (:class:`JobsWarning`) and runs as asked.
+Loky workers are started with SIGINT blocked, so a Ctrl-C reaches the parent alone (which
+stops them) instead of interrupting a worker in its start-up and printing its traceback.
 """
 
 from __future__ import annotations
@@ -29,14 +34,15 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import signal
 import sys
-from collections.abc import Callable, Iterable, Sequence
+import threading
+import warnings
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any, Protocol
 
-import joblib
-
-__all__ = ["BACKENDS", "BackendError", "Executor", "map_tasks", "progress_factory", "ProgressBar",
-           "ProgressFactory"]
+__all__ = ["BACKENDS", "BackendError", "Executor", "JobsWarning", "available_cores", "map_tasks",
+           "progress_factory", "ProgressBar", "ProgressFactory"]
 
 #: Names accepted for ``backend``.
 BACKENDS = ("loky", "dask")
@@ -48,6 +54,39 @@ LOOPBACK_HTTP = {"dashboard": False, "dashboard_address": "127.0.0.1:0"}
 
 class BackendError(ValueError):
     """The parallel backend cannot be used as asked (bad arguments, dask not installed)."""
+
+
+class JobsWarning(UserWarning):
+    """More parallel jobs were asked for than there are cores to run them."""
+
+
+def available_cores() -> int:
+    """Cores this process may run on: its affinity mask where the OS has one, else
+    :func:`os.cpu_count`."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+@contextlib.contextmanager
+def _sigint_blocked() -> Iterator[None]:
+    """Block SIGINT in this thread meanwhile; processes and threads started here inherit
+    the mask (a Ctrl-C arriving meanwhile is delivered when the block ends)."""
+    if not hasattr(signal, "pthread_sigmask") or \
+            threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    from multiprocessing import resource_tracker
+
+    # Started on the first spawn, the standard library's tracker unblocks SIGINT after
+    # starting itself (instead of restoring the mask): it must be running before the block.
+    resource_tracker.ensure_running()
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 class ProgressBar(Protocol):
@@ -107,6 +146,11 @@ class Executor:
         if scheduler is not None and backend != "dask":
             raise BackendError("a scheduler address (--scheduler) needs backend 'dask' "
                                "(--backend dask)")
+        cores = available_cores()
+        if scheduler is None and jobs > cores:
+            warnings.warn(f"--jobs {jobs} is more than the {cores} cores this process may "
+                          f"use: the extra workers only compete for them", JobsWarning,
+                          stacklevel=2)
         self.jobs, self.backend, self.scheduler = jobs, backend, scheduler
         self._client: Any = None
         self._cluster: Any = None
@@ -176,6 +220,8 @@ class Executor:
         list
             One result per task, in input order.
         """
+        import joblib  # not at import time: a run with nothing to build never needs it
+
         items: Sequence[Any] = list(tasks)
         bar = (progress or progress_factory(False))(total=len(items), desc=desc)
         results: list[Any] = []
@@ -187,8 +233,12 @@ class Executor:
                     results = self._collect(gen, bar, on_result)
             else:
                 n_jobs = min(self.jobs, max(len(items), 1))
-                gen = joblib.Parallel(n_jobs=n_jobs, backend="loky", return_as="generator")(
-                    joblib.delayed(func)(t) for t in items)
+                # The call starts the workers (and loky's manager thread) and dispatches the
+                # first tasks; the workers keep the blocked mask for good.
+                with _sigint_blocked():
+                    gen = joblib.Parallel(n_jobs=n_jobs, backend="loky",
+                                          return_as="generator")(
+                        joblib.delayed(func)(t) for t in items)
                 results = self._collect(gen, bar, on_result)
         finally:
             bar.close()

@@ -18,7 +18,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import qmc
 from softrom.core.schema import Int
 from softrom.stages.base import Stage, StageContext
 from softrom.stages.errors import StageError
@@ -87,6 +86,8 @@ def latin_hypercube(n: int, upper: np.ndarray, seed: int, *, optimize: bool = Tr
         raise StageError(key, f"need at least 1 sample, got {n}")
     if upper.ndim != 1 or upper.size == 0 or np.any(~np.isfinite(upper)) or np.any(upper <= 0):
         raise StageError(key, f"input upper bounds must be finite and > 0, got {upper.tolist()}")
+    from scipy.stats import qmc  # heavy (~1 s): only when sampling, not on every import
+
     method = "random-cd" if optimize and n > 1 else None
     sampler = qmc.LatinHypercube(d=upper.size, optimization=method,
                                  rng=np.random.default_rng(seed))

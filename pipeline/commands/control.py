@@ -199,15 +199,15 @@ def require_model(opts: Options, ctx: dict[str, Any], kinds: tuple[str, ...],
     needed = sorted({s for k in kinds for s in _stages(ctx, k)})
     problems = []
     with store.reading():
+        stale = ctx["graph"].explain(cfg, store, keys)
         for stage in needed:
             key = keys[stage].key
             if store.exists(stage, key):
                 damage = store.check(stage, key)
                 if damage:
                     problems.append(f"{stage} is damaged ({damage[0]})")
-            elif any(True for _ in store.artifacts(stage)):
-                problems.append(f"{stage} is stale (the store has no artifact at its current "
-                                f"key {key[:12]}: the config or the code changed)")
+            elif stage in stale:
+                problems.append(f"{stage} is stale ({'; '.join(stale[stage])})")
             else:
                 problems.append(f"{stage} is missing")
     if not problems:

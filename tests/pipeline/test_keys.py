@@ -95,3 +95,53 @@ def test_stage_keys_follow_the_code_through_their_inputs():
     # tpwl's code changed, so everything downstream of it too; pod and koopman did not.
     assert {n for n in base if base[n] != new[n]} == {"tpwl", "discretize", "lqr", "linear",
                                                        "validate"}
+
+
+def test_the_digest_cache_gives_a_fresh_parse_digest_and_follows_the_source(
+        tmp_path, monkeypatch):
+    from softrom.pipeline import keys
+
+    modules = sorted({s.run.__module__ for s in STAGES})
+    fresh = {m: CodeIndex().digest(m) for m in modules}
+    cache = tmp_path / "cache" / "code-digests.json"
+    assert {m: CodeIndex(cache=cache).digest(m) for m in modules} == fresh
+    assert cache.is_file()
+
+    parsed: list[str] = []
+    real_parse = keys._parse
+
+    def counting_parse(module, text, file):
+        parsed.append(module)
+        return real_parse(module, text, file)
+
+    monkeypatch.setattr(keys, "_parse", counting_parse)
+    # an unchanged file is never parsed again, and gives the digest of a fresh parse
+    assert {m: CodeIndex(cache=cache).digest(m) for m in modules} == fresh
+    assert parsed == []
+
+    # a changed file is parsed again (it alone), and its digest is a fresh parse's
+    def edit(text: str) -> str:
+        return text.replace("E = scipy.linalg.expm(big * dt)",
+                            "E = scipy.linalg.expm(big * dt) * 1.0")
+
+    plain = CodeIndex()
+
+    def source(name: str) -> tuple[str, str]:
+        text, file = plain._source(name)
+        return (edit(text) if name == ZOH else text), file
+
+    edited = {m: CodeIndex(source, cache=cache).digest(m) for m in modules}
+    assert parsed == [ZOH]
+    assert edited == {m: CodeIndex(source).digest(m) for m in modules}
+    assert edited["softrom.stages.tpwl"] != fresh["softrom.stages.tpwl"]
+    assert edited["softrom.stages.koopman"] == fresh["softrom.stages.koopman"]
+    # and back: the cache now holds the edited source, so the original is parsed again
+    parsed.clear()
+    assert {m: CodeIndex(cache=cache).digest(m) for m in modules} == fresh
+    assert parsed == [ZOH]
+
+    # a damaged cache file is only a slower start
+    cache.write_text("{not json")
+    assert {m: CodeIndex(cache=cache).digest(m) for m in modules} == fresh
+    assert json.loads(cache.read_text())["modules"][ZOH]["digest"] == \
+        CodeIndex().closure([ZOH])[ZOH]

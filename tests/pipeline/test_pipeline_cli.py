@@ -5,11 +5,17 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import pytest
 from pipeline_testutil import softrom, softrom_popen, statuses
 from softrom.store import Store
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "store"))
+from readonly import run_read_only  # noqa: E402
 
 ALL = {"source", "segments", "reduce", "side", "final"}
 
@@ -40,6 +46,16 @@ def test_run_status_show_verify_gc(tmp_path, toy_config_path, toy_env):
     assert {r["stage"]: r["state"] for r in status["stages"]} == {
         "source": "up to date", "segments": "up to date", "reduce": "up to date",
         "side": "stale", "final": "stale"}
+    rows = {r["stage"]: r for r in status["stages"]}
+    assert rows["side"]["why"] == ["side.offset: 200.0 → 3.0"]
+    assert rows["side"]["previous"] == keys["side"]
+    out = softrom("status", *common, "--why", env=toy_env)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    side = next(i for i, line in enumerate(lines) if line.startswith("side "))
+    assert lines[side].split()[1] == "stale" and f"was {keys['side'][:12]}" in lines[side]
+    assert lines[side + 1].strip() == "side.offset: 200.0 → 3.0"
+    assert lines[side + 2].startswith("final ")  # one reason, then the next stage
 
     out = softrom("show", "toy", "--store", str(store), env=toy_env)
     assert out.returncode == 0 and keys["final"][:12] in out.stdout
@@ -69,6 +85,20 @@ def test_run_status_show_verify_gc(tmp_path, toy_config_path, toy_env):
     assert softrom("verify", "--store", str(store), env=toy_env).returncode == 0
 
 
+def test_a_config_never_built_is_missing_beside_another_configs_artifacts(
+        tmp_path, toy_config_path, toy_env):
+    store = tmp_path / "store"
+    assert softrom("run", "--config", str(toy_config_path), "--store", str(store),
+                   env=toy_env).returncode == 0
+    other = tmp_path / "other.toml"
+    other.write_text(toy_config_path.read_text().replace("n = 23", "n = 24")
+                     .replace('name = "toy"', 'name = "other"'))
+    out = softrom("status", "--config", str(other), "--store", str(store), env=toy_env)
+    assert out.returncode == 0, out.stderr
+    assert {line.split()[0]: line.split()[1] for line in out.stdout.splitlines()[1:]} == \
+        dict.fromkeys(ALL, "missing")
+
+
 def test_usage_errors_exit_2(tmp_path, toy_config_path, toy_env):
     common = ["--config", str(toy_config_path), "--store", str(tmp_path / "s")]
     out = softrom("run", "nope", *common, env=toy_env)
@@ -79,6 +109,86 @@ def test_usage_errors_exit_2(tmp_path, toy_config_path, toy_env):
     out = softrom("run", *common, "--scheduler", "tcp://127.0.0.1:1", env=toy_env)
     assert out.returncode == 2 and "needs backend 'dask'" in out.stderr
     assert not (tmp_path / "s").exists()
+    # a key prefix too short is a usage error; a ref or key that is not there a failure
+    out = softrom("show", "99c7", "--store", str(tmp_path / "s"), env=toy_env)
+    assert out.returncode == 2
+    assert out.stderr == "error: '99c7': a key prefix needs at least 6 hex characters " \
+                         "(or give a ref: none)\n"
+    assert softrom("show", "source/99c", "--store", str(tmp_path / "s"),
+                   env=toy_env).returncode == 2
+    assert softrom("show", "99c7aa", "--store", str(tmp_path / "s"),
+                   env=toy_env).returncode == 1
+    not_a_folder = tmp_path / "file"
+    not_a_folder.write_text("")
+    for command in (["status", "--config", str(toy_config_path)], ["gc"], ["verify"],
+                    ["show", "toy"]):
+        out = softrom(*command, "--store", str(not_a_folder), env=toy_env)
+        assert out.returncode == 2, command
+        assert out.stderr == f"error: --store {not_a_folder}: not a directory\n"
+
+
+def test_gc_on_a_read_only_store_is_a_usage_error(tmp_path, toy_config_path, toy_env):
+    store = tmp_path / "store"
+    assert softrom("run", "--config", str(toy_config_path), "--store", str(store),
+                   env=toy_env).returncode == 0
+    code = ("import sys; from softrom.pipeline.cli import main; "
+            f"sys.argv = ['softrom', 'gc', '--store', {str(store)!r}, *sys.argv[1:]]; main()")
+    out = run_read_only(store, code)
+    assert out.returncode == 2, out.stderr
+    assert out.stderr == (f"error: store {store} is read-only: gc needs to write to it "
+                          f"(softrom gc --dry-run lists what it would remove)\n")
+    dry = run_read_only(store, code.replace("*sys.argv[1:]", "'--dry-run'"))
+    assert dry.returncode == 0 and "would remove 0 entries" in dry.stdout
+
+
+def test_more_jobs_than_cores_is_warned_once(tmp_path, toy_config_path, toy_env):
+    from softrom.pipeline.parallel import available_cores
+
+    jobs = available_cores() + 1
+    out = softrom("run", "--config", str(toy_config_path), "--store", str(tmp_path / "s"),
+                  "--jobs", str(jobs), env=toy_env)
+    assert out.returncode == 0, out.stderr
+    warned = [line for line in out.stderr.splitlines() if line.startswith("warning:")]
+    assert warned == [f"warning: --jobs {jobs} is more than the {available_cores()} cores "
+                      f"this process may use: the extra workers only compete for them"]
+
+
+def _loky_workers(pgid: int) -> list[int]:
+    """Processes of process group ``pgid`` that are loky workers (Linux ``/proc``)."""
+    found = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{entry}/stat").read_text()
+            cmdline = Path(f"/proc/{entry}/cmdline").read_bytes()
+        except OSError:
+            continue
+        group = int(stat[stat.rindex(")") + 2:].split()[2])
+        if group == pgid and b"popen_loky_posix" in cmdline:
+            found.append(int(entry))
+    return found
+
+
+@pytest.mark.parametrize("after", [0.1, 0.3])
+def test_ctrl_c_while_workers_start_is_one_line_and_exit_130(tmp_path, toy_config_path,
+                                                            toy_env, after):
+    store = tmp_path / "store"
+    env = {**toy_env, "TOY_CHUNK_SLEEP": "0.5"}
+    proc = subprocess.Popen([sys.executable, "-m", "toy_cli", "run", "--config",
+                             str(toy_config_path), "--store", str(store), "--jobs", "2"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    deadline = time.monotonic() + 30
+    while not _loky_workers(proc.pid):
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.005)
+    time.sleep(after)  # a worker is importing its modules: the moment that used to print
+    os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole group
+    _, stderr = proc.communicate(timeout=30)
+    assert proc.returncode == 130
+    assert stderr == "interrupted; finished segments are kept\n"
+    assert [s for s, _ in Store(store).artifacts()] == ["source"]
 
 
 def test_failing_stage_exits_1_with_its_name(tmp_path, toy_config_path, toy_env):
@@ -190,3 +300,30 @@ def test_two_concurrent_runs_do_not_corrupt_the_store(tmp_path, toy_config_path,
     assert sorted(s for s, _ in store.artifacts()) == sorted(ALL)
     assert not [p for p in store.root.rglob(".tmp-*")]
     assert set(store.resolve("toy")) == ALL
+
+
+def test_warnings_are_one_line_each_message_once_and_softrom_only(capsys):
+    import warnings
+
+    from softrom.pipeline.options import install_warning_format
+
+    def warn_from(module: str, message: str, category: type[Warning] = UserWarning) -> None:
+        exec("import warnings\nwarnings.warn(message, category, stacklevel=1)",
+             {"__name__": module, "message": message, "category": category})
+
+    with warnings.catch_warnings():
+        install_warning_format(show_foreign=False)
+        warn_from("softrom.fem.mesh", "mesh.vtu: ignoring 12 cells\n  that are not tetrahedra")
+        warn_from("softrom.stages.pod", "mesh.vtu: ignoring 12 cells that are not tetrahedra")
+        warn_from("matplotlib.figure", "tight_layout not applied")
+        warn_from("numba.core", "a deprecation", DeprecationWarning)
+    assert capsys.readouterr().err == \
+        "warning: mesh.vtu: ignoring 12 cells that are not tetrahedra\n"
+
+    with warnings.catch_warnings():
+        install_warning_format(show_foreign=True)
+        warn_from("matplotlib.figure", "tight_layout not applied")
+        warn_from("matplotlib.figure", "tight_layout not applied")
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1
+    assert err[0].startswith("warning: tight_layout not applied (UserWarning, ")

@@ -221,3 +221,57 @@ def test_a_missing_parameter_file_is_a_config_error_naming_the_stage(tmp_path):
     with pytest.raises(ConfigError, match="csv: parameters of stage 'csv': parameter file not "
                                           "found: .*gone.csv"):
         run(load_config(tmp_path / "toy.toml", graph=graph), Store(tmp_path / "s"), graph=graph)
+
+
+def test_explain_says_what_changed_and_never_built_is_missing(tmp_path):
+    graph, store = Graph(toy_stages.STAGES), Store(tmp_path / "store")
+    base = config_with(tmp_path, BASE)
+    # another config's artifacts in the store do not make this one's stages stale
+    other = config_with(tmp_path, BASE.replace("23", "24") + "[model]\nname = \"other\"\n",
+                        name="other")
+    run(other, store, graph=graph)
+    assert graph.previous(base, store) == {} and graph.explain(base, store) == {}
+
+    run(base, store, graph=graph)
+    assert graph.explain(base, store) == {}
+    old = {n: k.key for n, k in graph.keys(base).items()}
+    changed = config_with(tmp_path, BASE + "[reduce]\nscale = 0.25\n[side]\noffset = 7\n")
+    new = {n: k.key for n, k in graph.keys(changed).items()}
+    assert graph.explain(changed, store) == {
+        "reduce": ["reduce.scale: 5e-05 → 0.25"],
+        "side": ["side.offset: 200.0 → 7.0"],
+        "final": [f"input reduce changed: key {old['reduce'][:12]} → {new['reduce'][:12]}",
+                  f"input side changed: key {old['side'][:12]} → {new['side'][:12]}"]}
+
+    # a changed line of code is named by its module (manifests keep per-module digests)
+    body = edited_code("toy_stages", lambda t: t.replace("u.sum(axis=1) +",
+                                                         "u.sum(axis=1) * 1 +"))
+    why = graph.explain(base, store, graph.keys(base, code=body))
+    assert set(why) == ALL
+    assert why["source"] == ["code of toy_stages changed"]
+    assert why["segments"][0] == "code of toy_stages changed"
+    assert why["segments"][1].startswith("input source changed: key ")
+
+    # the ref is updated by a partial run; the older artifacts of this config still count
+    run(changed, store, ["reduce"], graph=graph)
+    assert set(store.read_ref(changed.ref_name)["stages"]) == {"source", "segments", "reduce"}
+    assert graph.previous(changed, store)["side"] == old["side"]
+    assert set(graph.explain(changed, store)) == {"side", "final"}
+
+
+def test_explain_names_an_input_file_by_path_and_digest(tmp_path):
+    def nothing(ctx):
+        ctx.write("x", [1.0], units="1", description="x")
+
+    graph = Graph([Stage("csv", nothing, table={"file": PathField("in.csv", help="a file")})])
+    data = tmp_path / "in.csv"
+    data.write_text("t,x\n0,1\n")
+    (tmp_path / "toy.toml").write_text("[model]\nname = \"files\"\n")
+    config = load_config(tmp_path / "toy.toml", graph=graph)
+    store = Store(tmp_path / "s")
+    run(config, store, graph=graph)
+    before = graph.keys(config)["csv"].parameters["csv"]["file"]["sha256"]
+    data.write_text("t,x\n0,2\n")
+    after = graph.keys(config)["csv"].parameters["csv"]["file"]["sha256"]
+    assert graph.explain(config, store) == {
+        "csv": [f"input file csv.file ({data}): sha256 {before[:8]} → {after[:8]}"]}

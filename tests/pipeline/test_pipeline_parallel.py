@@ -76,3 +76,18 @@ def test_bad_executor_arguments():
         Executor(0)
     with pytest.raises(BackendError, match="needs backend 'dask'"):
         Executor(1, "loky", "tcp://127.0.0.1:1")
+
+
+def test_more_jobs_than_cores_warns_and_runs_as_asked(monkeypatch):
+    import warnings
+
+    from softrom.pipeline import parallel
+
+    monkeypatch.setattr(parallel, "available_cores", lambda: 2)
+    with pytest.warns(parallel.JobsWarning, match=r"^--jobs 3 is more than the 2 cores "):
+        ex = Executor(3)
+    assert ex.jobs == 3
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        Executor(2)  # as many as the cores: no warning
+        Executor(3, "dask", "tcp://127.0.0.1:1")  # a remote cluster's workers are its own
