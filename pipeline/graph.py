@@ -288,9 +288,14 @@ class Graph:
         A stage is stale when its current key has no artifact but :meth:`previous` names an
         older one; up-to-date and missing stages are left out. Reasons compare the current
         :class:`StageKey` with that artifact's manifest, one line per fact, e.g.
-        ``pod.tolerance: 0.001 → 0.01``, ``input file robot.mesh (/data/diamond.vtu):
-        sha256 1f0c2a9b → 77d3e410``, ``code of softrom.stages.pod changed``,
-        ``input simulate changed: key 3fa09c41b2de → 0b6e2d7a9f11``.
+        ``pod.tolerance: 0.001 → 0.01``, ``input file ssm.log (<path of the CSV>): sha256
+        <old prefix> → <new prefix>``, ``code of softrom.stages.pod changed``, ``input
+        simulate changed: key <old prefix> → <new prefix>``.
+
+        Returns
+        -------
+        dict
+            ``{stage: [reason, ...]}`` in dependency order, stale stages only.
 
         Parameters
         ----------
@@ -301,14 +306,17 @@ class Graph:
         """
         keys = keys if keys is not None else self.keys(config)
         out: dict[str, list[str]] = {}
-        for name, old in self.previous(config, store).items():
-            current = keys.get(name)
-            if current is None or old == current.key or store.exists(name, current.key):
+        previous = self.previous(config, store)
+        for name in self._order:
+            old, current = previous.get(name), keys.get(name)
+            if old is None or current is None or old == current.key \
+                    or store.exists(name, current.key):
                 continue
             try:
                 manifest = store.manifest(name, old)
             except StoreError:
-                out[name] = [f"the key changed from {old[:12]}, whose artifact cannot be read"]
+                out[name] = [f"the key changed from {old[:12]}, whose artifact is gone or "
+                             f"unreadable"]
                 continue
             try:
                 raw = self.stages[name].parameters(config)

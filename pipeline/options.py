@@ -53,6 +53,19 @@ def _warned_from_softrom() -> bool:
     return name == "softrom" or name.startswith("softrom.")
 
 
+#: Warning lines printed by this process (each is printed once).
+_PRINTED: set[str] = set()
+
+
+def print_warning(message: str) -> None:
+    """Print ``warning: <message>`` on stderr as one line, unless this process printed the
+    same line before (for warnings a command caught and reports itself)."""
+    text = " ".join(str(message).split())
+    if text not in _PRINTED:
+        _PRINTED.add(text)
+        click.echo(f"warning: {text}", err=True)
+
+
 def install_warning_format(show_foreign: bool | None = None) -> None:
     """Print every warning as one line ``warning: <message>`` on stderr, each distinct
     message once per process.
@@ -70,20 +83,13 @@ def install_warning_format(show_foreign: bool | None = None) -> None:
         # Every softrom warning reaches the printer (which keeps one of each message),
         # whatever the module it is attributed to.
         warnings.simplefilter("default")
-    seen: set[str] = set()
 
     def show(message: Warning | str, category: type[Warning], filename: str, lineno: int,
              file: Any = None, line: str | None = None) -> None:
-        ours = _warned_from_softrom()
-        if not ours and not show_foreign:
-            return
-        text = " ".join(str(message).split())
-        if not ours:
-            text = f"{text} ({category.__name__}, {filename}:{lineno})"
-        if text in seen:
-            return
-        seen.add(text)
-        click.echo(f"warning: {text}", err=True)
+        if _warned_from_softrom():
+            print_warning(str(message))
+        elif show_foreign:
+            print_warning(f"{message} ({category.__name__}, {filename}:{lineno})")
 
     warnings.showwarning = show
 

@@ -260,6 +260,7 @@ def _run_one(opts: Options, ctx: dict[str, Any], kind: str, *, reuse: bool = Fal
     same key has the same trajectory; only its timings are from the earlier run.
     """
     from softrom.fem import FEM
+    from softrom.pipeline.options import print_warning
     from softrom.runtime.closed_loop import run_closed_loop
     from softrom.runtime.experiment import ModelMismatch, build_controller
     from softrom.runtime.loader import LoadError
@@ -273,7 +274,7 @@ def _run_one(opts: Options, ctx: dict[str, Any], kind: str, *, reuse: bool = Fal
             controller = build_controller(kind, store, _model_keys(ctx, kind), ctx["settings"],
                                           ctx["reference"], ctx["robot"].digest)
         for w in caught:
-            click.echo(f"warning: {w.message}", err=True)
+            print_warning(str(w.message))
     except LoadError as exc:
         raise _Fail(f"{exc}\nrepair it: softrom run --config {opts.config} "
                     f"--store {opts.store}", EXIT_FAILURE) from None

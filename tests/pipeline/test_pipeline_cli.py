@@ -302,10 +302,13 @@ def test_two_concurrent_runs_do_not_corrupt_the_store(tmp_path, toy_config_path,
     assert set(store.resolve("toy")) == ALL
 
 
-def test_warnings_are_one_line_each_message_once_and_softrom_only(capsys):
+def test_warnings_are_one_line_each_message_once_and_softrom_only(capsys, monkeypatch):
     import warnings
 
-    from softrom.pipeline.options import install_warning_format
+    from softrom.pipeline import options
+    from softrom.pipeline.options import install_warning_format, print_warning
+
+    monkeypatch.setattr(options, "_PRINTED", set())
 
     def warn_from(module: str, message: str, category: type[Warning] = UserWarning) -> None:
         exec("import warnings\nwarnings.warn(message, category, stacklevel=1)",
@@ -317,6 +320,7 @@ def test_warnings_are_one_line_each_message_once_and_softrom_only(capsys):
         warn_from("softrom.stages.pod", "mesh.vtu: ignoring 12 cells that are not tetrahedra")
         warn_from("matplotlib.figure", "tight_layout not applied")
         warn_from("numba.core", "a deprecation", DeprecationWarning)
+        print_warning("mesh.vtu: ignoring 12 cells that are not tetrahedra")  # caught, re-told
     assert capsys.readouterr().err == \
         "warning: mesh.vtu: ignoring 12 cells that are not tetrahedra\n"
 
