@@ -20,9 +20,9 @@ and a changed line changes the keys of exactly the stages whose code reaches it.
 and so included by name).
 
 Parsing every module is the slow part of computing keys, so :data:`CODE` keeps what it
-learnt of each module (the normalised digest and the imports) in a small JSON file,
-:func:`default_cache_path`, under the SHA-256 of the module's source text: an unchanged
-file is never parsed again, a changed one always is. Which imported names are modules is
+learnt of each source file (the normalised digest and the imports) in a small JSON file,
+:func:`default_cache_path`, under the SHA-256 of the file's text: an unchanged file is
+never parsed again, a changed one always is. Which imported names are modules is
 looked up anew every time, so adding a module never leaves a stale entry behind.
 """
 
@@ -176,9 +176,9 @@ class CodeIndex:
     source : callable, optional
         ``source(module) -> (text, file)``; default: the module's file on disk.
     cache : path, optional
-        JSON file remembering each module's digest and imports under the SHA-256 of its
-        source text (shared by processes; unreadable or unwritable means no cache). The
-        digests are the same with or without it.
+        JSON file remembering each source file's digest and imports under the SHA-256 of
+        its text (shared by processes and checkouts; unreadable or unwritable means no
+        cache). The digests are the same with or without it.
     """
 
     def __init__(self, source: Callable[[str], tuple[str, str]] | None = None,
@@ -187,25 +187,29 @@ class CodeIndex:
         self._own: dict[str, tuple[str, tuple[str, ...]]] = {}
         self._cache_path = cache
         self._cache: dict[str, Any] | None = None
-        self._cache_dirty = False
+        self._learnt: dict[str, Any] = {}  # entries parsed here, not yet saved
 
-    def _cached(self) -> dict[str, Any]:
-        if self._cache is None:
-            self._cache = {}
-            if self._cache_path is not None:
-                try:
-                    data = json.loads(self._cache_path.read_text(encoding="utf-8"))
-                    if data.get("format") == CACHE_FORMAT and data.get("python") == _PYTHON:
-                        self._cache = dict(data["modules"])
-                except (OSError, ValueError, KeyError, TypeError, AttributeError):
-                    self._cache = {}  # a damaged cache is only a slower start
-        return self._cache
+    def _read_cache(self) -> dict[str, Any]:
+        """``{file: entry}`` stored in the cache file; empty if absent or unusable."""
+        if self._cache_path is None:
+            return {}
+        try:
+            data = json.loads(self._cache_path.read_text(encoding="utf-8"))
+            if data.get("format") == CACHE_FORMAT and data.get("python") == _PYTHON:
+                return dict(data["files"])
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            pass  # a damaged cache is only a slower start
+        return {}
 
     def _save_cache(self) -> None:
-        if self._cache_path is None or not self._cache_dirty:
+        if self._cache_path is None or not self._learnt:
             return
-        self._cache_dirty = False
-        data = {"format": CACHE_FORMAT, "python": _PYTHON, "modules": self._cached()}
+        # Merged with what other processes (other checkouts) saved meanwhile; entries of
+        # files that are gone are dropped so the file does not grow without bound.
+        files = {f: e for f, e in self._read_cache().items() if os.path.exists(f)}
+        files.update(self._learnt)
+        self._learnt = {}
+        data = {"format": CACHE_FORMAT, "python": _PYTHON, "files": files}
         folder = self._cache_path.parent
         try:
             folder.mkdir(parents=True, exist_ok=True)
@@ -220,11 +224,16 @@ class CodeIndex:
             with contextlib.suppress(OSError):
                 os.unlink(tmp)
 
+    def _entries(self) -> dict[str, Any]:
+        if self._cache is None:
+            self._cache = self._read_cache()
+        return self._cache
+
     def _lookup(self, module: str, source: str, file: str
                 ) -> tuple[str, list[_Import]] | None:
-        entry = self._cached().get(module)
+        entry = self._entries().get(file)
         if not isinstance(entry, dict) or entry.get("source") != source \
-                or entry.get("file") != file:
+                or entry.get("module") != module:
             return None
         try:
             return str(entry["digest"]), [(str(b), None if n is None else str(n))
@@ -236,16 +245,15 @@ class CodeIndex:
         if module not in self._own:
             text, file = self._source(module)
             source = hashlib.sha256(text.encode("utf-8")).hexdigest()
-            cache = self._cached()
             hit = self._lookup(module, source, file)
             if hit is not None:
                 digest, imports = hit
             else:
                 digest, imports = _parse(module, text, file)
                 if self._cache_path is not None:
-                    cache[module] = {"file": file, "source": source, "digest": digest,
-                                     "imports": [list(i) for i in imports]}
-                    self._cache_dirty = True
+                    entry = {"module": module, "source": source, "digest": digest,
+                             "imports": [list(i) for i in imports]}
+                    self._learnt[file] = self._entries()[file] = entry
             self._own[module] = (digest, _resolve(module, imports))
         return self._own[module]
 

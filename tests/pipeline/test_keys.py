@@ -143,5 +143,19 @@ def test_the_digest_cache_gives_a_fresh_parse_digest_and_follows_the_source(
     # a damaged cache file is only a slower start
     cache.write_text("{not json")
     assert {m: CodeIndex(cache=cache).digest(m) for m in modules} == fresh
-    assert json.loads(cache.read_text())["modules"][ZOH]["digest"] == \
+    zoh_file = CodeIndex()._source(ZOH)[1]
+    assert json.loads(cache.read_text())["files"][zoh_file]["digest"] == \
         CodeIndex().closure([ZOH])[ZOH]
+
+    # another checkout's files (here: an entry of a file elsewhere) do not evict these; the
+    # entries of files that are gone are dropped
+    data = json.loads(cache.read_text())
+    data["files"]["/nonexistent/softrom/core/zoh.py"] = data["files"][zoh_file]
+    other = tmp_path / "elsewhere.py"
+    other.write_text("")
+    data["files"][str(other)] = data["files"][zoh_file]
+    cache.write_text(json.dumps(data))
+    edited_index = CodeIndex(source, cache=cache)
+    edited_index.digest(ZOH)  # parses the edited text again: the cache is saved
+    files = json.loads(cache.read_text())["files"]
+    assert str(other) in files and "/nonexistent/softrom/core/zoh.py" not in files
