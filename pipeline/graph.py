@@ -473,7 +473,7 @@ def manifest_fields(key: StageKey, seconds: float, config: Config,
     """
     return {
         "code_digest": key.code,
-        **({"code_modules": dict(key.modules)} if key.modules else {}),
+        "code_modules": dict(key.modules),
         "parameters": key.parameters,
         "inputs": dict(key.inputs),
         "package_version": __version__,
