@@ -220,15 +220,15 @@ def require_model(opts: Options, ctx: dict[str, Any], kinds: tuple[str, ...],
     needed = sorted({s for k in kinds for s in _stages(ctx, k)})
     problems = []
     with store.reading():
+        stale = ctx["graph"].explain(cfg, store, keys)
         for stage in needed:
             key = keys[stage].key
             if store.exists(stage, key):
                 damage = store.check(stage, key)
                 if damage:
                     problems.append(f"{stage} is damaged ({damage[0]})")
-            elif any(True for _ in store.artifacts(stage)):
-                problems.append(f"{stage} is stale (the store has no artifact at its current "
-                                f"key {key[:12]}: the config or the code changed)")
+            elif stage in stale:
+                problems.append(f"{stage} is stale ({'; '.join(stale[stage])})")
             else:
                 problems.append(f"{stage} is missing")
     if not problems:
@@ -281,6 +281,7 @@ def _run_one(opts: Options, ctx: dict[str, Any], kind: str, *, reuse: bool = Fal
     The warnings of building the controller are said once per command.
     """
     from softrom.fem import FEM
+    from softrom.pipeline.options import print_warning
     from softrom.runtime.closed_loop import run_closed_loop
     from softrom.runtime.experiment import ModelMismatch, build_controller
     from softrom.runtime.loader import LoadError
@@ -293,11 +294,8 @@ def _run_one(opts: Options, ctx: dict[str, Any], kind: str, *, reuse: bool = Fal
             warnings.simplefilter("always")
             controller = build_controller(kind, store, _model_keys(ctx, kind), ctx["settings"],
                                           ctx["reference"], ctx["robot"].digest)
-        said = ctx.setdefault("warned", set())
         for w in caught:
-            if str(w.message) not in said:
-                said.add(str(w.message))
-                click.echo(f"warning: {w.message}", err=True)
+            print_warning(str(w.message))
     except LoadError as exc:
         raise _Fail(f"{exc}\nrepair it: softrom run --config {opts.config} "
                     f"--store {opts.store}", EXIT_FAILURE) from None
