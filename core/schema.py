@@ -10,7 +10,10 @@ Field constructors
 ------------------
 ``Float(default, unit=, help=, gt=, ge=, lt=, le=)``, ``Int(...)`` with the same bounds,
 ``Str(default, choices=)``, ``Bool(default)``, ``FloatList(default, length=, gt=, ...)``,
-``IntList(...)``, ``PathField()`` (a file path, resolved against the config's folder).
+``IntList(...)``, ``PointList(...)`` (a list of [x, y, z] points), ``PathField()`` (a file
+path, resolved against the config's folder), ``TableList(table)`` (an array of tables such as
+``[[robot.cables]]``, each entry checked against its own declaration ``table``) and
+``FreeTable()`` (a sub-table of any keys, passed on as given).
 ``default=REQUIRED`` makes a key mandatory; ``optional=True`` lets it be absent (value
 ``None``; TOML has no null).
 """
@@ -27,8 +30,8 @@ from typing import Any
 
 __all__ = [
     "REQUIRED", "Field", "SchemaError", "Float", "Int", "Str", "Bool", "FloatList", "IntList",
-    "PathField", "Table", "validate_table", "suggest", "setting", "settings_table",
-    "table_toml", "toml_value",
+    "PathField", "PointList", "TableList", "FreeTable", "Table", "validate_table", "suggest",
+    "setting", "settings_table", "table_toml", "toml_value",
 ]
 
 
@@ -41,7 +44,8 @@ class _Required:
 REQUIRED: Any = _Required()
 
 _KIND_NAMES = {"float": "a number", "int": "an integer", "str": "a string",
-               "bool": "true or false", "path": "a file path (string)", "list": "a list"}
+               "bool": "true or false", "path": "a file path (string)", "list": "a list",
+               "tables": "an array of tables", "table": "a table"}
 
 
 class SchemaError(ValueError):
@@ -82,7 +86,9 @@ class Field:
     Attributes
     ----------
     kind : str
-        ``"float"``, ``"int"``, ``"str"``, ``"bool"``, ``"path"`` or ``"list"``.
+        ``"float"``, ``"int"``, ``"str"``, ``"bool"``, ``"path"``, ``"list"``, ``"tables"``
+        (an array of tables, each checked against ``table``) or ``"table"`` (a sub-table of
+        any keys).
     default : Any
         Value used when the key is absent; :data:`REQUIRED` if it must be given.
     gt, ge, lt, le : float or None
@@ -91,9 +97,14 @@ class Field:
     choices : tuple or None
         Admissible values of a string.
     item : str or None
-        Kind of the items of a list (``"float"`` or ``"int"``).
+        Kind of the items of a list (``"float"``, ``"int"``, ``"str"`` or ``"point"``: a list
+        of ``width`` numbers).
     length : int or None
         Exact length of a list. ``min_length`` bounds it from below instead.
+    width : int or None
+        Length of every item of a list of points.
+    table : Table or None
+        Declaration of every entry of an array of tables.
     optional : bool
         The key may be absent; its value is then ``None``.
     unit : str
@@ -115,6 +126,8 @@ class Field:
     optional: bool = False
     unit: str = ""
     help: str = ""
+    width: int | None = None
+    table: Mapping[str, Field] | None = None
 
     def range_text(self) -> str | None:
         """The admissible range as text, e.g. ``"in (0, 1)"`` or ``">= 0"``; None if unbounded."""
@@ -170,6 +183,12 @@ class Field:
             return value
         raise TypeError(f"unknown field kind {kind!r}")  # a bug in the schema itself
 
+    def _point(self, value: Any, key: str) -> list[float]:
+        if not isinstance(value, list) or len(value) != self.width:
+            raise SchemaError(key, f"expected a list of {self.width} numbers, got "
+                                   f"{_fmt(value)}", self.help)
+        return [self._scalar("float", v, f"{key}[{j}]") for j, v in enumerate(value)]
+
     def check(self, value: Any, key: str, base_dir: Path | None = None) -> Any:
         """Validate and normalise one value.
 
@@ -186,13 +205,25 @@ class Field:
         -------
         Any
             The normalised value: ints given for floats become floats, lists become lists
-            of the item kind, paths become absolute :class:`~pathlib.Path`.
+            of the item kind, paths become absolute :class:`~pathlib.Path`, every entry of
+            an array of tables is completed by :func:`validate_table`.
 
         Raises
         ------
         SchemaError
             If the value does not fit.
         """
+        if self.kind == "tables":
+            if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+                raise SchemaError(key, f"expected an array of tables ([[{key}]] entries), got "
+                                       f"{_fmt(value)}", self.help)
+            return [validate_table(f"{key}[{i}]", self.table or {}, entry, base_dir)
+                    for i, entry in enumerate(value)]
+        if self.kind == "table":
+            if not isinstance(value, dict):
+                raise SchemaError(key, f"expected a table, got {_fmt(value)} "
+                                       f"({_type_name(value)})", self.help)
+            return dict(value)
         if self.kind == "list":
             if not isinstance(value, list):
                 raise SchemaError(key, f"expected a list, got {_fmt(value)} "
@@ -203,6 +234,8 @@ class Field:
             if self.min_length is not None and len(value) < self.min_length:
                 raise SchemaError(key, f"expected at least {self.min_length} items, "
                                        f"got {len(value)}", self.help)
+            if self.item == "point":
+                return [self._point(v, f"{key}[{i}]") for i, v in enumerate(value)]
             return [self._scalar(self.item or "float", v, f"{key}[{i}]")
                     for i, v in enumerate(value)]
         value = self._scalar(self.kind, value, key)
@@ -259,6 +292,29 @@ def IntList(default: Any = REQUIRED, *, unit: str = "", help: str = "",  # noqa:
                  min_length=min_length, optional=optional, unit=unit, help=help)
 
 
+def PointList(default: Any = REQUIRED, *, unit: str = "", help: str = "",  # noqa: N802
+              width: int = 3, min_length: int | None = None, optional: bool = False) -> Field:
+    """A list of points, each a list of ``width`` finite numbers (e.g. ``[[x, y, z], ...]``)."""
+    return Field("list", default, item="point", width=width, min_length=min_length,
+                 optional=optional, unit=unit, help=help)
+
+
+def TableList(table: Mapping[str, Field], *, help: str = "",  # noqa: N802
+              optional: bool = False) -> Field:
+    """An array of tables (``[[name.key]]`` entries), each checked against ``table``.
+
+    Each entry is completed with its own defaults; without entries the value is ``[]``, or
+    ``None`` when ``optional`` (so that something else, e.g. a mesh generator, may give it).
+    """
+    return Field("tables", None if optional else [], optional=optional, table=table,
+                 help=help)
+
+
+def FreeTable(*, help: str = "") -> Field:  # noqa: N802
+    """A sub-table of any keys (default ``{}``), passed on as given: its reader checks it."""
+    return Field("table", {}, help=help)
+
+
 def PathField(default: Any = REQUIRED, *, help: str = "",  # noqa: N802
               optional: bool = False) -> Field:
     """A file path; relative paths resolve against the config file's folder."""
@@ -308,7 +364,7 @@ def validate_table(name: str, fields: Table, values: Mapping[str, Any],
     for key, field in fields.items():
         path = f"{name}.{key}"
         if key in values:
-            if isinstance(values[key], dict):
+            if isinstance(values[key], dict) and field.kind != "table":
                 raise SchemaError(path, "expected a value, got a table", field.help)
             out[key] = field.check(values[key], path, base_dir)
         elif field.optional or field.default is None:
@@ -359,24 +415,50 @@ def toml_value(value: Any) -> str:
     return str(value)
 
 
-def table_toml(name: str, fields: Table, values: Mapping[str, Any] | None = None) -> str:
+def _note(field: Field) -> str:
+    note = field.help
+    if field.unit and field.unit != "1":
+        note = f"({field.unit}) {note}"
+    rng = field.range_text()
+    if rng:
+        note += f"; {rng}"
+    if field.choices:
+        note += "; one of " + ", ".join(repr(c) for c in field.choices)
+    return note
+
+
+def table_toml(name: str, fields: Table, values: Mapping[str, Any] | None = None,
+               header: str | None = None) -> str:
     """A table as commented TOML: one ``key = value`` line per key with its unit and help.
 
-    Keys whose value is ``None`` (optional, unset) are printed commented out.
+    Keys whose value is ``None`` (optional, unset) are printed commented out. Sub-tables
+    (``[name.key]``) and arrays of tables (``[[name.key]]``, one block per entry; a
+    commented-out template of the entry's keys when there is none) follow the table's keys.
+    ``header`` replaces the ``[name]`` line (``"[[robot.cables]]"`` for an entry).
     """
-    lines = [f"[{name}]"]
+    lines, subs = [header or f"[{name}]"], []
     for key, field in fields.items():
         value = (values or {}).get(key, field.default)
-        note = field.help
-        if field.unit and field.unit != "1":
-            note = f"({field.unit}) {note}"
-        rng = field.range_text()
-        if rng:
-            note += f"; {rng}"
-        if field.choices:
-            note += "; one of " + ", ".join(repr(c) for c in field.choices)
+        if field.kind == "tables":
+            entries = value or []
+            if entries:
+                subs += [table_toml(f"{name}.{key}", field.table or {}, entry,
+                                    header=f"[[{name}.{key}]]    # {field.help}")
+                         for entry in entries]
+            else:
+                template = table_toml(f"{name}.{key}", field.table or {}, {},
+                                      header=f"[[{name}.{key}]]    # {field.help}")
+                subs.append("\n".join(line if line.startswith("#") else "# " + line
+                                      for line in template.splitlines() if line) + "\n")
+            continue
+        if field.kind == "table":
+            block = [f"[{name}.{key}]    # {field.help}"]
+            block += [f"{k} = {toml_value(v)}" for k, v in (value or {}).items()]
+            subs.append("\n".join(block) + "\n")
+            continue
+        note = _note(field)
         if value is None or value is REQUIRED:
             lines.append(f"# {key} =            # {note}")
         else:
             lines.append(f"{key} = {toml_value(value)}    # {note}")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n" + "".join("\n" + sub for sub in subs)

@@ -13,10 +13,6 @@ from softrom.fem.errors import (
 )
 from softrom.fem.model import FEM, Linearization
 from softrom.fem.robot import (
-    CABLE_DEFAULTS,
-    CAVITY_DEFAULTS,
-    MATERIAL_DEFAULTS,
-    ROBOT_DEFAULTS,
     Cable,
     Input,
     Material,
@@ -26,8 +22,6 @@ from softrom.fem.robot import (
 )
 
 __all__ = [
-    "CABLE_DEFAULTS", "CAVITY_DEFAULTS", "Cavity", "EquilibriumNotReached", "FEM", "Input",
-    "MATERIAL_DEFAULTS", "Material",
-    "ROBOT_DEFAULTS", "Cable", "Linearization", "MeshError", "Robot", "RobotConfigError",
-    "SimulationDiverged", "load_robot", "select_tets",
+    "Cable", "Cavity", "EquilibriumNotReached", "FEM", "Input", "Linearization", "Material",
+    "MeshError", "Robot", "RobotConfigError", "SimulationDiverged", "load_robot", "select_tets",
 ]

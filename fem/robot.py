@@ -1,18 +1,21 @@
 """The robot description: placed mesh, materials, mass, fixed base, actuators, sensors.
 
-:func:`load_robot` turns a ``[robot]`` TOML table into a validated, immutable :class:`Robot`.
-Every bad value raises :class:`~softrom.fem.errors.RobotConfigError` naming its key path.
+:func:`load_robot` turns a complete ``[robot]`` table into a validated, immutable
+:class:`Robot`. The table's keys, types, defaults and ranges are declared and checked by
+:mod:`softrom.core.robot_table` (``robot_table(raw)`` completes a table as written); this
+module checks what needs the mesh: node indices, points inside the body, boxes that select
+nodes or tets, the generator's own defaults. Every problem raises
+:class:`~softrom.fem.errors.RobotConfigError` naming its key path.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 import re
 import warnings
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,53 +31,6 @@ from softrom.fem.cavity import (
 )
 from softrom.fem.errors import MeshError, RobotConfigError
 from softrom.fem.mesh import check_mesh, place, read_mesh
-
-#: Keys of the ``[robot]`` table and their defaults (``None``: required unless a generator
-#: provides it). ``mesh`` / ``generator``: exactly one of them.
-ROBOT_DEFAULTS: dict[str, Any] = {
-    "name": None,
-    "mesh": None,
-    "generator": None,
-    "generator_options": {},
-    "drop_unused_nodes": False,
-    "rotation_deg": [0.0, 0.0, 0.0],
-    "translation": [0.0, 0.0, 0.0],
-    "young_modulus": None,
-    "poisson_ratio": None,
-    "total_mass": None,
-    "rayleigh_mass": 0.0,
-    "rayleigh_stiffness": 0.0,
-    "gravity": [0.0, 0.0, -9810.0],
-    "dt": None,
-    "fixed_box": None,
-    "fixed_stiffness": 1e12,
-    "cables": [],
-    "cavities": [],
-    "cable_max_distance": 10.0,
-    "end_effector": None,
-    "measured_nodes": [],
-    "materials": [],
-}
-
-#: Keys of one ``[[robot.cables]]`` entry (none has a default). ``name`` and
-#: ``max_tension`` are required, and exactly one of ``attachment`` (a single point, then
-#: ``pull_point`` is required) or ``points`` (the cable's path through the body; ``pull_point``
-#: optional, required for a single point).
-CABLE_DEFAULTS: dict[str, Any] = {
-    "name": None, "attachment": None, "points": None, "pull_point": None, "max_tension": None,
-}
-
-#: Keys of one ``[[robot.materials]]`` entry, a stiffness layer on the tets a box selects
-#: (docs/fem.md §4, material layers). ``name``, ``box`` and ``young_modulus`` are required;
-#: ``poisson_ratio`` defaults to the base material's (``robot.poisson_ratio``).
-MATERIAL_DEFAULTS: dict[str, Any] = {
-    "name": None, "box": None, "young_modulus": None, "poisson_ratio": None, "strict": True,
-}
-
-#: Keys of one ``[[robot.cavities]]`` entry, all required: ``surface`` is a surface file
-#: (resolved like ``robot.mesh``; ``${MESH_DIR}`` stands for the folder of the robot's mesh
-#: file) or, for a generated robot, the name of a surface the generator makes.
-CAVITY_DEFAULTS: dict[str, Any] = {"name": None, "surface": None, "max_pressure": None}
 
 _ENV = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 
@@ -336,38 +292,37 @@ def _cable_digest(c: Cable) -> dict[str, Any]:
 
 # ----------------------------------------------------------------------------- parsing
 
-def _number(table: Mapping[str, Any], key: str, path: str, *, positive: bool = False,
-            nonnegative: bool = False) -> float:
-    value = table[key]
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise RobotConfigError(f"{path}.{key}", f"must be a number, got {value!r}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise RobotConfigError(f"{path}.{key}", f"must be finite, got {value}")
-    if positive and value <= 0:
-        raise RobotConfigError(f"{path}.{key}", f"must be > 0, got {value:g}")
-    if nonnegative and value < 0:
-        raise RobotConfigError(f"{path}.{key}", f"must be >= 0, got {value:g}")
-    return value
+_COMPLETE = ("load_robot takes a complete [robot] table: softrom.core.robot_table.robot_table "
+             "fills in the defaults")
 
 
-def _vector(value: Any, key: str, length: int) -> np.ndarray:
-    if (not isinstance(value, list | tuple | np.ndarray) or len(value) != length
-            or any(isinstance(v, bool) or not isinstance(v, int | float | np.number)
-                   for v in value)):
-        raise RobotConfigError(key, f"must be a list of {length} numbers, got {value!r}")
+def _get(table: Mapping[str, Any], key: str, path: str) -> Any:
+    """``table[key]``; a key the complete table lacks is named with its path."""
+    try:
+        return table[key]
+    except KeyError:
+        raise RobotConfigError(f"{path}.{key}", f"missing ({_COMPLETE})") from None
+
+
+def _array(value: Any, key: str, shape: tuple[int, ...]) -> np.ndarray:
     arr = np.asarray(value, dtype=np.float64)
-    if not np.isfinite(arr).all():
-        raise RobotConfigError(key, f"must be finite, got {value!r}")
+    if arr.shape != shape:
+        raise RobotConfigError(key, f"expected shape {shape}, got {arr.shape}")
     return arr
 
 
 def _index(value: Any, key: str, n: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer):
-        raise RobotConfigError(key, f"must be a node index (integer), got {value!r}")
     if not 0 <= value < n:
         raise RobotConfigError(key, f"node index {value} out of range 0..{n - 1}")
     return int(value)
+
+
+def _box(value: Any, key: str) -> np.ndarray:
+    box = _array(value, key, (6,))
+    if (box[:3] > box[3:]).any():
+        raise RobotConfigError(key, f"min corner {box[:3].tolist()} exceeds max corner "
+                               f"{box[3:].tolist()}")
+    return box
 
 
 def _expand_mesh_path(value: str, base_dir: Path) -> Path:
@@ -415,73 +370,28 @@ def _attacher(points: np.ndarray, tets: np.ndarray
 
 def _cable_points(entry: Mapping[str, Any], key: str) -> tuple[np.ndarray, list[str]]:
     """The cable's points (n, 3) and the key path of each, from ``attachment`` or ``points``."""
-    has_attachment, has_points = "attachment" in entry, "points" in entry
-    if has_attachment and has_points:
-        raise RobotConfigError(f"{key}.points", "give either attachment (a single point) or "
-                               "points (the cable's path), not both")
-    if not (has_attachment or has_points):
-        raise RobotConfigError(f"{key}.attachment", "missing: give attachment (a single point "
-                               "pulled towards pull_point) or points (the cable's path "
-                               "through the body)")
-    if has_attachment:
-        if "pull_point" not in entry:
-            raise RobotConfigError(f"{key}.pull_point", "missing")
-        return _vector(entry["attachment"], f"{key}.attachment", 3)[None, :], [f"{key}.attachment"]
+    if entry.get("points") is None:
+        return _array(_get(entry, "attachment", key), f"{key}.attachment", (3,))[None, :], \
+            [f"{key}.attachment"]
     raw = entry["points"]
-    if not isinstance(raw, list | tuple):
-        raise RobotConfigError(f"{key}.points", f"must be a list of [x, y, z] points, "
-                               f"got {raw!r}")
-    if not raw:
-        raise RobotConfigError(f"{key}.points", "is empty: a cable needs at least one point")
     keys = [f"{key}.points[{j}]" for j in range(len(raw))]
-    pts = np.array([_vector(v, k, 3) for v, k in zip(raw, keys, strict=True)])
-    if len(pts) == 1 and "pull_point" not in entry:
-        raise RobotConfigError(f"{key}.pull_point", "missing: a cable with a single point "
-                               "needs a pull point")
-    return pts, keys
+    return np.array([_array(v, k, (3,)) for v, k in zip(raw, keys, strict=True)]), keys
 
 
-def _named_entries(raw: Any, path: str, allowed: Mapping[str, Any], required: tuple[str, ...],
-                   what: str) -> Iterator[tuple[str, Mapping[str, Any], str]]:
-    """``(key path, entry, name)`` of every table of an array of tables such as
-    ``[[robot.cables]]``: each a table of known keys with the required ones and a unique,
-    non-empty ``name``."""
-    if not isinstance(raw, list | tuple):
-        raise RobotConfigError(path, f"must be a list of tables, got {raw!r}")
-    names: set[str] = set()
-    for i, entry in enumerate(raw):
-        key = f"{path}[{i}]"
-        if not isinstance(entry, Mapping):
-            raise RobotConfigError(key, f"must be a table, got {entry!r}")
-        unknown = sorted(set(entry) - set(allowed))
-        if unknown:
-            raise RobotConfigError(f"{key}.{unknown[0]}", "unknown key (allowed: "
-                                   + ", ".join(allowed) + ")")
-        for k in required:
-            if k not in entry:
-                raise RobotConfigError(f"{key}.{k}", "missing")
-        name = entry["name"]
-        if not isinstance(name, str) or not name:
-            raise RobotConfigError(f"{key}.name", f"must be a non-empty string, got {name!r}")
-        if name in names:
-            raise RobotConfigError(f"{key}.name", f"duplicate {what} name {name!r}")
-        names.add(name)
-        yield key, entry, name
-
-
-def _cables(raw: Any, points: np.ndarray, tets: np.ndarray, max_distance: float
-            ) -> tuple[Cable, ...]:
+def _cables(raw: list[Mapping[str, Any]], points: np.ndarray, tets: np.ndarray,
+            max_distance: float) -> tuple[Cable, ...]:
     cables: list[Cable] = []
     attach = _attacher(points, tets)
-    for key, entry, name in _named_entries(raw, "robot.cables", CABLE_DEFAULTS,
-                                           ("name", "max_tension"), "cable"):
+    for i, entry in enumerate(raw):
+        key = f"robot.cables[{i}]"
+        name = _get(entry, "name", key)
         pts, keys = _cable_points(entry, key)
-        pull = (_vector(entry["pull_point"], f"{key}.pull_point", 3) if "pull_point" in entry
-                else None)
-        tension = _number(entry, "max_tension", key, positive=True)
+        pull = entry.get("pull_point")
+        pull = None if pull is None else _array(pull, f"{key}.pull_point", (3,))
+        tension = float(_get(entry, "max_tension", key))
         # A zero-length segment has no direction: its force would be 0/0.
         if pull is not None and np.linalg.norm(pull - pts[0]) < 1e-9:
-            what = "attachment" if "attachment" in entry else "first point (points[0])"
+            what = "attachment" if entry.get("points") is None else "first point (points[0])"
             raise RobotConfigError(f"{key}.pull_point", f"coincides with the {what}")
         for j in range(1, len(pts)):
             if np.linalg.norm(pts[j] - pts[j - 1]) < 1e-9:
@@ -508,10 +418,8 @@ def _cables(raw: Any, points: np.ndarray, tets: np.ndarray, max_distance: float
     return tuple(cables)
 
 
-def _surface_path(value: Any, key: str, base_dir: Path, mesh_path: Path | None) -> Path:
+def _surface_path(value: str, key: str, base_dir: Path, mesh_path: Path | None) -> Path:
     """The file of a cavity's ``surface``: ``${MESH_DIR}`` expanded, then as ``robot.mesh``."""
-    if not isinstance(value, str) or not value:
-        raise RobotConfigError(key, f"must be a surface file path, got {value!r}")
     if "${MESH_DIR}" in value:
         if mesh_path is None:
             raise RobotConfigError(key, "uses ${MESH_DIR}, but the robot has no mesh file "
@@ -524,15 +432,16 @@ def _surface_path(value: Any, key: str, base_dir: Path, mesh_path: Path | None) 
                                .replace("mesh file", "surface file")) from None
 
 
-def _cavities(raw: Any, points: np.ndarray, tets: np.ndarray, base_dir: Path,
-              mesh_path: Path | None, generated: Mapping[str, Any], generator: str | None
-              ) -> tuple[Cavity, ...]:
+def _cavities(raw: list[Mapping[str, Any]], points: np.ndarray, tets: np.ndarray,
+              base_dir: Path, mesh_path: Path | None, generated: Mapping[str, Any],
+              generator: str | None) -> tuple[Cavity, ...]:
     out: list[Cavity] = []
-    for key, entry, name in _named_entries(raw, "robot.cavities", CAVITY_DEFAULTS,
-                                           ("name", "surface", "max_pressure"), "cavity"):
-        pressure = _number(entry, "max_pressure", key, positive=True)
-        value = entry["surface"]
-        if isinstance(value, str) and value in generated:
+    for i, entry in enumerate(raw):
+        key = f"robot.cavities[{i}]"
+        name = _get(entry, "name", key)
+        pressure = float(_get(entry, "max_pressure", key))
+        value = _get(entry, "surface", key)
+        if value in generated:
             vertices, triangles = (np.asarray(a) for a in generated[value])
             source = f"generator:{generator}/{value}"
         else:
@@ -604,22 +513,17 @@ def select_tets(points: np.ndarray, tets: np.ndarray, box: np.ndarray, strict: b
     return np.flatnonzero(((centroid >= lo) & (centroid <= hi)).all(axis=1)).astype(np.int64)
 
 
-def _materials(raw: Any, points: np.ndarray, tets: np.ndarray, base_nu: float
-               ) -> tuple[Material, ...]:
+def _materials(raw: list[Mapping[str, Any]], points: np.ndarray, tets: np.ndarray,
+               base_nu: float) -> tuple[Material, ...]:
     out: list[Material] = []
-    for key, entry, name in _named_entries(raw, "robot.materials", MATERIAL_DEFAULTS,
-                                           ("name", "box", "young_modulus"), "material"):
-        young = _number(entry, "young_modulus", key, positive=True)
-        nu = _number(entry, "poisson_ratio", key) if "poisson_ratio" in entry else base_nu
-        if not -1.0 < nu < 0.5:
-            raise RobotConfigError(f"{key}.poisson_ratio", f"must be in (-1, 0.5), got {nu:g}")
-        strict = entry.get("strict", MATERIAL_DEFAULTS["strict"])
-        if not isinstance(strict, bool):
-            raise RobotConfigError(f"{key}.strict", f"must be true/false, got {strict!r}")
-        box = _vector(entry["box"], f"{key}.box", 6)
-        if (box[:3] > box[3:]).any():
-            raise RobotConfigError(f"{key}.box", f"min corner {box[:3].tolist()} exceeds max "
-                                   f"corner {box[3:].tolist()}")
+    for i, entry in enumerate(raw):
+        key = f"robot.materials[{i}]"
+        name = _get(entry, "name", key)
+        young = float(_get(entry, "young_modulus", key))
+        nu = entry.get("poisson_ratio")
+        nu = base_nu if nu is None else float(nu)
+        strict = bool(_get(entry, "strict", key))
+        box = _box(_get(entry, "box", key), f"{key}.box")
         selected = select_tets(points, tets, box, strict)
         if selected.size == 0:
             in_box = ((points >= box[:3]) & (points <= box[3:])).all(axis=1)
@@ -646,15 +550,18 @@ def _materials(raw: Any, points: np.ndarray, tets: np.ndarray, base_nu: float
 
 def load_robot(table: Mapping[str, Any], base_dir: str | Path = ".",
                mesh: str | Path | None = None) -> Robot:
-    """Build a :class:`Robot` from a ``[robot]`` table.
+    """Build a :class:`Robot` from a complete ``[robot]`` table.
 
     Parameters
     ----------
     table
-        The ``[robot]`` TOML table: keys of :data:`ROBOT_DEFAULTS`, cables as a list of
-        tables with the keys of :data:`CABLE_DEFAULTS`, material layers as a list of tables
-        with the keys of :data:`MATERIAL_DEFAULTS`, cavities as a list of tables with the
-        keys of :data:`CAVITY_DEFAULTS`. At least one cable or cavity is needed.
+        A ``[robot]`` table with every key that has a default, as
+        :func:`softrom.core.robot_table.robot_table` completes it (the config loader passes
+        that; :func:`softrom.core.robot_table.load_robot` takes a table as written). Keys
+        without a default (``name``, ``fixed_box``, ``end_effector``, ``measured_nodes``,
+        ``cables``, ``cavities``, ``materials``) may be absent or None: a generator's
+        defaults fill them, else the missing one is named. At least one cable or cavity is
+        needed.
     base_dir
         Folder that a relative ``mesh`` or cavity ``surface`` path is resolved against (the
         config's folder).
@@ -668,35 +575,20 @@ def load_robot(table: Mapping[str, Any], base_dir: str | Path = ".",
     Raises
     ------
     RobotConfigError
-        A key is unknown, missing, of the wrong type or out of range; the mesh has a problem
-        (the key is then ``robot.mesh``, the message names the file and element/node).
+        A key with a default is missing; a required key is missing and no generator gives
+        it; an index, point or box does not fit the mesh; the mesh has a problem (the key is
+        then ``robot.mesh``, the message names the file and element/node).
     """
-    if not isinstance(table, Mapping):
-        raise RobotConfigError("robot", f"must be a table, got {type(table).__name__}")
-    unknown = sorted(set(table) - set(ROBOT_DEFAULTS))
-    if unknown:
-        raise RobotConfigError(f"robot.{unknown[0]}", "unknown key")
     base_dir = Path(base_dir)
-    t: dict[str, Any] = {k: v for k, v in ROBOT_DEFAULTS.items() if v is not None}
-    t.update(table)
+    t = {k: v for k, v in table.items() if v is not None}
 
     # -- geometry: a file or a built-in generator
     defaults: dict[str, Any] = {}
     mesh_path: Path | None = None
     surfaces: Mapping[str, Any] = {}
     gen: str | None = None
-    drop = t["drop_unused_nodes"]
-    if not isinstance(drop, bool):
-        raise RobotConfigError("robot.drop_unused_nodes", f"must be true/false, got {drop!r}")
     if mesh is not None or "mesh" in t:
-        if mesh is None and "generator" in t:
-            raise RobotConfigError("robot.mesh", "give either mesh or generator, not both")
-        if mesh is not None:
-            path = Path(mesh)
-        else:
-            if not isinstance(t["mesh"], str) or not t["mesh"]:
-                raise RobotConfigError("robot.mesh", f"must be a file path, got {t['mesh']!r}")
-            path = _expand_mesh_path(t["mesh"], base_dir)
+        path = Path(mesh) if mesh is not None else _expand_mesh_path(t["mesh"], base_dir)
         try:
             raw_points, tets = read_mesh(path)
         except MeshError as exc:
@@ -706,18 +598,13 @@ def load_robot(table: Mapping[str, Any], base_dir: str | Path = ".",
         mesh_path = path
     elif "generator" in t:
         gen = t["generator"]
-        options = t["generator_options"]
-        if not isinstance(gen, str):
-            raise RobotConfigError("robot.generator", f"must be a name, got {gen!r}")
-        if not isinstance(options, Mapping):
-            raise RobotConfigError("robot.generator_options", f"must be a table, got {options!r}")
         try:
             from softrom.fem.generator import generate
         except ImportError as exc:
             raise RobotConfigError("robot.generator", f"built-in generators are not available "
                                    f"({exc}); give robot.mesh instead") from exc
         try:
-            generated = generate(gen, dict(options))
+            generated = generate(gen, dict(_get(t, "generator_options", "robot")))
         except (ValueError, KeyError) as exc:
             if isinstance(exc, RobotConfigError):
                 raise
@@ -732,41 +619,29 @@ def load_robot(table: Mapping[str, Any], base_dir: str | Path = ".",
         raise RobotConfigError("robot.mesh", "missing: give robot.mesh (a file) or "
                                "robot.generator (a built-in robot)")
     for k, v in defaults.items():
-        if k not in table:
-            t[k] = v
+        t.setdefault(k, v)
 
-    rotation = _vector(t["rotation_deg"], "robot.rotation_deg", 3)
-    translation = _vector(t["translation"], "robot.translation", 3)
+    rotation = _array(_get(t, "rotation_deg", "robot"), "robot.rotation_deg", (3,))
+    translation = _array(_get(t, "translation", "robot"), "robot.translation", (3,))
     try:
-        raw_points, tets = check_mesh(raw_points, tets, source, drop_unused=drop)
+        raw_points, tets = check_mesh(raw_points, tets, source,
+                                      drop_unused=bool(_get(t, "drop_unused_nodes", "robot")))
     except MeshError as exc:
         raise RobotConfigError("robot.mesh", str(exc)) from exc
     points = place(raw_points, rotation, translation)
     n = len(points)
 
     # -- scalars
-    for k in ("young_modulus", "poisson_ratio", "total_mass", "dt"):
-        if k not in t:
-            raise RobotConfigError(f"robot.{k}", "missing")
-    young = _number(t, "young_modulus", "robot", positive=True)
-    nu = _number(t, "poisson_ratio", "robot")
-    if not -1.0 < nu < 0.5:
-        raise RobotConfigError("robot.poisson_ratio", f"must be in (-1, 0.5), got {nu:g}")
-    mass = _number(t, "total_mass", "robot", positive=True)
-    dt = _number(t, "dt", "robot", positive=True)
-    alpha = _number(t, "rayleigh_mass", "robot", nonnegative=True)
-    beta = _number(t, "rayleigh_stiffness", "robot", nonnegative=True)
-    ks = _number(t, "fixed_stiffness", "robot", positive=True)
-    max_dist = _number(t, "cable_max_distance", "robot", positive=True)
-    gravity = _vector(t["gravity"], "robot.gravity", 3)
+    young, nu, mass, dt, alpha, beta, ks, max_dist = (
+        float(_get(t, k, "robot")) for k in (
+            "young_modulus", "poisson_ratio", "total_mass", "dt", "rayleigh_mass",
+            "rayleigh_stiffness", "fixed_stiffness", "cable_max_distance"))
+    gravity = _array(_get(t, "gravity", "robot"), "robot.gravity", (3,))
 
     # -- fixed base
     if "fixed_box" not in t:
         raise RobotConfigError("robot.fixed_box", "missing: the robot needs a fixed base")
-    box = _vector(t["fixed_box"], "robot.fixed_box", 6)
-    if (box[:3] > box[3:]).any():
-        raise RobotConfigError("robot.fixed_box", f"min corner {box[:3].tolist()} exceeds max "
-                               f"corner {box[3:].tolist()}")
+    box = _box(t["fixed_box"], "robot.fixed_box")
     fixed = np.flatnonzero(((points >= box[:3]) & (points <= box[3:])).all(axis=1))
     if fixed.size == 0:
         lo, hi = points.min(axis=0), points.max(axis=0)
@@ -774,11 +649,12 @@ def load_robot(table: Mapping[str, Any], base_dir: str | Path = ".",
                                f"mesh spans {lo.round(3).tolist()} to {hi.round(3).tolist()})")
 
     # -- stiffness layers
-    materials = _materials(t["materials"], points, tets, nu)
+    materials = _materials(t.get("materials", []), points, tets, nu)
 
     # -- actuators and sensors
-    cables = _cables(t["cables"], points, tets, max_dist)
-    cavities = _cavities(t["cavities"], points, tets, base_dir, mesh_path, surfaces, gen)
+    cables = _cables(t.get("cables", []), points, tets, max_dist)
+    cavities = _cavities(t.get("cavities", []), points, tets, base_dir, mesh_path, surfaces,
+                         gen)
     cable_names = {c.name: i for i, c in enumerate(cables)}
     for i, c in enumerate(cavities):
         if c.name in cable_names:
@@ -791,23 +667,17 @@ def load_robot(table: Mapping[str, Any], base_dir: str | Path = ".",
     if "end_effector" not in t:
         raise RobotConfigError("robot.end_effector", "missing")
     ee = _index(t["end_effector"], "robot.end_effector", n)
-    measured_raw = t["measured_nodes"]
-    if not isinstance(measured_raw, list | tuple):
-        raise RobotConfigError("robot.measured_nodes", f"must be a list of node indices, "
-                               f"got {measured_raw!r}")
     measured = np.array([_index(v, f"robot.measured_nodes[{i}]", n)
-                         for i, v in enumerate(measured_raw)], dtype=np.int64)
+                         for i, v in enumerate(t.get("measured_nodes", []))], dtype=np.int64)
     # The estimators and the Koopman model read the end effector as the first measured node.
     if measured.size == 0:
         measured = np.array([ee], dtype=np.int64)
     elif measured[0] != ee:
         raise RobotConfigError("robot.measured_nodes", f"must start with the end effector "
                                f"(robot.end_effector = {ee}), got {measured.tolist()}")
-    name = t.get("name", default_name)
-    if not isinstance(name, str) or not name:
-        raise RobotConfigError("robot.name", f"must be a non-empty string, got {name!r}")
-    return Robot(name=name, points=points, tets=tets, young_modulus=young, poisson_ratio=nu,
-                 total_mass=mass, rayleigh_mass=alpha, rayleigh_stiffness=beta, dt=dt,
-                 gravity=gravity, fixed_nodes=fixed.astype(np.int64), fixed_stiffness=ks,
-                 end_effector=ee, measured_nodes=measured, cables=cables, source=source,
-                 materials=materials, cavities=cavities)
+    return Robot(name=t.get("name", default_name), points=points, tets=tets,
+                 young_modulus=young, poisson_ratio=nu, total_mass=mass, rayleigh_mass=alpha,
+                 rayleigh_stiffness=beta, dt=dt, gravity=gravity,
+                 fixed_nodes=fixed.astype(np.int64), fixed_stiffness=ks, end_effector=ee,
+                 measured_nodes=measured, cables=cables, source=source, materials=materials,
+                 cavities=cavities)

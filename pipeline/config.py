@@ -1,7 +1,8 @@
 """Experiment configs: find, parse and validate a TOML file before anything runs.
 
 A config has one table per stage (declared by the stage module: :mod:`softrom.stages`),
-``[robot]`` (validated by :func:`softrom.fem.load_robot`), ``[control]`` (declared by
+``[robot]`` (:data:`softrom.core.robot_table.ROBOT_TABLE`; the robot is built from it by
+:func:`softrom.fem.load_robot`), ``[control]`` (declared by
 :class:`softrom.runtime.settings.ControlSettings`), ``[task]``
 (:data:`softrom.runtime.tasks.TASK_TABLE`) and ``[model]`` (:data:`MODEL_TABLE`). There is
 no other list of keys or defaults: :func:`schema` collects these declarations.
@@ -11,10 +12,12 @@ Public API
 ``load_config(name_or_path, mesh=None, *, graph=None) -> Config``
     ``name_or_path`` is a built-in config name (``"diamond"`` → the package's
     ``configs/diamond.toml``) or a path to a TOML file. Every table is checked and completed
-    with defaults; relative paths resolve against the config file's folder.
+    with defaults; relative paths resolve against the config file's folder; every rate is
+    checked against ``robot.dt``. ``graph`` (default: the registry
+    :data:`softrom.stages.STAGES`) is anything with ``order() -> [Stage]``.
 ``ConfigError``
     Message ``"<key path>: <problem> (<file name>)"`` plus a hint line.
-``builtin_configs() -> list[str]``, ``schema(graph) -> {table: Table}``,
+``builtin_configs() -> list[str]``, ``schema(graph=None) -> {table: Table}``,
 ``effective_toml(config, graph) -> str`` (the complete config as commented TOML).
 """
 
@@ -28,18 +31,19 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from softrom.core.robot_table import ROBOT_TABLE, robot_table
 from softrom.core.schema import (
     SchemaError,
     Str,
     Table,
     suggest,
     table_toml,
-    toml_value,
     validate_table,
 )
 from softrom.runtime.settings import CONTROL_TABLE, ControlSettings, SettingsError
 from softrom.runtime.tasks import TASK_TABLE
-from softrom.stages.base import Check
+from softrom.stages import STAGES
+from softrom.stages.base import Check, Stage
 
 __all__ = ["Config", "ConfigError", "MODEL_TABLE", "builtin_configs", "effective_toml",
            "load_config", "schema"]
@@ -51,9 +55,11 @@ MODEL_TABLE: Table = {
                      "name)); default: <file stem>-<8 hex digits of the config's path>"),
 }
 
-#: Tables that no stage declares, with their declarations (``[robot]`` is the FEM's).
-OTHER_TABLES: dict[str, Table] = {"control": CONTROL_TABLE, "task": TASK_TABLE,
-                                  "model": MODEL_TABLE}
+#: Tables that no stage declares, with their declarations. ``[robot]`` is optional: a
+#: config of measured logs has none (:meth:`Config.robot` then names it missing).
+OTHER_TABLES: dict[str, Table] = {"robot": ROBOT_TABLE, "control": CONTROL_TABLE,
+                                  "task": TASK_TABLE, "model": MODEL_TABLE}
+OPTIONAL_TABLES = frozenset({"robot"})
 
 
 class ConfigError(ValueError):
@@ -101,9 +107,19 @@ def _locate(name_or_path: str | Path) -> Path:
     return Path(str(candidate)).resolve()
 
 
-def schema(graph: Any) -> dict[str, Table]:
-    """Every config table but ``[robot]``: the stages' own tables, then the others."""
-    tables = {s.name: s.table for s in graph.order() if s.table}
+def _stages(graph: Any) -> list[Stage]:
+    """The stages of ``graph`` in dependency order; without one, the registry's."""
+    return list(STAGES) if graph is None else list(graph.order())
+
+
+def schema(graph: Any = None) -> dict[str, Table]:
+    """Every config table: ``[robot]``, the stages' own tables, then the others.
+
+    ``graph`` is anything with ``order() -> [Stage]`` (a :class:`~softrom.pipeline.graph.Graph`);
+    without one, the stages of the registry :data:`softrom.stages.STAGES`.
+    """
+    tables = {"robot": ROBOT_TABLE}
+    tables.update((s.name, s.table) for s in _stages(graph) if s.table)
     for name, table in OTHER_TABLES.items():
         tables.setdefault(name, table)
     return tables
@@ -137,9 +153,41 @@ def _task_csv(tables: dict[str, dict[str, Any]]) -> str | None:
     return None
 
 
+def _steps_of_robot_dt(tables: dict[str, dict[str, Any]]) -> str | None:
+    """Every rate the FEM data or the FEM plant is used at fits ``robot.dt``.
+
+    The closed loop steps the plant once per ``control.feedback_dt``; a plan step, a ZOH
+    model or a gain at a rate that is no whole number of FEM steps cannot run against it, and
+    the Koopman stage resamples the simulated runs every ``koopman.dt``.
+    """
+    if "robot" not in tables:
+        return None
+    dt = tables["robot"]["dt"]
+    control = tables["control"]
+    if abs(control["feedback_dt"] - dt) > 1e-12:
+        return (f"control.feedback_dt: must equal robot.dt = {dt:g} s (the FEM plant steps "
+                f"once per feedback step), got {control['feedback_dt']:g} s")
+    rates = [("control.dt", control["dt"], "the OCP step"),
+             ("control.ssmr_dt", control["ssmr_dt"], "the SSMR plan step")]
+    if "discretize" in tables:
+        rates += [(f"discretize.rates[{i}]", h, "a ZOH rate the plant is controlled at")
+                  for i, h in enumerate(tables["discretize"]["rates"])]
+    if "lqr" in tables:
+        rates.append(("lqr.rate", tables["lqr"]["rate"], "the gain schedule's rate"))
+    if "koopman" in tables and tables["koopman"]["log"] is None:
+        rates.append(("koopman.dt", tables["koopman"]["dt"],
+                      "the simulated runs are resampled at it"))
+    for key, value, why in rates:
+        ratio = value / dt
+        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            return (f"{key}: must be a whole multiple of robot.dt = {dt:g} s ({why}), got "
+                    f"{value:g} s")
+    return None
+
+
 #: Checks across keys of tables that no single stage owns.
 OTHER_CHECKS = [_ordered("control.x_bounds"), _ordered("control.y_bounds"), _control_rate,
-                _task_csv]
+                _task_csv, _steps_of_robot_dt]
 
 
 @dataclass
@@ -155,9 +203,11 @@ class Config:
     digest : str
         SHA-256 of the file's bytes.
     tables : dict[str, dict]
-        Validated table values with defaults filled in, one entry per declared table.
+        Validated table values with defaults filled in, one entry per declared table
+        (``"robot"`` only when the config has a ``[robot]`` table).
     robot_table : dict or None
-        The raw ``[robot]`` table.
+        The complete ``[robot]`` table (:func:`softrom.core.robot_table.robot_table`), what
+        :func:`softrom.fem.load_robot` builds the robot from; None without ``[robot]``.
     mesh : Path or None
         Mesh override (``--mesh``), passed to :func:`softrom.fem.load_robot`.
     """
@@ -254,7 +304,8 @@ def load_config(name_or_path: str | Path, mesh: Path | None = None, *, graph: An
     mesh : Path, optional
         Mesh file overriding ``robot.mesh`` (the ``--mesh`` option).
     graph : Graph, optional
-        The stages whose tables the config may hold (default: the project's stages).
+        The stages whose tables the config may hold (default: the registry
+        :data:`softrom.stages.STAGES`).
     validate_robot : bool
         Load the ``[robot]`` table now, so that its errors (and ``control.u_max`` above a
         cable's limit) are reported before anything runs.
@@ -269,10 +320,6 @@ def load_config(name_or_path: str | Path, mesh: Path | None = None, *, graph: An
         Unknown file or name, invalid TOML, unknown table or key, wrong type, value out of
         range, inconsistent settings, or an invalid ``[robot]`` table; nothing is computed.
     """
-    if graph is None:
-        from softrom.pipeline.graph import default_graph
-
-        graph = default_graph()
     path = _locate(name_or_path)
     file = path.name
     try:
@@ -283,7 +330,7 @@ def load_config(name_or_path: str | Path, mesh: Path | None = None, *, graph: An
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError("", f"cannot read: {exc}", file) from None
     declared = schema(graph)
-    known = [*declared, "robot"]
+    known = list(declared)
     for table, values in raw.items():
         if table not in known:
             raise ConfigError(table, "unknown table", file, suggest(table, known))
@@ -291,10 +338,14 @@ def load_config(name_or_path: str | Path, mesh: Path | None = None, *, graph: An
             raise ConfigError(table, f"expected a table, got {values!r}", file,
                               f"write it as [{table}] followed by its keys")
     tables: dict[str, dict[str, Any]] = {}
-    checks = [c for stage in graph.order() for c in stage.checks] + OTHER_CHECKS
+    checks = [c for stage in _stages(graph) for c in stage.checks] + OTHER_CHECKS
     try:
         for table, fields in declared.items():
-            tables[table] = validate_table(table, fields, raw.get(table, {}), path.parent)
+            if table == "robot":
+                if "robot" in raw:
+                    tables[table] = robot_table(raw[table], path.parent)
+            elif table not in OPTIONAL_TABLES or table in raw:
+                tables[table] = validate_table(table, fields, raw.get(table, {}), path.parent)
         for check in checks:
             problem = check(tables)
             if problem:
@@ -311,7 +362,7 @@ def load_config(name_or_path: str | Path, mesh: Path | None = None, *, graph: An
         if not mesh.is_file():
             raise ConfigError("robot.mesh", f"mesh file given by --mesh not found: {mesh}", file)
     config = Config(name=path.stem, path=path, digest=hashlib.sha256(data).hexdigest(),
-                    tables=tables, robot_table=raw.get("robot"), mesh=mesh)
+                    tables=tables, robot_table=tables.get("robot"), mesh=mesh)
     if validate_robot and config.robot_table is not None:
         config.control_settings()
     return config
@@ -320,27 +371,12 @@ def load_config(name_or_path: str | Path, mesh: Path | None = None, *, graph: An
 def effective_toml(config: Config, graph: Any) -> str:
     """The complete effective config as commented TOML (every key, its unit and help).
 
-    ``[robot]`` is printed as given (the FEM validates it; see ``softrom.fem.ROBOT_DEFAULTS``).
+    A config without ``[robot]`` gets none (a table of its defaults alone is incomplete).
     """
     parts = [f"# effective config of {config.path} (sha256 {config.digest[:12]}…)\n"
              f"# every key with its value; defaults filled in\n"]
     for name, fields in schema(graph).items():
-        parts.append(table_toml(name, fields, config.tables.get(name)))
-    if config.robot_table is not None:
-        parts.append("# [robot] as given; softrom.fem.ROBOT_DEFAULTS has the other keys\n"
-                     + _toml_table("robot", config.robot_table))
+        if name in config.tables:
+            parts.append(table_toml(name, fields, config.tables[name]))
     return "\n".join(parts)
 
-
-def _toml_table(name: str, table: dict[str, Any]) -> str:
-    """A plain TOML table with its sub-tables and arrays of tables."""
-    lines, subs = [f"[{name}]"], []
-    for key, value in table.items():
-        if isinstance(value, dict):
-            subs.append(_toml_table(f"{name}.{key}", value))
-        elif isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
-            subs.extend("[" + _toml_table(f"{name}.{key}", v).replace("]", "]]", 1)
-                        for v in value)
-        else:
-            lines.append(f"{key} = {toml_value(value)}")
-    return "\n".join([*lines, *("\n" + s.rstrip() for s in subs)]) + "\n"

@@ -8,7 +8,8 @@ import meshio
 import numpy as np
 import pytest
 from femtest_helpers import DIAMOND_MESH, PAPER_CONFIG, beam_mesh, beam_table
-from softrom.fem import FEM, RobotConfigError, load_robot
+from softrom.core.robot_table import load_robot
+from softrom.fem import FEM, RobotConfigError
 from softrom.fem.mesh import float32_decimal, rotation_matrix
 
 
@@ -174,14 +175,14 @@ def test_unused_nodes_error_or_drop(tmp_path, beam_file):
     ("dt", -0.01, "must be > 0"),
     ("poisson_ratio", 0.5, "must be in (-1, 0.5)"),
     ("poisson_ratio", -1.0, "must be in (-1, 0.5)"),
-    ("poisson_ratio", "0.3", "must be a number"),
+    ("poisson_ratio", "0.3", "expected a number"),
     ("rayleigh_mass", -0.1, "must be >= 0"),
-    ("gravity", [0.0, -9810.0], "list of 3 numbers"),
+    ("gravity", [0.0, -9810.0], "list of 3 items"),
     ("fixed_box", [0.0, 0.0, 0.0, -1.0, 1.0, 1.0], "exceeds max corner"),
     ("fixed_box", [500.0, 500.0, 500.0, 600.0, 600.0, 600.0], "contains no node"),
     ("end_effector", 10_000, "out of range"),
-    ("end_effector", 1.5, "must be a node index"),
-    ("measured_nodes", "all", "list of node indices"),
+    ("end_effector", 1.5, "expected an integer"),
+    ("measured_nodes", "all", "expected a list"),
 ])
 def test_bad_values_name_their_key(beam_file, key, value, fragment):
     path, _, _ = beam_file
@@ -212,8 +213,12 @@ def test_measured_nodes_start_with_the_end_effector(beam_file):
 
 def test_unknown_and_missing_keys(beam_file):
     path, _, _ = beam_file
-    err = _error({**beam_table(str(path)), "youngs_modulus": 3.0})
-    assert err.key == "robot.youngs_modulus" and "unknown key" in str(err)
+    err = _error({**beam_table(str(path)), "young_modulos": 3.0})
+    assert err.key == "robot.young_modulos" and "unknown key" in str(err)
+    assert "did you mean 'young_modulus'?" in str(err)
+    cable = {**beam_table(str(path))["cables"][0], "max_tensoin": 5.0}
+    err = _error(beam_table(str(path), cables=[cable]))
+    assert err.key == "robot.cables[0].max_tensoin" and "did you mean 'max_tension'?" in str(err)
     table = beam_table(str(path))
     del table["dt"]
     assert _error(table).key == "robot.dt"
@@ -266,3 +271,23 @@ def test_model_rejects_bad_shapes(beam_file):
         model.step(np.zeros(5), np.zeros(model.n_dof), np.zeros(1))
     with pytest.raises(ValueError, match="nodes: index"):
         model.simulate(np.zeros((2, 1)), nodes=[model.n_nodes])
+
+
+def test_the_fem_builds_a_complete_table(beam_file):
+    """softrom.fem.load_robot fills no defaults: it takes the table robot_table completes."""
+    from softrom.core.robot_table import robot_table
+    from softrom.fem import load_robot as build_robot
+
+    path, _, _ = beam_file
+    raw = beam_table(str(path))
+    complete = robot_table(raw)
+    assert complete["rotation_deg"] == [0.0, 0.0, 0.0] and complete["fixed_stiffness"] == 1e12
+    assert complete["cable_max_distance"] == 10.0 and "name" not in complete
+    assert complete["cables"][0] == {**raw["cables"][0]}      # no unset keys in an entry
+    assert build_robot(complete).digest == load_robot(raw).digest
+    del complete["fixed_stiffness"]
+    with pytest.raises(RobotConfigError) as info:
+        build_robot(complete)
+    assert info.value.key == "robot.fixed_stiffness" and "robot_table" in str(info.value)
+    # a robot's own values of the keys with defaults change its digest
+    assert load_robot({**raw, "fixed_stiffness": 1e11}).digest != load_robot(raw).digest
