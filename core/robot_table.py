@@ -143,14 +143,14 @@ def _without_unset(value: Any) -> Any:
     return value
 
 
-def _entry_checks(entries: list[dict[str, Any]], path: str) -> None:
+def _entry_checks(entries: list[dict[str, Any]], path: str, what: str) -> None:
     names: dict[str, int] = {}
     for i, entry in enumerate(entries):
         key = f"{path}[{i}]"
         if not entry["name"]:
             raise SchemaError(f"{key}.name", "must be a non-empty string")
         if entry["name"] in names:
-            raise SchemaError(f"{key}.name", f"duplicate name {entry['name']!r} (also "
+            raise SchemaError(f"{key}.name", f"duplicate {what} name {entry['name']!r} (also "
                                              f"{path}[{names[entry['name']]}])")
         names[entry["name"]] = i
 
@@ -200,8 +200,8 @@ def robot_table(table: Mapping[str, Any], base_dir: str | Path | None = None
                          None if base_dir is None else Path(base_dir))
     if out["mesh"] is not None and out["generator"] is not None:
         raise SchemaError("robot.mesh", "give either mesh or generator, not both")
-    for key in ("cables", "cavities", "materials"):
-        _entry_checks(out[key] or [], f"robot.{key}")
+    for key, what in (("cables", "cable"), ("cavities", "cavity"), ("materials", "material")):
+        _entry_checks(out[key] or [], f"robot.{key}", what)
     _cable_checks(out["cables"] or [])
     return _without_unset(out)
 

@@ -214,9 +214,13 @@ class Field:
             If the value does not fit.
         """
         if self.kind == "tables":
-            if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+            if not isinstance(value, list):
                 raise SchemaError(key, f"expected an array of tables ([[{key}]] entries), got "
                                        f"{_fmt(value)}", self.help)
+            for i, entry in enumerate(value):
+                if not isinstance(entry, dict):
+                    raise SchemaError(f"{key}[{i}]", f"expected a table, got {_fmt(entry)}",
+                                      self.help)
             return [validate_table(f"{key}[{i}]", self.table or {}, entry, base_dir)
                     for i, entry in enumerate(value)]
         if self.kind == "table":

@@ -27,7 +27,7 @@ def paper_table() -> dict:
 
 @pytest.fixture(scope="session")
 def paper_robot(paper_table):
-    from softrom.fem import load_robot
+    from softrom.core.robot_table import load_robot
 
     return load_robot(paper_table, base_dir=PAPER_CONFIG.parent)
 

@@ -8,7 +8,8 @@ import meshio
 import numpy as np
 import pytest
 from femtest_helpers import REPO, beam_mesh, beam_table
-from softrom.fem import FEM, RobotConfigError, load_robot
+from softrom.core.robot_table import load_robot
+from softrom.fem import FEM, RobotConfigError
 from softrom.fem.bench import solve_accuracy
 
 #: A zig-zag path along the 100 × 6 × 5 beam: points off the centre line so that no two
@@ -223,7 +224,7 @@ def test_bad_routed_cables_name_the_key(beam_path):
     err = _error(beam_path, {"name": "C", "max_tension": 1.0})
     assert err.key == "robot.cables[2].attachment" and "points" in str(err)
     err = _error(beam_path, base | {"points": []})
-    assert err.key == "robot.cables[2].points" and "empty" in str(err)
+    assert err.key == "robot.cables[2].points" and "at least 1 items, got 0" in str(err)
     far = [*ROUTE[:5], [50.0, 0.0, 40.0], *ROUTE[5:]]
     err = _error(beam_path, base | {"points": far})
     assert err.key == "robot.cables[2].points[5]" and "cable_max_distance" in str(err)

@@ -9,7 +9,8 @@ import meshio
 import numpy as np
 import pytest
 from femtest_helpers import REPO, beam_mesh, beam_table
-from softrom.fem import FEM, RobotConfigError, load_robot
+from softrom.core.robot_table import load_robot
+from softrom.fem import FEM, RobotConfigError
 from softrom.fem.bench import solve_accuracy
 from softrom.fem.cavity import surface_volume, volume_gradient
 from softrom.fem.generator import _compact, _gmsh_session, boundary_faces, generate
@@ -429,7 +430,7 @@ def test_bad_cavity_entries_name_their_key(files):
         (good | {"max_pressure": 0.0}, "robot.cavities[0].max_pressure", "must be > 0"),
         ({"name": "x", "surface": "a.stl"}, "robot.cavities[0].max_pressure", "missing"),
         (good | {"volume": 3}, "robot.cavities[0].volume", "unknown key"),
-        (good | {"surface": 3}, "robot.cavities[0].surface", "must be a surface file path"),
+        (good | {"surface": 3}, "robot.cavities[0].surface", "expected a string"),
     ]:
         err = _error(files, [entry])
         assert err.key == key and fragment in str(err)

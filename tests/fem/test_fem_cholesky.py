@@ -216,7 +216,8 @@ def test_ordering_names_and_patterns_not_made_of_nodes():
 def diamond_matrices() -> list[sp.csr_matrix]:
     """Step matrices of a generated Diamond (624 nodes): at rest, and after 20 steps with
     one cable pulling (the matrix the reuse solver factorises mid-run)."""
-    from softrom.fem import FEM, load_robot
+    from softrom.core.robot_table import load_robot
+    from softrom.fem import FEM
 
     config = REPO / "pipeline" / "configs" / "diamond.toml"
     with open(config, "rb") as fh:
@@ -317,7 +318,7 @@ def test_not_positive_definite_on_the_blas_path(diamond_matrices, monkeypatch):
 @pytest.fixture(scope="module")
 def diamond_pattern() -> tuple[np.ndarray, np.ndarray]:
     """CSR pattern of the step matrix of the built-in Diamond (~1,600 nodes)."""
-    from softrom.fem import load_robot
+    from softrom.core.robot_table import load_robot
     from softrom.fem.model import _csr_pattern
 
     config = REPO / "pipeline" / "configs" / "diamond.toml"

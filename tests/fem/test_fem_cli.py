@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from femtest_helpers import beam_mesh
-from softrom.fem import FEM, load_robot
+from softrom.core.robot_table import load_robot
+from softrom.fem import FEM
 from softrom.pipeline.cli import main
 
 ROBOT = """

@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 from femtest_helpers import SHARED, beam_mesh, beam_table
-from softrom.fem import FEM, RobotConfigError, load_robot
+from softrom.core.robot_table import MATERIAL_TABLE, ROBOT_TABLE, load_robot
+from softrom.fem import FEM, RobotConfigError
 from softrom.fem.kernels import element_stiffness
-from softrom.fem.robot import MATERIAL_DEFAULTS, ROBOT_DEFAULTS, Material, select_tets
+from softrom.fem.robot import Material, select_tets
 
 PNEUNET_MESH = SHARED / "meshes" / "pneunet.vtk"
 
@@ -143,7 +144,7 @@ def test_unequal_poisson_ratios_sum_the_two_element_stiffnesses(beam_path):
 def test_poisson_ratio_defaults_to_the_base(beam_path):
     r = load_robot(_table(beam_path, [_layer()], poisson_ratio=0.42))
     assert r.materials[0].poisson_ratio == 0.42 and r.materials[0].strict is True
-    assert "materials" in ROBOT_DEFAULTS and set(MATERIAL_DEFAULTS) == {
+    assert "materials" in ROBOT_TABLE and set(MATERIAL_TABLE) == {
         "name", "box", "young_modulus", "poisson_ratio", "strict"}
     assert isinstance(r.materials[0], Material)
 
@@ -243,8 +244,8 @@ def test_digest_covers_the_materials(beam_path):
 # ---------------------------------------------------------------------- (d) errors
 
 @pytest.mark.parametrize(("entry", "key", "message"), [
-    ({"box": [0, 0, 0, 1, 1]}, "robot.materials[1].box", "must be a list of 6 numbers"),
-    ({"box": "everywhere"}, "robot.materials[1].box", "must be a list of 6 numbers"),
+    ({"box": [0, 0, 0, 1, 1]}, "robot.materials[1].box", "expected a list of 6 items"),
+    ({"box": "everywhere"}, "robot.materials[1].box", "expected a list"),
     ({"box": [60, -10, -10, 50, 10, 10]}, "robot.materials[1].box",
      "min corner [60.0, -10.0, -10.0] exceeds max corner"),
     ({"box": [200, 0, 0, 300, 1, 1]}, "robot.materials[1].box",
@@ -259,12 +260,12 @@ def test_digest_covers_the_materials(beam_path):
      "strict = false needs a tet centroid inside; the box holds none (and 9 nodes)"),
     ({"young_modulus": 0.0}, "robot.materials[1].young_modulus", "must be > 0, got 0"),
     ({"young_modulus": -3.0}, "robot.materials[1].young_modulus", "must be > 0, got -3"),
-    ({"young_modulus": "stiff"}, "robot.materials[1].young_modulus", "must be a number"),
+    ({"young_modulus": "stiff"}, "robot.materials[1].young_modulus", "expected a number"),
     ({"poisson_ratio": 0.5}, "robot.materials[1].poisson_ratio", "must be in (-1, 0.5), got 0.5"),
     ({"poisson_ratio": -1.0}, "robot.materials[1].poisson_ratio", "must be in (-1, 0.5), got -1"),
-    ({"strict": "yes"}, "robot.materials[1].strict", "must be true/false"),
-    ({"youngs_modulus": 1.0}, "robot.materials[1].youngs_modulus", "unknown key (allowed: "
-     "name, box, young_modulus, poisson_ratio, strict)"),
+    ({"strict": "yes"}, "robot.materials[1].strict", "expected true or false"),
+    ({"youngs_modulus": 1.0}, "robot.materials[1].youngs_modulus", "unknown key; did you "
+     "mean 'young_modulus'?"),
     ({"name": ""}, "robot.materials[1].name", "must be a non-empty string"),
     ({"name": "first"}, "robot.materials[1].name", "duplicate material name 'first'"),
 ])

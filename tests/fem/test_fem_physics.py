@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 from femtest_helpers import beam_mesh, beam_table
-from softrom.fem import FEM, SimulationDiverged, load_robot
+from softrom.core.robot_table import load_robot
+from softrom.fem import FEM, SimulationDiverged
 from softrom.fem.kernels import element_stiffness
 from softrom.fem.mesh import rotation_matrix
 

@@ -13,7 +13,8 @@ import meshio
 import numpy as np
 import pytest
 from femtest_helpers import trunk_cable_points
-from softrom.fem import FEM, load_robot
+from softrom.core.robot_table import load_robot
+from softrom.fem import FEM
 
 TIP = 51
 MIRROR = np.diag([1.0, -1.0, 1.0])

@@ -9,7 +9,8 @@ import pytest
 import scipy.sparse as sp
 from femtest_helpers import beam_mesh, beam_table
 from scipy.sparse.linalg import splu
-from softrom.fem import FEM, load_robot
+from softrom.core.robot_table import load_robot
+from softrom.fem import FEM
 from softrom.fem.bench import solve_accuracy, synthetic_inputs
 from softrom.fem.solver import StepSolver
 

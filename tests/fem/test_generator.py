@@ -375,10 +375,11 @@ def test_builtin_config_robot_table() -> None:
 @pytest.fixture(scope="module")
 def coarse_fem():
     from softrom import fem
+    from softrom.core.robot_table import load_robot
 
     table = tomllib.loads(CONFIG.read_text())["robot"]
     table["generator_options"] = {**table["generator_options"], **COARSE}
-    robot = fem.load_robot(table, base_dir=CONFIG.parent)
+    robot = load_robot(table, base_dir=CONFIG.parent)
     return robot, fem.FEM(robot)
 
 
@@ -439,7 +440,7 @@ def test_trunk_cables_are_the_scene_construction() -> None:
 
 
 def test_built_in_trunk_is_the_tapered_body_with_its_cables_inside() -> None:
-    from softrom.fem import load_robot
+    from softrom.core.robot_table import load_robot
     from softrom.fem.generator import trunk
 
     mesh = trunk()

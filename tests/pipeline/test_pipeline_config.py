@@ -186,3 +186,86 @@ def test_a_table_is_one_declaration():
         validate_table("probe", fields, {"w": []})
     assert info.value.key == "probe.w" and info.value.message == \
         "expected at least 1 items, got 0"
+
+
+TINY = Path(__file__).resolve().parents[2] / "pipeline" / "configs" / "tiny.toml"
+
+
+def tiny_variant(tmp_path: Path, replace: tuple[str, str] = ("", ""), extra: str = "") -> Path:
+    """The built-in tiny config (a generated robot) with one text replaced and ``extra``."""
+    text = TINY.read_text()
+    if replace[0]:
+        assert replace[0] in text
+        text = text.replace(replace[0], replace[1], 1)
+    return write(tmp_path, text + "\n" + extra, name="tiny-variant.toml")
+
+
+def test_robot_typos_get_a_suggestion_naming_key_path_and_file(tmp_path):
+    err = error_of(tiny_variant(tmp_path, ("young_modulus", "young_modulos")))
+    assert (err.key, err.problem, err.file) == ("robot.young_modulos", "unknown key",
+                                                "tiny-variant.toml")
+    assert err.hint.startswith("did you mean 'young_modulus'?")
+    cable = ('[[robot.cables]]\nname = "A"\nattachment = [0.0, 97.0, 45.0]\n'
+             'pull_point = [0.0, 10.0, 30.0]\nmax_tensoin = 6000.0\n')
+    text = TINY.read_text().replace("[sample]", cable + "\n[sample]", 1)
+    err = error_of(write(tmp_path, text, name="tiny-cable.toml"))
+    assert (err.key, err.file) == ("robot.cables[0].max_tensoin", "tiny-cable.toml")
+    assert err.hint.startswith("did you mean 'max_tension'?")
+    assert "robot.cables[0].max_tensoin: unknown key (tiny-cable.toml)" in str(err)
+
+
+def test_robot_table_is_complete_in_the_config(tmp_path):
+    config = load_config("tiny", validate_robot=False)
+    robot = config.tables["robot"]
+    assert robot is config.robot_table
+    assert robot["gravity"] == [0.0, 0.0, -9810.0] and robot["fixed_stiffness"] == 1e12
+    assert robot["generator_options"] == {"resolution": 30.0}
+    assert "fixed_box" not in robot and "cables" not in robot   # the generator's
+    err = error_of(tiny_variant(tmp_path, ("dt = 0.01", "dt = -0.01")))
+    assert err.key == "robot.dt" and err.problem == "must be > 0, got -0.01"
+    err = error_of(tiny_variant(tmp_path, ('generator = "diamond"',
+                                           'generator = "diamond"\nmesh = "x.vtu"')))
+    assert err.key == "robot.mesh" and "not both" in err.problem
+
+
+@pytest.mark.parametrize("extra,key,value", [
+    ("", "control.feedback_dt", "got 0.01 s"),
+    ("[control]\nfeedback_dt = 0.02\ndt = 0.05\n[discretize]\nrates = [0.05, 0.02]\n"
+     "[lqr]\nrate = 0.02\n", "control.dt", "got 0.05 s"),
+    ("[control]\nfeedback_dt = 0.02\ndt = 0.04\nssmr_dt = 0.03\n[discretize]\n"
+     "rates = [0.04, 0.02]\n[lqr]\nrate = 0.02\n", "control.ssmr_dt", "got 0.03 s"),
+    ("[control]\nfeedback_dt = 0.02\ndt = 0.04\n[discretize]\nrates = [0.04, 0.02, 0.05]\n"
+     "[lqr]\nrate = 0.02\n", "discretize.rates[2]", "got 0.05 s"),
+    ("[control]\nfeedback_dt = 0.02\ndt = 0.04\n[discretize]\nrates = [0.04, 0.02]\n"
+     "[lqr]\nrate = 0.02\n", "koopman.dt", "got 0.05 s"),
+])
+def test_every_rate_is_checked_against_robot_dt(tmp_path, extra, key, value):
+    # robot.dt = 0.02 s; the rates below are whole multiples of 0.01 s but not all of 0.02 s
+    path = tiny_variant(tmp_path, ("dt = 0.01", "dt = 0.02"), extra)
+    err = error_of(path)
+    assert err.key == key and err.file == "tiny-variant.toml"
+    assert "robot.dt = 0.02 s" in err.problem and err.problem.endswith(value)
+    assert f"{key}: " in str(err) and "(tiny-variant.toml)" in str(err)
+
+
+def test_rates_that_fit_robot_dt_pass(tmp_path):
+    extra = ("[control]\nfeedback_dt = 0.02\ndt = 0.04\nssmr_dt = 0.04\n[discretize]\n"
+             "rates = [0.04, 0.02]\n[lqr]\nrate = 0.02\n")
+    path = tiny_variant(tmp_path, ("dt = 0.01", "dt = 0.02"), extra)
+    path.write_text(path.read_text().replace("[koopman]\n", "[koopman]\ndt = 0.06\n"))
+    config = load_config(path, validate_robot=False)
+    assert config.tables["robot"]["dt"] == 0.02 and config.tables["koopman"]["dt"] == 0.06
+
+
+def test_the_config_module_does_not_import_the_graph():
+    import ast
+
+    source = (Path(__file__).resolve().parents[2] / "pipeline" / "config.py").read_text()
+    imported = {node.module for node in ast.walk(ast.parse(source))
+                if isinstance(node, ast.ImportFrom)}
+    assert "softrom.pipeline.graph" not in imported
+    out = subprocess.run([sys.executable, "-c", "import sys, softrom.pipeline.config as c; "
+                          "c.load_config('tiny', validate_robot=False); "
+                          "print('softrom.pipeline.graph' in sys.modules)"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip() == "False", out.stderr
