@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 from softrom import stages
+from softrom.core.robot_table import CABLE_TABLE, ROBOT_TABLE
 from softrom.pipeline.config import ConfigError, effective_toml, load_config, schema
 from softrom.pipeline.graph import default_graph
 from softrom.pipeline.reference import config_reference
@@ -34,6 +35,10 @@ def test_the_schema_is_the_declarations():
         if stage.table:
             assert tables[stage.name] is stage.table
     assert tables["control"] is CONTROL_TABLE
+    assert tables["robot"] is ROBOT_TABLE and ROBOT_TABLE["cables"].table is CABLE_TABLE
+    for name, table in [("robot", ROBOT_TABLE), ("robot.cables", CABLE_TABLE)]:
+        for key, field in table.items():
+            assert field.help, f"{name}.{key} has no help text"
     # Every controller setting is a [control] key, with the settings' own default.
     fields = {f.name: f.default for f in dataclasses.fields(ControlSettings)}
     assert set(fields) == set(CONTROL_TABLE)
@@ -47,6 +52,8 @@ def test_docs_config_reference_is_generated_from_the_code():
     assert text == config_reference(default_graph()), \
         "docs/config.md is out of date: run `make docs`"
     assert "| `scp_time_limit` |" in text and "| `threshold` | float | `200.0` | mm/s |" in text
+    assert "| `young_modulus` | float | required | kPa | > 0 |" in text
+    assert "### `[[robot.cables]]`" in text and "| `max_tension` | float | required | mN |" in text
 
 
 @pytest.mark.parametrize("name", ["tiny", "diamond"])
