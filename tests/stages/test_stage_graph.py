@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from softrom.pipeline import graph as G
-from softrom.pipeline.config import load_config
+from softrom.pipeline.config import ConfigError, load_config
 from softrom.stages import STAGES, simulate
 from softrom.stages.errors import StageError
 from softrom.stages.snapshots import velocity_increments
@@ -209,7 +209,6 @@ def test_bad_inputs_name_the_parameter(tmp_path, built):
         (dict(pod_extra="rank = 5000"), None, "pod", "pod.rank"),
         (dict(pod_extra="reference = 'settled'\nsettled_time = 0.5"), None, "pod",
          "pod.settled_time"),
-        ({}, ("dt = 0.02", "dt = 0.015"), "koopman", "koopman.dt"),
     ]
     for kwargs, change, stage, key in cases:
         path = _config(tmp_path, **kwargs)
@@ -220,6 +219,12 @@ def test_bad_inputs_name_the_parameter(tmp_path, built):
             G.run(cfg, store, [stage], graph=graph)
         assert isinstance(info.value.cause, StageError)
         assert info.value.cause.key == key, str(info.value.cause)
+    # A Koopman step that is no whole number of FEM steps stops the config, before any stage.
+    path = _config(tmp_path)
+    path.write_text(path.read_text().replace("dt = 0.02", "dt = 0.015"))
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert err.value.key == "koopman.dt" and "robot.dt = 0.01 s" in err.value.problem
     # A diverged snapshot run.
     diverge = tmp_path / "div.toml"
     diverge.write_text(_config(tmp_path).read_text().replace(
