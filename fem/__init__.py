@@ -14,10 +14,6 @@ from softrom.fem.errors import (
 )
 from softrom.fem.model import FEM, Linearization
 from softrom.fem.robot import (
-    CABLE_DEFAULTS,
-    CAVITY_DEFAULTS,
-    MATERIAL_DEFAULTS,
-    ROBOT_DEFAULTS,
     Cable,
     Input,
     Material,
@@ -27,8 +23,7 @@ from softrom.fem.robot import (
 )
 
 __all__ = [
-    "CABLE_DEFAULTS", "CAVITY_DEFAULTS", "Cavity", "EquilibriumNotReached", "FEM", "Input",
-    "MATERIAL_DEFAULTS", "Material", "ROBOT_DEFAULTS", "Cable", "Linearization", "MeshError",
-    "MeshWarning", "Robot", "RobotConfigError", "SimulationDiverged", "load_robot",
+    "Cable", "Cavity", "EquilibriumNotReached", "FEM", "Input", "Linearization", "Material",
+    "MeshError", "MeshWarning", "Robot", "RobotConfigError", "SimulationDiverged", "load_robot",
     "select_tets",
 ]

@@ -9,7 +9,8 @@ import meshio
 import numpy as np
 import pytest
 from femtest_helpers import beam_mesh, beam_table
-from softrom.fem import MeshError, MeshWarning, RobotConfigError, load_robot
+from softrom.core.robot_table import load_robot
+from softrom.fem import MeshError, MeshWarning, RobotConfigError
 from softrom.fem.generator import boundary_faces
 from softrom.fem.mesh import check_mesh, read_mesh
 
