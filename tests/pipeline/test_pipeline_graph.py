@@ -8,6 +8,7 @@ import pytest
 import toy_stages
 import zarr
 from pipeline_testutil import contents, edited_code
+from softrom.core.artifacts import ArtifactContract, Dataset
 from softrom.core.schema import PathField
 from softrom.pipeline.config import load_config
 from softrom.pipeline.graph import Graph, GraphError, StageFailed, rerun, run
@@ -261,9 +262,11 @@ def test_explain_says_what_changed_and_never_built_is_missing(tmp_path):
 
 def test_explain_names_an_input_file_by_path_and_digest(tmp_path):
     def nothing(ctx):
-        ctx.write("x", [1.0], units="1", description="x")
+        ctx.write("x", [1.0], units="1")
 
-    graph = Graph([Stage("csv", nothing, table={"file": PathField("in.csv", help="a file")})])
+    outputs = ArtifactContract("csv", (Dataset("x", ("n",), "1", "x"),))
+    graph = Graph([Stage("csv", nothing, table={"file": PathField("in.csv", help="a file")},
+                         outputs=outputs)])
     data = tmp_path / "in.csv"
     data.write_text("t,x\n0,1\n")
     (tmp_path / "toy.toml").write_text("[model]\nname = \"files\"\n")
