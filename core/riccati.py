@@ -20,7 +20,6 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-import scipy.linalg
 
 __all__ = ["RiccatiError", "dare_doubling", "dlqr", "lqr_gain", "observer_gain", "solve_dare"]
 
@@ -122,6 +121,7 @@ def dare_doubling(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, *,
 
 def _schur(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray,
            index: tuple[int, ...] | None) -> np.ndarray:
+    import scipy.linalg
     try:
         P = scipy.linalg.solve_discrete_are(A, B, Q, R, balanced=True)
     except (np.linalg.LinAlgError, ValueError) as exc:

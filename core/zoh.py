@@ -11,7 +11,6 @@ scaling and squaring of :func:`scipy.linalg.expm` handles; no explicit scheme wo
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 
 __all__ = ["zoh", "rate_group"]
 
@@ -34,6 +33,7 @@ def zoh(A_c: np.ndarray, B_c: np.ndarray, d_c: np.ndarray, dt: float
     A_d, B_d, d_d : ndarrays of shapes (..., n, n), (..., n, m), (..., n)
         ``x_{k+1} = A_d x_k + B_d u_k + d_d``.
     """
+    import scipy.linalg  # on first use: stating keys never needs it
     A_c = np.asarray(A_c, dtype=float)
     B_c = np.asarray(B_c, dtype=float)
     d_c = np.asarray(d_c, dtype=float)

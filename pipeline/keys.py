@@ -110,10 +110,23 @@ def _read_source(module: str) -> tuple[str, str]:
 
 
 def _is_module(name: str) -> bool:
+    """Whether ``name`` is a module, decided without importing it or its parent module.
+
+    ``find_spec("a.b.c")`` imports ``a.b``: asked of ``from softrom.fem.model import FEM``
+    (is ``FEM`` a submodule?), it would import the FEM's kernels and numba. Only a package
+    has submodules, so the parent's spec (which imports the packages above it, never a
+    plain module) and its folders decide.
+    """
+    parent, _, leaf = name.rpartition(".")
     try:
-        return importlib.util.find_spec(name) is not None
+        spec = importlib.util.find_spec(parent) if parent else None
     except (ImportError, ValueError):
         return False
+    if spec is None or spec.submodule_search_locations is None:
+        return parent == "" and importlib.util.find_spec(name) is not None
+    return any((Path(folder) / f"{leaf}.py").is_file()
+               or (Path(folder) / leaf / "__init__.py").is_file()
+               for folder in spec.submodule_search_locations)
 
 
 #: Version of the cache file's layout; a file of another version is ignored.

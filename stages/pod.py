@@ -31,7 +31,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import scipy.linalg as sla
 from softrom.core.artifacts import CONTRACTS
 from softrom.core.outputs import output_matrices, project
 from softrom.core.schema import Float, Int, Str
@@ -123,6 +122,7 @@ def pod_dense(S: np.ndarray, *, tolerance: float = 5e-5, rank: int = 0) -> PODRe
     tolerance, rank
         As in :func:`choose_rank`.
     """
+    import scipy.linalg as sla
     S = np.asarray(S, dtype=np.float64)
     _check_snapshots(S.shape[1], np.sum(S**2))
     U, s, _ = sla.svd(S, full_matrices=False, lapack_driver="gesdd", check_finite=False)
@@ -213,6 +213,7 @@ def pod_randomized(source: BlockSource, n_dof: int, *, tolerance: float = 5e-5,
 def _randomized_range_svd(source: BlockSource, n_dof: int, n: int, ell: int, q: int,
                           seed: int) -> tuple[np.ndarray, np.ndarray]:
     """SVD of S restricted to a random range of dimension ``ell`` (streamed)."""
+    import scipy.linalg as sla
     rng = np.random.default_rng(seed)
     omega = rng.standard_normal((n, ell))
 
@@ -253,6 +254,7 @@ def snapshot_blocks(S: np.ndarray, block: int = 1024) -> BlockSource:
 
 def principal_angles(U1: np.ndarray, U2: np.ndarray) -> np.ndarray:
     """Principal angles (radians, ascending) between the column spaces of two bases."""
+    import scipy.linalg as sla
     return sla.subspace_angles(U1, U2)[::-1]
 
 

@@ -25,7 +25,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import zarr
 from softrom.core.artifacts import CONTRACTS
 from softrom.core.schema import Float, Int
 from softrom.stages.base import Stage, StageContext
@@ -169,6 +168,8 @@ def snapshot_codecs() -> dict[str, Any]:
         byte shuffle and zstd. Every codec is exact, and for a given zarr/numcodecs
         version the compressed bytes depend on the values only.
     """
+    import zarr  # not at import time: stating a stage's key never needs zarr
+
     return {"filters": [zarr.codecs.TransposeCodec(order=(1, 0))],
             "compressors": zarr.codecs.BloscCodec(cname="zstd", clevel=5, shuffle="shuffle",
                                                   typesize=8)}

@@ -38,3 +38,39 @@ def test_rooms_are_visible_in_the_layout():
         assert (REPO / folder / "README.md").read_text().strip(), folder
         assert Path(module.__file__).resolve().parent == REPO / folder
     assert (REPO / "artifacts" / "README.md").is_file()
+
+
+def _imported_after(code: str) -> set[str]:
+    """The top-level modules a fresh interpreter has imported after running ``code``."""
+    out = subprocess.run([sys.executable, "-c", code + "\nimport sys\n"
+                          "print(' '.join(sorted({m.split('.')[0] for m in sys.modules})))"],
+                         capture_output=True, text=True, cwd=REPO)
+    assert out.returncode == 0, out.stderr
+    return set(out.stdout.split())
+
+
+def test_stating_keys_imports_no_solver_or_kernel_library():
+    # a no-change `softrom run` / `softrom status` reads configs, declarations and code
+    # digests only: importing numba, OSQP or h5py there costs more than the whole check
+    loaded = _imported_after(
+        "from softrom.pipeline.config import load_config\n"
+        "from softrom.pipeline.graph import default_graph\n"
+        "c = load_config('tiny'); g = default_graph().for_config(c); g.keys(c)")
+    assert {"numba", "osqp", "h5py", "zarr", "matplotlib"} & loaded == set()
+
+
+def test_lazy_package_exports_resolve_and_match_their_imports():
+    import ast
+    import importlib
+
+    for package in ("softrom.fem", "softrom.runtime"):
+        module = importlib.import_module(package)
+        for name in module.__all__:
+            assert getattr(module, name) is not None, (package, name)
+        # the TYPE_CHECKING imports are what the code digest follows: they must be the
+        # lazily imported names exactly
+        tree = ast.parse(Path(module.__file__).read_text(encoding="utf-8"))
+        typed = {(node.module, a.name) for stmt in tree.body if isinstance(stmt, ast.If)
+                 for node in ast.walk(stmt) if isinstance(node, ast.ImportFrom)
+                 for a in node.names}
+        assert typed == {(m, n) for m, names in module._LAZY.items() for n in names}, package

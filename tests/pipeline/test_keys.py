@@ -159,3 +159,16 @@ def test_the_digest_cache_gives_a_fresh_parse_digest_and_follows_the_source(
     edited_index.digest(ZOH)  # parses the edited text again: the cache is saved
     files = json.loads(cache.read_text())["files"]
     assert str(other) in files and "/nonexistent/softrom/core/zoh.py" not in files
+
+
+def test_telling_a_submodule_from_a_name_imports_no_plain_module():
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom softrom.pipeline.keys import _is_module\n"
+            "print(_is_module('softrom.fem.model'), _is_module('softrom.fem.model.FEM'),\n"
+            "      _is_module('softrom.fem.FEM'), _is_module('softrom.runtime.nothing'),\n"
+            "      'softrom.fem.model' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["True", "False", "False", "False", "False"]
