@@ -74,8 +74,11 @@ def test_report_of_a_build_and_its_rebuild(tmp_path, robot):
     base = report["baseline_step_ms"]
     assert base > 0
     assert report["ratio_simulate_step_vs_baseline"] == pytest.approx(5.0 / base, rel=1e-3)
+    # build_s is reported to the millisecond and the fake build takes tens of them: the
+    # ratio (of the unrounded time) may differ from one of the rounded time by that much
+    serial = 400 * base * 1e-3
     assert report["ratio_build_vs_serial_fem"] == pytest.approx(
-        report["build_s"] / (400 * base * 1e-3), rel=1e-2, abs=1e-4)
+        report["build_s"] / serial, rel=1e-3, abs=0.0005 / serial + 1e-4)
     assert report["stages"]["pod"] == {
         "seconds": 0.25, "info": {"rank": 7},
         "size_bytes": store.open("pod", f"{1:064x}").manifest["files"]["data.h5"]["size"]}
