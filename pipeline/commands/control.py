@@ -524,7 +524,7 @@ def control_cmd(opts: Options, task: str | None, kind: str, duration: float | No
         if stored:
             click.echo(f"stored run control/{stored[:12]} (the same controller, model, "
                        f"settings, task and seed: not run again; its timings are from its run)")
-        where = "stored in" if ctx["store"].writable() else \
+        where = ("in" if stored else "stored in") if ctx["store"].writable() else \
             f"written to (the store {ctx['store'].root} is read-only)"
         click.echo(f"run {where} {path}" + (f"; pictures in {plot_dir}" if plot_dir else ""))
 
