@@ -15,7 +15,7 @@ Positions stay in the raw metres and inputs in the lab's normalised motor comman
 is no time column (one row per motion-capture message at 100 Hz). The same raw files give
 byte-identical output: every number is written as the shortest text that reads back as the
 same float (``repr``). The output is written to a temporary folder beside ``OUT_DIR`` and
-renamed into place, so ``OUT_DIR`` is either the previous conversion or the new one.
+renamed into place, so ``OUT_DIR`` never holds part of a conversion.
 """
 
 from __future__ import annotations
@@ -263,9 +263,9 @@ def _runs(raw: Path) -> dict[str, str]:
         raise RawDataError(f"{obs.name}, line {obs.lines[m]}: IDs {obs.ids[m]} to "
                            f"{obs.ids[-1]} have no input in {applied.name} (only the last "
                            f"observation may lack one)")
-    rows = [applied.rows[min(k, m - 1)] + obs.rows[k] for k in range(n)]
     if n < RUN_PARTS:
         raise RawDataError(f"{obs.name}: {n} rows cannot be cut into {RUN_PARTS} runs")
+    rows = [applied.rows[min(k, m - 1)] + obs.rows[k] for k in range(n)]
     part = n // RUN_PARTS
     bounds = [j * part for j in range(RUN_PARTS)] + [n]
     return {f"runs/beta_{j + 1}.csv": _csv(INPUTS + POSITIONS, rows[bounds[j]:bounds[j + 1]])

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import importlib.util
+import json
 import sys
 import tomllib
 from pathlib import Path
@@ -116,19 +117,43 @@ def test_the_config_holds_the_log_table_and_its_globs_find_the_episodes(converte
         "observed": POSITIONS, "holdout": ["runs/beta_4.csv"]}
     assert len(list(out.glob(table["log"]["decays"][0]))) == 61
     assert (out / table["log"]["holdout"][0]) in set(out.glob(table["log"]["runs"][0]))
-    from softrom.pipeline.config import ConfigError, load_config
-
-    try:
-        load_config(out / "softrom.toml")
-    except ConfigError as exc:
-        if exc.key != "log":
-            raise
+    if not reads_log_table(out / "softrom.toml"):
         # A softrom without the [log] table yet: every other table must still be valid.
+        from softrom.pipeline.config import load_config
+
         text = (out / "softrom.toml").read_text()
         start = text.index("\n[log]\n")
         stripped = out.parent / "without-log.toml"
         stripped.write_text(text[:start] + text[text.index("\n[", start + 1):])
         load_config(stripped)
+
+
+@needs_raw
+@pytest.mark.slow
+def test_the_example_builds_its_models_from_the_recordings(converted, tmp_path):
+    out, _ = converted
+    if not reads_log_table(out / "softrom.toml"):
+        pytest.skip("this softrom reads no [log] table")
+    from click.testing import CliRunner
+    from softrom.pipeline.cli import main
+
+    result = CliRunner().invoke(main, ["run", "--config", str(out / "softrom.toml"),
+                                       "--store", str(tmp_path / "store"), "--json"])
+    assert result.exit_code == 0, result.output
+    assert {"ssm", "koopman"} <= {r["stage"] for r in json.loads(result.stdout)}
+
+
+def reads_log_table(config: Path) -> bool:
+    """Whether this softrom loads ``config``; False only when it knows no ``[log]`` table."""
+    from softrom.pipeline.config import ConfigError, load_config
+
+    try:
+        load_config(config)
+    except ConfigError as exc:
+        if (exc.key, exc.problem) != ("log", "unknown table"):
+            raise
+        return False
+    return True
 
 
 # ------------------------------------------------------------- small raw files, bad raw files
