@@ -16,8 +16,9 @@ before it and is driven by the recorded inputs (the :class:`Predictor` protocol)
 :func:`windowed_rmse` places consecutive, non-overlapping windows of H steps from the first
 sample with d samples before it, k = d, d + H, d + 2H, … while k + H ≤ T - 1, and pools the
 squared 3-D tip distance of every predicted sample of every window and every episode. The
-baselines :class:`Persistence` and :class:`ARX` implement the protocol, so every model
-kind (SSM, Koopman, the baselines) is scored on the same windows by the same numbers.
+baselines :class:`Persistence` and :class:`ARX` implement the protocol, and
+:class:`SSMPredictor` and :class:`KoopmanPredictor` adapt the SSM and Koopman models to it,
+so every model kind is scored on the same windows by the same numbers.
 """
 
 from __future__ import annotations
@@ -28,12 +29,16 @@ from dataclasses import dataclass
 from typing import Literal, Protocol
 
 import numpy as np
+from softrom.core.koopman import KoopmanModel
+from softrom.core.ssm import SSMDiverged, SSMModel
 
 __all__ = [
     "ARX",
     "Episode",
+    "KoopmanPredictor",
     "Persistence",
     "Predictor",
+    "SSMPredictor",
     "horizon_label",
     "horizon_steps",
     "window_starts",
@@ -450,6 +455,85 @@ class ARX:
             nxt = z[:, :n] + z @ self.A.T + drive[:, j]
             out[:, j] = nxt
             z = np.concatenate([nxt, z[:, :-n]], axis=1) if d else nxt
+        return out
+
+
+# ------------------------------------------------------------------ the models as predictors
+
+def _tip_only(y_history: np.ndarray, n_out: int, what: str) -> np.ndarray:
+    y_history = np.asarray(y_history, dtype=float)
+    if y_history.ndim != 3 or y_history.shape[2] != n_out:
+        raise ValueError(f"y_history: {what} predicts the tip alone, so the observations "
+                         f"must be its {n_out} coordinates; got shape {y_history.shape}")
+    return y_history
+
+
+class SSMPredictor:
+    """An :class:`~softrom.core.ssm.SSMModel` of the tip as a :class:`Predictor`.
+
+    The window's history y_{k-d} … y_k, minus ``origin``, is the delay-embedded observable;
+    its chart coordinates are integrated with the recorded inputs
+    (:meth:`SSMModel.rollout`) and mapped to the newest tip sample. A rollout that diverges
+    predicts NaN, which :func:`windowed_rmse` scores as ``inf``.
+
+    Parameters
+    ----------
+    model : SSMModel
+        Fitted at the episodes' sample step.
+    origin : array_like, shape (n_out,), optional
+        The position (mm) the model's coordinates are relative to (a rest position);
+        zero when the observations already are relative.
+    """
+
+    def __init__(self, model: SSMModel, origin: np.ndarray | None = None) -> None:
+        self.model = model
+        self.delays = model.delays
+        self.origin = (np.zeros(model.n_out) if origin is None
+                       else np.asarray(origin, dtype=float).reshape(model.n_out))
+
+    def predict(self, y_history: np.ndarray, u_window: np.ndarray,
+                u_history: np.ndarray) -> np.ndarray:
+        """Batched prediction (:class:`Predictor`), n_obs = the model's ``n_out``."""
+        m, d = self.model, self.delays
+        y_history = _tip_only(y_history, m.n_out, "an SSM model")
+        W = y_history.shape[0]
+        observable = (y_history[:, y_history.shape[1] - d - 1:] - self.origin).reshape(W, -1)
+        u = np.swapaxes(np.asarray(u_window, dtype=float), 0, 1)           # (H, W, m)
+        try:
+            X = m.rollout(m.reduce(observable), u, what="prediction")
+        except SSMDiverged:
+            return np.full((W, u.shape[0], m.n_out), np.nan)
+        return np.swapaxes(m.output(X[1:]), 0, 1) + self.origin
+
+
+class KoopmanPredictor:
+    """A :class:`~softrom.core.koopman.KoopmanModel` of the tip as a :class:`Predictor`.
+
+    The lift of (p_k, p_{k-1}, u_{k-1}) is propagated by ψ⁺ = A ψ + B_u u + d with the
+    recorded inputs and read out as C ψ + c (:meth:`KoopmanModel.affine`,
+    :meth:`KoopmanModel.position_map`); ``delays`` is 1. The model's ``dt`` must be the
+    episodes' sample step.
+    """
+
+    delays = 1
+
+    def __init__(self, model: KoopmanModel) -> None:
+        self.model = model
+
+    def predict(self, y_history: np.ndarray, u_window: np.ndarray,
+                u_history: np.ndarray) -> np.ndarray:
+        """Batched prediction (:class:`Predictor`), n_obs = 3."""
+        y_history = _tip_only(y_history, 3, "a Koopman model")
+        u_window = np.asarray(u_window, dtype=float)
+        A, B, offset = self.model.affine()
+        C, c = self.model.position_map()
+        psi = self.model.lift(y_history[:, -1], y_history[:, -2],
+                              np.asarray(u_history, dtype=float)[:, -1])
+        out = np.empty(u_window.shape[:2] + (3,))
+        with np.errstate(over="ignore", invalid="ignore"):
+            for j in range(u_window.shape[1]):
+                psi = psi @ A.T + u_window[:, j] @ B.T + offset
+                out[:, j] = psi @ C.T + c
         return out
 
 

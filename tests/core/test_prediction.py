@@ -6,10 +6,15 @@ import math
 
 import numpy as np
 import pytest
+from softrom.core import ssm
+from softrom.core.koopman import KoopmanModel
+from softrom.core.monomials import monomial_exponents
 from softrom.core.prediction import (
     ARX,
     Episode,
+    KoopmanPredictor,
     Persistence,
+    SSMPredictor,
     horizon_steps,
     window_starts,
     windowed_rmse,
@@ -192,6 +197,72 @@ def test_arx_on_decays_alone_has_no_input_response():
     M, G, e, d = _true_arx()
     decays = [_simulate(M, G, e, d, 200, s, kind="decay", inputs=False) for s in (3, 4)]
     np.testing.assert_array_equal(ARX.fit(decays, d).B, 0.0)
+
+
+# ------------------------------------------------------------------------------- models
+
+def _linear_ssm(delays: int = 1) -> ssm.SSMModel:
+    """A quadratic SSM of a 3-D tip on a 2-D chart: a damped oscillation driven by one input."""
+    rng = np.random.default_rng(4)
+    n_y = 3 * (delays + 1)
+    V = np.linalg.qr(rng.standard_normal((n_y, 2)))[0]
+    exponents = monomial_exponents(2, 2)
+    W = np.hstack([V, 0.01 * rng.standard_normal((n_y, 3))])
+    R = np.hstack([[[-0.5, 6.0], [-6.0, -0.5]], 0.02 * rng.standard_normal((2, 3))])
+    return ssm.SSMModel(V=V, W=W, R=R, B=np.array([[3.0], [-2.0]]), exponents=exponents,
+                        y_eq=np.zeros(n_y), delays=delays, n_out=3, dt=DT)
+
+
+def test_an_ssm_scores_the_same_1s_error_as_its_own_held_out_check():
+    model = _linear_ssm()
+    rng = np.random.default_rng(8)
+    T = 350
+    u = np.repeat(rng.uniform(-1, 1, (T // 25 + 1, 1)), 25, axis=0)[:T]
+    p = np.cumsum(rng.standard_normal((T, 3)), axis=0) * 0.3
+    rest = np.array([10.0, -300.0, 50.0])
+    own = ssm._heldout(model, [(p, u[:-1])], "test", "")["open_loop_1s_rms_mm"]
+    ep = Episode(DT * np.arange(T), u, p + rest)
+    got = windowed_rmse(SSMPredictor(model, origin=rest).predict, [ep], [1.0], DT, 1)["1"]
+    assert got == pytest.approx(own, rel=1e-12) and got > 1.0
+
+
+def test_a_diverging_ssm_scores_infinity():
+    model = _linear_ssm()
+    model.state_bound = 1e-3
+    ep = Episode(DT * np.arange(50), np.ones((50, 1)), np.ones((50, 3)))
+    assert windowed_rmse(SSMPredictor(model).predict, [ep], [0.1], DT, 1) == {"0.1": math.inf}
+
+
+def test_a_koopman_model_with_a_linear_lift_predicts_as_the_same_arx():
+    rng = np.random.default_rng(6)
+    m = 2
+    A0, A1 = -0.1 * np.eye(3) + 0.02 * rng.standard_normal((3, 3)), 0.05 * np.eye(3)
+    B, c = rng.standard_normal((3, m)), rng.standard_normal(3)
+    arx = ARX(A=np.hstack([A0, A1]), B=B, c=c, delays=1)
+    # psi = [1, p_k, p_{k-1}, u_{k-1}]: constant first, then the unit monomials
+    exponents = monomial_exponents(6 + m, 1, 0)
+    K = np.zeros((7 + m, 7 + m))
+    K[0, 0] = 1.0
+    K[1:4, 0], K[1:4, 1:4], K[1:4, 4:7] = c, np.eye(3) + A0, A1
+    K[4:7, 1:4] = np.eye(3)
+    Bk = np.zeros((7 + m, m))
+    Bk[1:4], Bk[7:] = B, np.eye(m)
+    center, half = rng.standard_normal(6 + m), np.ones(6 + m)
+    # Scaled coordinates s = zeta - center: the constant observable carries the offsets.
+    T_s = np.eye(7 + m)
+    T_s[1:, 0] = -center
+    koopman = KoopmanModel(A=T_s @ K @ np.linalg.inv(T_s), B=T_s @ Bk, exponents=exponents,
+                           scale_center=center, scale_half_range=half,
+                           position_index=np.arange(1, 4), dt=DT)
+    ep = Episode(DT * np.arange(120), rng.uniform(-1, 1, (120, m)),
+                 np.cumsum(rng.standard_normal((120, 3)), axis=0))
+    for horizon in (0.1, "all"):
+        a = windowed_rmse(arx.predict, [ep], [horizon], DT, 1)
+        k = windowed_rmse(KoopmanPredictor(koopman).predict, [ep], [horizon], DT, 1)
+        assert k == pytest.approx(a, rel=1e-9)
+    with pytest.raises(ValueError, match="a Koopman model predicts the tip alone"):
+        KoopmanPredictor(koopman).predict(np.zeros((1, 2, 9)), np.zeros((1, 3, m)),
+                                          np.zeros((1, 1, m)))
 
 
 # ------------------------------------------------------------------------------- bad input
