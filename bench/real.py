@@ -85,7 +85,7 @@ def _observed(ep: Episode, columns: tuple[int, ...]) -> Episode:
 
 
 def bench_real_baselines(data_dir: str | Path, *, train_fraction: float = 0.7,
-                         delays: tuple[int, ...] = (1, 2, 4)) -> dict[str, Any]:
+                         delays: tuple[int, ...] = (0, 1, 2, 3, 4)) -> dict[str, Any]:
     """Persistence and ARX on the ASL Trunk's controlled run, trained on its first part.
 
     Rows of ARX: observed coordinates (the tip's 3 or all 9 of the three markers) × delays ×

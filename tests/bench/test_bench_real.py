@@ -38,13 +38,13 @@ def test_arx_beats_persistence_on_the_unseen_part_of_the_run(trunk):
     np.testing.assert_allclose([persistence[k] for k in ("0.1", "0.5", "1")],
                                [3.686, 12.958, 21.196], atol=1e-3)
     rows = {(r["observed"], r["delays"], r["training"]): r["rmse_mm"] for r in report["arx"]}
-    assert len(rows) == 2 * 3 * 3
+    assert len(rows) == 2 * 5 * 3
     best = rows[("tip", 1, "run")]
     assert all(best[k] < 0.75 * persistence[k] for k in ("0.1", "0.5", "1", "all"))
     # A joint fit on the large decays spoils the input response; refitting it on the run
     # recovers most of it.
     for observed in ("tip", "markers"):
-        for d in (1, 2, 4):
+        for d in range(5):
             joint = rows[(observed, d, "decays+run")]["1"]
             refit = rows[(observed, d, "decays+run, input on run")]["1"]
             assert refit < joint and rows[(observed, d, "run")]["1"] < joint
