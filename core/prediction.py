@@ -439,14 +439,10 @@ class ARX:
     def predict(self, y_history: np.ndarray, u_window: np.ndarray,
                 u_history: np.ndarray) -> np.ndarray:
         """Batched open-loop rollout (:class:`Predictor`), using the newest d + 1 rows."""
-        d = self.delays
-        y_history = np.asarray(y_history, dtype=float)
+        d, n = self.delays, self.c.shape[0]
+        y_history = _history(y_history, d, n, "this ARX model")
         u_window = np.asarray(u_window, dtype=float)
-        if y_history.ndim != 3 or y_history.shape[1] < d + 1:
-            raise ValueError(f"y_history: need shape (W, >= {d + 1}, n_obs), got "
-                             f"{y_history.shape}")
         W, H, _ = u_window.shape
-        n = self.c.shape[0]
         # newest first, as A's columns
         z = y_history[:, :-d - 2:-1, :].reshape(W, n * (d + 1))
         drive = u_window @ self.B.T + self.c                     # (W, H, n)
@@ -460,11 +456,13 @@ class ARX:
 
 # ------------------------------------------------------------------ the models as predictors
 
-def _tip_only(y_history: np.ndarray, n_out: int, what: str) -> np.ndarray:
+def _history(y_history: np.ndarray, delays: int, n_obs: int, what: str) -> np.ndarray:
+    """``y_history`` as (W, >= delays + 1, n_obs) floats, or a ValueError saying why not."""
     y_history = np.asarray(y_history, dtype=float)
-    if y_history.ndim != 3 or y_history.shape[2] != n_out:
-        raise ValueError(f"y_history: {what} predicts the tip alone, so the observations "
-                         f"must be its {n_out} coordinates; got shape {y_history.shape}")
+    if y_history.ndim != 3 or y_history.shape[1] < delays + 1 or y_history.shape[2] != n_obs:
+        raise ValueError(f"y_history: {what} needs shape (W, >= {delays + 1}, {n_obs}) (its "
+                         f"delays + 1 samples of {n_obs} observed coordinates), got "
+                         f"{y_history.shape}")
     return y_history
 
 
@@ -495,7 +493,7 @@ class SSMPredictor:
                 u_history: np.ndarray) -> np.ndarray:
         """Batched prediction (:class:`Predictor`), n_obs = the model's ``n_out``."""
         m, d = self.model, self.delays
-        y_history = _tip_only(y_history, m.n_out, "an SSM model")
+        y_history = _history(y_history, d, m.n_out, "an SSM model of the tip")
         W = y_history.shape[0]
         observable = (y_history[:, y_history.shape[1] - d - 1:] - self.origin).reshape(W, -1)
         u = np.swapaxes(np.asarray(u_window, dtype=float), 0, 1)           # (H, W, m)
@@ -523,7 +521,7 @@ class KoopmanPredictor:
     def predict(self, y_history: np.ndarray, u_window: np.ndarray,
                 u_history: np.ndarray) -> np.ndarray:
         """Batched prediction (:class:`Predictor`), n_obs = 3."""
-        y_history = _tip_only(y_history, 3, "a Koopman model")
+        y_history = _history(y_history, 1, 3, "a Koopman model of the tip")
         u_window = np.asarray(u_window, dtype=float)
         A, B, offset = self.model.affine()
         C, c = self.model.position_map()

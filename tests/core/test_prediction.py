@@ -260,7 +260,7 @@ def test_a_koopman_model_with_a_linear_lift_predicts_as_the_same_arx():
         a = windowed_rmse(arx.predict, [ep], [horizon], DT, 1)
         k = windowed_rmse(KoopmanPredictor(koopman).predict, [ep], [horizon], DT, 1)
         assert k == pytest.approx(a, rel=1e-9)
-    with pytest.raises(ValueError, match="a Koopman model predicts the tip alone"):
+    with pytest.raises(ValueError, match=r"a Koopman model of the tip needs shape \(W, >= 2, 3\)"):
         KoopmanPredictor(koopman).predict(np.zeros((1, 2, 9)), np.zeros((1, 3, m)),
                                           np.zeros((1, 1, m)))
 
@@ -294,6 +294,9 @@ def test_bad_arguments_name_the_argument():
         ARX.fit([ep], 1.5)
     with pytest.raises(ValueError, match=r"episodes: 6 steps are too few for the 8 unknowns"):
         ARX.fit([_ramp(8, 1.0)], 1)
+    with pytest.raises(ValueError, match=r"this ARX model needs shape \(W, >= 3, 3\)"):
+        windowed_rmse(ARX(np.zeros((3, 9)), np.zeros((3, 1)), np.zeros(3), 2).predict, [ep],
+                      [0.1], DT, 1)
     assert horizon_steps(0.1, DT) == 10 and horizon_steps("all", DT) is None
 
 
