@@ -44,6 +44,7 @@ from softrom.runtime.settings import CONTROL_TABLE, ControlSettings, SettingsErr
 from softrom.runtime.tasks import TASK_TABLE
 from softrom.stages import STAGES
 from softrom.stages.base import Check, Stage
+from softrom.stages.log import LOG_TABLE
 
 __all__ = ["Config", "ConfigError", "MODEL_TABLE", "builtin_configs", "effective_toml",
            "load_config", "schema"]
@@ -55,11 +56,13 @@ MODEL_TABLE: Table = {
                      "name)); default: <file stem>-<8 hex digits of the config's path>"),
 }
 
-#: Tables that no stage declares, with their declarations. ``[robot]`` is optional: a
-#: config of measured logs has none (:meth:`Config.robot` then names it missing).
-OTHER_TABLES: dict[str, Table] = {"robot": ROBOT_TABLE, "control": CONTROL_TABLE,
-                                  "task": TASK_TABLE, "model": MODEL_TABLE}
-OPTIONAL_TABLES = frozenset({"robot"})
+#: Tables that no stage declares, with their declarations. ``[robot]`` and ``[log]`` are
+#: optional: a config of recordings (``[log]``, shared by every model fitted from data) has
+#: no ``[robot]`` (:meth:`Config.robot` then names it missing).
+OTHER_TABLES: dict[str, Table] = {"robot": ROBOT_TABLE, "log": LOG_TABLE,
+                                  "control": CONTROL_TABLE, "task": TASK_TABLE,
+                                  "model": MODEL_TABLE}
+OPTIONAL_TABLES = frozenset({"robot", "log"})
 
 
 class ConfigError(ValueError):
@@ -174,7 +177,7 @@ def _steps_of_robot_dt(tables: dict[str, dict[str, Any]]) -> str | None:
                   for i, h in enumerate(tables["discretize"]["rates"])]
     if "lqr" in tables:
         rates.append(("lqr.rate", tables["lqr"]["rate"], "the gain schedule's rate"))
-    if "koopman" in tables and tables["koopman"]["log"] is None:
+    if "koopman" in tables and "log" not in tables:
         rates.append(("koopman.dt", tables["koopman"]["dt"],
                       "the simulated runs are resampled at it"))
     for key, value, why in rates:

@@ -174,24 +174,25 @@ class Graph:
     def for_config(self, config: Config) -> Graph:
         """The stages ``config`` builds.
 
-        A stage whose table names a ``log`` is replaced by its declaration in ``from_log``.
-        If then the config has no ``[robot]`` table, the stages that need the robot (``uses``
-        it, or read a stage that does) are left out, so a config holding only logs builds
-        its models and nothing else.
+        A config with a ``[log]`` table (recordings of a real robot) builds the stages of
+        ``from_log`` from it instead of FEM data, except ``ssm`` when ``log.decays`` is
+        empty (SSMR needs decays). If then the config has no ``[robot]`` table, the stages
+        that need the robot (``uses`` it, or read a stage that does) are left out, so a
+        config holding only recordings builds its models and nothing else.
         """
-        logged = {name for name in self.from_log
-                  if config.tables.get(name, {}).get("log") is not None}
-        if not logged:
+        log = config.tables.get("log")
+        if log is None:
             return self
-        stages = {n: self.from_log[n] if n in logged else s for n, s in self.stages.items()}
-        if config.robot_table is None:
-            needs_robot: set[str] = set()
-            for name in self._order:
-                stage = stages[name]
-                if "robot" in stage.uses or needs_robot.intersection(stage.inputs):
-                    needs_robot.add(name)
-            stages = {n: s for n, s in stages.items() if n not in needs_robot}
-        return Graph(stages.values(), self.from_log)
+        logged = set(self.from_log) - ({"ssm"} if not log["decays"] else set())
+        stages = {n: self.from_log[n] if n in logged else s for n, s in self.stages.items()
+                  if n in logged or n not in self.from_log}
+        left_out: set[str] = set()
+        for name in self._order:
+            stage = stages.get(name)
+            if stage is None or left_out.intersection(stage.inputs) \
+                    or (config.robot_table is None and "robot" in stage.uses):
+                left_out.add(name)
+        return Graph([s for n, s in stages.items() if n not in left_out], self.from_log)
 
     def __contains__(self, name: str) -> bool:
         return name in self.stages
@@ -288,7 +289,7 @@ class Graph:
         A stage is stale when its current key has no artifact but :meth:`previous` names an
         older one; up-to-date and missing stages are left out. Reasons compare the current
         :class:`StageKey` with that artifact's manifest, one line per fact, e.g.
-        ``pod.tolerance: 0.001 → 0.01``, ``input file ssm.log (<path of the CSV>): sha256
+        ``pod.tolerance: 0.001 → 0.01``, ``input file log.runs[0] (<path of the CSV>): sha256
         <old prefix> → <new prefix>``, ``code of softrom.stages.pod changed``, ``input
         simulate changed: key <old prefix> → <new prefix>``.
 

@@ -25,6 +25,9 @@ _TABLE_TEXT = {
                "the `linear` stage (`feedback_dt`, `q_weight`).",
     "task": "The reference the controllers track (`--task` overrides `name`).",
     "model": "How the built model is named in the store.",
+    "log": "Recordings of a real robot, one episode per file, that every model fitted from "
+           "data (`ssm`, `koopman`) is fitted on instead of FEM data; a config with it needs "
+           "no `[robot]` (`softrom.stages.log`).",
 }
 
 

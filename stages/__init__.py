@@ -38,9 +38,9 @@ STAGES: tuple[Stage, ...] = (
     ssm.STAGE,
 )
 
-#: Stages that can be built from a measured robot log instead of FEM data: when the stage's
-#: table names a ``log``, this declaration replaces the registered one (same name, same
-#: table, no input stages, no ``[robot]``).
+#: Stages that can be built from a real robot's recordings instead of FEM data: in a config
+#: with a ``[log]`` table (:data:`softrom.stages.log.LOG_TABLE`), this declaration replaces the
+#: registered one (same name, same table, no input stages, no ``[robot]``).
 FROM_LOG: dict[str, Stage] = {
     "koopman": koopman.LOG_STAGE,
     "ssm": ssm.LOG_STAGE,

@@ -12,8 +12,9 @@ spans). The fit is done with scaled inputs and converted to
 raw mN, the input offset going into the column of the constant observable, so A and B act
 on unscaled u.
 
-From a measured log instead (``koopman.log``, :mod:`softrom.stages.log`; no FEM, no
-``[robot]``): the same fit on the log's tip trajectory and inputs, resampled at ``dt``.
+From recordings instead (the ``[log]`` table, :mod:`softrom.stages.log`; no FEM, no
+``[robot]``): the same fit on the tip trajectories and inputs of the log's training runs,
+resampled at ``dt``; the errors are those on the held-out runs (``log.holdout``).
 """
 
 from __future__ import annotations
@@ -25,10 +26,10 @@ import numpy as np
 from softrom.core.artifacts import CONTRACTS
 from softrom.core.koopman import KoopmanModel
 from softrom.core.monomials import monomial_exponents
-from softrom.core.schema import Field, Float, Int, PathField
+from softrom.core.schema import Field, Float, Int, SchemaError
 from softrom.stages.base import Stage, StageContext
 from softrom.stages.errors import StageError
-from softrom.stages.log import LogError, read_log
+from softrom.stages.log import LogError, LogStage, log_of, read_log
 from softrom.stages.snapshots import rows
 from softrom.store import Artifact
 
@@ -210,9 +211,6 @@ TABLE = {
                   help="simulated runs fitted on, in this order (the held-out share is the "
                        "end of the last); the paper's: the POD run. A robot with many inputs "
                        "has many observables and needs the TPWL run's samples too"),
-    "log": PathField(optional=True,
-                     help="a measured robot log (CSV: t in s, x, y, z in mm, one column per "
-                          "input) to fit the model on instead of FEM data; needs no [robot]"),
 }
 OUTPUTS = CONTRACTS["koopman"]
 
@@ -226,16 +224,20 @@ def _stride(model_dt: float, data_dt: float, source: str) -> int:
 
 
 def _log_reads(tables: dict) -> str | None:
-    """A log that cannot be read is a config error, before anything runs."""
-    path = tables["koopman"]["log"]
-    if path is None:
+    """Recordings that cannot give the model are a config error, before anything runs."""
+    if "log" not in tables:
         return None
     try:
-        log = read_log(path)
+        log = read_log(tables["log"])
     except LogError as exc:
-        return f"koopman.log: {exc}"
+        return f"log: {exc}"
+    except SchemaError as exc:
+        return f"{exc.key}: {exc.message}"
+    if not log.split("runs")[0]:
+        return ("log.runs: no controlled run to fit koopman on"
+                + (" (every run is held out: log.holdout)" if log.runs else ""))
     try:
-        _stride(tables["koopman"]["dt"], log.dt, "log's sample interval")
+        _stride(tables["koopman"]["dt"], log.dt, "log's sample interval (1 / log.rate_hz)")
     except StageError as exc:
         return str(exc)
     return None
@@ -283,27 +285,31 @@ def run(ctx: StageContext) -> None:
     stride = _stride(p["dt"], float(robot.dt), "FEM step")
     segments = run_segments(ctx.inputs["simulate"].zarr(), list(p["runs"]),
                             int(robot.end_effector), stride)
-    _fit_and_write(ctx, segments)
+    _fit_and_write(ctx, segments, p["holdout_fraction"])
     ctx.attrs["robot_digest"] = robot.digest
 
 
 def run_from_log(ctx: StageContext) -> None:
-    """Fit the lifted model on a measured log's tip trajectory and inputs."""
+    """Fit the lifted model on the log's training runs; its errors on the held-out runs."""
     p = ctx.params["koopman"]
-    try:
-        log = read_log(ctx.config.tables["koopman"]["log"])
-    except LogError as exc:
-        raise StageError("koopman.log", str(exc)) from exc
-    stride = _stride(p["dt"], log.dt, "log's sample interval")
-    _fit_and_write(ctx, [resample(log.p, log.u[:-1], stride)])
+    log = log_of(ctx.config)
+    stride = _stride(p["dt"], log.dt, "log's sample interval (1 / log.rate_hz)")
+    train, held = log.split("runs")
+    segments = [resample(e.tip, e.u[:-1], stride) for e in train]
+    model = _fit_and_write(ctx, segments, holdout_fraction=0.0)
+    data = _samples(segments + [resample(e.tip, e.u[:-1], stride) for e in held])
+    n_train = sum(d[0].shape[0] for d in _samples(segments))
+    model.errors = _errors(model, data, n_train, 1.0)
+    _record_errors(ctx, model)
+    ctx.info["episodes"] = log.manifest()
     ctx.attrs.update(robot_digest=f"log:{log.digest}", inputs=list(log.input_names))
 
 
-def _fit_and_write(ctx: StageContext, segments: list[tuple[np.ndarray, np.ndarray]]) -> None:
+def _fit_and_write(ctx: StageContext, segments: list[tuple[np.ndarray, np.ndarray]],
+                   holdout_fraction: float) -> KoopmanModel:
     p = ctx.params["koopman"]
     model = fit_koopman(segments, dt=p["dt"], degree=p["degree"],
-                        regularization=p["regularization"],
-                        holdout_fraction=p["holdout_fraction"])
+                        regularization=p["regularization"], holdout_fraction=holdout_fraction)
     ctx.write("A", model.A, units="1")
     ctx.write("B", model.B, units="1/mN")
     ctx.write("exponents", model.exponents, units="1")
@@ -311,6 +317,11 @@ def _fit_and_write(ctx: StageContext, segments: list[tuple[np.ndarray, np.ndarra
     ctx.write("scale_half_range", model.scale_half_range, units="mm, mN")
     ctx.write("position_index", model.position_index, units="1")
     ctx.attrs["dt"] = float(p["dt"])
+    _record_errors(ctx, model)
+    return model
+
+
+def _record_errors(ctx: StageContext, model: KoopmanModel) -> None:
     for k, v in model.errors.items():
         ctx.attrs[k] = v
     ctx.info.update(model.errors)
@@ -327,5 +338,6 @@ def summary(art: Artifact) -> str:
 STAGE = Stage("koopman", run, inputs=("simulate",), table=TABLE, outputs=OUTPUTS, uses=("robot",),
               checks=(_log_reads,), summary=summary, description="EDMD baseline model")
 
-LOG_STAGE = Stage("koopman", run_from_log, table=TABLE, outputs=OUTPUTS, checks=(_log_reads,),
-                  summary=summary, description="EDMD baseline model, from a measured log")
+LOG_STAGE = LogStage("koopman", run_from_log, table=TABLE, outputs=OUTPUTS,
+                     checks=(_log_reads,), summary=summary,
+                     description="EDMD baseline model, from the [log] recordings")

@@ -7,10 +7,11 @@ run (``ssm.controlled``: the POD or the TPWL input run), so no FEM step is simul
 The numerics are :func:`softrom.core.ssm.fit_ssm`; the held-out errors are stored with the
 model.
 
-From a measured log instead (``ssm.log``, :mod:`softrom.stages.log`; no FEM, no
-``[robot]``): the decays are the log's releases, the controlled data the whole log, the
-equilibrium the log's rest position, and the model is fitted for the log's robot (its
-digest) and inputs (its column names).
+From recordings instead (the ``[log]`` table, :mod:`softrom.stages.log`; no FEM, no
+``[robot]``): the decays are the log's decay episodes, each relative to its own rest position,
+the controlled data its runs relative to the equilibrium (the mean rest position), the
+held-out episodes (``log.holdout``) are kept out of the fit and give the reported errors,
+and the model is fitted for the log's robot (the episodes' digest) and inputs (its columns).
 """
 
 from __future__ import annotations
@@ -19,11 +20,11 @@ import time
 
 import numpy as np
 from softrom.core.artifacts import CONTRACTS
-from softrom.core.schema import Float, Int, PathField, Str
-from softrom.core.ssm import SSMDiverged, fit_ssm
+from softrom.core.schema import Float, Int, SchemaError, Str
+from softrom.core.ssm import SSMDiverged, SSMModel, _heldout, fit_ssm
 from softrom.stages.base import Stage, StageContext
 from softrom.stages.errors import StageError
-from softrom.stages.log import LogError, read_log
+from softrom.stages.log import LogError, LogStage, log_of, read_log
 from softrom.stages.snapshots import rows
 from softrom.store import Artifact
 
@@ -67,9 +68,6 @@ TABLE = {
                                    "to report the model's errors"),
     "controlled": Str("pod", choices=("pod", "tpwl"),
                       help="simulated input run the input term is fitted on"),
-    "log": PathField(optional=True,
-                     help="a measured robot log (CSV: t in s, x, y, z in mm, one column per "
-                          "input) to fit the model on instead of FEM data; needs no [robot]"),
 }
 OUTPUTS = CONTRACTS["ssm"]
 
@@ -81,23 +79,31 @@ def _even_fd(tables: dict) -> str | None:
 
 
 def _log_fits(tables: dict) -> str | None:
-    """A log that cannot give the model is a config error, before anything runs."""
-    t = tables["ssm"]
-    if t["log"] is None:
-        return None
+    """Recordings that cannot give the model are a config error, before anything runs."""
+    if "log" not in tables or not tables["log"]["decays"]:
+        return None                # no [log], or decays = []: no SSMR is built from the log
     try:
-        log = read_log(t["log"])
-        ranges = log.decays()
-        log.equilibrium()
+        log = read_log(tables["log"])
     except LogError as exc:
-        return f"ssm.log: {exc}"
-    cut = int(round(t["cut_start"] / log.dt))
-    longest = max(stop - start for start, stop in ranges) - cut
+        return f"log: {exc}"
+    except SchemaError as exc:
+        return f"{exc.key}: {exc.message}"
+    if not log.decays:
+        return ("log.decays: no decay (the patterns match no file, or every decay was dropped): "
+                "SSMR (stage ssm) is fitted on free decays; record some, or set log.decays = "
+                "[] to build koopman from the runs alone")
+    if not log.split("runs")[0]:
+        return ("log.runs: no controlled run to fit the SSM's input term on"
+                + (" (every run is held out: log.holdout)" if log.runs else ""))
+    t = tables["ssm"]
+    cut = int(round(t["cut_start"] * tables["log"]["rate_hz"]))
     need = t["delays"] + t["fd_order"] + 1
-    if longest < need:
-        return (f"ssm.log: {log.path.name}: the longest release has {max(longest, 0)} samples "
-                f"after ssm.cut_start = {t['cut_start']:g} s; the fit needs at least "
-                f"ssm.delays + ssm.fd_order + 1 = {need}: record longer releases")
+    for e in log.decays:
+        if e.tip.shape[0] - cut < need:
+            return (f"log.decays: {e.name}: lines {e.lines[0]}–{e.lines[1]}: the release has "
+                    f"{max(e.tip.shape[0] - cut, 0)} samples after ssm.cut_start = "
+                    f"{t['cut_start']:g} s; the fit needs at least ssm.delays + ssm.fd_order + "
+                    f"1 = {need}: record longer releases or lower ssm.delays")
     return None
 
 
@@ -110,32 +116,41 @@ def run(ctx: StageContext) -> None:
     controlled = controlled_segments(ctx.inputs["simulate"].zarr(),
                                      ctx.params["ssm"]["controlled"],
                                      int(robot.end_effector), ee_eq)
-    _fit_and_write(ctx, decays, controlled, float(robot.dt), ee_eq,
-                   robot_digest=robot.digest, end_effector=int(robot.end_effector),
-                   inputs=[i.name for i in robot.inputs])
+    model = _fit(ctx, decays, controlled, float(robot.dt),
+                 ctx.params["ssm"]["holdout_fraction"])
+    _write(ctx, model, decays, controlled, float(robot.dt), ee_eq, robot_digest=robot.digest,
+           end_effector=int(robot.end_effector), inputs=[i.name for i in robot.inputs])
 
 
 def run_from_log(ctx: StageContext) -> None:
-    """Fit the SSM on a measured log's releases and its whole trajectory, and store it."""
+    """Fit the SSM on the log's decays and runs, report it on the held-out episodes."""
+    log = log_of(ctx.config)
+    ee_eq = log.equilibrium
+    (train_dec, held_dec), (train_runs, held_runs) = log.split("decays"), log.split("runs")
+    decays = [e.tip - e.rest for e in train_dec]
+    controlled = [(e.tip - ee_eq, e.u[:-1]) for e in train_runs]
+    model = _fit(ctx, decays, controlled, log.dt, holdout_fraction=0.0)
+    m = len(log.input_names)
     try:
-        log = read_log(ctx.config.tables["ssm"]["log"])
-        ee_eq = log.equilibrium()
-    except LogError as exc:
-        raise StageError("ssm.log", str(exc)) from exc
-    p = log.p - ee_eq
-    decays = [p[start:stop] for start, stop in log.decays()]
-    controlled = [(p, log.u[:-1])]
-    ctx.info["log_rows"] = int(log.t.size)
-    ctx.info["log_decays"] = len(decays)
-    _fit_and_write(ctx, decays, controlled, log.dt, ee_eq, robot_digest=f"log:{log.digest}",
-                   end_effector=-1, inputs=list(log.input_names),
-                   input_unit="the log's input unit")
+        model.errors.update(_heldout(model, [(e.tip - ee_eq, e.u[:-1]) for e in held_runs],
+                                     "controlled", ""))
+        model.errors.update(_heldout(model, [(e.tip - e.rest, np.zeros((e.tip.shape[0] - 1, m)))
+                                             for e in held_dec], "decays", "decay_"))
+    except SSMDiverged as exc:
+        raise StageError("ssm.ridge_flow", f"the fitted model diverges on the held-out episodes "
+                         f"({', '.join(sorted(log.held_out))}): {exc}; raise ssm.ridge_flow or "
+                         f"lower ssm.order") from exc
+    model.errors["n_test"] = int(sum(e.tip.shape[0] for e in (*held_dec, *held_runs)))
+    model.errors["n_test_decays"] = len(held_dec)
+    ctx.info["episodes"] = log.manifest()
+    ctx.info["rest_spread_mm"] = round(log.rest_spread, 6)
+    _write(ctx, model, decays, controlled, log.dt, ee_eq, robot_digest=f"log:{log.digest}",
+           end_effector=-1, inputs=list(log.input_names), input_unit="the log's input unit")
 
 
-def _fit_and_write(ctx: StageContext, decays: list[np.ndarray],
-                   controlled: list[tuple[np.ndarray, np.ndarray]], dt: float,
-                   ee_eq: np.ndarray, *, robot_digest: str, end_effector: int,
-                   inputs: list[str], input_unit: str = "mN") -> None:
+def _fit(ctx: StageContext, decays: list[np.ndarray],
+         controlled: list[tuple[np.ndarray, np.ndarray]], dt: float,
+         holdout_fraction: float) -> SSMModel:
     p = ctx.params["ssm"]
     started = time.perf_counter()
     try:
@@ -143,13 +158,20 @@ def _fit_and_write(ctx: StageContext, decays: list[np.ndarray],
                         delays=p["delays"], ridge_manifold=p["ridge_manifold"],
                         ridge_flow=p["ridge_flow"], ridge_input=p["ridge_input"],
                         fd_order=p["fd_order"], cut_start=p["cut_start"],
-                        cut_end=p["cut_end"], holdout_fraction=p["holdout_fraction"])
+                        cut_end=p["cut_end"], holdout_fraction=holdout_fraction)
     except SSMDiverged as exc:
         raise StageError("ssm.ridge_flow", f"the fitted model diverges on held-out data: "
                          f"{exc}; raise ssm.ridge_flow or lower ssm.order") from exc
     except ValueError as exc:
         raise StageError("ssm", str(exc)) from exc
     ctx.info["fit_s"] = round(time.perf_counter() - started, 3)
+    return model
+
+
+def _write(ctx: StageContext, model: SSMModel, decays: list[np.ndarray],
+           controlled: list[tuple[np.ndarray, np.ndarray]], dt: float, ee_eq: np.ndarray, *,
+           robot_digest: str, end_effector: int, inputs: list[str],
+           input_unit: str = "mN") -> None:
     ctx.write("V", model.V, units="1")
     ctx.write("W", model.W, units="mm")
     ctx.write("R", model.R, units="1/s")
@@ -180,6 +202,7 @@ STAGE = Stage("ssm", run, inputs=("decay", "simulate"), table=TABLE, outputs=OUT
               uses=("robot",), checks=(_even_fd, _log_fits), summary=summary,
               description="spectral-submanifold model of the end effector (SSMR)")
 
-LOG_STAGE = Stage("ssm", run_from_log, table=TABLE, outputs=OUTPUTS, checks=(_even_fd, _log_fits),
-                  summary=summary,
-                  description="spectral-submanifold model of the tip, from a measured log")
+LOG_STAGE = LogStage("ssm", run_from_log, table=TABLE, outputs=OUTPUTS,
+                     checks=(_even_fd, _log_fits), summary=summary,
+                     description="spectral-submanifold model of the tip, from the [log] "
+                                 "recordings")

@@ -32,7 +32,6 @@ from pathlib import Path
 from typing import Any
 
 import click
-import numpy as np
 from softrom.pipeline.options import (
     EXIT_FAILURE,
     EXIT_USAGE,
@@ -130,7 +129,7 @@ def _setup(opts: Options, task: str | None, duration: float | None, seed: int | 
 
 @dataclasses.dataclass(frozen=True)
 class _LoggedRobot:
-    """A robot known only from its log (a config with ``[ssm] log`` and no ``[robot]``)."""
+    """A robot known only from its recordings (a config with ``[log]`` and no ``[robot]``)."""
 
     name: str
     digest: str
@@ -140,28 +139,32 @@ class _LoggedRobot:
 
 
 def _logged_robot(cfg: Any, overrides: dict[str, Any]) -> tuple[_LoggedRobot, Any]:
-    """The log's robot and the settings; ``u_max`` defaults to each input's largest logged
-    value (the range the model has seen)."""
+    """The recorded robot and the settings; ``u_max`` defaults to each input's largest
+    logged value (the range the model has seen)."""
+    from softrom.core.schema import SchemaError
     from softrom.pipeline.config import ConfigError
     from softrom.runtime.settings import ControlSettings, SettingsError
     from softrom.stages.log import LogError, read_log
 
-    path = cfg["ssm"].get("log")
-    if path is None:
-        raise ConfigError("ssm.log", "a config without [robot] runs its controllers on the "
-                          "SSM fitted on its log, and it has none", cfg.path.name,
-                          "add [ssm] log = \"run.csv\" (or a [robot] table for a FEM plant)")
+    table = cfg.tables.get("log")
+    if table is None or not table["decays"]:
+        raise ConfigError("log.decays" if table else "log", "a config without [robot] runs its "
+                          "controllers on the SSM fitted on its recordings, and it has none",
+                          cfg.path.name, "add a [log] table with decays and runs (or a [robot] "
+                          "table for a FEM plant)")
     try:
-        log = read_log(path)
+        log = read_log(table, cfg.base_dir)
         settings = ControlSettings.from_table(cfg["control"], **overrides)
-        settings = settings.for_robot(list(np.max(log.u, axis=0)))
+        settings = settings.for_robot(list(log.input_max))
     except LogError as exc:
-        raise ConfigError("ssm.log", str(exc), cfg.path.name) from None
+        raise ConfigError("log", str(exc), cfg.path.name) from None
+    except SchemaError as exc:
+        raise ConfigError(exc.key, exc.message, cfg.path.name) from None
     except SettingsError as exc:
         key, _, problem = str(exc).partition(": ")
         raise ConfigError(key, problem, cfg.path.name) from None
-    return _LoggedRobot(name=log.path.stem, digest=f"log:{log.digest}", dt=log.dt,
-                        inputs=log.input_names, log=log.path), settings
+    return _LoggedRobot(name=cfg.path.stem, digest=f"log:{log.digest}", dt=log.dt,
+                        inputs=log.input_names, log=cfg.path), settings
 
 
 def _check_inputs(robot: Any, reference: Any, settings: Any) -> None:

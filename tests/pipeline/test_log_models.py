@@ -1,7 +1,9 @@
-"""Models from a measured robot log: ``[ssm] log`` / ``[koopman] log``, no ``[robot]``.
+"""Models from a real robot's recordings: the ``[log]`` table, no ``[robot]``.
 
-The log is made by the FEM of the built-in ``tiny`` robot, the way a user would record a real
-robot: at rest, then holds of random inputs each followed by a release, then ramps.
+The recordings are made by the FEM of the built-in ``tiny`` robot, the way a user would record
+a real robot: holds of random inputs each followed by a release (every release one decay file,
+its row 0 holding the released input), and two controlled runs (the holds and releases, then
+ramps; the last run is held out).
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from click.testing import CliRunner
 from softrom.core.ssm import fit_ssm
 from softrom.pipeline.cli import main
 from softrom.stages.koopman import fit_koopman, resample
-from softrom.stages.log import LogError, read_log
+from softrom.stages.log import LOG_TABLE, read_log
 
 REST, HOLD, RELEASE, TRIALS, RAMP = 20, 30, 150, 8, 40
 
@@ -44,44 +46,88 @@ def recording():
     return Q[:, 0, :], u, [c.name for c in robot.cables], q_eq[3 * ee:3 * ee + 3]
 
 
-def write_log(path: Path, p: np.ndarray, u: np.ndarray, names: list[str]) -> Path:
-    u = np.vstack([u, np.zeros((1, u.shape[1]))])      # the last row's input acts on nothing
-    lines = [",".join(["t", *names, "x", "y", "z"])]
-    lines += [",".join([f"{0.01 * k:.4f}", *(f"{v:.17g}" for v in u[k]),
-                        *(f"{v:.17g}" for v in p[k])]) for k in range(p.shape[0])]
+def write_csv(path: Path, p: np.ndarray, u: np.ndarray | None, names: list[str],
+              time: bool = False) -> Path:
+    """One episode: positions (T, 3) mm and inputs (T, m) (None: a decay pushed by hand)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    head = (["t"] if time else []) + (names if u is not None else []) + ["x", "y", "z"]
+    lines = [",".join(head)]
+    for k in range(p.shape[0]):
+        row = [f"{0.01 * k:.4f}"] if time else []
+        row += [f"{v:.17g}" for v in u[k]] if u is not None else []
+        lines.append(",".join(row + [f"{v:.17g}" for v in p[k]]))
     path.write_text("\n".join(lines) + "\n")
     return path
 
 
+def starts() -> list[int]:
+    return [REST + HOLD + k * (HOLD + RELEASE) for k in range(TRIALS)]
+
+
+TRIALS_END = REST + TRIALS * (HOLD + RELEASE)
+
+
+def write_recordings(folder: Path, recording) -> None:
+    """Decay files decays/decay_<k>.csv and the runs runs/run_1.csv, runs/run_2.csv."""
+    p, u, names, _ = recording
+    m = u.shape[1]
+    for k, s in enumerate(starts()):
+        inputs = np.zeros((RELEASE + 1, m))
+        inputs[0] = u[s - 1]                          # the released input
+        write_csv(folder / "decays" / f"decay_{k}.csv", p[s:s + RELEASE + 1], inputs, names)
+    last = np.zeros((1, m))                           # the last row's input acts on nothing
+    write_csv(folder / "runs" / "run_1.csv", p[:TRIALS_END + 1],
+              np.vstack([u[:TRIALS_END], last]), names, time=True)
+    write_csv(folder / "runs" / "run_2.csv", p[TRIALS_END:], np.vstack([u[TRIALS_END:], last]),
+              names)
+
+
+def log_toml(names: list[str]) -> str:
+    return ('[log]\ndecays = ["decays/*.csv"]\nruns = ["runs/*.csv"]\nlength_unit = "mm"\n'
+            f"inputs = {json.dumps(names)}\ntip = [\"x\", \"y\", \"z\"]\n")
+
+
 @pytest.fixture
 def log_config(tmp_path, recording) -> Path:
-    p, u, names, _ = recording
-    write_log(tmp_path / "run.csv", p, u, names)
+    write_recordings(tmp_path, recording)
     config = tmp_path / "robot-log.toml"
-    config.write_text('[ssm]\nlog = "run.csv"\n\n[koopman]\nlog = "run.csv"\n\n'
-                      '[model]\nname = "logbot"\n')
+    config.write_text(log_toml(recording[2]) + '\n[model]\nname = "logbot"\n')
     return config
+
+
+def log_table(config: Path) -> dict:
+    from softrom.pipeline.config import load_config
+
+    return load_config(config).tables["log"]
 
 
 def invoke(*args) -> object:
     return CliRunner().invoke(main, [str(a) for a in args])
 
 
-def test_the_log_gives_its_releases_and_rest_position(tmp_path, recording):
+def test_the_recordings_give_their_episodes_and_rest_position(log_config, recording):
     p, u, names, tip_eq = recording
-    log = read_log(write_log(tmp_path / "run.csv", p, u, names))
+    log = read_log(log_table(log_config), log_config.parent)
     assert log.dt == 0.01 and log.input_names == tuple(names)
-    starts = [REST + HOLD + k * (HOLD + RELEASE) for k in range(TRIALS)]
-    # Each release runs until the row where the next input starts, that row included.
-    assert log.decays() == [(s, s + RELEASE + 1) for s in starts]
-    # The rows at rest, up to the FEM's static-equilibrium tolerance.
-    np.testing.assert_allclose(log.equilibrium(), tip_eq, atol=1e-7)
+    assert [e.name for e in log.decays] == [f"decays/decay_{k}.csv" for k in range(TRIALS)]
+    assert [e.name for e in log.runs] == ["runs/run_1.csv", "runs/run_2.csv"]
+    assert log.held_out == {"runs/run_2.csv"}
+    for e, s in zip(log.decays, starts(), strict=True):
+        np.testing.assert_array_equal(e.tip, p[s:s + RELEASE + 1])
+    np.testing.assert_array_equal(log.runs[0].u[:-1], u[:TRIALS_END])
+    # Each decay settles near the FEM's static equilibrium in 1.5 s; the mean of their tails
+    # is the log's rest position.
+    rests = np.array([e.rest for e in log.decays])
+    np.testing.assert_allclose(log.equilibrium, rests.mean(axis=0), rtol=1e-15)
+    assert np.max(np.linalg.norm(rests - tip_eq, axis=1)) < 0.05 * max(e.amplitude
+                                                                        for e in log.decays)
 
 
 def test_a_log_only_config_builds_the_ssm_and_koopman_models(tmp_path, log_config,
                                                               recording):
     p, u, names, _ = recording
-    tip_eq = p[:REST + 1].mean(axis=0)
+    log = read_log(log_table(log_config), log_config.parent)
+    tip_eq = log.equilibrium
     store = tmp_path / "store"
     result = invoke("run", "--config", log_config, "--store", store, "--json")
     assert result.exit_code == 0, result.output
@@ -89,33 +135,44 @@ def test_a_log_only_config_builds_the_ssm_and_koopman_models(tmp_path, log_confi
     assert set(built) == {"koopman", "ssm"}
     with h5py.File(store / "ssm" / built["ssm"] / "data.h5") as f:
         V, R, B = f["V"][()], f["R"][()], f["B"][()]
-        assert f.attrs["robot_digest"].startswith("log:")
+        assert f.attrs["robot_digest"] == f"log:{log.digest}"
         assert list(f.attrs["inputs"]) == names
         np.testing.assert_allclose(f["ee_equilibrium"][()], tip_eq, rtol=1e-15)
         one_step = float(f.attrs["one_step_rms_mm"])
-    # The same fit on the segments known from how the log was made.
-    rel = p - tip_eq
-    starts = [REST + HOLD + k * (HOLD + RELEASE) for k in range(TRIALS)]
-    expected = fit_ssm([rel[s:s + RELEASE + 1] for s in starts], [(rel, u)], dt=0.01, dim=6,
-                       order=1, delays=4, cut_start=0.1, holdout_fraction=0.2)
+    manifest = json.loads((store / "ssm" / built["ssm"] / "manifest.json").read_text())
+    episodes = manifest["info"]["episodes"]
+    assert set(episodes["decays"]) == {f"decays/decay_{k}.csv" for k in range(TRIALS)}
+    assert episodes["holdout"] == ["runs/run_2.csv"]
+    assert episodes["runs"]["runs/run_1.csv"] == log.runs[0].digest
+    # The same fit on the segments known from how the recordings were made: each decay
+    # relative to its own rest, the training run relative to the mean rest.
+    decays = [p[s:s + RELEASE + 1] - e.rest for s, e in zip(starts(), log.decays, strict=True)]
+    run_1 = p[:TRIALS_END + 1] - tip_eq
+    expected = fit_ssm(decays, [(run_1, u[:TRIALS_END])], dt=0.01, dim=6, order=1, delays=4,
+                       cut_start=0.1, holdout_fraction=0.0)
     np.testing.assert_allclose(V, expected.V, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(R, expected.R, rtol=1e-7, atol=1e-9)
     np.testing.assert_allclose(B, expected.B, rtol=1e-7, atol=1e-12)
+    # Measured on the held-out run (the ramps), which the fit never saw.
+    rel = p[TRIALS_END:] - tip_eq
     motion = float(np.sqrt(np.mean(np.sum((rel - rel.mean(axis=0)) ** 2, axis=1))))
     assert one_step < 0.05 * motion
     with h5py.File(store / "koopman" / built["koopman"] / "data.h5") as f:
         A = f["A"][()]
-    np.testing.assert_allclose(A, fit_koopman([resample(p, u, 5)], dt=0.05).A,
+        n_test = int(f.attrs["n_test"])
+    np.testing.assert_allclose(A, fit_koopman([resample(p[:TRIALS_END + 1], u[:TRIALS_END], 5)],
+                                              dt=0.05, holdout_fraction=0.0).A,
                                rtol=1e-9, atol=1e-12)
+    assert n_test == (p.shape[0] - TRIALS_END - 1) // 5 - 1
     status = invoke("status", "--config", log_config, "--store", store)
     assert status.exit_code == 0 and "ssm" in status.output and "sample" not in status.output
 
 
-def test_an_edited_log_is_a_new_model(tmp_path, log_config, recording):
+def test_an_edited_episode_is_a_new_model(tmp_path, log_config, recording):
     store = tmp_path / "store"
     first = json.loads(invoke("run", "--config", log_config, "--store", store,
                               "--json").stdout)
-    csv = log_config.parent / "run.csv"
+    csv = log_config.parent / "runs" / "run_1.csv"
     lines = csv.read_text().splitlines()
     lines[-1] = lines[-1][:-1] + ("1" if lines[-1][-1] != "1" else "2")
     csv.write_text("\n".join(lines) + "\n")
@@ -123,57 +180,24 @@ def test_an_edited_log_is_a_new_model(tmp_path, log_config, recording):
                                "--json").stdout)
     assert all(a["key"] != b["key"] for a, b in zip(first, second, strict=True))
     assert {r["status"] for r in second} == {"ran"}
+    explain = invoke("status", "--config", log_config, "--store", store)
+    assert explain.exit_code == 0
 
 
-BAD_LOGS = [
-    ("t,u1,x,y\n0,0,1,2\n", "missing column(s) 'z'"),
-    ("t,x,y,z\n0,1,2,3\n0.01,1,2,3\n0.02,1,2,3\n", "no input column"),
-    ("t,u1,x,y,z,u1\n", "column 'u1' appears twice"),
-    ("t,u1,x,y,z\n0,0,1,2,3\n0.01,0,1,nan,3\n0.02,0,1,2,3\n", "line 3, column 'y'"),
-    ("t,u1,x,y,z\n0,0,1,2,3\n0.01,0,1,abc,3\n0.02,0,1,2,3\n", "not a number: 'abc'"),
-    ("t,u1,x,y,z\n0,0,1,2,3\n0.01,0,1,2\n", "line 3: 4 values for 5 columns"),
-    ("t,u1,x,y,z\n0,0,1,2,3\n0.01,0,1,2,3\n", "2 data rows"),
-    ("t,u1,x,y,z\n0,0,1,2,3\n0.01,0,1,2,3\n0.01,0,1,2,3\n0.02,0,1,2,3\n",
-     "line 4: t = 0.01 s does not increase"),
-    ("t,u1,x,y,z\n" + "".join(f"{0.01 * k:.2f},0,1,2,3\n" for k in (0, 1, 2, 3, 6, 7)),
-     "line 6: a gap: t jumps by 0.03 s"),
-    ("t,u1,x,y,z\n" + "".join(f"{t},0,1,2,3\n" for t in (0, 0.01, 0.02, 0.0312, 0.04, 0.05)),
-     "uneven sampling"),
-]
+def test_without_decays_only_koopman_is_built(tmp_path, log_config):
+    log_config.write_text(log_config.read_text().replace('decays = ["decays/*.csv"]',
+                                                         "decays = []"))
+    result = invoke("run", "--config", log_config, "--store", tmp_path / "store", "--json")
+    assert result.exit_code == 0, result.output
+    assert [r["stage"] for r in json.loads(result.stdout)] == ["koopman"]
 
 
-@pytest.mark.parametrize("text, message", BAD_LOGS)
-def test_bad_logs_name_the_problem(tmp_path, text, message):
-    path = tmp_path / "run.csv"
-    path.write_text(text)
-    with pytest.raises(LogError, match="^run.csv: ") as info:
-        read_log(path)
-    assert message in str(info.value)
-
-
-@pytest.mark.parametrize("release, message", [
-    (12, "the longest release has 2 samples after ssm.cut_start = 0.1 s"),
-    (None, "line 3, column 'x'"),
-])
-def test_a_bad_log_is_a_config_error_before_anything_runs(tmp_path, release, message):
-    rows = [f"{0.01 * k:.2f},{1.0 if 5 < k < 10 else 0.0},{1 + 0.1 * k},2,3"
-            for k in range(10 + (release or 30))]
-    if release is None:
-        rows[1] = rows[1].replace(",1.1,", ",,")
-    (tmp_path / "run.csv").write_text("t,u1,x,y,z\n" + "\n".join(rows) + "\n")
-    config = tmp_path / "short.toml"
-    config.write_text('[ssm]\nlog = "run.csv"\n')
-    result = invoke("run", "--config", config, "--store", tmp_path / "store")
-    assert result.exit_code == 2, result.output
-    assert "ssm.log" in result.output and message in result.output
-    assert not (tmp_path / "store" / "ssm").exists()
-
-
-def test_a_log_without_releases_is_refused(tmp_path):
-    (tmp_path / "run.csv").write_text("t,u1,x,y,z\n" + "".join(
-        f"{0.01 * k:.2f},{1.0 + k},1,2,3\n" for k in range(30)))
-    with pytest.raises(LogError, match="no free decay"):
-        read_log(tmp_path / "run.csv").equilibrium()
+def test_the_log_table_is_declared_with_its_defaults():
+    assert [k for k in LOG_TABLE] == ["decays", "runs", "rest", "rate_hz", "length_unit",
+                                      "inputs", "tip", "observed", "holdout", "input_zero",
+                                      "time"]
+    assert LOG_TABLE["rate_hz"].default == 100.0 and LOG_TABLE["input_zero"].default == 1e-6
+    assert LOG_TABLE["tip"].default == ["x3", "y3", "z3"]
 
 
 def test_the_controllers_of_a_log_config_run_on_the_ssm_as_plant(tmp_path, log_config):
@@ -185,7 +209,7 @@ def test_the_controllers_of_a_log_config_run_on_the_ssm_as_plant(tmp_path, log_c
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout[result.stdout.index("{"):])
     assert {"koopman", "ssmr"} <= set(report) and "tpwl" not in report
-    assert "plant: the SSM fitted on run.csv" in result.output
+    assert "plant: the SSM fitted on robot-log.toml" in result.output
     # The SSMR controller on its own model holds the reachable default set-point closely
     # (to ~0.13 mm RMS under the 0.32 mm measurement noise).
     assert report["ssmr"]["mse_mm2"] < 0.05

@@ -30,7 +30,7 @@ def error_of(path: Path) -> ConfigError:
 def test_defaults_are_the_papers_settings(tmp_path):
     config = load_config(write(tmp_path, ""))
     assert config.name == "diamond"
-    assert set(config.tables) == set(schema(default_graph())) - {"robot"}   # no [robot]: none
+    assert set(config.tables) == set(schema(default_graph())) - {"robot", "log"}  # optional
     assert config["pod"]["tolerance"] == 5e-5
     assert config["pod"]["snapshot"] == "velocity_increment"
     assert config["tpwl"]["threshold"] == 200.0
