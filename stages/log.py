@@ -143,6 +143,8 @@ class Episode:
         The observed coordinates, mm.
     tip : ndarray, shape (T, 3)
         The tip, mm.
+    input_lines : ndarray of int, shape (T,)
+        The file line each sample's input was read from (messages name it).
     """
 
     path: Path
@@ -153,6 +155,7 @@ class Episode:
     u: np.ndarray
     y: np.ndarray
     tip: np.ndarray
+    input_lines: np.ndarray
 
     @property
     def rest(self) -> np.ndarray:
@@ -348,14 +351,16 @@ def _pieces(path: Path, t: np.ndarray, lines: list[int], dt: float) -> list[slic
 
 
 def _resample(t: np.ndarray, u: np.ndarray, y: np.ndarray, dt: float
-              ) -> tuple[np.ndarray, np.ndarray]:
-    """Inputs (held) and positions (linear) at ``t[0] + k dt``; unchanged on an even clock."""
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Inputs (held) and positions (linear) at ``t[0] + k dt``, and the row each input is
+    held from; unchanged on an even clock."""
     n = int(math.floor((t[-1] - t[0]) / dt * (1 + 1e-9))) + 1
     grid = t[0] + dt * np.arange(n)
     if n == t.size and np.allclose(t, grid, rtol=0, atol=1e-6 * dt):
-        return u, y
+        return u, y, np.arange(t.size)
     held = np.clip(np.searchsorted(t, grid + 1e-9 * dt, side="right") - 1, 0, t.size - 1)
-    return u[held], np.column_stack([np.interp(grid, t, y[:, j]) for j in range(y.shape[1])])
+    return (u[held], np.column_stack([np.interp(grid, t, y[:, j]) for j in range(y.shape[1])]),
+            held)
 
 
 def _read(path: Path, name: str, kind: str, table: dict[str, Any]) -> list[Episode]:
@@ -392,11 +397,12 @@ def _read(path: Path, name: str, kind: str, table: dict[str, Any]) -> list[Episo
             warnings.warn(f"{path.name}: line {lines[rows.start]}: a piece of one row between "
                           f"gaps is dropped", stacklevel=3)
             continue
-        u, y = _resample(t[rows], u_all[rows], y_all[rows], dt)
+        u, y, held = _resample(t[rows], u_all[rows], y_all[rows], dt)
         out.append(Episode(path=path, name=name if len(pieces) == 1 else f"{name}[{i}]",
                            kind=kind, digest=digest, lines=(lines[rows.start],
                                                             lines[rows.stop - 1]),
-                           u=u, y=y[:, :n_obs], tip=y[:, tip_index]))
+                           u=u, y=y[:, :n_obs], tip=y[:, tip_index],
+                           input_lines=np.asarray(lines)[rows][held]))
     return out
 
 
@@ -404,11 +410,12 @@ def _check_decay_inputs(decays: list[Episode], ranges: np.ndarray, table: dict[s
                         ) -> None:
     zero = table["input_zero"] * ranges
     for e in decays:
-        busy = np.argwhere(np.abs(e.u[1:]) > zero)
+        first = 0 if e.name.endswith("]") and not e.name.endswith("[0]") else 1
+        busy = np.argwhere(np.abs(e.u[first:]) > zero)
         if busy.size:
-            k, j = (int(v) for v in busy[0])
-            raise LogError(e.path, f"line {e.lines[0] + k + 1}, column "
-                                   f"{table['inputs'][j]!r}: input {e.u[k + 1, j]:g} after the "
+            k, j = int(busy[0][0]) + first, int(busy[0][1])
+            raise LogError(e.path, f"line {e.input_lines[k]}, column "
+                                   f"{table['inputs'][j]!r}: input {e.u[k, j]:g} after the "
                                    f"decay's first row; a decay's inputs are 0 after row 0 (the "
                                    f"released input); record it as a run (log.runs) instead")
 

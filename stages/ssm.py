@@ -194,8 +194,12 @@ def _write(ctx: StageContext, model: SSMModel, decays: list[np.ndarray],
 def summary(art: Artifact) -> str:
     """One line for ``softrom status``."""
     i = art.manifest.get("info", {})
-    return (f"held-out one-step RMS {i.get('one_step_rms_mm', float('nan')):.3g} mm, "
+    line = (f"held-out one-step RMS {i.get('one_step_rms_mm', float('nan')):.3g} mm, "
             f"1 s open-loop RMS {i.get('open_loop_1s_rms_mm', float('nan')):.3g} mm")
+    if "rest_spread_mm" in i:       # fitted on recordings: the hysteresis the model ignores
+        line += (f"; the rests of its {i.get('n_train_decays', 0) + i.get('n_test_decays', 0)} "
+                 f"decays spread {i['rest_spread_mm']:.3g} mm")
+    return line
 
 
 STAGE = Stage("ssm", run, inputs=("decay", "simulate"), table=TABLE, outputs=OUTPUTS,

@@ -261,3 +261,25 @@ def test_the_stage_parameters_hold_every_episodes_digest(tmp_path):
     write(tmp_path / "decays" / "d3.csv", [*INPUTS, *TIP], decay_rows(amplitude=0.01))
     after = graph.keys(load_config(path))
     assert before["ssm"].key != after["ssm"].key and before["koopman"].key != after["koopman"].key
+
+
+def test_the_readme_config_of_recordings_loads_and_builds_both_models(tmp_path):
+    import re
+
+    from softrom.pipeline.config import load_config
+    from softrom.pipeline.graph import default_graph
+
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    block = re.search(r"```toml\n(# my-robot\.toml.*?)```", readme, re.S).group(1)
+    (tmp_path / "my-robot.toml").write_text(block)
+    inputs = [f"u{j}" for j in range(1, 7)]
+    for k in range(2):
+        write(tmp_path / "decays" / f"d{k}.csv", [*inputs, *TIP],
+              [[r[0], *[0.0] * 5, *r[2:]] for r in decay_rows()])
+    for k in range(1, 4):
+        write(tmp_path / "runs" / f"run_{k}.csv", [*inputs, *TIP],
+              [[*r[:2], *[0.0] * 4, *r[2:]] for r in run_rows()])
+    cfg = load_config(tmp_path / "my-robot.toml")
+    log = read_log(cfg.tables["log"], cfg.base_dir)
+    assert log.held_out == {"runs/run_3.csv"} and len(log.decays) == 2
+    assert [s.name for s in default_graph().for_config(cfg).order()] == ["koopman", "ssm"]
