@@ -308,12 +308,11 @@ def _columns(path: Path, header: list[str], kind: str, table: dict[str, Any]
         raise LogError(path, f"line 1: undeclared column(s) {', '.join(map(repr, undeclared))}; "
                              f"every column is one of log.inputs, log.tip, log.observed or "
                              f"log.time = {table['time']!r} (declared: {', '.join(declared)})")
-    missing = [c for c in positions if c not in header]
     present = [c for c in inputs if c in header]
-    if kind != "run" and not present:
-        pass                                   # a decay pushed by hand, or a rest recording
-    else:
-        missing += [c for c in inputs if c not in header]
+    # A decay pushed by hand, or a recording at rest, may have no input column at all.
+    unforced = kind != "run" and not present
+    missing = [c for c in positions if c not in header]
+    missing += [] if unforced else [c for c in inputs if c not in header]
     if missing:
         why = (" (a decay pushed by hand may lack every input column, not some)"
                if kind != "run" and present else "")
