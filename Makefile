@@ -6,6 +6,8 @@ STAMP  := $(VENV)/.installed
 CONFIG ?= diamond
 STORE  ?= artifacts
 JOBS   ?= 2
+# Folder of the ASL Trunk's recordings for `bench real` (skipped when empty).
+REAL_DATA ?=
 
 .PHONY: install test demo bench paper lint lock docs clean
 
@@ -54,6 +56,8 @@ bench: $(STAMP)
 	$(BIN)/softrom bench ssmr --config $(CONFIG) --json
 	$(BIN)/softrom bench store --json
 	$(BIN)/softrom bench scale --json
+	@if [ -n "$(REAL_DATA)" ]; then $(BIN)/softrom bench real --data "$(REAL_DATA)" --json; \
+	else echo "bench real: skipped (set REAL_DATA to the ASL Trunk's recordings)"; fi
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -1,6 +1,6 @@
 """Prediction baselines on a real robot's recordings: the ASL Trunk (``softrom bench real``).
 
-The lab's files as they are (``../shared/data/real/asl-trunk/``, see its README): one
+The lab's files as they are (the folder ``softrom bench real --data DIR`` names): one
 controlled run (observations and inputs in two files, one row per sample, 100 Hz), 40 circle
 decays in one file grouped by ``ID`` and 21 hand-pushed decays in two more, all in metres
 with marker 3 the tip. The controlled run's first 70 % trains, its last 30 % is the unseen

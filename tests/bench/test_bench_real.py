@@ -48,3 +48,29 @@ def test_arx_beats_persistence_on_the_unseen_part_of_the_run(trunk):
             joint = rows[(observed, d, "decays+run")]["1"]
             refit = rows[(observed, d, "decays+run, input on run")]["1"]
             assert refit < joint and rows[(observed, d, "run")]["1"] < joint
+
+
+def test_bench_real_prints_the_baselines_table_and_json(trunk):
+    import json
+
+    from click.testing import CliRunner
+    from softrom.pipeline.cli import main
+
+    out = CliRunner().invoke(main, ["bench", "real", "--data", str(trunk), "--json"])
+    assert out.exit_code == 0, out.output
+    report = json.loads(out.output)
+    assert report["horizons_s"] == [0.1, 0.5, 1.0, "all"]
+    # the best ARX beats holding the last position at every horizon on the unseen 30 %
+    best = {k: min(r["rmse_mm"][k] for r in report["arx"]) for k in report["persistence"]}
+    assert all(best[k] < report["persistence"][k] for k in best)
+    assert report["persistence"]["1"] == pytest.approx(21.2, abs=0.05)
+    text = CliRunner().invoke(main, ["bench", "real", "--data", str(trunk)])
+    assert text.exit_code == 0 and text.output.splitlines()[1].startswith("persistence")
+
+
+def test_bench_real_names_a_missing_folder(tmp_path):
+    from click.testing import CliRunner
+    from softrom.pipeline.cli import main
+
+    out = CliRunner().invoke(main, ["bench", "real", "--data", str(tmp_path / "nowhere")])
+    assert out.exit_code == 2 and "nowhere" in out.output
