@@ -273,7 +273,7 @@ class KoopmanController(ControllerBase):
             model.n_lifted, model.n_inputs, s.horizon, self.C_p, self.p_ref,
             q_weight=s.q_weight, r_weight=s.r_weight, u_min=s.u_min, u_max=s.u_upper,
             p_lo=lo, p_hi=hi, slack_penalty=s.slack_penalty, eps=s.qp_eps,
-            max_iter=s.qp_max_iter)
+            max_iter=s.qp_max_iter, solver=s.qp_solver)
         T = s.horizon
         self._As = np.broadcast_to(self.A, (T,) + self.A.shape)
         self._Bs = np.broadcast_to(self.B, (T,) + self.B.shape)

@@ -1,4 +1,4 @@
-"""The tracking OCP as a condensed QP on one persistent OSQP object, and the SCP around it.
+"""The tracking OCP as a condensed QP on one persistent solver object, and the SCP around it.
 
 The OCP (docs/method.md, condensed QP and SCP) over a horizon of T steps::
 
@@ -10,9 +10,10 @@ The OCP (docs/method.md, condensed QP and SCP) over a horizon of T steps::
 
 with p_j = C_p x_j + p_ref the end effector's k tracked coordinates (``control.track``). The
 states are eliminated (the "condensed" form): x_j is affine in the inputs, so the QP has only
-T m inputs and k T slacks as variables. The sparsity pattern is fixed by causality, so one
-OSQP object is set up once and then only updated by values (``Px``, ``Ax``, ``q``, ``l``,
-``u``).
+T m inputs and k T slacks as variables. One solver object lives as long as the QP and is only
+updated by values: OSQP (ADMM on the sparse form, whose pattern causality fixes: ``Px``,
+``Ax``, ``q``, ``l``, ``u``) or DAQP (a dual active-set method on the dense form, warm-started
+from the previous call's working set). Both solve the same problem, slacks included.
 """
 
 from __future__ import annotations
@@ -24,9 +25,9 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 from softrom.runtime.model import ReducedModel
-from softrom.runtime.settings import ControlSettings
+from softrom.runtime.settings import QP_SOLVERS, ControlSettings
 
-__all__ = ["QPResult", "SCP", "SCPResult", "TrackingQP"]
+__all__ = ["QP_SOLVERS", "QPResult", "SCP", "SCPResult", "TrackingQP"]
 
 _SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
 
@@ -44,10 +45,12 @@ class QPResult:
     slack : ndarray, shape (T, k)
         Output-constraint violation the QP needed (mm).
     ok : bool
-        OSQP reported "solved" (inaccurate counts as failed).
+        The solver reported an optimal solution (OSQP "solved", DAQP exit flag 1; OSQP's
+        "solved inaccurate" counts as failed).
     status : str
+        The solver's own word for the outcome.
     iterations : int
-        ADMM iterations.
+        ADMM iterations (OSQP) or working-set changes (DAQP).
     seconds : float
         Wall time of the solver's update (or set-up) and solve.
     """
@@ -85,12 +88,18 @@ class TrackingQP:
         Per-state scale of the trust region; ``None``: no trust-region rows at all.
     trust_states : ndarray of int, optional
         States the trust region bounds (default all).
-    eps, max_iter : OSQP tolerances.
+    solver : {"osqp", "daqp"}
+        The backend (:data:`QP_SOLVERS`).
+    eps : float
+        OSQP's absolute and relative tolerance (DAQP, an active-set method, solves to its
+        own feasibility tolerance).
+    max_iter : int
+        Iterations per solve, at most: ADMM iterations (OSQP) or working-set changes (DAQP).
 
     Attributes
     ----------
     setups : int
-        How many times the OSQP object was set up (1 for the object's whole life).
+        How many times the solver object was set up (1 for the object's whole life).
     """
 
     def __init__(self, n: int, m: int, horizon: int, C_p: np.ndarray, p_ref: np.ndarray, *,
@@ -98,10 +107,13 @@ class TrackingQP:
                  u_max: float | np.ndarray, p_lo: np.ndarray, p_hi: np.ndarray,
                  slack_penalty: float, state_scale: np.ndarray | None = None,
                  trust_states: np.ndarray | None = None, trust_mode: str = "penalty",
-                 trust_weight: float = 100.0, eps: float = 1e-4, max_iter: int = 4000
-                 ) -> None:
+                 trust_weight: float = 100.0, solver: str = "osqp", eps: float = 1e-4,
+                 max_iter: int = 4000) -> None:
         if trust_mode not in ("penalty", "constraint"):
             raise ValueError(f"trust_mode: 'penalty' or 'constraint', got {trust_mode!r}")
+        if solver not in QP_SOLVERS:
+            raise ValueError(f"solver: one of {', '.join(map(repr, QP_SOLVERS))}, got "
+                             f"{solver!r}")
         T = horizon
         self.n, self.m, self.T = n, m, T
         self.C_p = np.array(C_p, dtype=float, ndmin=2)
@@ -172,15 +184,14 @@ class TrackingQP:
         self._G = np.zeros((T + 1, n, nu))
         self._free = np.zeros((T + 1, n))
         self._condensed: tuple | None = None     # (A, B, C, E, P) of a frozen model
-        # No polishing: it costs a second factorisation per solve and the inputs are
-        # re-checked by the rollout anyway.
-        self.settings = dict(eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=False,
-                             warm_starting=True, verbose=False, adaptive_rho=True)
-        self._solver: osqp.OSQP | None = None
-        self._Px = self._Ax = np.empty(0)      # the matrix values OSQP holds
-        self.setups = 0
-        self._w = np.zeros(self.nv)
-        self._y = np.zeros(self.nc)
+        self.solver = solver
+        self._solver: _OSQP | _DAQP = (_OSQP if solver == "osqp" else _DAQP)(self, eps,
+                                                                             max_iter)
+
+    @property
+    def setups(self) -> int:
+        """How many times the solver object was set up."""
+        return self._solver.setups
 
     def _csc(self, dense: np.ndarray, rows: np.ndarray, cols: np.ndarray, shape
              ) -> sp.csc_matrix:
@@ -271,50 +282,172 @@ class TrackingQP:
                 centre = ((x_bar[1:, ts] - f[1:, ts]) / self.scale).reshape(T * ts.size)
                 self._l[r0:] = centre - radius
                 self._u[r0:] = centre + radius
-        if reuse:
-            Px, Ax = self._Px, self._Ax
-        else:
-            Px = P[self._P_rows, self._P_cols]
-            Ax = self._A[self._A_rows, self._A_cols]
+        self._solver.load(P, reuse)
         # QP time = what the solver does (set-up or update + solve), like the paper's
         # Gurobi times; building the condensed matrices counts in the controller's time.
         t_qp = time.perf_counter()
-        if self._solver is None:
-            self._solver = osqp.OSQP()
-            self._solver.setup(P=self._csc(P, self._P_rows, self._P_cols, (self.nv, self.nv)),
-                               q=self._q, A=self._csc(self._A, self._A_rows, self._A_cols,
-                                                      (self.nc, self.nv)),
-                               l=self._l, u=self._u, **self.settings)
-            self.setups += 1
-        else:
-            # New matrix values make OSQP refactorise its KKT system; a linear model gives
-            # the same matrices at every call, and only the vectors change.
-            matrices = {} if reuse or (np.array_equal(Px, self._Px)
-                                       and np.array_equal(Ax, self._Ax)) \
-                else {"Px": Px, "Ax": Ax}
-            self._solver.update(q=self._q, l=self._l, u=self._u, **matrices)
-        self._Px, self._Ax = Px, Ax
-        if u_warm is not None:
-            w = self._w.copy()
-            w[:nu] = (np.asarray(u_warm) / self.u_scale).reshape(nu)
-            self._solver.warm_start(x=w, y=self._y)
-        res = self._solver.solve(raise_error=False)
+        w, status, iterations = self._solver.solve(u_warm)
         seconds = time.perf_counter() - t_qp
-        ok = res.info.status_val == _SOLVED and res.x is not None and np.all(np.isfinite(res.x))
-        if ok:
-            self._w = res.x.copy()
-            self._y = res.y.copy()
-            w = res.x
-        else:
+        ok = w is not None
+        if not ok:
             w = np.zeros(self.nv) if u_warm is None else np.r_[
                 (np.asarray(u_warm) / self.u_scale).reshape(nu), np.zeros(ns)]
         u = (w[:nu].reshape(T, m) * self.u_scale)
         X = np.empty((T + 1, n))
         X[0] = x0
         X[1:] = np.einsum("jiu,u->ji", G[1:], w[:nu]) + f[1:]
-        return QPResult(u=u, X=X, slack=np.maximum(w[nu:], 0.0).reshape(T, k), ok=bool(ok),
-                        status=str(res.info.status), iterations=int(res.info.iter),
-                        seconds=seconds)
+        return QPResult(u=u, X=X, slack=np.maximum(w[nu:], 0.0).reshape(T, k), ok=ok,
+                        status=status, iterations=iterations, seconds=seconds)
+
+
+class _OSQP:
+    """The QP on one OSQP object: the sparse pattern of :class:`TrackingQP`, set up once.
+
+    ``load`` gathers the matrices' values (building, not solving); ``solve`` updates the
+    object and solves, warm-started from the inputs given and the last solution's duals.
+    """
+
+    def __init__(self, qp: TrackingQP, eps: float, max_iter: int) -> None:
+        self.qp = qp
+        # No polishing: it costs a second factorisation per solve and the inputs are
+        # re-checked by the rollout anyway.
+        self.settings = dict(eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=False,
+                             warm_starting=True, verbose=False, adaptive_rho=True)
+        self._solver: osqp.OSQP | None = None
+        self._Px = self._Ax = np.empty(0)      # the matrix values OSQP holds
+        self._P = np.empty((0, 0))
+        self._reuse = False
+        self.setups = 0
+        self._w = np.zeros(qp.nv)
+        self._y = np.zeros(qp.nc)
+
+    def load(self, P: np.ndarray, reuse: bool) -> None:
+        """Take the Hessian's input block ``P`` (nu, nu) and the QP's current A, q, l, u;
+        ``reuse``: the matrices are those of the last call."""
+        qp = self.qp
+        self._P, self._reuse = P, reuse
+        if not reuse:
+            self._new_Px = P[qp._P_rows, qp._P_cols]
+            self._new_Ax = qp._A[qp._A_rows, qp._A_cols]
+        else:
+            self._new_Px, self._new_Ax = self._Px, self._Ax
+
+    def solve(self, u_warm: np.ndarray | None) -> tuple[np.ndarray | None, str, int]:
+        """Solve the loaded QP: (solution [w; s] or ``None`` on failure, status,
+        iterations)."""
+        qp = self.qp
+        Px, Ax = self._new_Px, self._new_Ax
+        if self._solver is None:
+            self._solver = osqp.OSQP()
+            self._solver.setup(P=qp._csc(self._P, qp._P_rows, qp._P_cols, (qp.nv, qp.nv)),
+                               q=qp._q, A=qp._csc(qp._A, qp._A_rows, qp._A_cols,
+                                                  (qp.nc, qp.nv)),
+                               l=qp._l, u=qp._u, **self.settings)
+            self.setups += 1
+        else:
+            # New matrix values make OSQP refactorise its KKT system; a linear model gives
+            # the same matrices at every call, and only the vectors change.
+            matrices = {} if self._reuse or (np.array_equal(Px, self._Px)
+                                             and np.array_equal(Ax, self._Ax)) \
+                else {"Px": Px, "Ax": Ax}
+            self._solver.update(q=qp._q, l=qp._l, u=qp._u, **matrices)
+        self._Px, self._Ax = Px, Ax
+        if u_warm is not None:
+            w = self._w.copy()
+            w[:qp.nu] = (np.asarray(u_warm) / qp.u_scale).reshape(qp.nu)
+            self._solver.warm_start(x=w, y=self._y)
+        res = self._solver.solve(raise_error=False)
+        ok = res.info.status_val == _SOLVED and res.x is not None and np.all(np.isfinite(res.x))
+        if ok:
+            self._w = res.x.copy()
+            self._y = res.y.copy()
+        return (self._w if ok else None), str(res.info.status), int(res.info.iter)
+
+
+#: DAQP's exit flags (``daqp/include/constants.h``).
+_DAQP_STATUS = {1: "optimal", 2: "soft optimal", -1: "infeasible", -2: "cycling",
+                -3: "unbounded", -4: "iteration limit", -5: "nonconvex",
+                -6: "overdetermined initial working set", -7: "time limit",
+                -8: "unsupported problem"}
+
+#: What DAQP reads as an infinite bound.
+_DAQP_INF = 1e30
+
+
+class _DAQP:
+    """The QP on one DAQP workspace: dense, the input and slack bounds as simple bounds.
+
+    The rows of :class:`TrackingQP` are the identity on every variable (input box, slack
+    sign: DAQP's simple bounds, which cost nothing to factorise) followed by the output
+    and trust-region rows. The Hessian is ``P`` on the inputs and zero on the slacks (they
+    enter the cost linearly, the exact l1 penalty); DAQP's proximal regularisation, chosen
+    automatically for a singular Hessian, solves that problem itself, not a smoothed one.
+    Between calls the workspace keeps its working set: the next solve starts from the last
+    one's active constraints, the warm start of an active-set method (``u_warm`` is not
+    used). A failed solve leaves no working set behind: the next one starts cold.
+    """
+
+    def __init__(self, qp: TrackingQP, eps: float, max_iter: int) -> None:
+        import daqp
+
+        self.qp = qp
+        self._model = daqp.Model()
+        self._model.settings = {"iter_limit": int(max_iter)}
+        self.setups = 0
+        self._H = np.zeros((qp.nv, qp.nv))
+        self._Ag = np.zeros((qp.nc - qp.nv, qp.nv))
+        self._cold = np.zeros(qp.nc, dtype=np.intc)
+        self._warm = False
+        self._changed: dict[str, np.ndarray] = {}
+
+    def load(self, P: np.ndarray, reuse: bool) -> None:
+        """Take the Hessian's input block ``P`` (nu, nu) and the QP's current A, q, l, u;
+        ``reuse``: the matrices are those of the last call."""
+        qp, nu = self.qp, self.qp.nu
+        changed: dict[str, np.ndarray] = {}
+        # DAQP keeps the arrays it is given: hand it copies the next build cannot touch.
+        if not reuse and not np.array_equal(P, self._H[:nu, :nu]):
+            self._H = self._H.copy()
+            self._H[:nu, :nu] = P
+            changed["H"] = self._H
+        Ag = qp._A[qp.nv:]
+        if not reuse and not np.array_equal(Ag, self._Ag):
+            self._Ag = Ag.copy()
+            changed["A"] = self._Ag
+        changed["f"] = qp._q.copy()
+        changed["bupper"] = np.minimum(qp._u, _DAQP_INF)
+        changed["blower"] = np.maximum(qp._l, -_DAQP_INF)
+        self._changed = changed
+
+    def solve(self, u_warm: np.ndarray | None) -> tuple[np.ndarray | None, str, int]:
+        """Solve the loaded QP: (solution [w; s] or ``None`` on failure, status,
+        iterations)."""
+        data = self._changed
+        iterations = 0
+        if self.setups == 0:
+            flag, _ = self._model.setup(self._H, data["f"], self._Ag, data["bupper"],
+                                        data["blower"], self._cold.copy())
+            self.setups += 1
+            if flag < 0:
+                self._warm = False
+                self.setups = 0
+                return None, f"set-up failed: {_DAQP_STATUS.get(flag, flag)}", 0
+        else:
+            flag = self._model.update(**data, **({} if self._warm
+                                                 else {"sense": self._cold.copy()}))
+            if flag < 0:
+                self._warm = False
+                return None, f"update failed: {_DAQP_STATUS.get(flag, flag)}", 0
+        x, _, flag, info = self._model.solve()
+        iterations += int(info["iterations"])
+        if flag != 1 and self._warm:
+            # The last working set may not fit the new problem: once more from scratch.
+            self._model.update(sense=self._cold.copy())
+            x, _, flag, info = self._model.solve()
+            iterations += int(info["iterations"])
+        ok = flag == 1 and x is not None and bool(np.all(np.isfinite(x)))
+        self._warm = ok
+        return (x if ok else None), _DAQP_STATUS.get(flag, f"exit flag {flag}"), iterations
 
 
 @dataclass
@@ -395,7 +528,7 @@ class SCP:
             p_lo=self.lo, p_hi=self.hi, slack_penalty=s.slack_penalty,
             state_scale=model.state_scale if trust_region else None,
             trust_states=self.trust_states, trust_mode=s.trust_mode,
-            trust_weight=s.trust_weight, eps=s.qp_eps,
+            trust_weight=s.trust_weight, solver=s.qp_solver, eps=s.qp_eps,
             max_iter=s.qp_max_iter)
         self.radius = s.trust_region
 

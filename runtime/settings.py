@@ -10,10 +10,13 @@ from typing import Any
 import numpy as np
 from softrom.core.schema import Field, Float, FloatList, Int, Str, setting, settings_table
 
-__all__ = ["AXES", "CONTROL_TABLE", "ControlSettings", "SettingsError"]
+__all__ = ["AXES", "CONTROL_TABLE", "QP_SOLVERS", "ControlSettings", "SettingsError"]
 
 #: The end effector's coordinates a controller can track, in the order of its position.
 AXES = ("x", "y", "z")
+
+#: The solvers of the tracking QP (``softrom.runtime.scp.TrackingQP``).
+QP_SOLVERS = ("osqp", "daqp")
 
 
 class SettingsError(ValueError):
@@ -122,9 +125,17 @@ class ControlSettings:
         help="SSMR EKF: random-walk step per feedback step of an offset on each measured tip "
              "coordinate, estimated beside the state and added to the planned output "
              "(offset-free tracking of the model's bias); 0: no offset"))
+    qp_solver: str = setting(Str("osqp", choices=QP_SOLVERS,
+                                 help="solver of the condensed tracking QP of every "
+                                      "controller: OSQP (ADMM, sparse) or DAQP (dual "
+                                      "active set, dense, warm-started from the last "
+                                      "working set); both solve the same QP"))
     qp_eps: float = setting(Float(1e-4, gt=0, unit="1",
-                                  help="OSQP absolute and relative tolerance"))
-    qp_max_iter: int = setting(Int(4000, ge=1, help="OSQP iterations per QP, at most"))
+                                  help="OSQP absolute and relative tolerance (DAQP solves "
+                                       "to its own feasibility tolerance)"))
+    qp_max_iter: int = setting(Int(4000, ge=1, help="QP iterations per solve, at most: "
+                                                    "OSQP's ADMM iterations, DAQP's "
+                                                    "working-set changes"))
 
     def __post_init__(self) -> None:
         checks = [
@@ -151,6 +162,8 @@ class ControlSettings:
             ("rho_grow", 0 <= self.rho_grow <= self.rho_reject, "must be in [0, rho_reject]"),
             ("trust_mode", self.trust_mode in ("penalty", "constraint"),
              f"must be 'penalty' or 'constraint', got {self.trust_mode!r}"),
+            ("qp_solver", self.qp_solver in QP_SOLVERS,
+             f"must be one of {', '.join(map(repr, QP_SOLVERS))}, got {self.qp_solver!r}"),
         ]
         for key, ok, msg in checks:
             if not ok:

@@ -87,7 +87,8 @@ class SSMRController(ControllerBase):
         self.qp = TrackingQP(
             r, self.m, self.T, np.zeros((k, r)), np.zeros(k), q_weight=s.q_weight,
             r_weight=s.r_weight, u_min=s.u_min, u_max=s.u_upper, p_lo=lo, p_hi=hi,
-            slack_penalty=s.slack_penalty, eps=s.qp_eps, max_iter=s.qp_max_iter)
+            slack_penalty=s.slack_penalty, eps=s.qp_eps, max_iter=s.qp_max_iter,
+            solver=s.qp_solver)
         # ... and so is its output map: the QP's matrices are the same at every call.
         self._plan_output = self._output_maps(np.zeros((self.T, r))) if self._linear else None
         if self._plan_output is not None:
