@@ -6,6 +6,8 @@ turns runs into the reported numbers:
 - :func:`control_report`: a TPWL + SCP run against its targets (:data:`TARGETS`), with its
   times also as ratios to :func:`baseline_qp_ms`, a fixed small OSQP solve timed in the same
   process (the machine is shared and noisy: absolute times mean little).
+- :func:`solver_comparison`: the same loop with each QP solver (``control.qp_solver``) in one
+  process: whether they agree on the MSE (:data:`SAME_MSE_MM2`) and DAQP's times per OSQP's.
 - :func:`ssmr_report`: SSMR against TPWL + SCP on one plant, the models' open-loop tip errors
   (:func:`open_loop_errors`) under the TPWL + SCP run's inputs, and both closed loops.
 - :func:`paper_table1`: the paper's Table I (``paper_table1.json``), which the comparison
@@ -22,12 +24,16 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["CLOSED_LOOP_KEYS", "TARGETS", "baseline_qp_ms", "control_report",
-           "open_loop_errors", "paper_table1", "ssmr_markdown", "ssmr_report"]
+__all__ = ["CLOSED_LOOP_KEYS", "SAME_MSE_MM2", "TARGETS", "baseline_qp_ms", "control_report",
+           "open_loop_errors", "paper_table1", "solver_comparison", "ssmr_markdown",
+           "ssmr_report"]
 
 #: What ``bench control`` asks of the TPWL + SCP loop (mm², mm, ms, 1, ×).
 TARGETS = {"mse_mm2": 0.10, "max_violation_mm": 0.5, "qp_mean_ms": 2.0, "qp_max_ms": 8.0,
            "controller_mean_ms": 5.0, "fallbacks": 0, "realtime_factor": 1.0}
+
+#: How far the two QP solvers' closed-loop MSEs may lie apart to count as the same (mm²).
+SAME_MSE_MM2 = 1e-6
 
 #: The closed-loop metrics ``bench ssmr`` reports of each controller.
 CLOSED_LOOP_KEYS = ("mse_mm2", "max_violation_mm", "violation_fraction", "qp_ms",
@@ -98,6 +104,38 @@ def control_report(run: Any, summary: Mapping[str, Any], baseline_ms: float) -> 
             "qp_mean_per_baseline_qp": out["qp_ms"]["mean"] / baseline_ms,
             "controller_mean_per_baseline_qp": out["controller_ms"]["mean"] / baseline_ms,
             "targets": dict(TARGETS), "meets": meets}
+
+
+def solver_comparison(reports: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """The same closed loop with each QP solver, side by side.
+
+    Parameters
+    ----------
+    reports : mapping
+        ``{"osqp": entry, "daqp": entry}``: :func:`control_report` of the run with each
+        ``control.qp_solver``, measured in the same process.
+
+    Returns
+    -------
+    dict
+        ``mse_difference_mm2`` (|daqp - osqp|), ``same_mse`` (within :data:`SAME_MSE_MM2`),
+        ``daqp_per_osqp``: the ratios of the QP time's mean, min and max and of the
+        controller call's mean (< 1: DAQP is faster).
+    """
+    a, b = reports["osqp"], reports["daqp"]
+    diff = abs(float(b["mse_mm2"]) - float(a["mse_mm2"]))
+
+    def ratio(x: float, y: float) -> float:
+        return float(x) / float(y) if y > 0 else float("nan")
+
+    return {
+        "mse_difference_mm2": diff,
+        "same_mse": diff <= SAME_MSE_MM2,
+        "daqp_per_osqp": {
+            **{f"qp_{k}": ratio(b["qp_ms"][k], a["qp_ms"][k]) for k in ("mean", "min", "max")},
+            "controller_mean": ratio(b["controller_ms"]["mean"], a["controller_ms"]["mean"]),
+        },
+    }
 
 
 def open_loop_errors(t: np.ndarray, tip: np.ndarray, predicted: np.ndarray, start: float

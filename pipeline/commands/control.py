@@ -66,6 +66,22 @@ class _ControllerChoice(click.Choice):
     def choices(self, value: Any) -> None:
         pass
 
+class _QPChoice(click.Choice):
+    """``--qp``: the solvers of ``control.qp_solver``, read when the option is parsed."""
+
+    def __init__(self) -> None:
+        super().__init__(())
+
+    @property
+    def choices(self) -> tuple[str, ...]:
+        from softrom.runtime.settings import QP_SOLVERS
+
+        return QP_SOLVERS
+
+    @choices.setter
+    def choices(self, value: Any) -> None:
+        pass
+
 #: The code that runs a closed loop (its digest is part of a run's key).
 LOOP_CODE = ("softrom.runtime.experiment", "softrom.runtime.closed_loop",
              "softrom.runtime.plant", "softrom.runtime.tasks", "softrom.fem")
@@ -634,17 +650,23 @@ def compare_cmd(opts: Options, task: str | None, duration: float | None, seed: i
 @common_options
 @click.option("--configs", default=None,
               help="Comma-separated configs to measure (default: diamond-paper,diamond).")
+@click.option("--qp", "qp_solver", type=_QPChoice(), default=None,
+              help="QP solver of the runs (control.qp_solver); default: each of them, side "
+                   "by side in one run, with their MSE difference and time ratios.")
 @_task_opt
 @_duration_opt
 @_noise_opt
 @_guard
-def bench_control_cmd(opts: Options, configs: str | None, task: str | None,
-                      duration: float | None, noise_std: float | None) -> None:
+def bench_control_cmd(opts: Options, configs: str | None, qp_solver: str | None,
+                      task: str | None, duration: float | None, noise_std: float | None
+                      ) -> None:
     """Measure the TPWL + SCP closed loop against its targets on each config."""
-    from softrom.bench.control import baseline_qp_ms, control_report
+    from softrom.bench.control import baseline_qp_ms, control_report, solver_comparison
     from softrom.fem._blas import single_threaded
     from softrom.runtime.closed_loop import summarize
+    from softrom.runtime.settings import QP_SOLVERS
 
+    solvers = (qp_solver,) if qp_solver else QP_SOLVERS
     names = (configs.split(",") if configs else ["diamond-paper", "diamond"])
     report: dict[str, Any] = {}
     with single_threaded():
@@ -656,17 +678,29 @@ def bench_control_cmd(opts: Options, configs: str | None, task: str | None,
         try:
             ctx = _setup(o, task, duration, None, noise_std)
             require_model(o, ctx, ("tpwl",), build=False)
-            run = _run_one(o, ctx, "tpwl")
+            runs = {solver: _run_one(o, {**ctx, "settings": dataclasses.replace(
+                ctx["settings"], qp_solver=solver)}, "tpwl") for solver in solvers}
         except _Fail as exc:
             report[name] = {"error": str(exc)}
             failed = True
             continue
-        out = summarize(run)
-        report[name] = control_report(run, out, baseline)
-        if not opts.json:
-            click.echo(_fmt_summary(name, out))
-            click.echo("  targets: " + ", ".join(f"{k} {'ok' if v else 'MISSED'}"
-                                                 for k, v in report[name]["meets"].items()))
+        entry: dict[str, Any] = {}
+        for solver, run in runs.items():
+            out = summarize(run)
+            entry[solver] = control_report(run, out, baseline)
+            if not opts.json:
+                click.echo(_fmt_summary(f"{name} ({solver})", out))
+                click.echo("  targets: " + ", ".join(f"{k} {'ok' if v else 'MISSED'}"
+                                                     for k, v in entry[solver]["meets"].items()))
+        if len(runs) > 1:
+            entry.update(solver_comparison(entry))
+            if not opts.json:
+                r = entry["daqp_per_osqp"]
+                click.echo(f"  daqp / osqp: QP mean {r['qp_mean']:.2f}x, controller mean "
+                           f"{r['controller_mean']:.2f}x; MSE difference "
+                           f"{entry['mse_difference_mm2']:.2e} mm² "
+                           f"({'same' if entry['same_mse'] else 'DIFFERENT'})")
+        report[name] = entry
     if opts.json:
         click.echo(json.dumps({**bench_provenance(), **report}, indent=2))
     else:

@@ -12,6 +12,7 @@ from softrom.bench.control import (
     control_report,
     open_loop_errors,
     paper_table1,
+    solver_comparison,
 )
 from softrom.runtime.settings import ControlSettings
 
@@ -61,3 +62,16 @@ def test_the_papers_table_is_data_with_its_units():
 
 def test_the_baseline_solve_takes_a_positive_time():
     assert 0.0 < baseline_qp_ms(repeats=5) < 1000.0
+
+
+def test_solver_comparison_gives_the_mse_difference_and_daqps_times_per_osqps():
+    osqp = _summary(qp_ms={"mean": 0.5, "min": 0.25, "max": 2.0},
+                    controller_ms={"mean": 2.0, "max": 9.0})
+    daqp = _summary(mse_mm2=0.05 + 4e-7, qp_ms={"mean": 0.1, "min": 0.05, "max": 1.0},
+                    controller_ms={"mean": 1.5, "max": 6.0})
+    out = solver_comparison({"osqp": osqp, "daqp": daqp})
+    assert out["mse_difference_mm2"] == pytest.approx(4e-7, rel=1e-6) and out["same_mse"]
+    assert out["daqp_per_osqp"] == pytest.approx({"qp_mean": 0.2, "qp_min": 0.2,
+                                                  "qp_max": 0.5, "controller_mean": 0.75})
+    apart = solver_comparison({"osqp": osqp, "daqp": _summary(mse_mm2=0.05 + 2e-6)})
+    assert not apart["same_mse"]
