@@ -88,8 +88,8 @@ class TrackingQP:
         Per-state scale of the trust region; ``None``: no trust-region rows at all.
     trust_states : ndarray of int, optional
         States the trust region bounds (default all).
-    solver : {"osqp", "daqp"}
-        The backend (:data:`QP_SOLVERS`).
+    solver : {"daqp", "osqp"}
+        The backend (:data:`QP_SOLVERS`; ``control.qp_solver``).
     eps : float
         OSQP's absolute and relative tolerance (DAQP, an active-set method, solves to its
         own feasibility tolerance).
@@ -107,7 +107,7 @@ class TrackingQP:
                  u_max: float | np.ndarray, p_lo: np.ndarray, p_hi: np.ndarray,
                  slack_penalty: float, state_scale: np.ndarray | None = None,
                  trust_states: np.ndarray | None = None, trust_mode: str = "penalty",
-                 trust_weight: float = 100.0, solver: str = "osqp", eps: float = 1e-4,
+                 trust_weight: float = 100.0, solver: str = "daqp", eps: float = 1e-4,
                  max_iter: int = 4000) -> None:
         if trust_mode not in ("penalty", "constraint"):
             raise ValueError(f"trust_mode: 'penalty' or 'constraint', got {trust_mode!r}")
