@@ -700,6 +700,10 @@ def bench_control_cmd(opts: Options, configs: str | None, qp_solver: str | None,
                            f"{r['controller_mean']:.2f}x; MSE difference "
                            f"{entry['mse_difference_mm2']:.2e} mm² "
                            f"({'same' if entry['same_mse'] else 'DIFFERENT'})")
+                if not entry["same_mse"]:
+                    click.echo("  (OSQP stops within control.qp_eps of the QP's solution, "
+                               "DAQP ends on it: a config with qp_eps = 1e-9 compares "
+                               "them on the converged QP)")
         report[name] = entry
     if opts.json:
         click.echo(json.dumps({**bench_provenance(), **report}, indent=2))
