@@ -388,6 +388,8 @@ class _DAQP:
     """
 
     def __init__(self, qp: TrackingQP, eps: float, max_iter: int) -> None:
+        # eps is OSQP's: an active-set method ends on the solution, to DAQP's own
+        # feasibility tolerance.
         import daqp
 
         self.qp = qp
@@ -427,11 +429,9 @@ class _DAQP:
         if self.setups == 0:
             flag, _ = self._model.setup(self._H, data["f"], self._Ag, data["bupper"],
                                         data["blower"], self._cold.copy())
-            self.setups += 1
             if flag < 0:
-                self._warm = False
-                self.setups = 0
                 return None, f"set-up failed: {_DAQP_STATUS.get(flag, flag)}", 0
+            self.setups += 1
         else:
             flag = self._model.update(**data, **({} if self._warm
                                                  else {"sense": self._cold.copy()}))
