@@ -125,7 +125,7 @@ class ControlSettings:
         help="SSMR EKF: random-walk step per feedback step of an offset on each measured tip "
              "coordinate, estimated beside the state and added to the planned output "
              "(offset-free tracking of the model's bias); 0: no offset"))
-    qp_solver: str = setting(Str("daqp", choices=QP_SOLVERS,
+    qp_solver: str = setting(Str("osqp", choices=QP_SOLVERS,
                                  help="solver of the condensed tracking QP of every "
                                       "controller: DAQP (dual active set, dense, "
                                       "warm-started from the last working set) or OSQP "
