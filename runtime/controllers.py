@@ -166,17 +166,17 @@ def _from_log(ref: Any) -> bool:
     return isinstance(ref, Mapping) and "pod" not in ref
 
 
-def _tip_rows(store: Any, ref: Any) -> tuple[np.ndarray, str | None]:
-    """Rows of the measurement holding the tip, and the robot digest of the basis.
+def _tip_rows(store: Any, ref: Any) -> np.ndarray:
+    """Rows of the measurement holding the tip.
 
     From the basis's measured nodes; for a model fitted on a log (no basis) the tip alone,
-    y = [v (3); p (3)] as :class:`SSMPlant` gives, and no digest.
+    y = [v (3); p (3)] as :class:`SSMPlant` gives.
     """
     if _from_log(ref):
-        return np.arange(3, 6), None
+        return np.arange(3, 6)
     basis = load_basis_metadata(store, ref)
     k = len(np.atleast_1d(basis.get("measured_nodes", [])))
-    return end_effector_rows(basis, k), basis.get("robot_digest")
+    return end_effector_rows(basis, k)
 
 
 def _load_tpwl(store: Any, ref: Any, settings: ControlSettings) -> LoadedModel:
@@ -198,13 +198,13 @@ def _load_rompc(store: Any, ref: Any, settings: ControlSettings) -> LoadedModel:
 
 def _load_koopman(store: Any, ref: Any, settings: ControlSettings) -> LoadedModel:
     koop = load_koopman(store, ref)
-    rows, basis_digest = _tip_rows(store, ref)
+    rows = _tip_rows(store, ref)
     if abs(koop.dt - settings.dt) > 1e-12:
         settings = dataclasses.replace(settings, dt=koop.dt)
     # Its inputs are scaled to [-1, 1] over the training data.
     centre, half = koop.scale_center[:3], koop.scale_half_range[:3]
     return LoadedModel(koop, "the Koopman model", koop.n_inputs, settings,
-                       koop.metadata.get("robot_digest") or basis_digest,
+                       koop.metadata["robot_digest"],
                        data_range=np.stack([centre - half, centre + half]),
                        data_what="the Koopman model's data", parts={"end_effector_rows": rows})
 
@@ -213,7 +213,7 @@ def _load_ssmr(store: Any, ref: Any, settings: ControlSettings) -> LoadedModel:
     ssm, meta = load_ssm(store, ref)
     return LoadedModel(ssm, "the SSM model", ssm.B.shape[1], settings, meta.get("robot_digest"),
                        data_range=meta["ee_range"], data_what="the SSM's data",
-                       parts={"end_effector_rows": _tip_rows(store, ref)[0],
+                       parts={"end_effector_rows": _tip_rows(store, ref),
                               "ee_equilibrium": meta["ee_equilibrium"]})
 
 
