@@ -269,6 +269,8 @@ class Config:
         """
         try:
             settings = ControlSettings.from_table(self.tables["control"], **overrides)
+            if self.robot_table is None and "log" in self.tables:
+                return settings.for_robot(list(_log_input_max(self)))
             count = {"cable": 0, "cavity": 0}
             keys = []
             for i in self.robot.inputs:
@@ -280,6 +282,17 @@ class Config:
         except SettingsError as exc:
             key, _, problem = str(exc).partition(": ")
             raise ConfigError(key, problem, self.path.name) from None
+
+
+def _log_input_max(config: Config) -> Any:
+    """A robot known from its log: each input's largest logged value (the range its models
+    have seen)."""
+    from softrom.stages.log import LogError, read_log
+
+    try:
+        return read_log(config.tables["log"], config.base_dir).input_max
+    except LogError as exc:
+        raise ConfigError("log", str(exc), config.path.name) from None
 
 
 def _load_robot(table: dict[str, Any], base_dir: Path, mesh: Path | None, file: str) -> Any:

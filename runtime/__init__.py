@@ -1,10 +1,11 @@
 """softrom.runtime: load a reduced model and control a soft robot with it, in real time.
 
 Everything online lives here: the artifact loader, the piecewise-affine model, SCP with
-OSQP, the EKF, the gain schedule, the receding-horizon controllers (TPWL + SCP and the
-ROMPC / Koopman baselines and SSMR, one registry of them), reference tasks and the
-closed-loop runner. It depends on the artifacts only, never on the offline stages or the
-CLI.
+OSQP or DAQP, the EKF, the gain schedule, the receding-horizon controllers (TPWL + SCP and
+the ROMPC / Koopman baselines and SSMR, one registry of them), reference tasks, the
+closed-loop runner and :func:`controller_for`, the one controller object that drives a
+robot (measured positions in, inputs out, the plan made beside the feedback). It depends
+on the artifacts only, never on the offline stages or the CLI.
 """
 
 import importlib
@@ -26,15 +27,17 @@ if TYPE_CHECKING:
         ControllerBase,
         KoopmanController,
         MPCController,
+        Plan,
         rompc_controller,
         tpwl_controller,
     )
     from softrom.runtime.controllers import CONTROLLERS, ControllerSpec, LoadedModel, register
     from softrom.runtime.estimator import EKF, ExtendedKalmanFilter, Luenberger
     from softrom.runtime.experiment import build_controller
-    from softrom.runtime.loader import LoadError, load, load_koopman, load_linear
+    from softrom.runtime.loader import LoadError, load, load_koopman, load_linear, load_ssm
     from softrom.runtime.model import DiscreteModel, ModelError, ReducedModel, dlqr, zoh
-    from softrom.runtime.plant import FEMPlant, ModelPlant
+    from softrom.runtime.plant import FEMPlant, ModelPlant, SSMPlant
+    from softrom.runtime.realtime import ControllerStats, RobotController, controller_for
     from softrom.runtime.scp import SCP, TrackingQP
     from softrom.runtime.settings import ControlSettings, SettingsError
     from softrom.runtime.ssmr import SSMRController
@@ -50,15 +53,16 @@ _LAZY = {
         "Run", "load_run", "run_closed_loop", "save_run", "summarize", "tracking_error",
     ),
     "softrom.runtime.controller": (
-        "Controller", "ControllerBase", "KoopmanController", "MPCController", "rompc_controller",
-        "tpwl_controller",
+        "Controller", "ControllerBase", "KoopmanController", "MPCController", "Plan",
+        "rompc_controller", "tpwl_controller",
     ),
     "softrom.runtime.controllers": ("CONTROLLERS", "ControllerSpec", "LoadedModel", "register"),
     "softrom.runtime.estimator": ("EKF", "ExtendedKalmanFilter", "Luenberger"),
     "softrom.runtime.experiment": ("build_controller",),
-    "softrom.runtime.loader": ("LoadError", "load", "load_koopman", "load_linear"),
+    "softrom.runtime.loader": ("LoadError", "load", "load_koopman", "load_linear", "load_ssm"),
     "softrom.runtime.model": ("DiscreteModel", "ModelError", "ReducedModel", "dlqr", "zoh"),
-    "softrom.runtime.plant": ("FEMPlant", "ModelPlant"),
+    "softrom.runtime.plant": ("FEMPlant", "ModelPlant", "SSMPlant"),
+    "softrom.runtime.realtime": ("ControllerStats", "RobotController", "controller_for"),
     "softrom.runtime.scp": ("SCP", "TrackingQP"),
     "softrom.runtime.settings": ("ControlSettings", "SettingsError"),
     "softrom.runtime.ssmr": ("SSMRController",),
@@ -67,13 +71,14 @@ _LAZY = {
 
 __all__ = [
     "CONTROLLERS", "EKF", "SCP", "ControlSettings", "Controller", "ControllerBase",
-    "ControllerSpec", "DiscreteModel", "ExtendedKalmanFilter", "FEMPlant", "KoopmanController",
-    "KoopmanModel", "LoadError", "LoadedModel", "Luenberger", "MPCController", "ModelError",
-    "ModelPlant", "ReducedModel", "Reference", "RiccatiError", "Run", "SSMRController",
-    "SettingsError", "TaskError", "TrackingQP", "build_controller", "dlqr", "load",
-    "load_koopman", "load_linear", "load_run", "lqr_gain", "make_task", "observer_gain",
-    "register", "rompc_controller", "run_closed_loop", "save_run", "summarize",
-    "tpwl_controller", "tracking_error", "zoh",
+    "ControllerSpec", "ControllerStats", "DiscreteModel", "ExtendedKalmanFilter", "FEMPlant",
+    "KoopmanController", "KoopmanModel", "LoadError", "LoadedModel", "Luenberger",
+    "MPCController", "ModelError", "ModelPlant", "Plan", "ReducedModel", "Reference",
+    "RiccatiError", "RobotController", "Run", "SSMPlant", "SSMRController", "SettingsError",
+    "TaskError", "TrackingQP", "build_controller", "controller_for", "dlqr", "load",
+    "load_koopman", "load_linear", "load_run", "load_ssm", "lqr_gain", "make_task",
+    "observer_gain", "register", "rompc_controller", "run_closed_loop", "save_run",
+    "summarize", "tpwl_controller", "tracking_error", "zoh",
 ]
 
 

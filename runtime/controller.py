@@ -6,12 +6,19 @@ A controller (:class:`Controller`) is called once per feedback step with the tim
 :class:`ControllerBase` holds what every controller shares (settings, reference, the
 statistics of its OCP calls, its plans, the feedback clock); the registry that names each
 controller and the model it needs is :mod:`softrom.runtime.controllers`.
+
+A call is four parts, which :class:`~softrom.runtime.realtime.RobotController` also runs
+apart (the plan in a worker thread, beside the feedback): ``observe(t, y)`` (the estimator;
+``y = None``: no valid measurement, the estimate only propagates), ``request(t)`` (what a
+plan due at ``t`` starts from, or ``None``), ``make_plan(request)`` (the OCP: it touches
+nothing but the solver's own state), ``adopt(plan, record)`` and ``apply(t)`` (the input
+from the plan in force); ``applied(u)`` says what input the robot really got.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -23,7 +30,7 @@ from softrom.runtime.settings import ControlSettings
 from softrom.runtime.tasks import Reference
 
 __all__ = ["CallRecord", "Controller", "ControllerBase", "KoopmanController", "MPCController",
-           "Plan", "rompc_controller", "tpwl_controller"]
+           "Plan", "PlanRequest", "rompc_controller", "tpwl_controller"]
 
 
 @dataclass
@@ -67,6 +74,33 @@ class Plan:
     X: np.ndarray
     U: np.ndarray
     position: np.ndarray
+
+    @property
+    def times(self) -> np.ndarray:
+        """The knots' times (T + 1,), s: ``U[j]`` is applied from ``times[j]``."""
+        return self.t0 + self.dt * np.arange(len(self.X))
+
+
+@dataclass
+class PlanRequest:
+    """What one plan starts from: a snapshot, so the plan can be made in another thread.
+
+    Attributes
+    ----------
+    t : float
+        The plan's start time t0 (s).
+    x0 : ndarray
+        The state it starts from (reduced, lifted or the SSM's), copied.
+    guess : ndarray, shape (T, m)
+        Warm start of the inputs (the shifted plan in force), mN.
+    extra : dict
+        What else the controller's plan needs (copies).
+    """
+
+    t: float
+    x0: np.ndarray
+    guess: np.ndarray
+    extra: dict = field(default_factory=dict)
 
 
 @runtime_checkable
@@ -125,6 +159,8 @@ class ControllerBase:
         self.calls: list[CallRecord] = []
         self.plans: list[Plan] = []
         self._start_tick = int(round(settings.settle_time / settings.feedback_dt))
+        self._next_tick = self._start_tick
+        self.plan: Plan | None = None
 
     def _tick(self, t: float) -> int:
         """The feedback step of time ``t`` (s)."""
@@ -137,8 +173,30 @@ class ControllerBase:
 
     @staticmethod
     def _shift(U: np.ndarray, k: int) -> np.ndarray:
-        """``U`` advanced by ``k`` rows, its last row repeated."""
+        """``U`` advanced by ``k`` rows (at most its length), its last row repeated."""
+        k = min(max(int(k), 0), len(U))
         return np.concatenate([U[k:], np.repeat(U[-1:], k, axis=0)])
+
+    def _due(self, k: int, period: int) -> bool:
+        """Whether a plan is due at feedback step ``k``: plans fall every ``period`` steps
+        from the first; a clock that skips the step one falls on (a robot's) plans at its
+        next step instead of never."""
+        if k < self._next_tick:
+            return False
+        self._next_tick += period * ((k - self._next_tick) // period + 1)
+        return True
+
+    @staticmethod
+    def _knot(t: float, plan: Plan) -> int:
+        """The knot of ``plan`` in force at time ``t`` (0 .. T - 1)."""
+        j = int(np.floor((t - plan.t0) / plan.dt + 1e-9))
+        return min(max(j, 0), len(plan.U) - 1)
+
+    def adopt(self, plan: Plan, record: CallRecord) -> None:
+        """Put ``plan`` in force and record its call."""
+        self.plan = plan
+        self.plans.append(plan)
+        self.calls.append(record)
 
 
 class MPCController(ControllerBase):
@@ -155,6 +213,7 @@ class MPCController(ControllerBase):
     settings : ControlSettings
     reference : Reference
     estimator : EKF or Luenberger
+        Fed the measurement ``y`` as the closed loop gives it (its rows of ``C_y``).
     trust_region : bool
         SCP with trust region (TPWL) or one QP per replan (ROMPC).
     name : str
@@ -168,7 +227,6 @@ class MPCController(ControllerBase):
         self.name = name
         self.estimator = estimator
         self.scp = SCP(model, settings, trust_region=trust_region)
-        self.plan: Plan | None = None
         self._u_prev: np.ndarray | None = None
         self.x_hat = np.zeros(model.n_state)
 
@@ -177,63 +235,101 @@ class MPCController(ControllerBase):
         self.estimator.reset()
         self.plan, self._u_prev = None, None
         self.calls, self.plans = [], []
+        self._next_tick = self._start_tick
 
     @property
     def estimate(self) -> np.ndarray:
         """Estimated end effector [v; q] (6,)."""
         return self.model.output(self.x_hat)
 
-    def _replan(self, t: float) -> None:
+    def observe(self, t: float, y: np.ndarray | None) -> None:
+        """Estimator step with the input applied over the last step and ``y`` (``None``:
+        predict only)."""
+        self.x_hat = self.estimator.update(y, self._u_prev)
+
+    def request(self, t: float, from_estimate: bool = False) -> PlanRequest | None:
+        """The plan due at ``t``, if one is: every ``replan_steps`` OCP steps.
+
+        The first starts from the estimate; the next ones from the state the plan in force
+        predicts for ``t`` (``from_estimate``: from the estimate, as a plan made beside the
+        feedback must, the plan in force having run on for as long as it took), warm-started
+        from its inputs from ``t`` on.
+        """
+        s = self.settings
+        if not self._due(self._tick(t), s.replan_steps * s.substeps):
+            return None
+        if self.plan is None:
+            return PlanRequest(t, self.x_hat.copy(), np.zeros((s.horizon, self.m)))
+        knots = int(round((t - self.plan.t0) / s.dt))
+        x0 = self.x_hat.copy() if from_estimate else self.plan.X[min(knots, s.horizon)]
+        return PlanRequest(t, x0, self._shift(self.plan.U, knots))
+
+    def make_plan(self, req: PlanRequest) -> tuple[Plan, CallRecord]:
+        """SCP from ``req``: the plan and the record of its call."""
         s = self.settings
         t_call = time.perf_counter()
-        if self.plan is None:
-            x0 = self.x_hat
-            guess = np.zeros((s.horizon, self.m))
-        else:
-            x0 = self.plan.X[s.replan_steps]
-            guess = self._shift(self.plan.U, s.replan_steps)
-        res = self.scp.solve(x0, self._targets(t), guess)
-        self.plan = Plan(t, s.dt, res.X, res.U, self.model.output(res.X)[:, self.scp.rows])
-        self.calls.append(CallRecord.from_scp(t, res, time.perf_counter() - t_call))
-        self.plans.append(self.plan)
+        res = self.scp.solve(req.x0, self._targets(req.t), req.guess)
+        plan = Plan(req.t, s.dt, res.X, res.U, self.model.output(res.X)[:, self.scp.rows])
+        return plan, CallRecord.from_scp(req.t, res, time.perf_counter() - t_call)
 
-    def __call__(self, t: float, y: np.ndarray) -> np.ndarray:
+    def apply(self, t: float) -> np.ndarray:
+        """``u* + G (x_hat - x*)`` from the plan in force at ``t``, saturated."""
+        s, plan = self.settings, self.plan
+        tau = (t - plan.t0) / s.dt
+        j = min(int(np.floor(tau + 1e-9)), s.horizon - 1)
+        a = tau - j
+        if a > 1.0:     # a plan older than its horizon holds its last knot
+            a = 1.0
+        x_star = (1 - a) * plan.X[j] + a * plan.X[j + 1]
+        u_next = plan.U[min(j + 1, s.horizon - 1)]
+        u_star = (1 - a) * plan.U[j] + a * u_next
+        u = u_star + self.model.gain(x_star) @ (self.x_hat - x_star)
+        self._u_prev = np.clip(u, s.u_min, s.u_upper)
+        return self._u_prev
+
+    def applied(self, u: np.ndarray) -> None:
+        """The input the robot got over the last step (the estimator predicts with it)."""
+        self._u_prev = np.asarray(u, dtype=float)
+
+    def __call__(self, t: float, y: np.ndarray | None) -> np.ndarray:
         """Input to apply over [t, t + feedback_dt] given the measurement ``y`` at t."""
-        s = self.settings
-        self.x_hat = self.estimator.update(y, self._u_prev)
-        k = self._tick(t)
-        if k < self._start_tick:
+        self.observe(t, y)
+        if self._tick(t) < self._start_tick:
             u = np.zeros(self.m)
         else:
-            period = s.replan_steps * s.substeps
-            if self.plan is None or (k - self._start_tick) % period == 0:
-                self._replan(t)
-            plan = self.plan
-            tau = (t - plan.t0) / s.dt
-            j = min(int(np.floor(tau + 1e-9)), s.horizon - 1)
-            a = tau - j
-            x_star = (1 - a) * plan.X[j] + a * plan.X[j + 1]
-            u_next = plan.U[min(j + 1, s.horizon - 1)]
-            u_star = (1 - a) * plan.U[j] + a * u_next
-            u = u_star + self.model.gain(x_star) @ (self.x_hat - x_star)
-            u = np.clip(u, s.u_min, s.u_upper)
+            req = self.request(t)
+            if req is not None:
+                self.adopt(*self.make_plan(req))
+            u = self.apply(t)
         self._u_prev = u
         return u
 
 
-def tpwl_controller(model: ReducedModel, settings: ControlSettings, reference: Reference
-                    ) -> MPCController:
-    """The paper's controller: SCP on the PWA model, EKF, scheduled LQR gains."""
-    ekf = EKF(model, settings.feedback_dt, settings.noise_std ** 2)
+def tpwl_controller(model: ReducedModel, settings: ControlSettings, reference: Reference,
+                    measured_rows: np.ndarray | None = None) -> MPCController:
+    """The paper's controller: SCP on the PWA model, EKF, scheduled LQR gains.
+
+    ``measured_rows``: the rows of ``y = C_y x + y_ref`` the measurement holds (default all,
+    [v; q] of the measured nodes; the positions alone: the EKF estimates the velocities).
+    """
+    ekf = EKF(model, settings.feedback_dt, settings.noise_std ** 2, rows=measured_rows)
     return MPCController(model, settings, reference, ekf, trust_region=True, name="tpwl")
 
 
 def rompc_controller(model: ReducedModel, settings: ControlSettings, reference: Reference,
-                     observer_gain: np.ndarray) -> MPCController:
-    """ROMPC baseline: one-point linear model, one QP per replan, Luenberger observer."""
+                     observer_gain: np.ndarray, measured_rows: np.ndarray | None = None
+                     ) -> MPCController:
+    """ROMPC baseline: one-point linear model, one QP per replan, Luenberger observer.
+
+    The observer gain is designed for the whole measurement [v; q]; with ``measured_rows``
+    (the positions alone) the estimator is the Kalman filter of the linear model on them.
+    """
     if model.n_points != 1:
         raise ValueError(f"ROMPC needs a one-point (linear) model, got {model.n_points} points")
-    obs = Luenberger(model, settings.feedback_dt, observer_gain)
+    if measured_rows is None:
+        obs: EKF | Luenberger = Luenberger(model, settings.feedback_dt, observer_gain)
+    else:
+        obs = EKF(model, settings.feedback_dt, settings.noise_std ** 2, rows=measured_rows)
     return MPCController(model, settings, reference, obs, trust_region=False, name="rompc")
 
 
@@ -286,42 +382,74 @@ class KoopmanController(ControllerBase):
     def reset(self) -> None:
         """Forget the held input, previous measurement, plans and statistics."""
         self.calls, self.plans = [], []
+        self.plan = None
         self._u_hold = np.zeros(self.m)
         self._p_prev: np.ndarray | None = None
         self._U = np.zeros((self.settings.horizon, self.m))
         self._p_now = np.zeros(3)
+        # Plans fall on every hold-th step counted from settle_time (before it too: the
+        # previous measurement is taken there).
+        self._next_tick = self._start_tick % self.hold
 
     @property
     def estimate(self) -> np.ndarray:
         """The measured end-effector position used as the state (3,)."""
         return self._p_now
 
-    def __call__(self, t: float, y: np.ndarray) -> np.ndarray:
-        """Input over [t, t + feedback_dt]; a new QP every ``model.dt``."""
-        s = self.settings
-        k = self._tick(t)
-        self._p_now = np.asarray(y)[self.rows]
-        if (k - self._start_tick) % self.hold != 0:
-            return self._u_hold
+    def observe(self, t: float, y: np.ndarray | None) -> None:
+        """Take the end effector's position from ``y`` (``None``: keep the last one)."""
+        if y is not None:
+            self._p_now = np.asarray(y)[self.rows]
+
+    def request(self, t: float, from_estimate: bool = False) -> PlanRequest | None:
+        """The QP due at ``t``, if one is (every ``model.dt``): the lift of the newest and
+        the previous measured position and the input held in between."""
+        if not self._due(self._tick(t), self.hold):
+            return None
         p_prev = self._p_now if self._p_prev is None else self._p_prev
-        if k >= self._start_tick:
-            t_call = time.perf_counter()
-            psi = self.model.lift(self._p_now, p_prev, self._u_hold)
-            res = self.qp.solve(psi, self._As, self._Bs, self._ds, self._target_knots(t),
-                                u_warm=self._shift(self._U, 1))
-            fallback = not res.ok
-            if res.ok:
-                self._U = res.u
-            else:
-                self._U = self._shift(self._U, 1)
-            X = res.X
-            self.plans.append(Plan(t, self.model.dt, X, self._U, X @ self.C_p.T + self.p_ref))
-            viol = float(np.max(res.slack)) if res.ok else 0.0
-            self.calls.append(CallRecord(t, 1, res.iterations, res.seconds,
-                                         time.perf_counter() - t_call, res.ok, fallback,
-                                         int(not res.ok), 0, viol))
-            self._u_hold = np.clip(self._U[0], s.u_min, s.u_upper)
-        else:
-            self._u_hold = np.zeros(self.m)
         self._p_prev = self._p_now
+        if self._tick(t) < self._start_tick:
+            return None
+        psi = self.model.lift(self._p_now, p_prev, self._u_hold)
+        knots = 1 if self.plan is None else max(int(round((t - self.plan.t0) / self.model.dt)),
+                                                 1 if not from_estimate else 0)
+        return PlanRequest(t, psi, self._shift(self._U, knots))
+
+    def make_plan(self, req: PlanRequest) -> tuple[Plan, CallRecord]:
+        """One QP from the lifted state of ``req``; a failed QP keeps the shifted plan."""
+        t_call = time.perf_counter()
+        res = self.qp.solve(req.x0, self._As, self._Bs, self._ds, self._target_knots(req.t),
+                            u_warm=req.guess)
+        U = res.u if res.ok else req.guess
+        X = res.X
+        plan = Plan(req.t, self.model.dt, X, U, X @ self.C_p.T + self.p_ref)
+        viol = float(np.max(res.slack)) if res.ok else 0.0
+        record = CallRecord(req.t, 1, res.iterations, res.seconds, time.perf_counter() - t_call,
+                            res.ok, not res.ok, int(not res.ok), 0, viol)
+        return plan, record
+
+    def adopt(self, plan: Plan, record: CallRecord) -> None:
+        """Put ``plan`` in force; its first input is held."""
+        super().adopt(plan, record)
+        self._U = plan.U
+        self._u_hold = np.clip(plan.U[0], self.settings.u_min, self.settings.u_upper)
+
+    def apply(self, t: float) -> np.ndarray:
+        """The plan's input of the model step ``t`` falls in, saturated."""
+        s = self.settings
+        return np.clip(self.plan.U[self._knot(t, self.plan)], s.u_min, s.u_upper)
+
+    def applied(self, u: np.ndarray) -> None:
+        """The input the robot got over the last step (the next lift holds it)."""
+        self._u_hold = np.asarray(u, dtype=float)
+
+    def __call__(self, t: float, y: np.ndarray | None) -> np.ndarray:
+        """Input over [t, t + feedback_dt]; a new QP every ``model.dt``."""
+        self.observe(t, y)
+        due = self._next_tick <= self._tick(t)
+        req = self.request(t)
+        if req is not None:
+            self.adopt(*self.make_plan(req))
+        elif due and self._tick(t) < self._start_tick:
+            self._u_hold = np.zeros(self.m)
         return self._u_hold

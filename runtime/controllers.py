@@ -30,7 +30,14 @@ from softrom.runtime.controller import (
     rompc_controller,
     tpwl_controller,
 )
-from softrom.runtime.loader import load, load_basis_metadata, load_koopman, load_linear, load_ssm
+from softrom.runtime.loader import (
+    load,
+    load_basis_metadata,
+    load_koopman,
+    load_linear,
+    load_ssm,
+    resolve_ref,
+)
 from softrom.runtime.settings import ControlSettings
 from softrom.runtime.ssmr import SSMRController
 from softrom.runtime.tasks import Reference
@@ -67,7 +74,11 @@ class LoadedModel:
         Names that data in the warning.
     parts : mapping
         What else the controller is made of (``observer_gain``, ``end_effector_rows``,
-        ``ee_equilibrium``).
+        ``ee_equilibrium``, ``n_measured``: the points the measurement holds).
+    positions_only : bool
+        The controller is fed the measured positions alone (3 ``n_measured``, mm, as a
+        robot's motion capture gives them; the velocities it estimates), not the simulated
+        plant's [v; q]: ``make`` must honour it (see ``measured_rows``).
     """
 
     model: Any
@@ -79,6 +90,28 @@ class LoadedModel:
     data_range: np.ndarray | None = None
     data_what: str = ""
     parts: Mapping[str, Any] = field(default_factory=dict)
+    positions_only: bool = False
+
+    def measured_rows(self, rows: np.ndarray) -> np.ndarray:
+        """``rows`` of the plant's measurement [v (3k); q (3k)] as rows of the measurement
+        the controller is fed: themselves, or, positions only, the same rows of q (3k)."""
+        rows = np.asarray(rows, dtype=np.intp)
+        if not self.positions_only:
+            return rows
+        k = int(self.parts.get("n_measured", 1))
+        if np.any(rows < 3 * k):
+            raise ValueError(f"{self.what}: rows {rows.tolist()} of the measurement are "
+                             f"velocities, which a robot's positions do not hold")
+        return rows - 3 * k
+
+    @property
+    def position_rows(self) -> np.ndarray | None:
+        """Rows of y = C_y x + y_ref the measurement holds: ``None`` (all of [v; q]), or
+        the positions alone."""
+        if not self.positions_only:
+            return None
+        k = int(self.parts.get("n_measured", 1))
+        return np.arange(3 * k, 6 * k)
 
 
 @dataclass(frozen=True)
@@ -161,22 +194,23 @@ def end_effector_rows(metadata: Mapping[str, Any], n_measured: int) -> np.ndarra
     return 3 * n_measured + 3 * e + np.arange(3)
 
 
-def _from_log(ref: Any) -> bool:
-    """A model fitted on a measured log: its artifacts include no POD basis."""
-    return isinstance(ref, Mapping) and "pod" not in ref
+def _from_log(store: Any, ref: Any) -> bool:
+    """A model fitted on a measured log: its artifacts (a ref's, by name or mapping) include
+    no POD basis."""
+    return "pod" not in resolve_ref(store, ref)
 
 
-def _tip_rows(store: Any, ref: Any) -> np.ndarray:
-    """Rows of the measurement holding the tip.
+def _measurement(store: Any, ref: Any) -> tuple[np.ndarray, int]:
+    """Rows of the measurement [v (3k); q (3k)] holding the tip, and k.
 
     From the basis's measured nodes; for a model fitted on a log (no basis) the tip alone,
     y = [v (3); p (3)] as :class:`SSMPlant` gives.
     """
-    if _from_log(ref):
-        return np.arange(3, 6)
+    if _from_log(store, ref):
+        return np.arange(3, 6), 1
     basis = load_basis_metadata(store, ref)
     k = len(np.atleast_1d(basis.get("measured_nodes", [])))
-    return end_effector_rows(basis, k)
+    return end_effector_rows(basis, k), k
 
 
 def _load_tpwl(store: Any, ref: Any, settings: ControlSettings) -> LoadedModel:
@@ -187,18 +221,19 @@ def _load_tpwl(store: Any, ref: Any, settings: ControlSettings) -> LoadedModel:
         workspace = np.stack([p.min(axis=0), p.max(axis=0)])
     return LoadedModel(model, f"model pod/{model.provenance.get('pod', '?')[:12]}",
                        model.n_inputs, settings, model.metadata.get("robot_digest"),
-                       workspace=workspace)
+                       workspace=workspace, parts={"n_measured": model.C_y.shape[0] // 6})
 
 
 def _load_rompc(store: Any, ref: Any, settings: ControlSettings) -> LoadedModel:
     model, L = load_linear(store, ref)
     return LoadedModel(model, "the linear model", model.n_inputs, settings,
-                       model.metadata.get("robot_digest"), parts={"observer_gain": L})
+                       model.metadata.get("robot_digest"),
+                       parts={"observer_gain": L, "n_measured": model.C_y.shape[0] // 6})
 
 
 def _load_koopman(store: Any, ref: Any, settings: ControlSettings) -> LoadedModel:
     koop = load_koopman(store, ref)
-    rows = _tip_rows(store, ref)
+    rows, k = _measurement(store, ref)
     if abs(koop.dt - settings.dt) > 1e-12:
         settings = dataclasses.replace(settings, dt=koop.dt)
     # Its inputs are scaled to [-1, 1] over the training data.
@@ -206,27 +241,32 @@ def _load_koopman(store: Any, ref: Any, settings: ControlSettings) -> LoadedMode
     return LoadedModel(koop, "the Koopman model", koop.n_inputs, settings,
                        koop.metadata["robot_digest"],
                        data_range=np.stack([centre - half, centre + half]),
-                       data_what="the Koopman model's data", parts={"end_effector_rows": rows})
+                       data_what="the Koopman model's data",
+                       parts={"end_effector_rows": rows, "n_measured": k})
 
 
 def _load_ssmr(store: Any, ref: Any, settings: ControlSettings) -> LoadedModel:
     ssm, meta = load_ssm(store, ref)
+    rows, k = _measurement(store, ref)
     return LoadedModel(ssm, "the SSM model", ssm.B.shape[1], settings, meta.get("robot_digest"),
                        data_range=meta["ee_range"], data_what="the SSM's data",
-                       parts={"end_effector_rows": _tip_rows(store, ref),
+                       parts={"end_effector_rows": rows, "n_measured": k,
                               "ee_equilibrium": meta["ee_equilibrium"]})
 
 
 register(ControllerSpec(
     "rompc", "ROMPC", "tab:green", ("pod", "linear"), _load_rompc,
-    lambda m, ref: rompc_controller(m.model, m.settings, ref, m.parts["observer_gain"])))
+    lambda m, ref: rompc_controller(m.model, m.settings, ref, m.parts["observer_gain"],
+                                    m.position_rows)))
 register(ControllerSpec(
     "koopman", "Koopman", "tab:orange", ("pod", "koopman"), _load_koopman,
-    lambda m, ref: KoopmanController(m.model, m.settings, ref, m.parts["end_effector_rows"])))
+    lambda m, ref: KoopmanController(m.model, m.settings, ref,
+                                     m.measured_rows(m.parts["end_effector_rows"]))))
 register(ControllerSpec(
     "tpwl", "TPWL + SCP", "tab:blue", ("pod", "tpwl", "discretize", "lqr"), _load_tpwl,
-    lambda m, ref: tpwl_controller(m.model, m.settings, ref)))
+    lambda m, ref: tpwl_controller(m.model, m.settings, ref, m.position_rows)))
 register(ControllerSpec(
     "ssmr", "SSMR", "tab:purple", ("pod", "ssm"), _load_ssmr,
-    lambda m, ref: SSMRController(m.model, m.settings, ref, m.parts["end_effector_rows"],
+    lambda m, ref: SSMRController(m.model, m.settings, ref,
+                                  m.measured_rows(m.parts["end_effector_rows"]),
                                   m.parts["ee_equilibrium"])))

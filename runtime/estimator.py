@@ -89,21 +89,26 @@ class ExtendedKalmanFilter:
         self.P = IKH @ self.P @ IKH.T + K @ self.V @ K.T
         return self.x
 
-    def update(self, y: np.ndarray, u_prev: np.ndarray | None) -> np.ndarray:
-        """Predict with ``u_prev`` (skipped when ``None``: the first sample), then correct."""
+    def update(self, y: np.ndarray | None, u_prev: np.ndarray | None) -> np.ndarray:
+        """Predict with ``u_prev`` (skipped when ``None``: the first sample), then correct
+        with ``y`` (skipped when ``None``: no valid measurement this step)."""
         if u_prev is not None:
             self.predict(u_prev)
-        return self.correct(y)
+        return self.x if y is None else self.correct(y)
 
 
 class _PWAFilterModel:
     """The PWA model at one rate as a :class:`FilterModel`: the Jacobians of the PWA map are
-    those of the nearest point, the measurement ``y = C_y x + y_ref`` is linear."""
+    those of the nearest point, the measurement ``y = C x + c`` (rows of ``C_y``, ``y_ref``)
+    is linear."""
 
-    def __init__(self, model: ReducedModel, dt: float) -> None:
+    def __init__(self, model: ReducedModel, dt: float, rows: np.ndarray | None = None) -> None:
         self.model = model
         self.dm = model.rate(dt)
         self.n_state = model.n_state
+        rows = slice(None) if rows is None else np.asarray(rows, dtype=np.intp)
+        self.C = np.ascontiguousarray(model.C_y[rows])
+        self.c = model.y_ref[rows]
 
     def predict(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         i = self.model.nearest(x)
@@ -111,8 +116,7 @@ class _PWAFilterModel:
         return A @ x + self.dm.B[i] @ u + self.dm.d[i], A
 
     def innovation(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        C = self.model.C_y
-        return y - C @ x - self.model.y_ref, C
+        return y - self.C @ x - self.c, self.C
 
 
 class EKF(ExtendedKalmanFilter):
@@ -128,15 +132,21 @@ class EKF(ExtendedKalmanFilter):
         Variance of the measurement noise on every output (mm², (mm/s)²).
     process_covariance : ndarray, shape (n, n), optional
         Default: :meth:`ReducedModel.process_noise` at ``dt``.
+    rows : ndarray of int, optional
+        The entries of ``y = C_y x + y_ref`` the measurement holds, in that order (default
+        all); the last 3k rows (the positions q) alone make the filter estimate the
+        velocities.
     """
 
     def __init__(self, model: ReducedModel, dt: float, measurement_variance: float,
-                 process_covariance: np.ndarray | None = None) -> None:
+                 process_covariance: np.ndarray | None = None,
+                 rows: np.ndarray | None = None) -> None:
         self.model = model
         self.dt = dt
         W = model.process_noise(dt) if process_covariance is None else process_covariance
-        V = max(float(measurement_variance), 1e-12) * np.eye(model.C_y.shape[0])
-        super().__init__(_PWAFilterModel(model, dt), W, V)
+        system = _PWAFilterModel(model, dt, rows)
+        V = max(float(measurement_variance), 1e-12) * np.eye(system.C.shape[0])
+        super().__init__(system, W, V)
 
 
 class Luenberger:
@@ -165,9 +175,11 @@ class Luenberger:
         """Start from ``x0`` (default 0, the reference)."""
         self.x = np.zeros(self.model.n_state) if x0 is None else np.asarray(x0, float).copy()
 
-    def update(self, y: np.ndarray, u_prev: np.ndarray | None) -> np.ndarray:
-        """Predict with ``u_prev`` (skipped when ``None``), then correct with ``y``."""
+    def update(self, y: np.ndarray | None, u_prev: np.ndarray | None) -> np.ndarray:
+        """Predict with ``u_prev`` (skipped when ``None``), then correct with ``y`` (skipped
+        when ``None``: no valid measurement this step)."""
         if u_prev is not None:
             self.x = self.A @ self.x + self.B @ u_prev + self.d
-        self.x = self.x + self.L @ (y - self.model.C_y @ self.x - self.model.y_ref)
+        if y is not None:
+            self.x = self.x + self.L @ (y - self.model.C_y @ self.x - self.model.y_ref)
         return self.x

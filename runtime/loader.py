@@ -30,7 +30,7 @@ from softrom.runtime.model import ModelError, ReducedModel
 from softrom.store import Artifact, Store, StoreError
 
 __all__ = ["LoadError", "load", "load_basis_metadata", "load_koopman", "load_linear",
-           "load_ssm"]
+           "load_ssm", "resolve_ref"]
 
 
 class LoadError(RuntimeError):
@@ -109,6 +109,17 @@ def _resolve(store: Store, ref_or_key: ModelRef) -> dict[str, str]:
         return store.resolve(ref_or_key)
     except StoreError as exc:
         raise LoadError(f"{ref_or_key!r} in {store.root}: {exc}") from None
+
+
+def resolve_ref(store: Store | str | os.PathLike[str], ref_or_key: ModelRef) -> dict[str, str]:
+    """The ``{stage: key}`` mapping of a ref name, artifact key or mapping (returned as is).
+
+    Raises
+    ------
+    LoadError
+        No such ref or key in the store.
+    """
+    return _resolve(_store(store), ref_or_key)
 
 
 def _pod(store: Store, keys: dict[str, str], ref: ModelRef) -> tuple[dict[str, Any], Artifact]:

@@ -136,6 +136,14 @@ class ControlSettings:
     qp_max_iter: int = setting(Int(4000, ge=1, help="QP iterations per solve, at most: "
                                                     "OSQP's ADMM iterations, DAQP's "
                                                     "working-set changes"))
+    stale_after: float = setting(Float(0.1, gt=0, unit="s",
+                                       help="driving a robot: with no valid measurement for "
+                                            "this long, or no new plan this long after one "
+                                            "was due, the controller holds the safe inputs "
+                                            "(control.on_stale)"))
+    on_stale: str = setting(Str("zero", choices=("zero", "hold"),
+                                help="driving a robot: the safe inputs, zero (within the "
+                                     "input limits) or the last input applied"))
 
     def __post_init__(self) -> None:
         checks = [
@@ -162,6 +170,8 @@ class ControlSettings:
             ("rho_grow", 0 <= self.rho_grow <= self.rho_reject, "must be in [0, rho_reject]"),
             ("trust_mode", self.trust_mode in ("penalty", "constraint"),
              f"must be 'penalty' or 'constraint', got {self.trust_mode!r}"),
+            ("on_stale", self.on_stale in ("zero", "hold"),
+             f"must be 'zero' or 'hold', got {self.on_stale!r}"),
             ("qp_solver", self.qp_solver in QP_SOLVERS,
              f"must be one of {', '.join(map(repr, QP_SOLVERS))}, got {self.qp_solver!r}"),
         ]

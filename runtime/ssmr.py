@@ -26,7 +26,7 @@ from collections import deque
 import numpy as np
 from softrom.core.ssm import SSMModel
 from softrom.core.zoh import zoh
-from softrom.runtime.controller import CallRecord, ControllerBase, Plan
+from softrom.runtime.controller import CallRecord, ControllerBase, Plan, PlanRequest
 from softrom.runtime.estimator import ExtendedKalmanFilter
 from softrom.runtime.scp import TrackingQP
 from softrom.runtime.settings import ControlSettings
@@ -113,6 +113,8 @@ class SSMRController(ControllerBase):
         self._X: np.ndarray | None = None
         self._filtering = False                     # the EKF starts on a full delay window
         self._offset = np.zeros(self.model.n_out)   # estimated tip offset (mm)
+        self.plan = None
+        self._next_tick = self._start_tick
 
     @property
     def estimate(self) -> np.ndarray:
@@ -148,63 +150,95 @@ class SSMRController(ControllerBase):
         self._x = ekf.x[:r]
         self._offset[self._offset_axes] = ekf.x[r:]
 
-    def _guess(self, x0: np.ndarray) -> np.ndarray:
-        """The shifted previous plan's states from ``x0`` (T + 1, r); x0 repeated at first."""
-        if self._X is None:
-            return np.repeat(x0[None], self.T + 1, axis=0)
-        X_bar = self._shift(self._X, 1)
-        X_bar[0] = x0
-        return X_bar
-
     def _output_maps(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         C = self.model.output_jacobian(X)[:, self.axes, :]
         c = (self.model.output(X)[:, self.axes] + self.ee_eq[self.axes]
              - np.einsum("jpi,ji->jp", C, X))
         return C, c
 
-    def __call__(self, t: float, y: np.ndarray) -> np.ndarray:
-        """Input over [t, t + feedback_dt]; a new plan every ``ssmr_dt``."""
-        s = self.settings
-        k = self._tick(t)
+    def observe(self, t: float, y: np.ndarray | None) -> None:
+        """Take the tip from ``y`` into the delay window and the EKF (``None``: the EKF only
+        predicts)."""
+        if y is None:
+            if self.settings.ssmr_observer == "ekf" and self._filtering:
+                self._ekf.predict(self._u_hold)
+                r = self.model.V.shape[1]
+                self._x = self._ekf.x[:r]
+                self._offset[self._offset_axes] = self._ekf.x[r:]
+            return
         p = np.asarray(y)[self.rows] - self.ee_eq
         self._history.append(p)
-        if s.ssmr_observer == "ekf":
+        if self.settings.ssmr_observer == "ekf":
             self._filter(p)
-        if k < self._start_tick:
-            self._u_hold = np.zeros(self.m)
-            return self._u_hold
-        if (k - self._start_tick) % self.hold != 0:
-            return self._u_hold
-        t_call = time.perf_counter()
-        if s.ssmr_observer == "chart" or not self._filtering:
+
+    def request(self, t: float, from_estimate: bool = False) -> PlanRequest | None:
+        """The plan due at ``t``, if one is (every ``ssmr_dt``): from the estimate (or the
+        chart), warm-started from the plan in force shifted to ``t``."""
+        if not self._due(self._tick(t), self.hold):
+            return None
+        if self.settings.ssmr_observer == "chart" or not self._filtering:
             self._x = self._observe()
-        x0 = self._x
-        U_guess = self._shift(self._U, 1)
-        fallback = False
+        knots = 1 if self.plan is None else max(int(round((t - self.plan.t0) / self.dt)),
+                                                 1 if not from_estimate else 0)
+        X_prev = None if self._X is None else self._shift(self._X, knots)
+        return PlanRequest(t, self._x.copy(), self._shift(self._U, knots),
+                           {"X_prev": X_prev, "offset": self._offset.copy()})
+
+    def _start(self, x0: np.ndarray, X_prev: np.ndarray | None) -> np.ndarray:
+        """The linearisation trajectory (T + 1, r): the shifted plan from ``x0``."""
+        if X_prev is None:
+            return np.repeat(x0[None], self.T + 1, axis=0)
+        X_bar = X_prev.copy()
+        X_bar[0] = x0
+        return X_bar
+
+    def make_plan(self, req: PlanRequest) -> tuple[Plan, CallRecord]:
+        """One QP on the SSM linearised along the shifted plan; a failed QP keeps it."""
+        t_call = time.perf_counter()
+        x0, U_guess, offset = req.x0, req.guess, req.extra["offset"]
         if self._linear:
             Ad, Bd, dd = self._plan_zoh
             C, c = self._plan_output
         else:
-            X_bar = self._guess(x0)
+            X_bar = self._start(x0, req.extra["X_prev"])
             Ad, Bd, dd = zoh(*self.model.linearize(X_bar[:-1], U_guess), self.dt)
             C, c = self._output_maps(X_bar[1:])
-        target = self.reference(t + self.dt * np.arange(self.T + 1))
-        output = (C, c + self._offset[self.axes])
+        target = self.reference(req.t + self.dt * np.arange(self.T + 1))
+        output = (C, c + offset[self.axes])
         res = self.qp.solve(x0, Ad, Bd, dd, target, u_warm=U_guess, output=output)
-        if res.ok:
-            self._U = res.u
-        else:
-            self._U, fallback = U_guess, True
-        X = res.X if res.ok else self._guess(x0)
-        self._X = X
+        U = res.u if res.ok else U_guess
+        X = res.X if res.ok else self._start(x0, req.extra["X_prev"])
         position = (self.model.output(X)[:, self.axes] + self.ee_eq[self.axes]
-                    + self._offset[self.axes])
-        self.plans.append(Plan(t, self.dt, X, self._U, position))
+                    + offset[self.axes])
         viol = float(np.max(res.slack)) if res.ok else 0.0
-        self.calls.append(CallRecord(t, 1, res.iterations, res.seconds,
-                                     time.perf_counter() - t_call, res.ok, fallback,
-                                     int(not res.ok), 0, viol))
-        self._u_hold = np.clip(self._U[0], s.u_min, s.u_upper)
+        record = CallRecord(req.t, 1, res.iterations, res.seconds, time.perf_counter() - t_call,
+                            res.ok, not res.ok, int(not res.ok), 0, viol)
+        return Plan(req.t, self.dt, X, U, position), record
+
+    def adopt(self, plan: Plan, record: CallRecord) -> None:
+        """Put ``plan`` in force; its first input is held."""
+        super().adopt(plan, record)
+        self._U, self._X = plan.U, plan.X
+        self._u_hold = np.clip(plan.U[0], self.settings.u_min, self.settings.u_upper)
+
+    def apply(self, t: float) -> np.ndarray:
+        """The plan's input of the plan step ``t`` falls in, saturated."""
+        s = self.settings
+        return np.clip(self.plan.U[self._knot(t, self.plan)], s.u_min, s.u_upper)
+
+    def applied(self, u: np.ndarray) -> None:
+        """The input the robot got over the last step (the EKF predicts with it)."""
+        self._u_hold = np.asarray(u, dtype=float)
+
+    def __call__(self, t: float, y: np.ndarray | None) -> np.ndarray:
+        """Input over [t, t + feedback_dt]; a new plan every ``ssmr_dt``."""
+        self.observe(t, y)
+        if self._tick(t) < self._start_tick:
+            self._u_hold = np.zeros(self.m)
+            return self._u_hold
+        req = self.request(t)
+        if req is not None:
+            self.adopt(*self.make_plan(req))
         return self._u_hold
 
 

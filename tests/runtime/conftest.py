@@ -56,6 +56,12 @@ def replicate(model: ReducedModel, points: np.ndarray) -> ReducedModel:
 
 
 @pytest.fixture(scope="session")
+def replicated():
+    """:func:`replicate`, for tests that build their models themselves."""
+    return replicate
+
+
+@pytest.fixture(scope="session")
 def linear_pwa(paper_model):
     """40 × 3 points along a random-input rollout of the paper's linear ROM."""
     rng = np.random.default_rng(0)

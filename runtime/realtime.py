@@ -1,0 +1,564 @@
+"""Drive a robot: one controller object for every model, fed measured positions.
+
+:func:`controller_for` makes a :class:`RobotController` of any registered controller kind
+(:data:`~softrom.runtime.controllers.CONTROLLERS`) from a store, for a model built from a
+mesh or fitted on a log. ``step(t, y)`` takes the measured positions of the measured nodes
+(or, for a model fitted on a log, the tip), in mm, on the user's own clock; it estimates the
+velocities itself and returns the inputs to apply, always finite and within their limits.
+
+Faults never move the robot somewhere unsafe: a measurement that is not finite or has the
+wrong shape is rejected (status ``"error"``) and the estimate propagates without it; with no
+valid measurement for ``control.stale_after`` seconds, or no plan in force for that long
+beyond its replanning period, the controller is ``"held"`` at :meth:`RobotController.safe_inputs`
+(``control.on_stale``). An exception of the planner leaves the previous plan in force.
+
+In real-time mode (``realtime=True``) the OCP runs in a worker thread, given the newest
+estimate; ``step`` only estimates and applies the newest finished plan (indexed by the time
+since that plan's start) with its gain, so it returns in bounded time whatever a plan costs.
+The synchronous mode plans inside ``step``, as the simulated closed loop does.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import threading
+import time
+import tomllib
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from softrom.core.schema import SchemaError, validate_table
+from softrom.runtime.controller import Controller, Plan, PlanRequest
+from softrom.runtime.controllers import CONTROLLERS
+from softrom.runtime.experiment import (
+    check_data_range,
+    check_reachable,
+    check_reference,
+    check_robot,
+)
+from softrom.runtime.model import ReducedModel
+from softrom.runtime.settings import CONTROL_TABLE, ControlSettings, SettingsError
+from softrom.runtime.tasks import TASK_TABLE, Reference, make_task
+from softrom.store import Store
+
+__all__ = ["ControllerStats", "RobotController", "RobotSetup", "controller_for",
+           "robot_settings"]
+
+
+@dataclass
+class ControllerStats:
+    """What a :class:`RobotController` did since :meth:`~RobotController.reset`.
+
+    Attributes
+    ----------
+    calls : int
+        ``step`` calls.
+    solve_s : list of float
+        Wall time of every plan made, failed ones included (s).
+    step_s : list of float
+        Wall time of every ``step`` (s).
+    fallbacks : int
+        Plans that failed (no QP solved, or the planner raised): the previous plan stayed.
+    deadline_misses : int
+        ``step`` calls that took longer than the feedback period.
+    rejected : int
+        Measurements rejected (not finite, wrong shape).
+    replans : int
+        Plans put in force.
+    held : int
+        Steps that returned the safe inputs.
+    """
+
+    calls: int = 0
+    solve_s: list[float] = field(default_factory=list)
+    step_s: list[float] = field(default_factory=list)
+    fallbacks: int = 0
+    deadline_misses: int = 0
+    rejected: int = 0
+    replans: int = 0
+    held: int = 0
+
+
+def _timed_plan(controller: Any, req: PlanRequest) -> tuple[Any, float]:
+    """``controller.make_plan(req)`` (or the exception it raised) and its wall time (s)."""
+    start = time.perf_counter()
+    try:
+        result: Any = controller.make_plan(req)
+    except Exception as exc:   # the feedback goes on with the previous plan
+        result = exc
+    return result, time.perf_counter() - start
+
+
+class _Planner:
+    """The worker thread that makes plans beside the feedback: the newest request only.
+
+    A request not yet started is replaced by a newer one; a result is handed back with the
+    generation it was asked in, so a plan asked for before a reset is dropped.
+    """
+
+    def __init__(self, controller: Any) -> None:
+        self.controller = controller
+        self._cv = threading.Condition()
+        self._pending: tuple[int, PlanRequest] | None = None
+        self._results: list[tuple[int, Any, float]] = []
+        self._stop = False
+        self.busy = False
+        self.generation = 0
+        self._thread = threading.Thread(target=self._run, name="softrom-planner", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while self._pending is None and not self._stop:
+                    self._cv.wait()
+                if self._stop:
+                    return
+                generation, req = self._pending
+                self._pending = None
+                self.busy = True
+            result, seconds = _timed_plan(self.controller, req)
+            with self._cv:
+                self.busy = False
+                self._results.append((generation, result, seconds))
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def submit(self, req: PlanRequest) -> None:
+        with self._cv:
+            self._pending = (self.generation, req)
+            self._cv.notify()
+
+    def take(self) -> list[tuple[Any, float]]:
+        """The results finished since the last call, oldest first: ((plan, record) or the
+        exception raised, seconds)."""
+        with self._cv:
+            out = [(r, sec) for g, r, sec in self._results if g == self.generation]
+            self._results = []
+        return out
+
+    def forget(self) -> None:
+        """Drop the pending request and every result still to come."""
+        with self._cv:
+            self.generation += 1
+            self._pending = None
+            self._results = []
+
+    def close(self) -> None:
+        with self._cv:
+            self._stop = True
+            self._cv.notify()
+        self._thread.join(timeout=5.0)
+
+
+class RobotController:
+    """A controller driving a robot: measured positions in, inputs within limits out.
+
+    Made by :func:`controller_for`. ``t`` is the user's clock, 0 at :meth:`reset` (no
+    settle time is imposed); call :meth:`step` every ``dt`` seconds.
+
+    Parameters
+    ----------
+    controller : Controller
+        A controller of the registry, made for measured positions (its ``observe``,
+        ``request``, ``make_plan``, ``adopt``, ``apply``, ``applied``).
+    kind : str
+    inputs : tuple of str
+        Input names, in config order.
+    settings : ControlSettings
+        With ``u_max`` resolved and ``settle_time`` 0.
+    n_measured : int
+        Points expected in ``y``.
+    realtime : bool
+        Plan in a worker thread (``True``) or inside ``step``.
+
+    Attributes
+    ----------
+    kind, inputs, n_measured, settings
+    u_min, u_max : ndarray, shape (m,)
+        The inputs' limits, in the inputs' units (mN, kPa).
+    dt : float
+        Feedback period (s).
+    status : str
+        Of the last step: ``"ok"``, ``"held"`` (safe inputs) or ``"error"`` (measurement
+        rejected, or the planner failed).
+    message : str
+        Why, when ``status`` is not ``"ok"``.
+    stats : ControllerStats
+    """
+
+    def __init__(self, controller: Controller, kind: str, inputs: tuple[str, ...],
+                 settings: ControlSettings, n_measured: int, realtime: bool = False) -> None:
+        self.controller = controller
+        self.kind = kind
+        self.inputs = tuple(inputs)
+        self.settings = settings
+        m = controller.m
+        if len(self.inputs) != m:
+            raise ValueError(f"{kind}: the model has {m} inputs but {len(self.inputs)} input "
+                             f"names were given ({', '.join(self.inputs)})")
+        self.u_min = np.broadcast_to(np.asarray(settings.u_min, float), (m,)).copy()
+        self.u_max = np.broadcast_to(np.asarray(settings.u_upper, float), (m,)).copy()
+        self.n_measured = int(n_measured)
+        self.dt = float(settings.feedback_dt)
+        self.realtime = bool(realtime)
+        # A plan is due every period; the one in force may be that much older, and no more
+        # than stale_after beyond it.
+        self._period = _replan_period(controller, settings)
+        self._planner = _Planner(controller) if self.realtime else None
+        self.reset()
+
+    # -------------------------------------------------------------- the user's interface
+    def reset(self) -> None:
+        """Start over: no estimate, no plan, statistics cleared; ``t = 0`` is now."""
+        if self._planner is not None:
+            self._planner.forget()
+        self.controller.reset()
+        self.stats = ControllerStats()
+        self.status, self.message = "ok", ""
+        self._last_valid = 0.0
+        self._u = self._clip(np.zeros(self.controller.m))
+
+    @property
+    def plan(self) -> Plan | None:
+        """The plan in force (``None`` before the first): ``times`` (s), ``U`` (inputs),
+        ``position`` (the predicted tracked tip coordinates, mm)."""
+        return self.controller.plan
+
+    def plan_age(self, t: float) -> float:
+        """Seconds from the start of the plan in force to ``t`` (``inf`` without one)."""
+        plan = self.controller.plan
+        return float("inf") if plan is None else float(t - plan.t0)
+
+    def safe_inputs(self) -> np.ndarray:
+        """The inputs to hold when the controller cannot be trusted (``control.on_stale``):
+        zero (within the limits) or the last input applied."""
+        if self.settings.on_stale == "hold":
+            return self._u.copy()
+        return self._clip(np.zeros(self.controller.m))
+
+    def step(self, t: float, y: Any) -> np.ndarray:
+        """The inputs (m,) to apply over [t, t + dt], given the positions ``y`` at ``t``.
+
+        Parameters
+        ----------
+        t : float
+            Time since :meth:`reset` (s).
+        y : array_like, shape (n_measured, 3) or (3 n_measured,)
+            Measured positions (mm), in the order of the measured nodes (or markers).
+
+        Returns
+        -------
+        ndarray, shape (m,)
+            Always finite and within ``[u_min, u_max]``.
+        """
+        start = time.perf_counter()
+        self.stats.calls += 1
+        t = float(t)
+        status, message = "ok", ""
+        y_flat, problem = self._parse(y)
+        if problem:
+            self.stats.rejected += 1
+            status, message = "error", problem
+        else:
+            self._last_valid = t
+        ctrl = self.controller
+        try:
+            ctrl.observe(t, y_flat)
+            failure = self._plan(t)
+        except Exception as exc:
+            failure = f"{type(exc).__name__}: {exc}"
+        if failure:
+            status, message = "error", failure
+        if status == "ok" and self._planner is not None and not self._planner.alive:
+            status, message = "error", "the planner thread stopped"
+        held = self._held(t)
+        if held:
+            u = self.safe_inputs()
+            status, message = "held", held + (f"; {message}" if message else "")
+        else:
+            try:
+                u = ctrl.apply(t)
+            except Exception as exc:
+                u = self.safe_inputs()
+                status, message = "error", f"{type(exc).__name__}: {exc}"
+            if not np.all(np.isfinite(u)):
+                u = self.safe_inputs()
+                status, message = "error", "the controller gave a non-finite input"
+        u = self._clip(u)
+        ctrl.applied(u)
+        self._u = u
+        self.status, self.message = status, message
+        if status == "held":
+            self.stats.held += 1
+        elapsed = time.perf_counter() - start
+        self.stats.step_s.append(elapsed)
+        if elapsed > self.dt:
+            self.stats.deadline_misses += 1
+        return u.copy()
+
+    def close(self) -> None:
+        """Stop the planner worker (real-time mode)."""
+        if self._planner is not None:
+            self._planner.close()
+            self._planner = None
+
+    def __enter__(self) -> RobotController:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        planner = getattr(self, "_planner", None)
+        if planner is not None:
+            planner.close()
+
+    # -------------------------------------------------------------- the parts of a step
+    def _clip(self, u: np.ndarray) -> np.ndarray:
+        u = np.nan_to_num(np.asarray(u, dtype=float), nan=0.0, posinf=0.0, neginf=0.0)
+        return np.clip(u, self.u_min, self.u_max)
+
+    def _parse(self, y: Any) -> tuple[np.ndarray | None, str]:
+        """The positions flat (3 n_measured,), or None and what is wrong with them."""
+        k = self.n_measured
+        try:
+            arr = np.asarray(y, dtype=float)
+        except (TypeError, ValueError) as exc:
+            return None, f"y: not an array of numbers ({exc})"
+        if arr.shape not in ((k, 3), (3 * k,)):
+            return None, (f"y: expected the positions of {k} point(s), shape ({k}, 3) or "
+                          f"({3 * k},), in mm; got shape {arr.shape}")
+        arr = arr.reshape(3 * k)
+        bad = np.flatnonzero(~np.isfinite(arr))
+        if bad.size:
+            return None, (f"y: point {int(bad[0]) // 3} coordinate {'xyz'[int(bad[0]) % 3]} "
+                          f"is {arr[bad[0]]}")
+        return arr, ""
+
+    def _plan(self, t: float) -> str:
+        """Ask for the plan due at ``t``; put finished ones in force. Returns what failed
+        ("" if nothing did)."""
+        ctrl = self.controller
+        if self._planner is None:
+            req = ctrl.request(t)
+            if req is None:
+                return ""
+            results = [_timed_plan(ctrl, req)]
+        else:
+            req = ctrl.request(t, from_estimate=True)
+            if req is not None:
+                self._planner.submit(req)
+            results = self._planner.take()
+        failure = ""
+        for result, seconds in results:
+            self.stats.solve_s.append(seconds)
+            if isinstance(result, Exception):
+                self.stats.fallbacks += 1
+                failure = f"{type(result).__name__}: {result}"
+                continue
+            plan, record = result
+            if record.fallback and ctrl.plan is not None:
+                self.stats.fallbacks += 1
+            else:
+                ctrl.adopt(plan, record)
+                self.stats.replans += 1
+        return f"the planner failed, the previous plan stays: {failure}" if failure else ""
+
+    def _held(self, t: float) -> str:
+        """Why the safe inputs must be applied at ``t`` ("" when they need not)."""
+        s = self.settings
+        # The clock's round-off must not make a measurement exactly stale_after old stale.
+        if t - self._last_valid > s.stale_after + 1e-9:
+            return (f"no valid measurement for {t - self._last_valid:.3f} s "
+                    f"(control.stale_after = {s.stale_after:g} s)")
+        if self.controller.plan is None:
+            return "no plan yet"
+        age = self.plan_age(t)
+        if age > self._period + s.stale_after + 1e-9:
+            return (f"the plan in force is {age:.3f} s old (replanning every "
+                    f"{self._period:g} s; control.stale_after = {s.stale_after:g} s)")
+        return ""
+
+
+def _replan_period(controller: Any, s: ControlSettings) -> float:
+    """Seconds between two plans of ``controller``."""
+    hold = getattr(controller, "hold", None)
+    if hold is not None:
+        return float(hold) * s.feedback_dt
+    return s.replan_steps * s.dt
+
+
+# ------------------------------------------------------------------ settings from a ref
+@dataclass(frozen=True)
+class RobotSetup:
+    """What :func:`controller_for` takes from the config a model was built with.
+
+    Attributes
+    ----------
+    settings : ControlSettings
+        ``[control]`` with ``u_max`` resolved.
+    task : dict
+        The ``[task]`` table, completed.
+    inputs : tuple of str
+        Input names.
+    n_measured : int
+        Measured points (nodes, or the tip of a robot known from a log).
+    config : Path
+    robot_digest : str or None
+        The ``[robot]``'s digest (``None`` for a robot known from its log).
+    """
+
+    settings: ControlSettings
+    task: dict[str, Any]
+    inputs: tuple[str, ...]
+    n_measured: int
+    config: Path
+    robot_digest: str | None = None
+
+
+def _config_file(store: Store, ref: Any) -> Path:
+    if not isinstance(ref, str) or ref not in store.refs():
+        raise SettingsError("control", f"{ref!r} is not a ref of {store.root}, so it names no "
+                            f"config to take the settings from: pass settings=")
+    path = store.read_ref(ref).get("config")
+    if not path or not Path(path).is_file():
+        raise SettingsError("control", f"ref {ref!r} names the config {path!r}, which is not "
+                            f"there: pass settings=")
+    return Path(path)
+
+
+def robot_settings(store: Store | str | os.PathLike[str], ref: Any) -> RobotSetup:
+    """The settings, task, input names and measured points of the config ``ref`` was built
+    with (the path its ref records).
+
+    ``control.u_max`` unset means each input's limit: the cables' ``max_tension`` (and the
+    cavities' ``max_pressure``) of ``[robot]``; a robot known only from its log must set it.
+
+    Raises
+    ------
+    SettingsError
+        ``ref`` names no config, or its ``[control]`` or ``[task]`` table is invalid (the
+        message names the key and the file).
+    """
+    store = store if isinstance(store, Store) else Store(Path(store))
+    path = _config_file(store, ref)
+    with path.open("rb") as f:
+        try:
+            raw = tomllib.load(f)
+        except tomllib.TOMLDecodeError as exc:
+            raise SettingsError("control", f"{path}: not TOML ({exc})") from None
+    try:
+        control = validate_table("control", CONTROL_TABLE, raw.get("control", {}), path.parent)
+        task = validate_table("task", TASK_TABLE, raw.get("task", {}), path.parent)
+        settings = ControlSettings.from_table(control)
+    except SchemaError as exc:
+        raise SettingsError(exc.key, f"{exc.message} ({path.name})") from None
+    except SettingsError as exc:
+        raise SettingsError(exc.key, f"{str(exc).partition(': ')[2]} ({path.name})") from None
+    if "robot" in raw:
+        from softrom.core.robot_table import load_robot
+
+        robot = load_robot(raw["robot"], base_dir=path.parent)
+        inputs = tuple(i.name for i in robot.inputs)
+        keys = [f"robot.{'cables' if i.kind == 'cable' else 'cavities'}[{i.name}] limit"
+                for i in robot.inputs]
+        settings = settings.for_robot(list(robot.input_upper), keys)
+        n_measured = len(robot.measured_nodes)
+        digest = robot.digest
+    elif "log" in raw:
+        inputs = tuple(str(n) for n in raw["log"].get("inputs", []))
+        if settings.u_max is None:
+            raise SettingsError("control.u_max", f"the robot of {path.name} is known from its "
+                                f"log only: set control.u_max, the inputs' safe limits, "
+                                f"before driving it")
+        settings = settings.for_robot(np.broadcast_to(np.asarray(settings.u_max, float),
+                                                      (len(inputs),)).tolist(),
+                                      [f"control.u_max[{n}]" for n in inputs])
+        n_measured, digest = 1, None
+    else:
+        raise SettingsError("robot", f"{path.name} has neither a [robot] nor a [log] table")
+    return RobotSetup(settings, task, inputs, n_measured, path, digest)
+
+
+# ------------------------------------------------------------------ the one entry point
+def controller_for(store: Store | str | os.PathLike[str], ref: Any, kind: str,
+                   settings: ControlSettings | None = None, task: str | Reference | None = None,
+                   *, realtime: bool = False) -> RobotController:
+    """A :class:`RobotController` of controller ``kind`` on the model of ``ref``.
+
+    Parameters
+    ----------
+    store : Store or path
+    ref : str or mapping
+        The model's ref (a name: its config gives the settings and the task), an artifact
+        key, or the ``{stage: key}`` mapping; a model built from a mesh or fitted on a log.
+    kind : str
+        A registered controller (``"tpwl"``, ``"rompc"``, ``"koopman"``, ``"ssmr"`` ...).
+    settings : ControlSettings, optional
+        Default: the ``[control]`` table of the config the ref was built with, ``u_max``
+        resolved (:func:`robot_settings`). ``settle_time`` is set to 0: the user's clock
+        starts at :meth:`RobotController.reset`.
+    task : str or Reference, optional
+        A task spec (``"figure8"``, ``"circle"``, ``"setpoint"``, ``"csv:PATH"``) made with
+        the config's ``[task]`` table, starting at t = 0; or a :class:`Reference` over the
+        tracked coordinates. Default: the config's ``task.name``.
+    realtime : bool
+        Plan in a worker thread beside the feedback (``step`` never waits for a plan).
+
+    Raises
+    ------
+    KeyError
+        ``kind`` is not registered.
+    LoadError
+        The model's artifacts are missing or damaged.
+    SettingsError
+        No settings given and none can be read from the ref's config.
+    ModelMismatch
+        The model was built for another robot than the config's.
+    TaskError
+        A reference the model cannot follow (:func:`~softrom.runtime.experiment.check_reachable`).
+    """
+    spec = CONTROLLERS[kind]
+    store = store if isinstance(store, Store) else Store(Path(store))
+    setup = None
+    if settings is None or task is None or isinstance(task, str):
+        try:
+            setup = robot_settings(store, ref)
+        except SettingsError:
+            if settings is None:
+                raise
+    if settings is None:
+        settings = setup.settings
+    settings = dataclasses.replace(settings, settle_time=0.0, startup_time=0.0,
+                                   duration=max(settings.duration, settings.feedback_dt))
+    loaded = spec.load(store, ref, settings)
+    loaded = dataclasses.replace(loaded, positions_only=True)
+    s = loaded.settings
+    if setup is not None:
+        check_robot(loaded.robot_digest, setup.robot_digest, loaded.what)
+    if isinstance(task, Reference):
+        reference = task
+    else:
+        table = setup.task if setup is not None else {}
+        name = task or table.get("name", "figure8")
+        reference = make_task(name, table, start=0.0, sample_dt=s.feedback_dt, track=s.track)
+    check_reachable(reference, s, loaded.n_inputs)
+    with warnings.catch_warnings():
+        # A robot runs for as long as its user likes: the run's length is no concern.
+        warnings.filterwarnings("ignore", message=".*before the run.*")
+        check_reference(reference, s, loaded.model if isinstance(loaded.model, ReducedModel)
+                        else None)
+    if loaded.data_range is not None:
+        check_data_range(reference, s, loaded.data_range, loaded.data_what)
+    controller = spec.make(loaded, reference)
+    inputs = (setup.inputs if setup is not None
+              else tuple(f"u{i + 1}" for i in range(loaded.n_inputs)))
+    n_measured = int(loaded.parts.get("n_measured", setup.n_measured if setup else 1))
+    return RobotController(controller, kind, inputs, s, n_measured, realtime=realtime)
