@@ -12,7 +12,8 @@ from __future__ import annotations
 from typing import Protocol
 
 import numpy as np
-import scipy.linalg
+from scipy.linalg.lapack import dpotrf as _potrf
+from scipy.linalg.lapack import dpotrs as _potrs
 from softrom.runtime.model import ReducedModel
 
 __all__ = ["EKF", "ExtendedKalmanFilter", "FilterModel", "Luenberger"]
@@ -60,6 +61,11 @@ class ExtendedKalmanFilter:
         self.system = model
         self.W = np.asarray(process_covariance, dtype=float)
         self.V = np.asarray(measurement_covariance, dtype=float)
+        # K V K' of a diagonal V is (K * diag V) K' to the last bit (the product's other
+        # terms are exact zeros), one matrix product fewer per step.
+        diagonal = np.array_equal(self.V, np.diag(np.diag(self.V)))
+        self._v = np.diag(self.V).copy() if diagonal else None
+        self._eye = np.eye(model.n_state)
         self.reset()
 
     def reset(self, x0: np.ndarray | None = None, P0: np.ndarray | None = None) -> None:
@@ -78,15 +84,19 @@ class ExtendedKalmanFilter:
         innovation, H = self.system.innovation(self.x, y)
         PHt = self.P @ H.T
         S = H @ PHt + self.V
-        try:
-            cho = scipy.linalg.cho_factor(S, check_finite=False)
-            K = scipy.linalg.cho_solve(cho, PHt.T, check_finite=False).T
-        except np.linalg.LinAlgError:
+        # LAPACK's Cholesky directly: scipy's cho_factor / cho_solve call these very
+        # routines, behind checks that cost more than the factorisation at this size.
+        c, info = _potrf(S, lower=False, overwrite_a=False, clean=False)
+        if info == 0:
+            K, info = _potrs(c, PHt.T, lower=False, overwrite_b=False)
+            K = K.T
+        if info != 0:
             # Round-off made S indefinite: a least-squares gain keeps the loop running.
             K = np.linalg.lstsq(S, PHt.T, rcond=None)[0].T
         self.x = self.x + K @ innovation
-        IKH = np.eye(self.x.size) - K @ H
-        self.P = IKH @ self.P @ IKH.T + K @ self.V @ K.T
+        IKH = self._eye - K @ H
+        KVKt = (K * self._v) @ K.T if self._v is not None else K @ self.V @ K.T
+        self.P = IKH @ self.P @ IKH.T + KVKt
         return self.x
 
     def update(self, y: np.ndarray | None, u_prev: np.ndarray | None) -> np.ndarray:

@@ -157,6 +157,45 @@ class _Planner:
         self._thread.join(timeout=5.0)
 
 
+#: What a controller must have to be planned beside its feedback.
+PARTS = ("observe", "request", "make_plan", "adopt", "apply", "applied")
+
+
+class _WholeCall:
+    """A controller that does not split its call (only ``__call__(t, y) -> u``), driven
+    whole: it plans inside its call, so synchronously only; a rejected measurement is
+    replaced by the last valid one."""
+
+    def __init__(self, controller: Controller) -> None:
+        self.inner = controller
+        self.m = controller.m
+        self._t, self._y = 0.0, None
+
+    @property
+    def plan(self) -> Plan | None:
+        return self.inner.plans[-1] if self.inner.plans else None
+
+    def reset(self) -> None:
+        self.inner.reset()
+        self._y = None
+
+    def observe(self, t: float, y: np.ndarray | None) -> None:
+        self._t = t
+        if y is not None:
+            self._y = y
+
+    def request(self, t: float, from_estimate: bool = False) -> None:
+        return None
+
+    def apply(self, t: float) -> np.ndarray:
+        if self._y is None:
+            raise RuntimeError("no valid measurement yet")
+        return self.inner(t, self._y)
+
+    def applied(self, u: np.ndarray) -> None:
+        pass
+
+
 class RobotController:
     """A controller driving a robot: measured positions in, inputs within limits out.
 
@@ -166,8 +205,10 @@ class RobotController:
     Parameters
     ----------
     controller : Controller
-        A controller of the registry, made for measured positions (its ``observe``,
-        ``request``, ``make_plan``, ``adopt``, ``apply``, ``applied``).
+        A controller of the registry, made for measured positions. One with the parts of
+        :data:`PARTS` (``observe``, ``request``, ``make_plan``, ``adopt``, ``apply``,
+        ``applied``) is planned beside its feedback in real-time mode; one with only
+        ``__call__`` is called whole, synchronously.
     kind : str
     inputs : tuple of str
         Input names, in config order.
@@ -195,7 +236,13 @@ class RobotController:
 
     def __init__(self, controller: Controller, kind: str, inputs: tuple[str, ...],
                  settings: ControlSettings, n_measured: int, realtime: bool = False) -> None:
-        self.controller = controller
+        whole = not all(hasattr(controller, part) for part in PARTS)
+        if whole and realtime:
+            raise ValueError(f"controller {kind!r} plans inside its call (it has no "
+                             f"{', '.join(p for p in PARTS if not hasattr(controller, p))}):"
+                             f" it cannot plan beside the feedback; use realtime=False")
+        self.controller = _WholeCall(controller) if whole else controller
+        self._whole = whole
         self.kind = kind
         self.inputs = tuple(inputs)
         self.settings = settings
@@ -378,6 +425,8 @@ class RobotController:
         if t - self._last_valid > s.stale_after + 1e-9:
             return (f"no valid measurement for {t - self._last_valid:.3f} s "
                     f"(control.stale_after = {s.stale_after:g} s)")
+        if self._whole:
+            return ""
         if self.controller.plan is None:
             return "no plan yet"
         age = self.plan_age(t)

@@ -389,3 +389,41 @@ def test_a_robot_known_from_its_log_must_name_its_input_limits(tmp_path, log_sto
     with pytest.raises(SettingsError, match=r"control.u_max: .*logbot.toml is known from its "
                                             r"log only: set control.u_max"):
         controller_for(s, "logbot", "ssmr")
+
+
+def test_a_registered_controller_that_plans_inside_its_call_is_driven_whole(store):
+    """A controller of only ``__call__`` (a future kind, a user's) works synchronously."""
+    from softrom.runtime.controller import ControllerBase
+    from softrom.runtime.controllers import CONTROLLERS, ControllerSpec, register
+
+    class Hold(ControllerBase):
+        name = "hold"
+
+        @property
+        def estimate(self):
+            return np.zeros(0)
+
+        def reset(self):
+            self.calls, self.plans, self.seen = [], [], []
+
+        def __call__(self, t, y):
+            self.seen.append(np.array(y))
+            return np.full(self.m, 7000.0)          # above the limit: clipped
+
+    tpwl = CONTROLLERS["tpwl"]
+    register(ControllerSpec("hold", "Hold", "tab:brown", tpwl.model_stages, tpwl.load,
+                            lambda m, ref: Hold(m.settings, ref, m.n_inputs)))
+    try:
+        with pytest.raises(ValueError, match=r"'hold' plans inside its call .*realtime=False"):
+            controller_for(store, "toy", "hold", realtime=True)
+        with controller_for(store, "toy", "hold") as ctrl:
+            ctrl.reset()
+            y = np.arange(15.0).reshape(5, 3)
+            np.testing.assert_array_equal(ctrl.step(0.0, y), np.full(4, 6000.0))
+            assert ctrl.status == "ok" and ctrl.plan is None
+            ctrl.step(0.01, np.full(15, np.inf))    # rejected: the last valid one is given
+            assert ctrl.status == "error" and ctrl.stats.rejected == 1
+            inner = ctrl.controller.inner
+            np.testing.assert_array_equal(inner.seen[1], y.ravel())
+    finally:
+        CONTROLLERS.unregister("hold")
