@@ -184,6 +184,7 @@ class TrackingQP:
         self._G = np.zeros((T + 1, n, nu))
         self._free = np.zeros((T + 1, n))
         self._condensed: tuple | None = None     # (A, B, C, E, P) of a frozen model
+        self._model: tuple | None = None         # (A, B, C, E, P) of the last build
         self.solver = solver
         self._solver: _OSQP | _DAQP = (_OSQP if solver == "osqp" else _DAQP)(self, eps,
                                                                              max_iter)
@@ -234,8 +235,15 @@ class TrackingQP:
         f[0] = x0
         for j in range(T):
             f[j + 1] = A[j] @ f[j] + d[j]
+        same = not reuse and self._model is not None and all(
+            np.array_equal(a, b) for a, b in zip((A, B, C), self._model[:3], strict=True))
         if reuse:
             E, P = self._condensed[3], self._condensed[4]
+        elif same:
+            # The affine models of the last call again (an SCP iterate in the same regions as
+            # its guess): G (kept in self._G), E and P are the same; the trust region may not be.
+            E, P = self._model[3], self._model[4].copy()
+            self._condensed = (A, B, C, E, P) if frozen else None
         else:
             G[0] = 0.0
             Bs = B * self.u_scale
@@ -249,6 +257,7 @@ class TrackingQP:
             P = 2.0 * self.Q * (E.T @ E)
             P[np.diag_indices(nu)] += self.R_w
             self._condensed = (A, B, C, E, P) if frozen else None
+            self._model = (A.copy(), B.copy(), np.array(C), E, P.copy())
         if output is None:
             e = (f[1:] @ C.T + self.p_ref).reshape(k * T)
         else:
