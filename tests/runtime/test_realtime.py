@@ -427,3 +427,30 @@ def test_a_registered_controller_that_plans_inside_its_call_is_driven_whole(stor
             np.testing.assert_array_equal(inner.seen[1], y.ravel())
     finally:
         CONTROLLERS.unregister("hold")
+
+
+def test_a_log_configs_control_settings_take_the_logged_input_range(tmp_path):
+    """``Config.control_settings()`` of a robot known from its log (no ``[robot]``):
+    ``u_max`` is each input's largest logged value."""
+    from softrom.pipeline.config import load_config
+
+    def episode(path: Path, u: np.ndarray, p: np.ndarray) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        rows = [",".join(f"{v:.6g}" for v in row) for row in np.c_[u, p]]
+        path.write_text("\n".join(["a,b,x,y,z", *rows]) + "\n")
+
+    t = np.arange(200) * 0.01
+    for k in range(3):
+        u = np.zeros((200, 2))
+        u[0] = [100.0 * (k + 1), 50.0]
+        episode(tmp_path / "decays" / f"d{k}.csv", u,
+                np.c_[5 * np.exp(-t) * np.cos(10 * t), 3 * np.exp(-t), 100 + 0 * t])
+    for k in range(2):
+        episode(tmp_path / "runs" / f"r{k}.csv",
+                np.c_[200 + 100 * np.sin(t + k), 80 + 20 * np.cos(t)],
+                np.c_[np.sin(t), np.cos(t), 100 + 0 * t])
+    config = tmp_path / "bot.toml"
+    config.write_text('[log]\ndecays = ["decays/*.csv"]\nruns = ["runs/*.csv"]\n'
+                      'length_unit = "mm"\ninputs = ["a", "b"]\ntip = ["x", "y", "z"]\n')
+    u_max = load_config(config).control_settings().u_max
+    assert u_max == pytest.approx((300.0, 100.0), abs=1e-3)
