@@ -132,6 +132,7 @@ class TrackingQP:
         self.R_w = 2.0 * r_weight * np.tile(self.u_scale ** 2, T)
         self.p_lo = np.asarray(p_lo, dtype=float)
         self.p_hi = np.asarray(p_hi, dtype=float)
+        self._p_lo_T, self._p_hi_T = np.tile(self.p_lo, T), np.tile(self.p_hi, T)
         self.trust = state_scale is not None
         self.trust_mode = trust_mode
         self.trust_weight = float(trust_weight)
@@ -236,7 +237,8 @@ class TrackingQP:
         for j in range(T):
             f[j + 1] = A[j] @ f[j] + d[j]
         same = not reuse and self._model is not None and all(
-            np.array_equal(a, b) for a, b in zip((A, B, C), self._model[:3], strict=True))
+            a is b or np.array_equal(a, b)
+            for a, b in zip((A, B, C), self._model[:3], strict=True))
         if reuse:
             E, P = self._condensed[3], self._condensed[4]
         elif same:
@@ -257,7 +259,9 @@ class TrackingQP:
             P = 2.0 * self.Q * (E.T @ E)
             P[np.diag_indices(nu)] += self.R_w
             self._condensed = (A, B, C, E, P) if frozen else None
-            self._model = (A.copy(), B.copy(), np.array(C), E, P.copy())
+            # (A read-only C, the fixed output map, is kept as it is.)
+            self._model = (A.copy(), B.copy(), C if not C.flags.writeable else C.copy(), E,
+                           P.copy())
         if output is None:
             e = (f[1:] @ C.T + self.p_ref).reshape(k * T)
         else:
@@ -273,8 +277,8 @@ class TrackingQP:
             w = 2.0 * self.trust_weight / radius ** 2
             P += w * (Gt.T @ Gt)
             self._q[:nu] += w * (Gt.T @ ft)
-        lo = np.tile(self.p_lo, T) - e
-        hi = np.tile(self.p_hi, T) - e
+        lo = self._p_lo_T - e
+        hi = self._p_hi_T - e
         r = nu + ns
         if not reuse:
             self._A[r:r + ns, :nu] = E
