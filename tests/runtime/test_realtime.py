@@ -454,3 +454,32 @@ def test_a_log_configs_control_settings_take_the_logged_input_range(tmp_path):
                       'length_unit = "mm"\ninputs = ["a", "b"]\ntip = ["x", "y", "z"]\n')
     u_max = load_config(config).control_settings().u_max
     assert u_max == pytest.approx((300.0, 100.0), abs=1e-3)
+
+
+def test_koopman_takes_the_tip_from_the_measured_positions(tmp_path, linear_pwa, publish_model,
+                                                           publish_artifact, tiny_digest):
+    """Positions only: the tip's rows are those of q, the end effector's among the measured
+    nodes (the first of five here), not of [v; q]."""
+    s = Store(tmp_path / "store")
+    p, m = 11, 4
+    exps = np.zeros((p, 10), dtype=np.int64)
+    for i in range(1, 11):
+        exps[i, i - 1] = 1
+    koop = publish_artifact(s, "koopman", {
+        "A": 0.5 * np.eye(p), "B": np.full((p, m), 1e-6), "exponents": exps,
+        "scale_center": np.zeros(10), "scale_half_range": np.full(10, 100.0),
+        "position_index": np.arange(1, 4)}, {"dt": 0.05, "robot_digest": tiny_digest}, {})
+    keys = publish_model(s, linear_pwa, "toy", digest=tiny_digest, extra={"koopman": koop})
+    s.write_ref("toy", {**keys, "koopman": koop}, config=str(_config(tmp_path)))
+    with controller_for(s, "toy", "koopman") as ctrl:
+        np.testing.assert_array_equal(ctrl.controller.rows, [0, 1, 2])
+        ctrl.reset()
+        y = np.arange(15.0).reshape(5, 3)
+        u = ctrl.step(0.0, y)
+        np.testing.assert_array_equal(ctrl.controller.estimate, [0.0, 1.0, 2.0])
+        assert ctrl.status == "ok" and ctrl.stats.replans == 1
+        assert np.all(u >= 0) and np.all(u <= 6000.0)
+        # A plan every koopman dt = 5 feedback steps.
+        for k in range(1, 10):
+            ctrl.step(0.01 * k, y)
+        assert ctrl.stats.replans == 2 and ctrl.plan.t0 == pytest.approx(0.05)
