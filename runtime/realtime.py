@@ -45,7 +45,7 @@ from softrom.runtime.settings import CONTROL_TABLE, ControlSettings, SettingsErr
 from softrom.runtime.tasks import TASK_TABLE, Reference, make_task
 from softrom.store import Store
 
-__all__ = ["ControllerStats", "RobotController", "RobotSetup", "controller_for",
+__all__ = ["PARTS", "ControllerStats", "RobotController", "RobotSetup", "controller_for",
            "robot_settings"]
 
 
@@ -585,8 +585,7 @@ def controller_for(store: Store | str | os.PathLike[str], ref: Any, kind: str,
                 raise
     if settings is None:
         settings = setup.settings
-    settings = dataclasses.replace(settings, settle_time=0.0, startup_time=0.0,
-                                   duration=max(settings.duration, settings.feedback_dt))
+    settings = dataclasses.replace(settings, settle_time=0.0, startup_time=0.0)
     loaded = spec.load(store, ref, settings)
     loaded = dataclasses.replace(loaded, positions_only=True)
     s = loaded.settings
