@@ -427,6 +427,27 @@ CONTRACTS: dict[str, ArtifactContract] = {c.stage: c for c in (
         Attr("inputs", "input names"),
         Attr("*_mm, *_s", "held-out errors of the fit (mm) and their horizons (s)"),
     )),
+    ArtifactContract("arx", (
+        Dataset("A", ("n", "n(d+1)"), "1",
+                "coefficients of the stacked observations [y_k; ...; y_{{k-d}}], newest first "
+                "(n, n (d + 1)): y_{{k+1}} = y_k + A [y_k; ...; y_{{k-d}}] + B u_k + c"),
+        Dataset("B", ("n", "m"), "mm/({input})", "input coefficients (n, m)"),
+        Dataset("c", ("n",), "mm", "constant increment per step (n,)"),
+        Dataset("tip_index", (3,), "1", "columns of y holding the tip x, y, z (3,)"),
+        Dataset("tip_range", (2, 3), "mm",
+                "lowest and highest tip position in the training data (2, 3)"),
+    ), (
+        Attr("dt", "sampling time of the model: the log's sample interval (s)"),
+        Attr("delays", "arx.delays: the model uses y_{k-d} ... y_k"),
+        Attr("observed", "names of the observed columns, in the order of y"),
+        _FITTED_ON,
+        Attr("inputs", "input names"),
+        Attr("*_mm", "held-out tip RMSE (mm) of the windowed open-loop predictions: "
+                     "one_step (one sample step), open_loop_1s, whole_run; NaN without a "
+                     "held-out run"),
+        Attr("n_train", "training steps"),
+        Attr("n_test", "held-out samples"),
+    )),
 )}
 
 

@@ -3,9 +3,9 @@
 Pipeline commands defined here: ``run [STAGE…]``, ``status``, ``show KEY|REF``,
 ``verify [--rerun]``, ``gc [--dry-run]``, ``config --defaults|--reference``, and the
 ``bench`` group with ``bench store``.
-Other rooms add their commands (and ``bench fem|pipeline|control`` to the same group)
-through ``softrom.pipeline.commands.{fem,build,control,draw}.register(main)``; they may use
-:func:`handle_errors` for the same error reporting.
+Other rooms add their commands (and ``bench fem|pipeline|control|real`` to the same group)
+through ``softrom.pipeline.commands.{fem,build,control,draw,real}.register(main)``; they may
+use :func:`handle_errors` for the same error reporting.
 
 Exit codes: 0 ok, 1 failure (a stage failed, a corrupted artifact, verify found problems,
 no such ref or key), 2 usage or config error (message on stderr, no traceback), 130
@@ -23,7 +23,6 @@ from __future__ import annotations
 import json
 import re
 import sys
-from pathlib import Path
 from typing import Any
 
 import click
@@ -373,35 +372,10 @@ def bench_store_cmd(megabytes: float, repeat: int, as_json: bool) -> None:
     click.echo(f"sha256 {result['hash_mib_per_s']:.0f} MiB/s")
 
 
-@bench.command("real")
-@click.option("--data", "data_dir", required=True,
-              type=click.Path(exists=True, file_okay=False, path_type=Path),
-              help="Folder of the ASL Trunk's recordings as the lab publishes them "
-                   "(observations_*.csv, control_inputs_*.csv).")
-@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
-@handle_errors
-def bench_real_cmd(data_dir: Path, as_json: bool) -> None:
-    """Prediction baselines on a real robot's recordings: persistence and ARX, tip RMSE (mm)."""
-    from softrom.bench.real import bench_real_baselines
-
-    result = {**bench_provenance(), **bench_real_baselines(data_dir)}
-    if as_json:
-        click.echo(json.dumps(result, indent=2))
-        return
-    keys = [str(h) if h == "all" else f"{h:g}" for h in result["horizons_s"]]
-    click.echo(f"{'model':<44}" + "".join(f"{k + ' s' if k != 'all' else 'all':>9}"
-                                          for k in keys))
-    click.echo(f"{'persistence':<44}" + "".join(f"{result['persistence'][k]:9.2f}"
-                                                for k in keys))
-    for row in result["arx"]:
-        name = f"arx {row['observed']}, {row['delays']} delays, {row['training']}"
-        click.echo(f"{name:<44}" + "".join(f"{row['rmse_mm'][k]:9.2f}" for k in keys))
-
-
 def _register_commands() -> None:
-    from softrom.pipeline.commands import build, control, draw, fem
+    from softrom.pipeline.commands import build, control, draw, fem, real
 
-    for module in (fem, build, control, draw):
+    for module in (fem, build, control, draw, real):
         module.register(main)
 
 

@@ -176,13 +176,16 @@ class Graph:
 
         A config with a ``[log]`` table (recordings of a real robot) builds the stages of
         ``from_log`` from it instead of FEM data, except ``ssm`` when ``log.decays`` is
-        empty (SSMR needs decays). If then the config has no ``[robot]`` table, the stages
+        empty (SSMR needs decays); a config without ``[log]`` leaves out the stages that use
+        that table (``arx``). If then the config has no ``[robot]`` table, the stages
         that need the robot (``uses`` it, or read a stage that does) are left out, so a
         config holding only recordings builds its models and nothing else.
         """
         log = config.tables.get("log")
         if log is None:
-            return self
+            # A stage that uses the [log] table itself has no FEM variant.
+            fem = [s for s in self.stages.values() if "log" not in s.uses]
+            return self if len(fem) == len(self.stages) else Graph(fem, self.from_log)
         logged = set(self.from_log) - ({"ssm"} if not log["decays"] else set())
         stages = {n: self.from_log[n] if n in logged else s for n, s in self.stages.items()
                   if n in logged or n not in self.from_log}

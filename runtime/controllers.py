@@ -5,7 +5,7 @@ Each controller is one :class:`ControllerSpec` in :data:`CONTROLLERS`: its kind 
 its model is made of, how that model is loaded from a store and how the controller is made
 from it. :func:`softrom.runtime.experiment.build_controller` runs the checks every controller
 shares (robot, inputs, reference, data range) between the two. The registry's order is the
-comparison's (the paper's Table I: ROMPC, Koopman, TPWL + SCP; then SSMR).
+comparison's (the paper's Table I: ROMPC, Koopman, TPWL + SCP; then SSMR, then ARX).
 
 A new controller is a module with its class (a :class:`~softrom.runtime.controller.Controller`,
 usually a :class:`~softrom.runtime.controller.ControllerBase`) and one :func:`register` call;
@@ -24,13 +24,21 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from softrom.runtime.arx import ARXController, load_arx
 from softrom.runtime.controller import (
     Controller,
     KoopmanController,
     rompc_controller,
     tpwl_controller,
 )
-from softrom.runtime.loader import load, load_basis_metadata, load_koopman, load_linear, load_ssm
+from softrom.runtime.loader import (
+    LoadError,
+    load,
+    load_basis_metadata,
+    load_koopman,
+    load_linear,
+    load_ssm,
+)
 from softrom.runtime.settings import ControlSettings
 from softrom.runtime.ssmr import SSMRController
 from softrom.runtime.tasks import Reference
@@ -226,7 +234,22 @@ register(ControllerSpec(
 register(ControllerSpec(
     "tpwl", "TPWL + SCP", "tab:blue", ("pod", "tpwl", "discretize", "lqr"), _load_tpwl,
     lambda m, ref: tpwl_controller(m.model, m.settings, ref)))
+def _load_arx(store: Any, ref: Any, settings: ControlSettings) -> LoadedModel:
+    arx, meta = load_arx(store, ref)
+    if abs(meta["dt"] - settings.feedback_dt) > 1e-12:
+        raise LoadError(f"arx/{meta['arx'][:12]}: the model steps every {meta['dt']:g} s, "
+                        f"control.feedback_dt is {settings.feedback_dt:g} s")
+    return LoadedModel(arx, "the ARX model", arx.n_inputs, settings, meta["robot_digest"],
+                       data_range=meta["tip_range"], data_what="the ARX model's data",
+                       parts={"end_effector_rows": _tip_rows(store, ref),
+                              "tip_index": meta["tip_index"]})
+
+
 register(ControllerSpec(
     "ssmr", "SSMR", "tab:purple", ("pod", "ssm"), _load_ssmr,
     lambda m, ref: SSMRController(m.model, m.settings, ref, m.parts["end_effector_rows"],
                                   m.parts["ee_equilibrium"])))
+register(ControllerSpec(
+    "arx", "ARX", "tab:red", ("arx",), _load_arx,
+    lambda m, ref: ARXController(m.model, m.settings, ref, m.parts["end_effector_rows"],
+                                 m.parts["tip_index"])))

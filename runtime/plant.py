@@ -151,11 +151,16 @@ class SSMPlant:
     seed : int
     robot_digest : str, optional
         Identifies the robot the model was fitted for.
+    u_min : float or ndarray, shape (m,)
+        Each input's lowest value; an input below it acts as it (0: cables and cavities; a
+        log's signed inputs go down to their lowest recorded value).
     """
 
     def __init__(self, model: SSMModel, ee_equilibrium: np.ndarray, dt: float,
-                 noise_std: float, seed: int, robot_digest: str | None = None) -> None:
+                 noise_std: float, seed: int, robot_digest: str | None = None,
+                 u_min: float | np.ndarray = 0.0) -> None:
         self.model = model
+        self.u_min = np.asarray(u_min, dtype=float)
         self.ee_eq = np.asarray(ee_equilibrium, dtype=float)
         self.dt = float(dt)
         self.noise_std = float(noise_std)
@@ -170,8 +175,8 @@ class SSMPlant:
         self.rng = np.random.default_rng(self.seed)
 
     def step(self, u: np.ndarray) -> None:
-        """One step of the flow under ``u`` (clipped at 0 like cables and cavities)."""
-        self.u = np.maximum(np.asarray(u, dtype=float), 0.0)
+        """One step of the flow under ``u`` (clipped at ``u_min``)."""
+        self.u = np.maximum(np.asarray(u, dtype=float), self.u_min)
         self.x = self.model.rollout(self.x, self.u[None], self.dt, what="SSM plant")[-1]
 
     def end_effector(self) -> np.ndarray:

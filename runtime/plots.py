@@ -134,7 +134,7 @@ def plot_run(run: Run, folder: Path) -> list[Path]:
     for j, ax in enumerate(np.atleast_1d(axes)):
         ax.plot(run.t, run.u[:, j], color=colour, lw=0.8)
         ax.set_ylabel(f"cable {'ABCDEFGH'[j] if j < 8 else j} (mN)")
-        ax.set_ylim(s.u_min - 200, float(np.max(s.u_upper)) + 200)
+        ax.set_ylim(float(np.min(s.u_min)) - 200, float(np.max(s.u_upper)) + 200)
     np.atleast_1d(axes)[-1].set_xlabel("t (s)")
     paths.append(folder / "tensions.png")
     fig.savefig(paths[-1], dpi=120, bbox_inches="tight")

@@ -49,8 +49,11 @@ class ControlSettings:
     q_weight: float = setting(Float(100.0, ge=0, unit="1/mm^2",
                                     help="weight on each tracked end-effector coordinate"))
     r_weight: float = setting(Float(1e-5, gt=0, unit="1/mN^2", help="input weight"))
-    u_min: float = setting(Float(0.0, ge=0, unit="mN",
-                                 help="lowest input (cable tension mN, cavity pressure kPa)"))
+    u_min: float | tuple[float, ...] | None = setting(Float(
+        None, optional=True, unit="mN",
+        help="lowest input (cable tension mN, cavity pressure kPa; a log's inputs in its "
+             "units, which may be signed); default: each input's lowest (0 for cables and "
+             "cavities, which it may not undercut; a log's lowest recorded value)"))
     u_max: float | tuple[float, ...] | None = setting(Float(
         None, optional=True, gt=0, unit="mN",
         help="highest input (cable tension mN, cavity pressure kPa); default: each input's "
@@ -144,7 +147,8 @@ class ControlSettings:
              f"must be in [1, horizon = {self.horizon}), got {self.replan_steps}"),
             ("dt", self.dt > 0, "must be > 0"),
             ("feedback_dt", 0 < self.feedback_dt <= self.dt, "must be in (0, dt]"),
-            ("u_max", self.u_max is None or bool(np.all(np.asarray(self.u_max) > self.u_min)),
+            ("u_max", self.u_max is None or self.u_min is None
+             or bool(np.all(np.asarray(self.u_max) > np.asarray(self.u_min))),
              f"must exceed u_min = {self.u_min}"),
             ("x_bounds", self.x_bounds[0] < self.x_bounds[1], "lower bound must be below upper"),
             ("y_bounds", self.y_bounds[0] < self.y_bounds[1], "lower bound must be below upper"),
@@ -215,13 +219,15 @@ class ControlSettings:
                 values[key] = tuple(float(v) for v in values[key])
         if "track" in values:
             values["track"] = tuple(str(v) for v in values["track"])
-        if isinstance(values.get("u_max"), list | tuple):
-            values["u_max"] = tuple(float(v) for v in values["u_max"])
+        for key in ("u_min", "u_max"):
+            if isinstance(values.get(key), list | tuple):
+                values[key] = tuple(float(v) for v in values[key])
         return cls(**values)
 
-    def for_robot(self, limits: Sequence[float], keys: Sequence[str] | None = None
-                  ) -> ControlSettings:
-        """These settings with ``u_max`` resolved against the robot's input limits.
+    def for_robot(self, limits: Sequence[float], keys: Sequence[str] | None = None, *,
+                  lower: Sequence[float] | None = None,
+                  lower_keys: Sequence[str] | None = None) -> ControlSettings:
+        """These settings with ``u_min`` and ``u_max`` resolved against the robot's limits.
 
         Parameters
         ----------
@@ -231,30 +237,59 @@ class ControlSettings:
         keys : sequence of str, optional
             Where each limit comes from, for the message (default
             ``robot.cables[i].max_tension``).
+        lower : sequence of float, optional
+            Each input's lowest admissible value, for a robot whose inputs are signed (a
+            log's lowest recorded inputs); default: 0 for every input (a cable only pulls,
+            a cavity's pressure is not negative).
+        lower_keys : sequence of str, optional
+            Where each lower limit comes from, for the message.
 
         Returns
         -------
         ControlSettings
-            ``u_max`` = ``limits`` when unset; unchanged when it is within every limit.
+            ``u_max`` = ``limits`` and ``u_min`` = ``lower`` (0 by default) when unset;
+            unchanged when they are within every limit.
 
         Raises
         ------
         SettingsError
-            ``control.u_max`` above an input's limit (naming that input's key).
+            ``control.u_max`` above an input's limit or ``control.u_min`` below its lowest
+            value (naming that input's key).
         """
         limits = tuple(float(v) for v in limits)
         keys = list(keys) if keys is not None else [f"robot.cables[{i}].max_tension"
                                                     for i in range(len(limits))]
+        out = self
         if self.u_max is None:
-            return dataclasses.replace(self, u_max=limits)
-        u_max = np.broadcast_to(np.asarray(self.u_max, dtype=float), (len(limits),))
-        for value, limit, key in zip(u_max, limits, keys, strict=True):
-            if value > limit:
-                raise SettingsError("control.u_max",
-                                    f"{value:g} exceeds {key} = {limit:g}; lower "
-                                    f"control.u_max or leave it out (it then defaults to "
-                                    f"every input's limit)")
-        return self
+            out = dataclasses.replace(out, u_max=limits)
+        else:
+            u_max = np.broadcast_to(np.asarray(self.u_max, dtype=float), (len(limits),))
+            for value, limit, key in zip(u_max, limits, keys, strict=True):
+                if value > limit:
+                    raise SettingsError("control.u_max",
+                                        f"{value:g} exceeds {key} = {limit:g}; lower "
+                                        f"control.u_max or leave it out (it then defaults to "
+                                        f"every input's limit)")
+        if lower is None:
+            floor = np.zeros(len(limits))
+            lower_keys = ["0: cable tensions and cavity pressures are not negative"] * len(limits)
+        else:
+            floor = np.asarray(lower, dtype=float).reshape(len(limits))
+            lower_keys = (list(lower_keys) if lower_keys is not None
+                          else [f"input {i}'s lowest value" for i in range(len(limits))])
+        if self.u_min is None:
+            # One lower bound of 0 for every cable and cavity, as the settings always had.
+            u_min = 0.0 if lower is None else tuple(float(v) for v in floor)
+            return dataclasses.replace(out, u_min=u_min)
+        u_min = np.broadcast_to(np.asarray(self.u_min, dtype=float), (len(limits),))
+        for value, limit, key in zip(u_min, floor, lower_keys, strict=True):
+            if value < limit:
+                raise SettingsError("control.u_min",
+                                    f"{value:g} is below {key}" + (
+                                        "" if lower is None else f" = {limit:g}")
+                                    + "; raise control.u_min or leave it out (it then "
+                                      "defaults to every input's lowest value)")
+        return out
 
     @property
     def u_upper(self) -> float | tuple[float, ...]:

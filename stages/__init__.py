@@ -7,6 +7,7 @@ is its module plus one line here.
 """
 
 from softrom.stages import (
+    arx,
     decay,
     discretize,
     koopman,
@@ -36,12 +37,15 @@ STAGES: tuple[Stage, ...] = (
     validate.STAGE,
     decay.STAGE,
     ssm.STAGE,
+    arx.STAGE,
 )
 
 #: Stages that can be built from a real robot's recordings instead of FEM data: in a config
 #: with a ``[log]`` table (:data:`softrom.stages.log.LOG_TABLE`), this declaration replaces the
-#: registered one (same name, same table, no input stages, no ``[robot]``).
+#: registered one (same name, same table, no input stages, no ``[robot]``). A stage that
+#: ``uses`` the ``[log]`` table itself (``arx``) is built from recordings only.
 FROM_LOG: dict[str, Stage] = {
     "koopman": koopman.LOG_STAGE,
     "ssm": ssm.LOG_STAGE,
+    "arx": arx.LOG_STAGE,
 }

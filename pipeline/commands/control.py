@@ -155,8 +155,10 @@ class _LoggedRobot:
 
 
 def _logged_robot(cfg: Any, overrides: dict[str, Any]) -> tuple[_LoggedRobot, Any]:
-    """The recorded robot and the settings; ``u_max`` defaults to each input's largest
-    logged value (the range the model has seen)."""
+    """The recorded robot and the settings; ``u_min`` and ``u_max`` default to each input's
+    lowest and largest logged value (the range the model has seen; a log's inputs may be
+    signed)."""
+    import numpy as np
     from softrom.core.schema import SchemaError
     from softrom.pipeline.config import ConfigError
     from softrom.runtime.settings import ControlSettings, SettingsError
@@ -171,7 +173,11 @@ def _logged_robot(cfg: Any, overrides: dict[str, Any]) -> tuple[_LoggedRobot, An
     try:
         log = read_log(table, cfg.base_dir)
         settings = ControlSettings.from_table(cfg["control"], **overrides)
-        settings = settings.for_robot(list(log.input_max))
+        u = np.vstack([e.u for e in (*log.runs, *log.decays)])
+        names = [f"the largest logged log.inputs[{i}] ({n!r})"
+                 for i, n in enumerate(log.input_names)]
+        settings = settings.for_robot(list(log.input_max), names, lower=list(u.min(axis=0)),
+                                      lower_keys=[n.replace("largest", "lowest") for n in names])
     except LogError as exc:
         raise ConfigError("log", str(exc), cfg.path.name) from None
     except SchemaError as exc:
@@ -362,7 +368,7 @@ def _ssm_plant(ctx: dict[str, Any], settings: Any) -> Any:
                    f"the controllers on that model, not on the robot", err=True)
         ctx["plant_said"] = True
     return SSMPlant(model, meta["ee_equilibrium"], settings.feedback_dt, settings.noise_std,
-                    settings.seed, robot_digest=meta["robot_digest"])
+                    settings.seed, robot_digest=meta["robot_digest"], u_min=settings.u_min)
 
 
 def _stored_run(ctx: dict[str, Any], kind: str, settings: Any, key: Any) -> Any:
@@ -570,8 +576,9 @@ def comparison_markdown(results: dict[str, dict[str, Any]], config: str, task: s
                      f" / {q['max']:.2f} | {r['max_violation_mm']:.2f} | "
                      f"{100 * r['violation_fraction']:.1f} | {r['controller_ms']['mean']:.2f} | "
                      f"{r['calls']} | {r['fallbacks']} |")
-    if all(k in results for k in registry):
-        order = sorted(registry, key=lambda k: results[k]["mse_mm2"])
+    ran = [k for k in registry if k in results]
+    if len(ran) > 1:
+        order = sorted(ran, key=lambda k: results[k]["mse_mm2"])
         lines += ["", "Ordering by MSE (best first): "
                   f"{', '.join(registry[k].label for k in order)}."]
     if paper:

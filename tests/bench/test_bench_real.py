@@ -1,76 +1,77 @@
-"""``softrom.bench.real``: the baselines on the ASL Trunk's recordings (../shared/data/real)."""
+"""``softrom bench real``: the ASL Trunk's log models measured (../shared/data/real)."""
 
 from __future__ import annotations
 
+import json
+import math
 from pathlib import Path
 
-import numpy as np
 import pytest
-from softrom.bench.real import HORIZONS_S, bench_real_baselines, load_asl_trunk
+from click.testing import CliRunner
+from softrom.pipeline.cli import main
+from softrom.pipeline.commands.real import _with_log
 
 DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "real" / "asl-trunk"
 
 
 @pytest.fixture(scope="module")
-def trunk() -> Path:
+def report() -> dict:
     if not (DATA / "observations_beta_controlled_200g.csv").is_file():
         pytest.skip(f"the ASL Trunk's recordings are not at {DATA.resolve()} "
                     f"(../shared/data/real/asl-trunk beside the repository)")
-    return DATA
-
-
-def test_the_lab_files_become_a_run_and_61_decays_in_mm(trunk):
-    run, decays = load_asl_trunk(trunk)
-    assert run.y.shape == (8801, 9) and run.u.shape == (8801, 6) and run.tip == (6, 7, 8)
-    assert run.y[0, 7] == pytest.approx(-321.6410279273987)       # y3 of sample 0, in mm
-    assert run.t[-1] == pytest.approx(88.0)
-    names = [ep.name.split(":")[0] for ep in decays]
-    assert [names.count(n) for n in dict.fromkeys(names)] == [40, 13, 8]
-    assert all(ep.kind == "decay" and not ep.u.any() for ep in decays)
-
-
-def test_arx_beats_persistence_on_the_unseen_part_of_the_run(trunk):
-    report = bench_real_baselines(trunk)
-    assert report["horizons_s"] == list(HORIZONS_S)
-    assert report["samples"] == {"train": 6160, "test": 2641, "decays": 18553,
-                                 "n_decays": 61}
-    persistence = report["persistence"]
-    np.testing.assert_allclose([persistence[k] for k in ("0.1", "0.5", "1")],
-                               [3.686, 12.958, 21.196], atol=1e-3)
-    rows = {(r["observed"], r["delays"], r["training"]): r["rmse_mm"] for r in report["arx"]}
-    assert len(rows) == 2 * 5 * 3
-    best = rows[("tip", 1, "run")]
-    assert all(best[k] < 0.75 * persistence[k] for k in ("0.1", "0.5", "1", "all"))
-    # A joint fit on the large decays spoils the input response; refitting it on the run
-    # recovers most of it.
-    for observed in ("tip", "markers"):
-        for d in range(5):
-            joint = rows[(observed, d, "decays+run")]["1"]
-            refit = rows[(observed, d, "decays+run, input on run")]["1"]
-            assert refit < joint and rows[(observed, d, "run")]["1"] < joint
-
-
-def test_bench_real_prints_the_baselines_table_and_json(trunk):
-    import json
-
-    from click.testing import CliRunner
-    from softrom.pipeline.cli import main
-
-    out = CliRunner().invoke(main, ["bench", "real", "--data", str(trunk), "--json"])
+    out = CliRunner().invoke(main, ["bench", "real", "--data", str(DATA), "--json"])
     assert out.exit_code == 0, out.output
-    report = json.loads(out.output)
-    assert report["horizons_s"] == [0.1, 0.5, 1.0, "all"]
-    # the best ARX beats holding the last position at every horizon on the unseen 30 %
-    best = {k: min(r["rmse_mm"][k] for r in report["arx"]) for k in report["persistence"]}
-    assert all(best[k] < report["persistence"][k] for k in best)
-    assert report["persistence"]["1"] == pytest.approx(21.2, abs=0.05)
-    text = CliRunner().invoke(main, ["bench", "real", "--data", str(trunk)])
-    assert text.exit_code == 0 and text.output.splitlines()[1].startswith("persistence")
+    return json.loads(out.stdout[out.stdout.index("{"):])
+
+
+def test_the_predict_table_scores_every_model_and_both_baselines(report):
+    p = report["predict"]
+    assert p["horizons_s"] == [0.1, 0.5, 1.0, "all"] and p["dt_s"] == 0.01
+    assert set(p["models"]) == {"ssm", "koopman", "arx"}
+    assert set(p["baselines"]) == {"persistence", "arx"}
+    # The held-out run: the config's last 22 s (2,201 samples), every fourth decay too.
+    assert p["samples"] == 2201 and "runs/beta_4.csv" in report["holdout"]
+    assert sum(n.startswith("decays/") for n in report["holdout"]) == 14
+    persistence = p["baselines"]["persistence"]
+    assert [round(persistence[k], 2) for k in ("0.1", "0.5", "1", "all")] == \
+        [3.79, 12.65, 20.85, 70.58]
+    # The arx stage with the example's settings (4 delays, input term on the runs) is the
+    # ARX baseline (the SSM's 4 delays), fitted by another path on the same episodes.
+    for k in ("0.1", "0.5", "1", "all"):
+        assert p["models"]["arx"][k] == pytest.approx(p["baselines"]["arx"][k], rel=1e-9)
+    # It beats holding still at a short horizon and over the whole run.
+    assert p["models"]["arx"]["0.1"] < 0.7 * persistence["0.1"]
+    assert p["models"]["arx"]["all"] < 0.5 * persistence["all"]
+
+
+def test_identification_times_and_the_closed_loops_are_reported(report):
+    ident = report["identification_s"]
+    assert set(ident) >= {"ssm", "koopman", "arx", "total", "target", "meets"}
+    assert ident["total"] == pytest.approx(ident["ssm"] + ident["koopman"] + ident["arx"])
+    assert ident["target"] == 60.0 and ident["meets"] == (ident["total"] <= 60.0)
+    loops = report["closed_loop"]
+    assert set(loops) == {"ssmr", "koopman", "arx"} and report["task"] == "circle"
+    for r in loops.values():
+        assert r["rmse_mm"] == pytest.approx(math.sqrt(r["mse_mm2"]))
+        assert r["calls"] > 0 and r["controller_ms"] > 0
+    # ARX tracks the 40 mm circle on a plant fitted on data it never saw to a few mm.
+    assert loops["arx"]["rmse_mm"] < 8.0 and loops["arx"]["fallbacks"] == 0
+
+
+def test_the_bench_configs_set_the_log_keys_in_place():
+    text = ('[model]\nname = "x"\n\n[log]\ndecays = ["decays/*.csv"]   # a comment\n'
+            'runs = ["runs/*.csv"]\nholdout = ["runs/b.csv"]\n\n[ssm]\ndelays = 4\n')
+    out = _with_log(text, decays=["decays/a.csv"], holdout=[], rest=[])
+    assert out == ('[model]\nname = "x"\n\n[log]\nrest = []\ndecays = ["decays/a.csv"]\n'
+                   'runs = ["runs/*.csv"]\nholdout = []\n\n[ssm]\ndelays = 4\n')
 
 
 def test_bench_real_names_a_missing_folder(tmp_path):
-    from click.testing import CliRunner
-    from softrom.pipeline.cli import main
-
     out = CliRunner().invoke(main, ["bench", "real", "--data", str(tmp_path / "nowhere")])
     assert out.exit_code == 2 and "nowhere" in out.output
+
+
+def test_bench_real_names_a_folder_without_the_lab_files(tmp_path):
+    out = CliRunner().invoke(main, ["bench", "real", "--data", str(tmp_path)])
+    assert out.exit_code == 2 and "Traceback" not in out.output
+    assert "observations_circle_decay_200g.csv" in out.output or "missing" in out.output

@@ -338,7 +338,7 @@ print(json.dumps(results))
         assert results[name]["code"] == 0, (name, results[name])
         assert "Traceback" not in results[name]["output"], name
     assert "up to date" in results["status"]["output"]
-    assert f"{len(STAGES)} cached" in results["run"]["output"]
+    assert f"{len([s for s in STAGES if 'log' not in s.uses])} cached" in results["run"]["output"]
     assert "is read-only" in results["control"]["output"]
     assert (out / "control" / "run-tpwl.h5").is_file()
     assert json.loads((out / "compare" / "comparison.json").read_text())["seed"] == 3

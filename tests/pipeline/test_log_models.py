@@ -132,7 +132,7 @@ def test_a_log_only_config_builds_the_ssm_and_koopman_models(tmp_path, log_confi
     result = invoke("run", "--config", log_config, "--store", store, "--json")
     assert result.exit_code == 0, result.output
     built = {r["stage"]: r["key"] for r in json.loads(result.stdout)}
-    assert set(built) == {"koopman", "ssm"}
+    assert set(built) == {"koopman", "ssm", "arx"}
     with h5py.File(store / "ssm" / built["ssm"] / "data.h5") as f:
         V, R, B = f["V"][()], f["R"][()], f["B"][()]
         assert f.attrs["robot_digest"] == f"log:{log.digest}"
@@ -189,7 +189,7 @@ def test_without_decays_only_koopman_is_built(tmp_path, log_config):
                                                          "decays = []"))
     result = invoke("run", "--config", log_config, "--store", tmp_path / "store", "--json")
     assert result.exit_code == 0, result.output
-    assert [r["stage"] for r in json.loads(result.stdout)] == ["koopman"]
+    assert [r["stage"] for r in json.loads(result.stdout)] == ["koopman", "arx"]
 
 
 def test_the_log_table_is_declared_with_its_defaults():

@@ -24,11 +24,13 @@ from softrom.runtime.ssmr import SSMRController  # noqa: E402
 from softrom.runtime.tasks import make_task  # noqa: E402
 
 
-def test_the_registry_holds_the_four_controllers_in_the_papers_order():
-    assert tuple(CONTROLLERS) == ("rompc", "koopman", "tpwl", "ssmr")
-    assert [s.label for s in CONTROLLERS.values()] == ["ROMPC", "Koopman", "TPWL + SCP", "SSMR"]
+def test_the_registry_holds_the_controllers_in_the_papers_order_then_ssmr_and_arx():
+    assert tuple(CONTROLLERS) == ("rompc", "koopman", "tpwl", "ssmr", "arx")
+    assert [s.label for s in CONTROLLERS.values()] == ["ROMPC", "Koopman", "TPWL + SCP", "SSMR",
+                                                       "ARX"]
     assert CONTROLLERS["tpwl"].model_stages == ("pod", "tpwl", "discretize", "lqr")
     assert CONTROLLERS["ssmr"].model_stages == ("pod", "ssm")
+    assert CONTROLLERS["arx"].model_stages == ("arx",)
     # The SSMR controller is built on the public base, as the others.
     assert issubclass(SSMRController, ControllerBase)
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from softrom.core.riccati import observer_gain
@@ -38,7 +40,7 @@ def test_for_robot_fills_an_unset_u_max_with_the_limits():
 @pytest.mark.parametrize("u_max", [1500.0, (6000.0, 1500.0, 3000.0, 2000.0), MIXED])
 def test_for_robot_keeps_a_u_max_within_the_limits(u_max):
     s = ControlSettings(u_max=u_max)
-    assert s.for_robot(MIXED) is s
+    assert s.for_robot(MIXED) == dataclasses.replace(s, u_min=0.0)
     assert s.for_robot(MIXED).u_upper == u_max
 
 
@@ -110,3 +112,26 @@ def test_for_robot_names_a_cavity_limit_by_its_key():
     assert "12 exceeds robot.cavities[0].max_pressure (kPa) = 10" in str(info.value)
     assert ControlSettings(u_max=(100.0, 9.0)).for_robot([500.0, 10.0], keys).u_upper \
         == (100.0, 9.0)
+
+
+def test_u_min_defaults_to_0_for_cables_and_may_not_undercut_it():
+    s = ControlSettings().for_robot(MIXED)
+    assert s.u_min == 0.0 and isinstance(s.u_min, float)
+    assert ControlSettings(u_min=10.0).for_robot(MIXED).u_min == 10.0
+    with pytest.raises(SettingsError) as info:
+        ControlSettings(u_min=-1.0).for_robot(MIXED)
+    assert info.value.key == "control.u_min"
+    assert "-1 is below 0: cable tensions and cavity pressures are not negative" in str(info.value)
+
+
+def test_signed_inputs_default_to_their_lowest_recorded_value():
+    names = [f"the lowest logged log.inputs[{i}]" for i in range(2)]
+    s = ControlSettings().for_robot([0.45, 0.4], lower=[-0.44, -0.3], lower_keys=names)
+    assert s.u_min == (-0.44, -0.3) and s.u_max == (0.45, 0.4)
+    assert ControlSettings(u_min=-0.2).for_robot([0.45, 0.4], lower=[-0.44, -0.3]).u_min == -0.2
+    with pytest.raises(SettingsError) as info:
+        ControlSettings(u_min=-0.35).for_robot([0.45, 0.4], lower=[-0.44, -0.3],
+                                               lower_keys=names)
+    assert info.value.key == "control.u_min"
+    assert "-0.35 is below the lowest logged log.inputs[1] = -0.3" in str(info.value)
+    assert "log.inputs[0]" not in str(info.value)

@@ -254,7 +254,7 @@ def test_the_stage_parameters_hold_every_episodes_digest(tmp_path):
         warnings.simplefilter("error")
         cfg = load_config(path)
     graph = default_graph().for_config(cfg)
-    assert [s.name for s in graph.order()] == ["koopman", "ssm"]
+    assert [s.name for s in graph.order()] == ["koopman", "ssm", "arx"]
     before = graph.keys(cfg)
     params = before["ssm"].parameters["log"]
     assert [f["file"] for f in params["decays"]] == ["d0.csv", "d1.csv", "d2.csv"]
@@ -282,4 +282,5 @@ def test_the_readme_config_of_recordings_loads_and_builds_both_models(tmp_path):
     cfg = load_config(tmp_path / "my-robot.toml")
     log = read_log(cfg.tables["log"], cfg.base_dir)
     assert log.held_out == {"runs/run_3.csv"} and len(log.decays) == 2
-    assert [s.name for s in default_graph().for_config(cfg).order()] == ["koopman", "ssm"]
+    assert [s.name for s in default_graph().for_config(cfg).order()] == ["koopman", "ssm",
+                                                                         "arx"]

@@ -82,7 +82,8 @@ def _digests(store: Store, stage: str, key: str) -> dict[str, str]:
 
 def test_build_is_complete_and_consistent(built):
     cfg, store, results, _ = built
-    assert [r.status for r in results] == ["ran"] * len(STAGES)
+    assert [r.status for r in results] == ["ran"] * len([s for s in STAGES
+                                                         if "log" not in s.uses])
     keys = {r.stage: r.key for r in results}
     assert store.read_ref(cfg.ref_name)["stages"] == keys
     robot = cfg.robot
@@ -260,7 +261,7 @@ def test_ssm_data_and_model(built):
 def test_status_summaries(built):
     cfg, store, results, _ = built
     for stage in STAGES:
-        if stage.summary is None:
+        if stage.summary is None or "log" in stage.uses:      # not built without [log]
             continue
         key = next(r.key for r in results if r.stage == stage.name)
         text = stage.summary(store.open(stage.name, key))
