@@ -38,7 +38,6 @@ from softrom.core.prediction import (
     KoopmanPredictor,
     Persistence,
     SSMPredictor,
-    horizon_label,
     windowed_rmse,
 )
 from softrom.runtime.arx import load_arx
@@ -113,26 +112,25 @@ def predict_table(log: RobotLog, store: Any, keys: Mapping[str, str],
     if not held:
         raise ValueError("log.holdout: no held-out run to predict")
     models: dict[str, Any] = {}
-    delays: dict[str, int] = {}
     if "ssm" in keys:
         ssm, meta = load_ssm(store, {"ssm": keys["ssm"]})
         models["ssm"] = SSMPredictor(ssm, meta["ee_equilibrium"])
+    observed: dict[str, list[Episode]] = {}
     if "arx" in keys:
-        arx, meta = load_arx(store, {"arx": keys["arx"]})
-        models["arx"] = arx if meta["observed"] == list(log.tip_names) else None
+        models["arx"], meta = load_arx(store, {"arx": keys["arx"]})
+        if meta["observed"] != list(log.tip_names):          # arx.observed = "observed"
+            observed["arx"] = arx_stage.episodes(
+                log, [e for e in log.runs if log.held(e)], "observed")
     d_ssm = models["ssm"].delays if "ssm" in models else 4
     baseline = ARX.fit(arx_stage.episodes(log, [*log.split("decays")[0],
                                                 *log.split("runs")[0]], "tip"), d_ssm)
-    delays = {k: m.delays for k, m in models.items() if m is not None}
-    d = max([baseline.delays, *delays.values()])
+    d = max([baseline.delays, *(m.delays for m in models.values())])
     out: dict[str, Any] = {"horizons_s": list(horizons_s), "models": {}, "baselines": {},
                            "samples": int(sum(e.n_samples for e in held)), "dt_s": log.dt,
                            "window_delays": d, "train_runs": len(train)}
     for name, model in models.items():
-        if model is None:
-            out["models"][name] = {horizon_label(h): math.nan for h in horizons_s}
-            continue
-        out["models"][name] = windowed_rmse(model.predict, held, horizons_s, log.dt, d)
+        out["models"][name] = windowed_rmse(model.predict, observed.get(name, held),
+                                            horizons_s, log.dt, d)
     if "koopman" in keys:
         koop = load_koopman(store, {"koopman": keys["koopman"]})
         stride = int(round(koop.dt / log.dt))

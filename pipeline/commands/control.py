@@ -242,7 +242,10 @@ def require_model(opts: Options, ctx: dict[str, Any], kinds: tuple[str, ...],
         raise _Fail(f"config {cfg.path.name} builds no model for {', '.join(missing)}: "
                     f"without [robot] only the models fitted on a log exist "
                     f"({', '.join(_kinds(ctx, tuple(_registry()))) or 'none'})", EXIT_USAGE)
-    needed = sorted({s for k in kinds for s in _stages(ctx, k)})
+    needed = {s for k in kinds for s in _stages(ctx, k)}
+    if isinstance(ctx["robot"], _LoggedRobot):
+        needed.add("ssm")                     # the plant: the SSM fitted on the log
+    needed = sorted(needed)
     problems = []
     with store.reading():
         stale = ctx["graph"].explain(cfg, store, keys)

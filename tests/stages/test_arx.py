@@ -163,3 +163,24 @@ def test_a_fem_config_does_not_build_it():
     graph = default_graph()
     assert "arx" in graph
     assert "arx" not in graph.for_config(load_config("tiny"))
+
+
+def test_control_runs_the_arx_controller_on_the_logs_ssm(tmp_path, log_config):
+    config, _, _ = log_config
+    config.write_text(config.read_text() + (
+        '[control]\ntrack = ["x", "z"]\nx_bounds = [60.0, 140.0]\ny_bounds = [-400.0, -200.0]\n'
+        'z_bounds = [10.0, 90.0]\nstartup_time = 1.0\nduration = 4.0\n'
+        '[task]\nname = "setpoint"\ncenter_x = 101.0\ncenter_y = -300.0\ncenter_z = 51.0\n'))
+    store = tmp_path / "store"
+    out = CliRunner().invoke(main, ["control", "--config", str(config), "--store", str(store),
+                                    "--controller", "arx", "--build", "--json"])
+    assert out.exit_code == 0, out.output
+    report = json.loads(out.stdout[out.stdout.index("{"):])
+    assert report["controller"] == "arx" and set(report["model"]) == {"arx"}
+    # A plan every control.dt from settle_time (2 s) to the last sample at 4 s, both in.
+    assert report["calls"] == int(round((4.0 - 2.0) / 0.05)) + 1 and report["fallbacks"] == 0
+    assert np.isfinite(report["mse_mm2"])
+    assert "plant: the SSM fitted on log.toml" in out.output
+    again = CliRunner().invoke(main, ["control", "--config", str(config), "--store",
+                                      str(store), "--controller", "arx", "--json"])
+    assert json.loads(again.stdout[again.stdout.index("{"):])["stored"] is True
