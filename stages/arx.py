@@ -2,10 +2,12 @@
 
 A least-squares ARX model (:class:`softrom.core.arx.ARX`) of the observed positions,
 y_{k+1} = y_k + A [y_k; …; y_{k-d}] + B u_k + c, fitted on the ``[log]`` table's training
-episodes (:mod:`softrom.stages.log`) at the log's sample interval: its runs and decays, the
-input term from the runs alone (``arx.inputs_from = "runs"``) or from everything. It is a
-prediction baseline every model must beat and the model of a controller of its own
-(``softrom control --controller arx``, :mod:`softrom.runtime.arx`).
+episodes (:mod:`softrom.stages.log`) at the log's sample interval: its runs, and with
+``arx.decays`` its decays too (the decays of a hysteretic robot each settle to a rest of
+their own, which can spoil the runs' dynamics), the input term then from the runs alone
+(``arx.inputs_from = "runs"``) or from everything. It is a prediction baseline every model
+must beat and the model of a controller of its own (``softrom control --controller arx``,
+:mod:`softrom.runtime.arx`).
 
 It needs no decays: runs alone build it, so it is the model of a log with ``log.decays =
 []``. It is a log stage only: a config without ``[log]`` does not build it (a FEM robot has
@@ -24,7 +26,7 @@ from softrom.core.artifacts import CONTRACTS
 from softrom.core.arx import ARX
 from softrom.core.prediction import Episode as PredictionEpisode
 from softrom.core.prediction import windowed_rmse
-from softrom.core.schema import Float, Int, SchemaError, Str
+from softrom.core.schema import Bool, Float, Int, SchemaError, Str
 from softrom.stages.base import StageContext
 from softrom.stages.errors import StageError
 from softrom.stages.log import Episode, LogError, LogStage, RobotLog, log_of, read_log
@@ -37,10 +39,13 @@ TABLE = {
     "ridge": Float(0.0, ge=0, unit="1",
                    help="ridge weight on the standardised coefficients, per equation (a share "
                         "of each regressor's variance); 0: plain least squares"),
+    "decays": Bool(False, help="fit the dynamics on the log's decays too, not on its runs "
+                               "alone: a hysteretic robot's decays, each settling to a rest of "
+                               "its own, can spoil the runs' dynamics"),
     "inputs_from": Str("runs", choices=("runs", "all"),
-                       help="episodes the input term B and the constant c are fitted on: the "
-                            "controlled runs alone (A from every episode, held), or one joint "
-                            "fit on every episode"),
+                       help="with arx.decays: the episodes the input term B and the constant "
+                            "c are fitted on, the controlled runs alone (A from every episode, "
+                            "held) or one joint fit on every episode"),
     "observed": Str("tip", choices=("tip", "observed"),
                     help="the columns the model is of: the tip's three (what a controller "
                          "measures) or every column of log.observed (the tip included)"),
@@ -123,7 +128,7 @@ def run(ctx: StageContext) -> None:
     p = ctx.params["arx"]
     log = log_of(ctx.config)
     train_dec, (train_runs, held_runs) = log.split("decays")[0], log.split("runs")
-    train = episodes(log, [*train_dec, *train_runs], p["observed"])
+    train = episodes(log, [*(train_dec if p["decays"] else []), *train_runs], p["observed"])
     model = fit_arx(train, delays=p["delays"], ridge=p["ridge"], inputs_from=p["inputs_from"])
     held = episodes(log, held_runs, p["observed"])
     errors = heldout_errors(model, held, log.dt)

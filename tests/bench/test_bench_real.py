@@ -35,13 +35,12 @@ def test_the_predict_table_scores_every_model_and_both_baselines(report):
     persistence = p["baselines"]["persistence"]
     assert [round(persistence[k], 2) for k in ("0.1", "0.5", "1", "all")] == \
         [3.79, 12.65, 20.85, 70.58]
-    # The arx stage with the example's settings (4 delays, input term on the runs) is the
-    # ARX baseline (the SSM's 4 delays), fitted by another path on the same episodes.
-    for k in ("0.1", "0.5", "1", "all"):
-        assert p["models"]["arx"][k] == pytest.approx(p["baselines"]["arx"][k], rel=1e-9)
-    # It beats holding still at a short horizon and over the whole run.
-    assert p["models"]["arx"]["0.1"] < 0.7 * persistence["0.1"]
-    assert p["models"]["arx"]["all"] < 0.5 * persistence["all"]
+    # The arx stage (4 delays, fitted on the runs alone) beats holding still at every
+    # horizon, and the ARX baseline fitted on the decays too (their rests spread).
+    arx, baseline = p["models"]["arx"], p["baselines"]["arx"]
+    assert all(arx[k] < persistence[k] for k in persistence)
+    assert arx["1"] < 0.75 * persistence["1"] and arx["all"] < 0.5 * persistence["all"]
+    assert arx["1"] < baseline["1"]
 
 
 def test_identification_times_and_the_closed_loops_are_reported(report):

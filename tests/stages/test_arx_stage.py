@@ -79,7 +79,7 @@ def log_config(tmp_path):
     config.write_text('[model]\nname = "arxbot"\n[log]\ndecays = ["decays/*.csv"]\n'
                       'runs = ["runs/*.csv"]\nlength_unit = "mm"\n'
                       f'inputs = {json.dumps(INPUTS)}\ntip = {json.dumps(TIP)}\n'
-                      f'[arx]\ndelays = {D}\ninputs_from = "all"\n')
+                      f'[arx]\ndelays = {D}\ndecays = true\ninputs_from = "all"\n')
     return config, episodes, (M, G, e)
 
 
@@ -133,14 +133,32 @@ def test_the_stage_fits_the_training_episodes_and_scores_the_held_out_run(tmp_pa
 
 def test_runs_alone_build_it_and_the_input_term_is_fitted_on_the_runs(tmp_path, log_config):
     config, episodes, _ = log_config
-    text = config.read_text().replace('decays = ["decays/*.csv"]', "decays = []")
-    config.write_text(text.replace('inputs_from = "all"', 'inputs_from = "runs"'))
+    runs = [episodes["runs/run_0.csv"], episodes["runs/run_1.csv"]]
+    # Decays about another rest (hysteresis): a joint fit's constant is a compromise.
+    decays = []
+    for k, hand in enumerate((False, True)):
+        ep = episodes[f"decays/decay_{k}.csv"]
+        ep = Episode(ep.t, ep.u, ep.y + 3.0, kind="decay")
+        write(config.parent / "decays" / f"decay_{k}.csv", None if hand else ep.u, ep.y)
+        decays.append(ep)
+    assert np.abs(ARX.fit(decays + runs, D).c - ARX.fit(runs, D).c).max() > 1e-3
+    config.write_text(config.read_text().replace('inputs_from = "all"', 'inputs_from = "runs"'))
+    built = build(config, tmp_path / "store")
+    with h5py.File(tmp_path / "store" / "arx" / built["arx"] / "data.h5") as f:
+        expected = ARX.fit(decays + runs, D, inputs="runs")
+        np.testing.assert_allclose(f["A"][()], expected.A, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(f["B"][()], expected.B, rtol=0, atol=1e-12)
+    # The default: the runs alone, whether the log has decays or not.
+    text = config.read_text().replace("decays = true\n", "")
+    config.write_text(text)
+    with_decays = build(config, tmp_path / "store")["arx"]
+    config.write_text(text.replace('decays = ["decays/*.csv"]', "decays = []"))
     built = build(config, tmp_path / "store")
     assert "arx" in built and "ssm" not in built
-    with h5py.File(tmp_path / "store" / "arx" / built["arx"] / "data.h5") as f:
-        B = f["B"][()]
-    runs = [episodes["runs/run_0.csv"], episodes["runs/run_1.csv"]]
-    np.testing.assert_allclose(B, ARX.fit(runs, D).B, rtol=0, atol=1e-12)
+    for key in (with_decays, built["arx"]):
+        with h5py.File(tmp_path / "store" / "arx" / key / "data.h5") as f:
+            np.testing.assert_allclose(f["A"][()], ARX.fit(runs, D).A, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(f["c"][()], ARX.fit(runs, D).c, rtol=0, atol=1e-9)
 
 
 def test_every_run_held_out_is_a_config_error(tmp_path, log_config):
