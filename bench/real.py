@@ -14,8 +14,8 @@ plant of the closed loops is a model of data no controller's model saw:
   the models at the log's step on the same windows, those of the largest delays; Koopman
   on the runs resampled at its step ``koopman.dt``, the input of a step the mean of the
   samples it spans);
-- **identification**: the wall time of each model's stage (reading the recordings
-  included), their total against the target of 60 s;
+- **identification**: the wall time of each model's stage (the recordings are read and
+  checked once before, when the config is loaded), their total against the target of 60 s;
 - **closed loop**: SSMR, Koopman and ARX on the config's task with the SSM fitted on the
   held-out episodes (the ``ssm`` stage with the config's settings, on the held-out decays
   and runs alone) as the plant: tracking MSE and RMSE (mm), mean controller call (ms).

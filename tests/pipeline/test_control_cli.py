@@ -62,7 +62,7 @@ def store(tmp_path_factory) -> Path:
 
 def current_keys(config: str | Path) -> dict[str, str]:
     cfg = load_config(config)
-    return {name: k.key for name, k in default_graph().keys(cfg).items()}
+    return {name: k.key for name, k in default_graph().for_config(cfg).keys(cfg).items()}
 
 
 def test_control_json_says_what_it_is_and_stores_the_run(store, tmp_path):
