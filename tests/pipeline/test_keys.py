@@ -59,9 +59,10 @@ def test_a_changed_line_in_the_core_rekeys_exactly_its_importers():
                                             "E = scipy.linalg.expm(big * dt) * 1.0"))
     assert changed(before, digests(body)) == {"discretize", "tpwl", "lqr", "linear",
                                               "validate"}
-    # ...and none of them reads the Koopman model's module.
+    # ...and none of them reads the Koopman model's module (arx scores itself with
+    # core.prediction, which holds every model kind's predictor).
     koop = edited_code("softrom.core.koopman", lambda t: t + "\nEXTRA = 1\n")
-    assert changed(before, digests(koop)) == {"koopman"}
+    assert changed(before, digests(koop)) == {"koopman", "arx"}
 
 
 def test_docstrings_and_comments_do_not_change_keys():
@@ -87,7 +88,7 @@ def test_the_fem_is_part_of_every_simulating_stage():
 
 def test_stage_keys_follow_the_code_through_their_inputs():
     config = load_config("tiny")
-    graph = default_graph()
+    graph = default_graph().for_config(config)
     base = {n: k.key for n, k in graph.keys(config).items()}
     index = edited_code(ZOH, lambda t: t.replace("E = scipy.linalg.expm(big * dt)",
                                              "E = scipy.linalg.expm(big * dt) * 1.0"))
