@@ -62,7 +62,7 @@ def store(tmp_path_factory) -> Path:
 
 def current_keys(config: str | Path) -> dict[str, str]:
     cfg = load_config(config)
-    return {name: k.key for name, k in default_graph().keys(cfg).items()}
+    return {name: k.key for name, k in default_graph().for_config(cfg).keys(cfg).items()}
 
 
 def test_control_json_says_what_it_is_and_stores_the_run(store, tmp_path):
@@ -338,7 +338,7 @@ print(json.dumps(results))
         assert results[name]["code"] == 0, (name, results[name])
         assert "Traceback" not in results[name]["output"], name
     assert "up to date" in results["status"]["output"]
-    assert f"{len(STAGES)} cached" in results["run"]["output"]
+    assert f"{len([s for s in STAGES if 'log' not in s.uses])} cached" in results["run"]["output"]
     assert "is read-only" in results["control"]["output"]
     assert (out / "control" / "run-tpwl.h5").is_file()
     assert json.loads((out / "compare" / "comparison.json").read_text())["seed"] == 3
