@@ -22,10 +22,12 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import gc
 import json
 import math
 import signal
 import struct
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -193,13 +195,22 @@ def parse_request(data: bytes | str, n_points: int) -> Measurement | str:
 
 
 def _plain(stats: Any) -> dict[str, Any]:
-    """A statistics object as a JSON-serialisable dict."""
+    """A statistics object as a JSON-serialisable dict: numbers as they are, a list of
+    numbers (times of every call) as its count, mean and max."""
     if dataclasses.is_dataclass(stats):
         stats = dataclasses.asdict(stats)
     elif not isinstance(stats, dict):
         stats = {k: v for k, v in vars(stats).items() if not k.startswith("_")}
-    return {k: (v.item() if isinstance(v, np.generic) else v) for k, v in stats.items()
-            if isinstance(v, int | float | str | bool | np.generic)}
+    out: dict[str, Any] = {}
+    for key, value in stats.items():
+        if isinstance(value, int | float | str | bool | np.generic):
+            out[key] = value.item() if isinstance(value, np.generic) else value
+        elif isinstance(value, list | tuple | np.ndarray):
+            values = np.asarray(value, dtype=float).ravel()
+            out[key] = {"n": int(values.size),
+                        "mean": float(values.mean()) if values.size else None,
+                        "max": float(values.max()) if values.size else None}
+    return out
 
 
 class Server:
@@ -368,6 +379,26 @@ def on_signals(server: Server) -> Iterator[None]:
             signal.signal(s, handler)
 
 
+#: The interpreter's thread switch interval while serving (s): a request waits at most about
+#: this long for the planner thread to hand over the interpreter (the default is 5 ms, half
+#: a feedback period).
+SWITCH_INTERVAL_S = 1e-4
+
+
+@contextlib.contextmanager
+def _responsive() -> Iterator[None]:
+    """While serving: a short thread switch interval, and the objects loaded so far left out
+    of the garbage collector's full passes (a pause in the feedback path otherwise)."""
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+        sys.setswitchinterval(interval)
+
+
 def serve_zmq(server: Server, endpoint: str,
               ready: Callable[[str], None] | None = None, poll_s: float = 0.05) -> str:
     """Answer requests on a ZeroMQ REP socket until ``stop`` or an interrupt.
@@ -405,25 +436,31 @@ def serve_zmq(server: Server, endpoint: str,
             raise ServeError(f"--zmq {endpoint}: cannot bind: {exc}") from None
         if ready is not None:
             ready(socket.getsockopt_string(zmq.LAST_ENDPOINT))
-        poll_ms = max(1, int(poll_s * 1000))
-        while True:
-            if (server.interrupted is not None
-                    and time.monotonic() - server.interrupted > STOP_GRACE_S):
-                return "interrupt"
-            if not socket.poll(poll_ms, zmq.POLLIN):
-                continue
-            data = socket.recv()
-            if server.interrupted is not None:
-                socket.send(server.stop("interrupted").to_json())
-                return "interrupt"
-            reply = server.handle(data)
-            socket.send(reply.to_json())
-            server.record(reply=reply)
-            if server.stopped:
-                return "stop"
+        with _responsive():
+            return _zmq_loop(server, socket, max(1, int(poll_s * 1000)))
     finally:
         socket.close()
         context.term()
+
+
+def _zmq_loop(server: Server, socket: Any, poll_ms: int) -> str:
+    import zmq
+
+    while True:
+        if (server.interrupted is not None
+                and time.monotonic() - server.interrupted > STOP_GRACE_S):
+            return "interrupt"
+        if not socket.poll(poll_ms, zmq.POLLIN):
+            continue
+        data = socket.recv()
+        if server.interrupted is not None:
+            socket.send(server.stop("interrupted").to_json())
+            return "interrupt"
+        reply = server.handle(data)
+        socket.send(reply.to_json())
+        server.record(reply=reply)
+        if server.stopped:
+            return "stop"
 
 
 # --- serial: SoftRobots' framing to the robot, measurement frames from it -----------------
@@ -575,7 +612,8 @@ def serve_serial(server: Server, port: Any, baud: int = 115200,
     try:
         if ready is not None:
             ready(name)
-        return _serial_loop(server, port, reader, u_max)
+        with _responsive():
+            return _serial_loop(server, port, reader, u_max)
     except (serial.SerialException, OSError) as exc:
         raise ServeError(f"--serial {name}: the port failed: {exc}") from None
     finally:
@@ -620,6 +658,8 @@ class HILRun:
         True end effector [v; q] at each request (mm/s, mm).
     u : ndarray, shape (K, m)
         The inputs of each reply.
+    sent_s : ndarray, shape (K,)
+        When each request was sent, wall clock from the first step's start (s).
     latency_s : ndarray, shape (K,)
         Request sent to reply received, wall clock (s).
     plan_age_s : ndarray, shape (K,)
@@ -636,6 +676,7 @@ class HILRun:
     t: np.ndarray
     z: np.ndarray
     u: np.ndarray
+    sent_s: np.ndarray
     latency_s: np.ndarray
     plan_age_s: np.ndarray
     status: list[str]
@@ -691,6 +732,7 @@ def drive_plant(plant: Any, endpoint: str, steps: int, timeout_s: float = 10.0) 
         t = np.arange(K) * dt
         z = np.empty((K, 6))
         latency = np.empty(K)
+        sent_at = np.empty(K)
         age = np.empty(K)
         status: list[str] = []
         u_rows: list[list[float]] = []
@@ -709,6 +751,7 @@ def drive_plant(plant: Any, endpoint: str, steps: int, timeout_s: float = 10.0) 
             sent = time.perf_counter()
             reply = ask({"t": float(t[k]), "y": points.tolist()})
             latency[k] = time.perf_counter() - sent
+            sent_at[k] = sent - start
             u = reply.get("u")
             if not isinstance(u, list) or (u_rows and len(u) != len(u_rows[0])):
                 raise ServeError(f"step {k}: the server answered without inputs: {reply}")
@@ -720,8 +763,8 @@ def drive_plant(plant: Any, endpoint: str, steps: int, timeout_s: float = 10.0) 
                 plant.step(np.asarray(u, dtype=float))
         wall = time.perf_counter() - start
         final = ask({"cmd": "stop"})
-        return HILRun(t, z, np.asarray(u_rows, dtype=float), latency, age, status, behind,
-                      wall, dict(final.get("stats", {})))
+        return HILRun(t, z, np.asarray(u_rows, dtype=float), sent_at, latency, age, status,
+                      behind, wall, dict(final.get("stats", {})))
     finally:
         socket.close()
         context.term()

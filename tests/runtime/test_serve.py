@@ -437,3 +437,18 @@ def test_parse_request_shapes():
     m = parse_request(b'{"t": 1, "y": [[1, 2, 3]]}', 1)
     assert m.t == 1.0 and m.y.shape == (1, 3) and m.y.dtype == float
     assert parse_request('{"cmd": "stop"}', 1) == "stop"
+
+
+def test_a_port_that_fails_while_serving_is_named():
+    from softrom.runtime.serve import ServeError
+
+    class Unplugged:
+        port = "/dev/ttyACM7"
+        in_waiting = 0
+
+        def read(self, n):
+            raise OSError(5, "Input/output error")
+
+    with pytest.raises(ServeError, match=r"--serial /dev/ttyACM7: the port failed: .*"
+                                         r"Input/output error"):
+        serve_serial(Server(Double()), Unplugged())
