@@ -311,7 +311,13 @@ def hil_cmd(opts: Options, task: str | None, kind: str, duration: float,
         with single_threaded():
             run = drive_plant(plant, endpoint, steps)
     except ServeError as exc:
-        raise _Fail(str(exc), EXIT_FAILURE) from None
+        ended = proc.poll()
+        raise _Fail(str(exc) + (f" (softrom serve ended with exit code {ended})"
+                                if ended is not None else ""), EXIT_FAILURE) from None
+    except KeyboardInterrupt:
+        # Ctrl-C reached serve too (one process group): it ends on its own, recording kept.
+        raise _Fail(f"interrupted; the recording so far is in {folder}",
+                    EXIT_INTERRUPTED) from None
     finally:
         code = _stop(proc)
     if code != 0:
