@@ -373,9 +373,9 @@ def bench_store_cmd(megabytes: float, repeat: int, as_json: bool) -> None:
 
 
 def _register_commands() -> None:
-    from softrom.pipeline.commands import build, control, draw, fem, real
+    from softrom.pipeline.commands import build, control, draw, fem, real, serve
 
-    for module in (fem, build, control, draw, real):
+    for module in (fem, build, control, draw, real, serve):
         module.register(main)
 
 
