@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 from softrom.core.monomials import _monomials, monomial_exponents, monomial_jacobian, monomials
+from softrom.core.windows import Episode, windowed_rmse
 
 __all__ = [
     "SSMDiverged",
@@ -485,29 +486,25 @@ def _cut(p: np.ndarray, dt: float, cut_start: float, cut_end: float | None) -> n
     return p[k0:k1]
 
 
-def _rms(e: list[np.ndarray]) -> float:
-    e = np.concatenate(e)
-    return float(np.sqrt(np.mean(e**2)))
-
-
 def _heldout(model: SSMModel, segments: list[tuple[np.ndarray, np.ndarray]], label: str,
              prefix: str) -> dict[str, float]:
     """One-step and open-loop (1 s, 10 s) tip errors (mm) over held-out segments.
 
-    Each segment (p (T, n_out), u (T - 1, m)) gives states x_k = reduce(y_k) at the samples
-    k >= delays. One step: from every x_k one step with u_k against p_{k+1}. Open loop over
-    H steps: consecutive windows starting at k = delays, delays + H, ...; from the window's
-    x_k with the recorded inputs, every predicted sample k+1..k+H against the measured one.
-    Each number is sqrt(mean ||p̂ - p||²) over all predicted samples. H is the nominal
-    horizon or, when no segment is that long, the longest segment's span (then reported).
+    Each segment (p (T, n_out), u (T - 1, m)) is an episode scored by
+    :func:`softrom.core.windows.windowed_rmse` with the model's delays: the one-step error
+    is its horizon of one sample step, the open-loop errors its 1 s and 10 s horizons
+    (consecutive windows from k = delays, each started from x_k = reduce(y_k) with the
+    recorded inputs), each sqrt(mean ||p̂ - p||²) over all predicted samples. A horizon no
+    segment is long enough for is shortened to the longest segment's span (then
+    reported). A rollout that diverges raises :class:`SSMDiverged`.
 
     Parameters
     ----------
     model : SSMModel
         The fitted model.
     segments : list of (p (T_i, n_out), u (T_i - 1, m))
-        Held-out tip positions (mm) and inputs; segments shorter than delays + 2 samples
-        are skipped.
+        Held-out tip positions (mm, relative like the model's) and inputs; segments shorter
+        than delays + 2 samples are skipped.
     label : str
         Which data (named in the message of a diverging rollout).
     prefix : str
@@ -519,32 +516,39 @@ def _heldout(model: SSMModel, segments: list[tuple[np.ndarray, np.ndarray]], lab
         ``<prefix>one_step_rms_mm``, ``<prefix>open_loop_{1s,long}_rms_mm`` (mm) and
         ``<prefix>open_loop_{1s,long}_horizon_s`` (s); empty when no segment is usable.
     """
-    d = model.delays
+    d, n_out, dt = model.delays, model.n_out, model.dt
     usable = [(p, u) for p, u in segments if p.shape[0] >= d + 2]
     if not usable:
         return {}
-    states = [model.reduce(delay_embed(p, d)) for p, _ in usable]
+    # The metric scores three tip columns; a lower-dimensional output is padded with
+    # columns the prediction matches exactly.
+    width = max(n_out, 3)
+
+    def pad(a: np.ndarray) -> np.ndarray:
+        return np.concatenate([a, np.zeros(a.shape[:-1] + (width - n_out,))], axis=-1)
+
+    episodes = [Episode(dt * np.arange(p.shape[0]), np.vstack([u, np.zeros((1, u.shape[1]))]),
+                        pad(p), tip=(0, 1, 2)) for p, u in usable]
+    longest = max(p.shape[0] - 1 - d for p, _ in usable)
+
+    def predictor(what: str):
+        def predict(y_history: np.ndarray, u_window: np.ndarray, u_history: np.ndarray
+                    ) -> np.ndarray:
+            W = y_history.shape[0]
+            x0 = model.reduce(y_history[:, -d - 1:, :n_out].reshape(W, -1))
+            X = model.rollout(x0, np.swapaxes(u_window, 0, 1), what=what)
+            return pad(np.swapaxes(model.output(X[1:]), 0, 1))
+        return predict
+
     out: dict[str, float] = {}
-    e1 = []
-    for (p, u), X in zip(usable, states, strict=True):
-        Xn = model.rollout(X[:-1], u[None, d:], what=f"held-out one-step check ({label})")
-        e1.append(np.linalg.norm(model.output(Xn[1]) - p[d + 1:], axis=-1))
-    out[f"{prefix}one_step_rms_mm"] = _rms(e1)
-    longest = max(X.shape[0] - 1 for X in states)
+    out[f"{prefix}one_step_rms_mm"] = windowed_rmse(
+        predictor(f"held-out one-step check ({label})"), episodes, [dt], dt, d)[f"{dt:g}"]
     for name, horizon in (("1s", 1.0), ("long", 10.0)):
-        H = min(max(1, int(round(horizon / model.dt))), longest)
-        errs = []
-        for (p, u), X in zip(usable, states, strict=True):
-            starts = np.arange(0, X.shape[0] - H, H)
-            if starts.size == 0:
-                continue
-            k = starts + d                                       # sample of each start
-            steps = k[None, :] + np.arange(H)[:, None]           # (H, n_windows)
-            Xw = model.rollout(X[starts], u[steps],
-                               what=f"held-out {H * model.dt:g} s open-loop check ({label})")
-            errs.append(np.linalg.norm(model.output(Xw[1:]) - p[steps + 1], axis=-1).ravel())
-        out[f"{prefix}open_loop_{name}_rms_mm"] = _rms(errs)
-        out[f"{prefix}open_loop_{name}_horizon_s"] = float(H * model.dt)
+        H = min(max(1, int(round(horizon / dt))), longest)
+        what = f"held-out {H * dt:g} s open-loop check ({label})"
+        out[f"{prefix}open_loop_{name}_rms_mm"] = next(iter(windowed_rmse(
+            predictor(what), episodes, [H * dt], dt, d).values()))
+        out[f"{prefix}open_loop_{name}_horizon_s"] = float(H * dt)
     return out
 
 
@@ -845,6 +849,124 @@ def _fit_input(X_ctrl: list[np.ndarray], u_ctrl: list[np.ndarray], R: np.ndarray
                         "fit of B (input matrix, training controlled data)", "ridge_input")
 
 
+#: Smallest real part of an eigenvalue of a sampled step map that :func:`_log_step_map`
+#: keeps: e^{-4}, a flow eigenvalue of -4 / dt, the fastest decay that RK4 at 4 substeps a
+#: sample (the rollout's) integrates accurately (h λ = -1).
+_FASTEST_STEP_EIGENVALUE = math.exp(-4.0)
+
+
+def _log_step_map(F: np.ndarray, dt: float) -> np.ndarray:
+    """The real flow matrix A_c with exp(A_c dt) = F, F's modes faster than a sample slowed.
+
+    An eigenvalue of F with a real part below e^{-4} (:data:`_FASTEST_STEP_EIGENVALUE`) is a
+    mode that all but vanishes within a sample or turns by more than a quarter turn each
+    sample; on the negative real axis it flips sign every sample and has no real logarithm.
+    Fitted from measured steps, such modes are the least-squares answer to measurement noise
+    (they correct a noisy newest sample), not motion. They are set to e^{-4}, so they decay
+    within a sample at a rate the rollout integrates; every other eigenvalue, complex pairs
+    included, is kept exactly (principal logarithm).
+
+    Parameters
+    ----------
+    F : ndarray, shape (r, r)
+        Step map of one sample.
+    dt : float
+        Sample time (s).
+
+    Returns
+    -------
+    ndarray, shape (r, r)
+        1/s.
+    """
+    lam, S = np.linalg.eig(F)
+    lam = np.where(lam.real < _FASTEST_STEP_EIGENVALUE, _FASTEST_STEP_EIGENVALUE + 0j,
+                   lam.astype(complex))
+    return np.real(S @ np.diag(np.log(lam)) @ np.linalg.inv(S)) / dt
+
+
+def _fit_steps(X_dec: list[np.ndarray], X_ctrl: list[np.ndarray], u_ctrl: list[np.ndarray],
+               delays: int, dt: float, ridge: float, decay_weight: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A linear flow, its input term and its rest from one-step least squares, made continuous.
+
+    The sampled map x_{k+1} ≈ F x_k + G u_k + g_e is fitted by ridge least squares over
+    every step of the controlled training trajectories (one offset g_e per trajectory: a
+    hysteretic robot settles elsewhere in each) and, weighted by ``decay_weight``, of the
+    training decays (u = 0 and no offset: each is relative to its own rest). The flow that
+    reproduces that map exactly with u held over each step is
+
+        ẋ = A_c x + B u + c,   A_c = log(F) / dt,   (B, c) = Γ⁻¹ (G, ḡ),
+        Γ = ∫_0^dt exp(A_c s) ds,
+
+    ḡ the mean offset (:func:`_log_step_map` for the logarithm). Fitting the step, not a
+    difference quotient, is what a prediction from noisy samples needs: the regression sees
+    the measurement noise the predictions start from, and it takes no derivative of it.
+    With ``delays`` = 1 and the full chart
+    this is the linear delay model of :class:`softrom.core.prediction.ARX`, written as a
+    flow (exactly so when no eigenvalue of the step map has a real part below e^{-4}).
+
+    Parameters
+    ----------
+    X_dec : list of ndarray, shape (T_i, r)
+        Reduced training decays (mm), each relative to its own rest.
+    X_ctrl : list of ndarray, shape (T_i - delays, r)
+        Reduced controlled trajectories (mm); row j is sample j + delays.
+    u_ctrl : list of ndarray, shape (T_i - 1, m)
+        Their inputs, ``u[k]`` held from sample k to k + 1.
+    delays : int
+        Past samples in the observable.
+    dt : float
+        Sample time (s).
+    ridge : float
+        Ridge weight (>= 0) of the step fit.
+    decay_weight : float
+        Weight (>= 0) of each decay step against a controlled one.
+
+    Returns
+    -------
+    A_c : ndarray, shape (r, r)
+        1/s.
+    B : ndarray, shape (r, m)
+        mm/s per input unit.
+    x_rest : ndarray, shape (r,)
+        The flow's rest at u = 0, -A_c⁻¹ c (mm): the model's origin.
+
+    Raises
+    ------
+    ValueError
+        When the fitted flow has no rest (an eigenvalue 0).
+    """
+    import scipy.linalg  # on first use, as in core.zoh
+
+    r, m, n_e = X_ctrl[0].shape[1], u_ctrl[0].shape[1], len(X_ctrl)
+    rows, targets = [], []
+    for e, (X, u) in enumerate(zip(X_ctrl, u_ctrl, strict=True)):
+        n = X.shape[0] - 1
+        offset = np.zeros((n, n_e))
+        offset[:, e] = 1.0
+        rows.append(np.hstack([X[:-1], u[delays:delays + n], offset]))
+        targets.append(X[1:])
+    w = math.sqrt(decay_weight)
+    for X in X_dec if decay_weight > 0 else []:
+        rows.append(w * np.hstack([X[:-1], np.zeros((X.shape[0] - 1, m + n_e))]))
+        targets.append(w * X[1:])
+    K = _ridge_lstsq(np.vstack(rows), np.vstack(targets), ridge,
+                     "fit of the step map (flow = 'steps', training runs and decays)",
+                     "ridge_flow")
+    F, G, g = K[:, :r], K[:, r:r + m], K[:, r + m:].mean(axis=1)
+    A_c = _log_step_map(F, dt)
+    M = np.zeros((2 * r, 2 * r))
+    M[:r, :r], M[:r, r:] = A_c * dt, np.eye(r) * dt
+    gamma = scipy.linalg.expm(M)[:r, r:]
+    Bc = np.linalg.solve(gamma, np.hstack([G, g[:, None]]))
+    try:
+        x_rest = -np.linalg.solve(A_c, Bc[:, -1])
+    except np.linalg.LinAlgError:
+        raise ValueError("flow = 'steps': the fitted flow has an eigenvalue 0 (no rest); "
+                         "raise ridge_flow or add decays") from None
+    return A_c, Bc[:, :-1], x_rest
+
+
 def _linear_spectrum(model: SSMModel) -> list[list[float]]:
     """Eigenvalues of the flow's linear part, ``[[re, im], ...]`` (rad/s), ascending |im|."""
     lam = np.linalg.eigvals(model.jacobian(np.zeros(model.V.shape[1])))
@@ -857,7 +979,8 @@ def fit_ssm(decays: Sequence[np.ndarray],
             dt: float, dim: int = 6, order: int = 3, delays: int = 4,
             ridge_manifold: float = 0.0, ridge_flow: float = 0.0, ridge_input: float = 0.0,
             fd_order: int = 4, cut_start: float = 0.0, cut_end: float | None = None,
-            holdout_fraction: float = 0.2) -> SSMModel:
+            holdout_fraction: float = 0.2, flow: str = "decays",
+            decay_weight: float = 1.0) -> SSMModel:
     """Fit a polynomial SSM model to free decays and input-driven tip trajectories.
 
     Steps, on training data only (each a function of this module):
@@ -876,7 +999,12 @@ def fit_ssm(decays: Sequence[np.ndarray],
        data, ẋ - R φ(x) ≈ B ū, with x the reduced delay-embedded controlled trajectory (the
        window ending at sample k) and ū_k the input the difference quotient at sample k
        averages over (equal to u_k where the input is constant across the stencil).
-    5. Held-out checks (``_heldout``) and the spectrum of the linear part
+       With ``flow="steps"`` steps 3 and 4 are one (``_fit_steps``, order 1 only): the
+       sampled step map with an offset per controlled trajectory, fitted on the controlled
+       data and the decays (weighted by ``decay_weight``), converted exactly into the
+       linear flow and its input term; the flow's rest becomes ``y_eq``.
+    5. Held-out checks (``_heldout``: :func:`softrom.core.windows.windowed_rmse`, the
+       windows ``softrom predict`` scores) and the spectrum of the linear part
        (``_linear_spectrum``).
 
     Each ridge λ minimises ||residual||² + λ ||coefficients||² (sums over samples, raw
@@ -910,11 +1038,20 @@ def fit_ssm(decays: Sequence[np.ndarray],
         round(fraction · N) of the N samples of the concatenated trajectories, so the cut
         falls inside one trajectory, which is split in two pieces; pieces too short for
         their use (training: delays + fd_order + 1 samples; test: delays + 2) are dropped.
+    flow : {"decays", "steps"}
+        ``"decays"``: the flow R from difference quotients of the decays, then B on the
+        controlled data. ``"steps"``: flow and input term together from one-step least
+        squares (:func:`_fit_steps`; ``order`` must be 1, ``ridge_input`` is unused), the
+        choice for measured data: noisy samples, hysteresis, inputs that hardly excite the
+        decays' oscillations.
+    decay_weight : float
+        With ``flow="steps"``: weight (>= 0) of a decay step against a controlled one.
 
     Returns
     -------
     SSMModel
-        ``y_eq = 0`` (positions are relative; set it for absolute positions),
+        ``y_eq = 0`` for ``flow="decays"`` (positions are relative; set it for absolute
+        positions), the flow's rest for ``flow="steps"``,
         ``state_bound = 1e3 · max |x|`` over the training states. ``errors`` (mm, s):
         ``one_step_rms_mm``, ``open_loop_1s_rms_mm``, ``open_loop_1s_horizon_s``,
         ``open_loop_long_rms_mm``, ``open_loop_long_horizon_s`` (10 s or the longest
@@ -946,6 +1083,12 @@ def fit_ssm(decays: Sequence[np.ndarray],
         dt, dim, order, delays, fd_order,
         {"ridge_manifold": ridge_manifold, "ridge_flow": ridge_flow, "ridge_input": ridge_input},
         holdout_fraction, cut_start, cut_end)
+    if flow not in ("decays", "steps"):
+        raise ValueError(f"flow: must be 'decays' or 'steps', got {flow!r}")
+    if flow == "steps" and order != 1:
+        raise ValueError(f"flow = 'steps' fits a linear flow: order must be 1, got {order}")
+    if not (np.isfinite(decay_weight) and decay_weight >= 0):
+        raise ValueError(f"decay_weight: must be a finite number >= 0, got {decay_weight!r}")
     decays, ctrl = _check_data(decays, controlled)
     n_out, m = decays[0].shape[1], ctrl[0][1].shape[1]
     n_y = n_out * (delays + 1)
@@ -965,13 +1108,21 @@ def fit_ssm(decays: Sequence[np.ndarray],
     exps = monomial_exponents(dim, order)
     X_dec = [Yi @ V for Yi in Y_dec]
     W = _fit_manifold(np.vstack(X_dec), Y, exps, float(ridge_manifold))
-    R = _fit_flow(X_dec, exps, dt, fd_order, float(ridge_flow))
     X_ctrl = [delay_embed(p, delays) @ V for p, _ in ctrl_train]   # row j: sample j + delays
-    B = _fit_input(X_ctrl, [u for _, u in ctrl_train], R, exps, delays, dt, fd_order,
-                   float(ridge_input))
+    u_train = [u for _, u in ctrl_train]
+    y_eq = np.zeros(n_y)
+    if flow == "decays":
+        R = _fit_flow(X_dec, exps, dt, fd_order, float(ridge_flow))
+        B = _fit_input(X_ctrl, u_train, R, exps, delays, dt, fd_order, float(ridge_input))
+    else:
+        R, B, x_rest = _fit_steps(X_dec, X_ctrl, u_train, delays, dt, float(ridge_flow),
+                                  float(decay_weight))
+        # The flow's rest is the model's origin: at order 1 Vᵀ W = I, so the chart and the
+        # manifold both shift by it.
+        y_eq = W @ x_rest
 
     x_max = max(float(np.max(np.linalg.norm(Xi, axis=1))) for Xi in X_dec + X_ctrl)
-    model = SSMModel(V=V, W=W, R=R, B=B, exponents=exps, y_eq=np.zeros(n_y), delays=delays,
+    model = SSMModel(V=V, W=W, R=R, B=B, exponents=exps, y_eq=y_eq, delays=delays,
                      n_out=n_out, dt=dt, state_bound=1e3 * max(x_max, np.finfo(float).tiny))
 
     errors: dict[str, Any] = {

@@ -68,6 +68,14 @@ TABLE = {
                                    "to report the model's errors"),
     "controlled": Str("pod", choices=("pod", "tpwl"),
                       help="simulated input run the input term is fitted on"),
+    "flow": Str("decays", choices=("decays", "steps"),
+                help="how the reduced dynamics are fitted: 'decays' (the flow from the decays' "
+                     "difference quotients, the input term on the controlled data) or 'steps' "
+                     "(order 1: flow, input term and rest together from one-step least squares "
+                     "on the controlled data and the weighted decays; for measured data)"),
+    "decay_weight": Float(1.0, ge=0, unit="1",
+                          help="with flow = 'steps': weight of a decay step against a "
+                               "controlled one"),
 }
 OUTPUTS = CONTRACTS["ssm"]
 
@@ -75,6 +83,13 @@ OUTPUTS = CONTRACTS["ssm"]
 def _even_fd(tables: dict) -> str | None:
     if tables["ssm"]["fd_order"] % 2:
         return f"ssm.fd_order: must be 4 or 6, got {tables['ssm']['fd_order']}"
+    return None
+
+
+def _linear_steps(tables: dict) -> str | None:
+    t = tables["ssm"]
+    if t["flow"] == "steps" and t["order"] != 1:
+        return f"ssm.order: flow = 'steps' fits a linear flow, so order must be 1, got {t['order']}"
     return None
 
 
@@ -158,7 +173,8 @@ def _fit(ctx: StageContext, decays: list[np.ndarray],
                         delays=p["delays"], ridge_manifold=p["ridge_manifold"],
                         ridge_flow=p["ridge_flow"], ridge_input=p["ridge_input"],
                         fd_order=p["fd_order"], cut_start=p["cut_start"],
-                        cut_end=p["cut_end"], holdout_fraction=holdout_fraction)
+                        cut_end=p["cut_end"], holdout_fraction=holdout_fraction,
+                        flow=p["flow"], decay_weight=p["decay_weight"])
     except SSMDiverged as exc:
         raise StageError("ssm.ridge_flow", f"the fitted model diverges on held-out data: "
                          f"{exc}; raise ssm.ridge_flow or lower ssm.order") from exc
@@ -203,10 +219,10 @@ def summary(art: Artifact) -> str:
 
 
 STAGE = Stage("ssm", run, inputs=("decay", "simulate"), table=TABLE, outputs=OUTPUTS,
-              uses=("robot",), checks=(_even_fd, _log_fits), summary=summary,
+              uses=("robot",), checks=(_even_fd, _linear_steps, _log_fits), summary=summary,
               description="spectral-submanifold model of the end effector (SSMR)")
 
 LOG_STAGE = LogStage("ssm", run_from_log, table=TABLE, outputs=OUTPUTS,
-                     checks=(_even_fd, _log_fits), summary=summary,
+                     checks=(_even_fd, _linear_steps, _log_fits), summary=summary,
                      description="spectral-submanifold model of the tip, from the [log] "
                                  "recordings")

@@ -1,0 +1,106 @@
+"""The SSM's linear flow fitted step by step (``flow="steps"``): ARX as a special case."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from softrom.core.prediction import ARX, Episode, SSMPredictor, windowed_rmse
+from softrom.core.ssm import fit_ssm
+
+DT = 0.01
+
+
+def _arx_data(seed: int, T: int = 1500, noise: float = 0.05):
+    """A stable second-order delay system of a 3-D tip driven by 2 ramped inputs.
+
+    p_{k+1} = p_k + A0 p_k + A1 p_{k-1} + B u_k + c + w_k (mm), w_k white process noise: the
+    equation error least squares is unbiased for.
+    """
+    rng = np.random.default_rng(seed)
+    A0 = -0.03 * np.eye(3) + 0.01 * rng.standard_normal((3, 3))
+    A1 = -0.4 * np.eye(3)
+    A0 = A0 - A1                                 # the increment keeps 0.4 of the last one
+    B, c = rng.standard_normal((3, 2)), np.array([0.3, -0.2, 0.1])
+    knots = rng.uniform(-1, 1, (T // 100 + 2, 2))
+    u = np.array([np.interp(np.arange(T), 100 * np.arange(knots.shape[0]), knots[:, j])
+                  for j in range(2)]).T
+    p = np.zeros((T, 3))
+    for k in range(1, T - 1):
+        p[k + 1] = p[k] + A0 @ p[k] + A1 @ p[k - 1] + B @ u[k] + c
+        p[k + 1] += noise * rng.standard_normal(3)
+    return p, u
+
+
+def _decay(seed: int, T: int = 200):
+    rng = np.random.default_rng(seed)
+    return np.cumsum(rng.standard_normal((T, 3)), axis=0) * 0.05
+
+
+def test_a_one_delay_full_chart_steps_flow_predicts_as_the_arx_model():
+    p, u = _arx_data(1)
+    train, test = slice(0, 1000), slice(1000, None)
+    model = fit_ssm([_decay(2)], [(p[train], u[train][:-1])], dt=DT, dim=6, order=1, delays=1,
+                    flow="steps", decay_weight=0.0, holdout_fraction=0.0)
+    arx = ARX.fit([Episode(DT * np.arange(1000), u[train], p[train])], 1, inputs="all")
+    ep = Episode(DT * np.arange(500), u[test], p[test])
+    horizons = [0.01, 0.5, 1.0, "all"]
+    got = windowed_rmse(SSMPredictor(model).predict, [ep], horizons, DT, 1)
+    want = windowed_rmse(arx.predict, [ep], horizons, DT, 1)
+    # The flow reproduces the step map exactly; what differs is RK4's error in integrating
+    # it (4 substeps a step), far below the noise-driven error itself.
+    for h in want:
+        assert got[h] == pytest.approx(want[h], rel=1e-4), h
+    assert want["1"] > 0.1
+
+
+def test_the_steps_flow_rests_where_the_step_map_does():
+    p, u = _arx_data(3, noise=0.0)
+    model = fit_ssm([_decay(4)], [(p, u[:-1])], dt=DT, dim=6, order=1, delays=1, flow="steps",
+                    decay_weight=0.0, holdout_fraction=0.0)
+    # The true map's rest at u = 0: p* = -(A0 + A1)^-1 c, the same in both delay slots.
+    rng = np.random.default_rng(3)
+    A0_plus_A1 = -0.03 * np.eye(3) + 0.01 * rng.standard_normal((3, 3))
+    c = np.array([0.3, -0.2, 0.1])
+    rest = -np.linalg.solve(A0_plus_A1, c)
+    np.testing.assert_allclose(model.y_eq, np.tile(rest, 2), atol=1e-6 * np.abs(rest).max())
+    np.testing.assert_allclose(model.flow(np.zeros(6), np.zeros(2)), 0.0, atol=1e-12)
+
+
+def test_decays_pull_the_steps_flow_toward_their_free_motion():
+    p, u = _arx_data(5)
+    decays = [_decay(6), _decay(7)]
+    kw = dict(dt=DT, dim=6, order=1, delays=1, flow="steps", holdout_fraction=0.0)
+    runs_only = fit_ssm(decays, [(p, u[:-1])], decay_weight=0.0, **kw)
+    weighted = fit_ssm(decays, [(p, u[:-1])], decay_weight=10.0, **kw)
+    assert not np.allclose(runs_only.R, weighted.R, rtol=1e-3)
+    np.testing.assert_allclose(fit_ssm(decays, [(p, u[:-1])], decay_weight=0.0, **kw).R,
+                               runs_only.R)
+
+
+def test_the_steps_flow_is_refused_above_order_1_and_for_a_bad_weight():
+    p, u = _arx_data(1, T=300)
+    with pytest.raises(ValueError, match="order must be 1, got 2"):
+        fit_ssm([_decay(2)], [(p, u[:-1])], dt=DT, dim=6, order=2, delays=1, flow="steps")
+    with pytest.raises(ValueError, match="decay_weight: must be a finite number >= 0"):
+        fit_ssm([_decay(2)], [(p, u[:-1])], dt=DT, dim=6, order=1, delays=1, flow="steps",
+                decay_weight=-1.0)
+    with pytest.raises(ValueError, match="flow: must be 'decays' or 'steps'"):
+        fit_ssm([_decay(2)], [(p, u[:-1])], dt=DT, dim=6, order=1, delays=1, flow="euler")
+
+
+def test_a_mode_that_flips_sign_every_sample_is_slowed_to_the_fastest_the_rollout_resolves():
+    rng = np.random.default_rng(9)
+    T = 800
+    u = rng.uniform(-1, 1, (T, 1))
+    b = np.array([1.0, 0.5, -0.3])
+    p = np.zeros((T, 3))
+    for k in range(T - 1):           # p_{k+1} = -0.5 p_k + 0.9 b b^T p_k / |b|^2 + b u_k
+        p[k + 1] = -0.5 * p[k] + 0.9 * b * (b @ p[k]) / (b @ b) + b * u[k]
+        p[k + 1] += 0.1 * rng.standard_normal(3)
+    model = fit_ssm([_decay(2)], [(p, u[:-1])], dt=DT, dim=3, order=1, delays=0, flow="steps",
+                    decay_weight=0.0, holdout_fraction=0.0)
+    lam = np.sort(np.linalg.eigvals(model.R).real)
+    # Across b the map's -0.5 (no real logarithm) becomes e^{-4} a sample: a flow eigenvalue
+    # of exactly -4 / dt, twice; along b it keeps 0.4 a sample (as fitted from noisy steps).
+    np.testing.assert_allclose(lam[:2], [-4 / DT, -4 / DT], rtol=1e-9)
+    assert lam[2] == pytest.approx(np.log(0.4) / DT, rel=0.02)
