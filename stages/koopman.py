@@ -14,7 +14,8 @@ on unscaled u.
 
 From recordings instead (the ``[log]`` table, :mod:`softrom.stages.log`; no FEM, no
 ``[robot]``): the same fit on the tip trajectories and inputs of the log's training runs,
-resampled at ``dt``; the errors are those on the held-out runs (``log.holdout``).
+resampled at ``dt``; the errors are those on the held-out runs (``log.holdout``), scored on
+the windows of ``softrom predict`` (:func:`heldout_errors`).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ import numpy as np
 from softrom.core.artifacts import CONTRACTS
 from softrom.core.koopman import KoopmanModel
 from softrom.core.monomials import monomial_exponents
+from softrom.core.prediction import Episode, KoopmanPredictor, window_starts, windowed_rmse
 from softrom.core.schema import Field, Float, Int, SchemaError
 from softrom.stages.base import Stage, StageContext
 from softrom.stages.errors import StageError
@@ -199,6 +201,60 @@ def _errors(model: KoopmanModel, data: list, n_train: int, horizon: float) -> di
     }
 
 
+def heldout_errors(model: KoopmanModel, runs: list[tuple[np.ndarray, np.ndarray]],
+                   horizon: float = 1.0) -> dict[str, float]:
+    """Tip errors (mm) of the model on held-out runs, on the windows ``softrom predict`` scores.
+
+    Each run, resampled at the model's step, is an episode; the one-step and the
+    ``horizon`` open-loop RMSE are :func:`softrom.core.prediction.windowed_rmse` of
+    :class:`softrom.core.prediction.KoopmanPredictor` (consecutive windows from sample 1,
+    each started from the measured p_k, p_{k-1}, u_{k-1} and driven by the recorded inputs,
+    every predicted sample pooled); the maxima are the largest tip error of a predicted
+    sample over the same windows.
+
+    Parameters
+    ----------
+    model : KoopmanModel
+        The fitted model.
+    runs : list of (z (n + 1, 3) mm, u (n, m))
+        Held-out runs at the model's step (:func:`resample`).
+    horizon : float
+        Open-loop horizon (s), shortened to the longest run when none is that long.
+
+    Returns
+    -------
+    dict
+        ``one_step_rms_mm``, ``one_step_max_mm``, ``open_loop_rms_mm``, ``open_loop_max_mm``,
+        ``open_loop_horizon_s``, ``n_test`` (held-out samples); NaN errors when no run has
+        the 3 samples a window needs.
+    """
+    dt = float(model.dt)
+    episodes = [Episode(dt * np.arange(z.shape[0]), np.vstack([u, np.zeros((1, u.shape[1]))]),
+                        z, kind="run") for z, u in runs if z.shape[0] >= 3]
+    out = {"n_test": int(sum(z.shape[0] for z, _ in runs))}
+    nan = float("nan")
+    if not episodes:
+        return out | {"one_step_rms_mm": nan, "one_step_max_mm": nan, "open_loop_rms_mm": nan,
+                      "open_loop_max_mm": nan, "open_loop_horizon_s": float(horizon)}
+    predictor = KoopmanPredictor(model)
+    steps = min(max(1, int(round(horizon / dt))), max(ep.n_samples - 2 for ep in episodes))
+    for name, H in (("one_step", 1), ("open_loop", steps)):
+        out[f"{name}_rms_mm"] = next(iter(windowed_rmse(predictor.predict, episodes, [H * dt],
+                                                        dt, predictor.delays).values()))
+        worst = 0.0
+        for ep in episodes:
+            k = window_starts(ep.n_samples, predictor.delays, H)
+            if k.size:
+                history = k[:, None] + np.arange(-predictor.delays, 1)
+                ahead = k[:, None] + np.arange(H)
+                pred = predictor.predict(ep.y[history], ep.u[ahead], ep.u[history[:, :-1]])
+                worst = max(worst, float(np.max(np.linalg.norm(pred - ep.y[ahead + 1],
+                                                               axis=-1))))
+        out[f"{name}_max_mm"] = worst
+    out["open_loop_horizon_s"] = float(steps * dt)
+    return out
+
+
 # ----------------------------------------------------------------------------- the stage
 
 TABLE = {
@@ -297,9 +353,8 @@ def run_from_log(ctx: StageContext) -> None:
     train, held = log.split("runs")
     segments = [resample(e.tip, e.u[:-1], stride) for e in train]
     model = _fit_and_write(ctx, segments, holdout_fraction=0.0)
-    data = _samples(segments + [resample(e.tip, e.u[:-1], stride) for e in held])
-    n_train = sum(d[0].shape[0] for d in _samples(segments))
-    model.errors = _errors(model, data, n_train, 1.0)
+    model.errors = heldout_errors(model, [resample(e.tip, e.u[:-1], stride) for e in held])
+    model.errors["n_train"] = int(sum(d[0].shape[0] for d in _samples(segments)))
     _record_errors(ctx, model)
     ctx.info["episodes"] = log.manifest()
     ctx.attrs.update(robot_digest=f"log:{log.digest}", inputs=list(log.input_names))
@@ -316,7 +371,7 @@ def _fit_and_write(ctx: StageContext, segments: list[tuple[np.ndarray, np.ndarra
     ctx.write("scale_center", model.scale_center, units="mm, mN")
     ctx.write("scale_half_range", model.scale_half_range, units="mm, mN")
     ctx.write("position_index", model.position_index, units="1")
-    ctx.attrs["dt"] = float(p["dt"])
+    ctx.attrs["dt"] = ctx.info["dt"] = float(p["dt"])
     _record_errors(ctx, model)
     return model
 
@@ -330,7 +385,8 @@ def _record_errors(ctx: StageContext, model: KoopmanModel) -> None:
 def summary(art: Artifact) -> str:
     """One line for ``softrom status``."""
     i = art.manifest.get("info", {})
-    return (f"held-out one-step RMS {i.get('one_step_rms_mm', float('nan')):.3g} mm, "
+    step = f" ({i['dt']:g} s)" if "dt" in i else ""
+    return (f"held-out one-step{step} RMS {i.get('one_step_rms_mm', float('nan')):.3g} mm, "
             f"{i.get('open_loop_horizon_s', 1.0):g} s open-loop RMS "
             f"{i.get('open_loop_rms_mm', float('nan')):.3g} mm")
 

@@ -204,13 +204,14 @@ def _write(ctx: StageContext, model: SSMModel, decays: list[np.ndarray],
                      end_effector=end_effector, inputs=inputs)
     scalars = {k: v for k, v in model.errors.items() if isinstance(v, int | float)}
     ctx.attrs.update(scalars)
-    ctx.info.update(scalars)
+    ctx.info.update(scalars, dt=dt)
 
 
 def summary(art: Artifact) -> str:
     """One line for ``softrom status``."""
     i = art.manifest.get("info", {})
-    line = (f"held-out one-step RMS {i.get('one_step_rms_mm', float('nan')):.3g} mm, "
+    step = f" ({i['dt']:g} s)" if "dt" in i else ""
+    line = (f"held-out one-step{step} RMS {i.get('one_step_rms_mm', float('nan')):.3g} mm, "
             f"1 s open-loop RMS {i.get('open_loop_1s_rms_mm', float('nan')):.3g} mm")
     if "rest_spread_mm" in i:       # fitted on recordings: the hysteresis the model ignores
         line += (f"; the rests of its {i.get('n_train_decays', 0) + i.get('n_test_decays', 0)} "
