@@ -225,13 +225,14 @@ def heldout_errors(model: KoopmanModel, runs: list[tuple[np.ndarray, np.ndarray]
     -------
     dict
         ``one_step_rms_mm``, ``one_step_max_mm``, ``open_loop_rms_mm``, ``open_loop_max_mm``,
-        ``open_loop_horizon_s``, ``n_test`` (held-out samples); NaN errors when no run has
-        the 3 samples a window needs.
+        ``open_loop_horizon_s``, ``n_test`` (held-out steps, as ``n_train``); NaN errors
+        when no run has the 3 samples a window needs.
     """
     dt = float(model.dt)
     episodes = [Episode(dt * np.arange(z.shape[0]), np.vstack([u, np.zeros((1, u.shape[1]))]),
                         z, kind="run") for z, u in runs if z.shape[0] >= 3]
-    out = {"n_test": int(sum(z.shape[0] for z, _ in runs))}
+    # Samples as fit_koopman counts them: steps with a zeta before and after.
+    out = {"n_test": int(sum(max(z.shape[0] - 2, 0) for z, _ in runs))}
     nan = float("nan")
     if not episodes:
         return out | {"one_step_rms_mm": nan, "one_step_max_mm": nan, "open_loop_rms_mm": nan,
