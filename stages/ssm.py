@@ -53,7 +53,8 @@ TABLE = {
                  help="polynomial order of the manifold and of the flow; higher orders need "
                       "decays that cover the whole operating range, or the fit diverges on "
                       "the held-out controlled data (reported as an error)"),
-    "delays": Int(4, ge=0, help="delays of the end-effector observable (newest last)"),
+    "delays": Int(4, ge=0, help="past samples d of the end effector in the observable, which "
+                                "stacks d + 1 samples, newest last (0: the position alone)"),
     "ridge_manifold": Float(0.0, ge=0, unit="1", help="ridge weight of the manifold fit"),
     "ridge_flow": Float(0.0, ge=0, unit="1", help="ridge weight of the reduced-flow fit"),
     "ridge_input": Float(0.0, ge=0, unit="1", help="ridge weight of the input-matrix fit"),
