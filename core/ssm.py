@@ -17,7 +17,8 @@ in graded order with the coordinates themselves first, so the linear part of the
 the first r columns of R (equivalently the flow Jacobian at x = 0).
 
 :func:`fit_ssm` builds the chart from an SVD of free decays, fits W and R on the decays and
-B on input-driven data, and measures held-out errors. Positions are in mm, time in s,
+B on input-driven data (or, ``flow="steps"``, a linear R and B together from the sampled
+steps of both), and measures held-out errors. Positions are in mm, time in s,
 inputs in whatever units the data use (mN for cable tensions).
 """
 
@@ -999,7 +1000,8 @@ def fit_ssm(decays: Sequence[np.ndarray],
        data, ẋ - R φ(x) ≈ B ū, with x the reduced delay-embedded controlled trajectory (the
        window ending at sample k) and ū_k the input the difference quotient at sample k
        averages over (equal to u_k where the input is constant across the stencil).
-       With ``flow="steps"`` steps 3 and 4 are one (``_fit_steps``, order 1 only): the
+       With ``flow="steps"`` the chart and the manifold are fitted on the decays and the
+       controlled data together, and steps 3 and 4 are one (``_fit_steps``, order 1 only): the
        sampled step map with an offset per controlled trajectory, fitted on the controlled
        data and the decays (weighted by ``decay_weight``), converted exactly into the
        linear flow and its input term; the flow's rest becomes ``y_eq``.
@@ -1103,12 +1105,15 @@ def fit_ssm(decays: Sequence[np.ndarray],
     ctrl_train, ctrl_test = _split_controlled(ctrl, holdout_fraction, need, delays, why)
 
     Y_dec = [delay_embed(p, delays) for p in dec_train]
-    Y = np.vstack(Y_dec)
+    Y_ctrl = [delay_embed(p, delays) for p, _ in ctrl_train]       # row j: sample j + delays
+    # A flow fitted on the controlled data needs a chart that spans them too: decays of a
+    # real robot may explore few directions (one settling motion) that the runs leave.
+    Y = np.vstack(Y_dec if flow == "decays" else Y_dec + Y_ctrl)
     V = _fit_chart(Y, dim)
     exps = monomial_exponents(dim, order)
     X_dec = [Yi @ V for Yi in Y_dec]
-    W = _fit_manifold(np.vstack(X_dec), Y, exps, float(ridge_manifold))
-    X_ctrl = [delay_embed(p, delays) @ V for p, _ in ctrl_train]   # row j: sample j + delays
+    X_ctrl = [Yi @ V for Yi in Y_ctrl]
+    W = _fit_manifold(Y @ V, Y, exps, float(ridge_manifold))
     u_train = [u for _, u in ctrl_train]
     y_eq = np.zeros(n_y)
     if flow == "decays":

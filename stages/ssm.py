@@ -12,6 +12,9 @@ From recordings instead (the ``[log]`` table, :mod:`softrom.stages.log`; no FEM,
 the controlled data its runs relative to the equilibrium (the mean rest position), the
 held-out episodes (``log.holdout``) are kept out of the fit and give the reported errors,
 and the model is fitted for the log's robot (the episodes' digest) and inputs (its columns).
+For measured data ``ssm.flow = "steps"`` fits the linear flow step by step on the runs and
+the decays (:func:`softrom.core.ssm.fit_ssm`) instead of from the decays' difference
+quotients.
 """
 
 from __future__ import annotations
