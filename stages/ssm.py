@@ -12,6 +12,9 @@ From recordings instead (the ``[log]`` table, :mod:`softrom.stages.log`; no FEM,
 the controlled data its runs relative to the equilibrium (the mean rest position), the
 held-out episodes (``log.holdout``) are kept out of the fit and give the reported errors,
 and the model is fitted for the log's robot (the episodes' digest) and inputs (its columns).
+For measured data ``ssm.flow = "steps"`` fits the linear flow step by step on the runs and
+the decays (:func:`softrom.core.ssm.fit_ssm`) instead of from the decays' difference
+quotients.
 """
 
 from __future__ import annotations
@@ -53,7 +56,8 @@ TABLE = {
                  help="polynomial order of the manifold and of the flow; higher orders need "
                       "decays that cover the whole operating range, or the fit diverges on "
                       "the held-out controlled data (reported as an error)"),
-    "delays": Int(4, ge=0, help="delays of the end-effector observable (newest last)"),
+    "delays": Int(4, ge=0, help="past samples d of the end effector in the observable, which "
+                                "stacks d + 1 samples, newest last (0: the position alone)"),
     "ridge_manifold": Float(0.0, ge=0, unit="1", help="ridge weight of the manifold fit"),
     "ridge_flow": Float(0.0, ge=0, unit="1", help="ridge weight of the reduced-flow fit"),
     "ridge_input": Float(0.0, ge=0, unit="1", help="ridge weight of the input-matrix fit"),
@@ -68,6 +72,14 @@ TABLE = {
                                    "to report the model's errors"),
     "controlled": Str("pod", choices=("pod", "tpwl"),
                       help="simulated input run the input term is fitted on"),
+    "flow": Str("decays", choices=("decays", "steps"),
+                help="how the reduced dynamics are fitted: 'decays' (the flow from the decays' "
+                     "difference quotients, the input term on the controlled data) or 'steps' "
+                     "(order 1: flow, input term and rest together from one-step least squares "
+                     "on the controlled data and the weighted decays; for measured data)"),
+    "decay_weight": Float(1.0, ge=0, unit="1",
+                          help="with flow = 'steps': weight of a decay step against a "
+                               "controlled one"),
 }
 OUTPUTS = CONTRACTS["ssm"]
 
@@ -75,6 +87,13 @@ OUTPUTS = CONTRACTS["ssm"]
 def _even_fd(tables: dict) -> str | None:
     if tables["ssm"]["fd_order"] % 2:
         return f"ssm.fd_order: must be 4 or 6, got {tables['ssm']['fd_order']}"
+    return None
+
+
+def _linear_steps(tables: dict) -> str | None:
+    t = tables["ssm"]
+    if t["flow"] == "steps" and t["order"] != 1:
+        return f"ssm.order: flow = 'steps' fits a linear flow, so order must be 1, got {t['order']}"
     return None
 
 
@@ -158,7 +177,8 @@ def _fit(ctx: StageContext, decays: list[np.ndarray],
                         delays=p["delays"], ridge_manifold=p["ridge_manifold"],
                         ridge_flow=p["ridge_flow"], ridge_input=p["ridge_input"],
                         fd_order=p["fd_order"], cut_start=p["cut_start"],
-                        cut_end=p["cut_end"], holdout_fraction=holdout_fraction)
+                        cut_end=p["cut_end"], holdout_fraction=holdout_fraction,
+                        flow=p["flow"], decay_weight=p["decay_weight"])
     except SSMDiverged as exc:
         raise StageError("ssm.ridge_flow", f"the fitted model diverges on held-out data: "
                          f"{exc}; raise ssm.ridge_flow or lower ssm.order") from exc
@@ -188,13 +208,14 @@ def _write(ctx: StageContext, model: SSMModel, decays: list[np.ndarray],
                      end_effector=end_effector, inputs=inputs)
     scalars = {k: v for k, v in model.errors.items() if isinstance(v, int | float)}
     ctx.attrs.update(scalars)
-    ctx.info.update(scalars)
+    ctx.info.update(scalars, dt=dt)
 
 
 def summary(art: Artifact) -> str:
     """One line for ``softrom status``."""
     i = art.manifest.get("info", {})
-    line = (f"held-out one-step RMS {i.get('one_step_rms_mm', float('nan')):.3g} mm, "
+    step = f" ({i['dt']:g} s)" if "dt" in i else ""
+    line = (f"held-out one-step{step} RMS {i.get('one_step_rms_mm', float('nan')):.3g} mm, "
             f"1 s open-loop RMS {i.get('open_loop_1s_rms_mm', float('nan')):.3g} mm")
     if "rest_spread_mm" in i:       # fitted on recordings: the hysteresis the model ignores
         line += (f"; the rests of its {i.get('n_train_decays', 0) + i.get('n_test_decays', 0)} "
@@ -203,10 +224,10 @@ def summary(art: Artifact) -> str:
 
 
 STAGE = Stage("ssm", run, inputs=("decay", "simulate"), table=TABLE, outputs=OUTPUTS,
-              uses=("robot",), checks=(_even_fd, _log_fits), summary=summary,
+              uses=("robot",), checks=(_even_fd, _linear_steps, _log_fits), summary=summary,
               description="spectral-submanifold model of the end effector (SSMR)")
 
 LOG_STAGE = LogStage("ssm", run_from_log, table=TABLE, outputs=OUTPUTS,
-                     checks=(_even_fd, _log_fits), summary=summary,
+                     checks=(_even_fd, _linear_steps, _log_fits), summary=summary,
                      description="spectral-submanifold model of the tip, from the [log] "
                                  "recordings")
