@@ -43,7 +43,8 @@ def rest_points(store: Path) -> np.ndarray:
     """The tiny robot's measured points at rest (k, 3), mm: a plausible measurement."""
     from softrom.runtime.loader import load
 
-    keys = {s: k.key for s, k in default_graph().keys(load_config("tiny")).items()}
+    cfg = load_config("tiny")
+    keys = {s: k.key for s, k in default_graph().for_config(cfg).keys(cfg).items()}
     model = load(store, {s: keys[s] for s in ("pod", "tpwl", "discretize", "lqr")})
     k = model.y_ref.size // 6
     return model.y_ref[3 * k:].reshape(k, 3)
