@@ -399,9 +399,9 @@ def bench_real_cmd(data_dir: Path, as_json: bool) -> None:
 
 
 def _register_commands() -> None:
-    from softrom.pipeline.commands import build, control, draw, fem
+    from softrom.pipeline.commands import build, control, draw, fem, rom
 
-    for module in (fem, build, control, draw):
+    for module in (fem, build, control, draw, rom):
         module.register(main)
 
 

@@ -9,6 +9,7 @@ is its module plus one line here.
 from softrom.stages import (
     decay,
     discretize,
+    ecsw,
     koopman,
     linear,
     lqr,
@@ -36,6 +37,7 @@ STAGES: tuple[Stage, ...] = (
     validate.STAGE,
     decay.STAGE,
     ssm.STAGE,
+    ecsw.STAGE,
 )
 
 #: Stages that can be built from a real robot's recordings instead of FEM data: in a config

@@ -1,0 +1,414 @@
+"""POD-Galerkin reduced FEM with ECSW hyper-reduction: the model the ``ecsw`` stage fits and
+the runtime steps (docs/method.md, hyper-reduction).
+
+The reduced state is (q_r, v_r) with q = q_ref + U q_r, v = U v_r. One step is the FEM's
+linearised backward Euler (docs/fem.md §6) projected on U:
+
+    A_r  = (1 + h α) M_r + h (h + β) K_r(q),
+    b_r  = h (f_r(q) − α M_r v_r − (h + β) K_r(q) v_r + H_r(q) max(u, 0)),
+    v_r' = v_r + A_r⁻¹ b_r,   q_r' = q_r + h v_r',
+
+with M_r = Uᵀ M U, f_r = f_0 − S_r q_r + Σ_e ξ_e U_eᵀ f_e(q) and
+K_r = S_r + Σ_e ξ_e U_eᵀ K_e(q) U_e: the elastic force and tangent of the kept elements e
+(weights ξ_e) from the FEM's own kernel (:func:`softrom.fem.kernels.corotational_add`),
+gravity and the fixed-node springs projected exactly (f_0, S_r), the cables and cavities
+evaluated at the nodes they are tied to. With all elements and ξ = 1 this is the Galerkin
+projection of the FEM step.
+
+Every element is evaluated on its own four copies of its nodes ("virtual nodes"), so the
+kernel's CSR scatter becomes one dense 12 × 12 block per element and the forces one
+12-vector: ``f_e`` and ``K_e`` come out per element, which is what the ECSW fit needs
+(:meth:`ElementSet.reduced_forces`) and what the reduced tangent sums.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from softrom.fem.kernels import corotational_add, lame, local_rest, rest_frames, shape_gradients
+
+__all__ = ["ElementSet", "HyperReducedModel", "element_set", "reduced_model", "MODEL_ARRAYS"]
+
+
+@dataclass(frozen=True)
+class ElementSet:
+    """Rest geometry of a set of corotational tets, each on its own copies of its nodes.
+
+    Attributes
+    ----------
+    nodes : ndarray, shape (k, 4), int64
+        Node of each element corner (indices into the positions passed to the methods).
+    grads : ndarray, shape (k, 4, 3)
+        Shape-function gradients in the rest element frame, 1/mm.
+    volume : ndarray, shape (k,)
+        Rest volume times the element's weight, mm³ (force and tangent are linear in it).
+    p_local : ndarray, shape (k, 4, 3)
+        Rest positions in the rest element frame, mm.
+    lame : ndarray, shape (k, 2)
+        Lamé constants (λ, μ) of each element's material, kPa.
+    """
+
+    nodes: np.ndarray
+    grads: np.ndarray
+    volume: np.ndarray
+    p_local: np.ndarray
+    lame: np.ndarray
+    _groups: list = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        k = len(self.nodes)
+        virtual = np.arange(4 * k, dtype=np.int64).reshape(k, 4)
+        e = np.arange(k, dtype=np.int32)[:, None]
+        ab = np.arange(16, dtype=np.int32)
+        # entry (3a, 3b) of element e's dense block, rows of 12 (see corotational's `base`)
+        base = (144 * e + 36 * (ab // 4) + 3 * (ab % 4)).astype(np.int32)
+        groups = []
+        values, which = np.unique(self.lame, axis=0, return_inverse=True)
+        for g, (lam, mu) in enumerate(values):
+            sel = np.flatnonzero(which.ravel() == g)
+            groups.append(tuple(np.ascontiguousarray(a[sel]) for a in (
+                virtual, self.grads, self.volume, self.p_local, base)) + (float(lam), float(mu)))
+        object.__setattr__(self, "_groups", groups)
+        object.__setattr__(self, "_row_len", np.full(4 * k, 12, dtype=np.int32))
+
+    def __len__(self) -> int:
+        return len(self.nodes)
+
+    def forces(self, x: np.ndarray, with_tangent: bool = True
+               ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Elastic force and tangent of every element at node positions x.
+
+        Parameters
+        ----------
+        x : ndarray, shape (n, 3)
+            Node positions, mm (``nodes`` index its rows).
+        with_tangent
+            Also the tangents.
+
+        Returns
+        -------
+        f : ndarray, shape (k, 12)
+            Each element's nodal forces, mN, (corner, xyz) order.
+        K : ndarray, shape (k, 12, 12) or None
+            Each element's corotational tangent R̂ K_e R̂ᵀ, mN/mm.
+        """
+        k = len(self.nodes)
+        xv = np.ascontiguousarray(x[self.nodes.ravel()])
+        f = np.zeros(12 * k)
+        kdata = np.zeros(144 * k if with_tangent else 0)
+        for virtual, grads, volume, p_local, base, lam, mu in self._groups:
+            corotational_add(xv, virtual, grads, volume, p_local, lam, mu, base, self._row_len,
+                             f, kdata, with_tangent)
+        return f.reshape(k, 12), (kdata.reshape(k, 12, 12) if with_tangent else None)
+
+    def reduced_forces(self, x: np.ndarray, basis: np.ndarray) -> np.ndarray:
+        """g_e = U_eᵀ f_e(x) of every element, shape (r, k), mN.
+
+        Parameters
+        ----------
+        x : ndarray, shape (n, 3)
+            Node positions, mm.
+        basis : ndarray, shape (n, 3, r)
+            The basis rows of the nodes.
+        """
+        f, _ = self.forces(x, with_tangent=False)
+        Ue = basis[self.nodes].reshape(len(self.nodes), 12, -1)
+        return np.einsum("ekr,ek->re", Ue, f)
+
+    def subset(self, index: np.ndarray, weights: np.ndarray | None = None) -> ElementSet:
+        """The elements ``index`` (their volumes times ``weights``)."""
+        index = np.asarray(index, dtype=np.int64)
+        w = np.ones(len(index)) if weights is None else np.asarray(weights, dtype=np.float64)
+        return ElementSet(self.nodes[index], self.grads[index], self.volume[index] * w,
+                          self.p_local[index], self.lame[index])
+
+
+def element_set(robot: Any) -> tuple[ElementSet, np.ndarray]:
+    """Every element force field of a robot: its tets, then the tets of each material layer.
+
+    A material layer is a second force field on the tets its box selects (docs/fem.md §4,
+    material layers): its tets appear a second time, with the layer's Lamé constants.
+
+    Parameters
+    ----------
+    robot : softrom.fem.Robot
+
+    Returns
+    -------
+    elements : ElementSet
+        ``nodes`` are global node indices; weights 1.
+    tet : ndarray, shape (k,), int64
+        The mesh tet of each element.
+    """
+    pts = np.ascontiguousarray(robot.points, dtype=np.float64)
+    tets = np.ascontiguousarray(robot.tets, dtype=np.int64)
+    grads, volume = shape_gradients(pts, tets)
+    r0 = rest_frames(pts, tets)
+    grads = np.ascontiguousarray(np.einsum("eki,eak->eai", r0, grads))
+    p_local = local_rest(pts, tets, r0)
+    tet = [np.arange(len(tets))]
+    lames = [np.tile(lame(robot.young_modulus, robot.poisson_ratio), (len(tets), 1))]
+    for m in robot.materials:
+        sel = np.asarray(m.tets, dtype=np.int64)
+        tet.append(sel)
+        lames.append(np.tile(lame(m.young_modulus, m.poisson_ratio), (len(sel), 1)))
+    tet = np.concatenate(tet)
+    return ElementSet(tets[tet], grads[tet], volume[tet], p_local[tet],
+                      np.concatenate(lames)), tet
+
+
+#: The arrays a :class:`HyperReducedModel` is made of, as the ``ecsw`` artifact stores them.
+MODEL_ARRAYS = ("node_basis", "node_ref", "active_nodes", "element_nodes", "element_grads",
+                "element_volume", "element_p_local", "element_lame", "mass", "force0", "spring",
+                "cable_nodes", "cable_weights", "cable_index", "cable_prev", "cable_next",
+                "pull_points", "cavity_nodes", "cavity_weights", "cavity_index",
+                "cavity_triangles", "output_nodes")
+
+
+class HyperReducedModel:
+    """The reduced implicit-Euler step on a weighted subset of the elements.
+
+    Parameters
+    ----------
+    node_basis : ndarray, shape (n, 3, r)
+        Rows of the basis U at the model's active nodes (those of the kept elements, the
+        cable points, the cavity vertices and the outputs).
+    node_ref : ndarray, shape (n, 3)
+        q_ref at those nodes, mm.
+    active_nodes : ndarray, shape (n,)
+        The mesh node of each active node.
+    element_nodes, element_grads, element_volume, element_p_local, element_lame
+        The kept elements (:class:`ElementSet`; volumes already times the weights), nodes as
+        active-node indices.
+    mass : ndarray, shape (r, r)
+        M_r = Uᵀ M U, kg.
+    force0 : ndarray, shape (r,)
+        Uᵀ (gravity + spring force at q_ref), mN.
+    spring : ndarray, shape (r, r)
+        S_r = k_s U_fᵀ U_f of the fixed-node springs, mN/mm.
+    cable_nodes, cable_weights : ndarray, shape (P, 4)
+        Active nodes and barycentric weights of every cable point.
+    cable_index : ndarray, shape (P,)
+        Cable of each point.
+    cable_prev, cable_next : ndarray, shape (P,)
+        The path's vertex before and after each point: a point (< P), a pull point
+        (P + cable), or −1 (none).
+    pull_points : ndarray, shape (c, 3)
+        The cables' fixed pull points, mm (NaN for a cable without one).
+    cavity_nodes, cavity_weights : ndarray, shape (V, 4)
+        Active nodes and weights of every cavity vertex.
+    cavity_index : ndarray, shape (V,)
+    cavity_triangles : ndarray, shape (T, 3)
+        Vertex indices, normals out of the cavity.
+    output_nodes : ndarray, shape (1 + k,)
+        Active-node index of the end effector, then of the measured nodes.
+    dt, rayleigh_mass, rayleigh_stiffness : float
+        h (s), α (1/s), β (s).
+    """
+
+    def __init__(self, *, dt: float, rayleigh_mass: float, rayleigh_stiffness: float,
+                 **arrays: np.ndarray) -> None:
+        missing = [n for n in MODEL_ARRAYS if n not in arrays]
+        if missing:
+            raise ValueError(f"HyperReducedModel: missing {', '.join(missing)}")
+        for name in MODEL_ARRAYS:
+            setattr(self, name, np.asarray(arrays[name]))
+        self.dt, self.alpha, self.beta = float(dt), float(rayleigh_mass), float(rayleigh_stiffness)
+        self.n_modes = int(self.node_basis.shape[2])
+        self.n_cables = int(len(self.pull_points))
+        self.n_cavities = int(self.cavity_index.max() + 1) if len(self.cavity_index) else 0
+        self.n_inputs = self.n_cables + self.n_cavities
+        self.elements = ElementSet(self.element_nodes.astype(np.int64), self.element_grads,
+                                   self.element_volume, self.element_p_local, self.element_lame)
+        r = self.n_modes
+        self._flat_basis = np.ascontiguousarray(self.node_basis.reshape(-1, r))
+        self._flat_ref = self.node_ref.ravel()
+        k = len(self.elements)
+        self._element_basis = np.ascontiguousarray(
+            self.node_basis[self.elements.nodes].reshape(k, 12, r))
+        self._element_flat = self._element_basis.reshape(12 * k, r)
+        self._cable_basis = self.node_basis[self.cable_nodes.astype(np.int64)]   # (P, 4, 3, r)
+        self._cavity_basis = self.node_basis[self.cavity_nodes.astype(np.int64)]
+        has_next = self.cable_next >= 0
+        self._has_prev, self._has_next = self.cable_prev >= 0, has_next
+        self._out_rows = self.node_basis[self.output_nodes.astype(np.int64)]       # (o, 3, r)
+        self._out_ref = self.node_ref[self.output_nodes.astype(np.int64)]
+
+    # --------------------------------------------------------------- construction / storage
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The model's arrays by their :data:`MODEL_ARRAYS` names."""
+        return {n: getattr(self, n) for n in MODEL_ARRAYS}
+
+    @property
+    def n_elements(self) -> int:
+        """Number of kept elements."""
+        return len(self.elements)
+
+    @property
+    def n_nodes(self) -> int:
+        """Number of active nodes."""
+        return int(len(self.node_ref))
+
+    # --------------------------------------------------------------- physics
+    def positions(self, q: np.ndarray) -> np.ndarray:
+        """Active-node positions q_ref + U q_r, shape (n, 3), mm."""
+        return (self._flat_ref + self._flat_basis @ q).reshape(-1, 3)
+
+    def force_tangent(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """f_r(q_r) (r,) mN, K_r(q_r) (r, r) mN/mm and H_r(q_r) (r, m) at reduced positions."""
+        x = self.positions(q)
+        fe, Ke = self.elements.forces(x)
+        Ue = self._element_basis
+        f = self.force0 - self.spring @ q + self._element_flat.T @ fe.ravel()
+        K = self.spring + self._element_flat.T @ np.matmul(Ke, Ue).reshape(-1, self.n_modes)
+        return f, K, self.input_matrix(x)
+
+    def input_matrix(self, x: np.ndarray) -> np.ndarray:
+        """H_r = Uᵀ H(q), shape (r, m), at active-node positions x (n, 3) (docs/fem.md §7)."""
+        r, nc = self.n_modes, self.n_cables
+        H = np.zeros((r, self.n_inputs))
+        if nc:
+            p = np.einsum("kj,kjd->kd", self.cable_weights, x[self.cable_nodes])
+            verts = np.concatenate([p, self.pull_points])
+            J = np.zeros_like(p)
+            for has, other, sign in ((self._has_prev, self.cable_prev, 1.0),
+                                     (self._has_next, self.cable_next, -1.0)):
+                g = (verts[other[has]] - p[has]) if sign > 0 else (p[has] - verts[other[has]])
+                J[has] += sign * g / np.sqrt(np.add.reduce(g * g, axis=1, keepdims=True))
+            per = np.einsum("kj,kjdr,kd->kr", self.cable_weights, self._cable_basis, J)
+            np.add.at(H.T, self.cable_index, per)
+        if self.n_cavities:
+            xv = np.einsum("kj,kjd->kd", self.cavity_weights, x[self.cavity_nodes])
+            tri = self.cavity_triangles
+            p0 = xv[tri[:, 0]]
+            n = np.cross(xv[tri[:, 1]] - p0, xv[tri[:, 2]] - p0) / 6.0
+            g = np.zeros_like(xv)
+            for c in range(3):
+                np.add.at(g, tri[:, c], n)
+            per = np.einsum("kj,kjdr,kd->kr", self.cavity_weights, self._cavity_basis, g)
+            np.add.at(H.T, nc + self.cavity_index, per)
+        return H
+
+    def step(self, q: np.ndarray, v: np.ndarray, u: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """One reduced linearised backward-Euler step.
+
+        Parameters
+        ----------
+        q, v : ndarray, shape (r,)
+            Reduced positions (mm) and velocities (mm/s).
+        u : ndarray, shape (m,)
+            Cable tensions (mN), then cavity pressures (kPa); negative values act as 0.
+
+        Returns
+        -------
+        q_next, v_next : ndarray, shape (r,)
+        """
+        h, a, b = self.dt, self.alpha, self.beta
+        f, K, H = self.force_tangent(q)
+        A = (1.0 + h * a) * self.mass + (h * (h + b)) * K
+        rhs = h * (f - a * (self.mass @ v) - (h + b) * (K @ v) + H @ np.maximum(u, 0.0))
+        v1 = v + np.linalg.solve(A, rhs)
+        return q + h * v1, v1
+
+    def simulate(self, u: np.ndarray, q0: np.ndarray | None = None,
+                 v0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Reduced states under inputs u (T, m): Q, V of shape (T + 1, r)."""
+        u = np.asarray(u, dtype=np.float64)
+        r = self.n_modes
+        Q, V = np.empty((len(u) + 1, r)), np.empty((len(u) + 1, r))
+        Q[0] = np.zeros(r) if q0 is None else q0
+        V[0] = np.zeros(r) if v0 is None else v0
+        for k in range(len(u)):
+            Q[k + 1], V[k + 1] = self.step(Q[k], V[k], u[k])
+        return Q, V
+
+    def outputs(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positions (mm) and velocities (mm/s) of the output nodes, each (1 + k, 3): the end
+        effector first, then the measured nodes."""
+        rows = self._out_rows
+        return self._out_ref + rows @ q, rows @ v
+
+
+def _path_links(robot: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                     np.ndarray, np.ndarray]:
+    """Cable points stacked: nodes, weights, cable, previous and next path vertex, pulls."""
+    cables = robot.cables
+    counts = [c.n_points for c in cables]
+    first = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    n_points = int(first[-1])
+    prev = np.full(n_points, -1, dtype=np.int64)
+    nxt = np.full(n_points, -1, dtype=np.int64)
+    pulls = np.full((len(cables), 3), np.nan)
+    for k, c in enumerate(cables):
+        lo, hi = first[k], first[k + 1]
+        if c.pull_point is not None:
+            pulls[k] = c.pull_point
+            prev[lo] = n_points + k
+        prev[lo + 1:hi] = np.arange(lo, hi - 1)
+        nxt[lo:hi - 1] = np.arange(lo + 1, hi)
+    nodes = np.concatenate([c.point_nodes for c in cables] or [np.zeros((0, 4), np.int64)])
+    weights = np.concatenate([c.point_weights for c in cables] or [np.zeros((0, 4))])
+    index = np.repeat(np.arange(len(cables)), counts).astype(np.int64)
+    return nodes.astype(np.int64), weights, index, prev, nxt, pulls
+
+
+def reduced_model(robot: Any, basis: np.ndarray, q_ref: np.ndarray,
+                  elements: ElementSet) -> HyperReducedModel:
+    """The hyper-reduced model of a robot on a basis and a (weighted) element set.
+
+    Parameters
+    ----------
+    robot : softrom.fem.Robot
+    basis : ndarray, shape (3N, r)
+        The POD basis U, orthonormal or not.
+    q_ref : ndarray, shape (3N,)
+        Reference positions, mm.
+    elements : ElementSet
+        The kept elements with global node indices and their weights folded into
+        ``volume`` (:meth:`ElementSet.subset`); all of :func:`element_set` for the Galerkin
+        model.
+
+    Returns
+    -------
+    HyperReducedModel
+    """
+    n_nodes = len(robot.points)
+    r = basis.shape[1]
+    U = np.asarray(basis, dtype=np.float64).reshape(n_nodes, 3, r)
+    c_nodes, c_weights, c_index, c_prev, c_next, pulls = _path_links(robot)
+    cavities = robot.cavities
+    v_nodes = np.concatenate([c.nodes for c in cavities] or [np.zeros((0, 4))]).astype(np.int64)
+    v_weights = np.concatenate([c.weights for c in cavities] or [np.zeros((0, 4))])
+    v_index = np.repeat(np.arange(len(cavities)),
+                        [c.n_vertices for c in cavities]).astype(np.int64)
+    counts = np.concatenate([[0], np.cumsum([c.n_vertices for c in cavities])]).astype(np.int64)
+    v_tri = np.concatenate([c.triangles + counts[k] for k, c in enumerate(cavities)]
+                           or [np.zeros((0, 3))]).astype(np.int64)
+    outputs = np.concatenate([[robot.end_effector], robot.measured_nodes]).astype(np.int64)
+    active, inverse = np.unique(np.concatenate([elements.nodes.ravel(), c_nodes.ravel(),
+                                                v_nodes.ravel(), outputs]), return_inverse=True)
+    e_n, c_n, v_n = elements.nodes.size, c_nodes.size, v_nodes.size
+    local = np.split(inverse, np.cumsum([e_n, c_n, v_n]))
+    fixed = np.asarray(robot.fixed_nodes, dtype=np.int64)
+    ks = float(robot.fixed_stiffness)
+    Uf = U[fixed].reshape(-1, r)
+    X0 = np.asarray(robot.points, dtype=np.float64)
+    mass = robot.total_mass / n_nodes
+    flat = U.reshape(-1, r)
+    gravity = np.tile(mass * np.asarray(robot.gravity, dtype=np.float64), n_nodes)
+    spring0 = -ks * (q_ref.reshape(-1, 3)[fixed] - X0[fixed]).ravel()
+    return HyperReducedModel(
+        dt=robot.dt, rayleigh_mass=robot.rayleigh_mass,
+        rayleigh_stiffness=robot.rayleigh_stiffness,
+        node_basis=U[active], node_ref=q_ref.reshape(-1, 3)[active], active_nodes=active,
+        element_nodes=local[0].reshape(-1, 4), element_grads=elements.grads,
+        element_volume=elements.volume, element_p_local=elements.p_local,
+        element_lame=elements.lame, mass=mass * (flat.T @ flat),
+        force0=flat.T @ gravity + Uf.T @ spring0, spring=ks * (Uf.T @ Uf),
+        cable_nodes=local[1].reshape(-1, 4), cable_weights=c_weights, cable_index=c_index,
+        cable_prev=c_prev, cable_next=c_next, pull_points=pulls,
+        cavity_nodes=local[2].reshape(-1, 4), cavity_weights=v_weights, cavity_index=v_index,
+        cavity_triangles=v_tri, output_nodes=local[3])

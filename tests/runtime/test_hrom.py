@@ -1,0 +1,141 @@
+"""The hyper-reduced model's step against the FEM's: the Galerkin projection with every
+element, the FEM itself with a full basis, weights of 0, cables, cavities and layers."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import softrom.pipeline
+from softrom.core.hrom import element_set, reduced_model
+from softrom.core.robot_table import load_robot
+from softrom.fem import FEM
+from softrom.pipeline.config import load_config
+from softrom.runtime.hrom import HROMPlant
+from softrom.runtime.plant import FEMPlant
+
+CONFIGS = Path(softrom.pipeline.__file__).parent / "configs"
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    robot = load_config(CONFIGS / "tiny.toml").robot
+    return robot, FEM(robot, solver="direct")
+
+
+@pytest.fixture(scope="module")
+def finger():
+    """A coarse pneumatic finger: one cavity and a stiffer material layer."""
+    with open(CONFIGS / "pneufinger.toml", "rb") as fh:
+        table = tomllib.load(fh)["robot"]
+    table["generator_options"]["resolution"] = 5.0
+    robot = load_robot(table)
+    assert robot.cavities and robot.materials
+    return robot, FEM(robot, solver="direct")
+
+
+def _galerkin_step(fem, U, q_ref, q_r, v_r, u):
+    """The FEM's step matrix and right-hand side at q_ref + U q_r, projected on U."""
+    robot = fem.robot
+    q, v = q_ref + U @ q_r, U @ v_r
+    lin = fem.linearize(q)
+    h, a, b = fem.dt, robot.rayleigh_mass, robot.rayleigh_stiffness
+    A = (1 + h * a) * lin.M + h * (h + b) * lin.K
+    rhs = h * (lin.f - a * (lin.M @ v) - (h + b) * (lin.K @ v) + lin.H @ np.maximum(u, 0))
+    v1 = v_r + np.linalg.solve(U.T @ (A @ U), U.T @ rhs)
+    return q_r + h * v1, v1
+
+
+@pytest.mark.parametrize("which", ["tiny", "finger"])
+def test_all_elements_step_is_the_galerkin_projected_fem_step(which, request):
+    robot, fem = request.getfixturevalue(which)
+    rng = np.random.default_rng(0)
+    r = 10
+    U, _ = np.linalg.qr(rng.standard_normal((fem.n_dof, r)))
+    q_ref = fem.static_equilibrium()
+    elements, _ = element_set(robot)
+    model = reduced_model(robot, U, q_ref, elements)
+    q_r, v_r = rng.normal(scale=3.0, size=r), rng.normal(scale=20.0, size=r)
+    u = 0.5 * robot.input_upper * np.array([1.0, 0.0, 0.7, 0.3])[:fem.n_inputs]
+    got = model.step(q_r, v_r, u)
+    want = _galerkin_step(fem, U, q_ref, q_r, v_r, u)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, w, rtol=0, atol=1e-10 * np.abs(w).max())
+    # the reduced input matrix is Uᵀ H(q) (cables, or the cavity's volume gradient)
+    _, _, H = model.force_tangent(q_r)
+    np.testing.assert_allclose(H, U.T @ fem.input_matrix(q_ref + U @ q_r), rtol=1e-12,
+                               atol=1e-12 * np.abs(H).max())
+
+
+def test_full_basis_reduced_step_is_the_fem_step(tiny):
+    robot, fem = tiny
+    rng = np.random.default_rng(1)
+    # r = 3N: a signed permutation (a dense rotation would mix the 1e12 mN/mm springs of
+    # the fixed nodes into every reduced coordinate, and their round-off with it)
+    U = np.eye(fem.n_dof)[:, rng.permutation(fem.n_dof)] * rng.choice([-1.0, 1.0], fem.n_dof)
+    elements, _ = element_set(robot)
+    model = reduced_model(robot, U, fem.X0.copy(), elements)
+    q = fem.X0 + rng.normal(scale=0.5, size=fem.n_dof)
+    v = rng.normal(scale=10.0, size=fem.n_dof)
+    u = np.array([300.0, 0.0, 100.0, -50.0])
+    q1, v1 = fem.step(q, v, u)
+    qr1, vr1 = model.step(U.T @ (q - fem.X0), U.T @ v, u)
+    np.testing.assert_allclose(fem.X0 + U @ qr1, q1, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(U @ vr1, v1, rtol=0, atol=1e-10 * np.abs(v1).max())
+
+
+def test_full_basis_plant_follows_the_fem_plant(tiny):
+    robot, fem = tiny
+    U = np.eye(fem.n_dof)
+    q_ref = fem.static_equilibrium()
+    elements, _ = element_set(robot)
+    model = reduced_model(robot, U, q_ref, elements)
+    fp = FEMPlant(fem, robot.measured_nodes, robot.end_effector, 0.0, 0)
+    rp = HROMPlant(model, U.T @ (fem.X0 - q_ref), 0.0, 0)
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        u = rng.uniform(0, 500, size=4)
+        fp.step(u)
+        rp.step(u)
+    np.testing.assert_allclose(rp.end_effector(), fp.end_effector(), atol=1e-8)
+    np.testing.assert_allclose(rp.measure(), fp.measure(), atol=1e-8)
+    assert rp.measure().shape == (6 * len(robot.measured_nodes),)
+
+
+def test_an_element_of_weight_zero_changes_nothing(tiny):
+    robot, fem = tiny
+    rng = np.random.default_rng(3)
+    # no motion of the fixed nodes (as a POD basis): the springs drop out exactly
+    fd = (3 * robot.fixed_nodes[:, None] + np.arange(3)).ravel()
+    S = rng.standard_normal((fem.n_dof, 8))
+    S[fd] = 0.0
+    U, _ = np.linalg.qr(S)
+    q_ref = fem.X0.copy()
+    elements, _ = element_set(robot)
+    kept = np.array([3, 40, 41, 100, 333])
+    w = np.array([2.0, 0.5, 1.5, 3.0, 0.7])
+    with_zero = reduced_model(robot, U, q_ref, elements.subset(np.r_[kept, 7], np.r_[w, 0.0]))
+    without = reduced_model(robot, U, q_ref, elements.subset(kept, w))
+    q, v = rng.normal(size=8), rng.normal(size=8)
+    u = np.array([200.0, 100.0, 0.0, 0.0])
+    for a, b in zip(with_zero.step(q, v, u), without.step(q, v, u), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-13)
+    # a weight scales its element's force exactly: twice the weight, twice the force
+    one = reduced_model(robot, U, q_ref, elements.subset([40], [1.0]))
+    two = reduced_model(robot, U, q_ref, elements.subset([40], [2.0]))
+    f1, K1, _ = one.force_tangent(q)
+    f2, K2, _ = two.force_tangent(q)
+    assert not one.spring.any()
+    np.testing.assert_allclose(f2 - two.force0, 2 * (f1 - one.force0), rtol=1e-12)
+    np.testing.assert_allclose(K2, 2 * K1, rtol=1e-12)
+
+
+def test_plant_rejects_a_start_of_the_wrong_size(tiny):
+    robot, fem = tiny
+    U = np.linalg.qr(np.random.default_rng(4).standard_normal((fem.n_dof, 5)))[0]
+    elements, _ = element_set(robot)
+    model = reduced_model(robot, U, fem.X0.copy(), elements.subset([0, 1]))
+    with pytest.raises(ValueError, match=r"q0 must have shape \(5,\)"):
+        HROMPlant(model, np.zeros(4), 0.0, 0)
