@@ -8,7 +8,9 @@ the comparison's order, labels and table) is the runtime's registry,
 
 Each runs closed loops of the online controllers (``softrom.runtime``) against the FEM
 plant of the config's robot; a config without ``[robot]`` (models fitted on a measured
-log) runs them on the SSM fitted on its log instead, and says so. The model is the one the
+log) runs them on the SSM fitted on its log instead, and says so; ``--plant rom`` runs them
+on the config's hyper-reduced model (the ``ecsw`` stage, :mod:`softrom.runtime.hrom`) and
+says so (its runs, refs and reports are kept apart from the FEM plant's). The model is the one the
 config's *current* keys name (as ``softrom status`` computes them), never a ref written
 earlier: a missing, stale or damaged stage is reported and the command stops (exit 2) unless
 ``--build`` brings it up to date.
@@ -84,6 +86,9 @@ class _QPChoice(click.Choice):
 #: The code that runs a closed loop (its digest is part of a run's key).
 LOOP_CODE = ("softrom.runtime.experiment", "softrom.runtime.closed_loop",
              "softrom.runtime.plant", "softrom.runtime.tasks", "softrom.fem")
+
+#: The plants ``--plant`` offers: the FEM, or the hyper-reduced model of the ``ecsw`` stage.
+PLANTS = ("fem", "rom")
 
 
 class _Fail(Exception):
@@ -236,7 +241,8 @@ def require_model(opts: Options, ctx: dict[str, Any], kinds: tuple[str, ...],
         raise _Fail(f"config {cfg.path.name} builds no model for {', '.join(missing)}: "
                     f"without [robot] only the models fitted on a log exist "
                     f"({', '.join(_kinds(ctx, tuple(_registry()))) or 'none'})", EXIT_USAGE)
-    needed = sorted({s for k in kinds for s in _stages(ctx, k)})
+    needed = sorted({s for k in kinds for s in _stages(ctx, k)}
+                    | ({"ecsw"} if ctx.get("plant") == "rom" else set()))
     problems = []
     with store.reading():
         stale = ctx["graph"].explain(cfg, store, keys)
@@ -275,11 +281,16 @@ def _run_key(ctx: dict[str, Any], kind: str, settings: Any) -> Any:
     from softrom.pipeline.graph import StageKey
     from softrom.pipeline.keys import CODE, cache_key, canonical_json
 
+    plant = {"plant": "rom"} if ctx.get("plant") == "rom" else {}
     params = json.loads(canonical_json({
         "controller": kind, "task": _task_parameters(ctx),
-        "settings": dataclasses.asdict(settings), "robot": ctx["robot"].digest}))
+        "settings": dataclasses.asdict(settings), "robot": ctx["robot"].digest, **plant}))
     inputs = _model_keys(ctx, kind)
-    code = CODE.digest(*LOOP_CODE)
+    modules = LOOP_CODE
+    if plant:
+        inputs["ecsw"] = ctx["keys"]["ecsw"].key
+        modules = (*LOOP_CODE, "softrom.runtime.hrom")
+    code = CODE.digest(*modules)
     return StageKey(cache_key("control", params, inputs, code), params, inputs, code)
 
 
@@ -288,7 +299,8 @@ def _ref_name(text: str) -> str:
 
 
 def _run_ref(ctx: dict[str, Any], kind: str) -> str:
-    return _ref_name(f"run-{ctx['config'].ref_name}-{ctx['task']}-{kind}")
+    plant = "-rom-plant" if ctx.get("plant") == "rom" else ""
+    return _ref_name(f"run-{ctx['config'].ref_name}-{ctx['task']}-{kind}{plant}")
 
 
 def _run_one(opts: Options, ctx: dict[str, Any], kind: str, *, reuse: bool = False) -> Any:
@@ -335,6 +347,8 @@ def _run_one(opts: Options, ctx: dict[str, Any], kind: str, *, reuse: bool = Fal
     robot, s = ctx["robot"], controller.settings
     if isinstance(robot, _LoggedRobot):
         plant = _ssm_plant(ctx, s)
+    elif ctx.get("plant") == "rom":
+        plant = _rom_plant(ctx, s)
     else:
         plant = FEMPlant(FEM(robot), robot.measured_nodes, robot.end_effector, s.noise_std,
                          s.seed, robot_digest=robot.digest)
@@ -363,6 +377,25 @@ def _ssm_plant(ctx: dict[str, Any], settings: Any) -> Any:
         ctx["plant_said"] = True
     return SSMPlant(model, meta["ee_equilibrium"], settings.feedback_dt, settings.noise_std,
                     settings.seed, robot_digest=meta["robot_digest"])
+
+
+def _rom_plant(ctx: dict[str, Any], settings: Any) -> Any:
+    """The config's hyper-reduced model as the plant (said on stderr once per command)."""
+    from softrom.runtime.hrom import HROMPlant, load_hrom
+    from softrom.runtime.loader import LoadError
+
+    key = ctx["keys"]["ecsw"].key
+    try:
+        model, meta = load_hrom(ctx["store"], {"ecsw": key})
+    except LoadError as exc:
+        raise _Fail(str(exc), EXIT_FAILURE) from None
+    if not ctx.get("plant_said"):
+        click.echo(f"plant: the hyper-reduced model ecsw/{key[:12]} ({model.n_modes} modes, "
+                   f"{model.n_elements} of {meta['n_elements']} elements), not the FEM: the "
+                   f"results measure the controllers on that model", err=True)
+        ctx["plant_said"] = True
+    return HROMPlant(model, meta["rest_state"], settings.noise_std, settings.seed,
+                     robot_digest=meta["robot_digest"])
 
 
 def _stored_run(ctx: dict[str, Any], kind: str, settings: Any, key: Any) -> Any:
@@ -442,9 +475,10 @@ def _describe(ctx: dict[str, Any]) -> dict[str, Any]:
     from softrom.pipeline import __version__
 
     cfg = ctx["config"]
+    plant = {"plant": "rom"} if ctx.get("plant") == "rom" else {}
     return {"config": str(cfg.path), "config_digest": cfg.digest, "task": ctx["task"],
             "track": list(ctx["settings"].track), "seed": ctx["settings"].seed,
-            "package_version": __version__}
+            "package_version": __version__, **plant}
 
 
 def _fmt_summary(name: str, out: dict[str, Any]) -> str:
@@ -483,13 +517,25 @@ _seed_opt = click.option("--seed", type=int, default=None,
 _noise_opt = click.option("--noise-std", "noise_std", type=click.FloatRange(min=0), default=None,
                           help="Measurement-noise standard deviation (default "
                                "control.noise_std = sqrt(0.1), the paper's).")
+_plant_opt = click.option("--plant", type=click.Choice(PLANTS), default="fem", show_default=True,
+                          help="What the controllers act on: the FEM, or the hyper-reduced "
+                               "model of the ecsw stage (POD-Galerkin + ECSW, faster).")
 _build_opt = click.option("--build", is_flag=True,
                           help="Build (or repair) the model's stages first if they are "
                                "missing, stale or damaged.")
 
 
 def _out_dir(ctx: dict[str, Any], out: Path | None) -> Path:
-    return out or Path("reports") / _ref_name(f"{ctx['config'].ref_name}-{ctx['task']}")
+    plant = "-rom-plant" if ctx.get("plant") == "rom" else ""
+    return out or Path("reports") / _ref_name(f"{ctx['config'].ref_name}-{ctx['task']}{plant}")
+
+
+def _set_plant(ctx: dict[str, Any], plant: str) -> None:
+    """Record ``--plant``; the hyper-reduced plant needs a robot (the ecsw stage)."""
+    if plant == "rom" and "ecsw" not in ctx["graph"]:
+        raise _Fail(f"--plant rom: config {ctx['config'].path.name} builds no hyper-reduced "
+                    f"model (the ecsw stage needs a [robot])", EXIT_USAGE)
+    ctx["plant"] = plant
 
 
 def _check_outputs(ctx: dict[str, Any], out_dir: Path, needed: bool) -> None:
@@ -506,6 +552,7 @@ def _check_outputs(ctx: dict[str, Any], out_dir: Path, needed: bool) -> None:
 @_duration_opt
 @_seed_opt
 @_noise_opt
+@_plant_opt
 @_build_opt
 @click.option("--plot", "plot_dir", type=click.Path(path_type=Path), default=None,
               help="Write PNGs (path and time course of the tracked coordinates, tensions, "
@@ -515,12 +562,14 @@ def _check_outputs(ctx: dict[str, Any], out_dir: Path, needed: bool) -> None:
                    "reports/<model>-<task>).")
 @_guard
 def control_cmd(opts: Options, task: str | None, kind: str, duration: float | None,
-                seed: int | None, noise_std: float | None, build: bool,
+                seed: int | None, noise_std: float | None, plant: str, build: bool,
                 plot_dir: Path | None, out_dir: Path | None) -> None:
-    """Run a controller in closed loop on the config's FEM robot and store the run."""
+    """Run a controller in closed loop on the config's FEM robot (or its hyper-reduced model)
+    and store the run."""
     from softrom.runtime.closed_loop import summarize
 
     ctx = _setup(opts, task, duration, seed, noise_std)
+    _set_plant(ctx, plant)
     out_dir = _out_dir(ctx, out_dir)
     _check_outputs(ctx, out_dir, needed=False)
     if plot_dir is not None and not _writable_dir(plot_dir):
@@ -604,18 +653,20 @@ def _is_paper_setup(ctx: dict[str, Any]) -> bool:
 @_duration_opt
 @_seed_opt
 @_noise_opt
+@_plant_opt
 @_build_opt
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), default=None,
               help="Folder for comparison.md/.json/.png (default: reports/<model>-<task>).")
 @_guard
 def compare_cmd(opts: Options, task: str | None, duration: float | None, seed: int | None,
-                noise_std: float | None, build: bool, out_dir: Path | None) -> None:
+                noise_std: float | None, plant: str, build: bool, out_dir: Path | None) -> None:
     """Run every controller (ROMPC, Koopman, TPWL + SCP, SSMR) on the same plant, noise and
     task."""
     from softrom.runtime.closed_loop import summarize
     from softrom.runtime.plots import plot_comparison
 
     ctx = _setup(opts, task, duration, seed, noise_std)
+    _set_plant(ctx, plant)
     out_dir = _out_dir(ctx, out_dir)
     _check_outputs(ctx, out_dir, needed=True)
     kinds = _kinds(ctx, tuple(_registry()))
