@@ -94,8 +94,13 @@ class ElementSet:
         K : ndarray, shape (k, 12, 12) or None
             Each element's corotational tangent R̂ K_e R̂ᵀ, mN/mm.
         """
+        return self.corner_forces(np.ascontiguousarray(x[self.nodes.ravel()]), with_tangent)
+
+    def corner_forces(self, xv: np.ndarray, with_tangent: bool = True
+                      ) -> tuple[np.ndarray, np.ndarray | None]:
+        """:meth:`forces` from the positions of every element's corners, shape (4k, 3), mm
+        (element e's corners in rows 4e … 4e + 3)."""
         k = len(self.nodes)
-        xv = np.ascontiguousarray(x[self.nodes.ravel()])
         f = np.zeros(12 * k)
         kdata = np.zeros(144 * k if with_tangent else 0)
         for virtual, grads, volume, p_local, base, lam, mu in self._groups:
@@ -229,10 +234,15 @@ class HyperReducedModel:
         self._element_basis = np.ascontiguousarray(
             self.node_basis[self.elements.nodes].reshape(k, 12, r))
         self._element_flat = self._element_basis.reshape(12 * k, r)
-        self._cable_basis = self.node_basis[self.cable_nodes.astype(np.int64)]   # (P, 4, 3, r)
+        self._element_ref = self.node_ref[self.elements.nodes].ravel()
+        # a cable point is affine in q_r: p = Σ_j w_j (q_ref,j + U_j q_r)
+        cn = self.cable_nodes.astype(np.int64)
+        self._cable_map = np.einsum("kj,kjdr->kdr", self.cable_weights, self.node_basis[cn])
+        self._cable_ref = np.einsum("kj,kjd->kd", self.cable_weights, self.node_ref[cn])
+        self._cable_sum = np.zeros((len(cn), self.n_cables))
+        self._cable_sum[np.arange(len(cn)), self.cable_index.astype(np.int64)] = 1.0
         self._cavity_basis = self.node_basis[self.cavity_nodes.astype(np.int64)]
-        has_next = self.cable_next >= 0
-        self._has_prev, self._has_next = self.cable_prev >= 0, has_next
+        self._has_prev, self._has_next = self.cable_prev >= 0, self.cable_next >= 0
         self._out_rows = self.node_basis[self.output_nodes.astype(np.int64)]       # (o, 3, r)
         self._out_ref = self.node_ref[self.output_nodes.astype(np.int64)]
 
@@ -258,28 +268,28 @@ class HyperReducedModel:
 
     def force_tangent(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """f_r(q_r) (r,) mN, K_r(q_r) (r, r) mN/mm and H_r(q_r) (r, m) at reduced positions."""
-        x = self.positions(q)
-        fe, Ke = self.elements.forces(x)
+        xv = (self._element_ref + self._element_flat @ q).reshape(-1, 3)
+        fe, Ke = self.elements.corner_forces(xv)
         Ue = self._element_basis
         f = self.force0 - self.spring @ q + self._element_flat.T @ fe.ravel()
         K = self.spring + self._element_flat.T @ np.matmul(Ke, Ue).reshape(-1, self.n_modes)
-        return f, K, self.input_matrix(x)
+        return f, K, self.input_matrix(q)
 
-    def input_matrix(self, x: np.ndarray) -> np.ndarray:
-        """H_r = Uᵀ H(q), shape (r, m), at active-node positions x (n, 3) (docs/fem.md §7)."""
+    def input_matrix(self, q: np.ndarray) -> np.ndarray:
+        """H_r = Uᵀ H(q), shape (r, m), at reduced positions q_r (docs/fem.md §7)."""
         r, nc = self.n_modes, self.n_cables
         H = np.zeros((r, self.n_inputs))
         if nc:
-            p = np.einsum("kj,kjd->kd", self.cable_weights, x[self.cable_nodes])
+            p = self._cable_ref + self._cable_map @ q
             verts = np.concatenate([p, self.pull_points])
             J = np.zeros_like(p)
             for has, other, sign in ((self._has_prev, self.cable_prev, 1.0),
                                      (self._has_next, self.cable_next, -1.0)):
                 g = (verts[other[has]] - p[has]) if sign > 0 else (p[has] - verts[other[has]])
                 J[has] += sign * g / np.sqrt(np.add.reduce(g * g, axis=1, keepdims=True))
-            per = np.einsum("kj,kjdr,kd->kr", self.cable_weights, self._cable_basis, J)
-            np.add.at(H.T, self.cable_index, per)
+            H[:, :nc] = np.einsum("kdr,kd->rk", self._cable_map, J) @ self._cable_sum
         if self.n_cavities:
+            x = self.positions(q)
             xv = np.einsum("kj,kjd->kd", self.cavity_weights, x[self.cavity_nodes])
             tri = self.cavity_triangles
             p0 = xv[tri[:, 0]]
