@@ -27,7 +27,8 @@ from softrom.store import Artifact
 if TYPE_CHECKING:
     from softrom.core.hrom import ElementSet
 
-__all__ = ["NNLSResult", "greedy_nnls", "snapshot_states", "reduced_element_forces", "STAGE"]
+__all__ = ["NNLSResult", "STAGE", "greedy_nnls", "reduced_element_forces", "relative_residual",
+           "snapshot_states"]
 
 
 class NNLSResult:
@@ -232,16 +233,18 @@ def run(ctx: StageContext) -> None:
     parts: dict[int, np.ndarray] = {}
 
     def keep(i: int, arrays: dict[str, np.ndarray]) -> None:
-        parts[i] = arrays["G"]
+        # the held-out blocks stay in the chunk area until the weights are known: only the
+        # training half of the force matrix is ever in memory
+        if i < split:
+            parts[i] = arrays["G"]
 
     started = time.perf_counter()
     ctx.map_chunks(_chunk, tasks, names, keep, desc="ecsw forces")
     t_forces = time.perf_counter() - started
     elements, _ = element_set(robot)
-    G = np.vstack([parts[i] for i in range(split)])
-    G_held = np.vstack([parts[i] for i in range(split, len(blocks))])
+    G = np.vstack([parts.pop(i) for i in range(split)])
     n_train = sum(len(s) for _, s in blocks[:split])
-    b, b_held = G.sum(axis=1), G_held.sum(axis=1)
+    b = G.sum(axis=1)
     started = time.perf_counter()
     fit = greedy_nnls(G, b, p["tolerance"])
     t_fit = time.perf_counter() - started
@@ -251,7 +254,14 @@ def run(ctx: StageContext) -> None:
                          f"{fit.support.size} of {len(elements)} elements; raise it")
     kept = fit.support
     weights = fit.weights[kept]
-    held = relative_residual(G_held, b_held, fit.weights)
+    del G
+    r2 = b2 = 0.0
+    for name in names[split:]:
+        G_held = ctx.chunks.load(name)["G"]
+        b_held = G_held.sum(axis=1)
+        r2 += float(np.sum((G_held @ fit.weights - b_held) ** 2))
+        b2 += float(b_held @ b_held)
+    held = float(np.sqrt(r2 / b2))
     model = reduced_model(robot, U, q_ref, elements.subset(kept, weights))
     ctx.write("elements", kept, units="1")
     ctx.write("weights", weights, units="1")
