@@ -4,7 +4,8 @@ The ``validate`` stage's input (seeded random smooth, used by no stage's trainin
 hyper-reduced model from the unactuated equilibrium, as it drove the FEM and the TPWL model;
 the tip error is against the FEM tip that stage stored, TPWL's is the stage's own. The
 reduced and the FEM step are timed in the same process on the same input (the FEM on its
-first steps only), so their ratio is from one run. The Galerkin model (every element, weight
+first steps only), so their ratio is from one run; both on one BLAS thread, as in the closed
+loop. The Galerkin model (every element, weight
 1) is the limit hyper-reduction approaches: what the basis alone allows.
 """
 
@@ -15,6 +16,7 @@ from typing import Any
 
 import numpy as np
 from softrom.core.hrom import HyperReducedModel, element_set, reduced_model
+from softrom.fem._blas import single_threaded
 
 __all__ = ["REPORT_KEYS", "bench_rom", "galerkin_limit", "tip_rollout"]
 
@@ -51,13 +53,25 @@ def _rmse(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def fem_step_seconds(fem: Any, u: np.ndarray, q0: np.ndarray, steps: int) -> np.ndarray:
-    """Wall time of each of the FEM's first ``steps`` steps under u from q0 at rest, s."""
-    q, v = q0.copy(), np.zeros_like(q0)
-    out = np.empty(min(steps, len(u)))
-    for k in range(len(out)):
-        t0 = time.perf_counter()
-        q, v = fem.step(q, v, u[k])
-        out[k] = time.perf_counter() - t0
+    """Wall time of each of the FEM's first ``steps`` steps under u from q0 at rest, s.
+
+    The FEM runs on one numba thread here, as the reduced model does: its two-thread element
+    loop waits for the second thread at every step, which on a shared, oversubscribed
+    machine costs more than the loop (its results do not depend on the thread count).
+    """
+    import numba
+
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        q, v = q0.copy(), np.zeros_like(q0)
+        out = np.empty(min(steps, len(u)))
+        for k in range(len(out)):
+            t0 = time.perf_counter()
+            q, v = fem.step(q, v, u[k])
+            out[k] = time.perf_counter() - t0
+    finally:
+        numba.set_num_threads(threads)
     return out
 
 
@@ -92,8 +106,10 @@ def bench_rom(model: HyperReducedModel, fem: Any, validation: dict[str, Any],
     """
     u = np.asarray(validation["u"], dtype=np.float64)
     q0 = basis.T @ (q_equilibrium - q_ref)
-    tip, seconds = tip_rollout(model, u, q0)
-    fem_s = fem_step_seconds(fem, u, q_equilibrium, fem_steps)
+    # as in the closed loop: products of small matrices on one BLAS thread
+    with single_threaded():
+        tip, seconds = tip_rollout(model, u, q0)
+        fem_s = fem_step_seconds(fem, u, q_equilibrium, fem_steps)
     step, fem_step = float(np.median(seconds)), float(np.median(fem_s))
     report = {
         "modes": model.n_modes, "elements_kept": model.n_elements,
@@ -115,7 +131,8 @@ def galerkin_limit(robot: Any, validation: dict[str, Any], q_equilibrium: np.nda
     """
     elements, _ = element_set(robot)
     model = reduced_model(robot, basis, q_ref, elements)
-    tip, seconds = tip_rollout(model, np.asarray(validation["u"], dtype=np.float64),
-                               basis.T @ (q_equilibrium - q_ref))
+    with single_threaded():
+        tip, seconds = tip_rollout(model, np.asarray(validation["u"], dtype=np.float64),
+                                   basis.T @ (q_equilibrium - q_ref))
     return {"elements": len(elements), "step_ms": 1e3 * float(np.median(seconds)),
             "tip_rmse_mm": _rmse(tip, validation["ee_fem"])}
