@@ -218,6 +218,7 @@ def run(ctx: StageContext) -> None:
     """Fit the element weights and store the hyper-reduced model."""
     # the element kernels (numba) are imported when the stage runs, not when keys are stated
     from softrom.core.hrom import element_set, reduced_model
+    from softrom.fem._blas import single_threaded
 
     p = ctx.params["ecsw"]
     robot = ctx.config.robot
@@ -246,7 +247,10 @@ def run(ctx: StageContext) -> None:
     n_train = sum(len(s) for _, s in blocks[:split])
     b = G.sum(axis=1)
     started = time.perf_counter()
-    fit = greedy_nnls(G, b, p["tolerance"])
+    # one matrix-vector product and one small solve per iteration: waking BLAS threads for
+    # each costs more than the products
+    with single_threaded():
+        fit = greedy_nnls(G, b, p["tolerance"])
     t_fit = time.perf_counter() - started
     if fit.residual > p["tolerance"]:
         raise StageError("ecsw.tolerance", f"the weight fit stopped at a relative residual "
