@@ -20,8 +20,6 @@ so every model kind is scored on the same windows by the same numbers.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np

@@ -373,9 +373,9 @@ def bench_store_cmd(megabytes: float, repeat: int, as_json: bool) -> None:
 
 
 def _register_commands() -> None:
-    from softrom.pipeline.commands import build, control, draw, fem, real, serve
+    from softrom.pipeline.commands import build, control, draw, fem, real, rom, serve
 
-    for module in (fem, build, control, draw, real, serve):
+    for module in (fem, build, control, draw, real, rom, serve):
         module.register(main)
 
 

@@ -10,6 +10,7 @@ from softrom.stages import (
     arx,
     decay,
     discretize,
+    ecsw,
     koopman,
     linear,
     lqr,
@@ -38,6 +39,7 @@ STAGES: tuple[Stage, ...] = (
     decay.STAGE,
     ssm.STAGE,
     arx.STAGE,
+    ecsw.STAGE,
 )
 
 #: Stages that can be built from a real robot's recordings instead of FEM data: in a config
