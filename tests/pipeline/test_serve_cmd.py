@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 import tomllib
 from pathlib import Path
 
@@ -116,12 +117,20 @@ def test_serve_sends_the_safe_inputs_on_sigint_and_exits_130(store, tmp_path):
     serve = Serve(store, tmp_path / "rec")
     assert serve.ask({"t": 0.0, "y": y0.tolist()})["status"] in ("ok", "held")
     serve.proc.send_signal(signal.SIGINT)
-    last = serve.ask({"t": 0.01, "y": y0.tolist()})
+    # The signal reaches the server's handler asynchronously: a request that crosses it is
+    # still answered as usual (and recorded); the first one after it is the last, held.
+    answered = 1
+    for k in range(1, 50):
+        last = serve.ask({"t": 0.01 * k, "y": y0.tolist()})
+        if last["message"].startswith("interrupted"):
+            break
+        answered += 1
+        time.sleep(0.05)
     assert last["status"] == "held" and last["message"].startswith("interrupted")
     code, out, _ = serve.wait()
     assert code == 130 and json.loads(out.splitlines()[-1])["ended"] == "interrupt"
     info = json.loads((tmp_path / "rec" / "run.json").read_text())
-    assert info["ended"] == "interrupt" and info["rows"] == 1
+    assert info["ended"] == "interrupt" and info["rows"] == answered
 
 
 def test_hil_runs_the_fem_against_the_served_controller(store, tmp_path):
