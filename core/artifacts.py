@@ -352,13 +352,14 @@ CONTRACTS: dict[str, ArtifactContract] = {c.stage: c for c in (
     )),
     ArtifactContract("koopman", (
         Dataset("A", ("p", "p"), "1", "lifted state matrix (p, p)"),
-        Dataset("B", ("p", "m"), "1/mN", "lifted input matrix (p, m), u in mN"),
+        Dataset("B", ("p", "m"), "1/{input}", "lifted input matrix (p, m), u in {input}"),
         Dataset("exponents", ("p", "6+m"), "1",
                 "monomial exponents of the observables over zeta = [z_k, z_{{k-1}}, "
                 "u_{{k-1}}] (p, 6 + m)"),
-        Dataset("scale_center", ("6+m",), "mm, mN",
+        Dataset("scale_center", ("6+m",), "mm, {input}",
                 "zeta scaling: (zeta - center) / half_range in [-1, 1]"),
-        Dataset("scale_half_range", ("6+m",), "mm, mN", "zeta scaling half ranges (6 + m,)"),
+        Dataset("scale_half_range", ("6+m",), "mm, {input}",
+                "zeta scaling half ranges (6 + m,)"),
         Dataset("position_index", (3,), "1",
                 "rows of the lifted state holding the scaled position (3,)"),
     ), (

@@ -4,7 +4,7 @@ Pipeline commands defined here: ``run [STAGE…]``, ``status``, ``show KEY|REF``
 ``verify [--rerun]``, ``gc [--dry-run]``, ``config --defaults|--reference``, and the
 ``bench`` group with ``bench store``.
 Other rooms add their commands (and ``bench fem|pipeline|control`` to the same group)
-through ``softrom.pipeline.commands.{fem,build,control,draw}.register(main)``; they may use
+through ``softrom.pipeline.commands.{fem,build,control,draw,predict}.register(main)``; they may use
 :func:`handle_errors` for the same error reporting.
 
 Exit codes: 0 ok, 1 failure (a stage failed, a corrupted artifact, verify found problems,
@@ -38,6 +38,7 @@ from softrom.pipeline.options import (
     handle_errors,
     human_size,
     install_warning_format,
+    print_warning,
 )
 
 __all__ = ["main", "handle_errors", "human_size"]
@@ -169,10 +170,13 @@ def status_cmd(why: bool, opts: Options) -> None:
     graph, config, store = _setup(opts)
     with store.reading():
         rows = status_rows(graph, config, store)
+        table, what = prediction_table(config, graph, store)
     if opts.json:
+        extra = {"prediction": _jsonable(table) if table else None} if "log" in config.tables \
+            else {}
         click.echo(json.dumps({"config": str(config.path), "config_digest": config.digest,
                                "ref": config.ref_name, "store": str(store.root),
-                               "stages": rows}, indent=2))
+                               "stages": rows, **extra}, indent=2))
         return
     click.echo(f"config {config.path} (ref {config.ref_name})  store {store.root}")
     for row in rows:
@@ -188,6 +192,41 @@ def status_cmd(why: bool, opts: Options) -> None:
         if why and row["state"] == "stale":
             for reason in row["why"]:
                 click.echo(f"    {reason}")
+    _echo_prediction(config, table, what)
+
+
+def prediction_table(config: Any, graph: Any, store: Any,
+                     keys: dict[str, str] | None = None) -> tuple[dict[str, Any] | None, str]:
+    """The prediction table of a ``[log]`` config's built models on its held-out episodes
+    (:func:`softrom.pipeline.commands.predict.held_out_report`), and what it is of; a
+    problem computing it is reported in place of the table, never raised."""
+    from softrom.pipeline.commands.predict import held_out_report
+
+    if "log" not in config.tables:
+        return None, ""
+    try:
+        return held_out_report(config, graph, store, keys)
+    except Exception as exc:  # like a stage's summary, the table must never break a listing
+        return None, f"no prediction table: {exc}"
+
+
+def _jsonable(table: dict[str, Any]) -> dict[str, Any]:
+    from softrom.pipeline.commands.predict import jsonable
+
+    return jsonable(table)
+
+
+def _echo_prediction(config: Any, table: dict[str, Any] | None, what: str) -> None:
+    from softrom.pipeline.commands.predict import loss_warnings, table_lines
+
+    if "log" not in config.tables:
+        return
+    if table is None:
+        click.echo(f"prediction: {what}")
+        return
+    for line in loss_warnings(table):
+        print_warning(line)
+    click.echo("\n".join(table_lines(table, what)))
 
 
 @main.command("show")
@@ -219,27 +258,39 @@ def _show(store: Any, what: str, opts: Options) -> None:
             art = store.open(stage, key, verify=False)
             entries.append({"stage": stage, "key": key, "size": art.size,
                             "created_at": art.manifest.get("created_at")})
+        config, table, note = _log_prediction(store, ref.get("config"), keys)
         if opts.json:
-            click.echo(json.dumps({"ref": what, **ref, "artifacts": entries}, indent=2))
+            extra = {"prediction": _jsonable(table) if table else None} if config else {}
+            click.echo(json.dumps({"ref": what, **ref, "artifacts": entries, **extra},
+                                  indent=2))
             return
         click.echo(f"ref {what}  (config {ref.get('config', '?')}, updated "
                    f"{ref.get('updated_at', '?')})")
         for e in entries:
             click.echo(f"  {e['stage']:<12} {e['key'][:12]}  {human_size(e['size']):>10}  "
                        f"{e['created_at']}")
+        if config:
+            _echo_prediction(config, table, note)
         return
     stage, key = store.find(what)
     art = store.open(stage, key)
     datasets = art.datasets()
+    config, table, note = _log_prediction(store, art.manifest.get("config"), {stage: key})
     if opts.json:
-        click.echo(json.dumps({"manifest": art.manifest, "datasets": datasets}, indent=2))
+        extra = {"prediction": _jsonable(table) if table else None} if config else {}
+        click.echo(json.dumps({"manifest": art.manifest, "datasets": datasets, **extra},
+                              indent=2))
         return
     m = art.manifest
     click.echo(f"{stage}/{key}")
     for field in ("code_digest", "package_version", "git_commit", "git_dirty", "created_at",
                   "wall_time_s", "config", "config_digest"):
         click.echo(f"  {field}: {m.get(field)}")
-    click.echo(f"  inputs: {', '.join(f'{s}/{k[:12]}' for s, k in art.inputs.items()) or '-'}")
+    files = m.get("input_files") or {}
+    click.echo(f"  inputs: {', '.join(f'{s}/{k[:12]}' for s, k in art.inputs.items()) or '-'}"
+               + (f"; {len(files)} files (sha256):" if files else ""))
+    for name, digest in files.items():
+        click.echo(f"    {name}  {digest}")
     click.echo(f"  parameters: {json.dumps(m.get('parameters', {}), sort_keys=True)}")
     if m.get("info"):
         click.echo(f"  info: {json.dumps(m['info'], sort_keys=True)}")
@@ -248,6 +299,30 @@ def _show(store: Any, what: str, opts: Options) -> None:
         shape = "×".join(str(s) for s in d["shape"]) or "scalar"
         click.echo(f"  {d['file']}:{d['name']:<20} {shape:<14} {d['dtype']:<8} "
                    f"[{d['units']}] {d['description']}")
+    if config:
+        _echo_prediction(config, table, note)
+
+
+def _log_prediction(store: Any, config_path: str | None, keys: dict[str, str]
+                    ) -> tuple[Any, dict[str, Any] | None, str]:
+    """(config, table, what) for ``show`` of a model fitted on recordings: the config that
+    built it (when it is a ``[log]`` config that still loads) and the prediction table of
+    the shown models on its held-out episodes; ``(None, None, "")`` otherwise."""
+    from softrom.pipeline.commands.predict import LOG_MODELS
+    from softrom.pipeline.config import ConfigError, load_config
+
+    if not config_path or not any(s in LOG_MODELS for s in keys) \
+            or not Path(config_path).is_file():
+        return None, None, ""
+    graph = current_graph()
+    try:
+        config = load_config(config_path, graph=graph)
+    except ConfigError as exc:
+        return None, None, f"no prediction table: {exc}"
+    if "log" not in config.tables:
+        return None, None, ""
+    table, what = prediction_table(config, graph.for_config(config), store, keys)
+    return config, table, what
 
 
 @main.command("verify")
@@ -399,9 +474,9 @@ def bench_real_cmd(data_dir: Path, as_json: bool) -> None:
 
 
 def _register_commands() -> None:
-    from softrom.pipeline.commands import build, control, draw, fem
+    from softrom.pipeline.commands import build, control, draw, fem, predict
 
-    for module in (fem, build, control, draw):
+    for module in (fem, build, control, draw, predict):
         module.register(main)
 
 

@@ -374,11 +374,19 @@ def load_config(name_or_path: str | Path, mesh: Path | None = None, *, graph: An
 def effective_toml(config: Config, graph: Any) -> str:
     """The complete effective config as commented TOML (every key, its unit and help).
 
-    A config without ``[robot]`` gets none (a table of its defaults alone is incomplete).
+    Only the tables that apply: those of the stages ``config`` builds (``graph.for_config``
+    when the graph has it: a config of recordings builds its models, not the FEM stages),
+    what those stages use, and the tables no stage owns. A config without ``[robot]`` gets
+    none (a table of its defaults alone is incomplete). Loading the output again gives the
+    same tables.
     """
+    built = _stages(graph.for_config(config) if hasattr(graph, "for_config") else graph)
+    applies = {*OTHER_TABLES, *(s.name for s in built),
+               *(use.partition(".")[0] for s in built for use in s.uses)}
     parts = [f"# effective config of {config.path} (sha256 {config.digest[:12]}…)\n"
              f"# every key with its value; defaults filled in\n"]
-    for name, fields in schema(graph).items():
+    tables = {name: fields for name, fields in schema(graph).items() if name in applies}
+    for name, fields in tables.items():
         if name in config.tables:
             parts.append(table_toml(name, fields, config.tables[name]))
     return "\n".join(parts)

@@ -465,15 +465,17 @@ def _execute(stage: Stage, key: str, params: dict[str, Any], config: Config, sto
 
 
 def manifest_fields(key: StageKey, seconds: float, config: Config,
-                    info: Mapping[str, Any]) -> dict[str, Any]:
+                    info: Mapping[str, Any],
+                    input_files: Mapping[str, str] | None = None) -> dict[str, Any]:
     """The manifest of every artifact (stage results and stored runs alike).
 
     Besides what :meth:`ArtifactWriter.publish` adds (schema version, stage, key, files):
     code digest (and the digest of each module it covers), parameters, input keys, package
     version, git commit, creation time, wall time, the config's path and digest, Python
-    version and the run's small facts.
+    version and the run's small facts; ``input_files`` (``{name: sha256}``, the files a
+    stage reads besides its input artifacts, :meth:`Stage.input_files`) when there are any.
     """
-    return {
+    return ({"input_files": dict(input_files)} if input_files else {}) | {
         "code_digest": key.code,
         "code_modules": dict(key.modules),
         "parameters": key.parameters,
@@ -633,7 +635,8 @@ def run(config: Config, store: Store, stages: Sequence[str] | None = None, *,
                             ctx, seconds = _execute(stage, key, sk.parameters, config, store,
                                                     sk.inputs, writer, chunks, executor,
                                                     factory, log)
-                            writer.publish(manifest_fields(sk, seconds, config, ctx.info))
+                            writer.publish(manifest_fields(sk, seconds, config, ctx.info,
+                                                           stage.input_files(config)))
                         except BaseException:
                             writer.abort()
                             raise

@@ -104,6 +104,11 @@ class Stage:
                 values[table] = dict(config.tables[table])
         return values
 
+    def input_files(self, config: Any) -> dict[str, str]:
+        """Files the stage reads besides its input artifacts, ``{name: sha256}``, for its
+        manifest (``input_files``); none unless a stage reads files itself."""
+        return {}
+
 
 class StageContext:
     """Everything a stage's run function may use.

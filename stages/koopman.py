@@ -296,7 +296,8 @@ def run_from_log(ctx: StageContext) -> None:
     stride = _stride(p["dt"], log.dt, "log's sample interval (1 / log.rate_hz)")
     train, held = log.split("runs")
     segments = [resample(e.tip, e.u[:-1], stride) for e in train]
-    model = _fit_and_write(ctx, segments, holdout_fraction=0.0)
+    model = _fit_and_write(ctx, segments, holdout_fraction=0.0,
+                           input_unit="the log's input unit")
     data = _samples(segments + [resample(e.tip, e.u[:-1], stride) for e in held])
     n_train = sum(d[0].shape[0] for d in _samples(segments))
     model.errors = _errors(model, data, n_train, 1.0)
@@ -306,15 +307,15 @@ def run_from_log(ctx: StageContext) -> None:
 
 
 def _fit_and_write(ctx: StageContext, segments: list[tuple[np.ndarray, np.ndarray]],
-                   holdout_fraction: float) -> KoopmanModel:
+                   holdout_fraction: float, input_unit: str = "mN") -> KoopmanModel:
     p = ctx.params["koopman"]
     model = fit_koopman(segments, dt=p["dt"], degree=p["degree"],
                         regularization=p["regularization"], holdout_fraction=holdout_fraction)
     ctx.write("A", model.A, units="1")
-    ctx.write("B", model.B, units="1/mN")
+    ctx.write("B", model.B, units=f"1/{input_unit}")
     ctx.write("exponents", model.exponents, units="1")
-    ctx.write("scale_center", model.scale_center, units="mm, mN")
-    ctx.write("scale_half_range", model.scale_half_range, units="mm, mN")
+    ctx.write("scale_center", model.scale_center, units=f"mm, {input_unit}")
+    ctx.write("scale_half_range", model.scale_half_range, units=f"mm, {input_unit}")
     ctx.write("position_index", model.position_index, units="1")
     ctx.attrs["dt"] = float(p["dt"])
     _record_errors(ctx, model)
@@ -330,7 +331,9 @@ def _record_errors(ctx: StageContext, model: KoopmanModel) -> None:
 def summary(art: Artifact) -> str:
     """One line for ``softrom status``."""
     i = art.manifest.get("info", {})
-    return (f"held-out one-step RMS {i.get('one_step_rms_mm', float('nan')):.3g} mm, "
+    step_ms = 1000 * float(art.manifest["parameters"]["koopman"]["dt"])
+    return (f"held-out one-step ({step_ms:g} ms) RMS "
+            f"{i.get('one_step_rms_mm', float('nan')):.3g} mm, "
             f"{i.get('open_loop_horizon_s', 1.0):g} s open-loop RMS "
             f"{i.get('open_loop_rms_mm', float('nan')):.3g} mm")
 
@@ -338,6 +341,6 @@ def summary(art: Artifact) -> str:
 STAGE = Stage("koopman", run, inputs=("simulate",), table=TABLE, outputs=OUTPUTS, uses=("robot",),
               checks=(_log_reads,), summary=summary, description="EDMD baseline model")
 
-LOG_STAGE = LogStage("koopman", run_from_log, table=TABLE, outputs=OUTPUTS,
+LOG_STAGE = LogStage("koopman", run_from_log, table=TABLE, outputs=OUTPUTS, fem_only=("runs",),
                      checks=(_log_reads,), summary=summary,
                      description="EDMD baseline model, from the [log] recordings")

@@ -36,11 +36,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from softrom.core import prediction
 from softrom.core.schema import Field, Float, SchemaError, Str
 from softrom.stages.base import Stage
 from softrom.stages.errors import StageError
 
-__all__ = ["LOG_TABLE", "Episode", "LogError", "LogStage", "RobotLog", "log_of", "read_log"]
+__all__ = ["LOG_TABLE", "Episode", "LogError", "LogStage", "RobotLog", "log_of", "read_episodes",
+           "read_log"]
 
 #: Relative deviation of a sample interval from the nominal step that is resampled; a longer
 #: interval is a gap (the episode is split), a shorter one an error.
@@ -167,6 +169,22 @@ class Episode:
         """Largest distance of the tip from its rest position, mm."""
         return float(np.max(np.linalg.norm(self.tip - self.rest, axis=1)))
 
+    def tip_episode(self, dt: float) -> prediction.Episode:
+        """The tip's samples as the episode open-loop predictions are scored on.
+
+        Parameters
+        ----------
+        dt : float
+            The log's sample step (s).
+
+        Returns
+        -------
+        softrom.core.prediction.Episode
+            t = k dt (T,) s, u (T, m) in the log's units, y = the tip (T, 3) mm.
+        """
+        return prediction.Episode(dt * np.arange(self.tip.shape[0]), self.u, self.tip,
+                                  (0, 1, 2), self.kind, self.name)
+
 
 @dataclass(frozen=True)
 class RobotLog:
@@ -235,6 +253,16 @@ class RobotLog:
         """The episodes, their digests and what is held out, for a model's manifest."""
         return {kind: {e.name: e.digest for e in getattr(self, kind)}
                 for kind in ("decays", "runs", "rest")} | {"holdout": sorted(self.held_out)}
+
+    @property
+    def training(self) -> list[Episode]:
+        """Every decay and run that is not held out, decays first."""
+        return [*self.split("decays")[0], *self.split("runs")[0]]
+
+    @property
+    def held_out_episodes(self) -> list[Episode]:
+        """Every held-out decay and run, decays first."""
+        return [*self.split("decays")[1], *self.split("runs")[1]]
 
 
 def expand(table: dict[str, Any], key: str) -> list[Path]:
@@ -447,12 +475,57 @@ def read_log(table: dict[str, Any], base_dir: Path | None = None) -> RobotLog:
     stats = tuple((str(p), p.stat().st_mtime_ns, p.stat().st_size) for p in every)
     key = (repr(sorted(table.items())), str(base_dir), stats)
     if key not in _READ:
-        _READ.clear()                     # one config at a time: its checks and its stages
+        # One config at a time, read by its checks (names relative to the files' common
+        # folder) and by its stages and commands (relative to the config's folder).
+        while len(_READ) >= 2:
+            _READ.pop(next(iter(_READ)))
         _READ[key] = _read_all(table, base_dir)
     return _READ[key]
 
 
 _READ: dict[tuple, RobotLog] = {}
+
+
+def read_episodes(table: dict[str, Any], path: Path, base_dir: Path | None = None,
+                  kind: str = "run") -> list[Episode]:
+    """One file in the ``[log]`` format, read and checked as an episode of ``kind``.
+
+    The checks are those of :func:`read_log` on a file of the log: declared and present
+    columns, finite numbers, a clock that never restarts, positions whose span fits
+    ``log.length_unit``; a gap in the clock splits the file (with a warning).
+
+    Parameters
+    ----------
+    table : dict
+        The validated ``[log]`` table.
+    path : Path
+        The file (need not be one of the log's).
+    base_dir : Path, optional
+        The episode's name is relative to it (default: the file's name).
+    kind : {"run", "decay", "rest"}
+        What the file is; a ``"decay"`` is also checked for inputs after its first row.
+
+    Returns
+    -------
+    list of Episode
+        The file's pieces in time order (one unless the clock has a gap).
+
+    Raises
+    ------
+    LogError
+        A file that cannot be used, naming the file, the line and the column.
+    """
+    if kind not in ("run", "decay", "rest"):
+        raise ValueError(f"kind: must be 'run', 'decay' or 'rest', got {kind!r}")
+    path = Path(path).absolute()
+    if not path.is_file():
+        raise LogError(path, "no such file")
+    episodes = _read(path, _relative(path, base_dir), kind, table)
+    if kind == "decay":
+        u = np.vstack([e.u for e in episodes])
+        ranges = u.max(axis=0) - u.min(axis=0)
+        _check_decay_inputs(episodes, np.where(ranges > 0, ranges, 1.0), table)
+    return episodes
 
 
 def _read_all(table: dict[str, Any], base_dir: Path | None) -> RobotLog:
@@ -520,15 +593,35 @@ def log_of(config: Any) -> RobotLog:
         raise StageError("log", str(exc)) from exc
 
 
+@dataclass(frozen=True)
 class LogStage(Stage):
     """A stage fitted on the ``[log]`` episodes: its parameters hold every episode file (as
     its content digest) instead of the patterns, so a changed, added or removed file re-keys
-    it."""
+    it, and its manifest lists them under ``input_files``.
+
+    Attributes
+    ----------
+    fem_only : tuple of str
+        Keys of the stage's table that only apply to FEM data (``ssm.controlled`` names a
+        simulated run); they are left out of its parameters, so its key and manifest hold
+        nothing the recordings do not use.
+    """
+
+    fem_only: tuple[str, ...] = ()
 
     def parameters(self, config: Any) -> dict[str, Any]:
         values = super().parameters(config)
+        for key in self.fem_only:
+            values.get(self.name, {}).pop(key, None)
         table = dict(config.tables["log"])
         for key in ("decays", "runs", "rest"):
             table[key] = expand(table, key)
         values["log"] = table
         return values
+
+    def input_files(self, config: Any) -> dict[str, str]:
+        """Every episode file of the log (relative to the config's folder) and its SHA-256."""
+        table = config.tables["log"]
+        files = sorted({p for key in ("decays", "runs", "rest") for p in expand(table, key)})
+        return {_relative(p, config.base_dir): hashlib.sha256(p.read_bytes()).hexdigest()
+                for p in files}

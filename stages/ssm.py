@@ -91,7 +91,7 @@ def _log_fits(tables: dict) -> str | None:
     if not log.decays:
         return ("log.decays: no decay (the patterns match no file, or every decay was dropped): "
                 "SSMR (stage ssm) is fitted on free decays; record some, or set log.decays = "
-                "[] to build koopman from the runs alone")
+                "[] to build koopman and arx from the runs alone")
     if not log.split("runs")[0]:
         return ("log.runs: no controlled run to fit the SSM's input term on"
                 + (" (every run is held out: log.holdout)" if log.runs else ""))
@@ -194,7 +194,10 @@ def _write(ctx: StageContext, model: SSMModel, decays: list[np.ndarray],
 def summary(art: Artifact) -> str:
     """One line for ``softrom status``."""
     i = art.manifest.get("info", {})
-    line = (f"held-out one-step RMS {i.get('one_step_rms_mm', float('nan')):.3g} mm, "
+    with art.h5() as f:
+        step_ms = 1000 * float(f.attrs["dt"])
+    line = (f"held-out one-step ({step_ms:g} ms) RMS {i.get('one_step_rms_mm', float('nan')):.3g}"
+            f" mm, "
             f"1 s open-loop RMS {i.get('open_loop_1s_rms_mm', float('nan')):.3g} mm")
     if "rest_spread_mm" in i:       # fitted on recordings: the hysteresis the model ignores
         line += (f"; the rests of its {i.get('n_train_decays', 0) + i.get('n_test_decays', 0)} "
@@ -206,7 +209,7 @@ STAGE = Stage("ssm", run, inputs=("decay", "simulate"), table=TABLE, outputs=OUT
               uses=("robot",), checks=(_even_fd, _log_fits), summary=summary,
               description="spectral-submanifold model of the end effector (SSMR)")
 
-LOG_STAGE = LogStage("ssm", run_from_log, table=TABLE, outputs=OUTPUTS,
+LOG_STAGE = LogStage("ssm", run_from_log, table=TABLE, outputs=OUTPUTS, fem_only=("controlled",),
                      checks=(_even_fd, _log_fits), summary=summary,
                      description="spectral-submanifold model of the tip, from the [log] "
                                  "recordings")

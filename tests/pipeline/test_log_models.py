@@ -165,7 +165,9 @@ def test_a_log_only_config_builds_the_ssm_and_koopman_models(tmp_path, log_confi
                                rtol=1e-9, atol=1e-12)
     assert n_test == (p.shape[0] - TRIALS_END - 1) // 5 - 1
     status = invoke("status", "--config", log_config, "--store", store)
-    assert status.exit_code == 0 and "ssm" in status.output and "sample" not in status.output
+    stages = [line.split()[0] for line in status.output.splitlines()[1:3]]
+    assert status.exit_code == 0 and sorted(stages) == ["koopman", "ssm"]
+    assert not any(line.startswith("sample ") for line in status.output.splitlines())
 
 
 def test_an_edited_episode_is_a_new_model(tmp_path, log_config, recording):

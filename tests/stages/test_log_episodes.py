@@ -152,10 +152,8 @@ BAD = [
 ]
 
 
-@pytest.mark.parametrize("file, header, edit, keys, message", BAD)
-def test_a_bad_recording_names_file_line_and_column(tmp_path, file, header, edit, keys,
-                                                    message):
-    recordings(tmp_path)
+def write_bad(folder: Path, file: str, header: list[str], edit: str | None) -> None:
+    """``file`` of :func:`recordings` rewritten with ``header`` and the ``edit`` of BAD."""
     rows = decay_rows() if file.startswith("decays") else run_rows()
     rows = [list(r) for r in rows]
     if edit == "extra":
@@ -173,11 +171,30 @@ def test_a_bad_recording_names_file_line_and_column(tmp_path, file, header, edit
         rows[0][2] += 6000.0
     elif edit == "busy":
         rows[7][1] = 0.5
-    write(tmp_path / file, header, rows)
+    write(folder / file, header, rows)
+
+
+@pytest.mark.parametrize("file, header, edit, keys, message", BAD)
+def test_a_bad_recording_names_file_line_and_column(tmp_path, file, header, edit, keys,
+                                                    message):
+    recordings(tmp_path)
+    write_bad(tmp_path, file, header, edit)
     with pytest.raises(LogError) as info:
         read(tmp_path, **keys)
     assert str(info.value).startswith(Path(file).name + ": ")
     assert message in str(info.value)
+
+
+@pytest.mark.parametrize("file, header, edit, keys, message", BAD)
+def test_every_bad_recording_is_exit_2_from_the_cli_before_anything_is_built(
+        tmp_path, file, header, edit, keys, message):
+    recordings(tmp_path)
+    write_bad(tmp_path, file, header, edit)
+    extra = "".join(f"{k} = {v!r}\n".replace("'", '"') for k, v in keys.items())
+    result = invoke("run", "--config", config(tmp_path, extra), "--store", tmp_path / "store")
+    assert result.exit_code == 2, result.output
+    assert f"{Path(file).name}: " in result.output and message in result.output
+    assert not (tmp_path / "store").exists() or not any((tmp_path / "store").iterdir())
 
 
 def test_an_undeclared_column_is_never_an_input(tmp_path):
@@ -226,11 +243,22 @@ def test_every_release_is_checked_against_the_delays_at_config_time(tmp_path):
     assert not (tmp_path / "store" / "ssm").exists()
 
 
-def test_no_decay_is_a_config_error_that_names_koopman(tmp_path):
+def test_no_decay_is_a_config_error_that_names_what_runs_alone_build(tmp_path):
     recordings(tmp_path, decays=0)
     result = invoke("run", "--config", config(tmp_path), "--store", tmp_path / "store")
     assert result.exit_code == 2, result.output
-    assert "log.decays: no decay" in result.output and "koopman" in result.output
+    assert "log.decays: no decay" in result.output
+    assert "SSMR (stage ssm) is fitted on free decays" in result.output
+    assert "set log.decays = [] to build koopman and arx from the runs alone" in result.output
+    assert not (tmp_path / "store").exists()
+
+
+def test_every_release_is_checked_not_only_the_first(tmp_path):
+    recordings(tmp_path)
+    write(tmp_path / "decays" / "d2.csv", [*INPUTS, *TIP], decay_rows(n=15))
+    result = invoke("run", "--config", config(tmp_path), "--store", tmp_path / "store")
+    assert result.exit_code == 2, result.output
+    assert "log.decays: decays/d2.csv: lines 2–16: the release has 5 samples" in result.output
 
 
 def test_a_bad_recording_is_exit_2_before_anything_is_built(tmp_path):
