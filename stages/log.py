@@ -169,22 +169,6 @@ class Episode:
         """Largest distance of the tip from its rest position, mm."""
         return float(np.max(np.linalg.norm(self.tip - self.rest, axis=1)))
 
-    def tip_episode(self, dt: float) -> prediction.Episode:
-        """The tip's samples as the episode open-loop predictions are scored on.
-
-        Parameters
-        ----------
-        dt : float
-            The log's sample step (s).
-
-        Returns
-        -------
-        softrom.core.prediction.Episode
-            t = k dt (T,) s, u (T, m) in the log's units, y = the tip (T, 3) mm.
-        """
-        return prediction.Episode(dt * np.arange(self.tip.shape[0]), self.u, self.tip,
-                                  (0, 1, 2), self.kind, self.name)
-
 
 @dataclass(frozen=True)
 class RobotLog:
@@ -253,6 +237,42 @@ class RobotLog:
         """The episodes, their digests and what is held out, for a model's manifest."""
         return {kind: {e.name: e.digest for e in getattr(self, kind)}
                 for kind in ("decays", "runs", "rest")} | {"holdout": sorted(self.held_out)}
+
+    def prediction_episode(self, episode: Episode,
+                           columns: tuple[str, ...] | None = None) -> prediction.Episode:
+        """``episode`` as open-loop predictions are scored on it.
+
+        Parameters
+        ----------
+        episode : Episode
+            One of this log's episodes (or one read in its format).
+        columns : tuple of str, optional
+            The position columns of ``y``, each one of ``observed_names`` or ``tip_names``
+            (default: the tip's).
+
+        Returns
+        -------
+        softrom.core.prediction.Episode
+            t = k dt (T,) s, u (T, m) in the log's units, y (T, len(columns)) mm, with the
+            tip's columns among them.
+
+        Raises
+        ------
+        ValueError
+            A column that is not a position column of the log, or columns without the tip.
+        """
+        columns = self.tip_names if columns is None else tuple(columns)
+        source = {**{c: episode.y[:, j] for j, c in enumerate(self.observed_names)},
+                  **{c: episode.tip[:, j] for j, c in enumerate(self.tip_names)}}
+        unknown = [c for c in (*columns, *self.tip_names) if c not in source]
+        missing = [c for c in self.tip_names if c not in columns]
+        if unknown or missing:
+            raise ValueError(f"columns: {', '.join(unknown) or 'none'} not position columns "
+                             f"of the log, {', '.join(missing) or 'none'} of the tip missing")
+        y = np.column_stack([source[c] for c in columns])
+        return prediction.Episode(self.dt * np.arange(y.shape[0]), episode.u, y,
+                                  tuple(columns.index(c) for c in self.tip_names), episode.kind,
+                                  episode.name)
 
     @property
     def training(self) -> list[Episode]:

@@ -56,12 +56,24 @@ HORIZONS_S: tuple[float | str, ...] = (0.1, 0.5, 1.0, "all")
 
 @dataclass(frozen=True)
 class Scored:
-    """A predictor as scored: its ``Predictor``, step ``dt`` (s) and the digest of the
-    recordings it was fitted on (``log:<sha256>``; ``None`` for a baseline fitted here)."""
+    """A predictor as it is scored.
+
+    Attributes
+    ----------
+    predictor : softrom.core.prediction.Predictor
+        Its ``delays`` and batched ``predict``.
+    dt : float
+        Its step (s): the log's, or a whole multiple of it.
+    fitted_on : str or None
+        ``log:<sha256>`` of the recordings it was fitted on (None: a baseline fitted here).
+    columns : tuple of str, optional
+        The log's position columns it observes, the tip's among them (default: the tip's).
+    """
 
     predictor: Any
     dt: float
     fitted_on: str | None = None
+    columns: tuple[str, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -97,11 +109,19 @@ def _koopman(store: Any, key: str) -> Scored:
     return Scored(KoopmanPredictor(model), float(model.dt), model.metadata["robot_digest"])
 
 
+def _arx(store: Any, key: str) -> Scored:
+    from softrom.runtime.arx import load_arx
+
+    model, meta = load_arx(store, {"arx": key})
+    return Scored(model, float(meta["dt"]), meta["robot_digest"], tuple(meta["observed"]))
+
+
 #: The models a ``[log]`` config can build, by stage name; a new model fitted from
-#: recordings is one line here.
+#: recordings is one line here (and the loader of its artifact as a predictor).
 LOG_MODELS: dict[str, LogModel] = {
     "ssm": LogModel("ssmr", _ssm),
     "koopman": LogModel("koopman", _koopman),
+    "arx": LogModel("arx", _arx),
 }
 
 
@@ -150,16 +170,20 @@ def _resampled(episode: Any, stride: int, offset: int) -> Any:
                    y, episode.tip, episode.kind, episode.name)
 
 
-def _score(scored: Scored, episodes: Sequence[Any], horizons: Sequence[float | str],
-           dt: float, delays: int, name: str) -> dict[str, float]:
-    """:func:`~softrom.core.prediction.windowed_rmse` of one predictor, its windows starting
-    ``delays`` log samples into each episode."""
+def _score(scored: Scored, log: Any, episodes: Sequence[Any], horizons: Sequence[float | str],
+           delays: int, name: str) -> dict[str, float]:
+    """:func:`~softrom.core.prediction.windowed_rmse` of one predictor on the log episodes
+    ``episodes``, its windows starting ``delays`` log samples into each."""
     from softrom.core.prediction import windowed_rmse
 
-    ratio = scored.dt / dt
+    ratio = scored.dt / log.dt
     if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
         raise UsageError(f"{name}: its step {scored.dt:g} s is not a whole number of the "
-                         f"log's steps ({dt:g} s)")
+                         f"log's steps ({log.dt:g} s)")
+    try:
+        episodes = [log.prediction_episode(e, scored.columns) for e in episodes]
+    except ValueError as exc:
+        raise UsageError(f"{name}: {exc}") from None
     stride, own = int(round(ratio)), int(scored.predictor.delays)
     if stride > 1:
         offset = delays - own * stride
@@ -188,7 +212,7 @@ def baselines(log: Any, delays: int) -> dict[str, Scored]:
     from softrom.core.prediction import ARX, Persistence
 
     try:
-        arx = ARX.fit([e.tip_episode(log.dt) for e in log.training], delays)
+        arx = ARX.fit([log.prediction_episode(e) for e in log.training], delays)
     except ValueError as exc:
         raise UsageError(f"the arx baseline cannot be fitted on the training episodes: "
                          f"{exc}") from None
@@ -205,8 +229,8 @@ def prediction_report(models: Mapping[str, Scored], log: Any, episodes: Sequence
         The stored models, by the name the table gives them.
     log : softrom.stages.log.RobotLog
         The config's recordings (the baselines are fitted on its training episodes).
-    episodes : sequence of softrom.core.prediction.Episode
-        What is predicted: the tip (mm) at the log's step.
+    episodes : sequence of softrom.stages.log.Episode
+        What is predicted (episodes of ``log``, or read in its format).
     horizons : sequence of float or "all"
         Horizons (s), whole multiples of the log's step.
     arx_delays : int
@@ -237,11 +261,11 @@ def prediction_report(models: Mapping[str, Scored], log: Any, episodes: Sequence
                  for s in (*models.values(), *base.values()))
     return {
         "horizons_s": list(horizons),
-        "models": {name: _score(s, episodes, horizons, log.dt, delays, name)
+        "models": {name: _score(s, log, episodes, horizons, delays, name)
                    for name, s in models.items()},
-        "baselines": {name: _score(s, episodes, horizons, log.dt, delays, name)
+        "baselines": {name: _score(s, log, episodes, horizons, delays, name)
                       for name, s in base.items()},
-        "samples": int(sum(e.n_samples for e in episodes)),
+        "samples": int(sum(e.tip.shape[0] for e in episodes)),
         "dt_s": float(log.dt),
     }
 
@@ -348,10 +372,10 @@ def held_out_report(config: Any, graph: Any, store: Any,
               if log is not None and s.fitted_on in (None, f"log:{log.digest}")}
     if not models:
         return None, "no model built from the config's current recordings"
-    held = [e.tip_episode(log.dt) for e in log.held_out_episodes]
+    held = log.held_out_episodes
     if not held:
         return None, "no episode is held out (log.holdout = [])"
-    longest = max(e.n_samples for e in held) - 1
+    longest = max(e.tip.shape[0] for e in held) - 1
     horizons = [h for h in HORIZONS_S if h == "all" or round(float(h) / log.dt) < longest]
     what = "held-out " + ", ".join(sorted(log.held_out))
     return prediction_report(models, log, held, horizons, config.tables["ssm"]["delays"]), what
@@ -395,8 +419,7 @@ def predict_cmd(log_file: Path, horizons: str, opts: Options) -> None:
         raise UsageError(f"{', '.join(missing)} not built for {config.path.name} in "
                          f"{opts.store}: run softrom run {' '.join(missing)} --config "
                          f"{config.path} --store {opts.store}")
-    result = prediction_report(models, log, [e.tip_episode(log.dt) for e in pieces], wanted,
-                               config.tables["ssm"]["delays"])
+    result = prediction_report(models, log, pieces, wanted, config.tables["ssm"]["delays"])
     for line in loss_warnings(result):
         print_warning(line)
     if opts.json:

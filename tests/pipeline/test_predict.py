@@ -112,6 +112,16 @@ def built(tmp_path_factory):
     return folder / "robot.toml", store, runs
 
 
+def model_names(config: Path) -> list[str]:
+    """The names the table gives the models the config builds, in their order."""
+    from softrom.pipeline.commands.predict import LOG_MODELS
+    from softrom.pipeline.config import load_config
+    from softrom.pipeline.graph import default_graph
+
+    graph = default_graph().for_config(load_config(config))
+    return [model.name for stage, model in LOG_MODELS.items() if stage in graph]
+
+
 def predict(config: Path, store: Path, *extra) -> object:
     return invoke("predict", "--config", config, "--store", store, *extra)
 
@@ -134,7 +144,8 @@ def test_predict_json_is_the_table_of_every_model_and_both_baselines(built, tmp_
     report = json.loads(result.stdout)
     assert list(report) == ["horizons_s", "models", "baselines", "samples", "dt_s"]
     assert report["horizons_s"] == [0.1, 0.5, 1.0, "all"]
-    assert list(report["models"]) == ["ssmr", "koopman"]
+    assert list(report["models"]) == model_names(config)
+    assert model_names(config)[:2] == ["ssmr", "koopman"]
     assert list(report["baselines"]) == ["persistence", "arx"]
     assert report["samples"] == 1500 and report["dt_s"] == 0.01
     for row in (*report["models"].values(), *report["baselines"].values()):
@@ -165,7 +176,7 @@ def test_the_stored_models_are_scored_on_the_same_windows(built):
     key = default_graph().for_config(cfg).keys(cfg)["ssm"].key
     model, meta = load_ssm(store, {"ssm": key})
     log = read_log(cfg.tables["log"], cfg.base_dir)
-    held = [e.tip_episode(log.dt) for e in log.held_out_episodes]
+    held = [log.prediction_episode(e) for e in log.held_out_episodes]
     expected = windowed_rmse(SSMPredictor(model, meta["ee_equilibrium"]).predict, held,
                              [0.1, 1.0], 0.01, 5)
     result = predict(config, store, "--log", config.parent / "runs" / "run_3.csv",
@@ -192,15 +203,18 @@ def test_the_text_table_marks_the_best_and_warns_where_a_model_loses(built):
     ssmr = report["models"]["ssmr"]["1"]
     assert (f"warning: ssmr loses to arx (0.00 mm) at 1 s: ssmr {ssmr:.2f} mm tip RMSE"
             in result.stderr)
-    assert result.stderr.count("warning: ") == 4
+    assert sum(line.startswith(("warning: ssmr ", "warning: koopman "))
+               for line in result.stderr.splitlines()) == 4
 
 
 def test_a_model_not_built_is_a_usage_error_naming_the_command(built, tmp_path):
     config, _, _ = built
     result = predict(config, tmp_path / "empty", "--log", config.parent / "runs" / "run_3.csv")
+    stages = [s for s, name in (("ssm", "ssmr"), ("koopman", "koopman"), ("arx", "arx"))
+              if name in model_names(config)]
     assert result.exit_code == 2
-    assert "ssm, koopman not built for robot.toml" in result.stderr
-    assert "run softrom run ssm koopman --config" in result.stderr
+    assert f"{', '.join(stages)} not built for robot.toml" in result.stderr
+    assert f"run softrom run {' '.join(stages)} --config" in result.stderr
 
 
 @pytest.mark.parametrize("horizons, message", [
@@ -233,6 +247,51 @@ def test_a_bad_recording_is_exit_2_naming_file_line_and_column(built, tmp_path):
     assert result.exit_code == 2 and "line 1: undeclared column(s) 'u3'" in result.stderr
     result = predict(config, store, "--log", tmp_path / "none.csv")
     assert result.exit_code == 2 and "none.csv: no such file" in result.stderr
+
+
+def test_a_model_that_observes_every_marker_is_scored_on_them(tmp_path):
+    from softrom.core.prediction import ARX
+    from softrom.pipeline.commands.predict import Scored, prediction_report
+    from softrom.pipeline.config import load_config
+    from softrom.stages.log import read_log
+
+    runs = recordings(tmp_path)
+    for k, (p, u) in enumerate(runs.values()):
+        # a second marker halfway up, and the tip
+        write_markers(tmp_path / "runs" / f"run_{k + 1}.csv", p, u)
+    for path in (tmp_path / "decays").iterdir():
+        path.unlink()
+    (tmp_path / "robot.toml").write_text(
+        CONFIG.replace('tip = ["x", "y", "z"]', 'tip = ["x", "y", "z"]\n'
+                                                 'observed = ["a", "b", "c", "x", "y", "z"]')
+        .replace('decays = ["decays/*.csv"]', "decays = []"))
+    cfg = load_config(tmp_path / "robot.toml")
+    log = read_log(cfg.tables["log"], cfg.base_dir)
+    columns = ("a", "b", "c", "x", "y", "z")
+    train = [log.prediction_episode(e, columns) for e in log.training]
+    assert train[0].y.shape == (1500, 6) and train[0].tip == (3, 4, 5)
+    both = Scored(ARX.fit(train, 1), 0.01, columns=columns)
+    report = prediction_report({"markers": both}, log, log.held_out_episodes, [0.1, "all"], 1)
+    # The second marker is the tip scaled about the rest: one more exact linear model.
+    assert max(report["models"]["markers"].values()) < 1e-6
+
+
+def write_markers(path: Path, p: np.ndarray, u: np.ndarray) -> None:
+    lines = ["u1,u2,a,b,c,x,y,z"]
+    for k in range(p.shape[0]):
+        second = REST + 0.5 * (p[k] - REST)
+        lines.append(",".join(f"{v:.17g}" for v in (*u[k], *second, *p[k])))
+    path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.mark.skipif("arx" not in __import__("softrom.stages", fromlist=["FROM_LOG"]).FROM_LOG,
+                    reason="this softrom has no arx stage")
+def test_the_arx_stage_is_one_of_the_models(built):
+    config, store, _ = built
+    report = json.loads(predict(config, store, "--log", config.parent / "runs" / "run_3.csv",
+                                "--json").stdout)
+    # The recordings follow a delay model exactly; the stored one predicts them to round-off.
+    assert max(report["models"]["arx"].values()) < 1e-6
 
 
 def test_a_training_episode_is_flagged(built):
@@ -308,10 +367,13 @@ def test_config_defaults_of_a_log_config_hold_only_the_tables_that_apply(built, 
     import tomllib
 
     from softrom.pipeline.config import load_config
+    from softrom.pipeline.graph import default_graph
 
     config, _, _ = built
     text = invoke("config", "--defaults", "--config", config).stdout
-    assert list(tomllib.loads(text)) == ["koopman", "ssm", "log", "control", "task", "model"]
+    stages = [s.name for s in default_graph().for_config(load_config(config)).order()]
+    assert {"koopman", "ssm"} <= set(stages) and not {"sample", "pod", "decay"} & set(stages)
+    assert list(tomllib.loads(text)) == [*stages, "log", "control", "task", "model"]
     again = tmp_path / "robot.toml"
     again.write_text(text)
     for folder in ("decays", "runs"):
