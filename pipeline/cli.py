@@ -308,11 +308,19 @@ def _log_prediction(store: Any, config_path: str | None, keys: dict[str, str]
     """(config, table, what) for ``show`` of a model fitted on recordings: the config that
     built it (when it is a ``[log]`` config that still loads) and the prediction table of
     the shown models on its held-out episodes; ``(None, None, "")`` otherwise."""
+    import tomllib
+    from pathlib import Path
+
     from softrom.pipeline.commands.predict import LOG_MODELS
     from softrom.pipeline.config import ConfigError, load_config
 
     if not config_path or not any(s in LOG_MODELS for s in keys) \
             or not Path(config_path).is_file():
+        return None, None, ""
+    try:                  # only a config of recordings is loaded (a FEM one may load a mesh)
+        if "log" not in tomllib.loads(Path(config_path).read_text(encoding="utf-8")):
+            return None, None, ""
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
         return None, None, ""
     graph = current_graph()
     try:
