@@ -220,7 +220,8 @@ def baselines(log: Any, delays: int) -> dict[str, Scored]:
 
 
 def prediction_report(models: Mapping[str, Scored], log: Any, episodes: Sequence[Any],
-                      horizons: Sequence[float | str], arx_delays: int) -> dict[str, Any]:
+                      horizons: Sequence[float | str], arx_delays: int, *,
+                      fitting: bool = False) -> dict[str, Any]:
     """The table of ``models`` and both baselines (:func:`baselines`) on ``episodes``.
 
     Parameters
@@ -235,6 +236,9 @@ def prediction_report(models: Mapping[str, Scored], log: Any, episodes: Sequence
         Horizons (s), whole multiples of the log's step.
     arx_delays : int
         Delays of the ``arx`` baseline (``ssm.delays``).
+    fitting : bool
+        Leave out the horizons longer than every episode after the windows' history
+        (default: such a horizon is an error).
 
     Returns
     -------
@@ -259,6 +263,9 @@ def prediction_report(models: Mapping[str, Scored], log: Any, episodes: Sequence
     # samples (a coarser model's delays count its own steps).
     delays = max(int(s.predictor.delays) * max(1, int(round(s.dt / log.dt)))
                  for s in (*models.values(), *base.values()))
+    if fitting:
+        longest = max(e.tip.shape[0] for e in episodes) - 1 - delays
+        horizons = [h for h in horizons if h == "all" or round(float(h) / log.dt) <= longest]
     return {
         "horizons_s": list(horizons),
         "models": {name: _score(s, log, episodes, horizons, delays, name)
@@ -375,10 +382,9 @@ def held_out_report(config: Any, graph: Any, store: Any,
     held = log.held_out_episodes
     if not held:
         return None, "no episode is held out (log.holdout = [])"
-    longest = max(e.tip.shape[0] for e in held) - 1
-    horizons = [h for h in HORIZONS_S if h == "all" or round(float(h) / log.dt) < longest]
     what = "held-out " + ", ".join(sorted(log.held_out))
-    return prediction_report(models, log, held, horizons, config.tables["ssm"]["delays"]), what
+    return prediction_report(models, log, held, HORIZONS_S, config.tables["ssm"]["delays"],
+                             fitting=True), what
 
 
 @click.command("predict")

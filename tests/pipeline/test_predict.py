@@ -423,3 +423,18 @@ def test_predict_on_the_asl_trunk_example(tmp_path):
     assert report["baselines"]["arx"]["0.1"] < hold["0.1"]
     status = invoke("status", "--config", config, "--store", store, "--json")
     assert json.loads(status.stdout)["prediction"] == report
+
+
+def test_the_held_out_table_leaves_out_horizons_no_episode_holds(built):
+    from softrom.pipeline.commands.predict import prediction_report
+    from softrom.pipeline.config import load_config
+    from softrom.stages.log import read_log
+
+    config, _, _ = built
+    cfg = load_config(config)
+    log = read_log(cfg.tables["log"], cfg.base_dir)
+    report = prediction_report({}, log, log.held_out_episodes, [0.1, 14.98, 14.99, "all"], 1,
+                               fitting=True)
+    # 1500 samples, windows after 1 delay: 1498 steps fit, 1499 do not
+    assert list(report["baselines"]["arx"]) == ["0.1", "14.98", "all"]
+    assert report["horizons_s"] == [0.1, 14.98, "all"]

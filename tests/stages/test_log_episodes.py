@@ -311,3 +311,23 @@ def test_the_readme_config_of_recordings_loads_and_builds_both_models(tmp_path):
     log = read_log(cfg.tables["log"], cfg.base_dir)
     assert log.held_out == {"runs/run_3.csv"} and len(log.decays) == 2
     assert [s.name for s in default_graph().for_config(cfg).order()] == ["koopman", "ssm"]
+
+
+def test_one_more_file_is_read_with_the_checks_of_its_kind(tmp_path):
+    from softrom.stages.log import read_episodes
+
+    recordings(tmp_path)
+    t = table(tmp_path)
+    (run,) = read_episodes(t, tmp_path / "runs" / "r0.csv", tmp_path)
+    assert run.name == "runs/r0.csv" and run.kind == "run"
+    np.testing.assert_array_equal(run.tip, np.array(run_rows())[:, 2:] * 1000.0)
+    rows = decay_rows()
+    rows[7][1] = 0.5
+    write(tmp_path / "busy.csv", [*INPUTS, *TIP], rows)
+    with pytest.raises(LogError, match=r"busy.csv: line 9, column 'u2': input 0.5 after"):
+        read_episodes(t, tmp_path / "busy.csv", kind="decay")
+    assert read_episodes(t, tmp_path / "busy.csv")[0].name == "busy.csv"   # as a run: fine
+    with pytest.raises(LogError, match="nothing.csv: no such file"):
+        read_episodes(t, tmp_path / "nothing.csv")
+    with pytest.raises(ValueError, match="kind: must be"):
+        read_episodes(t, tmp_path / "busy.csv", kind="decays")
