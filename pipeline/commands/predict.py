@@ -297,7 +297,7 @@ def loss_warnings(report: Mapping[str, Any]) -> list[str]:
             better = [(b, r[label]) for b, r in report["baselines"].items()
                       if r[label] < value]
             if better:
-                them = " and ".join(f"{b} ({v:.2f} mm)" for b, v in better)
+                them = " and ".join(f"the {b} baseline ({v:.2f} mm)" for b, v in better)
                 out.append(f"{name} loses to {them} at {_horizon_text(label)}: {name} "
                            f"{value:.2f} mm tip RMSE")
     return out

@@ -201,8 +201,8 @@ def test_the_text_table_marks_the_best_and_warns_where_a_model_loses(built):
         assert row.split()[1:] == [f"{report['models'][name][k]:.2f}" for k in ("0.1", "1")]
     # arx is exact: every model loses to it, at every horizon, and says so with both numbers.
     ssmr = report["models"]["ssmr"]["1"]
-    assert (f"warning: ssmr loses to arx (0.00 mm) at 1 s: ssmr {ssmr:.2f} mm tip RMSE"
-            in result.stderr)
+    assert (f"warning: ssmr loses to the arx baseline (0.00 mm) at 1 s: ssmr {ssmr:.2f} mm "
+            f"tip RMSE" in result.stderr)
     assert sum(line.startswith(("warning: ssmr ", "warning: koopman "))
                for line in result.stderr.splitlines()) == 4
 
@@ -314,7 +314,7 @@ def test_status_and_show_print_the_table_of_the_held_out_episodes(built):
     status = invoke("status", "--config", config, "--store", store)
     assert status.exit_code == 0
     assert "held-out runs/run_3.csv: 1500 samples every 10 ms" in status.stdout
-    assert "ssmr loses to arx" in status.stderr
+    assert "ssmr loses to the arx baseline" in status.stderr
     as_json = json.loads(invoke("status", "--config", config, "--store", store,
                                 "--json").stdout)
     assert as_json["prediction"] == report
