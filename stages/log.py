@@ -36,7 +36,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from softrom.core import prediction
 from softrom.core.schema import Field, Float, SchemaError, Str
 from softrom.stages.base import Stage
 from softrom.stages.errors import StageError
@@ -237,42 +236,6 @@ class RobotLog:
         """The episodes, their digests and what is held out, for a model's manifest."""
         return {kind: {e.name: e.digest for e in getattr(self, kind)}
                 for kind in ("decays", "runs", "rest")} | {"holdout": sorted(self.held_out)}
-
-    def prediction_episode(self, episode: Episode,
-                           columns: tuple[str, ...] | None = None) -> prediction.Episode:
-        """``episode`` as open-loop predictions are scored on it.
-
-        Parameters
-        ----------
-        episode : Episode
-            One of this log's episodes (or one read in its format).
-        columns : tuple of str, optional
-            The position columns of ``y``, each one of ``observed_names`` or ``tip_names``
-            (default: the tip's).
-
-        Returns
-        -------
-        softrom.core.prediction.Episode
-            t = k dt (T,) s, u (T, m) in the log's units, y (T, len(columns)) mm, with the
-            tip's columns among them.
-
-        Raises
-        ------
-        ValueError
-            A column that is not a position column of the log, or columns without the tip.
-        """
-        columns = self.tip_names if columns is None else tuple(columns)
-        source = {**{c: episode.y[:, j] for j, c in enumerate(self.observed_names)},
-                  **{c: episode.tip[:, j] for j, c in enumerate(self.tip_names)}}
-        unknown = [c for c in (*columns, *self.tip_names) if c not in source]
-        missing = [c for c in self.tip_names if c not in columns]
-        if unknown or missing:
-            raise ValueError(f"columns: {', '.join(unknown) or 'none'} not position columns "
-                             f"of the log, {', '.join(missing) or 'none'} of the tip missing")
-        y = np.column_stack([source[c] for c in columns])
-        return prediction.Episode(self.dt * np.arange(y.shape[0]), episode.u, y,
-                                  tuple(columns.index(c) for c in self.tip_names), episode.kind,
-                                  episode.name)
 
     @property
     def training(self) -> list[Episode]:

@@ -47,7 +47,8 @@ from softrom.pipeline.options import (
 )
 
 __all__ = ["HORIZONS_S", "LOG_MODELS", "LogModel", "Scored", "baselines", "held_out_report",
-           "jsonable", "loss_warnings", "parse_horizons", "prediction_report", "register",
+           "jsonable", "loss_warnings", "parse_horizons", "prediction_episode",
+           "prediction_report", "register",
            "stored_models", "table_lines"]
 
 #: Horizons (s) of the table unless ``--horizons`` names others.
@@ -158,6 +159,45 @@ def _label(horizon: float | str) -> str:
     return horizon_label(horizon)
 
 
+def prediction_episode(log: Any, episode: Any, columns: tuple[str, ...] | None = None) -> Any:
+    """A log episode as open-loop predictions are scored on it.
+
+    Parameters
+    ----------
+    log : softrom.stages.log.RobotLog
+        The recordings (their step and column names).
+    episode : softrom.stages.log.Episode
+        One of their episodes, or one read in their format.
+    columns : tuple of str, optional
+        The position columns of ``y``, each one of ``log.observed_names`` or
+        ``log.tip_names`` (default: the tip's).
+
+    Returns
+    -------
+    softrom.core.prediction.Episode
+        t = k dt (T,) s, u (T, m) in the log's units, y (T, len(columns)) mm, with the tip's
+        columns among them.
+
+    Raises
+    ------
+    ValueError
+        A column that is not a position column of the log, or columns without the tip.
+    """
+    from softrom.core.prediction import Episode
+
+    columns = log.tip_names if columns is None else tuple(columns)
+    source = {**{c: episode.y[:, j] for j, c in enumerate(log.observed_names)},
+              **{c: episode.tip[:, j] for j, c in enumerate(log.tip_names)}}
+    unknown = [c for c in columns if c not in source]
+    missing = [c for c in log.tip_names if c not in columns]
+    if unknown or missing:
+        raise ValueError(f"columns: {', '.join(unknown) or 'none'} not position columns of "
+                         f"the log, {', '.join(missing) or 'none'} of the tip missing")
+    y = np.column_stack([source[c] for c in columns])
+    return Episode(log.dt * np.arange(y.shape[0]), episode.u, y,
+                   tuple(columns.index(c) for c in log.tip_names), episode.kind, episode.name)
+
+
 def _resampled(episode: Any, stride: int, offset: int) -> Any:
     """``episode`` every ``stride`` samples from sample ``offset``, each input the mean over
     its step (how :func:`softrom.stages.koopman.resample` gives the Koopman fit its data)."""
@@ -181,7 +221,7 @@ def _score(scored: Scored, log: Any, episodes: Sequence[Any], horizons: Sequence
         raise UsageError(f"{name}: its step {scored.dt:g} s is not a whole number of the "
                          f"log's steps ({log.dt:g} s)")
     try:
-        episodes = [log.prediction_episode(e, scored.columns) for e in episodes]
+        episodes = [prediction_episode(log, e, scored.columns) for e in episodes]
     except ValueError as exc:
         raise UsageError(f"{name}: {exc}") from None
     stride, own = int(round(ratio)), int(scored.predictor.delays)
@@ -212,7 +252,7 @@ def baselines(log: Any, delays: int) -> dict[str, Scored]:
     from softrom.core.prediction import ARX, Persistence
 
     try:
-        arx = ARX.fit([log.prediction_episode(e) for e in log.training], delays)
+        arx = ARX.fit([prediction_episode(log, e) for e in log.training], delays)
     except ValueError as exc:
         raise UsageError(f"the arx baseline cannot be fitted on the training episodes: "
                          f"{exc}") from None

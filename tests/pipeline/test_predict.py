@@ -166,6 +166,7 @@ def test_predict_json_is_the_table_of_every_model_and_both_baselines(built, tmp_
 
 def test_the_stored_models_are_scored_on_the_same_windows(built):
     from softrom.core.prediction import SSMPredictor, windowed_rmse
+    from softrom.pipeline.commands.predict import prediction_episode
     from softrom.pipeline.config import load_config
     from softrom.pipeline.graph import default_graph
     from softrom.runtime.loader import load_ssm
@@ -176,7 +177,7 @@ def test_the_stored_models_are_scored_on_the_same_windows(built):
     key = default_graph().for_config(cfg).keys(cfg)["ssm"].key
     model, meta = load_ssm(store, {"ssm": key})
     log = read_log(cfg.tables["log"], cfg.base_dir)
-    held = [log.prediction_episode(e) for e in log.held_out_episodes]
+    held = [prediction_episode(log, e) for e in log.held_out_episodes]
     expected = windowed_rmse(SSMPredictor(model, meta["ee_equilibrium"]).predict, held,
                              [0.1, 1.0], 0.01, 5)
     result = predict(config, store, "--log", config.parent / "runs" / "run_3.csv",
@@ -251,7 +252,7 @@ def test_a_bad_recording_is_exit_2_naming_file_line_and_column(built, tmp_path):
 
 def test_a_model_that_observes_every_marker_is_scored_on_them(tmp_path):
     from softrom.core.prediction import ARX
-    from softrom.pipeline.commands.predict import Scored, prediction_report
+    from softrom.pipeline.commands.predict import Scored, prediction_episode, prediction_report
     from softrom.pipeline.config import load_config
     from softrom.stages.log import read_log
 
@@ -268,7 +269,7 @@ def test_a_model_that_observes_every_marker_is_scored_on_them(tmp_path):
     cfg = load_config(tmp_path / "robot.toml")
     log = read_log(cfg.tables["log"], cfg.base_dir)
     columns = ("a", "b", "c", "x", "y", "z")
-    train = [log.prediction_episode(e, columns) for e in log.training]
+    train = [prediction_episode(log, e, columns) for e in log.training]
     assert train[0].y.shape == (1500, 6) and train[0].tip == (3, 4, 5)
     both = Scored(ARX.fit(train, 1), 0.01, columns=columns)
     report = prediction_report({"markers": both}, log, log.held_out_episodes, [0.1, "all"], 1)
