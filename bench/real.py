@@ -6,22 +6,20 @@ The measurement of the ASL Trunk example (``examples/asl_trunk``): its config's 
 besides the config's held-out run, every fourth decay (:func:`plant_holdout`), so that the
 plant of the closed loops is a model of data no controller's model saw:
 
-- **prediction**: the tip RMSE (mm) of every model and of the two baselines (``persistence``
-  and ``arx``: least squares with the SSM's delays + input + constant, fitted by softrom on
-  the same training episodes) on the held-out runs, over consecutive non-overlapping
-  windows of 0.1, 0.5, 1 s and the whole run, each window started from the measured
-  history and driven by the recorded inputs (:func:`softrom.core.prediction.windowed_rmse`,
-  the models at the log's step on the same windows, those of the largest delays; Koopman
-  on the runs resampled at its step ``koopman.dt``, the input of a step the mean of the
-  samples it spans);
+- **prediction**: the table of ``softrom predict`` on the held-out run, computed by the
+  same function (:func:`softrom.stages.prediction.prediction_report`): the tip RMSE (mm) of
+  every model and of the two baselines (``persistence``; ``arx``: least squares with the
+  SSM's delays + input + constant, fitted on the same training episodes) over consecutive
+  non-overlapping windows of 0.1, 0.5, 1 s and the whole run, each window started from the
+  measured history and driven by the recorded inputs;
 - **identification**: the wall time of each model's stage (the recordings are read and
   checked once before, when the config is loaded), their total against the target of 60 s;
 - **closed loop**: SSMR, Koopman and ARX on the config's task with the SSM fitted on the
   held-out episodes (the ``ssm`` stage with the config's settings, on the held-out decays
   and runs alone) as the plant: tracking MSE and RMSE (mm), mean controller call (ms).
 
-The build is passed in (:func:`bench_real` takes the built keys and their times), so this
-module does not import the pipeline.
+The build is passed in (:func:`bench_real` takes the built keys, their times and the models
+loaded as predictors), so this module does not import the pipeline.
 """
 
 from __future__ import annotations
@@ -31,23 +29,13 @@ import warnings
 from collections.abc import Mapping
 from typing import Any
 
-import numpy as np
-from softrom.core.arx import ARX
-from softrom.core.prediction import (
-    Episode,
-    KoopmanPredictor,
-    Persistence,
-    SSMPredictor,
-    windowed_rmse,
-)
-from softrom.runtime.arx import load_arx
 from softrom.runtime.closed_loop import run_closed_loop, summarize
 from softrom.runtime.controllers import CONTROLLERS
 from softrom.runtime.experiment import build_controller
-from softrom.runtime.loader import load_koopman, load_ssm
+from softrom.runtime.loader import load_ssm
 from softrom.runtime.plant import SSMPlant
-from softrom.stages import arx as arx_stage
 from softrom.stages.log import RobotLog
+from softrom.stages.prediction import Scored, jsonable, prediction_report
 
 __all__ = ["CLOSED_LOOP", "HORIZONS_S", "IDENTIFICATION_TARGET_S", "MODELS", "bench_real",
            "plant_holdout", "predict_table"]
@@ -75,73 +63,33 @@ def plant_holdout(log: RobotLog) -> list[str]:
     return sorted({n.split("[")[0] for n in runs}) + decays
 
 
-def _tip_episodes(log: RobotLog, held: bool) -> list[Episode]:
-    return arx_stage.episodes(log, [e for e in log.runs if log.held(e) == held], "tip")
-
-
-def _resampled(ep: Episode, stride: int) -> Episode:
-    """``ep`` every ``stride`` samples; a step's input the mean of the samples it spans."""
-    n = (ep.n_samples - 1) // stride
-    u = ep.u[:n * stride].reshape(n, stride, -1).mean(axis=1)
-    u = np.vstack([u, u[-1:]])                       # the last row drives nothing
-    return Episode(ep.t[:n * stride + 1:stride], u, ep.y[:n * stride + 1:stride], ep.tip,
-                   ep.kind, ep.name)
-
-
-def predict_table(log: RobotLog, store: Any, keys: Mapping[str, str],
+def predict_table(log: RobotLog, models: Mapping[str, Scored], arx_delays: int,
                   horizons_s: tuple[float | str, ...] = HORIZONS_S) -> dict[str, Any]:
-    """Tip RMSE (mm) of every model of ``keys`` and both baselines on the held-out runs.
+    """Tip RMSE (mm) of ``models`` and both baselines on the log's held-out runs.
 
     Parameters
     ----------
     log : RobotLog
-        The recordings the models were fitted on (their held-out runs are scored).
-    store : Store or path
-    keys : mapping
-        ``{stage: key}`` of the built models (``ssm``, ``koopman``, ``arx``; those present).
+        The recordings the models were fitted on (their held-out runs are scored; the
+        held-out decays are the plant's and are not predicted).
+    models : mapping of str to Scored
+        The built models as predictors, by the name the table gives them (``softrom
+        predict``'s loaders).
+    arx_delays : int
+        Delays of the ``arx`` baseline (``ssm.delays``).
     horizons_s : tuple
         Horizons (s) and ``"all"``.
 
     Returns
     -------
     dict
-        ``{"horizons_s", "models": {stage: {label: mm}}, "baselines": {"persistence",
-        "arx"}, "samples", "dt_s", "window_delays"}`` (the ``softrom predict`` layout).
+        :func:`softrom.stages.prediction.prediction_report`: what ``softrom predict``
+        prints for the held-out run, number for number.
     """
-    held, train = _tip_episodes(log, True), _tip_episodes(log, False)
+    held = [e for e in log.runs if log.held(e)]
     if not held:
         raise ValueError("log.holdout: no held-out run to predict")
-    models: dict[str, Any] = {}
-    if "ssm" in keys:
-        ssm, meta = load_ssm(store, {"ssm": keys["ssm"]})
-        models["ssm"] = SSMPredictor(ssm, meta["ee_equilibrium"])
-    observed: dict[str, list[Episode]] = {}
-    if "arx" in keys:
-        models["arx"], meta = load_arx(store, {"arx": keys["arx"]})
-        if meta["observed"] != list(log.tip_names):          # arx.observed = "observed"
-            observed["arx"] = arx_stage.episodes(
-                log, [e for e in log.runs if log.held(e)], "observed")
-    d_ssm = models["ssm"].delays if "ssm" in models else 4
-    baseline = ARX.fit(arx_stage.episodes(log, [*log.split("decays")[0],
-                                                *log.split("runs")[0]], "tip"), d_ssm)
-    d = max([baseline.delays, *(m.delays for m in models.values())])
-    out: dict[str, Any] = {"horizons_s": list(horizons_s), "models": {}, "baselines": {},
-                           "samples": int(sum(e.n_samples for e in held)), "dt_s": log.dt,
-                           "window_delays": d, "train_runs": len(train)}
-    for name, model in models.items():
-        out["models"][name] = windowed_rmse(model.predict, observed.get(name, held),
-                                            horizons_s, log.dt, d)
-    if "koopman" in keys:
-        koop = load_koopman(store, {"koopman": keys["koopman"]})
-        stride = int(round(koop.dt / log.dt))
-        coarse = [_resampled(e, stride) for e in held]
-        out["models"]["koopman"] = windowed_rmse(KoopmanPredictor(koop).predict, coarse,
-                                                 horizons_s, koop.dt, 1)
-    out["models"] = {k: out["models"][k] for k in MODELS if k in out["models"]}
-    out["baselines"]["persistence"] = windowed_rmse(Persistence().predict, held, horizons_s,
-                                                    log.dt, d)
-    out["baselines"]["arx"] = windowed_rmse(baseline.predict, held, horizons_s, log.dt, d)
-    return out
+    return prediction_report(models, log, held, horizons_s, arx_delays)
 
 
 def closed_loops(store: Any, keys: Mapping[str, str], plant_key: str, settings: Any,
@@ -172,15 +120,19 @@ def closed_loops(store: Any, keys: Mapping[str, str], plant_key: str, settings: 
     return out
 
 
-def bench_real(log: RobotLog, store: Any, keys: Mapping[str, str],
-               seconds: Mapping[str, float], plant_key: str, settings: Any,
-               reference: Any) -> dict[str, Any]:
+def bench_real(log: RobotLog, models: Mapping[str, Scored], arx_delays: int, store: Any,
+               keys: Mapping[str, str], seconds: Mapping[str, float], plant_key: str,
+               settings: Any, reference: Any) -> dict[str, Any]:
     """The report of ``softrom bench real`` (module docstring).
 
     Parameters
     ----------
     log : RobotLog
         The recordings of the build (held out: the config's runs and the plant's decays).
+    models : mapping of str to Scored
+        The built models as predictors (:func:`predict_table`).
+    arx_delays : int
+        Delays of the ``arx`` baseline (``ssm.delays``).
     store : Store or path
         Where the models and the plant are.
     keys : mapping
@@ -197,7 +149,8 @@ def bench_real(log: RobotLog, store: Any, keys: Mapping[str, str],
     Returns
     -------
     dict
-        ``predict`` (:func:`predict_table`), ``identification_s`` ({stage: s, "total": s,
+        ``predict`` (:func:`predict_table`, a diverged model's RMSE ``None``),
+        ``identification_s`` ({stage: s, "total": s,
         "target": s, "meets": bool}), ``closed_loop`` ({kind: ...}, :func:`closed_loops`),
         ``holdout`` (the held-out episodes' names).
     """
@@ -205,7 +158,7 @@ def bench_real(log: RobotLog, store: Any, keys: Mapping[str, str],
     total = float(sum(ident.values()))
     return {
         "holdout": sorted(log.held_out),
-        "predict": predict_table(log, store, keys),
+        "predict": jsonable(predict_table(log, models, arx_delays)),
         "identification_s": {**ident, "total": total, "target": IDENTIFICATION_TARGET_S,
                              "meets": total <= IDENTIFICATION_TARGET_S},
         "closed_loop": closed_loops(store, keys, plant_key, settings, reference),

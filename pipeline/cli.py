@@ -210,13 +210,14 @@ def prediction_table(config: Any, graph: Any, store: Any,
 
 
 def _jsonable(table: dict[str, Any]) -> dict[str, Any]:
-    from softrom.pipeline.commands.predict import jsonable
+    from softrom.stages.prediction import jsonable
 
     return jsonable(table)
 
 
 def _echo_prediction(config: Any, table: dict[str, Any] | None, what: str) -> None:
-    from softrom.pipeline.commands.predict import loss_warnings, table_lines
+    from softrom.pipeline.commands.predict import table_lines
+    from softrom.stages.prediction import loss_warnings
 
     if "log" not in config.tables:
         return

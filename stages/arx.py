@@ -149,9 +149,13 @@ def run(ctx: StageContext) -> None:
 
 
 def summary(art: Artifact) -> str:
-    """One line for ``softrom status``."""
+    """One line for ``softrom status``: the held-out errors, the one-step one naming its
+    step (the log's sample interval)."""
     i = art.manifest.get("info", {})
-    return (f"held-out tip RMSE one step {i.get('one_step_rms_mm', math.nan):.3g} mm, "
+    with art.h5() as f:
+        step_ms = 1000 * float(f.attrs["dt"])
+    return (f"held-out tip RMSE one-step ({step_ms:g} ms) "
+            f"{i.get('one_step_rms_mm', math.nan):.3g} mm, "
             f"1 s open loop {i.get('open_loop_1s_rms_mm', math.nan):.3g} mm, whole run "
             f"{i.get('whole_run_rms_mm', math.nan):.3g} mm")
 

@@ -4,21 +4,15 @@
     FILE is read in the config's ``[log]`` format, as a run, with the checks of every
     episode (a bad recording is exit 2 naming the file, line and column). Every model the
     config builds from its recordings (:data:`LOG_MODELS`, loaded from the store: it must be
-    built) and two baselines fitted here on the config's training episodes — ``persistence``
-    (the last measured tip position) and ``arx`` (least squares on the tip with ``ssm.delays``
-    delays, the input and a constant, :class:`softrom.core.prediction.ARX`) — are scored by
-    :func:`softrom.core.prediction.windowed_rmse`: the 3-D tip RMSE (mm) over consecutive,
+    built) and the two baselines are scored by
+    :func:`softrom.stages.prediction.prediction_report`, the one definition of the table
+    (``softrom bench real`` prints the same): the 3-D tip RMSE (mm) over consecutive,
     non-overlapping windows of each horizon, each window started from the measured samples
     before it and driven by the recorded inputs; ``all`` is one window over the whole file.
     ``--json`` prints ``{"horizons_s", "models": {name: {horizon: mm}}, "baselines":
     {"persistence": …, "arx": …}, "samples", "dt_s"}`` (a model whose prediction diverges:
     ``null``); the text is a table with the best of each column marked. A model that loses
     to a baseline at a horizon is a warning naming both numbers.
-
-Every model is scored on the same windows: they start after the longest history any of
-them needs. A model sampled at a multiple of the log's step (Koopman at ``koopman.dt``) is
-scored on the episodes resampled at its step (every k-th sample, inputs averaged over each
-step as its fit does), on windows starting at the same times.
 
 ``softrom status`` and ``softrom show`` of a log config print the same table for the
 config's held-out episodes (:func:`held_out_report`), recomputed each time from the stored
@@ -36,7 +30,6 @@ from pathlib import Path
 from typing import Any
 
 import click
-import numpy as np
 from softrom.pipeline.options import (
     Options,
     UsageError,
@@ -46,35 +39,11 @@ from softrom.pipeline.options import (
     print_warning,
 )
 
-__all__ = ["HORIZONS_S", "LOG_MODELS", "LogModel", "Scored", "baselines", "held_out_report",
-           "jsonable", "loss_warnings", "parse_horizons", "prediction_episode",
-           "prediction_report", "register",
-           "stored_models", "table_lines"]
+__all__ = ["HORIZONS_S", "LOG_MODELS", "LogModel", "held_out_report", "parse_horizons",
+           "register", "report", "stored_models", "table_lines"]
 
 #: Horizons (s) of the table unless ``--horizons`` names others.
 HORIZONS_S: tuple[float | str, ...] = (0.1, 0.5, 1.0, "all")
-
-
-@dataclass(frozen=True)
-class Scored:
-    """A predictor as it is scored.
-
-    Attributes
-    ----------
-    predictor : softrom.core.prediction.Predictor
-        Its ``delays`` and batched ``predict``.
-    dt : float
-        Its step (s): the log's, or a whole multiple of it.
-    fitted_on : str or None
-        ``log:<sha256>`` of the recordings it was fitted on (None: a baseline fitted here).
-    columns : tuple of str, optional
-        The log's position columns it observes, the tip's among them (default: the tip's).
-    """
-
-    predictor: Any
-    dt: float
-    fitted_on: str | None = None
-    columns: tuple[str, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -86,32 +55,36 @@ class LogModel:
     name : str
         Its name in the table (the controller's: ``ssmr`` for stage ``ssm``).
     load : callable
-        ``load(store, key) -> Scored``: the stored artifact as a predictor of the tip.
+        ``load(store, key) -> Scored`` (:class:`softrom.stages.prediction.Scored`): the
+        stored artifact as a predictor of the tip.
     """
 
     name: str
-    load: Callable[[Any, str], Scored]
+    load: Callable[[Any, str], Any]
 
 
-def _ssm(store: Any, key: str) -> Scored:
+def _ssm(store: Any, key: str) -> Any:
     from softrom.core.prediction import SSMPredictor
     from softrom.runtime.loader import load_ssm
+    from softrom.stages.prediction import Scored
 
     model, meta = load_ssm(store, {"ssm": key})
     return Scored(SSMPredictor(model, origin=meta["ee_equilibrium"]), float(model.dt),
                   meta["robot_digest"])
 
 
-def _koopman(store: Any, key: str) -> Scored:
+def _koopman(store: Any, key: str) -> Any:
     from softrom.core.prediction import KoopmanPredictor
     from softrom.runtime.loader import load_koopman
+    from softrom.stages.prediction import Scored
 
     model = load_koopman(store, {"koopman": key})
     return Scored(KoopmanPredictor(model), float(model.dt), model.metadata["robot_digest"])
 
 
-def _arx(store: Any, key: str) -> Scored:
+def _arx(store: Any, key: str) -> Any:
     from softrom.runtime.arx import load_arx
+    from softrom.stages.prediction import Scored
 
     model, meta = load_arx(store, {"arx": key})
     return Scored(model, float(meta["dt"]), meta["robot_digest"], tuple(meta["observed"]))
@@ -159,188 +132,17 @@ def _label(horizon: float | str) -> str:
     return horizon_label(horizon)
 
 
-def prediction_episode(log: Any, episode: Any, columns: tuple[str, ...] | None = None) -> Any:
-    """A log episode as open-loop predictions are scored on it.
-
-    Parameters
-    ----------
-    log : softrom.stages.log.RobotLog
-        The recordings (their step and column names).
-    episode : softrom.stages.log.Episode
-        One of their episodes, or one read in their format.
-    columns : tuple of str, optional
-        The position columns of ``y``, each one of ``log.observed_names`` or
-        ``log.tip_names`` (default: the tip's).
-
-    Returns
-    -------
-    softrom.core.prediction.Episode
-        t = k dt (T,) s, u (T, m) in the log's units, y (T, len(columns)) mm, with the tip's
-        columns among them.
-
-    Raises
-    ------
-    ValueError
-        A column that is not a position column of the log, or columns without the tip.
-    """
-    from softrom.core.prediction import Episode
-
-    columns = log.tip_names if columns is None else tuple(columns)
-    source = {**{c: episode.y[:, j] for j, c in enumerate(log.observed_names)},
-              **{c: episode.tip[:, j] for j, c in enumerate(log.tip_names)}}
-    unknown = [c for c in columns if c not in source]
-    missing = [c for c in log.tip_names if c not in columns]
-    if unknown or missing:
-        raise ValueError(f"columns: {', '.join(unknown) or 'none'} not position columns of "
-                         f"the log, {', '.join(missing) or 'none'} of the tip missing")
-    y = np.column_stack([source[c] for c in columns])
-    return Episode(log.dt * np.arange(y.shape[0]), episode.u, y,
-                   tuple(columns.index(c) for c in log.tip_names), episode.kind, episode.name)
-
-
-def _resampled(episode: Any, stride: int, offset: int) -> Any:
-    """``episode`` every ``stride`` samples from sample ``offset``, each input the mean over
-    its step (how :func:`softrom.stages.koopman.resample` gives the Koopman fit its data)."""
-    from softrom.core.prediction import Episode
-    from softrom.stages.koopman import resample
-
-    y, u = resample(episode.y[offset:], episode.u[offset:-1], stride)
-    step = stride * float(episode.t[1] - episode.t[0])
-    return Episode(episode.t[offset] + step * np.arange(y.shape[0]), np.vstack([u, u[-1:]]),
-                   y, episode.tip, episode.kind, episode.name)
-
-
-def _score(scored: Scored, log: Any, episodes: Sequence[Any], horizons: Sequence[float | str],
-           delays: int, name: str) -> dict[str, float]:
-    """:func:`~softrom.core.prediction.windowed_rmse` of one predictor on the log episodes
-    ``episodes``, its windows starting ``delays`` log samples into each."""
-    from softrom.core.prediction import windowed_rmse
-
-    ratio = scored.dt / log.dt
-    if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
-        raise UsageError(f"{name}: its step {scored.dt:g} s is not a whole number of the "
-                         f"log's steps ({log.dt:g} s)")
-    try:
-        episodes = [prediction_episode(log, e, scored.columns) for e in episodes]
-    except ValueError as exc:
-        raise UsageError(f"{name}: {exc}") from None
-    stride, own = int(round(ratio)), int(scored.predictor.delays)
-    if stride > 1:
-        offset = delays - own * stride
-        episodes = [_resampled(e, stride, offset) for e in episodes
-                    if e.n_samples - offset > (own + 1) * stride]
-        delays = own
-    try:
-        return windowed_rmse(scored.predictor.predict,
-                             [e for e in episodes if e.n_samples >= delays + 2], horizons,
-                             scored.dt, delays)
-    except ValueError as exc:
-        raise UsageError(f"{name}: {exc}") from None
-
-
-def baselines(log: Any, delays: int) -> dict[str, Scored]:
-    """``persistence`` and ``arx`` fitted on the training episodes of ``log``.
-
-    ``arx`` is :meth:`softrom.core.prediction.ARX.fit` on the tip of every decay and run
-    that is not held out, with ``delays`` delays (its input term refitted on the runs).
-
-    Raises
-    ------
-    UsageError
-        The training episodes are too few or too short for the fit.
-    """
-    from softrom.core.prediction import ARX, Persistence
+def report(models: Mapping[str, Any], log: Any, episodes: Sequence[Any],
+           horizons: Sequence[float | str], arx_delays: int, *,
+           fitting: bool = False) -> dict[str, Any]:
+    """:func:`softrom.stages.prediction.prediction_report`, its problems as a
+    :class:`UsageError` (a horizon's naming ``--horizons``)."""
+    from softrom.stages.prediction import PredictionError, prediction_report
 
     try:
-        arx = ARX.fit([prediction_episode(log, e) for e in log.training], delays)
-    except ValueError as exc:
-        raise UsageError(f"the arx baseline cannot be fitted on the training episodes: "
-                         f"{exc}") from None
-    return {"persistence": Scored(Persistence(), log.dt), "arx": Scored(arx, log.dt)}
-
-
-def prediction_report(models: Mapping[str, Scored], log: Any, episodes: Sequence[Any],
-                      horizons: Sequence[float | str], arx_delays: int, *,
-                      fitting: bool = False) -> dict[str, Any]:
-    """The table of ``models`` and both baselines (:func:`baselines`) on ``episodes``.
-
-    Parameters
-    ----------
-    models : mapping of str to Scored
-        The stored models, by the name the table gives them.
-    log : softrom.stages.log.RobotLog
-        The config's recordings (the baselines are fitted on its training episodes).
-    episodes : sequence of softrom.stages.log.Episode
-        What is predicted (episodes of ``log``, or read in its format).
-    horizons : sequence of float or "all"
-        Horizons (s), whole multiples of the log's step.
-    arx_delays : int
-        Delays of the ``arx`` baseline (``ssm.delays``).
-    fitting : bool
-        Leave out the horizons longer than every episode after the windows' history
-        (default: such a horizon is an error).
-
-    Returns
-    -------
-    dict
-        ``{"horizons_s", "models": {name: {label: mm}}, "baselines": {"persistence": …,
-        "arx": …}, "samples", "dt_s"}``; a prediction that diverges scores ``inf``.
-
-    Raises
-    ------
-    UsageError
-        A horizon that does not fit the episodes or a model's step.
-    """
-    from softrom.core.prediction import horizon_steps
-
-    for i, h in enumerate(horizons):
-        try:
-            horizon_steps(h, log.dt, f"horizons_s[{i}]")
-        except ValueError as exc:
-            raise UsageError(f"--horizons: {exc}") from None
-    base = baselines(log, arx_delays)
-    # One set of windows for all: after the longest history any predictor needs, in log
-    # samples (a coarser model's delays count its own steps).
-    delays = max(int(s.predictor.delays) * max(1, int(round(s.dt / log.dt)))
-                 for s in (*models.values(), *base.values()))
-    if fitting:
-        longest = max(e.tip.shape[0] for e in episodes) - 1 - delays
-        horizons = [h for h in horizons if h == "all" or round(float(h) / log.dt) <= longest]
-    return {
-        "horizons_s": list(horizons),
-        "models": {name: _score(s, log, episodes, horizons, delays, name)
-                   for name, s in models.items()},
-        "baselines": {name: _score(s, log, episodes, horizons, delays, name)
-                      for name, s in base.items()},
-        "samples": int(sum(e.tip.shape[0] for e in episodes)),
-        "dt_s": float(log.dt),
-    }
-
-
-def jsonable(report: Mapping[str, Any]) -> dict[str, Any]:
-    """``report`` with every RMSE that is not finite (a diverged model) as ``None``."""
-    def clean(table: Mapping[str, Mapping[str, float]]) -> dict[str, dict[str, float | None]]:
-        return {name: {k: (v if math.isfinite(v) else None) for k, v in row.items()}
-                for name, row in table.items()}
-    return {**report, "models": clean(report["models"]), "baselines": clean(report["baselines"])}
-
-
-def _horizon_text(label: str) -> str:
-    return "the whole episode (all)" if label == "all" else f"{label} s"
-
-
-def loss_warnings(report: Mapping[str, Any]) -> list[str]:
-    """One line per model and horizon at which a baseline predicts better, with the numbers."""
-    out = []
-    for name, row in report["models"].items():
-        for label, value in row.items():
-            better = [(b, r[label]) for b, r in report["baselines"].items()
-                      if r[label] < value]
-            if better:
-                them = " and ".join(f"the {b} baseline ({v:.2f} mm)" for b, v in better)
-                out.append(f"{name} loses to {them} at {_horizon_text(label)}: {name} "
-                           f"{value:.2f} mm tip RMSE")
-    return out
+        return prediction_report(models, log, episodes, horizons, arx_delays, fitting=fitting)
+    except PredictionError as exc:
+        raise UsageError(f"--horizons: {exc}" if exc.horizons else str(exc)) from None
 
 
 def table_lines(report: Mapping[str, Any], what: str) -> list[str]:
@@ -364,7 +166,7 @@ def table_lines(report: Mapping[str, Any], what: str) -> list[str]:
 
 
 def stored_models(config: Any, graph: Any, store: Any,
-                  keys: Mapping[str, str] | None = None) -> tuple[dict[str, Scored], list[str]]:
+                  keys: Mapping[str, str] | None = None) -> tuple[dict[str, Any], list[str]]:
     """The built models of a ``[log]`` config, and the model stages not built.
 
     Parameters
@@ -376,7 +178,7 @@ def stored_models(config: Any, graph: Any, store: Any,
 
     Returns
     -------
-    models : dict of str to Scored
+    models : dict of str to softrom.stages.prediction.Scored
         By the name the table gives them, in the order of :data:`LOG_MODELS`.
     missing : list of str
         Model stages of the config without an artifact.
@@ -403,7 +205,7 @@ def held_out_report(config: Any, graph: Any, store: Any,
     Returns
     -------
     report : dict or None
-        :func:`prediction_report` at :data:`HORIZONS_S` (the horizons no held-out episode
+        :func:`report` at :data:`HORIZONS_S` (the horizons no held-out episode
         can hold left out); None when the config has no ``[log]``, no model is built or
         nothing is held out.
     what : str
@@ -423,8 +225,8 @@ def held_out_report(config: Any, graph: Any, store: Any,
     if not held:
         return None, "no episode is held out (log.holdout = [])"
     what = "held-out " + ", ".join(sorted(log.held_out))
-    return prediction_report(models, log, held, HORIZONS_S, config.tables["ssm"]["delays"],
-                             fitting=True), what
+    return report(models, log, held, HORIZONS_S, config.tables["ssm"]["delays"],
+                  fitting=True), what
 
 
 @click.command("predict")
@@ -440,6 +242,7 @@ def predict_cmd(log_file: Path, horizons: str, opts: Options) -> None:
     predicting a recording open loop."""
     from softrom.pipeline.config import load_config
     from softrom.stages.log import LogError, read_episodes, read_log
+    from softrom.stages.prediction import jsonable, loss_warnings
     from softrom.store import Store
 
     wanted = parse_horizons(horizons)
@@ -465,7 +268,7 @@ def predict_cmd(log_file: Path, horizons: str, opts: Options) -> None:
         raise UsageError(f"{', '.join(missing)} not built for {config.path.name} in "
                          f"{opts.store}: run softrom run {' '.join(missing)} --config "
                          f"{config.path} --store {opts.store}")
-    result = prediction_report(models, log, pieces, wanted, config.tables["ssm"]["delays"])
+    result = report(models, log, pieces, wanted, config.tables["ssm"]["delays"])
     for line in loss_warnings(result):
         print_warning(line)
     if opts.json:

@@ -4,13 +4,17 @@ The lab's raw files (``DIR``) are converted by the example's ``convert.py``
 (``examples/asl_trunk`` of the repository) into a scratch folder; its ``softrom.toml`` is
 built twice there: once with the plant's decays held out besides its held-out run (the
 models), once on the held-out episodes alone (the ``ssm`` stage: the plant). The
-measurements are :mod:`softrom.bench.real`'s. Nothing is kept: the scratch folder goes.
+measurements are :mod:`softrom.bench.real`'s; the models are loaded as ``softrom predict``
+loads them (:func:`softrom.pipeline.commands.predict.stored_models`) and the prediction
+table is printed as ``predict`` prints it, with its warnings where a model loses. Nothing
+is kept: the scratch folder goes.
 """
 
 from __future__ import annotations
 
 import importlib.util
 import json
+import math
 import re
 import sys
 import tempfile
@@ -19,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import click
-from softrom.pipeline.options import UsageError, bench_provenance, handle_errors
+from softrom.pipeline.options import UsageError, bench_provenance, handle_errors, print_warning
 
 #: The example's converter, in the repository beside the package's rooms.
 CONVERT = Path(__file__).resolve().parents[2] / "examples" / "asl_trunk" / "convert.py"
@@ -55,6 +59,7 @@ def measure(data_dir: Path, work: Path) -> dict[str, Any]:
     """Convert, build the models and the plant in ``work``, and measure them."""
     from softrom.bench.real import MODELS, bench_real, plant_holdout
     from softrom.pipeline.commands.control import _logged_robot
+    from softrom.pipeline.commands.predict import stored_models
     from softrom.pipeline.config import load_config
     from softrom.pipeline.graph import default_graph, run
     from softrom.runtime.tasks import make_task
@@ -92,22 +97,27 @@ def measure(data_dir: Path, work: Path) -> dict[str, Any]:
     reference = make_task(cfg["task"]["name"], cfg["task"], start=settings.settle_time,
                           sample_dt=settings.feedback_dt, track=settings.track)
     log = read_log(cfg.tables["log"], cfg.base_dir)
-    report = bench_real(log, store, keys, seconds, plant, settings, reference)
+    models, _ = stored_models(cfg, graph.for_config(cfg), store, keys)
+    report = bench_real(log, models, cfg.tables["ssm"]["delays"], store, keys, seconds, plant,
+                        settings, reference)
     report["identification_s"]["build_wall_s"] = build_s
     return report
 
 
+def _scored(table: dict[str, Any]) -> dict[str, Any]:
+    """The JSON prediction table with a diverged model's ``None`` back as ``inf``."""
+    def back(rows: dict[str, dict[str, Any]]) -> dict[str, dict[str, float]]:
+        return {n: {k: math.inf if v is None else v for k, v in r.items()}
+                for n, r in rows.items()}
+    return {**table, "models": back(table["models"]), "baselines": back(table["baselines"])}
+
+
 def _table(report: dict[str, Any]) -> list[str]:
-    p = report["predict"]
-    labels = [str(h) if h == "all" else f"{h:g}" for h in p["horizons_s"]]
+    from softrom.pipeline.commands.predict import table_lines
+
     lines = [f"held out: {', '.join(report['holdout'])}",
-             f"tip RMSE (mm) on the held-out run, {p['samples']} samples at {p['dt_s']:g} s",
-             f"{'model':<22}" + "".join(f"{(k + ' s') if k != 'all' else 'all':>9}"
-                                        for k in labels)]
-    rows = [*((k, v) for k, v in p["models"].items()),
-            *((f"{k} (baseline)", v) for k, v in p["baselines"].items())]
-    for name, values in rows:
-        lines.append(f"{name:<22}" + "".join(f"{values[k]:9.2f}" for k in labels))
+             *table_lines(_scored(report["predict"]), "held-out " + ", ".join(
+                 n for n in report["holdout"] if n.startswith("runs/")))]
     ident = report["identification_s"]
     lines.append("identification: " + ", ".join(f"{k} {ident[k]:.2f} s" for k in
                                                 ("ssm", "koopman", "arx") if k in ident)
@@ -132,6 +142,10 @@ def bench_real_cmd(data_dir: Path, as_json: bool) -> None:
     closed loops on the SSM of the held-out data."""
     with tempfile.TemporaryDirectory(prefix="softrom-bench-real-") as tmp:
         report = {**bench_provenance(), **measure(data_dir.resolve(), Path(tmp))}
+    from softrom.stages.prediction import loss_warnings
+
+    for line in loss_warnings(_scored(report["predict"])):
+        print_warning(line)
     if as_json:
         click.echo(json.dumps(report, indent=2))
         return

@@ -26,15 +26,22 @@ def report() -> dict:
 
 def test_the_predict_table_scores_every_model_and_both_baselines(report):
     p = report["predict"]
+    # softrom predict's table, key for key (the numbers: tests/pipeline/test_predict.py).
+    assert list(p) == ["horizons_s", "models", "baselines", "samples", "dt_s"]
     assert p["horizons_s"] == [0.1, 0.5, 1.0, "all"] and p["dt_s"] == 0.01
-    assert set(p["models"]) == {"ssm", "koopman", "arx"}
-    assert set(p["baselines"]) == {"persistence", "arx"}
+    assert list(p["models"]) == ["ssmr", "koopman", "arx"]
+    assert list(p["baselines"]) == ["persistence", "arx"]
     # The held-out run: the config's last 22 s (2,201 samples), every fourth decay too.
     assert p["samples"] == 2201 and "runs/beta_4.csv" in report["holdout"]
     assert sum(n.startswith("decays/") for n in report["holdout"]) == 14
+    # Windows after Koopman's history (one step of 50 ms: 5 samples).
     persistence = p["baselines"]["persistence"]
     assert [round(persistence[k], 2) for k in ("0.1", "0.5", "1", "all")] == \
-        [3.79, 12.65, 20.85, 70.58]
+        [3.77, 12.70, 21.05, 70.59]
+    # The SSM's step-by-step flow beats holding still at every horizon, by 44 % at 1 s.
+    ssmr = p["models"]["ssmr"]
+    assert all(ssmr[k] < persistence[k] for k in persistence)
+    assert ssmr["1"] < 0.6 * persistence["1"] and ssmr["all"] < 0.4 * persistence["all"]
     # The arx stage (4 delays, fitted on the runs alone) beats holding still at every
     # horizon, and the ARX baseline fitted on the decays too (their rests spread).
     arx, baseline = p["models"]["arx"], p["baselines"]["arx"]

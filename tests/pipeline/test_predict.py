@@ -166,11 +166,11 @@ def test_predict_json_is_the_table_of_every_model_and_both_baselines(built, tmp_
 
 def test_the_stored_models_are_scored_on_the_same_windows(built):
     from softrom.core.prediction import SSMPredictor, windowed_rmse
-    from softrom.pipeline.commands.predict import prediction_episode
     from softrom.pipeline.config import load_config
     from softrom.pipeline.graph import default_graph
     from softrom.runtime.loader import load_ssm
     from softrom.stages.log import read_log
+    from softrom.stages.prediction import prediction_episode
 
     config, store, runs = built
     cfg = load_config(config)
@@ -252,9 +252,9 @@ def test_a_bad_recording_is_exit_2_naming_file_line_and_column(built, tmp_path):
 
 def test_a_model_that_observes_every_marker_is_scored_on_them(tmp_path):
     from softrom.core.prediction import ARX
-    from softrom.pipeline.commands.predict import Scored, prediction_episode, prediction_report
     from softrom.pipeline.config import load_config
     from softrom.stages.log import read_log
+    from softrom.stages.prediction import Scored, prediction_episode, prediction_report
 
     runs = recordings(tmp_path)
     for k, (p, u) in enumerate(runs.values()):
@@ -427,9 +427,9 @@ def test_predict_on_the_asl_trunk_example(tmp_path):
 
 
 def test_the_held_out_table_leaves_out_horizons_no_episode_holds(built):
-    from softrom.pipeline.commands.predict import prediction_report
     from softrom.pipeline.config import load_config
     from softrom.stages.log import read_log
+    from softrom.stages.prediction import prediction_report
 
     config, _, _ = built
     cfg = load_config(config)
@@ -439,3 +439,26 @@ def test_the_held_out_table_leaves_out_horizons_no_episode_holds(built):
     # 1500 samples, windows after 1 delay: 1498 steps fit, 1499 do not
     assert list(report["baselines"]["arx"]) == ["0.1", "14.98", "all"]
     assert report["horizons_s"] == [0.1, 14.98, "all"]
+
+
+def test_bench_real_computes_the_table_predict_prints(built):
+    """One definition: bench real's table on the held-out run is predict's, number for
+    number, from the same stored models."""
+    from softrom.bench.real import predict_table
+    from softrom.pipeline.commands.predict import stored_models
+    from softrom.pipeline.config import load_config
+    from softrom.pipeline.graph import default_graph
+    from softrom.stages.log import read_log
+    from softrom.stages.prediction import jsonable
+    from softrom.store import Store
+
+    config, store, _ = built
+    cfg = load_config(config)
+    models, missing = stored_models(cfg, default_graph().for_config(cfg), Store(store))
+    assert not missing and list(models) == model_names(config)
+    log = read_log(cfg.tables["log"], cfg.base_dir)
+    table = jsonable(predict_table(log, models, cfg.tables["ssm"]["delays"]))
+    printed = json.loads(predict(config, store, "--log", config.parent / "runs" / "run_3.csv",
+                                 "--json").stdout)
+    assert table == printed
+    assert table["baselines"]["persistence"]["1"] > 1.0       # a table of numbers, not zeros

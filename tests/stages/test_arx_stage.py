@@ -128,7 +128,9 @@ def test_the_stage_fits_the_training_episodes_and_scores_the_held_out_run(tmp_pa
     assert manifest["info"]["episodes"]["holdout"] == ["runs/run_2.csv"]
     status = CliRunner().invoke(main, ["status", "--config", str(config), "--store",
                                        str(tmp_path / "store")])
-    assert status.exit_code == 0 and "held-out tip RMSE one step" in status.output
+    assert status.exit_code == 0
+    assert (f"held-out tip RMSE one-step (10 ms) {attrs['one_step_rms_mm']:.3g} mm, 1 s open "
+            f"loop {attrs['open_loop_1s_rms_mm']:.3g} mm" in status.output)
 
 
 def test_runs_alone_build_it_and_the_input_term_is_fitted_on_the_runs(tmp_path, log_config):
