@@ -113,11 +113,13 @@ def _scored(table: dict[str, Any]) -> dict[str, Any]:
 
 
 def _table(report: dict[str, Any]) -> list[str]:
+    from softrom.bench.real import PLANT_SHARE
     from softrom.pipeline.commands.predict import table_lines
 
-    lines = [f"held out: {', '.join(report['holdout'])}",
-             *table_lines(_scored(report["predict"]), "held-out " + ", ".join(
-                 n for n in report["holdout"] if n.startswith("runs/")))]
+    runs = ", ".join(n for n in report["holdout"] if not n.startswith("decays/"))
+    decays = sum(n.startswith("decays/") for n in report["holdout"])
+    lines = [f"held out: {runs}, and for the plant {decays} decays (every "
+             f"{PLANT_SHARE}th)", *table_lines(_scored(report["predict"]), f"held-out {runs}")]
     ident = report["identification_s"]
     lines.append("identification: " + ", ".join(f"{k} {ident[k]:.2f} s" for k in
                                                 ("ssm", "koopman", "arx") if k in ident)
