@@ -3,7 +3,9 @@
 Lifted state psi(zeta) = all monomials of degree <= d of the scaled
 zeta = [p_k (3), p_{k-1} (3), u_{k-1} (m)], scaled to [-1, 1] by
 ``(zeta - scale_center) / scale_half_range``; dynamics psi_{k+1} = A psi_k + B u~_k at
-``dt``. Scaling choice: the paper's code fitted on scaled inputs but fed raw tensions to
+``dt``. A model fitted on a robot's recordings has no u_{k-1} observables (their exponents
+are 0; the ``koopman`` stage says why); the lift still takes u_{k-1}. Scaling choice: the
+paper's code fitted on scaled inputs but fed raw tensions to
 its MPC. Here the scaling lives in the lift only: ``B`` acts on raw tensions (mN), which
 is what the ``koopman`` stage stores (it fits with scaled inputs and converts, the input
 offset going into the constant observable's column); a model whose B acts on scaled

@@ -14,8 +14,15 @@ on unscaled u.
 
 From recordings instead (the ``[log]`` table, :mod:`softrom.stages.log`; no FEM, no
 ``[robot]``): the same fit on the tip trajectories and inputs of the log's training runs,
-resampled at ``dt``; the errors are those on the held-out runs (``log.holdout``), scored on
-the windows of ``softrom predict`` (:func:`heldout_errors`).
+resampled at ``dt``, with one difference: the lift holds no past input (its exponents of
+u_{k-1} are 0, the monomials of [z_k, z_{k-1}] alone). A recorded run's inputs change little
+from one model step to the next, so u_k and u_{k-1} are nearly collinear in the data and the
+least squares splits their effect arbitrarily: large, opposite one-step gains whose sum is
+the true one. An open-loop rollout driven by the recorded (smooth) inputs hides that; an MPC,
+whose inputs may jump, acts on the one-step gain, which has the wrong sign on some inputs,
+and drives the robot away from its target. The FEM runs' steps and ramps identify the
+split, so the paper's lift is kept there. The errors are those on the held-out runs
+(``log.holdout``), scored on the windows of ``softrom predict`` (:func:`heldout_errors`).
 """
 
 from __future__ import annotations
@@ -69,7 +76,7 @@ def _samples(segments: list[tuple[np.ndarray, np.ndarray]]
 
 def fit_koopman(segments: list[tuple[np.ndarray, np.ndarray]], *, dt: float, degree: int = 2,
                 regularization: float = 1e-6, holdout_fraction: float = 0.2,
-                horizon: float = 1.0) -> KoopmanModel:
+                horizon: float = 1.0, past_input: bool = True) -> KoopmanModel:
     """Fit the EDMD model and measure its held-out prediction errors.
 
     Parameters
@@ -86,6 +93,9 @@ def fit_koopman(segments: list[tuple[np.ndarray, np.ndarray]], *, dt: float, deg
         Share of the samples (the last ones in time) kept out of the fit for the errors.
     horizon
         Open-loop prediction length for the error, s.
+    past_input
+        The lift's monomials include u_{k-1} (the paper's); ``False``: only those of
+        [z_k, z_{k-1}] (module docstring: recordings).
 
     Returns
     -------
@@ -120,7 +130,12 @@ def fit_koopman(segments: list[tuple[np.ndarray, np.ndarray]], *, dt: float, deg
     if const.size:
         raise StageError("koopman", f"variable {int(const[0])} of zeta is constant over the "
                          "training data; the POD run does not excite it (check sample.pod_*)")
-    exps = monomial_exponents(n_vars, degree, min_degree=0)   # row 0: the constant
+    if past_input:
+        exps = monomial_exponents(n_vars, degree, min_degree=0)   # row 0: the constant
+    else:
+        # u_{k-1} stays in zeta (and its scaling in the model) with exponent 0 everywhere.
+        exps = monomial_exponents(6, degree, min_degree=0)
+        exps = np.hstack([exps, np.zeros((exps.shape[0], m), dtype=exps.dtype)])
     p = exps.shape[0]
     # The lift needs only the observables and the scaling; A and B come from the fit.
     scaling = KoopmanModel(A=np.zeros((p, p)), B=np.zeros((p, m)), exponents=exps,
@@ -353,7 +368,7 @@ def run_from_log(ctx: StageContext) -> None:
     stride = _stride(p["dt"], log.dt, "log's sample interval (1 / log.rate_hz)")
     train, held = log.split("runs")
     segments = [resample(e.tip, e.u[:-1], stride) for e in train]
-    model = _fit_and_write(ctx, segments, holdout_fraction=0.0)
+    model = _fit_and_write(ctx, segments, holdout_fraction=0.0, past_input=False)
     model.errors = heldout_errors(model, [resample(e.tip, e.u[:-1], stride) for e in held])
     model.errors["n_train"] = int(sum(d[0].shape[0] for d in _samples(segments)))
     _record_errors(ctx, model)
@@ -362,10 +377,11 @@ def run_from_log(ctx: StageContext) -> None:
 
 
 def _fit_and_write(ctx: StageContext, segments: list[tuple[np.ndarray, np.ndarray]],
-                   holdout_fraction: float) -> KoopmanModel:
+                   holdout_fraction: float, past_input: bool = True) -> KoopmanModel:
     p = ctx.params["koopman"]
     model = fit_koopman(segments, dt=p["dt"], degree=p["degree"],
-                        regularization=p["regularization"], holdout_fraction=holdout_fraction)
+                        regularization=p["regularization"], holdout_fraction=holdout_fraction,
+                        past_input=past_input)
     ctx.write("A", model.A, units="1")
     ctx.write("B", model.B, units="1/mN")
     ctx.write("exponents", model.exponents, units="1")

@@ -161,7 +161,8 @@ def test_a_log_only_config_builds_the_ssm_and_koopman_models(tmp_path, log_confi
         A = f["A"][()]
         n_test = int(f.attrs["n_test"])
     np.testing.assert_allclose(A, fit_koopman([resample(p[:TRIALS_END + 1], u[:TRIALS_END], 5)],
-                                              dt=0.05, holdout_fraction=0.0).A,
+                                              dt=0.05, holdout_fraction=0.0,
+                                              past_input=False).A,
                                rtol=1e-9, atol=1e-12)
     assert n_test == (p.shape[0] - TRIALS_END - 1) // 5 - 1
     status = invoke("status", "--config", log_config, "--store", store)
