@@ -1,10 +1,9 @@
 """The ARX controller: MPC on the linear delay model of the tip (``--controller arx``).
 
 The model (:class:`softrom.core.arx.ARX`, the ``arx`` artifact) steps at the log's sample
-interval, which is ``control.feedback_dt``. Its state is the measured delay history, the
-last d + 1 tip positions, newest first (:meth:`ARX.state_space`): the observer is the
-measurements themselves, positions only (no velocities, no filter; before d + 1 samples
-have come the oldest one stands in for the missing ones).
+interval, which is ``control.feedback_dt``. Its state is the delay history, the last d + 1
+tip positions, newest first (:meth:`ARX.state_space`), estimated from the measured positions
+alone (below; at the first measurement, that tip held for d steps).
 
 Every ``control.dt`` the condensed tracking QP (:class:`~softrom.runtime.scp.TrackingQP`, the
 same cost, input box and soft output box as every controller) plans ``control.horizon``
@@ -13,17 +12,31 @@ exact s-fold composition (s = ``control.dt / feedback_dt``), x⁺ = Fˢ x + (Σ_
 h). The plan's first input is held until the next plan. The model is linear, so the QP's
 condensed matrices are built once; a call costs one free response and one solve. A QP that
 fails keeps the shifted plan (a fallback, counted).
+
+The state is estimated, not taken raw: a delay history of noisy measurements makes the
+model's velocities noise, and its mismatch with the robot (its rest, its gains) would stay a
+tracking error. A steady-state Kalman filter runs every feedback step on the model augmented
+with an output offset d of the tip (offset-free MPC)::
+
+    [x; d]⁺ = [[F, 0], [0, I]] [x; d] + [G; 0] u + [h; 0],      y = C x + d + noise
+
+with process noise ``process_std`` on the newest observation and ``offset_std`` on d (mm per
+feedback step) and measurement noise ``control.noise_std``. The plan starts from x̂ and its
+tracked output is C_p x + d̂ (the QP's output offset, so the condensed matrices stay the same).
+The defaults are measured on the ASL Trunk's circle (MSE 6.3 → 0.24 mm² on the log robot's
+SSM) and on a noisy linear tip (test_arx_log); an offset on the increment instead of the
+output, amplified by the model's slow pole, made the loop unstable there.
 """
 
 from __future__ import annotations
 
 import os
 import time
-from collections import deque
 from typing import Any
 
 import numpy as np
 from softrom.core.arx import ARX
+from softrom.core.riccati import observer_gain
 from softrom.runtime.controller import CallRecord, ControllerBase, Plan
 from softrom.runtime.loader import (
     LoadError,
@@ -40,7 +53,12 @@ from softrom.runtime.settings import ControlSettings
 from softrom.runtime.tasks import Reference
 from softrom.store import Store
 
-__all__ = ["ARXController", "held_model", "load_arx"]
+__all__ = ["ARXController", "OFFSET_STD", "PROCESS_STD", "held_model", "load_arx"]
+
+#: The state filter's process noise (mm per feedback step) on the newest observation and on
+#: the output offset (module docstring).
+PROCESS_STD = 0.01
+OFFSET_STD = 0.001
 
 
 @_reading
@@ -109,12 +127,19 @@ class ARXController(ControllerBase):
         Rows of the measurement y holding the tip's x, y, z.
     tip_index : ndarray of int, shape (3,), optional
         Columns of the model's observation that are the tip (default 0, 1, 2).
+    process_std, offset_std : float
+        The filter's process noise (mm per feedback step) on the newest observation and on
+        the output offset d (module docstring).
     """
 
     name = "arx"
 
     def __init__(self, model: ARX, settings: ControlSettings, reference: Reference,
-                 tip_rows: np.ndarray, tip_index: np.ndarray | None = None) -> None:
+                 tip_rows: np.ndarray, tip_index: np.ndarray | None = None,
+                 process_std: float = PROCESS_STD, offset_std: float = OFFSET_STD) -> None:
+        if not (process_std > 0 and offset_std > 0):
+            raise ValueError(f"process_std and offset_std must be > 0 (mm), got "
+                             f"{process_std!r}, {offset_std!r}")
         super().__init__(settings, reference, model.n_inputs)
         tip_index = np.arange(3) if tip_index is None else np.asarray(tip_index, np.intp)
         if model.n_obs != 3 or sorted(tip_index.tolist()) != [0, 1, 2]:
@@ -129,7 +154,20 @@ class ARXController(ControllerBase):
         ss = model.state_space()
         self.ss = ss
         F, G, h = held_model(model, self.hold)
+        N = ss.n_state
+        self._Fa = np.block([[ss.F, np.zeros((N, 3))], [np.zeros((3, N)), np.eye(3)]])
+        self._Ga = np.vstack([ss.G, np.zeros((3, self.m))])
+        self._ha = np.r_[ss.h, np.zeros(3)]
+        self._Ca = np.hstack([ss.C, np.eye(3)])
+        Q = np.zeros((N + 3, N + 3))
+        Q[np.arange(3), np.arange(3)] = process_std ** 2
+        Q[N + np.arange(3), N + np.arange(3)] = offset_std ** 2
+        # A noise-free measurement still gets a (tiny) weight: the DARE needs R > 0.
+        R = max(s.noise_std, 1e-3) ** 2 * np.eye(3)
+        self.L = observer_gain(self._Fa, self._Ca, Q, R)
         self.C_p = ss.C[tip_index][s.axes]
+        # The offset's coordinates that are the tracked ones.
+        self._tracked = tip_index[s.axes]
         self.C_p.setflags(write=False)
         # Read-only, the same objects at every call: the QP keeps its condensed matrices.
         self._F, self._G, self._h = (np.broadcast_to(a, (self.T,) + a.shape) for a in (F, G, h))
@@ -144,24 +182,36 @@ class ARXController(ControllerBase):
     def reset(self) -> None:
         """Forget the measurement history, the plan, the held input and the statistics."""
         self.calls, self.plans = [], []
-        self._history: deque[np.ndarray] = deque(maxlen=self.model.delays + 1)
         self._u_hold = np.zeros(self.m)
         self._U = np.zeros((self.T, self.m))
-        self._x = np.zeros(self.ss.n_state)
+        self._z: np.ndarray | None = None
 
     @property
     def estimate(self) -> np.ndarray:
-        """The state: the measured tip history [p_k; …; p_{k-d}] (3 (d + 1),), mm."""
-        return self._x
+        """The estimated state: the tip history [p_k; …; p_{k-d}] (3 (d + 1),), mm."""
+        N = self.ss.n_state
+        return np.zeros(N) if self._z is None else self._z[:N]
+
+    @property
+    def offset(self) -> np.ndarray:
+        """The estimated output offset d̂ of the tip (3,), mm, in the model's column order."""
+        return np.zeros(3) if self._z is None else self._z[self.ss.n_state:]
+
+    def _observe(self, y_tip: np.ndarray) -> None:
+        """One step of the filter: predict under the input held since the last step,
+        correct with the measured tip (at the first: the tip held for d steps, no offset)."""
+        if self._z is None:
+            self._z = np.r_[self.ss.state(np.tile(y_tip, (self.model.delays + 1, 1))),
+                            np.zeros(3)]
+            return
+        z = self._Fa @ self._z + self._Ga @ self._u_hold + self._ha
+        self._z = z + self.L @ (y_tip - self._Ca @ z)
 
     def __call__(self, t: float, y: np.ndarray) -> np.ndarray:
         """Input over [t, t + feedback_dt]; a new plan every ``control.dt``."""
         s = self.settings
         k = self._tick(t)
-        self._history.append(np.asarray(y, dtype=float)[self.rows])
-        hist = list(self._history)
-        hist = [hist[0]] * (self._history.maxlen - len(hist)) + hist
-        self._x = self.ss.state(np.array(hist))
+        self._observe(np.asarray(y, dtype=float)[self.rows])
         if k < self._start_tick:
             self._u_hold = np.zeros(self.m)
             return self._u_hold
@@ -170,10 +220,12 @@ class ARXController(ControllerBase):
         t_call = time.perf_counter()
         target = self.reference(t + s.dt * np.arange(self.T + 1))
         guess = self._shift(self._U, 1)
-        res = self.qp.solve(self._x, self._F, self._G, self._h, target, u_warm=guess)
+        # The plan's tracked output is the model's plus the offset.
+        self.qp.p_ref = self.offset[self._tracked]
+        res = self.qp.solve(self.estimate, self._F, self._G, self._h, target, u_warm=guess)
         fallback = not res.ok
         self._U = res.u if res.ok else guess
-        self.plans.append(Plan(t, s.dt, res.X, self._U, res.X @ self.C_p.T))
+        self.plans.append(Plan(t, s.dt, res.X, self._U, res.X @ self.C_p.T + self.qp.p_ref))
         viol = float(np.max(res.slack)) if res.ok else 0.0
         self.calls.append(CallRecord(t, 1, res.iterations, res.seconds,
                                      time.perf_counter() - t_call, res.ok, fallback,

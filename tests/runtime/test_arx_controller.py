@@ -114,17 +114,24 @@ def test_a_cheap_input_tracks_closer_and_the_box_is_respected():
     assert path[-1][0] < 150.0
 
 
-def test_the_state_is_the_measured_history_and_a_model_of_markers_is_refused():
-    model, s = plant_model(), settings()
-    ref = make_task("setpoint", {"center_x": 110.0, "center_z": 46.0}, start=s.settle_time,
-                    sample_dt=s.feedback_dt, track=s.track)
-    ctrl = ARXController(model, s, ref, np.arange(3, 6))
-    y = [np.r_[np.zeros(3), REST + j] for j in range(4)]
-    ctrl(0.0, y[0])
-    np.testing.assert_array_equal(ctrl.estimate, np.tile(REST, D + 1))   # padded
-    for j in (1, 2, 3):
-        ctrl(0.01 * j, y[j])
-    np.testing.assert_array_equal(ctrl.estimate, np.r_[REST + 3, REST + 2, REST + 1])
+def test_the_state_is_the_filtered_history_and_a_model_of_markers_is_refused():
+    model = plant_model()
+    y = [np.r_[np.zeros(3), REST + j] for j in range(4)]   # 1 mm a step off the model at rest
+    newest = {}
+    for noise in (0.0, 0.3):
+        s = settings(noise_std=noise)
+        ref = make_task("setpoint", {"center_x": 110.0, "center_z": 46.0},
+                        start=s.settle_time, sample_dt=s.feedback_dt, track=s.track)
+        ctrl = ARXController(model, s, ref, np.arange(3, 6))
+        ctrl(0.0, y[0])
+        np.testing.assert_array_equal(ctrl.estimate, np.tile(REST, D + 1))   # padded
+        for j in (1, 2, 3):
+            ctrl(0.01 * j, y[j])
+        newest[noise] = ctrl.estimate[:3] + ctrl.offset - REST
+    # Noise free (the filter's floor of 1e-3 mm): the measured history to within 0.01 mm.
+    np.testing.assert_allclose(newest[0.0], 3.0, atol=0.01)
+    # Measured with 0.3 mm noise, a 1 mm jump a step is mostly noise to the filter.
+    assert np.all(newest[0.3] < 1.0), newest[0.3]
     ctrl.reset()
     assert not ctrl.calls and not ctrl.estimate.any()
     markers = ARX(A=np.zeros((6, 6)), B=np.zeros((6, 2)), c=np.zeros(6), delays=0)

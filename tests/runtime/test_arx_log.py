@@ -1,0 +1,56 @@
+"""The ARX controller with a model fitted on a noisy recording, on a known linear plant
+measured with noise: the state filter and the offset estimate."""
+
+from __future__ import annotations
+
+import numpy as np
+from softrom.core.arx import ARX
+from softrom.core.prediction import Episode
+from softrom.runtime.arx import ARXController
+from softrom.runtime.closed_loop import run_closed_loop, summarize
+from softrom.runtime.settings import ControlSettings
+from softrom.runtime.tasks import make_task
+from test_koopman_log import DT, GAIN, REST, LinearTip, recording
+
+NOISE = 0.3   # mm, the measurement noise of the closed loop (motion capture)
+
+
+class NoisyTip(LinearTip):
+    """The linear tip measured with N(0, NOISE²) on [v; p], seeded."""
+
+    def reset(self) -> None:
+        super().reset()
+        self.rng = np.random.default_rng(11)
+
+    def measure(self) -> np.ndarray:
+        return self.end_effector() + NOISE * self.rng.standard_normal(6)
+
+
+def hold_set_point(model: ARX, **kw) -> tuple[float, np.ndarray]:
+    """MSE (mm²) over the last 2 s and the mean error (mm) holding a reachable set-point."""
+    target = REST + GAIN @ np.array([0.5, -0.4])
+    table = {"center_x": target[0], "center_y": target[1], "center_z": target[2]}
+    s = ControlSettings(noise_std=NOISE, settle_time=0.5, duration=4.0, track=("x", "z"),
+                        x_bounds=(-1e3, 1e3), y_bounds=(-1e3, 1e3),
+                        z_bounds=(-1e3, 1e3)).for_robot([1.0, 1.0], lower=[-1.0, -1.0])
+    ref = make_task("setpoint", table, start=0.5, track=("x", "z"))
+    ctrl = ARXController(model, s, ref, np.arange(3, 6), **kw)
+    run = run_closed_loop(NoisyTip(), ctrl, s, ref)
+    assert summarize(run)["fallbacks"] == 0
+    err = run.z[run.t >= 2.0][:, [3, 5]] - target[[0, 2]]
+    return float(np.mean(np.sum(err**2, axis=1))), err.mean(axis=0)
+
+
+def test_the_filtered_state_and_offset_hold_a_set_point_under_noise():
+    p, u = recording()
+    t = DT * np.arange(p.shape[0])
+    model = ARX.fit([Episode(t, np.vstack([u, np.zeros((1, 2))]), p)], 1)
+    mse, bias = hold_set_point(model)
+    # Trusting the measurements (process noise 100x the default, 1 mm a step), the filter
+    # lets the noise through: 0.69 mm² when written (the raw measured history: 0.72).
+    raw, _ = hold_set_point(model, process_std=1.0)
+    assert raw > 0.6
+    # Filtered, the noise passes at a fraction of its 2 x 0.3² = 0.18 mm² on x and z, and
+    # the offset takes the fit's gain error out (0.19 mm², bias < 0.2 mm when written).
+    assert mse < 0.3 and raw > 2.5 * mse
+    assert np.all(np.abs(bias) < 0.25)
