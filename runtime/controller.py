@@ -23,6 +23,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 from softrom.core.koopman import KoopmanModel
+from softrom.core.riccati import observer_gain
 from softrom.runtime.estimator import EKF, Luenberger
 from softrom.runtime.model import ReducedModel
 from softrom.runtime.scp import SCP, SCPResult, TrackingQP
@@ -336,22 +337,31 @@ def rompc_controller(model: ReducedModel, settings: ControlSettings, reference: 
 class KoopmanController(ControllerBase):
     """Koopman MPC baseline: lifted linear model, a QP every ``model.dt``, input held.
 
-    The state is the measured (noisy) end-effector position; no estimator, no feedback.
+    The state is the lift of the measured (noisy) end-effector position, no estimator, no
+    feedback (the paper's); or, with ``state_filter``, a steady-state Kalman filter's
+    estimate at every model step of [psi; d] on psi+ = A psi + B u + d0 with the measured
+    position C psi + c + d + noise, d a random-walk offset of the tip: the plan starts from
+    the filtered psi and tracks C_p psi + c + d (offset-free).
 
     Parameters
     ----------
     model : KoopmanModel
     settings : ControlSettings
-        ``horizon``, weights, bounds; the OCP step is the model's ``dt``.
+        ``horizon``, weights, bounds; the OCP step is the model's ``dt``;
+        ``noise_std`` the filter's measurement noise.
     reference : Reference
     end_effector_rows : ndarray of int, shape (3,)
         Rows of the measurement y holding the end effector's position.
+    state_filter : (float, float), optional
+        The filter's process noise (mm per model step) on the lifted position and on the
+        offset d; ``None``: the measured lift.
     """
 
     name = "koopman"
 
     def __init__(self, model: KoopmanModel, settings: ControlSettings, reference: Reference,
-                 end_effector_rows: np.ndarray) -> None:
+                 end_effector_rows: np.ndarray,
+                 state_filter: tuple[float, float] | None = None) -> None:
         super().__init__(settings, reference, model.n_inputs)
         self.model = model
         self.rows = np.asarray(end_effector_rows, dtype=np.intp)
@@ -374,7 +384,24 @@ class KoopmanController(ControllerBase):
         self._As = np.broadcast_to(self.A, (T,) + self.A.shape)
         self._Bs = np.broadcast_to(self.B, (T,) + self.B.shape)
         self._ds = np.broadcast_to(self.d, (T,) + self.d.shape)
+        self.L = None if state_filter is None else self._filter_gain(*state_filter)
         self.reset()
+
+    def _filter_gain(self, process_std: float, offset_std: float) -> np.ndarray:
+        """Steady-state Kalman gain on [psi; d] at ``model.dt``: psi+ = A psi + B u + d0,
+        the position C psi + c + d, d a random-walk offset of the tip (3,)."""
+        p = self.model.n_lifted
+        C, _ = self.model.position_map()
+        Fa = np.block([[self.A, np.zeros((p, 3))], [np.zeros((3, p)), np.eye(3)]])
+        Ca = np.hstack([C, np.eye(3)])
+        Q = np.zeros((p + 3, p + 3))
+        # Process noise on the lifted position (mm, through the scaling), none on the
+        # constant observable.
+        rows = self.model.position_index
+        Q[rows, rows] = (process_std / self.model.scale_half_range[:3]) ** 2
+        Q[p + np.arange(3), p + np.arange(3)] = offset_std ** 2
+        R = max(self.settings.noise_std, 1e-3) ** 2 * np.eye(3)
+        return observer_gain(Fa, Ca, Q, R)
 
     def _target_knots(self, t0: float) -> np.ndarray:
         return self.reference(t0 + self.model.dt * np.arange(self.settings.horizon + 1))
@@ -387,6 +414,8 @@ class KoopmanController(ControllerBase):
         self._p_prev: np.ndarray | None = None
         self._U = np.zeros((self.settings.horizon, self.m))
         self._p_now = np.zeros(3)
+        self._z: np.ndarray | None = None
+        self.qp.p_ref = self.p_ref
         # Plans fall on every hold-th step counted from settle_time (before it too: the
         # previous measurement is taken there).
         self._next_tick = self._start_tick % self.hold
@@ -408,12 +437,28 @@ class KoopmanController(ControllerBase):
             return None
         p_prev = self._p_now if self._p_prev is None else self._p_prev
         self._p_prev = self._p_now
+        if self.L is not None:
+            self._filter()
         if self._tick(t) < self._start_tick:
             return None
-        psi = self.model.lift(self._p_now, p_prev, self._u_hold)
+        psi = (self.model.lift(self._p_now, p_prev, self._u_hold) if self.L is None
+               else self._z[:self.model.n_lifted])
         knots = 1 if self.plan is None else max(int(round((t - self.plan.t0) / self.model.dt)),
                                                  1 if not from_estimate else 0)
         return PlanRequest(t, psi, self._shift(self._U, knots))
+
+    def _filter(self) -> None:
+        """One model step of the state filter: predict under the held input, correct with
+        the measured position (at the first: the lift of the position held, no offset)."""
+        p = self.model.n_lifted
+        if self._z is None:
+            self._z = np.r_[self.model.lift(self._p_now, self._p_now, self._u_hold), np.zeros(3)]
+            return
+        psi = self.A @ self._z[:p] + self.B @ self._u_hold + self.d
+        C, c = self.model.position_map()
+        z = np.r_[psi, self._z[p:]]
+        self._z = z + self.L @ (self._p_now - (C @ psi + c + z[p:]))
+        self.qp.p_ref = self.p_ref + self._z[p:][self.settings.axes]
 
     def make_plan(self, req: PlanRequest) -> tuple[Plan, CallRecord]:
         """One QP from the lifted state of ``req``; a failed QP keeps the shifted plan."""
@@ -422,7 +467,7 @@ class KoopmanController(ControllerBase):
                             u_warm=req.guess)
         U = res.u if res.ok else req.guess
         X = res.X
-        plan = Plan(req.t, self.model.dt, X, U, X @ self.C_p.T + self.p_ref)
+        plan = Plan(req.t, self.model.dt, X, U, X @ self.C_p.T + self.qp.p_ref)
         viol = float(np.max(res.slack)) if res.ok else 0.0
         record = CallRecord(req.t, 1, res.iterations, res.seconds, time.perf_counter() - t_call,
                             res.ok, not res.ok, int(not res.ok), 0, viol)

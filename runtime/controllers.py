@@ -233,6 +233,11 @@ def _load_rompc(store: Any, ref: Any, settings: ControlSettings) -> LoadedModel:
                        parts={"observer_gain": L, "n_measured": model.C_y.shape[0] // 6})
 
 
+#: The state filter of a Koopman model fitted on recordings: process noise (mm per model step)
+#: on the lifted position and on the tip offset (:class:`KoopmanController`).
+KOOPMAN_LOG_FILTER = (0.1, 0.01)
+
+
 def _load_koopman(store: Any, ref: Any, settings: ControlSettings) -> LoadedModel:
     koop = load_koopman(store, ref)
     rows, k = _measurement(store, ref)
@@ -240,11 +245,16 @@ def _load_koopman(store: Any, ref: Any, settings: ControlSettings) -> LoadedMode
         settings = dataclasses.replace(settings, dt=koop.dt)
     # Its inputs are scaled to [-1, 1] over the training data.
     centre, half = koop.scale_center[:3], koop.scale_half_range[:3]
+    # A model fitted on a robot's recordings plans from a filtered state with a tip offset
+    # (its one-step velocity is the noise of two measurements one model step apart); the
+    # FEM-built one is the paper's, the measured lift.
+    state_filter = KOOPMAN_LOG_FILTER if _from_log(store, ref) else None
     return LoadedModel(koop, "the Koopman model", koop.n_inputs, settings,
                        koop.metadata["robot_digest"],
                        data_range=np.stack([centre - half, centre + half]),
                        data_what="the Koopman model's data",
-                       parts={"end_effector_rows": rows, "n_measured": k})
+                       parts={"end_effector_rows": rows, "n_measured": k,
+                              "state_filter": state_filter})
 
 
 def _load_ssmr(store: Any, ref: Any, settings: ControlSettings) -> LoadedModel:
@@ -263,7 +273,8 @@ register(ControllerSpec(
 register(ControllerSpec(
     "koopman", "Koopman", "tab:orange", ("pod", "koopman"), _load_koopman,
     lambda m, ref: KoopmanController(m.model, m.settings, ref,
-                                     m.measured_rows(m.parts["end_effector_rows"]))))
+                                     m.measured_rows(m.parts["end_effector_rows"]),
+                                     m.parts.get("state_filter"))))
 register(ControllerSpec(
     "tpwl", "TPWL + SCP", "tab:blue", ("pod", "tpwl", "discretize", "lqr"), _load_tpwl,
     lambda m, ref: tpwl_controller(m.model, m.settings, ref, m.position_rows)))

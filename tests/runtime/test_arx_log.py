@@ -10,20 +10,7 @@ from softrom.runtime.arx import ARXController
 from softrom.runtime.closed_loop import run_closed_loop, summarize
 from softrom.runtime.settings import ControlSettings
 from softrom.runtime.tasks import make_task
-from test_koopman_log import DT, GAIN, REST, LinearTip, recording
-
-NOISE = 0.3   # mm, the measurement noise of the closed loop (motion capture)
-
-
-class NoisyTip(LinearTip):
-    """The linear tip measured with N(0, NOISE²) on [v; p], seeded."""
-
-    def reset(self) -> None:
-        super().reset()
-        self.rng = np.random.default_rng(11)
-
-    def measure(self) -> np.ndarray:
-        return self.end_effector() + NOISE * self.rng.standard_normal(6)
+from test_koopman_log import DT, GAIN, NOISE, REST, NoisyTip, recording
 
 
 def hold_set_point(model: ARX, **kw) -> tuple[float, np.ndarray]:

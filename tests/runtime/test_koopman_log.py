@@ -1,5 +1,5 @@
 """The Koopman controller with a model fitted as from a robot's recordings (signed, smooth
-inputs), on a known linear plant."""
+inputs, noisy positions), on a known linear plant."""
 
 from __future__ import annotations
 
@@ -38,6 +38,20 @@ class LinearTip:
         return self.end_effector()
 
 
+NOISE = 0.3   # mm, the measurement noise of the closed loop (motion capture)
+
+
+class NoisyTip(LinearTip):
+    """The linear tip measured with N(0, NOISE²) on [v; p], seeded."""
+
+    def reset(self) -> None:
+        super().reset()
+        self.rng = np.random.default_rng(11)
+
+    def measure(self) -> np.ndarray:
+        return self.end_effector() + NOISE * self.rng.standard_normal(6)
+
+
 def recording(seconds: float = 60.0) -> tuple[np.ndarray, np.ndarray]:
     """A controlled run as a lab records it: slowly varying signed inputs, tip positions."""
     t = np.arange(int(round(seconds / DT))) * DT
@@ -60,17 +74,21 @@ def segments():
     return [stage.resample(p, u, 5)]
 
 
-def closed_loop_error(model) -> np.ndarray:
-    """Final tip error (mm) holding a set-point the plant reaches with u = (0.5, -0.4)."""
+def closed_loop_error(model, plant: LinearTip | None = None, state_filter=None
+                      ) -> np.ndarray:
+    """Tip error (mm) over the last 2 s holding a set-point the plant reaches with
+    u = (0.5, -0.4)."""
     target = REST + GAIN @ np.array([0.5, -0.4])
     table = {"center_x": target[0], "center_y": target[1], "center_z": target[2]}
-    s = ControlSettings(noise_std=0.0, settle_time=0.5, duration=4.0, track=("x", "z"),
+    noise = 0.0 if plant is None else NOISE
+    s = ControlSettings(noise_std=noise, settle_time=0.5, duration=4.0, track=("x", "z"),
                         x_bounds=(-1e3, 1e3), y_bounds=(-1e3, 1e3),
                         z_bounds=(-1e3, 1e3)).for_robot([1.0, 1.0], lower=[-1.0, -1.0])
     ref = make_task("setpoint", table, start=0.5, track=("x", "z"))
-    run = run_closed_loop(LinearTip(), KoopmanController(model, s, ref, np.arange(3, 6)), s, ref)
+    ctrl = KoopmanController(model, s, ref, np.arange(3, 6), state_filter)
+    run = run_closed_loop(LinearTip() if plant is None else plant, ctrl, s, ref)
     assert summarize(run)["fallbacks"] == 0
-    return run.z[-1, 3:6] - target
+    return run.z[run.t >= 2.0, 3:6] - target
 
 
 def test_a_log_lift_without_the_past_input_tracks_a_set_point(segments):
@@ -91,10 +109,24 @@ def test_a_log_lift_without_the_past_input_tracks_a_set_point(segments):
         true_step[:, j] = plant.p - REST
     assert np.max(np.abs(true_step)) < 1.2 and np.max(np.abs(now)) > 10 * 1.2
     # The MPC acts on the one-step gain and holds the tip far from the set-point.
-    assert np.linalg.norm(closed_loop_error(paper)) > 5.0
+    assert np.linalg.norm(closed_loop_error(paper)[-1]) > 5.0
     log = stage.fit_koopman(segments, dt=0.05, degree=1, holdout_fraction=0.0,
                             past_input=False)
     assert log.n_lifted == 7 and not log.exponents[:, 6:].any()
     # No offset estimate: the error left is the model's steady-state gain error, a few % of
     # the set-point's 17 mm displacement from rest (0.21 mm when written).
-    assert np.linalg.norm(closed_loop_error(log)) < 0.5
+    assert np.linalg.norm(closed_loop_error(log)[-1]) < 0.5
+
+
+def test_a_filtered_state_with_an_offset_tracks_through_noise(segments):
+    from softrom.runtime.controllers import KOOPMAN_LOG_FILTER
+
+    log = stage.fit_koopman(segments, dt=0.05, degree=1, holdout_fraction=0.0,
+                            past_input=False)
+    mse = {}
+    for name, f in (("measured", None), ("filtered", KOOPMAN_LOG_FILTER)):
+        err = closed_loop_error(log, NoisyTip(), f)[:, [0, 2]]
+        mse[name] = float(np.mean(np.sum(err**2, axis=1)))
+    # The measured lift's one-step velocity is the noise of two measurements 50 ms apart
+    # (0.41 mm² when written); filtered with the tip offset: 0.20 mm².
+    assert mse["filtered"] < 0.3 and mse["measured"] > 1.5 * mse["filtered"], mse
