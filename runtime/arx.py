@@ -24,8 +24,9 @@ with process noise ``process_std`` on the newest observation and ``offset_std`` 
 feedback step) and measurement noise ``control.noise_std``. The plan starts from x̂ and its
 tracked output is C_p x + d̂ (the QP's output offset, so the condensed matrices stay the same).
 The defaults are measured on the ASL Trunk's circle (MSE 6.3 → 0.24 mm² on the log robot's
-SSM) and on a noisy linear tip (test_arx_log); an offset on the increment instead of the
-output, amplified by the model's slow pole, made the loop unstable there.
+SSM, 5.6 mm² on the held-out data's SSM) and on a noisy linear tip (test_arx_log); larger
+process noise lets more measurement noise through there, and an offset on the increment
+instead of the output, amplified by the model's slow pole, made the loop unstable.
 """
 
 from __future__ import annotations

@@ -235,7 +235,7 @@ def _load_rompc(store: Any, ref: Any, settings: ControlSettings) -> LoadedModel:
 
 #: The state filter of a Koopman model fitted on recordings: process noise (mm per model step)
 #: on the lifted position and on the tip offset (:class:`KoopmanController`).
-KOOPMAN_LOG_FILTER = (0.1, 0.01)
+KOOPMAN_LOG_FILTER = (0.2, 0.02)
 
 
 def _load_koopman(store: Any, ref: Any, settings: ControlSettings) -> LoadedModel:
