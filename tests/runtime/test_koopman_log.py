@@ -128,6 +128,6 @@ def test_a_filtered_state_with_an_offset_tracks_through_noise(segments):
         err = closed_loop_error(log, NoisyTip(), f)[:, [0, 2]]
         mse[name] = float(np.mean(np.sum(err**2, axis=1)))
     # The measured lift's one-step velocity is the noise of two measurements 50 ms apart
-    # (0.41 mm² when written); filtered with the tip offset: 0.36 mm² (with 5x the offset
-    # noise the loop oscillates: 13 mm²).
+    # (0.41 mm² when written); filtered with the tip offset: 0.36 mm² (with process noise
+    # (0.3, 0.1) mm the loop oscillates: 13 mm²).
     assert mse["filtered"] < 0.38 and mse["measured"] > 1.1 * mse["filtered"], mse
