@@ -18,7 +18,12 @@ projection of the FEM step.
 Every element is evaluated on its own four copies of its nodes ("virtual nodes"), so the
 kernel's CSR scatter becomes one dense 12 × 12 block per element and the forces one
 12-vector: ``f_e`` and ``K_e`` come out per element, which is what the ECSW fit needs
-(:meth:`ElementSet.reduced_forces`) and what the reduced tangent sums.
+(:meth:`ElementSet.reduced_forces`).
+
+The step itself does not form the 12 × 12 blocks: an element's reduced tangent U_eᵀ R̂ K_e R̂ᵀ U_e
+is V eᵀ C e with e the (6, r) strains of the basis rotated into the element's current frame, so
+the kept elements' tangents are Pᵀ P for six rows per element, one matrix product; what of e
+does not change with q_r (the basis' rest-frame gradient) is computed once.
 """
 
 from __future__ import annotations
@@ -26,8 +31,16 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+import numba as nb
 import numpy as np
-from softrom.fem.kernels import corotational_add, lame, local_rest, rest_frames, shape_gradients
+from softrom.fem.kernels import (
+    corotational_add,
+    element_frame,
+    lame,
+    local_rest,
+    rest_frames,
+    shape_gradients,
+)
 
 __all__ = ["ElementSet", "HyperReducedModel", "element_set", "reduced_model", "MODEL_ARRAYS"]
 
@@ -164,6 +177,133 @@ def element_set(robot: Any) -> tuple[ElementSet, np.ndarray]:
                       np.concatenate(lames)), tet
 
 
+@nb.njit(cache=True, nogil=True, fastmath=True)
+def _reduced_elements(q: np.ndarray, x: np.ndarray, ref: np.ndarray, basis: np.ndarray,
+                      nodes: np.ndarray, grads: np.ndarray, W: np.ndarray,
+                      strain0: np.ndarray,
+                      volume: np.ndarray, lame: np.ndarray, chol: np.ndarray, f: np.ndarray,
+                      P: np.ndarray, ehat: np.ndarray) -> None:
+    """Reduced elastic force Σ_e Vᵀ f_e into ``f`` and the tangent's factor rows into ``P``.
+
+    With W_e[k, l] = Σ_a g_a,k U_a,l (the rest-frame gradient of the basis, (3, 3, r)) and
+    R the element's current frame, ê_ik = Σ_l R_li W_e[k, l] is the local displacement
+    gradient of every mode and e = sym ê its strain. The element's strain is
+    sym(Rᵀ F) − ε_0 with F = Σ_a x_a g_aᵀ, its reduced force −V Σ_ik σ_ik e_ik, and its
+    reduced tangent U_eᵀ R̂ K_e R̂ᵀ U_e = V eᵀ C e: six rank-one terms, the rows
+    ``P[6e:6e + 6]`` (Cᵀ's Cholesky factor times √V, in ``chol``), so K_r = S_r + Pᵀ P.
+
+    Parameters
+    ----------
+    q : ndarray, shape (r,)
+    x : ndarray, shape (n, 3)
+        Scratch: the active nodes' positions, mm (overwritten).
+    ref, basis : ndarray, shapes (n, 3), (n, 3, r)
+        q_ref and the basis rows of the active nodes.
+    nodes : ndarray, shape (k, 4), int64
+    grads : ndarray, shape (k, 4, 3)
+        Rest-frame shape-function gradients, 1/mm.
+    W : ndarray, shape (k, 3, 3, r)
+    strain0 : ndarray, shape (k, 3, 3)
+        Σ_a p_a g_aᵀ of the rest positions in the rest frame (its transpose: [i, k] is
+        Σ_a p_a,i g_a,k).
+    volume : ndarray, shape (k,)
+        Weighted rest volumes, mm³.
+    lame : ndarray, shape (k, 2)
+    chol : ndarray, shape (k, 3, 3)
+        √V L of the normal-strain block [[λ + 2μ, λ, λ], …] = L Lᵀ.
+    f : ndarray, shape (r,)
+        Output: Σ_e U_eᵀ f_e(q), mN (overwritten).
+    P : ndarray, shape (6k, r)
+        Output (overwritten).
+    ehat : ndarray, shape (3, 3, r)
+        Scratch.
+    """
+    n, r = x.shape[0], q.shape[0]
+    for a in range(n):
+        for i in range(3):
+            s = ref[a, i]
+            for m in range(r):
+                s += basis[a, i, m] * q[m]
+            x[a, i] = s
+    f[:] = 0.0
+    rot = np.empty((3, 3))
+    F = np.empty((3, 3))
+    eps = np.empty((3, 3))
+    for e in range(nodes.shape[0]):
+        element_frame(x, nodes[e, 0], nodes[e, 1], nodes[e, 2], rot)
+        for lr in range(3):
+            for k in range(3):
+                s = 0.0
+                for a in range(4):
+                    s += x[nodes[e, a], lr] * grads[e, a, k]
+                F[lr, k] = s
+        for i in range(3):
+            for k in range(3):
+                eps[i, k] = (rot[0, i] * F[0, k] + rot[1, i] * F[1, k] + rot[2, i] * F[2, k]
+                             - strain0[e, i, k])
+        for i in range(3):
+            for k in range(i + 1, 3):
+                s = 0.5 * (eps[i, k] + eps[k, i])
+                eps[i, k] = s
+                eps[k, i] = s
+        lam, mu, vol = lame[e, 0], lame[e, 1], volume[e]
+        tr = lam * (eps[0, 0] + eps[1, 1] + eps[2, 2])
+        for i in range(3):
+            for k in range(3):
+                for m in range(r):
+                    ehat[i, k, m] = (rot[0, i] * W[e, k, 0, m] + rot[1, i] * W[e, k, 1, m]
+                                     + rot[2, i] * W[e, k, 2, m])
+        row = 6 * e
+        for i in range(3):
+            c0, c1, c2 = chol[e, 0, i], chol[e, 1, i], chol[e, 2, i]
+            sd = -vol * (tr + 2.0 * mu * eps[i, i])
+            for m in range(r):
+                f[m] += sd * ehat[i, i, m]
+                P[row + i, m] = c0 * ehat[0, 0, m] + c1 * ehat[1, 1, m] + c2 * ehat[2, 2, m]
+        shear = np.sqrt(mu * vol)
+        j = 3
+        for i in range(3):
+            for k in range(i + 1, 3):
+                so = -2.0 * vol * mu * eps[i, k]
+                for m in range(r):
+                    sym = ehat[i, k, m] + ehat[k, i, m]
+                    f[m] += so * sym
+                    P[row + j, m] = shear * sym
+                j += 1
+
+
+@nb.njit(cache=True, nogil=True)
+def _cable_matrix(q: np.ndarray, cable_ref: np.ndarray, cable_map: np.ndarray,
+                  cable_index: np.ndarray, prev: np.ndarray, nxt: np.ndarray,
+                  pulls: np.ndarray, p: np.ndarray, H: np.ndarray) -> None:
+    """The cables' columns of H_r (docs/fem.md §7): Σ_points Pᵀ (unit(prev − p) +
+    unit(next − p)) per cable, P the point's affine map (3, r). ``p`` (P, 3) is scratch,
+    ``H`` (r, ≥ c) is overwritten in its first c columns."""
+    n_points, r = cable_map.shape[0], q.shape[0]
+    for k in range(n_points):
+        for d in range(3):
+            s = cable_ref[k, d]
+            for m in range(r):
+                s += cable_map[k, d, m] * q[m]
+            p[k, d] = s
+    H[:, :pulls.shape[0]] = 0.0
+    g = np.empty(3)
+    for k in range(n_points):
+        J0 = J1 = J2 = 0.0
+        for other in (prev[k], nxt[k]):
+            if other < 0:
+                continue
+            for d in range(3):
+                g[d] = (pulls[other - n_points, d] if other >= n_points else p[other, d]) - p[k, d]
+            norm = np.sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2])
+            J0 += g[0] / norm
+            J1 += g[1] / norm
+            J2 += g[2] / norm
+        c = cable_index[k]
+        for m in range(r):
+            H[m, c] += cable_map[k, 0, m] * J0 + cable_map[k, 1, m] * J1 + cable_map[k, 2, m] * J2
+
+
 #: The arrays a :class:`HyperReducedModel` is made of, as the ``ecsw`` artifact stores them.
 MODEL_ARRAYS = ("node_basis", "node_ref", "active_nodes", "element_nodes", "element_grads",
                 "element_volume", "element_p_local", "element_lame", "mass", "force0", "spring",
@@ -230,19 +370,37 @@ class HyperReducedModel:
         r = self.n_modes
         self._flat_basis = np.ascontiguousarray(self.node_basis.reshape(-1, r))
         self._flat_ref = self.node_ref.ravel()
-        k = len(self.elements)
-        self._element_basis = np.ascontiguousarray(
-            self.node_basis[self.elements.nodes].reshape(k, 12, r))
-        self._element_flat = self._element_basis.reshape(12 * k, r)
-        self._element_ref = self.node_ref[self.elements.nodes].ravel()
+        self._basis = np.ascontiguousarray(self.node_basis, dtype=np.float64)
+        self._ref = np.ascontiguousarray(self.node_ref, dtype=np.float64)
+        el = self.elements
+        k = len(el)
+        # what of an element's force and tangent does not change with q_r (see
+        # _reduced_elements): the basis' rest-frame gradient, the rest strain offset and the
+        # factor of the normal-strain stiffness
+        self._W = np.ascontiguousarray(np.einsum("eak,ealr->eklr", el.grads,
+                                                 self._basis[el.nodes]))
+        self._strain0 = np.ascontiguousarray(np.einsum("eai,eak->eik", el.p_local, el.grads))
+        lam, mu = el.lame[:, 0], el.lame[:, 1]
+        normal = lam[:, None, None] * np.ones((3, 3)) + 2.0 * mu[:, None, None] * np.eye(3)
+        self._chol = np.ascontiguousarray(np.sqrt(el.volume)[:, None, None]
+                                          * np.linalg.cholesky(normal))
+        self._lame = np.ascontiguousarray(el.lame, dtype=np.float64)
+        self._x = np.empty((self.n_nodes, 3))
+        self._ehat = np.empty((3, 3, r))
+        self._f = np.empty(r)
+        self._P = np.empty((6 * k, r))
+        self._cable_points = np.empty((len(self.cable_nodes), 3))
+        self._h1 = 1.0 + self.dt * self.alpha
+        self._h2 = self.dt * (self.dt + self.beta)
         # a cable point is affine in q_r: p = Σ_j w_j (q_ref,j + U_j q_r)
         cn = self.cable_nodes.astype(np.int64)
         self._cable_map = np.einsum("kj,kjdr->kdr", self.cable_weights, self.node_basis[cn])
         self._cable_ref = np.einsum("kj,kjd->kd", self.cable_weights, self.node_ref[cn])
-        self._cable_sum = np.zeros((len(cn), self.n_cables))
-        self._cable_sum[np.arange(len(cn)), self.cable_index.astype(np.int64)] = 1.0
+        self._cable_index = self.cable_index.astype(np.int64)
+        self._cable_prev = self.cable_prev.astype(np.int64)
+        self._cable_next = self.cable_next.astype(np.int64)
+        self._pulls = np.ascontiguousarray(self.pull_points, dtype=np.float64)
         self._cavity_basis = self.node_basis[self.cavity_nodes.astype(np.int64)]
-        self._has_prev, self._has_next = self.cable_prev >= 0, self.cable_next >= 0
         self._out_rows = self.node_basis[self.output_nodes.astype(np.int64)]       # (o, 3, r)
         self._out_ref = self.node_ref[self.output_nodes.astype(np.int64)]
 
@@ -268,26 +426,26 @@ class HyperReducedModel:
 
     def force_tangent(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """f_r(q_r) (r,) mN, K_r(q_r) (r, r) mN/mm and H_r(q_r) (r, m) at reduced positions."""
-        xv = (self._element_ref + self._element_flat @ q).reshape(-1, 3)
-        fe, Ke = self.elements.corner_forces(xv)
-        Ue = self._element_basis
-        f = self.force0 - self.spring @ q + self._element_flat.T @ fe.ravel()
-        K = self.spring + self._element_flat.T @ np.matmul(Ke, Ue).reshape(-1, self.n_modes)
-        return f, K, self.input_matrix(q)
+        f, P = self._elastic(q)
+        return self.force0 - self.spring @ q + f, self.spring + P.T @ P, self.input_matrix(q)
+
+    def _elastic(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Σ_e ξ_e U_eᵀ f_e(q) (r,) and the rows P (6k, r) of Σ_e ξ_e U_eᵀ K_e U_e = Pᵀ P,
+        in buffers the next call overwrites."""
+        el = self.elements
+        _reduced_elements(np.ascontiguousarray(q, dtype=np.float64), self._x, self._ref,
+                          self._basis, el.nodes, el.grads, self._W, self._strain0, el.volume,
+                          self._lame, self._chol, self._f, self._P, self._ehat)
+        return self._f, self._P
 
     def input_matrix(self, q: np.ndarray) -> np.ndarray:
         """H_r = Uᵀ H(q), shape (r, m), at reduced positions q_r (docs/fem.md §7)."""
         r, nc = self.n_modes, self.n_cables
         H = np.zeros((r, self.n_inputs))
         if nc:
-            p = self._cable_ref + self._cable_map @ q
-            verts = np.concatenate([p, self.pull_points])
-            J = np.zeros_like(p)
-            for has, other, sign in ((self._has_prev, self.cable_prev, 1.0),
-                                     (self._has_next, self.cable_next, -1.0)):
-                g = (verts[other[has]] - p[has]) if sign > 0 else (p[has] - verts[other[has]])
-                J[has] += sign * g / np.sqrt(np.add.reduce(g * g, axis=1, keepdims=True))
-            H[:, :nc] = np.einsum("kdr,kd->rk", self._cable_map, J) @ self._cable_sum
+            _cable_matrix(np.ascontiguousarray(q, dtype=np.float64), self._cable_ref,
+                          self._cable_map, self._cable_index, self._cable_prev,
+                          self._cable_next, self._pulls, self._cable_points, H)
         if self.n_cavities:
             x = self.positions(q)
             xv = np.einsum("kj,kjd->kd", self.cavity_weights, x[self.cavity_nodes])
@@ -318,7 +476,7 @@ class HyperReducedModel:
         """
         h, a, b = self.dt, self.alpha, self.beta
         f, K, H = self.force_tangent(q)
-        A = (1.0 + h * a) * self.mass + (h * (h + b)) * K
+        A = self._h1 * self.mass + self._h2 * K
         rhs = h * (f - a * (self.mass @ v) - (h + b) * (K @ v) + H @ np.maximum(u, 0.0))
         v1 = v + np.linalg.solve(A, rhs)
         return q + h * v1, v1

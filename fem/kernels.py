@@ -270,3 +270,7 @@ def element_stiffness(points: np.ndarray, tets: np.ndarray, young_modulus: float
          + mu * np.einsum("eab,ik->eaibk", dot, np.eye(3)))
     k *= volume[:, None, None, None, None]
     return k.reshape(len(tets), 12, 12), volume
+
+
+#: :func:`_frame` for numba code outside this module (the reduced models' element loops).
+element_frame = _frame

@@ -139,3 +139,39 @@ def test_plant_rejects_a_start_of_the_wrong_size(tiny):
     model = reduced_model(robot, U, fem.X0.copy(), elements.subset([0, 1]))
     with pytest.raises(ValueError, match=r"q0 must have shape \(5,\)"):
         HROMPlant(model, np.zeros(4), 0.0, 0)
+
+
+def _element_by_element(model, q):
+    """The elastic parts of f_r and K_r summed element by element from the FEM kernel's
+    12-vectors and 12 × 12 blocks (:meth:`ElementSet.corner_forces`)."""
+    el = model.elements
+    Ue = model.node_basis[el.nodes].reshape(len(el), 12, model.n_modes)
+    xv = (model.node_ref[el.nodes].ravel() + Ue.reshape(-1, model.n_modes) @ q).reshape(-1, 3)
+    fe, Ke = el.corner_forces(xv)
+    return np.einsum("ekr,ek->r", Ue, fe), np.einsum("ekr,ekl,els->rs", Ue, Ke, Ue)
+
+
+@pytest.mark.parametrize("which", ["tiny", "finger"])
+def test_reduced_force_and_tangent_are_the_element_sums(which, request):
+    robot, fem = request.getfixturevalue(which)
+    rng = np.random.default_rng(5)
+    r = 12
+    # no motion of the fixed nodes, so that their springs do not swamp the elastic terms
+    fd = (3 * robot.fixed_nodes[:, None] + np.arange(3)).ravel()
+    S = rng.standard_normal((fem.n_dof, r))
+    S[fd] = 0.0
+    U, _ = np.linalg.qr(S)
+    q_ref = fem.static_equilibrium()
+    elements, _ = element_set(robot)
+    kept = rng.choice(len(elements), size=60, replace=False)
+    for els in (elements, elements.subset(kept, rng.uniform(0.1, 3.0, size=len(kept)))):
+        model = reduced_model(robot, U, q_ref, els)
+        for scale in (0.0, 3.0, 30.0):      # at rest, moderate and large rotations
+            q = rng.normal(scale=scale, size=r)
+            f, K, _ = model.force_tangent(q)
+            f_el, K_el = f - model.force0 + model.spring @ q, K - model.spring
+            f_ref, K_ref = _element_by_element(model, q)
+            assert np.abs(f_ref).max() > 1e-2 and np.abs(K_ref).max() > 1.0
+            assert np.abs(f_el - f_ref).max() <= 1e-10 * np.abs(f_ref).max()
+            assert np.abs(K_el - K_ref).max() <= 1e-10 * np.abs(K_ref).max()
+            np.testing.assert_allclose(K, K.T, rtol=0, atol=1e-12 * np.abs(K).max())
