@@ -304,6 +304,32 @@ def _cable_matrix(q: np.ndarray, cable_ref: np.ndarray, cable_map: np.ndarray,
             H[m, c] += cable_map[k, 0, m] * J0 + cable_map[k, 1, m] * J1 + cable_map[k, 2, m] * J2
 
 
+@nb.njit(cache=True, nogil=True)
+def _implicit_euler(q: np.ndarray, v: np.ndarray, u: np.ndarray, mass: np.ndarray,
+                    force0: np.ndarray, spring: np.ndarray, f_el: np.ndarray, K_el: np.ndarray,
+                    H: np.ndarray, h: float, alpha: float, beta: float, q1: np.ndarray,
+                    v1: np.ndarray) -> None:
+    """The reduced linearised backward-Euler step from the elastic force and tangent
+    (docs/method.md, hyper-reduction): K = S_r + K_el, f = f_0 − S_r q + f_el, into q1, v1."""
+    r = q.shape[0]
+    A = np.empty((r, r))
+    rhs = np.empty(r)
+    c1, c2 = 1.0 + h * alpha, h * (h + beta)
+    for i in range(r):
+        s = force0[i] + f_el[i]
+        for j in range(r):
+            k = spring[i, j] + K_el[i, j]
+            A[i, j] = c1 * mass[i, j] + c2 * k
+            s -= spring[i, j] * q[j] + alpha * mass[i, j] * v[j] + (h + beta) * k * v[j]
+        for j in range(u.shape[0]):
+            s += H[i, j] * max(u[j], 0.0)
+        rhs[i] = h * s
+    dv = np.linalg.solve(A, rhs)
+    for i in range(r):
+        v1[i] = v[i] + dv[i]
+        q1[i] = q[i] + h * v1[i]
+
+
 #: The arrays a :class:`HyperReducedModel` is made of, as the ``ecsw`` artifact stores them.
 MODEL_ARRAYS = ("node_basis", "node_ref", "active_nodes", "element_nodes", "element_grads",
                 "element_volume", "element_p_local", "element_lame", "mass", "force0", "spring",
@@ -390,8 +416,10 @@ class HyperReducedModel:
         self._f = np.empty(r)
         self._P = np.empty((6 * k, r))
         self._cable_points = np.empty((len(self.cable_nodes), 3))
-        self._h1 = 1.0 + self.dt * self.alpha
-        self._h2 = self.dt * (self.dt + self.beta)
+        self._K = np.empty((r, r))
+        self._mass, self._force0, self._spring = (
+            np.ascontiguousarray(a, dtype=np.float64) for a in (self.mass, self.force0,
+                                                                self.spring))
         # a cable point is affine in q_r: p = Σ_j w_j (q_ref,j + U_j q_r)
         cn = self.cable_nodes.astype(np.int64)
         self._cable_map = np.einsum("kj,kjdr->kdr", self.cable_weights, self.node_basis[cn])
@@ -474,12 +502,15 @@ class HyperReducedModel:
         -------
         q_next, v_next : ndarray, shape (r,)
         """
-        h, a, b = self.dt, self.alpha, self.beta
-        f, K, H = self.force_tangent(q)
-        A = self._h1 * self.mass + self._h2 * K
-        rhs = h * (f - a * (self.mass @ v) - (h + b) * (K @ v) + H @ np.maximum(u, 0.0))
-        v1 = v + np.linalg.solve(A, rhs)
-        return q + h * v1, v1
+        q = np.ascontiguousarray(q, dtype=np.float64)
+        f, P = self._elastic(q)
+        np.matmul(P.T, P, out=self._K)
+        q1, v1 = np.empty_like(q), np.empty_like(q)
+        _implicit_euler(q, np.ascontiguousarray(v, dtype=np.float64),
+                        np.ascontiguousarray(u, dtype=np.float64), self._mass, self._force0,
+                        self._spring, f, self._K, self.input_matrix(q), self.dt, self.alpha,
+                        self.beta, q1, v1)
+        return q1, v1
 
     def simulate(self, u: np.ndarray, q0: np.ndarray | None = None,
                  v0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
