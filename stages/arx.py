@@ -26,10 +26,10 @@ from softrom.core.artifacts import CONTRACTS
 from softrom.core.arx import ARX
 from softrom.core.prediction import Episode as PredictionEpisode
 from softrom.core.prediction import windowed_rmse
-from softrom.core.schema import Bool, Float, Int, SchemaError, Str
+from softrom.core.schema import Bool, Float, Int, Str
 from softrom.stages.base import StageContext
 from softrom.stages.errors import StageError
-from softrom.stages.log import Episode, LogError, LogStage, RobotLog, log_of, read_log
+from softrom.stages.log import Episode, LogStage, RobotLog, log_of, training_log
 from softrom.store import Artifact
 
 __all__ = ["LOG_STAGE", "STAGE", "episodes", "fit_arx", "heldout_errors"]
@@ -111,16 +111,7 @@ def _log_fits(tables: dict) -> str | None:
     """Recordings that cannot give the model are a config error, before anything runs."""
     if "log" not in tables:
         return None
-    try:
-        log = read_log(tables["log"])
-    except LogError as exc:
-        return f"log: {exc}"
-    except SchemaError as exc:
-        return f"{exc.key}: {exc.message}"
-    if not log.split("runs")[0]:
-        return ("log.runs: no controlled run to fit arx's input term on"
-                + (" (every run is held out: log.holdout)" if log.runs else ""))
-    return None
+    return training_log(tables, "arx's input term")[1]
 
 
 def run(ctx: StageContext) -> None:

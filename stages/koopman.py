@@ -35,10 +35,10 @@ from softrom.core.artifacts import CONTRACTS
 from softrom.core.koopman import KoopmanModel
 from softrom.core.monomials import monomial_exponents
 from softrom.core.prediction import Episode, KoopmanPredictor, window_starts, windowed_rmse
-from softrom.core.schema import Field, Float, Int, SchemaError
+from softrom.core.schema import Field, Float, Int
 from softrom.stages.base import Stage, StageContext
 from softrom.stages.errors import StageError
-from softrom.stages.log import LogError, LogStage, log_of, read_log
+from softrom.stages.log import LogStage, log_of, training_log
 from softrom.stages.snapshots import rows
 from softrom.store import Artifact
 
@@ -299,15 +299,9 @@ def _log_reads(tables: dict) -> str | None:
     """Recordings that cannot give the model are a config error, before anything runs."""
     if "log" not in tables:
         return None
-    try:
-        log = read_log(tables["log"])
-    except LogError as exc:
-        return f"log: {exc}"
-    except SchemaError as exc:
-        return f"{exc.key}: {exc.message}"
-    if not log.split("runs")[0]:
-        return ("log.runs: no controlled run to fit koopman on"
-                + (" (every run is held out: log.holdout)" if log.runs else ""))
+    log, problem = training_log(tables, "koopman")
+    if problem:
+        return problem
     try:
         _stride(tables["koopman"]["dt"], log.dt, "log's sample interval (1 / log.rate_hz)")
     except StageError as exc:

@@ -41,6 +41,7 @@ from softrom.stages.base import Stage
 from softrom.stages.errors import StageError
 
 __all__ = ["LOG_TABLE", "Episode", "LogError", "LogStage", "RobotLog", "log_of", "read_episodes",
+           "training_log",
            "read_log"]
 
 #: Relative deviation of a sample interval from the nominal step that is resampled; a longer
@@ -560,6 +561,33 @@ def _relative(path: Path, base: Path | None) -> str:
         return Path(path).relative_to(base).as_posix() if base else Path(path).name
     except ValueError:
         return Path(path).as_posix()
+
+
+def training_log(tables: dict[str, Any], fits: str) -> tuple[RobotLog | None, str | None]:
+    """The config's recordings for a model's config-time check, or the config error.
+
+    Parameters
+    ----------
+    tables
+        The validated config tables (with ``log``).
+    fits
+        What the training runs fit, for the message (e.g. ``"koopman"``).
+
+    Returns
+    -------
+    (log, None), or (None, message) when the recordings cannot be read or no controlled run
+    is left for training (every run held out).
+    """
+    try:
+        log = read_log(tables["log"])
+    except LogError as exc:
+        return None, f"log: {exc}"
+    except SchemaError as exc:
+        return None, f"{exc.key}: {exc.message}"
+    if not log.split("runs")[0]:
+        return None, (f"log.runs: no controlled run to fit {fits} on"
+                      + (" (every run is held out: log.holdout)" if log.runs else ""))
+    return log, None
 
 
 def log_of(config: Any) -> RobotLog:

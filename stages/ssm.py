@@ -23,11 +23,11 @@ import time
 
 import numpy as np
 from softrom.core.artifacts import CONTRACTS
-from softrom.core.schema import Float, Int, SchemaError, Str
+from softrom.core.schema import Float, Int, Str
 from softrom.core.ssm import SSMDiverged, SSMModel, _heldout, fit_ssm
 from softrom.stages.base import Stage, StageContext
 from softrom.stages.errors import StageError
-from softrom.stages.log import LogError, LogStage, log_of, read_log
+from softrom.stages.log import LogStage, log_of, training_log
 from softrom.stages.snapshots import rows
 from softrom.store import Artifact
 
@@ -101,19 +101,13 @@ def _log_fits(tables: dict) -> str | None:
     """Recordings that cannot give the model are a config error, before anything runs."""
     if "log" not in tables or not tables["log"]["decays"]:
         return None                # no [log], or decays = []: no SSMR is built from the log
-    try:
-        log = read_log(tables["log"])
-    except LogError as exc:
-        return f"log: {exc}"
-    except SchemaError as exc:
-        return f"{exc.key}: {exc.message}"
+    log, problem = training_log(tables, "the SSM's input term")
+    if problem:
+        return problem
     if not log.decays:
         return ("log.decays: no decay (the patterns match no file, or every decay was dropped): "
                 "SSMR (stage ssm) is fitted on free decays; record some, or set log.decays = "
                 "[] to build koopman and arx from the runs alone")
-    if not log.split("runs")[0]:
-        return ("log.runs: no controlled run to fit the SSM's input term on"
-                + (" (every run is held out: log.holdout)" if log.runs else ""))
     t = tables["ssm"]
     cut = int(round(t["cut_start"] * tables["log"]["rate_hz"]))
     need = t["delays"] + t["fd_order"] + 1
