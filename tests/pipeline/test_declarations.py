@@ -15,7 +15,7 @@ from softrom.pipeline.reference import config_reference
 from softrom.runtime.settings import CONTROL_TABLE, ControlSettings
 
 ROOT = Path(__file__).resolve().parents[2]
-HELPERS = {"__init__", "base", "errors", "log", "snapshots"}
+HELPERS = {"__init__", "base", "errors", "log", "prediction", "snapshots"}
 
 
 def test_every_stage_module_declares_its_stage_in_the_registry():
