@@ -30,8 +30,9 @@ from softrom.runtime.scp import SCP, SCPResult, TrackingQP
 from softrom.runtime.settings import ControlSettings
 from softrom.runtime.tasks import Reference
 
-__all__ = ["CallRecord", "Controller", "ControllerBase", "KoopmanController", "MPCController",
-           "Plan", "PlanRequest", "rompc_controller", "tpwl_controller"]
+__all__ = ["CallRecord", "Controller", "ControllerBase", "HeldInputController",
+           "KoopmanController", "MPCController", "Plan", "PlanRequest", "rompc_controller",
+           "tpwl_controller"]
 
 
 @dataclass
@@ -200,6 +201,28 @@ class ControllerBase:
         self.calls.append(record)
 
 
+class HeldInputController(ControllerBase):
+    """A controller that applies its plan's inputs as they are, without a feedback gain:
+    the input of the plan step the time falls in, saturated. ``_U`` is the plan in force
+    (the next request's warm start) and ``_u_hold`` the input the robot got last, which the
+    model's prediction holds."""
+
+    def adopt(self, plan: Plan, record: CallRecord) -> None:
+        """Put ``plan`` in force; its first input is held."""
+        super().adopt(plan, record)
+        self._U = plan.U
+        self._u_hold = np.clip(plan.U[0], self.settings.u_min, self.settings.u_upper)
+
+    def apply(self, t: float) -> np.ndarray:
+        """The plan's input of the plan step ``t`` falls in, saturated."""
+        s = self.settings
+        return np.clip(self.plan.U[self._knot(t, self.plan)], s.u_min, s.u_upper)
+
+    def applied(self, u: np.ndarray) -> None:
+        """The input the robot got over the last step."""
+        self._u_hold = np.asarray(u, dtype=float)
+
+
 class MPCController(ControllerBase):
     """Output-feedback MPC on a reduced model (docs/method.md, receding horizon and feedback).
 
@@ -334,7 +357,7 @@ def rompc_controller(model: ReducedModel, settings: ControlSettings, reference: 
     return MPCController(model, settings, reference, obs, trust_region=False, name="rompc")
 
 
-class KoopmanController(ControllerBase):
+class KoopmanController(HeldInputController):
     """Koopman MPC baseline: lifted linear model, a QP every ``model.dt``, input held.
 
     The state is the lift of the measured (noisy) end-effector position, no estimator, no
@@ -472,21 +495,6 @@ class KoopmanController(ControllerBase):
         record = CallRecord(req.t, 1, res.iterations, res.seconds, time.perf_counter() - t_call,
                             res.ok, not res.ok, int(not res.ok), 0, viol)
         return plan, record
-
-    def adopt(self, plan: Plan, record: CallRecord) -> None:
-        """Put ``plan`` in force; its first input is held."""
-        super().adopt(plan, record)
-        self._U = plan.U
-        self._u_hold = np.clip(plan.U[0], self.settings.u_min, self.settings.u_upper)
-
-    def apply(self, t: float) -> np.ndarray:
-        """The plan's input of the model step ``t`` falls in, saturated."""
-        s = self.settings
-        return np.clip(self.plan.U[self._knot(t, self.plan)], s.u_min, s.u_upper)
-
-    def applied(self, u: np.ndarray) -> None:
-        """The input the robot got over the last step (the next lift holds it)."""
-        self._u_hold = np.asarray(u, dtype=float)
 
     def __call__(self, t: float, y: np.ndarray | None) -> np.ndarray:
         """Input over [t, t + feedback_dt]; a new QP every ``model.dt``."""

@@ -26,7 +26,7 @@ from collections import deque
 import numpy as np
 from softrom.core.ssm import SSMModel
 from softrom.core.zoh import zoh
-from softrom.runtime.controller import CallRecord, ControllerBase, Plan, PlanRequest
+from softrom.runtime.controller import CallRecord, HeldInputController, Plan, PlanRequest
 from softrom.runtime.estimator import ExtendedKalmanFilter
 from softrom.runtime.scp import TrackingQP
 from softrom.runtime.settings import ControlSettings
@@ -35,7 +35,7 @@ from softrom.runtime.tasks import Reference
 __all__ = ["SSMRController"]
 
 
-class SSMRController(ControllerBase):
+class SSMRController(HeldInputController):
     """MPC on an SSM of the end effector.
 
     Parameters
@@ -216,19 +216,9 @@ class SSMRController(ControllerBase):
         return Plan(req.t, self.dt, X, U, position), record
 
     def adopt(self, plan: Plan, record: CallRecord) -> None:
-        """Put ``plan`` in force; its first input is held."""
+        """Put ``plan`` in force; its states are the next linearisation's."""
         super().adopt(plan, record)
-        self._U, self._X = plan.U, plan.X
-        self._u_hold = np.clip(plan.U[0], self.settings.u_min, self.settings.u_upper)
-
-    def apply(self, t: float) -> np.ndarray:
-        """The plan's input of the plan step ``t`` falls in, saturated."""
-        s = self.settings
-        return np.clip(self.plan.U[self._knot(t, self.plan)], s.u_min, s.u_upper)
-
-    def applied(self, u: np.ndarray) -> None:
-        """The input the robot got over the last step (the EKF predicts with it)."""
-        self._u_hold = np.asarray(u, dtype=float)
+        self._X = plan.X
 
     def __call__(self, t: float, y: np.ndarray | None) -> np.ndarray:
         """Input over [t, t + feedback_dt]; a new plan every ``ssmr_dt``."""
