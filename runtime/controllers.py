@@ -5,7 +5,8 @@ Each controller is one :class:`ControllerSpec` in :data:`CONTROLLERS`: its kind 
 its model is made of, how that model is loaded from a store and how the controller is made
 from it. :func:`softrom.runtime.experiment.build_controller` runs the checks every controller
 shares (robot, inputs, reference, data range) between the two. The registry's order is the
-comparison's (the paper's Table I: ROMPC, Koopman, TPWL + SCP; then SSMR, then ARX).
+comparison's (the paper's Table I: ROMPC, Koopman, TPWL + SCP; then SSMR, the nonlinear MPC
+on the hyper-reduced model (HROM), then ARX).
 
 A new controller is a module with its class (a :class:`~softrom.runtime.controller.Controller`,
 usually a :class:`~softrom.runtime.controller.ControllerBase`) and one :func:`register` call;
@@ -31,6 +32,8 @@ from softrom.runtime.controller import (
     rompc_controller,
     tpwl_controller,
 )
+from softrom.runtime.hrom import load_hrom
+from softrom.runtime.hrom_mpc import HROMPlanModel, hrom_controller
 from softrom.runtime.loader import (
     LoadError,
     load,
@@ -297,6 +300,23 @@ register(ControllerSpec(
     lambda m, ref: SSMRController(m.model, m.settings, ref,
                                   m.measured_rows(m.parts["end_effector_rows"]),
                                   m.parts["ee_equilibrium"])))
+
+
+def _load_hrom(store: Any, ref: Any, settings: ControlSettings) -> LoadedModel:
+    model, meta = load_hrom(store, ref)
+    key = resolve_ref(store, ref).get("ecsw", "?")
+    what = f"the hyper-reduced model ecsw/{key[:12]}"
+    try:
+        plan = HROMPlanModel(model, settings, provenance={"ecsw": key}, metadata=meta)
+    except ValueError as exc:
+        raise LoadError(f"{what}: {exc}") from None
+    return LoadedModel(plan, what, model.n_inputs, settings, meta.get("robot_digest"),
+                       parts={"n_measured": plan.C_y.shape[0] // 6})
+
+
+register(ControllerSpec(
+    "hrom", "HROM + SCP", "tab:cyan", ("pod", "simulate", "ecsw"), _load_hrom,
+    lambda m, ref: hrom_controller(m.model, m.settings, ref, m.position_rows)))
 register(ControllerSpec(
     "arx", "ARX", "tab:red", ("arx",), _load_arx,
     lambda m, ref: ARXController(m.model, m.settings, ref,

@@ -30,7 +30,8 @@ from readonly import run_read_only  # noqa: E402
 
 TINY = Path(__file__).resolve().parents[2] / "pipeline" / "configs" / "tiny.toml"
 MODEL = {"tpwl": ("pod", "tpwl", "discretize", "lqr"), "rompc": ("pod", "linear"),
-         "koopman": ("pod", "koopman"), "ssmr": ("pod", "ssm")}
+         "koopman": ("pod", "koopman"), "ssmr": ("pod", "ssm"),
+         "hrom": ("pod", "simulate", "ecsw")}
 
 
 def cli(*args: str):
@@ -107,6 +108,8 @@ def test_compare_reports_and_reuses_identical_runs(store, tmp_path):
         (11, 6, 26)
     md = (tmp_path / "comparison.md").read_text()
     assert "| ROMPC |" in md and "| TPWL + SCP |" in md and "| SSMR |" in md
+    rows = [line.split(" | ")[0][2:] for line in md.splitlines()[4:] if line.startswith("| ")]
+    assert rows[:5] == ["ROMPC", "Koopman", "TPWL + SCP", "SSMR", "HROM + SCP"]
     # The paper's table: diamond-paper only. (Its numbers are no test: a timing column can
     # show the same digits.)
     assert "Table I" not in md and "The paper's" not in md
@@ -114,7 +117,7 @@ def test_compare_reports_and_reuses_identical_runs(store, tmp_path):
     again = cli("compare", "--config", "tiny", "--store", store, "--duration", "2.5",
                 "--out", tmp_path / "again")
     assert again.exit_code == 0, again.output
-    assert again.output.count("(stored run control/") == 4
+    assert again.output.count("(stored run control/") == 5
     assert json.loads((tmp_path / "again" / "comparison.json").read_text()) == data
 
 

@@ -24,13 +24,14 @@ from softrom.runtime.ssmr import SSMRController  # noqa: E402
 from softrom.runtime.tasks import make_task  # noqa: E402
 
 
-def test_the_registry_holds_the_controllers_in_the_papers_order_then_ssmr_and_arx():
-    assert tuple(CONTROLLERS) == ("rompc", "koopman", "tpwl", "ssmr", "arx")
+def test_the_registry_holds_the_controllers_in_the_papers_order_then_ssmr_hrom_and_arx():
+    assert tuple(CONTROLLERS) == ("rompc", "koopman", "tpwl", "ssmr", "hrom", "arx")
     assert [s.label for s in CONTROLLERS.values()] == ["ROMPC", "Koopman", "TPWL + SCP", "SSMR",
-                                                       "ARX"]
+                                                       "HROM + SCP", "ARX"]
     assert CONTROLLERS["tpwl"].model_stages == ("pod", "tpwl", "discretize", "lqr")
     assert CONTROLLERS["ssmr"].model_stages == ("pod", "ssm")
     assert CONTROLLERS["arx"].model_stages == ("arx",)
+    assert CONTROLLERS["hrom"].model_stages == ("pod", "simulate", "ecsw")
     # The SSMR controller is built on the public base, as the others.
     assert issubclass(SSMRController, ControllerBase)
 

@@ -1,0 +1,152 @@
+"""The nonlinear MPC on the hyper-reduced model: its plan model (rollouts, affine models
+exact at the guess, Jacobians kept per plan step), the controller tracking a reachable
+target, its registry entry, and bad settings."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import softrom.pipeline
+from softrom.core.hrom import element_set, reduced_model
+from softrom.core.hrom_linear import step_jacobians
+from softrom.fem import FEM
+from softrom.pipeline.config import load_config
+from softrom.runtime.closed_loop import run_closed_loop, summarize
+from softrom.runtime.controllers import CONTROLLERS, LoadedModel
+from softrom.runtime.hrom import HROMPlant
+from softrom.runtime.hrom_mpc import HROMPlanModel, hrom_controller
+from softrom.runtime.settings import ControlSettings
+from softrom.runtime.tasks import make_task
+
+CONFIGS = Path(softrom.pipeline.__file__).parent / "configs"
+WIDE = (-1e3, 1e3)
+
+
+@pytest.fixture(scope="module")
+def model():
+    """The tiny robot's POD-Galerkin model (every element) on 6 modes of a short FEM run
+    under random tensions, about its static equilibrium."""
+    robot = load_config(CONFIGS / "tiny.toml").robot
+    fem = FEM(robot, solver="direct")
+    q_eq = fem.static_equilibrium()
+    rng = np.random.default_rng(0)
+    u = np.repeat(rng.uniform(0, 0.5, size=(12, fem.n_inputs)) * robot.input_upper, 15, axis=0)
+    Q, _ = fem.simulate(u, q0=q_eq)
+    U = np.linalg.svd((Q - q_eq).T, full_matrices=False)[0][:, :6]
+    elements, _ = element_set(robot)
+    return reduced_model(robot, U, q_eq, elements), robot
+
+
+def _settings(robot, **kw) -> ControlSettings:
+    base = ControlSettings(settle_time=0.5, duration=3.0, startup_time=1.0, noise_std=0.0,
+                           x_bounds=WIDE, y_bounds=WIDE)
+    return dataclasses.replace(base, **kw).for_robot(robot.input_upper)
+
+
+def _target(hrom, u):
+    """The end effector's x, y where the model rests under ``u`` held (reachable)."""
+    q, v = np.zeros(hrom.n_modes), np.zeros(hrom.n_modes)
+    for _ in range(600):
+        q, v = hrom.step(q, v, u)
+    assert np.abs(v).max() < 1e-3
+    return hrom.outputs(q, v)[0][0, :2]
+
+
+def test_rollouts_and_affine_models_are_the_models(model):
+    hrom, robot = model
+    s = _settings(robot)
+    plan = HROMPlanModel(hrom, s)
+    m, n, T = hrom.n_inputs, plan.n_state, s.horizon
+    rng = np.random.default_rng(1)
+    x0 = np.r_[rng.normal(scale=5.0, size=hrom.n_modes), rng.normal(scale=0.5,
+                                                                    size=hrom.n_modes)]
+    U = rng.uniform(0, 0.6, size=(T, m)) * robot.input_upper
+    U[0, 0] = 2 * robot.input_upper[0]                # beyond the box: clipped
+    X, idx = plan.rollout(x0, U, s.dt)
+    # one step of the model at the plan's step h = control.dt per plan step, inputs clipped
+    coarse = plan.rate(s.dt).model
+    assert coarse.dt == s.dt
+    Uc = np.clip(U, s.u_min, np.asarray(s.u_upper))
+    q, v = x0[hrom.n_modes:], x0[:hrom.n_modes]
+    for j in range(T):
+        q, v = coarse.step(q, v, Uc[j])
+        np.testing.assert_array_equal(X[j + 1], np.r_[v, q])
+    dm = plan.rate(s.dt)
+    A, B, d = dm.A[idx], dm.B[idx], dm.d[idx]
+    assert A.shape == (T, n, n) and B.shape == (T, n, m) and d.shape == (T, n)
+    # exact at the guess: the affine models put the rollout's states on themselves
+    pred = np.einsum("tij,tj->ti", A, X[:-1]) + np.einsum("tij,tj->ti", B, Uc) + d
+    np.testing.assert_allclose(pred, X[1:], rtol=0, atol=1e-9 * np.abs(X).max())
+    J = step_jacobians(coarse, X[2, hrom.n_modes:], X[2, :hrom.n_modes], Uc[2])
+    np.testing.assert_array_equal(A[2], J.A)
+    assert plan.jacobian_evaluations == T
+    # the same plan steps in a later call: no new Jacobian, and the shifted plan's rollout
+    # repeats the states of the plan it shifts
+    plan.start(2 * s.dt)
+    X2, idx2 = plan.rollout(X[2], np.r_[Uc[2:], Uc[-1:], Uc[-1:]], s.dt)
+    np.testing.assert_array_equal(X2[:T - 1], X[2:])
+    dm.A[idx2]
+    assert plan.jacobian_evaluations == T + 2
+
+
+def test_hrom_mpc_tracks_a_reachable_set_point_far_better_than_zero_input(model):
+    hrom, robot = model
+    u_star = robot.input_upper * np.array([0.35, 0.0, 0.15, 0.0])
+    target = _target(hrom, u_star)
+    s = _settings(robot)
+    ref = make_task("setpoint", {"center_x": float(target[0]), "center_y": float(target[1])},
+                    start=s.settle_time, track=s.track)
+    plant = HROMPlant(hrom, np.zeros(hrom.n_modes), 0.0, 0)
+    rest = plant.end_effector()[3:5]
+    zero_rmse = float(np.linalg.norm(rest - target) / np.sqrt(2))
+    assert zero_rmse > 1.0                            # mm: a target worth moving to
+    controller = hrom_controller(HROMPlanModel(hrom, s), s, ref)
+    out = summarize(run_closed_loop(plant, controller, s, ref))
+    rmse = float(np.sqrt(out["mse_mm2"]))
+    assert rmse < 0.05 * zero_rmse, (rmse, zero_rmse)
+    assert out["fallbacks"] == 0 and out["calls"] == 26
+
+
+def test_positions_only_the_filter_estimates_the_velocities(model):
+    hrom, robot = model
+    u_star = robot.input_upper * np.array([0.0, 0.3, 0.0, 0.2])
+    target = _target(hrom, u_star)
+    s = _settings(robot, noise_std=0.05)
+    ref = make_task("setpoint", {"center_x": float(target[0]), "center_y": float(target[1])},
+                    start=s.settle_time, track=s.track)
+    plan = HROMPlanModel(hrom, s)
+    loaded = LoadedModel(plan, "the model", hrom.n_inputs, s, positions_only=True,
+                         parts={"n_measured": plan.C_y.shape[0] // 6})
+    controller = CONTROLLERS["hrom"].make(loaded, ref)
+    k = plan.C_y.shape[0] // 6
+    assert controller.estimator.system.C.shape == (3 * k, plan.n_state)
+    plant = HROMPlant(hrom, np.zeros(hrom.n_modes), s.noise_std, 0)
+    zero_rmse = float(np.linalg.norm(plant.end_effector()[3:5] - target) / np.sqrt(2))
+
+    class Positions:
+        """The plant's measurement without the velocities, as a robot gives it."""
+
+        def __getattr__(self, name):
+            return getattr(plant, name)
+
+        def measure(self):
+            return plant.measure()[3 * k:]
+
+    out = summarize(run_closed_loop(Positions(), controller, s, ref))
+    assert np.sqrt(out["mse_mm2"]) < 0.1 * zero_rmse
+
+
+def test_the_registry_entry_and_bad_settings(model):
+    hrom, robot = model
+    spec = CONTROLLERS["hrom"]
+    assert spec.label == "HROM + SCP" and spec.model_stages == ("pod", "simulate", "ecsw")
+    s = _settings(robot)
+    with pytest.raises(ValueError, match=r"control\.feedback_dt = 0\.02 s: the hyper-reduced "
+                                         r"model steps every 0\.01 s"):
+        HROMPlanModel(hrom, dataclasses.replace(s, feedback_dt=0.02, dt=0.04))
+    # the plans step at control.dt, a whole multiple of the feedback step (the settings')
+    with pytest.raises(ValueError, match=r"dt = 0\.015 must be a whole multiple of feedback_dt"):
+        dataclasses.replace(s, dt=0.015)
