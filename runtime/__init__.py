@@ -2,7 +2,8 @@
 
 Everything online lives here: the artifact loader, the piecewise-affine model, SCP with
 OSQP or DAQP, the EKF, the gain schedule, the receding-horizon controllers (TPWL + SCP and
-the ROMPC / Koopman baselines and SSMR, one registry of them), reference tasks, the
+the ROMPC / Koopman baselines, SSMR and the nonlinear MPC on the hyper-reduced model, one
+registry of them), reference tasks, the
 closed-loop runner and :func:`controller_for`, the one controller object that drives a
 robot (measured positions in, inputs out, the plan made beside the feedback). It depends
 on the artifacts only, never on the offline stages or the CLI.
@@ -34,6 +35,7 @@ if TYPE_CHECKING:
     from softrom.runtime.controllers import CONTROLLERS, ControllerSpec, LoadedModel, register
     from softrom.runtime.estimator import EKF, ExtendedKalmanFilter, Luenberger
     from softrom.runtime.experiment import build_controller
+    from softrom.runtime.hrom_mpc import HROMController, HROMPlanModel, hrom_controller
     from softrom.runtime.loader import LoadError, load, load_koopman, load_linear, load_ssm
     from softrom.runtime.model import DiscreteModel, ModelError, ReducedModel, dlqr, zoh
     from softrom.runtime.plant import FEMPlant, ModelPlant, SSMPlant
@@ -59,6 +61,7 @@ _LAZY = {
     "softrom.runtime.controllers": ("CONTROLLERS", "ControllerSpec", "LoadedModel", "register"),
     "softrom.runtime.estimator": ("EKF", "ExtendedKalmanFilter", "Luenberger"),
     "softrom.runtime.experiment": ("build_controller",),
+    "softrom.runtime.hrom_mpc": ("HROMController", "HROMPlanModel", "hrom_controller"),
     "softrom.runtime.loader": ("LoadError", "load", "load_koopman", "load_linear", "load_ssm"),
     "softrom.runtime.model": ("DiscreteModel", "ModelError", "ReducedModel", "dlqr", "zoh"),
     "softrom.runtime.plant": ("FEMPlant", "ModelPlant", "SSMPlant"),
@@ -72,13 +75,14 @@ _LAZY = {
 __all__ = [
     "CONTROLLERS", "EKF", "SCP", "ControlSettings", "Controller", "ControllerBase",
     "ControllerSpec", "ControllerStats", "DiscreteModel", "ExtendedKalmanFilter", "FEMPlant",
-    "KoopmanController", "KoopmanModel", "LoadError", "LoadedModel", "Luenberger",
-    "MPCController", "ModelError", "ModelPlant", "Plan", "ReducedModel", "Reference",
-    "RiccatiError", "RobotController", "Run", "SSMPlant", "SSMRController", "SettingsError",
-    "TaskError", "TrackingQP", "build_controller", "controller_for", "dlqr", "load",
-    "load_koopman", "load_linear", "load_run", "load_ssm", "lqr_gain", "make_task",
-    "observer_gain", "register", "rompc_controller", "run_closed_loop", "save_run",
-    "summarize", "tpwl_controller", "tracking_error", "zoh",
+    "HROMController", "HROMPlanModel", "KoopmanController", "KoopmanModel", "LoadError",
+    "LoadedModel", "Luenberger", "MPCController", "ModelError", "ModelPlant", "Plan",
+    "ReducedModel", "Reference", "RiccatiError", "RobotController", "Run", "SSMPlant",
+    "SSMRController", "SettingsError", "TaskError", "TrackingQP", "build_controller",
+    "controller_for", "dlqr", "hrom_controller", "load", "load_koopman", "load_linear",
+    "load_run", "load_ssm", "lqr_gain", "make_task", "observer_gain", "register",
+    "rompc_controller", "run_closed_loop", "save_run", "summarize", "tpwl_controller",
+    "tracking_error", "zoh",
 ]
 
 

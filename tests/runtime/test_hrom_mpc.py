@@ -18,6 +18,7 @@ from softrom.runtime.closed_loop import run_closed_loop, summarize
 from softrom.runtime.controllers import CONTROLLERS, LoadedModel
 from softrom.runtime.hrom import HROMPlant
 from softrom.runtime.hrom_mpc import HROMPlanModel, hrom_controller
+from softrom.runtime.plant import FEMPlant
 from softrom.runtime.settings import ControlSettings
 from softrom.runtime.tasks import make_task
 
@@ -150,3 +151,58 @@ def test_the_registry_entry_and_bad_settings(model):
     # the plans step at control.dt, a whole multiple of the feedback step (the settings')
     with pytest.raises(ValueError, match=r"dt = 0\.015 must be a whole multiple of feedback_dt"):
         dataclasses.replace(s, dt=0.015)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory) -> Path:
+    """The tiny config's hyper-reduced model (its ecsw stage and inputs)."""
+    from click.testing import CliRunner
+    from softrom.pipeline.cli import main
+
+    root = tmp_path_factory.mktemp("hrom") / "store"
+    res = CliRunner().invoke(main, ["run", "ecsw", "--config", "tiny", "--store", str(root),
+                                    "--quiet"])
+    assert res.exit_code == 0, res.output
+    return root
+
+
+@pytest.mark.parametrize("realtime", [False, True])
+def test_controller_for_drives_a_robot_with_hrom(store, realtime):
+    from softrom.runtime import controller_for
+
+    robot = load_config(CONFIGS / "tiny.toml").robot
+    fem = FEM(robot)
+    plant = FEMPlant(fem, robot.measured_nodes, robot.end_effector, 0.1, 0)
+    for _ in range(100):                      # at rest when the user starts
+        plant.step(np.zeros(fem.n_inputs))
+    ctrl = controller_for(store, "tiny", "hrom", realtime=realtime)
+    k = len(robot.measured_nodes)
+    ctrl.reset()
+    U, tips = [], []
+    try:
+        for step in range(150):
+            u = ctrl.step(step * fem.dt, plant.measure()[3 * k:].reshape(k, 3))
+            U.append(u)
+            tips.append(plant.end_effector()[3:5])
+            plant.step(u)
+    finally:
+        ctrl.close()
+    U = np.array(U)
+    assert np.all(np.isfinite(U)) and np.all(U >= ctrl.u_min) and np.all(U <= ctrl.u_max)
+    assert ctrl.stats.rejected == 0 and ctrl.stats.replans >= 5
+    assert np.ptp(np.array(tips), axis=0).max() > 1.0         # mm: it moved the robot
+    assert np.max(U) > 50.0
+
+
+def test_control_runs_hrom_on_the_tiny_robot(store):
+    import json
+
+    from click.testing import CliRunner
+    from softrom.pipeline.cli import main
+
+    res = CliRunner().invoke(main, ["control", "--config", "tiny", "--store", str(store),
+                                    "--controller", "hrom", "--duration", "2.5", "--json"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout[res.stdout.index("{"):])
+    assert out["controller"] == "hrom" and sorted(out["model"]) == ["ecsw", "pod", "simulate"]
+    assert out["calls"] == 6 and out["fallbacks"] == 0 and out["mse_mm2"] < 50.0
