@@ -15,10 +15,10 @@ so by the implicit-function theorem on that equation
 
 K is the corotational tangent without the rotation's derivative (docs/fem.md §4), so
 ∂f/∂q = −K + G_f, and K itself varies with the element frames R(q): both G_f and (∂K/∂q) v'
-come from the derivative of the frames. Per element, with ê_ik,m = Σ_l R_li W[k, l, m] (every
-mode's rotated displacement gradient), F the deformation gradient, σ the stress and
-dR_n = ∂R/∂q_n (the Gram–Schmidt frame's derivative along the basis rows of its first three
-nodes),
+come from the derivative of the frames. Per element, with W_m = ∂F/∂q_m = Σ_a U_a,·m g_aᵀ (the
+basis' rest-frame gradient, 3 × 3 per mode), ê_m = Rᵀ W_m (every mode's rotated displacement
+gradient), F the deformation gradient, σ the stress and dR_n = ∂R/∂q_n (the Gram–Schmidt
+frame's derivative along the basis rows of its first three nodes),
 
     (G_f)_mn = −V [σ'(sym dR_nᵀ F) : ê_m + (dR_n σ) : W_m],
     ((∂K/∂q_n) w)_m = V [σ'(sym dR_nᵀ W w) : ê_m + (dR_n σ'(sym ê w)) : W_m],
@@ -284,7 +284,7 @@ def tangent_derivative(model: Any, q: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 
 def input_jacobian(model: Any, q: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """∂(H_r(q_r) u⁺)/∂q_r, shape (r, m)·(m,) → (r, r), mN/mm (u⁺ = max(u, 0)).
+    """∂(H_r(q_r) u⁺)/∂q_r, shape (r, r), mN/mm (u⁺ = max(u, 0)).
 
     Parameters
     ----------

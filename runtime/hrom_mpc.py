@@ -144,7 +144,9 @@ class HROMPlanModel:
     :class:`~softrom.runtime.model.ReducedModel`: ``rate(dt)`` (the affine models of plan
     steps of ``dt``), ``rollout``, ``output``, ``gain``, ``C_z``, ``z_ref``, ``C_y``,
     ``y_ref``, ``metric_weights`` (the trust region bounds the positions) and
-    ``state_scale``.
+    ``state_scale``. Plan steps are linearised once per time (module docstring), so a
+    caller says when each call's plans start, :meth:`start` (:class:`HROMController`
+    does), and forgets a run with :meth:`reset`.
 
     Parameters
     ----------

@@ -218,10 +218,11 @@ def test_a_registered_controller_is_in_control_compare_and_the_plot(store, tmp_p
     assert data["hold"]["run_key"] == out["run_key"] and data["hold"]["calls"] == 0
     md = (tmp_path / "comparison.md").read_text()
     rows = [line.split(" | ")[0] for line in md.splitlines() if line.startswith("| ")][1:]
-    assert rows == ["| ROMPC", "| Koopman", "| TPWL + SCP", "| SSMR", "| Hold (toy)"]
+    assert rows == ["| ROMPC", "| Koopman", "| TPWL + SCP", "| SSMR", "| HROM + SCP",
+                    "| Hold (toy)"]
     assert "Hold (toy)" in md.split("Ordering by MSE (best first): ")[1]
-    assert legends == [["target", "ROMPC", "Koopman", "TPWL + SCP", "SSMR", "Hold (toy)",
-                        "constraint box"]]
+    assert legends == [["target", "ROMPC", "Koopman", "TPWL + SCP", "SSMR", "HROM + SCP",
+                        "Hold (toy)", "constraint box"]]
     bad = cli("control", "--config", "tiny", "--store", store, "--controller", "lqg")
     assert bad.exit_code == 2 and "'hold'" in bad.output and "'tpwl'" in bad.output
 
@@ -233,7 +234,7 @@ def test_a_changed_csv_or_task_table_is_a_new_run(store, tmp_path):
     first = cli("compare", *args, "--out", tmp_path / "a")
     assert first.exit_code == 0, first.output
     same = cli("compare", *args, "--out", tmp_path / "b")
-    assert same.output.count("(stored run control/") == 4
+    assert same.output.count("(stored run control/") == 5
     path.write_text("t,x,y\n0,-5,0\n1,-5,-2\n3,-5,-2\n")      # same name, new contents
     changed = cli("compare", *args, "--out", tmp_path / "c")
     assert changed.exit_code == 0, changed.output
