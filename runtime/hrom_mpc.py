@@ -43,6 +43,7 @@ from softrom.core.riccati import lqr_gain
 from softrom.core.weights import output_weight
 from softrom.runtime.controller import CallRecord, MPCController, Plan, PlanRequest
 from softrom.runtime.estimator import ExtendedKalmanFilter
+from softrom.runtime.scp import SCP
 from softrom.runtime.settings import ControlSettings
 from softrom.runtime.tasks import Reference
 
@@ -350,12 +351,15 @@ class HROMFilter(ExtendedKalmanFilter):
 class HROMController(MPCController):
     """:class:`~softrom.runtime.controller.MPCController` on a :class:`HROMPlanModel`: it
     tells the model when each call's plans start (the plan steps' Jacobians are kept by
-    time) and forgets its rollouts on :meth:`reset`."""
+    time), and :meth:`reset` forgets everything a run leaves behind."""
 
     def reset(self) -> None:
-        """Forget the plan, the statistics, the estimate and the model's rollouts."""
+        """Forget the plan, the statistics, the estimate, the model's rollouts and what the
+        SCP carried between calls (its radius, the QP's warm start): a run after a reset is
+        the run of a new controller."""
         super().reset()
         self.model.reset()
+        self.scp = SCP(self.model, self.settings, trust_region=self.scp.trust_region)
 
     def make_plan(self, req: PlanRequest) -> tuple[Plan, CallRecord]:
         """SCP from ``req`` on the model linearised along its plan steps."""

@@ -105,10 +105,14 @@ def test_hrom_mpc_tracks_a_reachable_set_point_far_better_than_zero_input(model)
     zero_rmse = float(np.linalg.norm(rest - target) / np.sqrt(2))
     assert zero_rmse > 1.0                            # mm: a target worth moving to
     controller = hrom_controller(HROMPlanModel(hrom, s), s, ref)
-    out = summarize(run_closed_loop(plant, controller, s, ref))
+    run = run_closed_loop(plant, controller, s, ref)
+    out = summarize(run)
     rmse = float(np.sqrt(out["mse_mm2"]))
     assert rmse < 0.05 * zero_rmse, (rmse, zero_rmse)
     assert out["fallbacks"] == 0 and out["calls"] == 26
+    # a run after a reset is a new controller's run: nothing of the last one carries over
+    again = run_closed_loop(plant, controller, s, ref)
+    np.testing.assert_array_equal(again.u, run.u)
 
 
 def test_positions_only_the_filter_estimates_the_velocities(model):
