@@ -210,3 +210,17 @@ def test_control_runs_hrom_on_the_tiny_robot(store):
     out = json.loads(res.stdout[res.stdout.index("{"):])
     assert out["controller"] == "hrom" and sorted(out["model"]) == ["ecsw", "pod", "simulate"]
     assert out["calls"] == 6 and out["fallbacks"] == 0 and out["mse_mm2"] < 50.0
+
+
+def test_a_model_without_its_ecsw_artifact_is_a_load_error_naming_it(store):
+    from softrom.runtime.loader import LoadError, resolve_ref
+
+    keys = {k: v for k, v in resolve_ref(store, "tiny").items() if k != "ecsw"}
+    s = load_config(CONFIGS / "tiny.toml").control_settings()
+    with pytest.raises(LoadError, match="ecsw"):
+        CONTROLLERS["hrom"].load(store, keys, s)
+    # settings whose feedback step is not the model's: named, as a LoadError of the model
+    bad = dataclasses.replace(s, feedback_dt=0.02, dt=0.04)
+    with pytest.raises(LoadError, match=r"hyper-reduced model ecsw/[0-9a-f]{12}: "
+                                        r"control\.feedback_dt = 0\.02 s"):
+        CONTROLLERS["hrom"].load(store, "tiny", bad)
