@@ -225,9 +225,11 @@ class _Parts:
         self.W_rows = self.W.reshape(9 * k, r)
         self.strain0 = np.ascontiguousarray(np.einsum("eai,eak->eik", el.p_local, el.grads))
         self.x = np.empty((len(self.ref), 3))
-        self.ehat = np.empty((9 * k, r))
-        self.Y1 = np.empty((9 * k, r))
-        self.Y2 = np.empty((9 * k, r))
+        # [ê; W] and [Y1; Y2] stacked, so the sum of the two products is one product
+        self.L = np.empty((18 * k, r))
+        self.L[9 * k:] = self.W_rows
+        self.Y = np.empty((18 * k, r))
+        self.ehat, self.Y1, self.Y2 = self.L[:9 * k], self.Y[:9 * k], self.Y[9 * k:]
         # cables: every (point, neighbour) link of the paths; a point is affine in q
         cn = np.asarray(model.cable_nodes, dtype=np.int64)
         self.cable_map = np.einsum("kj,kjdr->kdr", model.cable_weights, basis[cn])
@@ -264,7 +266,7 @@ def _frame_terms(model: Any, q: np.ndarray, w: np.ndarray, a_f: float, a_k: floa
                 np.ascontiguousarray(w, dtype=np.float64), p.x, p.ref, p.basis, p.nodes,
                 p.grads, p.W, p.strain0, p.volume, p.lame, float(a_f), float(a_k), p.ehat,
                 p.Y1, p.Y2)
-    return p.ehat.T @ p.Y1 + p.W_rows.T @ p.Y2
+    return p.L.T @ p.Y
 
 
 def force_jacobian(model: Any, q: np.ndarray) -> np.ndarray:

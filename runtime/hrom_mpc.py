@@ -97,7 +97,7 @@ class _PlanSteps:
         x_next = self._next_state.get(key)
         if x_next is None:
             q, v = self.model.step(x[self.r:], x[:self.r], u)
-            x_next = self._next_state[key] = np.r_[v, q]
+            x_next = self._next_state[key] = np.concatenate((v, q))
             if len(self._next_state) > self.KEEP:
                 self._next_state.popitem(last=False)
         return x_next
@@ -200,7 +200,7 @@ class HROMPlanModel:
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One model step of x = [v; q] under u (m,)."""
         q, v = self.hrom.step(x[self.r:], x[:self.r], u)
-        return np.r_[v, q]
+        return np.concatenate((v, q))
 
     def rate(self, dt: float) -> _PlanSteps:
         """The plan steps of ``dt`` (s): the model stepped at h = ``dt``."""
@@ -317,7 +317,7 @@ class _HROMFilterModel:
 
     def predict(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         J = step_jacobians(self.model, x[self.r:], x[:self.r], u)
-        return np.r_[J.v_next, J.q_next], J.A
+        return np.concatenate((J.v_next, J.q_next)), J.A
 
     def innovation(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return y - self.C @ x - self.c, self.C
