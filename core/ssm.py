@@ -642,6 +642,42 @@ def _check_data(decays: Sequence[np.ndarray],
     return decays, ctrl
 
 
+def _check_releases(releases: Sequence[np.ndarray | None] | None, n_decays: int, m: int,
+                    flow: str, weight: float) -> list[np.ndarray | None]:
+    """Validate the released inputs of :func:`fit_ssm`: one (m,) finite input or None per
+    decay; weighted in only by ``flow="steps"``.
+
+    Returns
+    -------
+    list of (ndarray, shape (m,)) or None
+        One per decay (all None when ``releases`` is None).
+
+    Raises
+    ------
+    ValueError
+        Naming ``release_weight`` or the decay (``releases[i]``) and the numbers.
+    """
+    if not (np.isfinite(weight) and weight >= 0):
+        raise ValueError(f"release_weight: must be a finite number >= 0, got {weight!r}")
+    if weight > 0 and flow != "steps":
+        raise ValueError("release_weight: the holds before the releases are steps of the "
+                         "step fit; they need flow = 'steps'")
+    if releases is None:
+        return [None] * n_decays
+    if len(releases) != n_decays:
+        raise ValueError(f"releases: {len(releases)} entries for {n_decays} decays (one input "
+                         f"or None per decay)")
+    out: list[np.ndarray | None] = []
+    for i, u in enumerate(releases):
+        if u is not None:
+            u = _finite_array(u, f"releases[{i}]", 1)
+            if u.shape != (m,):
+                raise ValueError(f"releases[{i}]: {u.shape[0]} inputs, the controlled data "
+                                 f"have {m}")
+        out.append(u)
+    return out
+
+
 def _split_decays(decays: list[np.ndarray], dt: float, cut_start: float,
                   cut_end: float | None, holdout_fraction: float, need: int,
                   what: str) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -886,20 +922,25 @@ def _log_step_map(F: np.ndarray, dt: float) -> np.ndarray:
 
 
 def _fit_steps(X_dec: list[np.ndarray], X_ctrl: list[np.ndarray], u_ctrl: list[np.ndarray],
-               delays: int, dt: float, ridge: float, decay_weight: float
+               delays: int, dt: float, ridge: float, decay_weight: float,
+               holds: Sequence[tuple[np.ndarray, np.ndarray]] = (), hold_weight: float = 0.0
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A linear flow, its input term and its rest from one-step least squares, made continuous.
 
-    The sampled map x_{k+1} ≈ F x_k + G u_k + g_e is fitted by ridge least squares over
-    every step of the controlled training trajectories (one offset g_e per trajectory: a
-    hysteretic robot settles elsewhere in each) and, weighted by ``decay_weight``, of the
-    training decays (u = 0 and no offset: each is relative to its own rest). The flow that
-    reproduces that map exactly with u held over each step is
+    The sampled map x_{k+1} ≈ F x_k + G u_k + g is fitted by ridge least squares over
+    every step of the controlled training trajectories (one offset g for all of them: a
+    trajectory of its own is what the model predicts, so its offset cannot be its own
+    either) and, weighted by ``decay_weight``, of the training decays (u = 0 and no offset:
+    each is relative to its own rest, since a hysteretic robot settles elsewhere after each)
+    and, weighted by ``hold_weight``, of the holds before the releases: a decay released from
+    an input it was held at started from a steady state of that input, x_h = F x_h + G u_h
+    (relative to the decay's rest), which ties the input term to the static deflection each
+    release shows. The flow that reproduces that map exactly with u held over each step is
 
-        ẋ = A_c x + B u + c,   A_c = log(F) / dt,   (B, c) = Γ⁻¹ (G, ḡ),
-        Γ = ∫_0^dt exp(A_c s) ds,
+        ẋ = A_c x + B u + c,   A_c = log(F) / dt,   (B, c) = Γ⁻¹ (G, g),
+        Γ = ∫_0^dt exp(A_c s) ds
 
-    ḡ the mean offset (:func:`_log_step_map` for the logarithm). Fitting the step, not a
+    (:func:`_log_step_map` for the logarithm). Fitting the step, not a
     difference quotient, is what a prediction from noisy samples needs: the regression sees
     the measurement noise the predictions start from, and it takes no derivative of it.
     With ``delays`` = 1 and the full chart
@@ -922,6 +963,11 @@ def _fit_steps(X_dec: list[np.ndarray], X_ctrl: list[np.ndarray], u_ctrl: list[n
         Ridge weight (>= 0) of the step fit.
     decay_weight : float
         Weight (>= 0) of each decay step against a controlled one.
+    holds : sequence of (x_h (r,), u_h (m,))
+        The held state before a release (mm, relative to the decay's rest) and the input it
+        was held at.
+    hold_weight : float
+        Weight (>= 0) of each hold against a controlled step.
 
     Returns
     -------
@@ -939,22 +985,24 @@ def _fit_steps(X_dec: list[np.ndarray], X_ctrl: list[np.ndarray], u_ctrl: list[n
     """
     import scipy.linalg  # on first use, as in core.zoh
 
-    r, m, n_e = X_ctrl[0].shape[1], u_ctrl[0].shape[1], len(X_ctrl)
+    r, m = X_ctrl[0].shape[1], u_ctrl[0].shape[1]
     rows, targets = [], []
-    for e, (X, u) in enumerate(zip(X_ctrl, u_ctrl, strict=True)):
+    for X, u in zip(X_ctrl, u_ctrl, strict=True):
         n = X.shape[0] - 1
-        offset = np.zeros((n, n_e))
-        offset[:, e] = 1.0
-        rows.append(np.hstack([X[:-1], u[delays:delays + n], offset]))
+        rows.append(np.hstack([X[:-1], u[delays:delays + n], np.ones((n, 1))]))
         targets.append(X[1:])
     w = math.sqrt(decay_weight)
     for X in X_dec if decay_weight > 0 else []:
-        rows.append(w * np.hstack([X[:-1], np.zeros((X.shape[0] - 1, m + n_e))]))
+        rows.append(w * np.hstack([X[:-1], np.zeros((X.shape[0] - 1, m + 1))]))
         targets.append(w * X[1:])
+    w = math.sqrt(hold_weight)
+    for x, u in holds if hold_weight > 0 else []:
+        rows.append(w * np.hstack([x, u, [0.0]])[None])
+        targets.append(w * x[None])
     K = _ridge_lstsq(np.vstack(rows), np.vstack(targets), ridge,
                      "fit of the step map (flow = 'steps', training runs and decays)",
                      "ridge_flow")
-    F, G, g = K[:, :r], K[:, r:r + m], K[:, r + m:].mean(axis=1)
+    F, G, g = K[:, :r], K[:, r:r + m], K[:, r + m]
     A_c = _log_step_map(F, dt)
     M = np.zeros((2 * r, 2 * r))
     M[:r, :r], M[:r, r:] = A_c * dt, np.eye(r) * dt
@@ -981,7 +1029,8 @@ def fit_ssm(decays: Sequence[np.ndarray],
             ridge_manifold: float = 0.0, ridge_flow: float = 0.0, ridge_input: float = 0.0,
             fd_order: int = 4, cut_start: float = 0.0, cut_end: float | None = None,
             holdout_fraction: float = 0.2, flow: str = "decays",
-            decay_weight: float = 1.0) -> SSMModel:
+            decay_weight: float = 1.0, releases: Sequence[np.ndarray | None] | None = None,
+            release_weight: float = 0.0) -> SSMModel:
     """Fit a polynomial SSM model to free decays and input-driven tip trajectories.
 
     Steps, on training data only (each a function of this module):
@@ -1002,8 +1051,9 @@ def fit_ssm(decays: Sequence[np.ndarray],
        averages over (equal to u_k where the input is constant across the stencil).
        With ``flow="steps"`` the chart and the manifold are fitted on the decays and the
        controlled data together, and steps 3 and 4 are one (``_fit_steps``, order 1 only): the
-       sampled step map with an offset per controlled trajectory, fitted on the controlled
-       data and the decays (weighted by ``decay_weight``), converted exactly into the
+       sampled step map with one offset, fitted on the controlled
+       data and the decays (weighted by ``decay_weight``) and the holds before the
+       releases (``releases``, weighted by ``release_weight``), converted exactly into the
        linear flow and its input term; the flow's rest becomes ``y_eq``.
     5. Held-out checks (``_heldout``: :func:`softrom.core.windows.windowed_rmse`, the
        windows ``softrom predict`` scores) and the spectrum of the linear part
@@ -1048,6 +1098,13 @@ def fit_ssm(decays: Sequence[np.ndarray],
         decays' oscillations.
     decay_weight : float
         With ``flow="steps"``: weight (>= 0) of a decay step against a controlled one.
+    releases : sequence of (ndarray, shape (m,) or None), optional
+        With ``flow="steps"``, one per decay: the input it was held at until its first
+        sample (the release), None for a decay without one (pushed by hand). That first
+        sample, before ``cut_start``, with every delayed copy equal, is then a steady state
+        of the input: one step of the fit (:func:`_fit_steps`). Default: no decay has one.
+    release_weight : float
+        Weight (>= 0) of each such hold against a controlled step; 0 leaves them out.
 
     Returns
     -------
@@ -1093,6 +1150,7 @@ def fit_ssm(decays: Sequence[np.ndarray],
         raise ValueError(f"decay_weight: must be a finite number >= 0, got {decay_weight!r}")
     decays, ctrl = _check_data(decays, controlled)
     n_out, m = decays[0].shape[1], ctrl[0][1].shape[1]
+    releases = _check_releases(releases, len(decays), m, flow, release_weight)
     n_y = n_out * (delays + 1)
     if dim > n_y:
         raise ValueError(f"dim: {dim} exceeds the embedding dimension n_out (delays + 1) = "
@@ -1120,8 +1178,13 @@ def fit_ssm(decays: Sequence[np.ndarray],
         R = _fit_flow(X_dec, exps, dt, fd_order, float(ridge_flow))
         B = _fit_input(X_ctrl, u_train, R, exps, delays, dt, fd_order, float(ridge_input))
     else:
+        # Each training decay's first sample (before the cut) as the state it was held at;
+        # the held-out decays are the last ones.
+        n = len(dec_train)
+        holds = [(np.tile(p[0], delays + 1) @ V, u)
+                 for p, u in zip(decays[:n], releases[:n], strict=True) if u is not None]
         R, B, x_rest = _fit_steps(X_dec, X_ctrl, u_train, delays, dt, float(ridge_flow),
-                                  float(decay_weight))
+                                  float(decay_weight), holds, float(release_weight))
         # The flow's rest is the model's origin: at order 1 Vᵀ W = I, so the chart and the
         # manifold both shift by it.
         y_eq = W @ x_rest

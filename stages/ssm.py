@@ -80,6 +80,11 @@ TABLE = {
     "decay_weight": Float(1.0, ge=0, unit="1",
                           help="with flow = 'steps': weight of a decay step against a "
                                "controlled one"),
+    "release_weight": Float(0.0, ge=0, unit="1",
+                            help="with flow = 'steps', for a [log]'s decays released from a "
+                                 "recorded input (row 0): weight of each decay's first sample "
+                                 "as a steady state of that input, against a controlled step "
+                                 "(0: not used)"),
 }
 OUTPUTS = CONTRACTS["ssm"]
 
@@ -94,6 +99,16 @@ def _linear_steps(tables: dict) -> str | None:
     t = tables["ssm"]
     if t["flow"] == "steps" and t["order"] != 1:
         return f"ssm.order: flow = 'steps' fits a linear flow, so order must be 1, got {t['order']}"
+    return None
+
+
+def _releases_apply(tables: dict) -> str | None:
+    t = tables["ssm"]
+    if t["release_weight"] > 0 and (t["flow"] != "steps" or "log" not in tables):
+        return (f"ssm.release_weight: the releases are the recorded inputs of a [log]'s decays, "
+                f"fitted as steps: set it with a [log] table and flow = 'steps', or to 0 "
+                f"(got {t['release_weight']:g} with flow = '{t['flow']}'"
+                f"{'' if 'log' in tables else ' and no [log]'})")
     return None
 
 
@@ -142,7 +157,9 @@ def run_from_log(ctx: StageContext) -> None:
     (train_dec, held_dec), (train_runs, held_runs) = log.split("decays"), log.split("runs")
     decays = [e.tip - e.rest for e in train_dec]
     controlled = [(e.tip - ee_eq, e.u[:-1]) for e in train_runs]
-    model = _fit(ctx, decays, controlled, log.dt, holdout_fraction=0.0)
+    # Row 0 of a decay holds the input it was released from, if any (none: pushed by hand).
+    releases = [e.u[0] if np.any(e.u[0] != 0) else None for e in train_dec]
+    model = _fit(ctx, decays, controlled, log.dt, holdout_fraction=0.0, releases=releases)
     m = len(log.input_names)
     try:
         model.errors.update(_heldout(model, [(e.tip - ee_eq, e.u[:-1]) for e in held_runs],
@@ -163,7 +180,8 @@ def run_from_log(ctx: StageContext) -> None:
 
 def _fit(ctx: StageContext, decays: list[np.ndarray],
          controlled: list[tuple[np.ndarray, np.ndarray]], dt: float,
-         holdout_fraction: float) -> SSMModel:
+         holdout_fraction: float, releases: list[np.ndarray | None] | None = None
+         ) -> SSMModel:
     p = ctx.params["ssm"]
     started = time.perf_counter()
     try:
@@ -172,7 +190,8 @@ def _fit(ctx: StageContext, decays: list[np.ndarray],
                         ridge_flow=p["ridge_flow"], ridge_input=p["ridge_input"],
                         fd_order=p["fd_order"], cut_start=p["cut_start"],
                         cut_end=p["cut_end"], holdout_fraction=holdout_fraction,
-                        flow=p["flow"], decay_weight=p["decay_weight"])
+                        flow=p["flow"], decay_weight=p["decay_weight"], releases=releases,
+                        release_weight=p["release_weight"])
     except SSMDiverged as exc:
         raise StageError("ssm.ridge_flow", f"the fitted model diverges on held-out data: "
                          f"{exc}; raise ssm.ridge_flow or lower ssm.order") from exc
@@ -220,10 +239,11 @@ def summary(art: Artifact) -> str:
 
 
 STAGE = Stage("ssm", run, inputs=("decay", "simulate"), table=TABLE, outputs=OUTPUTS,
-              uses=("robot",), checks=(_even_fd, _linear_steps, _log_fits), summary=summary,
+              uses=("robot",), checks=(_even_fd, _linear_steps, _releases_apply, _log_fits),
+              summary=summary,
               description="spectral-submanifold model of the end effector (SSMR)")
 
 LOG_STAGE = LogStage("ssm", run_from_log, table=TABLE, outputs=OUTPUTS, fem_only=("controlled",),
-                     checks=(_even_fd, _linear_steps, _log_fits), summary=summary,
+                     checks=(_even_fd, _linear_steps, _releases_apply, _log_fits), summary=summary,
                      description="spectral-submanifold model of the tip, from the [log] "
                                  "recordings")

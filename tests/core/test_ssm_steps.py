@@ -104,3 +104,65 @@ def test_a_mode_that_flips_sign_every_sample_is_slowed_to_the_fastest_the_rollou
     # of exactly -4 / dt, twice; along b it keeps 0.4 a sample (as fitted from noisy steps).
     np.testing.assert_allclose(lam[:2], [-4 / DT, -4 / DT], rtol=1e-9)
     assert lam[2] == pytest.approx(np.log(0.4) / DT, rel=0.02)
+
+
+def _static_gain(model, m: int) -> np.ndarray:
+    """The newest tip sample's steady-state response to each input (3, m), mm per unit."""
+    A = model.jacobian(np.zeros(model.dim))
+    return model.W[-3:] @ -np.linalg.solve(A, model.B) if m else np.zeros((3, 0))
+
+
+def test_held_releases_give_the_input_term_the_static_gain_a_short_noisy_run_misses():
+    rng = np.random.default_rng(11)
+    A0 = -0.05 * np.eye(3) + 0.01 * rng.standard_normal((3, 3))
+    A1 = -0.3 * np.eye(3)
+    A0 = A0 - A1
+    B = rng.standard_normal((3, 2))
+    true_gain = -np.linalg.solve(A0 + A1, B)           # p* = gain u at u held, c = 0
+
+    def simulate(p0, u, noise):
+        p = np.zeros((u.shape[0] + 1, 3))
+        p[0] = p[1] = p0
+        for k in range(1, u.shape[0]):
+            p[k + 1] = p[k] + A0 @ p[k] + A1 @ p[k - 1] + B @ u[k] + noise * rng.standard_normal(3)
+        return p
+
+    # The run: 120 samples of two slowly varying inputs and strong process noise.
+    t = np.linspace(0, 1, 120)
+    u_run = np.column_stack([0.6 * t, -0.4 * np.sin(3 * t)])
+    run = simulate(np.zeros(3), u_run, 0.3)
+    # Releases from six held inputs, each decay starting at that input's steady state.
+    held = rng.uniform(-1, 1, (6, 2))
+    decays = [simulate(true_gain @ uh, np.zeros((300, 2)), 0.0) for uh in held]
+    kw = dict(dt=DT, dim=6, order=1, delays=1, flow="steps", decay_weight=1.0,
+              holdout_fraction=0.0)
+    without = fit_ssm(decays, [(run, u_run)], **kw)
+    with_holds = fit_ssm(decays, [(run, u_run)], releases=list(held), release_weight=100.0,
+                         **kw)
+    err_without = np.abs(_static_gain(without, 2) - true_gain).max()
+    err_with = np.abs(_static_gain(with_holds, 2) - true_gain).max()
+    assert err_with < 0.02 * np.abs(true_gain).max()
+    assert err_with < 0.1 * err_without
+    # A zero weight, or no decay with a release, is the fit without them, bit for bit.
+    np.testing.assert_array_equal(
+        fit_ssm(decays, [(run, u_run)], releases=list(held), release_weight=0.0, **kw).B,
+        without.B)
+    np.testing.assert_array_equal(
+        fit_ssm(decays, [(run, u_run)], releases=[None] * 6, release_weight=100.0, **kw).B,
+        without.B)
+
+
+def test_releases_are_checked_against_the_decays_and_the_flow():
+    p, u = _arx_data(1, T=300)
+    kw = dict(dt=DT, dim=6, order=1, delays=1, holdout_fraction=0.0)
+    with pytest.raises(ValueError, match="releases: 1 entries for 2 decays"):
+        fit_ssm([_decay(2), _decay(3)], [(p, u[:-1])], flow="steps", releases=[None],
+                release_weight=1.0, **kw)
+    with pytest.raises(ValueError, match=r"releases\[0\]: 3 inputs, the controlled data have 2"):
+        fit_ssm([_decay(2)], [(p, u[:-1])], flow="steps", releases=[np.zeros(3)],
+                release_weight=1.0, **kw)
+    with pytest.raises(ValueError, match="release_weight: .* need flow = 'steps'"):
+        fit_ssm([_decay(2)], [(p, u[:-1])], flow="decays", releases=[np.zeros(2)],
+                release_weight=1.0, **{**kw, "order": 1})
+    with pytest.raises(ValueError, match="release_weight: must be a finite number >= 0"):
+        fit_ssm([_decay(2)], [(p, u[:-1])], flow="steps", release_weight=-1.0, **kw)

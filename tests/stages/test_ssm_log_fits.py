@@ -58,3 +58,14 @@ def test_koopman_held_out_errors_shorten_the_horizon_to_the_longest_run():
     runs = [(rng.standard_normal((9, 3)), rng.uniform(-1, 1, (8, 2)))]
     got = heldout_errors(_koopman(dt), runs, horizon=1.0)
     assert got["open_loop_horizon_s"] == pytest.approx(7 * dt)
+
+
+def test_a_release_weight_without_a_log_or_the_steps_flow_is_a_config_error():
+    from softrom.stages.ssm import _releases_apply
+    log = {"decays": [], "runs": []}
+    assert _releases_apply({"ssm": {"flow": "steps", "release_weight": 10.0}, "log": log}) is None
+    assert _releases_apply({"ssm": {"flow": "decays", "release_weight": 0.0}}) is None
+    msg = _releases_apply({"ssm": {"flow": "steps", "release_weight": 10.0}})
+    assert msg.startswith("ssm.release_weight: ") and "no [log]" in msg
+    msg = _releases_apply({"ssm": {"flow": "decays", "release_weight": 1.0}, "log": log})
+    assert "flow = 'decays'" in msg
