@@ -14,7 +14,8 @@ held-out episodes (``log.holdout``) are kept out of the fit and give the reporte
 and the model is fitted for the log's robot (the episodes' digest) and inputs (its columns).
 For measured data ``ssm.flow = "steps"`` fits the linear flow step by step on the runs and
 the decays (:func:`softrom.core.ssm.fit_ssm`) instead of from the decays' difference
-quotients.
+quotients; with ``ssm.release_weight`` each decay whose row 0 holds the input it was
+released from also counts as a steady state of that input.
 """
 
 from __future__ import annotations
