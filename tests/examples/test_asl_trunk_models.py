@@ -41,8 +41,7 @@ def test_the_example_builds_its_models_within_a_minute(built):
     assert built[2] < 60.0
 
 
-def test_the_ssm_beats_both_baselines_up_to_1_s_on_the_held_out_run_and_predict_says_where_not(
-        built):
+def test_the_ssm_beats_both_baselines_from_half_a_second_on_and_predict_says_where_not(built):
     config, store, _ = built
     result = CliRunner().invoke(main, ["predict", "--config", str(config), "--store", str(store),
                                        "--log", str(config.parent / "runs" / "beta_4.csv"),
@@ -54,11 +53,11 @@ def test_the_ssm_beats_both_baselines_up_to_1_s_on_the_held_out_run_and_predict_
     assert list(ssm) == ["0.1", "0.5", "1", "all"]
     for h in ssm:
         assert ssm[h] < persistence[h], h
-    for h in ("0.1", "0.5", "1"):
+    for h in ("0.5", "1", "all"):
         assert ssm[h] < arx[h], h
-    assert ssm["1"] < 0.75 * persistence["1"]
-    assert ssm["all"] < 0.4 * persistence["all"]
-    # Over the whole run the least-squares baseline predicts better, and predict says so.
-    assert ssm["all"] > arx["all"]
-    assert (f"warning: ssmr loses to the arx baseline ({arx['all']:.2f} mm) at the whole "
-            f"episode (all): ssmr {ssm['all']:.2f} mm tip RMSE") in result.stderr
+    assert ssm["1"] < 0.67 * persistence["1"] and ssm["1"] < 0.9 * arx["1"]
+    assert ssm["all"] < 0.35 * persistence["all"]
+    # At 0.1 s the least-squares baseline predicts better, and predict says so.
+    assert ssm["0.1"] > arx["0.1"]
+    assert (f"warning: ssmr loses to the arx baseline ({arx['0.1']:.2f} mm) at 0.1 s: ssmr "
+            f"{ssm['0.1']:.2f} mm tip RMSE") in result.stderr
