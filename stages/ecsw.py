@@ -1,12 +1,15 @@
 """Stage ``ecsw``: element weights of the hyper-reduced POD-Galerkin model (docs/method.md,
 hyper-reduction).
 
-Training states are taken evenly over the ``simulate`` stage's runs and projected on the POD
-basis, q = q_ref + U Uᵀ (q^f − q_ref): the states the reduced model itself moves through. At
-each the reduced elastic force of every element g_e = U_eᵀ f_e(q) (an r-vector) is computed
-with the FEM's kernel; stacked over the snapshots they form G (n_snap · r × E), and the full
-reduced force is b = G 1. Non-negative weights ξ ≥ 0 with ‖G ξ − b‖ ≤ τ ‖b‖ and few nonzeros
-come from Lawson and Hanson's active-set NNLS stopped as soon as the tolerance is met
+The basis is the ``pod`` stage's, or with ``ecsw.modes`` an own POD of the same snapshots
+(:func:`own_basis`). Training states are taken evenly over the ``simulate`` stage's runs and
+projected on the basis, q = q_ref + U Uᵀ (q^f − q_ref): the states the reduced model itself
+moves through; the static equilibrium is projected alike. At each the reduced elastic force of
+every element g_e = U_eᵀ f_e(q) (an r-vector) is computed with the FEM's kernel. The fit's rows
+are every state's force increment from the equilibrium, scaled to norm 1
+(:func:`increment_rows`), and the reduced force at the equilibrium itself as equalities:
+non-negative weights ξ ≥ 0 with ‖Ĝ ξ − b̂‖ ≤ τ ‖b̂‖, G_eq ξ = b_eq and few nonzeros come
+from Lawson and Hanson's active-set NNLS stopped as soon as the tolerance is met
 (:func:`greedy_nnls`); the elements with ξ_e > 0 and everything the reduced step needs
 (:func:`softrom.core.hrom.reduced_model`) are the artifact. The fit's residual on as many
 held-out states (midway between the training ones) says how well the weights generalise.
@@ -27,8 +30,8 @@ from softrom.store import Artifact
 if TYPE_CHECKING:
     from softrom.core.hrom import ElementSet
 
-__all__ = ["NNLSResult", "STAGE", "greedy_nnls", "reduced_element_forces", "relative_residual",
-           "snapshot_states"]
+__all__ = ["NNLSResult", "STAGE", "greedy_nnls", "increment_rows", "own_basis",
+           "reduced_element_forces", "relative_residual", "snapshot_states"]
 
 
 class NNLSResult:
@@ -42,10 +45,14 @@ class NNLSResult:
         ‖G ξ − b‖ / ‖b‖ reached.
     iterations : int
         Elements added (including ones dropped again).
+    exact_residual : float
+        ‖C ξ − d‖ / ‖d‖ of the rows fitted as equalities (0 without them).
     """
 
-    def __init__(self, weights: np.ndarray, residual: float, iterations: int) -> None:
+    def __init__(self, weights: np.ndarray, residual: float, iterations: int,
+                 exact_residual: float = 0.0) -> None:
         self.weights, self.residual, self.iterations = weights, residual, iterations
+        self.exact_residual = exact_residual
 
     @property
     def support(self) -> np.ndarray:
@@ -53,8 +60,15 @@ class NNLSResult:
         return np.flatnonzero(self.weights > 0)
 
 
+#: Weight of the rows fitted as equalities, relative to ‖b‖ / ‖d‖: large enough that the
+#: active set matches them first (to ~1e-8 relative on the Diamond), small enough that the
+#: Gram matrix keeps the training rows' digits.
+EXACT_WEIGHT = 100.0
+
+
 def greedy_nnls(G: np.ndarray, b: np.ndarray, tolerance: float,
-                max_elements: int | None = None) -> NNLSResult:
+                max_elements: int | None = None,
+                exact: tuple[np.ndarray, np.ndarray] | None = None) -> NNLSResult:
     """Lawson–Hanson NNLS on min ‖G ξ − b‖, ξ ≥ 0, stopped once ‖G ξ − b‖ ≤ τ ‖b‖.
 
     Each outer iteration adds the element of largest [Gᵀ (b − G ξ)]_e (the steepest descent
@@ -72,31 +86,39 @@ def greedy_nnls(G: np.ndarray, b: np.ndarray, tolerance: float,
         τ in (0, 1).
     max_elements
         Stop (with the residual reached) when this many are active; default E.
+    exact : (C, d), shapes (n_c, E), (n_c,), optional
+        Rows to reproduce as equalities, C ξ = d: appended to G, b with the weight
+        :data:`EXACT_WEIGHT` ‖b‖ / ‖d‖, so that they dominate the descent, and left out of
+        the residual that stops the fit.
 
     Returns
     -------
     NNLSResult
     """
     n, E = G.shape
+    # the equality rows enter only through Gᵀb and the Gram columns (G is not copied)
+    C, d = exact if exact is not None else (np.zeros((0, E)), np.zeros(0))
+    w2 = (EXACT_WEIGHT * float(np.linalg.norm(b)) / float(np.linalg.norm(d))) ** 2 \
+        if exact is not None else 0.0
     limit = E if max_elements is None else min(int(max_elements), E)
-    Gtb = G.T @ b
+    Gtb = G.T @ b + w2 * (C.T @ d)
     bb = float(b @ b)
-    target = (tolerance**2) * bb
+    bb_all = bb + w2 * float(d @ d)
     xi = np.zeros(E)
     active: list[int] = []
     gram = np.zeros((E, 0))                          # G.T @ G[:, active]
-    w = Gtb.copy()                                   # G.T (b - G xi)
-    res2 = bb
+    w_desc = Gtb.copy()                              # G.T (b - G xi)
+    res = 1.0 if bb > 0 else 0.0
     iterations = 0
-    while res2 > target and len(active) < limit:
-        w_in = w.copy()
+    while res > tolerance and len(active) < limit:
+        w_in = w_desc.copy()
         w_in[active] = -np.inf
         e = int(np.argmax(w_in))
         if w_in[e] <= 0:
             break                                    # optimal: no descent left
         iterations += 1
         active.append(e)
-        gram = np.hstack([gram, G.T @ G[:, e:e + 1]])
+        gram = np.hstack([gram, G.T @ G[:, e:e + 1] + w2 * (C.T @ C[:, e:e + 1])])
         while True:
             P = np.asarray(active)
             A = gram[P]                              # (p, p) Gram matrix of the active set
@@ -115,10 +137,16 @@ def greedy_nnls(G: np.ndarray, b: np.ndarray, tolerance: float,
             if not active:
                 break
         P = np.asarray(active, dtype=np.int64)
-        w = Gtb - gram @ xi[P]
-        # ‖b − G ξ‖² = bᵀb − 2 ξᵀ Gᵀ b + ξᵀ GᵀG ξ over the active set
-        res2 = max(bb - 2.0 * float(xi[P] @ Gtb[P]) + float(xi[P] @ (gram[P] @ xi[P])), 0.0)
-    return NNLSResult(xi, float(np.sqrt(res2 / bb)) if bb > 0 else 0.0, iterations)
+        w_desc = Gtb - gram @ xi[P]
+        # ‖b − G ξ‖² = bᵀb − 2 ξᵀ Gᵀ b + ξᵀ GᵀG ξ over the active set, less the equality
+        # rows' share (they do not count towards the tolerance)
+        res2 = bb_all - 2.0 * float(xi[P] @ Gtb[P]) + float(xi[P] @ (gram[P] @ xi[P]))
+        if exact is not None:
+            res2 -= w2 * float(np.sum((C[:, P] @ xi[P] - d) ** 2))
+        res = float(np.sqrt(max(res2, 0.0) / bb))
+    exact_res = float(np.linalg.norm(C @ xi - d) / np.linalg.norm(d)) if exact is not None \
+        else 0.0
+    return NNLSResult(xi, res, iterations, exact_res)
 
 
 def relative_residual(G: np.ndarray, b: np.ndarray, weights: np.ndarray) -> float:
@@ -165,21 +193,76 @@ def reduced_element_forces(elements: ElementSet, basis: np.ndarray, q_ref: np.nd
     return out
 
 
+def increment_rows(G: np.ndarray, g_eq: np.ndarray, floor: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """The fit's rows: each state's force increment from the equilibrium, scaled to norm 1.
+
+    State i's block (G_i − G_eq) / s_i with s_i = max(‖b_i − b_eq‖, floor), b = G 1: every
+    state weighs alike, however far it is from the equilibrium (unscaled, the few
+    large-tension states dominate ‖b‖ and the small deflections are fitted worst).
+
+    Parameters
+    ----------
+    G : ndarray, shape (s · r, E)
+        :func:`reduced_element_forces` of s states; overwritten with the result.
+    g_eq : ndarray, shape (r, E)
+        The same at the equilibrium.
+    floor : float
+        Lowest scale, mN (states at the equilibrium itself).
+
+    Returns
+    -------
+    G, b : ndarray, shapes (s · r, E), (s · r,)
+    """
+    r, E = g_eq.shape
+    blocks = G.reshape(-1, r, E)
+    blocks -= g_eq
+    b = blocks.sum(axis=2)
+    scale = 1.0 / np.maximum(np.linalg.norm(b, axis=1), floor)
+    blocks *= scale[:, None, None]
+    return G, (b * scale[:, None]).ravel()
+
+
+def own_basis(z: Any, kind: str, q_ref: np.ndarray, modes: int) -> np.ndarray:
+    """``modes`` POD modes of the POD run's snapshots of the pod stage's kind, about q_ref.
+
+    Returns
+    -------
+    ndarray, shape (3N, modes)
+        Orthonormal columns; its first columns span the pod stage's basis when that has
+        fewer modes (the same snapshots and SVD).
+    """
+    from softrom.stages.pod import pod_randomized, pod_snapshots
+
+    source, n = pod_snapshots(z, kind, q_ref)
+    if modes > n:
+        raise StageError("ecsw.modes", f"{modes} modes asked for but the POD run has only "
+                         f"{n} snapshots; lower ecsw.modes")
+    return pod_randomized(source, q_ref.size, rank=modes).basis
+
+
 # ----------------------------------------------------------------------------- the stage
 
 TABLE = {
     "tolerance": Float(0.01, gt=0, lt=1, unit="1",
-                       help="relative residual |G xi - b| / |b| of the weight fit on the "
-                            "training snapshots (SOFA's tolGIE; smaller keeps more elements)"),
+                       help="relative residual of the weight fit on the training snapshots "
+                            "(their force increments from the equilibrium, each of norm 1); "
+                            "smaller keeps more elements"),
     "snapshots": Int(200, ge=2, help="training states, evenly over the runs (as many "
                                      "held-out states midway between them)"),
     "runs": Str("both", choices=("pod", "tpwl", "both"),
                 help="simulate runs the training states come from"),
+    "modes": Int(0, ge=0, help="basis of the model: 0 the pod stage's, r > 0 an own POD of r "
+                               "modes of the same snapshots (a plant needs more modes than "
+                               "a TPWL controller)"),
 }
 OUTPUTS = CONTRACTS["ecsw"]
 
 #: Snapshots per resumable chunk of the force matrix.
 CHUNK = 25
+
+#: Scale floor of a state's force increment, relative to the largest one (states at rest).
+FLOOR = 1e-3
 
 
 def _chunk(task: dict[str, Any]) -> dict[str, np.ndarray]:
@@ -224,7 +307,9 @@ def run(ctx: StageContext) -> None:
     robot = ctx.config.robot
     z = ctx.inputs["simulate"].zarr()
     with ctx.inputs["pod"].h5() as f:
-        U, q_ref = f["basis"][()], f["q_ref"][()]
+        U, q_ref, kind = f["basis"][()], f["q_ref"][()], str(f.attrs["snapshot"])
+    if p["modes"]:
+        U = own_basis(z, kind, q_ref, p["modes"])
     runs = ("pod", "tpwl") if p["runs"] == "both" else (p["runs"],)
     blocks, split = _blocks(z, runs, p["snapshots"])
     where = str(ctx.inputs["simulate"].path / "data.zarr")
@@ -241,16 +326,22 @@ def run(ctx: StageContext) -> None:
 
     started = time.perf_counter()
     ctx.map_chunks(_chunk, tasks, names, keep, desc="ecsw forces")
-    t_forces = time.perf_counter() - started
     elements, _ = element_set(robot)
+    q_eq = np.asarray(z["q_equilibrium"][...])
+    g_eq = reduced_element_forces(elements, U, q_ref, q_eq[None])
+    t_forces = time.perf_counter() - started
+    b_eq = g_eq.sum(axis=1)
     G = np.vstack([parts.pop(i) for i in range(split)])
     n_train = sum(len(s) for _, s in blocks[:split])
-    b = G.sum(axis=1)
+    r = U.shape[1]
+    floor = FLOOR * float(np.linalg.norm((G.sum(axis=1) - np.tile(b_eq, n_train))
+                                         .reshape(-1, r), axis=1).max())
+    G, b = increment_rows(G, g_eq, floor)
     started = time.perf_counter()
     # one matrix-vector product and one small solve per iteration: waking BLAS threads for
     # each costs more than the products
     with single_threaded():
-        fit = greedy_nnls(G, b, p["tolerance"])
+        fit = greedy_nnls(G, b, p["tolerance"], exact=(g_eq, b_eq))
     t_fit = time.perf_counter() - started
     if fit.residual > p["tolerance"]:
         raise StageError("ecsw.tolerance", f"the weight fit stopped at a relative residual "
@@ -261,8 +352,7 @@ def run(ctx: StageContext) -> None:
     del G
     r2 = b2 = 0.0
     for name in names[split:]:
-        G_held = ctx.chunks.load(name)["G"]
-        b_held = G_held.sum(axis=1)
+        G_held, b_held = increment_rows(ctx.chunks.load(name)["G"], g_eq, floor)
         r2 += float(np.sum((G_held @ fit.weights - b_held) ** 2))
         b2 += float(b_held @ b_held)
     held = float(np.sqrt(r2 / b2))
@@ -283,8 +373,8 @@ def run(ctx: StageContext) -> None:
                      robot_digest=robot.digest)
     ctx.info.update(elements_kept=int(kept.size), elements=len(elements),
                     active_nodes=model.n_nodes, modes=model.n_modes, residual=fit.residual,
-                    heldout_residual=held, n_snapshots=n_train, forces_s=round(t_forces, 3),
-                    fit_s=round(t_fit, 3))
+                    equilibrium_residual=fit.exact_residual, heldout_residual=held,
+                    n_snapshots=n_train, forces_s=round(t_forces, 3), fit_s=round(t_fit, 3))
 
 
 def summary(art: Artifact) -> str:

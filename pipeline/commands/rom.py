@@ -2,7 +2,8 @@
 
 ``softrom bench rom --config C [--json]``
     Reads the config's ``simulate``, ``pod``, ``validate`` and ``ecsw`` artifacts at their
-    current keys (``softrom run --config C validate ecsw`` builds them) and reports
+    current keys (``softrom run --config C validate ecsw`` builds them; the model's basis is
+    the pod stage's, or with ``ecsw.modes`` the stage's own POD, recomputed) and reports
     :data:`softrom.bench.rom.REPORT_KEYS` (``--json``: exactly those); the text form adds the
     Galerkin model with every element beside it.
 
@@ -33,6 +34,7 @@ def _inputs(opts: Options) -> tuple[Any, dict[str, Any]]:
     from softrom.pipeline.options import current_graph
     from softrom.runtime.hrom import load_hrom
     from softrom.runtime.loader import LoadError
+    from softrom.stages.ecsw import own_basis
     from softrom.store import Store, StoreError
 
     graph = current_graph()
@@ -55,7 +57,11 @@ def _inputs(opts: Options) -> tuple[Any, dict[str, Any]]:
             sim = store.open("simulate", keys["simulate"].key)
             q_eq = np.asarray(sim.zarr()["q_equilibrium"][...])
             with store.open("pod", keys["pod"].key).h5() as f:
-                basis, q_ref = f["basis"][()], f["q_ref"][()]
+                basis, q_ref, kind = f["basis"][()], f["q_ref"][()], str(f.attrs["snapshot"])
+            modes = int(cfg.tables["ecsw"]["modes"])
+            if modes:
+                # the stage's own POD, recomputed: deterministic, from the same snapshots
+                basis = own_basis(sim.zarr(), kind, q_ref, modes)
             with store.open("validate", keys["validate"].key).h5() as f:
                 validation = {"u": f["u"][()], "ee_fem": f["ee_fem"][()],
                               "rms_mm": float(f.attrs["rms_mm"])}
@@ -63,6 +69,9 @@ def _inputs(opts: Options) -> tuple[Any, dict[str, Any]]:
             model, meta = load_hrom(store, {"ecsw": keys["ecsw"].key})
     except (StoreError, LoadError, KeyError) as exc:
         _fail(str(exc), EXIT_FAILURE)
+    if basis.shape[1] != model.n_modes:
+        _fail(f"ecsw/{keys['ecsw'].key[:12]} has {model.n_modes} modes, its basis "
+              f"{basis.shape[1]}: rebuild it with `softrom run ecsw`", EXIT_FAILURE)
     fit = {"tolerance": meta["tolerance"], "n_elements": meta["n_elements"],
            "fit_s": ecsw.manifest.get("info", {}).get("fit_s", float("nan"))}
     return cfg.robot, {"model": model, "validation": validation, "q_equilibrium": q_eq,
