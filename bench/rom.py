@@ -91,7 +91,7 @@ def bench_rom(model: HyperReducedModel, fem: Any, validation: dict[str, Any],
     q_equilibrium : ndarray, shape (3N,)
         The start of the validation run, mm.
     basis, q_ref : ndarray, shapes (3N, r), (3N,)
-        The POD basis and reference the model is built on.
+        The basis and reference the model is built on (the pod stage's, or its own POD).
     fit : dict
         ``tolerance``, ``n_elements`` and ``fit_s`` of the ``ecsw`` artifact.
     fem_steps
