@@ -331,9 +331,16 @@ def run(ctx: StageContext) -> None:
     g_eq = reduced_element_forces(elements, U, q_ref, q_eq[None])
     t_forces = time.perf_counter() - started
     b_eq = g_eq.sum(axis=1)
-    G = np.vstack([parts.pop(i) for i in range(split)])
-    n_train = sum(len(s) for _, s in blocks[:split])
     r = U.shape[1]
+    n_train = sum(len(s) for _, s in blocks[:split])
+    # filled block by block, each freed as it is copied: the training rows are in memory once
+    G = np.empty((n_train * r, len(elements)))
+    row = 0
+    for i in range(split):
+        part = parts.pop(i)
+        G[row:row + len(part)] = part
+        row += len(part)
+        del part
     floor = FLOOR * float(np.linalg.norm((G.sum(axis=1) - np.tile(b_eq, n_train))
                                          .reshape(-1, r), axis=1).max())
     G, b = increment_rows(G, g_eq, floor)
