@@ -12,27 +12,30 @@ valid measurement for ``control.stale_after`` seconds, or no plan in force for t
 beyond its replanning period, the controller is ``"held"`` at :meth:`RobotController.safe_inputs`
 (``control.on_stale``). An exception of the planner leaves the previous plan in force.
 
-In real-time mode (``realtime=True``) the OCP runs in a worker thread, given the newest
-estimate; ``step`` only estimates and applies the newest finished plan (indexed by the time
-since that plan's start) with its gain, so it returns in bounded time whatever a plan costs.
-The synchronous mode plans inside ``step``, as the simulated closed loop does.
+In real-time mode (``realtime=True``) the OCP runs in a worker process
+(:class:`~softrom.runtime.planner.Planner`, which builds its own copy of the controller from
+the store), given the newest estimate; ``step`` only estimates and applies the newest
+finished plan (indexed by the time since that plan's start) with its gain, so it returns in
+bounded time whatever a plan costs, and never waits for the interpreter a plan holds. The
+synchronous mode plans inside ``step``, as the simulated closed loop does.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
-import threading
 import time
 import tomllib
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from softrom.core.schema import SchemaError, validate_table
-from softrom.runtime.controller import Controller, Plan, PlanRequest
+from softrom.runtime.controller import Controller, Plan
 from softrom.runtime.controllers import CONTROLLERS
 from softrom.runtime.experiment import (
     check_data_range,
@@ -41,6 +44,7 @@ from softrom.runtime.experiment import (
     check_robot,
 )
 from softrom.runtime.model import ReducedModel
+from softrom.runtime.planner import Planner, timed_plan
 from softrom.runtime.settings import CONTROL_TABLE, ControlSettings, SettingsError
 from softrom.runtime.tasks import TASK_TABLE, Reference, make_task
 from softrom.store import Store
@@ -81,80 +85,6 @@ class ControllerStats:
     rejected: int = 0
     replans: int = 0
     held: int = 0
-
-
-def _timed_plan(controller: Any, req: PlanRequest) -> tuple[Any, float]:
-    """``controller.make_plan(req)`` (or the exception it raised) and its wall time (s)."""
-    start = time.perf_counter()
-    try:
-        result: Any = controller.make_plan(req)
-    except Exception as exc:   # the feedback goes on with the previous plan
-        result = exc
-    return result, time.perf_counter() - start
-
-
-class _Planner:
-    """The worker thread that makes plans beside the feedback: the newest request only.
-
-    A request not yet started is replaced by a newer one; a result is handed back with the
-    generation it was asked in, so a plan asked for before a reset is dropped.
-    """
-
-    def __init__(self, controller: Any) -> None:
-        self.controller = controller
-        self._cv = threading.Condition()
-        self._pending: tuple[int, PlanRequest] | None = None
-        self._results: list[tuple[int, Any, float]] = []
-        self._stop = False
-        self.busy = False
-        self.generation = 0
-        self._thread = threading.Thread(target=self._run, name="softrom-planner", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while True:
-            with self._cv:
-                while self._pending is None and not self._stop:
-                    self._cv.wait()
-                if self._stop:
-                    return
-                generation, req = self._pending
-                self._pending = None
-                self.busy = True
-            result, seconds = _timed_plan(self.controller, req)
-            with self._cv:
-                self.busy = False
-                self._results.append((generation, result, seconds))
-
-    @property
-    def alive(self) -> bool:
-        return self._thread.is_alive()
-
-    def submit(self, req: PlanRequest) -> None:
-        with self._cv:
-            self._pending = (self.generation, req)
-            self._cv.notify()
-
-    def take(self) -> list[tuple[Any, float]]:
-        """The results finished since the last call, oldest first: ((plan, record) or the
-        exception raised, seconds)."""
-        with self._cv:
-            out = [(r, sec) for g, r, sec in self._results if g == self.generation]
-            self._results = []
-        return out
-
-    def forget(self) -> None:
-        """Drop the pending request and every result still to come."""
-        with self._cv:
-            self.generation += 1
-            self._pending = None
-            self._results = []
-
-    def close(self) -> None:
-        with self._cv:
-            self._stop = True
-            self._cv.notify()
-        self._thread.join(timeout=5.0)
 
 
 #: What a controller must have to be planned beside its feedback.
@@ -216,8 +146,10 @@ class RobotController:
         With ``u_max`` resolved and ``settle_time`` 0.
     n_measured : int
         Points expected in ``y``.
-    realtime : bool
-        Plan in a worker thread (``True``) or inside ``step``.
+    planner : callable() -> Controller, optional
+        Real-time mode: a picklable recipe that builds, in the worker process, a copy of
+        ``controller`` (the plans are made by its ``make_plan``). ``None``: plan inside
+        ``step``.
 
     Attributes
     ----------
@@ -235,9 +167,10 @@ class RobotController:
     """
 
     def __init__(self, controller: Controller, kind: str, inputs: tuple[str, ...],
-                 settings: ControlSettings, n_measured: int, realtime: bool = False) -> None:
+                 settings: ControlSettings, n_measured: int,
+                 planner: Callable[[], Any] | None = None) -> None:
         whole = not all(hasattr(controller, part) for part in PARTS)
-        if whole and realtime:
+        if whole and planner is not None:
             raise ValueError(f"controller {kind!r} plans inside its call (it has no "
                              f"{', '.join(p for p in PARTS if not hasattr(controller, p))}):"
                              f" it cannot plan beside the feedback; use realtime=False")
@@ -254,11 +187,11 @@ class RobotController:
         self.u_max = np.broadcast_to(np.asarray(settings.u_upper, float), (m,)).copy()
         self.n_measured = int(n_measured)
         self.dt = float(settings.feedback_dt)
-        self.realtime = bool(realtime)
+        self.realtime = planner is not None
         # A plan is due every period; the one in force may be that much older, and no more
         # than stale_after beyond it.
         self._period = _replan_period(controller, settings)
-        self._planner = _Planner(controller) if self.realtime else None
+        self._planner = Planner(planner) if planner is not None else None
         self.reset()
 
     # -------------------------------------------------------------- the user's interface
@@ -324,7 +257,7 @@ class RobotController:
         if failure:
             status, message = "error", failure
         if status == "ok" and self._planner is not None and not self._planner.alive:
-            status, message = "error", "the planner thread stopped"
+            status, message = "error", "the planner process stopped"
         held = self._held(t)
         if held:
             u = self.safe_inputs()
@@ -397,7 +330,10 @@ class RobotController:
             req = ctrl.request(t)
             if req is None:
                 return ""
-            results = [_timed_plan(ctrl, req)]
+            result, seconds = timed_plan(ctrl, req)
+            if isinstance(result, Exception):
+                result = f"{type(result).__name__}: {result}"
+            results = [(result, seconds)]
         else:
             req = ctrl.request(t, from_estimate=True)
             if req is not None:
@@ -406,9 +342,9 @@ class RobotController:
         failure = ""
         for result, seconds in results:
             self.stats.solve_s.append(seconds)
-            if isinstance(result, Exception):
+            if isinstance(result, str):
                 self.stats.fallbacks += 1
-                failure = f"{type(result).__name__}: {result}"
+                failure = result
                 continue
             plan, record = result
             if record.fallback and ctrl.plan is not None:
@@ -559,7 +495,8 @@ def controller_for(store: Store | str | os.PathLike[str], ref: Any, kind: str,
         the config's ``[task]`` table, starting at t = 0; or a :class:`Reference` over the
         tracked coordinates. Default: the config's ``task.name``.
     realtime : bool
-        Plan in a worker thread beside the feedback (``step`` never waits for a plan).
+        Plan in a worker process beside the feedback (``step`` never waits for a plan); the
+        worker loads the same model from ``store`` itself.
 
     Raises
     ------
@@ -609,4 +546,12 @@ def controller_for(store: Store | str | os.PathLike[str], ref: Any, kind: str,
     inputs = (setup.inputs if setup is not None
               else tuple(f"u{i + 1}" for i in range(loaded.n_inputs)))
     n_measured = int(loaded.parts.get("n_measured", setup.n_measured if setup else 1))
-    return RobotController(controller, kind, inputs, s, n_measured, realtime=realtime)
+    planner = (functools.partial(_planning_copy, str(store.root), ref, kind, settings,
+                                 reference) if realtime else None)
+    return RobotController(controller, kind, inputs, s, n_measured, planner)
+
+
+def _planning_copy(root: str, ref: Any, kind: str, settings: ControlSettings,
+                   reference: Reference) -> Controller:
+    """The controller :func:`controller_for` makes, built anew (in the planner process)."""
+    return controller_for(root, ref, kind, settings, reference).controller

@@ -27,7 +27,6 @@ import json
 import math
 import signal
 import struct
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -379,24 +378,15 @@ def on_signals(server: Server) -> Iterator[None]:
             signal.signal(s, handler)
 
 
-#: The interpreter's thread switch interval while serving (s): a request waits at most about
-#: this long for the planner thread to hand over the interpreter (the default is 5 ms, half
-#: a feedback period).
-SWITCH_INTERVAL_S = 1e-4
-
-
 @contextlib.contextmanager
 def _responsive() -> Iterator[None]:
-    """While serving: a short thread switch interval, and the objects loaded so far left out
-    of the garbage collector's full passes (a pause in the feedback path otherwise)."""
-    interval = sys.getswitchinterval()
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    """While serving: the objects loaded so far left out of the garbage collector's full
+    passes (a pause in the feedback path otherwise)."""
     gc.freeze()
     try:
         yield
     finally:
         gc.unfreeze()
-        sys.setswitchinterval(interval)
 
 
 def serve_zmq(server: Server, endpoint: str,

@@ -99,6 +99,7 @@ def _controller(opts: Options, ctx: dict[str, Any], kind: str) -> Any:
     from softrom.pipeline.options import print_warning
     from softrom.runtime import controller_for
     from softrom.runtime.loader import LoadError
+    from softrom.runtime.planner import PlannerError
 
     try:
         with warnings.catch_warnings(record=True) as caught:
@@ -112,6 +113,8 @@ def _controller(opts: Options, ctx: dict[str, Any], kind: str) -> Any:
                     f"--store {opts.store}", EXIT_FAILURE) from None
     except ValueError as exc:      # a model of another robot, a task it cannot follow
         raise _Fail(str(exc), EXIT_USAGE) from None
+    except PlannerError as exc:
+        raise _Fail(str(exc), EXIT_FAILURE) from None
     return controller
 
 

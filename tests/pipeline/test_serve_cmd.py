@@ -69,6 +69,14 @@ class Serve:
         self.socket.setsockopt(zmq.LINGER, 0)
         self.socket.connect(ready["ready"])
 
+    def planner(self) -> int:
+        """The process id of the server's planner process (its one child)."""
+        children = Path(f"/proc/{self.proc.pid}/task/{self.proc.pid}/children").read_text()
+        pids = [int(p) for p in children.split()
+                if "softrom.runtime.planner" in Path(f"/proc/{p}/cmdline").read_text()]
+        assert len(pids) == 1, children
+        return pids[0]
+
     def ask(self, request) -> dict:
         self.socket.send(json.dumps(request).encode())
         return json.loads(self.socket.recv())
@@ -80,6 +88,20 @@ class Serve:
         return self.proc.returncode, out, err
 
 
+def gone(pid: int, within: float = 10.0) -> bool:
+    """Whether process ``pid`` has ended within ``within`` s (a zombie has)."""
+    end = time.monotonic() + within
+    while time.monotonic() < end:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0]
+        except (FileNotFoundError, ProcessLookupError):
+            return True
+        if state in ("Z", "X"):
+            return True
+        time.sleep(0.02)
+    return False
+
+
 def read_back(folder: Path):
     table = tomllib.loads((folder / "softrom.toml").read_text())["log"]
     return read_log(validate_table("log", LOG_TABLE, table, folder), folder)
@@ -88,6 +110,7 @@ def read_back(folder: Path):
 def test_serve_answers_records_and_stops_on_request(store, tmp_path):
     y0 = rest_points(store)
     serve = Serve(store, tmp_path / "rec")
+    planner = serve.planner()
     info = json.loads((tmp_path / "rec" / "run.json").read_text())
     lo, hi = np.array(info["u_min"]), np.array(info["u_max"])
     sent, points = [], []
@@ -106,6 +129,7 @@ def test_serve_answers_records_and_stops_on_request(store, tmp_path):
     assert stop["stats"]["errors"] == 1
     code, out, _ = serve.wait()
     assert code == 0 and json.loads(out.splitlines()[-1])["ended"] == "stop"
+    assert gone(planner, within=0.1)         # shut down before the server exited
     log = read_back(tmp_path / "rec")
     assert log.input_names == tuple(info["inputs"]) and log.dt == pytest.approx(0.01)
     assert np.array_equal(log.runs[0].u, np.array(sent))
@@ -115,6 +139,7 @@ def test_serve_answers_records_and_stops_on_request(store, tmp_path):
 def test_serve_sends_the_safe_inputs_on_sigint_and_exits_130(store, tmp_path):
     y0 = rest_points(store)
     serve = Serve(store, tmp_path / "rec")
+    planner = serve.planner()
     assert serve.ask({"t": 0.0, "y": y0.tolist()})["status"] in ("ok", "held")
     serve.proc.send_signal(signal.SIGINT)
     # The signal reaches the server's handler asynchronously: a request that crosses it is
@@ -129,8 +154,20 @@ def test_serve_sends_the_safe_inputs_on_sigint_and_exits_130(store, tmp_path):
     assert last["status"] == "held" and last["message"].startswith("interrupted")
     code, out, _ = serve.wait()
     assert code == 130 and json.loads(out.splitlines()[-1])["ended"] == "interrupt"
+    assert gone(planner, within=0.1)
     info = json.loads((tmp_path / "rec" / "run.json").read_text())
     assert info["ended"] == "interrupt" and info["rows"] == answered
+
+
+def test_a_killed_server_leaves_no_planner_process_behind(store, tmp_path):
+    """SIGKILL gives the server no chance to stop its planner: the planner sees its socket
+    closed and ends by itself."""
+    serve = Serve(store, tmp_path / "rec")
+    planner = serve.planner()
+    assert serve.ask({"t": 0.0, "y": rest_points(store).tolist()})["status"] in ("ok", "held")
+    serve.proc.kill()
+    assert serve.wait()[0] == -signal.SIGKILL
+    assert gone(planner)
 
 
 def test_hil_runs_the_fem_against_the_served_controller(store, tmp_path):

@@ -8,7 +8,10 @@ model itself, measured in positions only, as a motion-capture system measures a 
 
 from __future__ import annotations
 
+import functools
+import os
 import re
+import signal
 import threading
 import time
 from pathlib import Path
@@ -16,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from softrom.core.riccati import observer_gain
-from softrom.runtime import ControlSettings, controller_for
+from softrom.runtime import ControlSettings, RobotController, controller_for
 from softrom.runtime.closed_loop import run_closed_loop, summarize
 from softrom.runtime.controller import rompc_controller, tpwl_controller
 from softrom.runtime.plant import ModelPlant
@@ -279,15 +282,59 @@ def test_an_exception_in_the_planner_keeps_the_previous_plan_then_holds(store, l
                                        "0.1 s; control.stale_after = 0.1 s)")
 
 
-def test_realtime_plans_beside_the_feedback_and_never_waits(store, linear_pwa):
+def _faulty_copy(root: str, pid_file: str | None = None, sleep: float = 0.0,
+                 fail: tuple[float, float] = (np.inf, np.inf)):
+    """The planner process's copy of the ``toy`` TPWL controller, its ``make_plan`` slowed
+    down by ``sleep`` s and raising for plans starting in ``[fail[0], fail[1])``; it writes
+    the process id it runs in to ``pid_file``."""
+    ctrl = controller_for(root, "toy", "tpwl").controller
+    make_plan = ctrl.make_plan
+
+    def plan(req):
+        if pid_file:
+            Path(pid_file).write_text(str(os.getpid()))
+        time.sleep(sleep)
+        if fail[0] <= req.t < fail[1]:
+            raise np.linalg.LinAlgError("singular matrix")
+        return make_plan(req)
+
+    ctrl.make_plan = plan
+    return ctrl
+
+
+def _realtime(store, **faults) -> RobotController:
+    """The ``toy`` TPWL controller in real-time mode, its planner process's copy faulty."""
+    base = controller_for(store, "toy", "tpwl")
+    return RobotController(base.controller, base.kind, base.inputs, base.settings,
+                           base.n_measured, functools.partial(_faulty_copy, str(store.root),
+                                                              **faults))
+
+
+def _gone(pid: int, within: float = 10.0) -> bool:
+    """Whether process ``pid`` has ended within ``within`` s (a zombie not yet reaped by
+    its parent has)."""
+    end = time.monotonic() + within
+    while time.monotonic() < end:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0]
+        except (FileNotFoundError, ProcessLookupError):
+            return True
+        if state in ("Z", "X"):
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_realtime_plans_in_a_process_beside_the_feedback_and_never_waits(tmp_path, store,
+                                                                         linear_pwa):
     """A plan costing 30 ms (3 feedback periods) delays no step: they apply the plan in
-    force, which the worker thread replaces when it is done (from where it stands)."""
+    force, which the planner process replaces when it is done (from where it stands)."""
     plant = ModelPlant(linear_pwa, 0.01, 0.1 ** 0.5, 0)
-    with controller_for(store, "toy", "tpwl", realtime=True) as ctrl:
-        slow = _Failing(ctrl.controller.make_plan, sleep=0.03)
-        ctrl.controller.make_plan = slow
+    pid_file = tmp_path / "planner.pid"
+    with _realtime(store, pid_file=str(pid_file), sleep=0.03) as ctrl:
+        worker = ctrl._planner.pid
         tips, _ = _drive(ctrl, plant, 300, pace=True)
-        assert slow.threads == {"softrom-planner"}
+        assert int(pid_file.read_text()) == worker != os.getpid()
         assert max(ctrl.stats.step_s) < 0.02
         assert ctrl.stats.replans >= 25 and ctrl.stats.fallbacks == 0
         assert min(ctrl.stats.solve_s) >= 0.03
@@ -297,23 +344,82 @@ def test_realtime_plans_beside_the_feedback_and_never_waits(store, linear_pwa):
         target = np.clip(ctrl.controller.reference(np.arange(300) * 0.01), *ctrl.settings.box)
         mse = float(np.mean(np.sum((tips - target) ** 2, axis=1)[150:]))
         assert mse < 0.1
-    assert not any(t.name == "softrom-planner" and t.is_alive()
-                   for t in threading.enumerate())
+    assert _gone(worker)
+
+
+def test_realtime_plans_are_those_of_the_controller_itself(store, linear_pwa):
+    """The planner process's copy, built anew from the store, makes from the requests it is
+    sent the very plans (to the last bit) the controller itself makes from them."""
+    plant = ModelPlant(linear_pwa, 0.01, 0.1 ** 0.5, 0)
+    with controller_for(store, "toy", "tpwl", realtime=True) as ctrl:
+        sent = []
+        send = ctrl._planner._send
+        ctrl._planner._send = lambda generation, req: (sent.append(req), send(generation, req))
+        _drive(ctrl, plant, 100, pace=True)
+        adopted = ctrl.controller.plans
+        assert len(adopted) == len(sent) >= 8
+    same = controller_for(store, "toy", "tpwl").controller
+    for req, plan in zip(sent, adopted, strict=True):
+        mine, _ = same.make_plan(req)
+        assert mine.t0 == plan.t0
+        np.testing.assert_array_equal(mine.U, plan.U)
+        np.testing.assert_array_equal(mine.X, plan.X)
+        np.testing.assert_array_equal(mine.position, plan.position)
 
 
 def test_realtime_planner_failures_are_fallbacks_and_the_worker_lives_on(store, linear_pwa):
     plant = ModelPlant(linear_pwa, 0.01, 0.0, 0)
-    with controller_for(store, "toy", "tpwl", realtime=True) as ctrl:
-        failing = _Failing(ctrl.controller.make_plan, fail_from=2)
-        ctrl.controller.make_plan = failing
+    with _realtime(store, fail=(0.05, 0.6)) as ctrl:
         _drive(ctrl, plant, 60, pace=True)
-        assert ctrl.stats.replans == 1 and ctrl.stats.fallbacks == failing.calls - 1 >= 4
+        assert ctrl.stats.replans == 1 and ctrl.stats.fallbacks >= 4
         assert ctrl.status == "held" and ctrl._planner.alive
-        failing.fail_from = None
         for k in range(60, 90):
             ctrl.step(k * 0.01, _positions(plant))
             time.sleep(0.01)
         assert ctrl.status == "ok" and ctrl.stats.replans >= 2
+
+
+def test_a_planner_process_that_dies_leaves_the_plan_in_force_then_holds(store, linear_pwa):
+    plant = ModelPlant(linear_pwa, 0.01, 0.0, 0)
+    with controller_for(store, "toy", "tpwl", realtime=True) as ctrl:
+        _drive(ctrl, plant, 30, pace=True)
+        assert ctrl.status == "ok" and ctrl.stats.replans >= 2
+        os.kill(ctrl._planner.pid, signal.SIGKILL)
+        assert _gone(ctrl._planner.pid)
+        statuses, messages = [], []
+        for k in range(30, 60):
+            u = ctrl.step(k * 0.01, _positions(plant))
+            assert np.all(np.isfinite(u)) and np.all((u >= 0) & (u <= 6000.0))
+            statuses.append(ctrl.status)
+            messages.append(ctrl.message)
+            plant.step(u)
+        # The plan in force carries the feedback until it is a period plus stale_after old.
+        assert "error" in statuses and statuses[-1] == "held"
+        assert "the planner process stopped" in messages
+        assert messages[-1].startswith("the plan in force is")
+        assert not ctrl._planner.alive
+
+
+def test_closing_ends_the_planner_process(store):
+    ctrl = controller_for(store, "toy", "tpwl", realtime=True)
+    worker = ctrl._planner.pid
+    os.kill(worker, 0)                      # running
+    ctrl.close()
+    assert _gone(worker, within=0.5)
+    ctrl.close()                            # twice is harmless
+
+
+def test_a_recipe_that_cannot_build_the_controller_is_named(store):
+    from softrom.runtime.planner import PlannerError
+
+    base = controller_for(store, "toy", "tpwl")
+    recipe = functools.partial(controller_for, str(store.root), "no-such-ref", "tpwl")
+    with pytest.raises(PlannerError, match=r"could not build the controller: .*no-such-ref"):
+        RobotController(base.controller, base.kind, base.inputs, base.settings,
+                        base.n_measured, recipe)
+    with pytest.raises(PlannerError, match=r"does not pickle"):
+        RobotController(base.controller, base.kind, base.inputs, base.settings,
+                        base.n_measured, lambda: base.controller)
 
 
 # ---------------------------------------------------------------------- a robot from its log
