@@ -468,7 +468,7 @@ class KoopmanController(HeldInputController):
                else self._z[:self.model.n_lifted])
         knots = 1 if self.plan is None else max(int(round((t - self.plan.t0) / self.model.dt)),
                                                  1 if not from_estimate else 0)
-        return PlanRequest(t, psi, self._shift(self._U, knots))
+        return PlanRequest(t, psi, self._shift(self._U, knots), {"p_ref": self.qp.p_ref.copy()})
 
     def _filter(self) -> None:
         """One model step of the state filter: predict under the held input, correct with
@@ -486,6 +486,7 @@ class KoopmanController(HeldInputController):
     def make_plan(self, req: PlanRequest) -> tuple[Plan, CallRecord]:
         """One QP from the lifted state of ``req``; a failed QP keeps the shifted plan."""
         t_call = time.perf_counter()
+        self.qp.p_ref = req.extra["p_ref"]      # the filter's offset, made in the feedback
         res = self.qp.solve(req.x0, self._As, self._Bs, self._ds, self._target_knots(req.t),
                             u_warm=req.guess)
         U = res.u if res.ok else req.guess

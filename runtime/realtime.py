@@ -14,10 +14,12 @@ beyond its replanning period, the controller is ``"held"`` at :meth:`RobotContro
 
 In real-time mode (``realtime=True``) the OCP runs in a worker process
 (:class:`~softrom.runtime.planner.Planner`, which builds its own copy of the controller from
-the store), given the newest estimate; ``step`` only estimates and applies the newest
-finished plan (indexed by the time since that plan's start) with its gain, so it returns in
-bounded time whatever a plan costs, and never waits for the interpreter a plan holds. The
-synchronous mode plans inside ``step``, as the simulated closed loop does.
+the store), asked for the plans the synchronous mode asks for (the first from the estimate,
+the next ones from the state the plan in force predicts, which the feedback gain keeps the
+robot near); ``step`` only estimates and applies the newest finished plan (indexed by the
+time since that plan's start) with its gain, so it returns in bounded time whatever a plan
+costs, and never waits for the interpreter a plan holds. The synchronous mode plans inside
+``step``, as the simulated closed loop does.
 """
 
 from __future__ import annotations
@@ -326,19 +328,18 @@ class RobotController:
         """Ask for the plan due at ``t``; put finished ones in force. Returns what failed
         ("" if nothing did)."""
         ctrl = self.controller
-        if self._planner is None:
-            req = ctrl.request(t)
-            if req is None:
-                return ""
+        req = ctrl.request(t)
+        if self._planner is not None:
+            if req is not None:
+                self._planner.submit(req)
+            results = self._planner.take()
+        elif req is not None:
             result, seconds = timed_plan(ctrl, req)
             if isinstance(result, Exception):
                 result = f"{type(result).__name__}: {result}"
             results = [(result, seconds)]
         else:
-            req = ctrl.request(t, from_estimate=True)
-            if req is not None:
-                self._planner.submit(req)
-            results = self._planner.take()
+            return ""
         failure = ""
         for result, seconds in results:
             self.stats.solve_s.append(seconds)

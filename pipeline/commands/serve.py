@@ -94,6 +94,16 @@ def _record_dir(ctx: dict[str, Any], kind: str, record: Path | None) -> Path:
     return record
 
 
+def _served_task(ctx: dict[str, Any]) -> Any:
+    """The task the served controller follows from its own ``t = 0``: the config's
+    ``[task]`` shape (a model's keys name no config to take it from)."""
+    from softrom.runtime.tasks import make_task
+
+    s = ctx["settings"]
+    return make_task(ctx["task"], ctx["config"]["task"], start=0.0, sample_dt=s.feedback_dt,
+                     track=s.track)
+
+
 def _controller(opts: Options, ctx: dict[str, Any], kind: str) -> Any:
     """The real-time controller of ``kind`` on the config's current model."""
     from softrom.pipeline.options import print_warning
@@ -105,7 +115,7 @@ def _controller(opts: Options, ctx: dict[str, Any], kind: str) -> Any:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             controller = controller_for(ctx["store"], _model_keys(ctx, kind), kind,
-                                        ctx["settings"], ctx["task"], realtime=True)
+                                        ctx["settings"], _served_task(ctx), realtime=True)
         for w in caught:
             print_warning(str(w.message))
     except LoadError as exc:
@@ -299,7 +309,6 @@ def hil_cmd(opts: Options, task: str | None, kind: str, duration: float,
     import numpy as np
     from softrom.fem._blas import single_threaded
     from softrom.runtime.serve import ServeError, drive_plant
-    from softrom.runtime.tasks import make_task
 
     ctx = _setup(opts, task, duration, None)
     require_model(opts, ctx, (kind,), build)
@@ -325,11 +334,9 @@ def hil_cmd(opts: Options, task: str | None, kind: str, duration: float,
         code = _stop(proc)
     if code != 0:
         raise _Fail(f"softrom serve ended with exit code {code}", EXIT_FAILURE)
-    # The controller follows the task from t = 0 on its own clock (controller_for); the
-    # window leaves out the plant's first settle_time + startup_time seconds, as control's.
-    reference = make_task(ctx["task"], ctx["config"]["task"], start=0.0,
-                          sample_dt=settings.feedback_dt, track=settings.track)
-    out = hil_report(run, settings, reference)
+    # The controller follows the task from t = 0 on its own clock; the window leaves out the
+    # plant's first settle_time + startup_time seconds, as control's.
+    out = hil_report(run, settings, _served_task(ctx))
     lo = np.broadcast_to(np.asarray(settings.u_min, dtype=float), run.u.shape[1:])
     hi = np.broadcast_to(np.asarray(settings.u_max, dtype=float), run.u.shape[1:])
     outside = np.flatnonzero(np.any((run.u < lo - 1e-9) | (run.u > hi + 1e-9), axis=1))

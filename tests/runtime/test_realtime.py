@@ -349,7 +349,8 @@ def test_realtime_plans_in_a_process_beside_the_feedback_and_never_waits(tmp_pat
 
 def test_realtime_plans_are_those_of_the_controller_itself(store, linear_pwa):
     """The planner process's copy, built anew from the store, makes from the requests it is
-    sent the very plans (to the last bit) the controller itself makes from them."""
+    sent the very plans (to the last bit) the controller itself makes from them; the
+    requests are those of the synchronous mode."""
     plant = ModelPlant(linear_pwa, 0.01, 0.1 ** 0.5, 0)
     with controller_for(store, "toy", "tpwl", realtime=True) as ctrl:
         sent = []
@@ -358,6 +359,11 @@ def test_realtime_plans_are_those_of_the_controller_itself(store, linear_pwa):
         _drive(ctrl, plant, 100, pace=True)
         adopted = ctrl.controller.plans
         assert len(adopted) == len(sent) >= 8
+    # As the synchronous mode: the first plan from the estimate, the next ones from the
+    # state the plan in force (the one before) predicts for their start.
+    for before, req in zip(adopted[:-1], sent[1:], strict=True):
+        knots = int(round((req.t - before.t0) / before.dt))
+        np.testing.assert_array_equal(req.x0, before.X[knots])
     same = controller_for(store, "toy", "tpwl").controller
     for req, plan in zip(sent, adopted, strict=True):
         mine, _ = same.make_plan(req)
@@ -420,6 +426,47 @@ def test_a_recipe_that_cannot_build_the_controller_is_named(store):
     with pytest.raises(PlannerError, match=r"does not pickle"):
         RobotController(base.controller, base.kind, base.inputs, base.settings,
                         base.n_measured, lambda: base.controller)
+
+
+def test_a_koopman_plan_carries_its_filters_offset_to_the_planner():
+    """The Koopman filter's tip offset is estimated in the feedback: a copy of the controller
+    that never ran (the planner process's) makes from the request the very plan the
+    controller itself makes."""
+    from softrom.runtime.controllers import KOOPMAN_LOG_FILTER
+    from softrom.stages import koopman as stage
+    from test_koopman_log import NoisyTip, recording
+
+    p, u = recording()
+    model = stage.fit_koopman([stage.resample(p, u, 5)], dt=0.05, degree=1,
+                              holdout_fraction=0.0, past_input=False)
+    s = ControlSettings(noise_std=0.3, settle_time=0.0, duration=2.0, track=("x", "z"),
+                        x_bounds=(-1e3, 1e3), y_bounds=(-1e3, 1e3),
+                        z_bounds=(-1e3, 1e3)).for_robot([1.0, 1.0], lower=[-1.0, -1.0])
+    ref = make_task("setpoint", {"center_x": 110.0, "center_y": -290.0, "center_z": 85.0},
+                    track=("x", "z"))
+
+    def made():
+        from softrom.runtime.controller import KoopmanController
+
+        return KoopmanController(model, s, ref, np.arange(3, 6), KOOPMAN_LOG_FILTER)
+
+    ctrl, copy = made(), made()
+    plant = NoisyTip()
+    plant.reset()
+    requests = 0
+    for k in range(100):
+        ctrl.observe(k * 0.01, plant.measure())
+        req = ctrl.request(k * 0.01)
+        if req is not None:
+            requests += 1
+            plan, _ = ctrl.make_plan(req)
+            theirs, _ = copy.make_plan(req)
+            np.testing.assert_array_equal(theirs.U, plan.U)
+            np.testing.assert_array_equal(theirs.position, plan.position)
+            ctrl.adopt(plan, _)
+        plant.step(ctrl.apply(k * 0.01))
+    assert requests == 20
+    assert np.abs(ctrl.qp.p_ref - ctrl.p_ref).max() > 0.01    # an offset was estimated
 
 
 # ---------------------------------------------------------------------- a robot from its log
