@@ -54,6 +54,8 @@ class _Channel:
 
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
+        self._poller = select.poll()
+        self._poller.register(sock, select.POLLIN)
 
     @property
     def closed(self) -> bool:
@@ -79,7 +81,7 @@ class _Channel:
 
     def poll(self, timeout: float) -> bool:
         """Whether a message (or the end of the stream) can be read within ``timeout`` s."""
-        return bool(select.select([self.sock], [], [], timeout)[0])
+        return bool(self._poller.poll(int(timeout * 1000)))
 
     def close(self) -> None:
         self.sock.close()

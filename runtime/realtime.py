@@ -304,8 +304,8 @@ class RobotController:
 
     # -------------------------------------------------------------- the parts of a step
     def _clip(self, u: np.ndarray) -> np.ndarray:
-        u = np.nan_to_num(np.asarray(u, dtype=float), nan=0.0, posinf=0.0, neginf=0.0)
-        return np.clip(u, self.u_min, self.u_max)
+        """``u`` (finite) within ``[u_min, u_max]``."""
+        return np.minimum(np.maximum(np.asarray(u, dtype=float), self.u_min), self.u_max)
 
     def _parse(self, y: Any) -> tuple[np.ndarray | None, str]:
         """The positions flat (3 n_measured,), or None and what is wrong with them."""
@@ -318,10 +318,9 @@ class RobotController:
             return None, (f"y: expected the positions of {k} point(s), shape ({k}, 3) or "
                           f"({3 * k},), in mm; got shape {arr.shape}")
         arr = arr.reshape(3 * k)
-        bad = np.flatnonzero(~np.isfinite(arr))
-        if bad.size:
-            return None, (f"y: point {int(bad[0]) // 3} coordinate {'xyz'[int(bad[0]) % 3]} "
-                          f"is {arr[bad[0]]}")
+        if not np.isfinite(arr).all():
+            bad = int(np.flatnonzero(~np.isfinite(arr))[0])
+            return None, f"y: point {bad // 3} coordinate {'xyz'[bad % 3]} is {arr[bad]}"
         return arr, ""
 
     def _plan(self, t: float) -> str:

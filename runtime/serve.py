@@ -112,7 +112,8 @@ class Reply:
 
     def to_json(self) -> bytes:
         """The reply as one JSON object (UTF-8)."""
-        return json.dumps({"u": [float(v) for v in self.u], "status": self.status,
+        return json.dumps({"u": np.asarray(self.u, dtype=float).tolist(),
+                           "status": self.status,
                            "plan_age_s": self.plan_age_s, "message": self.message,
                            **self.extra}).encode()
 
@@ -126,10 +127,15 @@ class Measurement:
     y: np.ndarray
 
 
+#: What JSON gives for a coordinate that is a number (``null``: not measured, NaN); a
+#: boolean, also an ``int`` to Python, is none.
+_NUMBERS = frozenset((int, float, type(None)))
+
+
 def _number(value: Any, where: str) -> float:
     if value is None:
         return math.nan
-    if isinstance(value, bool) or not isinstance(value, int | float):
+    if value.__class__ not in _NUMBERS:
         raise ProtocolError(f"{where}: not a number: {json.dumps(value)[:40]}")
     return float(value)
 
@@ -178,19 +184,24 @@ def parse_request(data: bytes | str, n_points: int) -> Measurement | str:
     shape = f"{n_points} points [x, y, z] (mm) or {3 * n_points} numbers"
     if not isinstance(y, list):
         raise ProtocolError(f"y: expected a list of {shape}, got {type(y).__name__}")
-    if y and all(isinstance(p, list) for p in y):
+    nested = bool(y) and all(isinstance(p, list) for p in y)
+    if nested:
         if len(y) != n_points:
             raise ProtocolError(f"y: {len(y)} points, expected {shape}")
-        values = []
         for i, p in enumerate(y):
             if len(p) != 3:
                 raise ProtocolError(f"y[{i}]: {len(p)} coordinates, expected 3 (x, y, z)")
-            values += [_number(v, f"y[{i}][{j}]") for j, v in enumerate(p)]
+        values = [v for p in y for v in p]
     else:
         if len(y) != 3 * n_points:
             raise ProtocolError(f"y: {len(y)} numbers, expected {shape}")
-        values = [_number(v, f"y[{i}]") for i, v in enumerate(y)]
-    return Measurement(t, np.asarray(values).reshape(n_points, 3))
+        values = y
+    # One pass over the types; the entry is named only when one is wrong (the feedback
+    # path formats no message for a good measurement).
+    for i, v in enumerate(values):
+        if v.__class__ not in _NUMBERS:
+            _number(v, f"y[{i // 3}][{i % 3}]" if nested else f"y[{i}]")
+    return Measurement(t, np.array(values, dtype=float).reshape(n_points, 3))
 
 
 def _plain(stats: Any) -> dict[str, Any]:
