@@ -158,6 +158,11 @@ class Planner:
         """The worker's process id."""
         return self._proc.pid
 
+    def fileno(self) -> int:
+        """The socket's file descriptor: readable when a result (or the worker's end) is
+        there."""
+        return self._conn.sock.fileno()
+
     @property
     def alive(self) -> bool:
         """Whether the worker still answers (it has not exited nor closed its end)."""

@@ -204,6 +204,7 @@ class RobotController:
         self.controller.reset()
         self.stats = ControllerStats()
         self.status, self.message = "ok", ""
+        self._t, self._failure = 0.0, ""
         self._last_valid = 0.0
         self._u = self._clip(np.zeros(self.controller.m))
 
@@ -226,7 +227,8 @@ class RobotController:
         return self._clip(np.zeros(self.controller.m))
 
     def step(self, t: float, y: Any) -> np.ndarray:
-        """The inputs (m,) to apply over [t, t + dt], given the positions ``y`` at ``t``.
+        """The inputs (m,) to apply over [t, t + dt], given the positions ``y`` at ``t``:
+        :meth:`answer`, then :meth:`prepare`.
 
         Parameters
         ----------
@@ -240,9 +242,20 @@ class RobotController:
         ndarray, shape (m,)
             Always finite and within ``[u_min, u_max]``.
         """
+        u = self.answer(t, y)
+        self.prepare()
+        return u
+
+    def answer(self, t: float, y: Any) -> np.ndarray:
+        """The part of :meth:`step` the robot waits for: estimate, put finished plans in
+        force (synchronously: make the plan due at ``t``), apply the plan in force with its
+        gain. :meth:`prepare` must follow before the next ``answer``; a server calls it once
+        the inputs are sent. Same parameters and result as :meth:`step`; ``stats.step_s``
+        and the deadline misses count this part."""
         start = time.perf_counter()
         self.stats.calls += 1
         t = float(t)
+        self._t = t
         status, message = "ok", ""
         y_flat, problem = self._parse(y)
         if problem:
@@ -253,7 +266,11 @@ class RobotController:
         ctrl = self.controller
         try:
             ctrl.observe(t, y_flat)
-            failure = self._plan(t)
+            if self._planner is None:
+                failure = self._plan(t)
+            else:
+                self.poll()
+                failure, self._failure = self._failure, ""
         except Exception as exc:
             failure = f"{type(exc).__name__}: {exc}"
         if failure:
@@ -274,7 +291,6 @@ class RobotController:
                 u = self.safe_inputs()
                 status, message = "error", "the controller gave a non-finite input"
         u = self._clip(u)
-        ctrl.applied(u)
         self._u = u
         self.status, self.message = status, message
         if status == "held":
@@ -284,6 +300,36 @@ class RobotController:
         if elapsed > self.dt:
             self.stats.deadline_misses += 1
         return u.copy()
+
+    def prepare(self) -> None:
+        """What the next step needs and the last answer did not: the controller is told
+        the input the robot got, and in real-time mode the plan due at the last answer's
+        time is asked of the planner process."""
+        ctrl = self.controller
+        try:
+            if self._planner is not None:
+                req = ctrl.request(self._t)
+                if req is not None:
+                    self._planner.submit(req)
+        except Exception as exc:     # reported by the next answer
+            self._failure = f"{type(exc).__name__}: {exc}"
+        ctrl.applied(self._u)
+
+    @property
+    def planner_fd(self) -> int | None:
+        """A file descriptor readable when the planner process has finished a plan (real-time
+        mode, while the process lives; ``None`` otherwise): an event loop waiting for its
+        next measurement calls :meth:`poll` then, so that no plan is unpacked while the
+        robot waits."""
+        if self._planner is None or not self._planner.alive:
+            return None
+        return self._planner.fileno()
+
+    def poll(self) -> None:
+        """Put the plans the planner process finished in force (never waits; real-time
+        mode). A failure is reported by the next :meth:`answer`."""
+        if self._planner is not None:
+            self._failure = self._put_in_force(self._planner.take()) or self._failure
 
     def close(self) -> None:
         """Stop the planner worker (real-time mode)."""
@@ -324,21 +370,21 @@ class RobotController:
         return arr, ""
 
     def _plan(self, t: float) -> str:
-        """Ask for the plan due at ``t``; put finished ones in force. Returns what failed
-        ("" if nothing did)."""
+        """Make the plan due at ``t`` and put it in force (synchronous mode). Returns what
+        failed ("" if nothing did)."""
         ctrl = self.controller
         req = ctrl.request(t)
-        if self._planner is not None:
-            if req is not None:
-                self._planner.submit(req)
-            results = self._planner.take()
-        elif req is not None:
-            result, seconds = timed_plan(ctrl, req)
-            if isinstance(result, Exception):
-                result = f"{type(result).__name__}: {result}"
-            results = [(result, seconds)]
-        else:
+        if req is None:
             return ""
+        result, seconds = timed_plan(ctrl, req)
+        if isinstance(result, Exception):
+            result = f"{type(result).__name__}: {result}"
+        return self._put_in_force([(result, seconds)])
+
+    def _put_in_force(self, results: list[tuple[Any, float]]) -> str:
+        """Adopt the plans of ``results`` ((plan, record) or a failure's message, seconds);
+        returns what failed ("" if nothing did)."""
+        ctrl = self.controller
         failure = ""
         for result, seconds in results:
             self.stats.solve_s.append(seconds)

@@ -76,7 +76,9 @@ class RobotController(Protocol):
 
     def reset(self) -> None: ...
 
-    def step(self, t: float, y: np.ndarray) -> np.ndarray: ...
+    def answer(self, t: float, y: np.ndarray) -> np.ndarray: ...
+
+    def prepare(self) -> None: ...
 
     def plan_age(self, t: float) -> float: ...
 
@@ -254,6 +256,7 @@ class Server:
         self.interrupted: float | None = None
         self._last_t: float | None = None
         self._pending: tuple[float, np.ndarray] | None = None
+        self._prepare = False
         self._safe = np.clip(np.zeros_like(self.u_min), self.u_min, self.u_max)
         self._safe = self.safe_inputs()
 
@@ -292,8 +295,9 @@ class Server:
                               f"t = {self._last_t:g} s (send reset to restart the clock)")
         self.requests += 1
         self._pending = None
+        self._prepare = True
         try:
-            u = np.asarray(self.controller.step(t, y), dtype=float).reshape(self.u_min.shape)
+            u = np.asarray(self.controller.answer(t, y), dtype=float).reshape(self.u_min.shape)
             status, message = str(self.controller.status), str(self.controller.message)
         except Exception as exc:   # the server keeps answering whatever the controller does
             self.exceptions += 1
@@ -345,8 +349,15 @@ class Server:
         return self.step(request.t, request.y)
 
     def record(self, applied: np.ndarray | None = None, reply: Reply | None = None) -> None:
-        """After a reply is sent: append the measurement it answered to the recording, with
+        """After a reply is sent: let the controller prepare its next step (what the reply
+        did not wait for), then append the measurement it answered to the recording, with
         the inputs the robot was sent (``applied``, default the reply's)."""
+        if self._prepare:
+            self._prepare = False
+            try:
+                self.controller.prepare()
+            except Exception:   # the next answer runs on what the controller has
+                self.exceptions += 1
         if self._pending is None or self.recorder is None:
             return
         t, y = self._pending
@@ -355,6 +366,13 @@ class Server:
         if u is not None and self.recorder.row(t, u, y):
             if self.recorder.rows % max(1, int(round(1.0 / self.controller.dt))) == 0:
                 self.recorder.flush()
+
+    def poll(self) -> None:
+        """Between requests: the controller puts the plans finished meanwhile in force."""
+        try:
+            self.controller.poll()
+        except Exception:   # the next answer reports what the controller has
+            self.exceptions += 1
 
     def statistics(self) -> dict[str, Any]:
         """The controller's statistics and the server's counts."""
@@ -447,11 +465,24 @@ def serve_zmq(server: Server, endpoint: str,
 def _zmq_loop(server: Server, socket: Any, poll_ms: int) -> str:
     import zmq
 
+    poller = zmq.Poller()
+    poller.register(socket, zmq.POLLIN)
+    # A plan that arrives between two requests is put in force then, not while the robot
+    # waits for its reply.
+    planner = getattr(server.controller, "planner_fd", None)
+    if planner is not None:
+        poller.register(planner, zmq.POLLIN)
     while True:
         if (server.interrupted is not None
                 and time.monotonic() - server.interrupted > STOP_GRACE_S):
             return "interrupt"
-        if not socket.poll(poll_ms, zmq.POLLIN):
+        events = dict(poller.poll(poll_ms))
+        if planner is not None and planner in events:
+            server.poll()
+            if getattr(server.controller, "planner_fd", None) is None:   # it stopped
+                poller.unregister(planner)
+                planner = None
+        if socket not in events:
             continue
         data = socket.recv()
         if server.interrupted is not None:

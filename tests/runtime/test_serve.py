@@ -64,6 +64,7 @@ class Double:
         self.times: list[float] = []
         self.resets = 0
         self.closed = False
+        self.prepared = 0
         self.reset()
 
     def reset(self) -> None:
@@ -73,7 +74,7 @@ class Double:
         self.status, self.message = "ok", ""
         self.plan_t = 0.0
 
-    def step(self, t, y):
+    def answer(self, t, y):
         y = np.asarray(y, dtype=float).reshape(self.n_measured, 3)
         self.times.append(t)
         self.stats.calls += 1
@@ -89,6 +90,9 @@ class Double:
             self.stats.replans += 1
         self.u = np.clip(t + y[:, 0], self.u_min, self.u_max)
         return self.u.copy()
+
+    def prepare(self):
+        self.prepared += 1
 
     def plan_age(self, t):
         return t - self.plan_t
@@ -163,6 +167,7 @@ def test_request_reply_over_zmq_reset_and_stop():
     assert stop["stats"]["calls"] == 1 and stop["stats"]["requests"] == 10
     assert stop["stats"]["errors"] == 0 and stop["stats"]["exceptions"] == 0
     assert srv.close() == "stop"
+    assert double.prepared == 8                 # after each answered measurement's reply
 
 
 MALFORMED = [
