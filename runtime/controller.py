@@ -312,8 +312,10 @@ class MPCController(ControllerBase):
         return self._u_prev
 
     def applied(self, u: np.ndarray) -> None:
-        """The input the robot got over the last step (the estimator predicts with it)."""
+        """The input the robot got over the last step (the estimator predicts with it, and
+        prepares the next update with it now, before the next measurement comes)."""
         self._u_prev = np.asarray(u, dtype=float)
+        self.estimator.prepare(self._u_prev)
 
     def __call__(self, t: float, y: np.ndarray | None) -> np.ndarray:
         """Input to apply over [t, t + feedback_dt] given the measurement ``y`` at t."""

@@ -73,6 +73,7 @@ class ExtendedKalmanFilter:
         n = self.system.n_state
         self.x = np.zeros(n) if x0 is None else np.asarray(x0, dtype=float).copy()
         self.P = np.eye(n) if P0 is None else np.asarray(P0, dtype=float).copy()
+        self._ready: tuple | None = None
 
     def predict(self, u: np.ndarray) -> None:
         """Time update with the input applied over the last step."""
@@ -82,6 +83,13 @@ class ExtendedKalmanFilter:
     def correct(self, y: np.ndarray) -> np.ndarray:
         """Measurement update; returns the estimate (shape (n,))."""
         innovation, H = self.system.innovation(self.x, y)
+        K = self._gain(H)
+        self.x = self.x + K @ innovation
+        self.P = self._corrected_covariance(K, H)
+        return self.x
+
+    def _gain(self, H: np.ndarray) -> np.ndarray:
+        """The measurement update's gain K (n, p) at the prior covariance."""
         PHt = self.P @ H.T
         S = H @ PHt + self.V
         # LAPACK's Cholesky directly: scipy's cho_factor / cho_solve call these very
@@ -93,15 +101,37 @@ class ExtendedKalmanFilter:
         if info != 0:
             # Round-off made S indefinite: a least-squares gain keeps the loop running.
             K = np.linalg.lstsq(S, PHt.T, rcond=None)[0].T
-        self.x = self.x + K @ innovation
+        return K
+
+    def _corrected_covariance(self, K: np.ndarray, H: np.ndarray) -> np.ndarray:
+        """The covariance after the measurement update with gain ``K`` (Joseph form)."""
         IKH = self._eye - K @ H
         KVKt = (K * self._v) @ K.T if self._v is not None else K @ self.V @ K.T
-        self.P = IKH @ self.P @ IKH.T + KVKt
-        return self.x
+        return IKH @ self.P @ IKH.T + KVKt
+
+    def prepare(self, u: np.ndarray) -> None:
+        """Compute ahead what the next ``update(y, u)``, with this very array ``u``, needs
+        before it sees ``y``: the time update, the gain and the corrected covariance (none
+        depends on the measurement). That update then only corrects the state, to the
+        same bits; an update with another input undoes this first."""
+        before = (self.x, self.P)
+        self.predict(u)
+        _, H = self.system.innovation(self.x, np.zeros(self.V.shape[0]))
+        K = self._gain(H)
+        self._ready = (u, before, K, self._corrected_covariance(K, H))
 
     def update(self, y: np.ndarray | None, u_prev: np.ndarray | None) -> np.ndarray:
         """Predict with ``u_prev`` (skipped when ``None``: the first sample), then correct
         with ``y`` (skipped when ``None``: no valid measurement this step)."""
+        ready, self._ready = self._ready, None
+        if ready is not None:
+            u, before, K, P = ready
+            if u is u_prev:
+                if y is not None:
+                    self.x = self.x + K @ self.system.innovation(self.x, y)[0]
+                    self.P = P
+                return self.x
+            self.x, self.P = before
         if u_prev is not None:
             self.predict(u_prev)
         return self.x if y is None else self.correct(y)
@@ -184,6 +214,9 @@ class Luenberger:
     def reset(self, x0: np.ndarray | None = None) -> None:
         """Start from ``x0`` (default 0, the reference)."""
         self.x = np.zeros(self.model.n_state) if x0 is None else np.asarray(x0, float).copy()
+
+    def prepare(self, u: np.ndarray) -> None:
+        """Nothing to compute ahead: an update is two products."""
 
     def update(self, y: np.ndarray | None, u_prev: np.ndarray | None) -> np.ndarray:
         """Predict with ``u_prev`` (skipped when ``None``), then correct with ``y`` (skipped

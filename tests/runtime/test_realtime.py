@@ -168,6 +168,32 @@ def test_positions_alone_track_the_figure8(store, linear_pwa, kind, bound):
         assert ctrl.plan_age(3.99) == pytest.approx(3.99 - plan.t0)
 
 
+def test_an_estimate_prepared_between_steps_is_the_same_to_the_bit(store, linear_pwa):
+    """The EKF's time update, gain and covariance, computed after each step for the next
+    measurement, give the estimates and inputs of the filter that computes them when the
+    measurement comes (rejected measurements included)."""
+    runs = []
+    for ahead in (True, False):
+        plant = ModelPlant(linear_pwa, 0.01, 0.1 ** 0.5, 0)
+        plant.reset()
+        with controller_for(store, "toy", "tpwl") as ctrl:
+            ekf = ctrl.controller.estimator
+            if not ahead:
+                ekf.prepare = lambda u: None
+            ctrl.reset()
+            xs, us = [], []
+            for k in range(200):
+                y = np.full((5, 3), np.nan) if k % 37 == 5 else _positions(plant)
+                u = ctrl.step(k * 0.01, y)
+                xs.append(ctrl.controller.x_hat.copy())
+                us.append(u)
+                plant.step(u)
+            assert (ekf._ready is not None) == ahead and ctrl.stats.rejected == 6
+        runs.append((np.array(xs), np.array(us)))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    np.testing.assert_array_equal(runs[0][1], runs[1][1])
+
+
 def test_a_robots_jittery_clock_still_replans(store, linear_pwa):
     """Steps that skip a tick (a robot's clock) replan at the next one, not never."""
     plant = ModelPlant(linear_pwa, 0.01, 0.0, 0)
