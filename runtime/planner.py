@@ -9,7 +9,9 @@ controller, its solver's state included, is never pickled. From then on the work
 each :class:`~softrom.runtime.controller.PlanRequest` with the plan its copy's
 ``make_plan`` makes, or with what it raised.
 
-The worker runs in a session of its own, so a Ctrl-C at the terminal reaches only the
+The worker runs below the feedback process (nicer, never with a real-time policy it was
+given): the feedback path and a simulated robot on the same cores never wait for a core a
+plan holds. It runs in a session of its own, so a Ctrl-C at the terminal reaches only the
 feedback process, which shuts the worker down after sending the safe inputs; a worker whose
 feedback process is gone (killed) sees its end of the socket closed and exits.
 
@@ -23,6 +25,7 @@ raised.
 
 from __future__ import annotations
 
+import os
 import pickle
 import select
 import signal
@@ -41,6 +44,9 @@ __all__ = ["Planner", "PlannerError", "timed_plan"]
 START_S = 300.0
 #: How long (s) a worker asked to stop may take before it is killed.
 STOP_S = 5.0
+#: The worker's niceness above the feedback process's: when both want a core, the
+#: feedback (and a simulated robot on the same machine) gets it first; a plan may be late.
+NICENESS = 10
 
 
 class PlannerError(RuntimeError):
@@ -257,10 +263,20 @@ def _serve(conn: _Channel) -> None:
                 return
 
 
+def _yield_the_cpu() -> None:
+    """Run below the feedback process: a real-time policy it was given is not passed on,
+    and the worker is :data:`NICENESS` nicer."""
+    if hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) in (os.SCHED_FIFO,
+                                                                        os.SCHED_RR):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    os.nice(NICENESS)
+
+
 def main(argv: list[str]) -> None:
     """``python -m softrom.runtime.planner FD``: the worker on the socket ``FD``."""
     # The feedback process decides when the worker ends (it sends the safe inputs first).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _yield_the_cpu()
     conn = _Channel(socket.socket(fileno=int(argv[0])))
     try:
         _serve(conn)

@@ -435,7 +435,12 @@ def test_a_planner_process_that_dies_leaves_the_plan_in_force_then_holds(store, 
 def test_closing_ends_the_planner_process(store):
     ctrl = controller_for(store, "toy", "tpwl", realtime=True)
     worker = ctrl._planner.pid
-    os.kill(worker, 0)                      # running
+    # Running, below the feedback process: nicer, and without a real-time policy.
+    from softrom.runtime.planner import NICENESS
+
+    assert os.getpriority(os.PRIO_PROCESS, worker) == min(
+        19, os.getpriority(os.PRIO_PROCESS, 0) + NICENESS)
+    assert os.sched_getscheduler(worker) == os.SCHED_OTHER
     ctrl.close()
     assert _gone(worker, within=0.5)
     ctrl.close()                            # twice is harmless
