@@ -417,7 +417,8 @@ def test_a_planner_process_that_dies_leaves_the_plan_in_force_then_holds(store, 
         _drive(ctrl, plant, 30, pace=True)
         assert ctrl.status == "ok" and ctrl.stats.replans >= 2
         os.kill(ctrl._planner.pid, signal.SIGKILL)
-        assert _gone(ctrl._planner.pid)
+        # Dead once all its threads are (a zombie leader is not yet): reaped here.
+        assert ctrl._planner._proc.wait(10) == -signal.SIGKILL
         statuses, messages = [], []
         for k in range(30, 60):
             u = ctrl.step(k * 0.01, _positions(plant))
