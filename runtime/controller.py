@@ -312,8 +312,10 @@ class MPCController(ControllerBase):
         return self._u_prev
 
     def applied(self, u: np.ndarray) -> None:
-        """The input the robot got over the last step (the estimator predicts with it)."""
+        """The input the robot got over the last step (the estimator predicts with it, and
+        prepares the next update with it now, before the next measurement comes)."""
         self._u_prev = np.asarray(u, dtype=float)
+        self.estimator.prepare(self._u_prev)
 
     def __call__(self, t: float, y: np.ndarray | None) -> np.ndarray:
         """Input to apply over [t, t + feedback_dt] given the measurement ``y`` at t."""
@@ -468,7 +470,7 @@ class KoopmanController(HeldInputController):
                else self._z[:self.model.n_lifted])
         knots = 1 if self.plan is None else max(int(round((t - self.plan.t0) / self.model.dt)),
                                                  1 if not from_estimate else 0)
-        return PlanRequest(t, psi, self._shift(self._U, knots))
+        return PlanRequest(t, psi, self._shift(self._U, knots), {"p_ref": self.qp.p_ref.copy()})
 
     def _filter(self) -> None:
         """One model step of the state filter: predict under the held input, correct with
@@ -486,6 +488,7 @@ class KoopmanController(HeldInputController):
     def make_plan(self, req: PlanRequest) -> tuple[Plan, CallRecord]:
         """One QP from the lifted state of ``req``; a failed QP keeps the shifted plan."""
         t_call = time.perf_counter()
+        self.qp.p_ref = req.extra["p_ref"]      # the filter's offset, made in the feedback
         res = self.qp.solve(req.x0, self._As, self._Bs, self._ds, self._target_knots(req.t),
                             u_warm=req.guess)
         U = res.u if res.ok else req.guess

@@ -12,27 +12,32 @@ valid measurement for ``control.stale_after`` seconds, or no plan in force for t
 beyond its replanning period, the controller is ``"held"`` at :meth:`RobotController.safe_inputs`
 (``control.on_stale``). An exception of the planner leaves the previous plan in force.
 
-In real-time mode (``realtime=True``) the OCP runs in a worker thread, given the newest
-estimate; ``step`` only estimates and applies the newest finished plan (indexed by the time
-since that plan's start) with its gain, so it returns in bounded time whatever a plan costs.
-The synchronous mode plans inside ``step``, as the simulated closed loop does.
+In real-time mode (``realtime=True``) the OCP runs in a worker process
+(:class:`~softrom.runtime.planner.Planner`, which builds its own copy of the controller from
+the store), asked for the plans the synchronous mode asks for (the first from the estimate,
+the next ones from the state the plan in force predicts, which the feedback gain keeps the
+robot near); ``step`` only estimates and applies the newest finished plan (indexed by the
+time since that plan's start) with its gain, so it returns in bounded time whatever a plan
+costs, and never waits for the interpreter a plan holds. The synchronous mode plans inside
+``step``, as the simulated closed loop does.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
-import threading
 import time
 import tomllib
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from softrom.core.schema import SchemaError, validate_table
-from softrom.runtime.controller import Controller, Plan, PlanRequest
+from softrom.runtime.controller import Controller, Plan
 from softrom.runtime.controllers import CONTROLLERS
 from softrom.runtime.experiment import (
     check_data_range,
@@ -41,6 +46,7 @@ from softrom.runtime.experiment import (
     check_robot,
 )
 from softrom.runtime.model import ReducedModel
+from softrom.runtime.planner import Planner, timed_plan
 from softrom.runtime.settings import CONTROL_TABLE, ControlSettings, SettingsError
 from softrom.runtime.tasks import TASK_TABLE, Reference, make_task
 from softrom.store import Store
@@ -81,80 +87,6 @@ class ControllerStats:
     rejected: int = 0
     replans: int = 0
     held: int = 0
-
-
-def _timed_plan(controller: Any, req: PlanRequest) -> tuple[Any, float]:
-    """``controller.make_plan(req)`` (or the exception it raised) and its wall time (s)."""
-    start = time.perf_counter()
-    try:
-        result: Any = controller.make_plan(req)
-    except Exception as exc:   # the feedback goes on with the previous plan
-        result = exc
-    return result, time.perf_counter() - start
-
-
-class _Planner:
-    """The worker thread that makes plans beside the feedback: the newest request only.
-
-    A request not yet started is replaced by a newer one; a result is handed back with the
-    generation it was asked in, so a plan asked for before a reset is dropped.
-    """
-
-    def __init__(self, controller: Any) -> None:
-        self.controller = controller
-        self._cv = threading.Condition()
-        self._pending: tuple[int, PlanRequest] | None = None
-        self._results: list[tuple[int, Any, float]] = []
-        self._stop = False
-        self.busy = False
-        self.generation = 0
-        self._thread = threading.Thread(target=self._run, name="softrom-planner", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while True:
-            with self._cv:
-                while self._pending is None and not self._stop:
-                    self._cv.wait()
-                if self._stop:
-                    return
-                generation, req = self._pending
-                self._pending = None
-                self.busy = True
-            result, seconds = _timed_plan(self.controller, req)
-            with self._cv:
-                self.busy = False
-                self._results.append((generation, result, seconds))
-
-    @property
-    def alive(self) -> bool:
-        return self._thread.is_alive()
-
-    def submit(self, req: PlanRequest) -> None:
-        with self._cv:
-            self._pending = (self.generation, req)
-            self._cv.notify()
-
-    def take(self) -> list[tuple[Any, float]]:
-        """The results finished since the last call, oldest first: ((plan, record) or the
-        exception raised, seconds)."""
-        with self._cv:
-            out = [(r, sec) for g, r, sec in self._results if g == self.generation]
-            self._results = []
-        return out
-
-    def forget(self) -> None:
-        """Drop the pending request and every result still to come."""
-        with self._cv:
-            self.generation += 1
-            self._pending = None
-            self._results = []
-
-    def close(self) -> None:
-        with self._cv:
-            self._stop = True
-            self._cv.notify()
-        self._thread.join(timeout=5.0)
 
 
 #: What a controller must have to be planned beside its feedback.
@@ -216,8 +148,10 @@ class RobotController:
         With ``u_max`` resolved and ``settle_time`` 0.
     n_measured : int
         Points expected in ``y``.
-    realtime : bool
-        Plan in a worker thread (``True``) or inside ``step``.
+    planner : callable() -> Controller, optional
+        Real-time mode: a picklable recipe that builds, in the worker process, a copy of
+        ``controller`` (the plans are made by its ``make_plan``). ``None``: plan inside
+        ``step``.
 
     Attributes
     ----------
@@ -235,9 +169,10 @@ class RobotController:
     """
 
     def __init__(self, controller: Controller, kind: str, inputs: tuple[str, ...],
-                 settings: ControlSettings, n_measured: int, realtime: bool = False) -> None:
+                 settings: ControlSettings, n_measured: int,
+                 planner: Callable[[], Any] | None = None) -> None:
         whole = not all(hasattr(controller, part) for part in PARTS)
-        if whole and realtime:
+        if whole and planner is not None:
             raise ValueError(f"controller {kind!r} plans inside its call (it has no "
                              f"{', '.join(p for p in PARTS if not hasattr(controller, p))}):"
                              f" it cannot plan beside the feedback; use realtime=False")
@@ -254,11 +189,11 @@ class RobotController:
         self.u_max = np.broadcast_to(np.asarray(settings.u_upper, float), (m,)).copy()
         self.n_measured = int(n_measured)
         self.dt = float(settings.feedback_dt)
-        self.realtime = bool(realtime)
+        self.realtime = planner is not None
         # A plan is due every period; the one in force may be that much older, and no more
         # than stale_after beyond it.
         self._period = _replan_period(controller, settings)
-        self._planner = _Planner(controller) if self.realtime else None
+        self._planner = Planner(planner) if planner is not None else None
         self.reset()
 
     # -------------------------------------------------------------- the user's interface
@@ -269,6 +204,7 @@ class RobotController:
         self.controller.reset()
         self.stats = ControllerStats()
         self.status, self.message = "ok", ""
+        self._t, self._failure = 0.0, ""
         self._last_valid = 0.0
         self._u = self._clip(np.zeros(self.controller.m))
 
@@ -291,7 +227,8 @@ class RobotController:
         return self._clip(np.zeros(self.controller.m))
 
     def step(self, t: float, y: Any) -> np.ndarray:
-        """The inputs (m,) to apply over [t, t + dt], given the positions ``y`` at ``t``.
+        """The inputs (m,) to apply over [t, t + dt], given the positions ``y`` at ``t``:
+        :meth:`answer`, then :meth:`prepare`.
 
         Parameters
         ----------
@@ -305,9 +242,20 @@ class RobotController:
         ndarray, shape (m,)
             Always finite and within ``[u_min, u_max]``.
         """
+        u = self.answer(t, y)
+        self.prepare()
+        return u
+
+    def answer(self, t: float, y: Any) -> np.ndarray:
+        """The part of :meth:`step` the robot waits for: estimate, put finished plans in
+        force (synchronously: make the plan due at ``t``), apply the plan in force with its
+        gain. :meth:`prepare` must follow before the next ``answer``; a server calls it once
+        the inputs are sent. Same parameters and result as :meth:`step`; ``stats.step_s``
+        and the deadline misses count this part."""
         start = time.perf_counter()
         self.stats.calls += 1
         t = float(t)
+        self._t = t
         status, message = "ok", ""
         y_flat, problem = self._parse(y)
         if problem:
@@ -318,13 +266,17 @@ class RobotController:
         ctrl = self.controller
         try:
             ctrl.observe(t, y_flat)
-            failure = self._plan(t)
+            if self._planner is None:
+                failure = self._plan(t)
+            else:
+                self.poll()
+                failure, self._failure = self._failure, ""
         except Exception as exc:
             failure = f"{type(exc).__name__}: {exc}"
         if failure:
             status, message = "error", failure
         if status == "ok" and self._planner is not None and not self._planner.alive:
-            status, message = "error", "the planner thread stopped"
+            status, message = "error", "the planner process stopped"
         held = self._held(t)
         if held:
             u = self.safe_inputs()
@@ -339,7 +291,6 @@ class RobotController:
                 u = self.safe_inputs()
                 status, message = "error", "the controller gave a non-finite input"
         u = self._clip(u)
-        ctrl.applied(u)
         self._u = u
         self.status, self.message = status, message
         if status == "held":
@@ -349,6 +300,36 @@ class RobotController:
         if elapsed > self.dt:
             self.stats.deadline_misses += 1
         return u.copy()
+
+    def prepare(self) -> None:
+        """What the next step needs and the last answer did not: the controller is told
+        the input the robot got, and in real-time mode the plan due at the last answer's
+        time is asked of the planner process."""
+        ctrl = self.controller
+        try:
+            if self._planner is not None:
+                req = ctrl.request(self._t)
+                if req is not None:
+                    self._planner.submit(req)
+        except Exception as exc:     # reported by the next answer
+            self._failure = f"{type(exc).__name__}: {exc}"
+        ctrl.applied(self._u)
+
+    @property
+    def planner_fd(self) -> int | None:
+        """A file descriptor readable when the planner process has finished a plan (real-time
+        mode, while the process lives; ``None`` otherwise): an event loop waiting for its
+        next measurement calls :meth:`poll` then, so that no plan is unpacked while the
+        robot waits."""
+        if self._planner is None or not self._planner.alive:
+            return None
+        return self._planner.fileno()
+
+    def poll(self) -> None:
+        """Put the plans the planner process finished in force (never waits; real-time
+        mode). A failure is reported by the next :meth:`answer`."""
+        if self._planner is not None:
+            self._failure = self._put_in_force(self._planner.take()) or self._failure
 
     def close(self) -> None:
         """Stop the planner worker (real-time mode)."""
@@ -369,8 +350,8 @@ class RobotController:
 
     # -------------------------------------------------------------- the parts of a step
     def _clip(self, u: np.ndarray) -> np.ndarray:
-        u = np.nan_to_num(np.asarray(u, dtype=float), nan=0.0, posinf=0.0, neginf=0.0)
-        return np.clip(u, self.u_min, self.u_max)
+        """``u`` (finite) within ``[u_min, u_max]``."""
+        return np.minimum(np.maximum(np.asarray(u, dtype=float), self.u_min), self.u_max)
 
     def _parse(self, y: Any) -> tuple[np.ndarray | None, str]:
         """The positions flat (3 n_measured,), or None and what is wrong with them."""
@@ -383,32 +364,33 @@ class RobotController:
             return None, (f"y: expected the positions of {k} point(s), shape ({k}, 3) or "
                           f"({3 * k},), in mm; got shape {arr.shape}")
         arr = arr.reshape(3 * k)
-        bad = np.flatnonzero(~np.isfinite(arr))
-        if bad.size:
-            return None, (f"y: point {int(bad[0]) // 3} coordinate {'xyz'[int(bad[0]) % 3]} "
-                          f"is {arr[bad[0]]}")
+        if not np.isfinite(arr).all():
+            bad = int(np.flatnonzero(~np.isfinite(arr))[0])
+            return None, f"y: point {bad // 3} coordinate {'xyz'[bad % 3]} is {arr[bad]}"
         return arr, ""
 
     def _plan(self, t: float) -> str:
-        """Ask for the plan due at ``t``; put finished ones in force. Returns what failed
-        ("" if nothing did)."""
+        """Make the plan due at ``t`` and put it in force (synchronous mode). Returns what
+        failed ("" if nothing did)."""
         ctrl = self.controller
-        if self._planner is None:
-            req = ctrl.request(t)
-            if req is None:
-                return ""
-            results = [_timed_plan(ctrl, req)]
-        else:
-            req = ctrl.request(t, from_estimate=True)
-            if req is not None:
-                self._planner.submit(req)
-            results = self._planner.take()
+        req = ctrl.request(t)
+        if req is None:
+            return ""
+        result, seconds = timed_plan(ctrl, req)
+        if isinstance(result, Exception):
+            result = f"{type(result).__name__}: {result}"
+        return self._put_in_force([(result, seconds)])
+
+    def _put_in_force(self, results: list[tuple[Any, float]]) -> str:
+        """Adopt the plans of ``results`` ((plan, record) or a failure's message, seconds);
+        returns what failed ("" if nothing did)."""
+        ctrl = self.controller
         failure = ""
         for result, seconds in results:
             self.stats.solve_s.append(seconds)
-            if isinstance(result, Exception):
+            if isinstance(result, str):
                 self.stats.fallbacks += 1
-                failure = f"{type(result).__name__}: {result}"
+                failure = result
                 continue
             plan, record = result
             if record.fallback and ctrl.plan is not None:
@@ -559,7 +541,8 @@ def controller_for(store: Store | str | os.PathLike[str], ref: Any, kind: str,
         the config's ``[task]`` table, starting at t = 0; or a :class:`Reference` over the
         tracked coordinates. Default: the config's ``task.name``.
     realtime : bool
-        Plan in a worker thread beside the feedback (``step`` never waits for a plan).
+        Plan in a worker process beside the feedback (``step`` never waits for a plan); the
+        worker loads the same model from ``store`` itself.
 
     Raises
     ------
@@ -609,4 +592,12 @@ def controller_for(store: Store | str | os.PathLike[str], ref: Any, kind: str,
     inputs = (setup.inputs if setup is not None
               else tuple(f"u{i + 1}" for i in range(loaded.n_inputs)))
     n_measured = int(loaded.parts.get("n_measured", setup.n_measured if setup else 1))
-    return RobotController(controller, kind, inputs, s, n_measured, realtime=realtime)
+    planner = (functools.partial(_planning_copy, str(store.root), ref, kind, settings,
+                                 reference) if realtime else None)
+    return RobotController(controller, kind, inputs, s, n_measured, planner)
+
+
+def _planning_copy(root: str, ref: Any, kind: str, settings: ControlSettings,
+                   reference: Reference) -> Controller:
+    """The controller :func:`controller_for` makes, built anew (in the planner process)."""
+    return controller_for(root, ref, kind, settings, reference).controller

@@ -27,7 +27,6 @@ import json
 import math
 import signal
 import struct
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -77,7 +76,9 @@ class RobotController(Protocol):
 
     def reset(self) -> None: ...
 
-    def step(self, t: float, y: np.ndarray) -> np.ndarray: ...
+    def answer(self, t: float, y: np.ndarray) -> np.ndarray: ...
+
+    def prepare(self) -> None: ...
 
     def plan_age(self, t: float) -> float: ...
 
@@ -113,7 +114,8 @@ class Reply:
 
     def to_json(self) -> bytes:
         """The reply as one JSON object (UTF-8)."""
-        return json.dumps({"u": [float(v) for v in self.u], "status": self.status,
+        return json.dumps({"u": np.asarray(self.u, dtype=float).tolist(),
+                           "status": self.status,
                            "plan_age_s": self.plan_age_s, "message": self.message,
                            **self.extra}).encode()
 
@@ -127,10 +129,15 @@ class Measurement:
     y: np.ndarray
 
 
+#: What JSON gives for a coordinate that is a number (``null``: not measured, NaN); a
+#: boolean, also an ``int`` to Python, is none.
+_NUMBERS = frozenset((int, float, type(None)))
+
+
 def _number(value: Any, where: str) -> float:
     if value is None:
         return math.nan
-    if isinstance(value, bool) or not isinstance(value, int | float):
+    if value.__class__ not in _NUMBERS:
         raise ProtocolError(f"{where}: not a number: {json.dumps(value)[:40]}")
     return float(value)
 
@@ -179,19 +186,24 @@ def parse_request(data: bytes | str, n_points: int) -> Measurement | str:
     shape = f"{n_points} points [x, y, z] (mm) or {3 * n_points} numbers"
     if not isinstance(y, list):
         raise ProtocolError(f"y: expected a list of {shape}, got {type(y).__name__}")
-    if y and all(isinstance(p, list) for p in y):
+    nested = bool(y) and all(isinstance(p, list) for p in y)
+    if nested:
         if len(y) != n_points:
             raise ProtocolError(f"y: {len(y)} points, expected {shape}")
-        values = []
         for i, p in enumerate(y):
             if len(p) != 3:
                 raise ProtocolError(f"y[{i}]: {len(p)} coordinates, expected 3 (x, y, z)")
-            values += [_number(v, f"y[{i}][{j}]") for j, v in enumerate(p)]
+        values = [v for p in y for v in p]
     else:
         if len(y) != 3 * n_points:
             raise ProtocolError(f"y: {len(y)} numbers, expected {shape}")
-        values = [_number(v, f"y[{i}]") for i, v in enumerate(y)]
-    return Measurement(t, np.asarray(values).reshape(n_points, 3))
+        values = y
+    # One pass over the types; the entry is named only when one is wrong (the feedback
+    # path formats no message for a good measurement).
+    for i, v in enumerate(values):
+        if v.__class__ not in _NUMBERS:
+            _number(v, f"y[{i // 3}][{i % 3}]" if nested else f"y[{i}]")
+    return Measurement(t, np.array(values, dtype=float).reshape(n_points, 3))
 
 
 def _plain(stats: Any) -> dict[str, Any]:
@@ -244,6 +256,7 @@ class Server:
         self.interrupted: float | None = None
         self._last_t: float | None = None
         self._pending: tuple[float, np.ndarray] | None = None
+        self._prepare = False
         self._safe = np.clip(np.zeros_like(self.u_min), self.u_min, self.u_max)
         self._safe = self.safe_inputs()
 
@@ -282,8 +295,9 @@ class Server:
                               f"t = {self._last_t:g} s (send reset to restart the clock)")
         self.requests += 1
         self._pending = None
+        self._prepare = True
         try:
-            u = np.asarray(self.controller.step(t, y), dtype=float).reshape(self.u_min.shape)
+            u = np.asarray(self.controller.answer(t, y), dtype=float).reshape(self.u_min.shape)
             status, message = str(self.controller.status), str(self.controller.message)
         except Exception as exc:   # the server keeps answering whatever the controller does
             self.exceptions += 1
@@ -335,8 +349,15 @@ class Server:
         return self.step(request.t, request.y)
 
     def record(self, applied: np.ndarray | None = None, reply: Reply | None = None) -> None:
-        """After a reply is sent: append the measurement it answered to the recording, with
+        """After a reply is sent: let the controller prepare its next step (what the reply
+        did not wait for), then append the measurement it answered to the recording, with
         the inputs the robot was sent (``applied``, default the reply's)."""
+        if self._prepare:
+            self._prepare = False
+            try:
+                self.controller.prepare()
+            except Exception:   # the next answer runs on what the controller has
+                self.exceptions += 1
         if self._pending is None or self.recorder is None:
             return
         t, y = self._pending
@@ -345,6 +366,13 @@ class Server:
         if u is not None and self.recorder.row(t, u, y):
             if self.recorder.rows % max(1, int(round(1.0 / self.controller.dt))) == 0:
                 self.recorder.flush()
+
+    def poll(self) -> None:
+        """Between requests: the controller puts the plans finished meanwhile in force."""
+        try:
+            self.controller.poll()
+        except Exception:   # the next answer reports what the controller has
+            self.exceptions += 1
 
     def statistics(self) -> dict[str, Any]:
         """The controller's statistics and the server's counts."""
@@ -379,24 +407,15 @@ def on_signals(server: Server) -> Iterator[None]:
             signal.signal(s, handler)
 
 
-#: The interpreter's thread switch interval while serving (s): a request waits at most about
-#: this long for the planner thread to hand over the interpreter (the default is 5 ms, half
-#: a feedback period).
-SWITCH_INTERVAL_S = 1e-4
-
-
 @contextlib.contextmanager
 def _responsive() -> Iterator[None]:
-    """While serving: a short thread switch interval, and the objects loaded so far left out
-    of the garbage collector's full passes (a pause in the feedback path otherwise)."""
-    interval = sys.getswitchinterval()
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    """While serving: the objects loaded so far left out of the garbage collector's full
+    passes (a pause in the feedback path otherwise)."""
     gc.freeze()
     try:
         yield
     finally:
         gc.unfreeze()
-        sys.setswitchinterval(interval)
 
 
 def serve_zmq(server: Server, endpoint: str,
@@ -446,11 +465,24 @@ def serve_zmq(server: Server, endpoint: str,
 def _zmq_loop(server: Server, socket: Any, poll_ms: int) -> str:
     import zmq
 
+    poller = zmq.Poller()
+    poller.register(socket, zmq.POLLIN)
+    # A plan that arrives between two requests is put in force then, not while the robot
+    # waits for its reply.
+    planner = getattr(server.controller, "planner_fd", None)
+    if planner is not None:
+        poller.register(planner, zmq.POLLIN)
     while True:
         if (server.interrupted is not None
                 and time.monotonic() - server.interrupted > STOP_GRACE_S):
             return "interrupt"
-        if not socket.poll(poll_ms, zmq.POLLIN):
+        events = dict(poller.poll(poll_ms))
+        if planner is not None and planner in events:
+            server.poll()
+            if getattr(server.controller, "planner_fd", None) is None:   # it stopped
+                poller.unregister(planner)
+                planner = None
+        if socket not in events:
             continue
         data = socket.recv()
         if server.interrupted is not None:

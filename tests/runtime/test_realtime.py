@@ -8,7 +8,10 @@ model itself, measured in positions only, as a motion-capture system measures a 
 
 from __future__ import annotations
 
+import functools
+import os
 import re
+import signal
 import threading
 import time
 from pathlib import Path
@@ -16,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from softrom.core.riccati import observer_gain
-from softrom.runtime import ControlSettings, controller_for
+from softrom.runtime import ControlSettings, RobotController, controller_for
 from softrom.runtime.closed_loop import run_closed_loop, summarize
 from softrom.runtime.controller import rompc_controller, tpwl_controller
 from softrom.runtime.plant import ModelPlant
@@ -165,6 +168,32 @@ def test_positions_alone_track_the_figure8(store, linear_pwa, kind, bound):
         assert ctrl.plan_age(3.99) == pytest.approx(3.99 - plan.t0)
 
 
+def test_an_estimate_prepared_between_steps_is_the_same_to_the_bit(store, linear_pwa):
+    """The EKF's time update, gain and covariance, computed after each step for the next
+    measurement, give the estimates and inputs of the filter that computes them when the
+    measurement comes (rejected measurements included)."""
+    runs = []
+    for ahead in (True, False):
+        plant = ModelPlant(linear_pwa, 0.01, 0.1 ** 0.5, 0)
+        plant.reset()
+        with controller_for(store, "toy", "tpwl") as ctrl:
+            ekf = ctrl.controller.estimator
+            if not ahead:
+                ekf.prepare = lambda u: None
+            ctrl.reset()
+            xs, us = [], []
+            for k in range(200):
+                y = np.full((5, 3), np.nan) if k % 37 == 5 else _positions(plant)
+                u = ctrl.step(k * 0.01, y)
+                xs.append(ctrl.controller.x_hat.copy())
+                us.append(u)
+                plant.step(u)
+            assert (ekf._ready is not None) == ahead and ctrl.stats.rejected == 6
+        runs.append((np.array(xs), np.array(us)))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    np.testing.assert_array_equal(runs[0][1], runs[1][1])
+
+
 def test_a_robots_jittery_clock_still_replans(store, linear_pwa):
     """Steps that skip a tick (a robot's clock) replan at the next one, not never."""
     plant = ModelPlant(linear_pwa, 0.01, 0.0, 0)
@@ -279,15 +308,59 @@ def test_an_exception_in_the_planner_keeps_the_previous_plan_then_holds(store, l
                                        "0.1 s; control.stale_after = 0.1 s)")
 
 
-def test_realtime_plans_beside_the_feedback_and_never_waits(store, linear_pwa):
+def _faulty_copy(root: str, pid_file: str | None = None, sleep: float = 0.0,
+                 fail: tuple[float, float] = (np.inf, np.inf)):
+    """The planner process's copy of the ``toy`` TPWL controller, its ``make_plan`` slowed
+    down by ``sleep`` s and raising for plans starting in ``[fail[0], fail[1])``; it writes
+    the process id it runs in to ``pid_file``."""
+    ctrl = controller_for(root, "toy", "tpwl").controller
+    make_plan = ctrl.make_plan
+
+    def plan(req):
+        if pid_file:
+            Path(pid_file).write_text(str(os.getpid()))
+        time.sleep(sleep)
+        if fail[0] <= req.t < fail[1]:
+            raise np.linalg.LinAlgError("singular matrix")
+        return make_plan(req)
+
+    ctrl.make_plan = plan
+    return ctrl
+
+
+def _realtime(store, **faults) -> RobotController:
+    """The ``toy`` TPWL controller in real-time mode, its planner process's copy faulty."""
+    base = controller_for(store, "toy", "tpwl")
+    return RobotController(base.controller, base.kind, base.inputs, base.settings,
+                           base.n_measured, functools.partial(_faulty_copy, str(store.root),
+                                                              **faults))
+
+
+def _gone(pid: int, within: float = 10.0) -> bool:
+    """Whether process ``pid`` has ended within ``within`` s (a zombie not yet reaped by
+    its parent has)."""
+    end = time.monotonic() + within
+    while time.monotonic() < end:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0]
+        except (FileNotFoundError, ProcessLookupError):
+            return True
+        if state in ("Z", "X"):
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_realtime_plans_in_a_process_beside_the_feedback_and_never_waits(tmp_path, store,
+                                                                         linear_pwa):
     """A plan costing 30 ms (3 feedback periods) delays no step: they apply the plan in
-    force, which the worker thread replaces when it is done (from where it stands)."""
+    force, which the planner process replaces when it is done (from where it stands)."""
     plant = ModelPlant(linear_pwa, 0.01, 0.1 ** 0.5, 0)
-    with controller_for(store, "toy", "tpwl", realtime=True) as ctrl:
-        slow = _Failing(ctrl.controller.make_plan, sleep=0.03)
-        ctrl.controller.make_plan = slow
+    pid_file = tmp_path / "planner.pid"
+    with _realtime(store, pid_file=str(pid_file), sleep=0.03) as ctrl:
+        worker = ctrl._planner.pid
         tips, _ = _drive(ctrl, plant, 300, pace=True)
-        assert slow.threads == {"softrom-planner"}
+        assert int(pid_file.read_text()) == worker != os.getpid()
         assert max(ctrl.stats.step_s) < 0.02
         assert ctrl.stats.replans >= 25 and ctrl.stats.fallbacks == 0
         assert min(ctrl.stats.solve_s) >= 0.03
@@ -297,23 +370,135 @@ def test_realtime_plans_beside_the_feedback_and_never_waits(store, linear_pwa):
         target = np.clip(ctrl.controller.reference(np.arange(300) * 0.01), *ctrl.settings.box)
         mse = float(np.mean(np.sum((tips - target) ** 2, axis=1)[150:]))
         assert mse < 0.1
-    assert not any(t.name == "softrom-planner" and t.is_alive()
-                   for t in threading.enumerate())
+    assert _gone(worker)
+
+
+def test_realtime_plans_are_those_of_the_controller_itself(store, linear_pwa):
+    """The planner process's copy, built anew from the store, makes from the requests it is
+    sent the very plans (to the last bit) the controller itself makes from them; the
+    requests are those of the synchronous mode."""
+    plant = ModelPlant(linear_pwa, 0.01, 0.1 ** 0.5, 0)
+    with controller_for(store, "toy", "tpwl", realtime=True) as ctrl:
+        sent = []
+        send = ctrl._planner._send
+        ctrl._planner._send = lambda generation, req: (sent.append(req), send(generation, req))
+        _drive(ctrl, plant, 100, pace=True)
+        adopted = ctrl.controller.plans
+        assert len(adopted) == len(sent) >= 8
+    # As the synchronous mode: the first plan from the estimate, the next ones from the
+    # state the plan in force (the one before) predicts for their start.
+    for before, req in zip(adopted[:-1], sent[1:], strict=True):
+        knots = int(round((req.t - before.t0) / before.dt))
+        np.testing.assert_array_equal(req.x0, before.X[knots])
+    same = controller_for(store, "toy", "tpwl").controller
+    for req, plan in zip(sent, adopted, strict=True):
+        mine, _ = same.make_plan(req)
+        assert mine.t0 == plan.t0
+        np.testing.assert_array_equal(mine.U, plan.U)
+        np.testing.assert_array_equal(mine.X, plan.X)
+        np.testing.assert_array_equal(mine.position, plan.position)
 
 
 def test_realtime_planner_failures_are_fallbacks_and_the_worker_lives_on(store, linear_pwa):
     plant = ModelPlant(linear_pwa, 0.01, 0.0, 0)
-    with controller_for(store, "toy", "tpwl", realtime=True) as ctrl:
-        failing = _Failing(ctrl.controller.make_plan, fail_from=2)
-        ctrl.controller.make_plan = failing
+    with _realtime(store, fail=(0.05, 0.6)) as ctrl:
         _drive(ctrl, plant, 60, pace=True)
-        assert ctrl.stats.replans == 1 and ctrl.stats.fallbacks == failing.calls - 1 >= 4
+        assert ctrl.stats.replans == 1 and ctrl.stats.fallbacks >= 4
         assert ctrl.status == "held" and ctrl._planner.alive
-        failing.fail_from = None
         for k in range(60, 90):
             ctrl.step(k * 0.01, _positions(plant))
             time.sleep(0.01)
         assert ctrl.status == "ok" and ctrl.stats.replans >= 2
+
+
+def test_a_planner_process_that_dies_leaves_the_plan_in_force_then_holds(store, linear_pwa):
+    plant = ModelPlant(linear_pwa, 0.01, 0.0, 0)
+    with controller_for(store, "toy", "tpwl", realtime=True) as ctrl:
+        _drive(ctrl, plant, 30, pace=True)
+        assert ctrl.status == "ok" and ctrl.stats.replans >= 2
+        os.kill(ctrl._planner.pid, signal.SIGKILL)
+        # Dead once all its threads are (a zombie leader is not yet): reaped here.
+        assert ctrl._planner._proc.wait(10) == -signal.SIGKILL
+        statuses, messages = [], []
+        for k in range(30, 60):
+            u = ctrl.step(k * 0.01, _positions(plant))
+            assert np.all(np.isfinite(u)) and np.all((u >= 0) & (u <= 6000.0))
+            statuses.append(ctrl.status)
+            messages.append(ctrl.message)
+            plant.step(u)
+        # The plan in force carries the feedback until it is a period plus stale_after old.
+        assert "error" in statuses and statuses[-1] == "held"
+        assert "the planner process stopped" in messages
+        assert messages[-1].startswith("the plan in force is")
+        assert not ctrl._planner.alive
+
+
+def test_closing_ends_the_planner_process(store):
+    ctrl = controller_for(store, "toy", "tpwl", realtime=True)
+    worker = ctrl._planner.pid
+    # Running, below the feedback process: nicer, and without a real-time policy.
+    from softrom.runtime.planner import NICENESS
+
+    assert os.getpriority(os.PRIO_PROCESS, worker) == min(
+        19, os.getpriority(os.PRIO_PROCESS, 0) + NICENESS)
+    assert os.sched_getscheduler(worker) == os.SCHED_OTHER
+    ctrl.close()
+    assert _gone(worker, within=0.5)
+    ctrl.close()                            # twice is harmless
+
+
+def test_a_recipe_that_cannot_build_the_controller_is_named(store):
+    from softrom.runtime.planner import PlannerError
+
+    base = controller_for(store, "toy", "tpwl")
+    recipe = functools.partial(controller_for, str(store.root), "no-such-ref", "tpwl")
+    with pytest.raises(PlannerError, match=r"could not build the controller: .*no-such-ref"):
+        RobotController(base.controller, base.kind, base.inputs, base.settings,
+                        base.n_measured, recipe)
+    with pytest.raises(PlannerError, match=r"does not pickle"):
+        RobotController(base.controller, base.kind, base.inputs, base.settings,
+                        base.n_measured, lambda: base.controller)
+
+
+def test_a_koopman_plan_carries_its_filters_offset_to_the_planner():
+    """The Koopman filter's tip offset is estimated in the feedback: a copy of the controller
+    that never ran (the planner process's) makes from the request the very plan the
+    controller itself makes."""
+    from softrom.runtime.controllers import KOOPMAN_LOG_FILTER
+    from softrom.stages import koopman as stage
+    from test_koopman_log import NoisyTip, recording
+
+    p, u = recording()
+    model = stage.fit_koopman([stage.resample(p, u, 5)], dt=0.05, degree=1,
+                              holdout_fraction=0.0, past_input=False)
+    s = ControlSettings(noise_std=0.3, settle_time=0.0, duration=2.0, track=("x", "z"),
+                        x_bounds=(-1e3, 1e3), y_bounds=(-1e3, 1e3),
+                        z_bounds=(-1e3, 1e3)).for_robot([1.0, 1.0], lower=[-1.0, -1.0])
+    ref = make_task("setpoint", {"center_x": 110.0, "center_y": -290.0, "center_z": 85.0},
+                    track=("x", "z"))
+
+    def made():
+        from softrom.runtime.controller import KoopmanController
+
+        return KoopmanController(model, s, ref, np.arange(3, 6), KOOPMAN_LOG_FILTER)
+
+    ctrl, copy = made(), made()
+    plant = NoisyTip()
+    plant.reset()
+    requests = 0
+    for k in range(100):
+        ctrl.observe(k * 0.01, plant.measure())
+        req = ctrl.request(k * 0.01)
+        if req is not None:
+            requests += 1
+            plan, _ = ctrl.make_plan(req)
+            theirs, _ = copy.make_plan(req)
+            np.testing.assert_array_equal(theirs.U, plan.U)
+            np.testing.assert_array_equal(theirs.position, plan.position)
+            ctrl.adopt(plan, _)
+        plant.step(ctrl.apply(k * 0.01))
+    assert requests == 20
+    assert np.abs(ctrl.qp.p_ref - ctrl.p_ref).max() > 0.01    # an offset was estimated
 
 
 # ---------------------------------------------------------------------- a robot from its log
