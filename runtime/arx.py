@@ -54,13 +54,7 @@ from softrom.runtime.settings import ControlSettings
 from softrom.runtime.tasks import Reference
 from softrom.store import Store
 
-__all__ = ["ARXController", "OFFSET_STD", "PROCESS_STD", "held_model", "load_arx"]
-
-#: The state filter's process noise (mm per feedback step) on the newest observation and on
-#: the output offset (module docstring).
-PROCESS_STD = 0.01
-OFFSET_STD = 0.001
-
+__all__ = ["ARXController", "held_model", "load_arx"]
 
 @_reading
 def load_arx(store: Store | str | os.PathLike[str], ref_or_key: ModelRef
@@ -130,14 +124,15 @@ class ARXController(ControllerBase):
         Columns of the model's observation that are the tip (default 0, 1, 2).
     process_std, offset_std : float
         The filter's process noise (mm per feedback step) on the newest observation and on
-        the output offset d (module docstring).
+        the output offset d (module docstring; ``control.arx_process_std`` and
+        ``control.arx_offset_std`` when made from a config).
     """
 
     name = "arx"
 
     def __init__(self, model: ARX, settings: ControlSettings, reference: Reference,
                  tip_rows: np.ndarray, tip_index: np.ndarray | None = None,
-                 process_std: float = PROCESS_STD, offset_std: float = OFFSET_STD) -> None:
+                 process_std: float = 0.01, offset_std: float = 0.001) -> None:
         if not (process_std > 0 and offset_std > 0):
             raise ValueError(f"process_std and offset_std must be > 0 (mm), got "
                              f"{process_std!r}, {offset_std!r}")

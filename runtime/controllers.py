@@ -236,11 +236,6 @@ def _load_rompc(store: Any, ref: Any, settings: ControlSettings) -> LoadedModel:
                        parts={"observer_gain": L, "n_measured": model.C_y.shape[0] // 6})
 
 
-#: The state filter of a Koopman model fitted on recordings: process noise (mm per model step)
-#: on the lifted position and on the tip offset (:class:`KoopmanController`).
-KOOPMAN_LOG_FILTER = (0.2, 0.02)
-
-
 def _load_koopman(store: Any, ref: Any, settings: ControlSettings) -> LoadedModel:
     koop = load_koopman(store, ref)
     rows, k = _measurement(store, ref)
@@ -251,7 +246,8 @@ def _load_koopman(store: Any, ref: Any, settings: ControlSettings) -> LoadedMode
     # A model fitted on a robot's recordings plans from a filtered state with a tip offset
     # (its one-step velocity is the noise of two measurements one model step apart); the
     # FEM-built one is the paper's, the measured lift.
-    state_filter = KOOPMAN_LOG_FILTER if _from_log(store, ref) else None
+    state_filter = ((settings.koopman_process_std, settings.koopman_offset_std)
+                    if _from_log(store, ref) else None)
     return LoadedModel(koop, "the Koopman model", koop.n_inputs, settings,
                        koop.metadata["robot_digest"],
                        data_range=np.stack([centre - half, centre + half]),
@@ -321,4 +317,5 @@ register(ControllerSpec(
     "arx", "ARX", "tab:red", ("arx",), _load_arx,
     lambda m, ref: ARXController(m.model, m.settings, ref,
                                  m.measured_rows(m.parts["end_effector_rows"]),
-                                 m.parts["tip_index"])))
+                                 m.parts["tip_index"], m.settings.arx_process_std,
+                                 m.settings.arx_offset_std)))

@@ -147,6 +147,23 @@ class ControlSettings:
     on_stale: str = setting(Str("zero", choices=("zero", "hold"),
                                 help="driving a robot: the safe inputs, zero (within the "
                                      "input limits) or the last input applied"))
+    koopman_process_std: float = setting(Float(
+        0.2, gt=0, unit="mm",
+        help="Koopman controller on a model fitted on recordings: its state filter's process "
+             "noise per model step on the lifted position (the FEM-built model plans from "
+             "the measured lift, unfiltered)"))
+    koopman_offset_std: float = setting(Float(
+        0.02, gt=0, unit="mm",
+        help="Koopman controller on a model fitted on recordings: the filter's random-walk "
+             "step per model step of the tip offset"))
+    arx_process_std: float = setting(Float(
+        0.01, gt=0, unit="mm",
+        help="ARX controller: its Kalman filter's process noise per feedback step on the "
+             "newest observation"))
+    arx_offset_std: float = setting(Float(
+        0.001, gt=0, unit="mm",
+        help="ARX controller: the filter's random-walk step per feedback step of the "
+             "output offset"))
 
     def __post_init__(self) -> None:
         checks = [

@@ -41,3 +41,30 @@ def test_the_filtered_state_and_offset_hold_a_set_point_under_noise():
     # the offset takes the fit's gain error out (0.19 mm², bias < 0.2 mm when written).
     assert mse < 0.3 and raw > 2.5 * mse
     assert np.all(np.abs(bias) < 0.25)
+
+
+def test_the_filters_noise_is_the_configs():
+    """``control.arx_process_std`` / ``arx_offset_std`` reach the filter through the
+    registry: the registry's controller has the gain of one made with those values."""
+    import dataclasses
+
+    from softrom.runtime.controllers import CONTROLLERS, LoadedModel
+
+    p, u = recording()
+    t = DT * np.arange(p.shape[0])
+    model = ARX.fit([Episode(t, np.vstack([u, np.zeros((1, 2))]), p)], 1)
+    s = ControlSettings(noise_std=NOISE, settle_time=0.5, duration=4.0, track=("x", "z"),
+                        x_bounds=(-1e3, 1e3), y_bounds=(-1e3, 1e3),
+                        z_bounds=(-1e3, 1e3)).for_robot([1.0, 1.0], lower=[-1.0, -1.0])
+    ref = make_task("setpoint", {"center_x": 0.0, "center_y": 0.0, "center_z": 0.0},
+                    track=("x", "z"))
+    gains = {}
+    for std in (0.01, 1.0):
+        loaded = LoadedModel(model, "the ARX model", 2, dataclasses.replace(
+            s, arx_process_std=std), parts={"end_effector_rows": np.arange(3, 6),
+                                           "tip_index": np.arange(3)})
+        gains[std] = CONTROLLERS["arx"].make(loaded, ref).L
+        direct = ARXController(model, s, ref, np.arange(3, 6), process_std=std).L
+        np.testing.assert_array_equal(gains[std], direct)
+    # Trusting the measurements more, the filter's gain on the newest observation grows.
+    assert np.abs(gains[1.0][:3]).max() > 2 * np.abs(gains[0.01][:3]).max()

@@ -119,12 +119,14 @@ def test_a_log_lift_without_the_past_input_tracks_a_set_point(segments):
 
 
 def test_a_filtered_state_with_an_offset_tracks_through_noise(segments):
-    from softrom.runtime.controllers import KOOPMAN_LOG_FILTER
+    from softrom.runtime.settings import ControlSettings
 
+    s = ControlSettings()
     log = stage.fit_koopman(segments, dt=0.05, degree=1, holdout_fraction=0.0,
                             past_input=False)
     mse = {}
-    for name, f in (("measured", None), ("filtered", KOOPMAN_LOG_FILTER)):
+    filtered = (s.koopman_process_std, s.koopman_offset_std)
+    for name, f in (("measured", None), ("filtered", filtered)):
         err = closed_loop_error(log, NoisyTip(), f)[:, [0, 2]]
         mse[name] = float(np.mean(np.sum(err**2, axis=1)))
     # The measured lift's one-step velocity is the noise of two measurements 50 ms apart

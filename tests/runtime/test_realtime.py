@@ -464,7 +464,6 @@ def test_a_koopman_plan_carries_its_filters_offset_to_the_planner():
     """The Koopman filter's tip offset is estimated in the feedback: a copy of the controller
     that never ran (the planner process's) makes from the request the very plan the
     controller itself makes."""
-    from softrom.runtime.controllers import KOOPMAN_LOG_FILTER
     from softrom.stages import koopman as stage
     from test_koopman_log import NoisyTip, recording
 
@@ -480,7 +479,8 @@ def test_a_koopman_plan_carries_its_filters_offset_to_the_planner():
     def made():
         from softrom.runtime.controller import KoopmanController
 
-        return KoopmanController(model, s, ref, np.arange(3, 6), KOOPMAN_LOG_FILTER)
+        return KoopmanController(model, s, ref, np.arange(3, 6),
+                                 (s.koopman_process_std, s.koopman_offset_std))
 
     ctrl, copy = made(), made()
     plant = NoisyTip()
