@@ -21,6 +21,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 import osqp
 import scipy.sparse as sp
@@ -62,6 +63,40 @@ class QPResult:
     status: str
     iterations: int
     seconds: float
+
+
+@nb.njit(cache=True)
+def _condense(x0: np.ndarray, A: np.ndarray, Bs: np.ndarray, d: np.ndarray, f: np.ndarray,
+              G: np.ndarray, gain: bool) -> None:  # pragma: no cover - compiled
+    """The states' affine dependence on the inputs, x_j = G_j w + f_j, in place: the free
+    response ``f`` (T + 1, n) from ``x0`` and, with ``gain``, ``G`` (T + 1, n, T m) of the
+    scaled inputs' maps ``Bs`` (T, n, m). The matrix products are the BLAS's, as numpy's
+    ``@`` calls them: the same numbers bit for bit."""
+    T, m = Bs.shape[0], Bs.shape[2]
+    f[0] = x0
+    for j in range(T):
+        f[j + 1] = np.dot(A[j], f[j]) + d[j]
+    if gain:
+        G[0] = 0.0
+        for j in range(T):
+            G[j + 1] = np.dot(A[j], G[j])
+            G[j + 1, :, j * m:(j + 1) * m] = Bs[j]
+
+
+@nb.njit(cache=True)
+def _output_rows(C: np.ndarray, G: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
+    """The tracked outputs' rows E (T, k, T m), E_j = C G_j for j = 1..T: the products
+    summed in the order of ``np.einsum("pi,jiu->jpu", C, G[1:])``, so the same numbers."""
+    T, n, nu = G.shape[0] - 1, G.shape[1], G.shape[2]
+    k = C.shape[0]
+    E = np.zeros((T, k, nu))
+    for j in range(T):
+        for p in range(k):
+            for i in range(n):
+                c = C[p, i]
+                for u in range(nu):
+                    E[j, p, u] += c * G[j + 1, i, u]
+    return E
 
 
 class TrackingQP:
@@ -141,6 +176,10 @@ class TrackingQP:
         if trust_states is None:
             trust_states = np.arange(n)
         self.trust_states = np.asarray(trust_states, dtype=np.intp)
+        # A run of consecutive states (the positions q) indexes as a view, not a copy.
+        ts = self.trust_states
+        self._ts = (slice(int(ts[0]), int(ts[-1]) + 1) if ts.size and np.array_equal(
+            ts, np.arange(ts[0], ts[-1] + 1)) else ts)
         self.scale = (None if state_scale is None
                       else np.asarray(state_scale, float)[self.trust_states])
         nu, ns = T * m, k * T
@@ -184,6 +223,11 @@ class TrackingQP:
         self._q[nu:] = slack_penalty
         self._G = np.zeros((T + 1, n, nu))
         self._free = np.zeros((T + 1, n))
+        self._B0 = np.zeros((T, n, m))     # a stand-in of the inputs' map when G is kept
+        # Compile (or load the cached code) now, not in the first solve.
+        _condense(np.zeros(n), np.zeros((T, n, n)), self._B0, np.zeros((T, n)), self._free,
+                  self._G, False)
+        _output_rows(self.C_p, self._G)
         self._condensed: tuple | None = None     # (A, B, C, E, P) of a frozen model
         self._model: tuple | None = None         # (A, B, C, E, P) of the last build
         self.solver = solver
@@ -233,12 +277,13 @@ class TrackingQP:
                   and not C.flags.writeable)
         reuse = frozen and self._condensed is not None and all(
             a is b for a, b in zip((A, B, C), self._condensed[:3], strict=True))
-        f[0] = x0
-        for j in range(T):
-            f[j + 1] = A[j] @ f[j] + d[j]
         same = not reuse and self._model is not None and all(
             a is b or np.array_equal(a, b)
             for a, b in zip((A, B, C), self._model[:3], strict=True))
+        new = not (reuse or same)
+        _condense(np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(A, dtype=float),
+                  np.ascontiguousarray(B * self.u_scale) if new else self._B0,
+                  np.ascontiguousarray(d, dtype=float), f, G, new)
         if reuse:
             E, P = self._condensed[3], self._condensed[4]
         elif same:
@@ -247,21 +292,14 @@ class TrackingQP:
             E, P = self._model[3], self._model[4].copy()
             self._condensed = (A, B, C, E, P) if frozen else None
         else:
-            G[0] = 0.0
-            Bs = B * self.u_scale
-            for j in range(T):
-                G[j + 1] = A[j] @ G[j]
-                G[j + 1][:, j * m:(j + 1) * m] = Bs[j]
             if output is None:
-                E = np.einsum("pi,jiu->jpu", C, G[1:]).reshape(k * T, nu)
+                E = _output_rows(C, G).reshape(k * T, nu)
             else:
                 E = np.einsum("jpi,jiu->jpu", C, G[1:]).reshape(k * T, nu)
             P = 2.0 * self.Q * (E.T @ E)
-            P[np.diag_indices(nu)] += self.R_w
+            P.flat[::nu + 1] += self.R_w
             self._condensed = (A, B, C, E, P) if frozen else None
-            # (A read-only C, the fixed output map, is kept as it is.)
-            self._model = (A.copy(), B.copy(), C if not C.flags.writeable else C.copy(), E,
-                           P.copy())
+            self._model = (_kept(A), _kept(B), _kept(C), E, P.copy())
         if output is None:
             e = (f[1:] @ C.T + self.p_ref).reshape(k * T)
         else:
@@ -271,9 +309,9 @@ class TrackingQP:
                 and x_bar is not None:
             # GuSTO's penalised trust region: mu / radius^2 * |(x - xbar) / scale|^2 on the
             # states the metric sees, a proximal term that keeps P's pattern.
-            ts = self.trust_states
-            Gt = (G[1:, ts] / self.scale[None, :, None]).reshape(T * ts.size, nu)
-            ft = ((f[1:, ts] - x_bar[1:, ts]) / self.scale).reshape(T * ts.size)
+            ts, n_ts = self._ts, self.trust_states.size
+            Gt = (G[1:, ts] / self.scale[None, :, None]).reshape(T * n_ts, nu)
+            ft = ((f[1:, ts] - x_bar[1:, ts]) / self.scale).reshape(T * n_ts)
             w = 2.0 * self.trust_weight / radius ** 2
             P += w * (Gt.T @ Gt)
             self._q[:nu] += w * (Gt.T @ ft)
@@ -311,6 +349,12 @@ class TrackingQP:
         X[1:] = np.einsum("jiu,u->ji", G[1:], w[:nu]) + f[1:]
         return QPResult(u=u, X=X, slack=np.maximum(w[nu:], 0.0).reshape(T, k), ok=ok,
                         status=status, iterations=iterations, seconds=seconds)
+
+
+def _kept(a: np.ndarray) -> np.ndarray:
+    """``a`` itself when it is read-only (a model that cannot change: compared by identity
+    at the next call), else a copy the caller cannot change."""
+    return a if not a.flags.writeable else a.copy()
 
 
 class _OSQP:
@@ -463,6 +507,67 @@ class _DAQP:
         return (x if ok else None), _DAQP_STATUS.get(flag, f"exit flag {flag}"), iterations
 
 
+@nb.njit(cache=True)
+def _pwa_rollout(x0: np.ndarray, u: np.ndarray, mi: np.ndarray, sw: np.ndarray,
+                 pwT: np.ndarray, pw2: np.ndarray, A: np.ndarray, B: np.ndarray,
+                 d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - compiled
+    T, N = u.shape[0], pw2.shape[0]
+    X = np.empty((T + 1, x0.shape[0]))
+    X[0] = x0
+    regions = np.empty(T, dtype=np.intp)
+    v = np.empty(mi.shape[0])
+    for j in range(T):
+        x = X[j]
+        best = 0
+        if N > 1 and mi.shape[0] > 0:
+            for a in range(mi.shape[0]):
+                v[a] = x[mi[a]] * sw[a]
+            # The products and sums of PointMetric.nearest in its order (the same BLAS
+            # matrix-vector kernel), so the first minimum is the same point.
+            score = np.dot(v, pwT)
+            low = pw2[0] - 2.0 * score[0]
+            for p in range(1, N):
+                value = pw2[p] - 2.0 * score[p]
+                if value < low:
+                    low, best = value, p
+        regions[j] = best
+        X[j + 1] = np.dot(A[best], x) + np.dot(B[best], u[j]) + d[best]
+    return X, regions
+
+
+class _Rollout:
+    """:meth:`ReducedModel.rollout` at one rate, compiled: the same states and regions bit
+    for bit (the same matrix-vector products), without the interpreter's cost per step,
+    which dominates at these sizes.
+
+    Parameters
+    ----------
+    model : ReducedModel
+    dt : float
+        The rate (s); the model must have it.
+    """
+
+    def __init__(self, model: ReducedModel, dt: float) -> None:
+        dm = model.rate(dt)
+        weights = np.asarray(model.metric_weights, dtype=float)
+        # PointMetric's weighted points, computed as it computes them.
+        self._mi = np.flatnonzero(weights > 0)
+        self._sw = np.sqrt(weights[self._mi])
+        pw = np.ascontiguousarray(np.asarray(model.points, dtype=float)[:, self._mi] * self._sw)
+        self._pwT = np.ascontiguousarray(pw.T)
+        self._pw2 = np.einsum("ij,ij->i", pw, pw)
+        self._A, self._B, self._d = (np.ascontiguousarray(a, dtype=float)
+                                     for a in (dm.A, dm.B, dm.d))
+        # Compile (or load the cached code) now, not in the first controller call.
+        self(np.zeros(model.n_state), np.zeros((1, model.n_inputs)))
+
+    def __call__(self, x0: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """States (T + 1, n) and regions (T,) of the inputs ``u`` (T, m) from ``x0`` (n,)."""
+        return _pwa_rollout(np.ascontiguousarray(x0, dtype=float),
+                            np.ascontiguousarray(u, dtype=float), self._mi, self._sw,
+                            self._pwT, self._pw2, self._A, self._B, self._d)
+
+
 @dataclass
 class SCPResult:
     """One controller call.
@@ -544,6 +649,21 @@ class SCP:
             trust_weight=s.trust_weight, solver=s.qp_solver, eps=s.qp_eps,
             max_iter=s.qp_max_iter)
         self.radius = s.trust_region
+        self._rollout = _Rollout(model, s.dt)
+        self._gathered: tuple | None = None      # (regions, A, B, d) of the last gather
+
+    def _models(self, regions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The affine models (A, B, d) of the points ``regions``, read-only; the very arrays
+        of the last call when the regions are the same (TrackingQP then knows them unchanged
+        without comparing their values)."""
+        g = self._gathered
+        if g is None or not np.array_equal(g[0], regions):
+            dm = self.model.rate(self.settings.dt)
+            A, B, d = dm.A[regions], dm.B[regions], dm.d[regions]
+            for a in (A, B, d):
+                a.setflags(write=False)
+            g = self._gathered = (regions.copy(), A, B, d)
+        return g[1], g[2], g[3]
 
     def cost(self, X: np.ndarray, U: np.ndarray, target: np.ndarray) -> float:
         """The OCP's objective of a trajectory: tracking + input + exact penalty."""
@@ -571,8 +691,7 @@ class SCP:
         s, model = self.settings, self.model
         t0 = time.perf_counter()
         u_bar = np.clip(u_guess, s.u_min, s.u_upper)
-        X_bar, regions = model.rollout(x0, u_bar, s.dt)
-        dm = model.rate(s.dt)
+        X_bar, regions = self._rollout(x0, u_bar)
         j_bar = None
         scale = model.state_scale
         out = SCPResult(X=X_bar, U=u_bar)
@@ -585,7 +704,7 @@ class SCP:
                 break
             # The rollout already found the regions along the guess: its affine models are
             # the Jacobians (the PWA model's linearisation is its nearest point's model).
-            A, B, d = dm.A[regions], dm.B[regions], dm.d[regions]
+            A, B, d = self._models(regions)
             used = None if (free_step or not self.trust_region) else radius
             res = self.qp.solve(x0, A, B, d, target, X_bar, used, u_bar)
             out.scp_iterations += 1
@@ -594,7 +713,7 @@ class SCP:
             if not res.ok:
                 out.qp_failures += 1
                 break
-            X_new, regions_new = model.rollout(x0, res.u, s.dt)
+            X_new, regions_new = self._rollout(x0, res.u)
             if not self.trust_region:
                 u_bar, X_bar = res.u, X_new
                 accepted += 1

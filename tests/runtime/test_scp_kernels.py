@@ -1,0 +1,132 @@
+"""The SCP's compiled kernels: the same numbers, bit for bit, as the numpy they replace."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from softrom.runtime import scp as scp_module
+from softrom.runtime.model import DiscreteModel, ReducedModel
+from softrom.runtime.scp import SCP, TrackingQP
+from softrom.runtime.settings import ControlSettings
+
+LIMITS = [6000.0] * 4
+
+
+@pytest.fixture(scope="module")
+def pwa(linear_pwa):
+    """The PWA fixture with a different affine model at every point (so rollouts switch
+    between genuinely different regions)."""
+    rng = np.random.default_rng(11)
+    rates = {}
+    for dt, dm in linear_pwa.rates.items():
+        N, n, _ = dm.A.shape
+        A = dm.A * (1.0 + 0.02 * rng.standard_normal((N, 1, 1)))
+        B = dm.B * (1.0 + 0.05 * rng.standard_normal((N, 1, 1)))
+        d = dm.d + 1e-3 * rng.standard_normal((N, n))
+        rates[dt] = DiscreteModel(dt, A, B, d)
+    m = linear_pwa
+    return ReducedModel(m.points, m.point_inputs, rates, m.gains, m.gain_dt, m.C_z, m.z_ref,
+                        m.C_y, m.y_ref, m.metric_weights)
+
+
+def test_the_compiled_rollout_is_the_models_rollout_bit_for_bit(pwa):
+    dt = 0.05
+    rollout = scp_module._Rollout(pwa, dt)
+    rng = np.random.default_rng(2)
+    switched = 0
+    for _ in range(40):
+        x0 = pwa.points[rng.integers(len(pwa.points))] + rng.standard_normal(42) * 0.1
+        u = rng.uniform(0.0, 6000.0, (7, 4))
+        X, regions = rollout(x0, u)
+        X_ref, regions_ref = pwa.rollout(x0, u, dt)
+        np.testing.assert_array_equal(regions, regions_ref)
+        np.testing.assert_array_equal(X, X_ref)
+        switched += len(np.unique(regions)) > 1
+    assert switched > 10
+    # Non-contiguous, integer inputs are taken as the model takes them.
+    u = np.arange(40).reshape(10, 4)[::2] * 100
+    np.testing.assert_array_equal(rollout(np.zeros(42), u)[0],
+                                  pwa.rollout(np.zeros(42), u, dt)[0])
+
+
+def test_the_compiled_rollout_of_a_one_point_model_stays_at_the_point(paper_model):
+    rollout = scp_module._Rollout(paper_model, 0.05)
+    u = np.full((5, 4), 300.0)
+    X, regions = rollout(np.zeros(42), u)
+    np.testing.assert_array_equal(regions, 0)
+    np.testing.assert_array_equal(X, paper_model.rollout(np.zeros(42), u, 0.05)[0])
+
+
+def test_condensing_is_the_numpy_recurrence_bit_for_bit():
+    rng = np.random.default_rng(5)
+    for n, m, k, T in ((42, 4, 2, 5), (7, 2, 3, 9), (1, 1, 1, 1)):
+        A = rng.standard_normal((T, n, n)) / np.sqrt(n)
+        Bs = rng.standard_normal((T, n, m))
+        d = rng.standard_normal((T, n))
+        C = rng.standard_normal((k, n))
+        x0 = rng.standard_normal(n)
+        f, G = np.empty((T + 1, n)), np.full((T + 1, n, T * m), np.nan)
+        scp_module._condense(x0, A, Bs, d, f, G, True)
+        f_ref, G_ref = np.empty_like(f), np.zeros_like(G)
+        f_ref[0] = x0
+        for j in range(T):
+            f_ref[j + 1] = A[j] @ f_ref[j] + d[j]
+            G_ref[j + 1] = A[j] @ G_ref[j]
+            G_ref[j + 1][:, j * m:(j + 1) * m] = Bs[j]
+        np.testing.assert_array_equal(f, f_ref)
+        np.testing.assert_array_equal(G, G_ref)
+        np.testing.assert_array_equal(scp_module._output_rows(C, G),
+                                      np.einsum("pi,jiu->jpu", C, G_ref[1:]))
+        # Without the gain only the free response is new: G is left as it was.
+        G_before = G.copy()
+        scp_module._condense(x0 * 2.0, A, Bs, d, f, G, False)
+        np.testing.assert_array_equal(G, G_before)
+        assert not np.array_equal(f, f_ref)
+
+
+@pytest.mark.parametrize("solver", ["daqp", "osqp"])
+def test_models_recognised_by_identity_give_the_plans_of_models_compared_by_value(pwa, solver):
+    # The SCP hands TrackingQP the very (read-only) arrays again when the regions repeat;
+    # the plans must be those of comparing fresh copies by value, bit for bit.
+    s = ControlSettings(qp_solver=solver).for_robot(LIMITS)
+    by_identity, by_value = SCP(pwa, s), SCP(pwa, s)
+
+    def copies(regions):
+        dm = pwa.rate(s.dt)
+        return dm.A[regions], dm.B[regions], dm.d[regions]
+
+    by_value._models = copies
+    t = 0.05 * np.arange(6)
+    x0, guess = np.zeros(42), np.zeros((5, 4))
+    iterations = 0
+    for k in range(8):
+        target = np.c_[-10 * np.sin(t + 0.1 * k), 5 * np.cos(2 * t + 0.1 * k)]
+        a = by_identity.solve(x0, target, guess)
+        b = by_value.solve(x0, target, guess)
+        np.testing.assert_array_equal(a.U, b.U)
+        np.testing.assert_array_equal(a.X, b.X)
+        assert (a.scp_iterations, a.rejected) == (b.scp_iterations, b.rejected)
+        iterations += a.scp_iterations
+        x0, guess = a.X[2], np.r_[a.U[2:], a.U[-1:], a.U[-1:]]
+    assert iterations > 8    # several QPs per call: the same regions were met again
+
+
+def test_a_read_only_model_is_kept_by_identity_and_a_writable_one_as_a_copy():
+    rng = np.random.default_rng(1)
+    n, m, T = 3, 2, 4
+    args = (n, m, T, rng.standard_normal((2, n)), np.zeros(2))
+    kw = dict(q_weight=1.0, r_weight=1e-3, u_min=-5.0, u_max=5.0, p_lo=np.full(2, -1e3),
+              p_hi=np.full(2, 1e3), slack_penalty=1e3, state_scale=np.ones(n))
+    A = np.repeat((np.eye(n) + 0.05 * rng.standard_normal((n, n)))[None], T, 0)
+    B = 0.1 * rng.standard_normal((T, n, m))
+    target = rng.standard_normal((T + 1, 2))
+    writable = TrackingQP(*args, **kw)
+    writable.solve(np.ones(n), A, B, np.zeros((T, n)), target)
+    assert writable._model[0] is not A and np.array_equal(writable._model[0], A)
+    A.setflags(write=False)
+    B.setflags(write=False)
+    read_only = TrackingQP(*args, **kw)
+    first = read_only.solve(np.ones(n), A, B, np.zeros((T, n)), target)
+    assert read_only._model[0] is A and read_only._model[1] is B
+    again = read_only.solve(np.ones(n), A, B, np.zeros((T, n)), target)
+    np.testing.assert_allclose(again.X, first.X, rtol=0, atol=1e-9)
