@@ -65,6 +65,12 @@ class QPResult:
     seconds: float
 
 
+def _vector(a: np.ndarray) -> np.ndarray:
+    """``a`` as the compiled kernels take it: float, C order, writable (one numba type per
+    argument, compiled before the first call); copied only when it is not already."""
+    return np.require(a, dtype=float, requirements=("C", "W"))
+
+
 @nb.njit(cache=True)
 def _condense(x0: np.ndarray, A: np.ndarray, Bs: np.ndarray, d: np.ndarray, f: np.ndarray,
               G: np.ndarray, gain: bool) -> None:  # pragma: no cover - compiled
@@ -224,9 +230,13 @@ class TrackingQP:
         self._G = np.zeros((T + 1, n, nu))
         self._free = np.zeros((T + 1, n))
         self._B0 = np.zeros((T, n, m))     # a stand-in of the inputs' map when G is kept
-        # Compile (or load the cached code) now, not in the first solve.
-        _condense(np.zeros(n), np.zeros((T, n, n)), self._B0, np.zeros((T, n)), self._free,
-                  self._G, False)
+        # Compile (or load the cached code) now, not in the first solve: for the models of
+        # every kind a caller passes, writable or read-only (numba's types differ).
+        for read_only in range(4):
+            A0, d0 = np.zeros((T, n, n)), np.zeros((T, n))
+            A0.setflags(write=not read_only & 1)
+            d0.setflags(write=not read_only & 2)
+            _condense(np.zeros(n), A0, self._B0, d0, self._free, self._G, False)
         _output_rows(self.C_p, self._G)
         self._condensed: tuple | None = None     # (A, B, C, E, P) of a frozen model
         self._model: tuple | None = None         # (A, B, C, E, P) of the last build
@@ -281,7 +291,7 @@ class TrackingQP:
             a is b or np.array_equal(a, b)
             for a, b in zip((A, B, C), self._model[:3], strict=True))
         new = not (reuse or same)
-        _condense(np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(A, dtype=float),
+        _condense(_vector(x0), np.ascontiguousarray(A, dtype=float),
                   np.ascontiguousarray(B * self.u_scale) if new else self._B0,
                   np.ascontiguousarray(d, dtype=float), f, G, new)
         if reuse:
@@ -556,16 +566,14 @@ class _Rollout:
         pw = np.ascontiguousarray(np.asarray(model.points, dtype=float)[:, self._mi] * self._sw)
         self._pwT = np.ascontiguousarray(pw.T)
         self._pw2 = np.einsum("ij,ij->i", pw, pw)
-        self._A, self._B, self._d = (np.ascontiguousarray(a, dtype=float)
-                                     for a in (dm.A, dm.B, dm.d))
+        self._A, self._B, self._d = (_vector(a) for a in (dm.A, dm.B, dm.d))
         # Compile (or load the cached code) now, not in the first controller call.
         self(np.zeros(model.n_state), np.zeros((1, model.n_inputs)))
 
     def __call__(self, x0: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """States (T + 1, n) and regions (T,) of the inputs ``u`` (T, m) from ``x0`` (n,)."""
-        return _pwa_rollout(np.ascontiguousarray(x0, dtype=float),
-                            np.ascontiguousarray(u, dtype=float), self._mi, self._sw,
-                            self._pwT, self._pw2, self._A, self._B, self._d)
+        return _pwa_rollout(_vector(x0), _vector(u), self._mi, self._sw, self._pwT,
+                            self._pw2, self._A, self._B, self._d)
 
 
 @dataclass

@@ -130,3 +130,26 @@ def test_a_read_only_model_is_kept_by_identity_and_a_writable_one_as_a_copy():
     assert read_only._model[0] is A and read_only._model[1] is B
     again = read_only.solve(np.ones(n), A, B, np.zeros((T, n)), target)
     np.testing.assert_allclose(again.X, first.X, rtol=0, atol=1e-9)
+
+
+def test_no_solve_compiles_a_kernel(pwa, paper_model):
+    # Every argument type the kernels meet is compiled (or loaded) when the objects are
+    # made, never inside a controller call: a compilation there would take the call past
+    # scp_time_limit and change its plan.
+    s = ControlSettings().for_robot(LIMITS)
+    scps = [SCP(pwa, s), SCP(paper_model, s, trust_region=False)]
+    n, T = 42, s.horizon
+    dm = paper_model.rate(s.dt)
+    frozen = TrackingQP(n, 4, T, paper_model.C_z[3:5], paper_model.z_ref[3:5], q_weight=1.0,
+                        r_weight=1e-3, u_min=0.0, u_max=6000.0, p_lo=np.full(2, -30.0),
+                        p_hi=np.full(2, 30.0), slack_penalty=1e3)
+    kernels = (scp_module._condense, scp_module._output_rows, scp_module._pwa_rollout)
+    compiled = [len(kernel.signatures) for kernel in kernels]
+    target = np.tile([-10.0, 3.0], (T + 1, 1))
+    x0 = np.zeros(n)
+    x0.setflags(write=False)
+    for scp in scps:
+        scp.solve(x0, target, np.zeros((T, 4)))
+    frozen.solve(x0, *(np.broadcast_to(a[0], (T,) + a.shape[1:]) for a in (dm.A, dm.B, dm.d)),
+                 target)
+    assert [len(kernel.signatures) for kernel in kernels] == compiled
