@@ -240,6 +240,7 @@ class TrackingQP:
         _output_rows(self.C_p, self._G)
         self._condensed: tuple | None = None     # (A, B, C, E, P) of a frozen model
         self._model: tuple | None = None         # (A, B, C, E, P) of the last build
+        self._gram: tuple | None = None          # (Gt, Gt' Gt) of the trust penalty on it
         self.solver = solver
         self._solver: _OSQP | _DAQP = (_OSQP if solver == "osqp" else _DAQP)(self, eps,
                                                                              max_iter)
@@ -310,6 +311,7 @@ class TrackingQP:
             P.flat[::nu + 1] += self.R_w
             self._condensed = (A, B, C, E, P) if frozen else None
             self._model = (_kept(A), _kept(B), _kept(C), E, P.copy())
+            self._gram = None
         if output is None:
             e = (f[1:] @ C.T + self.p_ref).reshape(k * T)
         else:
@@ -320,15 +322,19 @@ class TrackingQP:
             # GuSTO's penalised trust region: mu / radius^2 * |(x - xbar) / scale|^2 on the
             # states the metric sees, a proximal term that keeps P's pattern.
             ts, n_ts = self._ts, self.trust_states.size
-            Gt = (G[1:, ts] / self.scale[None, :, None]).reshape(T * n_ts, nu)
+            if self._gram is None:
+                # Depends on G alone: kept while the affine models are.
+                Gt = (G[1:, ts] / self.scale[None, :, None]).reshape(T * n_ts, nu)
+                self._gram = (Gt, Gt.T @ Gt)
+            Gt, GtGt = self._gram
             ft = ((f[1:, ts] - x_bar[1:, ts]) / self.scale).reshape(T * n_ts)
             w = 2.0 * self.trust_weight / radius ** 2
-            P += w * (Gt.T @ Gt)
+            P += w * GtGt
             self._q[:nu] += w * (Gt.T @ ft)
         lo = self._p_lo_T - e
         hi = self._p_hi_T - e
         r = nu + ns
-        if not reuse:
+        if new:
             self._A[r:r + ns, :nu] = E
             self._A[r + ns:r + 2 * ns, :nu] = E
         self._l[r:r + ns] = lo
