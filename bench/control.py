@@ -7,7 +7,8 @@ turns runs into the reported numbers:
   times also as ratios to :func:`baseline_qp_ms`, a fixed small OSQP solve timed in the same
   process (the machine is shared and noisy: absolute times mean little).
 - :func:`solver_comparison`: the same loop with each QP solver (``control.qp_solver``) in one
-  process: whether they agree on the MSE (:data:`SAME_MSE_MM2`) and DAQP's times per OSQP's.
+  process: whether they agree on the MSE (:data:`SAME_MSE_MM2`) and DAQP's times per OSQP's;
+  :func:`solver_table` prints them side by side.
 - :func:`ssmr_report`: SSMR against TPWL + SCP on one plant, the models' open-loop tip errors
   (:func:`open_loop_errors`) under the TPWL + SCP run's inputs, and both closed loops.
 - :func:`paper_table1`: the paper's Table I (``paper_table1.json``), which the comparison
@@ -17,6 +18,7 @@ turns runs into the reported numbers:
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -25,8 +27,8 @@ from typing import Any
 import numpy as np
 
 __all__ = ["CLOSED_LOOP_KEYS", "SAME_MSE_MM2", "TARGETS", "baseline_qp_ms", "control_report",
-           "open_loop_errors", "paper_table1", "solver_comparison", "ssmr_markdown",
-           "ssmr_report"]
+           "open_loop_errors", "paper_table1", "solver_comparison", "solver_table",
+           "ssmr_markdown", "ssmr_report"]
 
 #: What ``bench control`` asks of the TPWL + SCP loop (mm², mm, ms, 1, ×).
 TARGETS = {"mse_mm2": 0.10, "max_violation_mm": 0.5, "qp_mean_ms": 2.0, "qp_max_ms": 8.0,
@@ -83,7 +85,9 @@ def control_report(run: Any, summary: Mapping[str, Any], baseline_ms: float) -> 
     dict
         The summary plus ``plant_step_ms``, ``controller_step_ms`` (per feedback step),
         ``controller_realtime_factor``, the QP and controller means per baseline solve,
-        ``targets`` and ``meets`` (target name → bool).
+        ``load_average`` (the machine's 1-minute load when the run ended: other processes
+        on a shared machine slow every time down), ``targets`` and ``meets`` (target name →
+        bool).
     """
     out = dict(summary)
     steps = run.info.get("steps", len(run.t))
@@ -103,7 +107,15 @@ def control_report(run: Any, summary: Mapping[str, Any], baseline_ms: float) -> 
                 1e3 * run.settings.feedback_dt / max(ctrl_step_ms, 1e-9),
             "qp_mean_per_baseline_qp": out["qp_ms"]["mean"] / baseline_ms,
             "controller_mean_per_baseline_qp": out["controller_ms"]["mean"] / baseline_ms,
-            "targets": dict(TARGETS), "meets": meets}
+            "load_average": _load_average(), "targets": dict(TARGETS), "meets": meets}
+
+
+def _load_average() -> float | None:
+    """The 1-minute load average, ``None`` where the system has none."""
+    try:
+        return float(os.getloadavg()[0])
+    except (AttributeError, OSError):
+        return None
 
 
 def solver_comparison(reports: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
@@ -136,6 +148,43 @@ def solver_comparison(reports: Mapping[str, Mapping[str, Any]]) -> dict[str, Any
             "controller_mean": ratio(b["controller_ms"]["mean"], a["controller_ms"]["mean"]),
         },
     }
+
+
+def solver_table(entry: Mapping[str, Any]) -> str:
+    """One config's loops with each QP solver side by side, as text.
+
+    Parameters
+    ----------
+    entry : mapping
+        ``{"osqp": report, "daqp": report, **solver_comparison(...)}``: the
+        :func:`control_report` of each solver's run and their :func:`solver_comparison`.
+
+    Returns
+    -------
+    str
+        A row per solver (QP mean, controller call mean and max in ms, MSE in mm², SCP
+        iterations per call, fallbacks, the load when its run ended) and the row of DAQP's
+        times per OSQP's with the MSE difference.
+    """
+    head = (f"  {'solver':<11}{'QP mean':>9}{'call mean':>11}{'call max':>10}"
+            f"{'MSE (mm²)':>13}{'SCP it.':>9}{'fallbacks':>11}{'load':>7}")
+    lines = [head, "  " + "-" * (len(head) - 2)]
+    for solver in ("osqp", "daqp"):
+        r = entry[solver]
+        load = r.get("load_average")
+        lines.append(f"  {solver:<11}{r['qp_ms']['mean']:>9.3f}"
+                     f"{r['controller_ms']['mean']:>11.3f}{r['controller_ms']['max']:>10.2f}"
+                     f"{r['mse_mm2']:>13.6f}{r['scp_iterations_mean']:>9.2f}"
+                     f"{r['fallbacks']:>11d}{'' if load is None else f'{load:.1f}':>7}")
+    ratio = entry["daqp_per_osqp"]
+    same = "same" if entry["same_mse"] else "DIFFERENT"
+    lines.append(f"  {'daqp/osqp':<11}{ratio['qp_mean']:>8.2f}x"
+                 f"{ratio['controller_mean']:>10.2f}x{'':>10}"
+                 f"   Δ {entry['mse_difference_mm2']:.1e} ({same})")
+    lines.append("  (ms; QP: the solver's update and solve, summed over a call's QPs; call: the "
+                 "whole plan,\n  rollouts and QP builds included; load: the 1-minute load "
+                 "average when the run ended)")
+    return "\n".join(lines)
 
 
 def open_loop_errors(t: np.ndarray, tip: np.ndarray, predicted: np.ndarray, start: float

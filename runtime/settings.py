@@ -128,11 +128,12 @@ class ControlSettings:
         help="SSMR EKF: random-walk step per feedback step of an offset on each measured tip "
              "coordinate, estimated beside the state and added to the planned output "
              "(offset-free tracking of the model's bias); 0: no offset"))
-    qp_solver: str = setting(Str("osqp", choices=QP_SOLVERS,
+    qp_solver: str = setting(Str("daqp", choices=QP_SOLVERS,
                                  help="solver of the condensed tracking QP of every "
                                       "controller: DAQP (dual active set, dense, "
-                                      "warm-started from the last working set) or OSQP "
-                                      "(ADMM, sparse, to qp_eps); both solve the same QP"))
+                                      "warm-started from the last working set, ends on "
+                                      "the QP's solution) or OSQP (ADMM, sparse, stops "
+                                      "within qp_eps of it); both solve the same QP"))
     qp_eps: float = setting(Float(1e-4, gt=0, unit="1",
                                   help="OSQP absolute and relative tolerance (DAQP solves "
                                        "to its own feasibility tolerance)"))

@@ -726,7 +726,12 @@ def bench_control_cmd(opts: Options, configs: str | None, qp_solver: str | None,
                       task: str | None, duration: float | None, noise_std: float | None
                       ) -> None:
     """Measure the TPWL + SCP closed loop against its targets on each config."""
-    from softrom.bench.control import baseline_qp_ms, control_report, solver_comparison
+    from softrom.bench.control import (
+        baseline_qp_ms,
+        control_report,
+        solver_comparison,
+        solver_table,
+    )
     from softrom.fem._blas import single_threaded
     from softrom.runtime.closed_loop import summarize
     from softrom.runtime.settings import QP_SOLVERS
@@ -760,11 +765,7 @@ def bench_control_cmd(opts: Options, configs: str | None, qp_solver: str | None,
         if len(runs) > 1:
             entry.update(solver_comparison(entry))
             if not opts.json:
-                r = entry["daqp_per_osqp"]
-                click.echo(f"  daqp / osqp: QP mean {r['qp_mean']:.2f}x, controller mean "
-                           f"{r['controller_mean']:.2f}x; MSE difference "
-                           f"{entry['mse_difference_mm2']:.2e} mm² "
-                           f"({'same' if entry['same_mse'] else 'DIFFERENT'})")
+                click.echo(solver_table(entry))
                 if not entry["same_mse"]:
                     click.echo("  (OSQP stops within control.qp_eps of the QP's solution, "
                                "DAQP ends on it: a config with qp_eps = 1e-9 compares "
