@@ -582,6 +582,103 @@ class _Rollout:
                             self._pw2, self._A, self._B, self._d)
 
 
+@nb.njit(cache=True)
+def _block_sum(a: np.ndarray, lo: int, n: int) -> float:  # pragma: no cover - compiled
+    """numpy's sum of one block ``a[lo:lo + n]``, n <= 128: in order below 8 elements,
+    else eight interleaved partial sums added pairwise, then the rest in order."""
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[lo + i]
+        return res
+    r = a[lo:lo + 8].copy()
+    i = 8
+    while i < n - n % 8:
+        for j in range(8):
+            r[j] += a[lo + i + j]
+        i += 8
+    res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+@nb.njit(cache=True)
+def _pairwise_sum(a: np.ndarray) -> float:  # pragma: no cover - compiled
+    """``np.sum`` of a contiguous 1-d ``a`` to the last bit: numpy's pairwise summation
+    (blocks of at most 128, each longer stretch halved at a multiple of 8), walked with an
+    explicit stack (numba's cache cannot hold a recursive function)."""
+    los, ns, states = np.zeros(64, np.int64), np.zeros(64, np.int64), np.zeros(64, np.int64)
+    values = np.zeros(64)
+    los[0], ns[0] = 0, a.size
+    top, n_values = 0, 0
+    while top >= 0:
+        lo, n = los[top], ns[top]
+        if n <= 128:
+            values[n_values] = _block_sum(a, lo, n)
+            n_values += 1
+            top -= 1
+            continue
+        half = n // 2
+        half -= half % 8
+        if states[top] == 0:            # the first half next
+            states[top] = 1
+            top += 1
+            los[top], ns[top], states[top] = lo, half, 0
+        elif states[top] == 1:          # then the second
+            states[top] = 2
+            top += 1
+            los[top], ns[top], states[top] = lo + half, n - half, 0
+        else:                           # both done: their sum
+            n_values -= 1
+            values[n_values - 1] = values[n_values - 1] + values[n_values]
+            top -= 1
+    return values[0]
+
+
+@nb.njit(cache=True)
+def _cost(p: np.ndarray, target: np.ndarray, U: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+          q: float, r: float, rho: float) -> float:  # pragma: no cover - compiled
+    """:meth:`SCP.cost` of the tracked outputs ``p`` (T, k) against ``target`` (T, k), the
+    inputs ``U`` (T, m): its numpy expression's operations in their order."""
+    T, k = p.shape
+    err = np.empty(T * k)
+    excess = np.empty(T * k)
+    for j in range(T):
+        for c in range(k):
+            e = p[j, c] - target[j, c]
+            err[j * k + c] = e * e
+            below, above = lo[c] - p[j, c], p[j, c] - hi[c]
+            worst = below if below >= above or np.isnan(below) else above
+            excess[j * k + c] = worst if worst >= 0.0 or np.isnan(worst) else 0.0
+    u2 = (U * U).ravel()
+    return q * _pairwise_sum(err) + r * _pairwise_sum(u2) + rho * _pairwise_sum(excess)
+
+
+@nb.njit(cache=True)
+def _step_sizes(X_new: np.ndarray, X_qp: np.ndarray, X_bar: np.ndarray, scale: np.ndarray
+                ) -> tuple[float, float, float]:  # pragma: no cover - compiled
+    """An SCP step's scaled state differences, as numpy computes them: the largest
+    |X_new - X_qp| / scale (the model's error), the largest |X_qp - X_bar| / scale (the
+    predicted step) and the mean |X_new - X_bar| / scale (the step taken)."""
+    rows, n = X_new.shape
+    err = pred = -np.inf
+    err_nan = pred_nan = False
+    taken = np.empty(rows * n)
+    for j in range(rows):
+        for i in range(n):
+            a = np.abs(X_new[j, i] - X_qp[j, i]) / scale[i]
+            b = np.abs(X_qp[j, i] - X_bar[j, i]) / scale[i]
+            err_nan |= np.isnan(a)
+            pred_nan |= np.isnan(b)
+            err, pred = max(err, a), max(pred, b)
+            taken[j * n + i] = np.abs(X_new[j, i] - X_bar[j, i]) / scale[i]
+    # np.max of an array holding a NaN is NaN.
+    return (np.nan if err_nan else err, np.nan if pred_nan else pred,
+            _pairwise_sum(taken) / (rows * n))
+
+
 @dataclass
 class SCPResult:
     """One controller call.
@@ -664,6 +761,13 @@ class SCP:
             max_iter=s.qp_max_iter)
         self.radius = s.trust_region
         self._rollout = _Rollout(model, s.dt)
+        self._lo, self._hi = _vector(self.lo), _vector(self.hi)
+        self._scale = _vector(model.state_scale)
+        # Compile (or load) the step's kernels now, not in the first call.
+        X0 = np.zeros((s.horizon + 1, model.n_state))
+        _step_sizes(X0, X0, X0, self._scale)
+        self.cost(X0, np.zeros((s.horizon, model.n_inputs)), np.zeros((s.horizon + 1,
+                                                                       self.C_p.shape[0])))
         self._gathered: tuple | None = None      # (regions, A, B, d) of the last gather
 
     def _models(self, regions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -680,12 +784,20 @@ class SCP:
         return g[1], g[2], g[3]
 
     def cost(self, X: np.ndarray, U: np.ndarray, target: np.ndarray) -> float:
-        """The OCP's objective of a trajectory: tracking + input + exact penalty."""
+        """The OCP's objective of a trajectory: tracking + input + exact penalty.
+
+        Parameters
+        ----------
+        X : ndarray, shape (T + 1, n)
+        U : ndarray, shape (T, m)
+            mN.
+        target : ndarray, shape (T + 1, k)
+            mm; knot 0 is the start and not counted.
+        """
         s = self.settings
         p = X[1:] @ self.C_p.T + self.p_ref
-        excess = np.maximum(np.maximum(self.lo - p, p - self.hi), 0.0)
-        return float(s.q_weight * np.sum((p - target[1:]) ** 2) + s.r_weight * np.sum(U ** 2)
-                     + s.slack_penalty * np.sum(excess))
+        return float(_cost(_vector(p), _vector(target[1:]), _vector(U), self._lo, self._hi,
+                           s.q_weight, s.r_weight, s.slack_penalty))
 
     def _violation(self, X: np.ndarray) -> float:
         p = X[1:] @ self.C_p.T + self.p_ref
@@ -733,10 +845,8 @@ class SCP:
                 accepted += 1
                 out.converged = True
                 break
-            err = float(np.max(np.abs(X_new - res.X) / scale))
-            pred = float(np.max(np.abs(res.X - X_bar) / scale))
+            err, pred, change = _step_sizes(X_new, res.X, X_bar, self._scale)
             ratio = err / max(pred, 1e-12)
-            change = float(np.mean(np.abs(X_new - X_bar) / scale))
             if s.acceptance == "cost":
                 # Classic trust-region test on the true (PWA) cost: robust to the model's
                 # discontinuities, where the accuracy ratio can be large for a good step.

@@ -84,6 +84,38 @@ def test_condensing_is_the_numpy_recurrence_bit_for_bit():
         assert not np.array_equal(f, f_ref)
 
 
+def test_the_pairwise_sum_is_numpys_sum_bit_for_bit():
+    rng = np.random.default_rng(9)
+    for n in [*range(300), 1000, 4099, 70001]:
+        a = rng.standard_normal(n) * 10.0 ** rng.uniform(-8, 8, n)
+        assert scp_module._pairwise_sum(a) == np.sum(a), n
+
+
+def test_the_step_sizes_and_the_cost_are_the_numpy_expressions_bit_for_bit(pwa):
+    rng = np.random.default_rng(4)
+    s = ControlSettings(y_bounds=(-1.0, 1.0)).for_robot(LIMITS)
+    scp = SCP(pwa, s)
+    scale = pwa.state_scale
+    outside = 0
+    for T in (1, 5, 13):
+        X_new, X_qp, X_bar = (rng.standard_normal((T + 1, 42)) * 3.0 for _ in range(3))
+        U, target = rng.uniform(0, 6000, (T, 4)), rng.standard_normal((T + 1, 2)) * 5.0
+        err, pred, change = scp_module._step_sizes(X_new, X_qp, X_bar, scale)
+        assert err == np.max(np.abs(X_new - X_qp) / scale)
+        assert pred == np.max(np.abs(X_qp - X_bar) / scale)
+        assert change == np.mean(np.abs(X_new - X_bar) / scale)
+        p = X_new[1:] @ scp.C_p.T + scp.p_ref
+        excess = np.maximum(np.maximum(scp.lo - p, p - scp.hi), 0.0)
+        outside += int(np.any(excess > 0))
+        assert scp.cost(X_new, U, target) == float(
+            s.q_weight * np.sum((p - target[1:]) ** 2) + s.r_weight * np.sum(U ** 2)
+            + s.slack_penalty * np.sum(excess))
+    assert outside == 3    # the exact penalty is part of every cost compared
+    X_new[2, 7] = np.nan
+    err, pred, change = scp_module._step_sizes(X_new, X_qp, X_bar, scale)
+    assert np.isnan(err) and not np.isnan(pred) and np.isnan(change)
+
+
 @pytest.mark.parametrize("solver", ["daqp", "osqp"])
 def test_models_recognised_by_identity_give_the_plans_of_models_compared_by_value(pwa, solver):
     # The SCP hands TrackingQP the very (read-only) arrays again when the regions repeat;
@@ -143,7 +175,8 @@ def test_no_solve_compiles_a_kernel(pwa, paper_model):
     frozen = TrackingQP(n, 4, T, paper_model.C_z[3:5], paper_model.z_ref[3:5], q_weight=1.0,
                         r_weight=1e-3, u_min=0.0, u_max=6000.0, p_lo=np.full(2, -30.0),
                         p_hi=np.full(2, 30.0), slack_penalty=1e3)
-    kernels = (scp_module._condense, scp_module._output_rows, scp_module._pwa_rollout)
+    kernels = (scp_module._condense, scp_module._output_rows, scp_module._pwa_rollout,
+               scp_module._cost, scp_module._step_sizes)
     compiled = [len(kernel.signatures) for kernel in kernels]
     target = np.tile([-10.0, 3.0], (T + 1, 1))
     x0 = np.zeros(n)
