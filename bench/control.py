@@ -85,9 +85,7 @@ def control_report(run: Any, summary: Mapping[str, Any], baseline_ms: float) -> 
     dict
         The summary plus ``plant_step_ms``, ``controller_step_ms`` (per feedback step),
         ``controller_realtime_factor``, the QP and controller means per baseline solve,
-        ``load_average`` (the machine's 1-minute load when the run ended: other processes
-        on a shared machine slow every time down), ``targets`` and ``meets`` (target name →
-        bool).
+        ``targets`` and ``meets`` (target name → bool).
     """
     out = dict(summary)
     steps = run.info.get("steps", len(run.t))
@@ -107,7 +105,7 @@ def control_report(run: Any, summary: Mapping[str, Any], baseline_ms: float) -> 
                 1e3 * run.settings.feedback_dt / max(ctrl_step_ms, 1e-9),
             "qp_mean_per_baseline_qp": out["qp_ms"]["mean"] / baseline_ms,
             "controller_mean_per_baseline_qp": out["controller_ms"]["mean"] / baseline_ms,
-            "load_average": _load_average(), "targets": dict(TARGETS), "meets": meets}
+            "targets": dict(TARGETS), "meets": meets}
 
 
 def _load_average() -> float | None:
@@ -132,7 +130,9 @@ def solver_comparison(reports: Mapping[str, Mapping[str, Any]]) -> dict[str, Any
     dict
         ``mse_difference_mm2`` (|daqp - osqp|), ``same_mse`` (within :data:`SAME_MSE_MM2`),
         ``daqp_per_osqp``: the ratios of the QP time's mean, min and max and of the
-        controller call's mean (< 1: DAQP is faster).
+        controller call's mean (< 1: DAQP is faster); ``load_average``: the machine's
+        1-minute load when the runs had ended (``None`` where the system has none): other
+        processes on a shared machine slow every time down.
     """
     a, b = reports["osqp"], reports["daqp"]
     diff = abs(float(b["mse_mm2"]) - float(a["mse_mm2"]))
@@ -147,6 +147,7 @@ def solver_comparison(reports: Mapping[str, Mapping[str, Any]]) -> dict[str, Any
             **{f"qp_{k}": ratio(b["qp_ms"][k], a["qp_ms"][k]) for k in ("mean", "min", "max")},
             "controller_mean": ratio(b["controller_ms"]["mean"], a["controller_ms"]["mean"]),
         },
+        "load_average": _load_average(),
     }
 
 
@@ -163,27 +164,27 @@ def solver_table(entry: Mapping[str, Any]) -> str:
     -------
     str
         A row per solver (QP mean, controller call mean and max in ms, MSE in mm², SCP
-        iterations per call, fallbacks, the load when its run ended) and the row of DAQP's
-        times per OSQP's with the MSE difference.
+        iterations per call, fallbacks), the row of DAQP's times per OSQP's with the MSE
+        difference, and the machine's load.
     """
     head = (f"  {'solver':<11}{'QP mean':>9}{'call mean':>11}{'call max':>10}"
-            f"{'MSE (mm²)':>13}{'SCP it.':>9}{'fallbacks':>11}{'load':>7}")
+            f"{'MSE (mm²)':>13}{'SCP it.':>9}{'fallbacks':>11}")
     lines = [head, "  " + "-" * (len(head) - 2)]
     for solver in ("osqp", "daqp"):
         r = entry[solver]
-        load = r.get("load_average")
         lines.append(f"  {solver:<11}{r['qp_ms']['mean']:>9.3f}"
                      f"{r['controller_ms']['mean']:>11.3f}{r['controller_ms']['max']:>10.2f}"
                      f"{r['mse_mm2']:>13.6f}{r['scp_iterations_mean']:>9.2f}"
-                     f"{r['fallbacks']:>11d}{'' if load is None else f'{load:.1f}':>7}")
+                     f"{r['fallbacks']:>11d}")
     ratio = entry["daqp_per_osqp"]
     same = "same" if entry["same_mse"] else "DIFFERENT"
     lines.append(f"  {'daqp/osqp':<11}{ratio['qp_mean']:>8.2f}x"
                  f"{ratio['controller_mean']:>10.2f}x{'':>10}"
                  f"   Δ {entry['mse_difference_mm2']:.1e} ({same})")
+    load = entry.get("load_average")
     lines.append("  (ms; QP: the solver's update and solve, summed over a call's QPs; call: the "
-                 "whole plan,\n  rollouts and QP builds included; load: the 1-minute load "
-                 "average when the run ended)")
+                 "whole plan,\n  rollouts and QP builds included; the machine's 1-minute load "
+                 f"average after the runs: {'unknown' if load is None else f'{load:.2f}'})")
     return "\n".join(lines)
 
 

@@ -38,7 +38,6 @@ def test_control_report_derives_its_ratios_and_checks_each_target():
     assert rep["qp_mean_per_baseline_qp"] == pytest.approx(2.0)
     assert rep["controller_mean_per_baseline_qp"] == pytest.approx(8.0)
     assert rep["targets"] == TARGETS and all(rep["meets"].values())
-    assert rep["load_average"] is None or rep["load_average"] >= 0.0
     missed = control_report(run, _summary(mse_mm2=0.2, fallbacks=1, realtime_factor=0.9), 0.25)
     assert {k for k, ok in missed["meets"].items() if not ok} == {
         "mse_mm2", "fallbacks", "realtime_factor"}
@@ -73,6 +72,7 @@ def test_solver_comparison_gives_the_mse_difference_and_daqps_times_per_osqps():
                     controller_ms={"mean": 1.5, "max": 6.0})
     out = solver_comparison({"osqp": osqp, "daqp": daqp})
     assert out["mse_difference_mm2"] == pytest.approx(4e-7, rel=1e-6) and out["same_mse"]
+    assert out["load_average"] is None or out["load_average"] >= 0.0
     assert out["daqp_per_osqp"] == pytest.approx({"qp_mean": 0.2, "qp_min": 0.2,
                                                   "qp_max": 0.5, "controller_mean": 0.75})
     apart = solver_comparison({"osqp": osqp, "daqp": _summary(mse_mm2=0.05 + 2e-6)})
@@ -81,15 +81,17 @@ def test_solver_comparison_gives_the_mse_difference_and_daqps_times_per_osqps():
 
 def test_the_solver_table_puts_both_solvers_times_side_by_side_with_their_ratio():
     osqp = _summary(mse_mm2=0.0507026, qp_ms={"mean": 0.571, "min": 0.2, "max": 2.0},
-                    controller_ms={"mean": 2.04, "max": 9.5}, load_average=3.25)
+                    controller_ms={"mean": 2.04, "max": 9.5})
     daqp = _summary(mse_mm2=0.0507019, qp_ms={"mean": 0.198, "min": 0.1, "max": 1.0},
-                    controller_ms={"mean": 0.816, "max": 4.0}, load_average=None)
+                    controller_ms={"mean": 0.816, "max": 4.0})
     entry = {"osqp": osqp, "daqp": daqp}
-    entry.update(solver_comparison(entry))
+    entry.update(solver_comparison(entry), load_average=3.254)
     lines = solver_table(entry).splitlines()
     row = {line.split()[0]: line.split() for line in lines[2:5]}
-    assert row["osqp"][1:8] == ["0.571", "2.040", "9.50", "0.050703", "2.00", "0", "3.2"]
-    assert row["daqp"][1:7] == ["0.198", "0.816", "4.00", "0.050702", "2.00", "0"]
-    assert len(row["daqp"]) == 7                      # no load known
+    assert row["osqp"][1:] == ["0.571", "2.040", "9.50", "0.050703", "2.00", "0"]
+    assert row["daqp"][1:] == ["0.198", "0.816", "4.00", "0.050702", "2.00", "0"]
     assert row["daqp/osqp"][1:3] == ["0.35x", "0.40x"]   # 0.198 / 0.571, 0.816 / 2.04
     assert "7.0e-07 (same)" in lines[4]
+    assert lines[-1].endswith("after the runs: 3.25)")
+    entry["load_average"] = None
+    assert solver_table(entry).endswith("after the runs: unknown)")
