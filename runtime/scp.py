@@ -349,7 +349,9 @@ class TrackingQP:
                 centre = ((x_bar[1:, ts] - f[1:, ts]) / self.scale).reshape(T * ts.size)
                 self._l[r0:] = centre - radius
                 self._u[r0:] = centre + radius
-        self._solver.load(P, reuse)
+        # The affine models of the last call give its constraint rows (E; the trust rows
+        # from G): the solver need not compare them.
+        self._solver.load(P, reuse, not new)
         # QP time = what the solver does (set-up or update + solve), like the paper's
         # Gurobi times; building the condensed matrices counts in the controller's time.
         t_qp = time.perf_counter()
@@ -394,14 +396,14 @@ class _OSQP:
         self._w = np.zeros(qp.nv)
         self._y = np.zeros(qp.nc)
 
-    def load(self, P: np.ndarray, reuse: bool) -> None:
+    def load(self, P: np.ndarray, reuse: bool, same_rows: bool) -> None:
         """Take the Hessian's input block ``P`` (nu, nu) and the QP's current A, q, l, u;
-        ``reuse``: the matrices are those of the last call."""
+        ``reuse``: the matrices are those of the last call; ``same_rows``: A is."""
         qp = self.qp
         self._P, self._reuse = P, reuse
         if not reuse:
             self._new_Px = P[qp._P_rows, qp._P_cols]
-            self._new_Ax = qp._A[qp._A_rows, qp._A_cols]
+            self._new_Ax = self._Ax if same_rows else qp._A[qp._A_rows, qp._A_cols]
         else:
             self._new_Px, self._new_Ax = self._Px, self._Ax
 
@@ -420,9 +422,8 @@ class _OSQP:
         else:
             # New matrix values make OSQP refactorise its KKT system; a linear model gives
             # the same matrices at every call, and only the vectors change.
-            matrices = {} if self._reuse or (np.array_equal(Px, self._Px)
-                                             and np.array_equal(Ax, self._Ax)) \
-                else {"Px": Px, "Ax": Ax}
+            matrices = {} if self._reuse or (np.array_equal(Px, self._Px) and (
+                Ax is self._Ax or np.array_equal(Ax, self._Ax))) else {"Px": Px, "Ax": Ax}
             self._solver.update(q=qp._q, l=qp._l, u=qp._u, **matrices)
         self._Px, self._Ax = Px, Ax
         if u_warm is not None:
@@ -475,9 +476,9 @@ class _DAQP:
         self._warm = False
         self._changed: dict[str, np.ndarray] = {}
 
-    def load(self, P: np.ndarray, reuse: bool) -> None:
+    def load(self, P: np.ndarray, reuse: bool, same_rows: bool) -> None:
         """Take the Hessian's input block ``P`` (nu, nu) and the QP's current A, q, l, u;
-        ``reuse``: the matrices are those of the last call."""
+        ``reuse``: the matrices are those of the last call; ``same_rows``: A is."""
         qp, nu = self.qp, self.qp.nu
         changed: dict[str, np.ndarray] = {}
         # DAQP keeps the arrays it is given: hand it copies the next build cannot touch.
@@ -486,7 +487,7 @@ class _DAQP:
             self._H[:nu, :nu] = P
             changed["H"] = self._H
         Ag = qp._A[qp.nv:]
-        if not reuse and not np.array_equal(Ag, self._Ag):
+        if not (reuse or same_rows) and not np.array_equal(Ag, self._Ag):
             self._Ag = Ag.copy()
             changed["A"] = self._Ag
         changed["f"] = qp._q.copy()
