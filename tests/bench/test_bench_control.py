@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from types import SimpleNamespace
 
 import numpy as np
@@ -95,3 +96,45 @@ def test_the_solver_table_puts_both_solvers_times_side_by_side_with_their_ratio(
     assert lines[-1].endswith("after the runs: 3.25)")
     entry["load_average"] = None
     assert solver_table(entry).endswith("after the runs: unknown)")
+
+
+@pytest.fixture(scope="module")
+def tiny_store(tmp_path_factory):
+    from click.testing import CliRunner
+    from softrom.pipeline.cli import main
+
+    root = tmp_path_factory.mktemp("bench-control") / "store"
+    res = CliRunner().invoke(main, ["run", "--config", "tiny", "--store", str(root), "--jobs",
+                                    "2", "--quiet"])
+    assert res.exit_code == 0, res.output
+    return root
+
+
+def test_bench_control_runs_both_solvers_in_one_run_side_by_side(tiny_store):
+    from click.testing import CliRunner
+    from softrom.pipeline.cli import main
+
+    res = CliRunner().invoke(main, ["bench", "control", "--configs", "tiny", "--store",
+                                    str(tiny_store), "--duration", "4", "--quiet"])
+    assert res.exit_code == 0, res.output
+    lines = res.output.splitlines()
+    head = next(i for i, line in enumerate(lines) if line.split()[:3] == ["solver", "QP",
+                                                                          "mean"])
+    rows = {line.split()[0]: line.split() for line in lines[head + 2:head + 5]}
+    assert set(rows) == {"osqp", "daqp", "daqp/osqp"}
+    qp = {solver: float(rows[solver][1]) for solver in ("osqp", "daqp")}
+    call = {solver: float(rows[solver][2]) for solver in ("osqp", "daqp")}
+    assert all(v > 0 for v in (*qp.values(), *call.values()))
+    # The ratio row is the rows' own ratio (to the printed digits).
+    assert float(rows["daqp/osqp"][1].rstrip("x")) == pytest.approx(qp["daqp"] / qp["osqp"],
+                                                                    abs=0.01)
+    assert float(rows["daqp/osqp"][2].rstrip("x")) == pytest.approx(
+        call["daqp"] / call["osqp"], abs=0.01)
+    assert "after the runs:" in lines[head + 6]
+    json_res = CliRunner().invoke(main, ["bench", "control", "--configs", "tiny", "--store",
+                                         str(tiny_store), "--duration", "4", "--json"])
+    assert json_res.exit_code == 0, json_res.output
+    entry = json.loads(json_res.output)["tiny"]
+    assert set(entry["daqp_per_osqp"]) == {"qp_mean", "qp_min", "qp_max", "controller_mean"}
+    assert entry["mse_difference_mm2"] == pytest.approx(
+        abs(entry["daqp"]["mse_mm2"] - entry["osqp"]["mse_mm2"]))
