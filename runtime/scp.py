@@ -14,6 +14,12 @@ T m inputs and k T slacks as variables. One solver object lives as long as the Q
 updated by values: OSQP (ADMM on the sparse form, whose pattern causality fixes: ``Px``,
 ``Ax``, ``q``, ``l``, ``u``) or DAQP (a dual active-set method on the dense form, warm-started
 from the previous call's working set). Both solve the same problem, slacks included.
+
+At these sizes (a few knots, tens of states) the loops cost more in the interpreter than in
+arithmetic, so the PWA rollout, the condensing recurrences and an SCP step's sizes
+and costs are compiled (numba), each with the operations numpy performs in numpy's order
+(the same BLAS products, numpy's pairwise sums): the plans are those of the numpy
+expressions bit for bit.
 """
 
 from __future__ import annotations
