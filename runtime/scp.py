@@ -135,8 +135,11 @@ class TrackingQP:
         Per-state scale of the trust region; ``None``: no trust-region rows at all.
     trust_states : ndarray of int, optional
         States the trust region bounds (default all).
-    solver : {"daqp", "osqp"}
-        The backend (:data:`QP_SOLVERS`; ``control.qp_solver``).
+    solver : {"daqp", "osqp", "auto"}
+        The backend (:data:`QP_SOLVERS`; ``control.qp_solver``); ``"auto"``: DAQP when
+        there is a trust region (``state_scale``: the QPs of TPWL + SCP, whose Hessian
+        changes at every solve, so OSQP would factorise anew each time), OSQP otherwise
+        (docs/method.md, the solvers compared per controller).
     eps : float
         OSQP's absolute and relative tolerance (DAQP, an active-set method, solves to its
         own feasibility tolerance).
@@ -158,9 +161,11 @@ class TrackingQP:
                  max_iter: int = 4000) -> None:
         if trust_mode not in ("penalty", "constraint"):
             raise ValueError(f"trust_mode: 'penalty' or 'constraint', got {trust_mode!r}")
+        if solver == "auto":
+            solver = "daqp" if state_scale is not None else "osqp"
         if solver not in QP_SOLVERS:
-            raise ValueError(f"solver: one of {', '.join(map(repr, QP_SOLVERS))}, got "
-                             f"{solver!r}")
+            raise ValueError(f"solver: one of {', '.join(map(repr, QP_SOLVERS))} or 'auto', "
+                             f"got {solver!r}")
         T = horizon
         self.n, self.m, self.T = n, m, T
         self.C_p = np.array(C_p, dtype=float, ndmin=2)

@@ -128,12 +128,16 @@ class ControlSettings:
         help="SSMR EKF: random-walk step per feedback step of an offset on each measured tip "
              "coordinate, estimated beside the state and added to the planned output "
              "(offset-free tracking of the model's bias); 0: no offset"))
-    qp_solver: str = setting(Str("daqp", choices=QP_SOLVERS,
+    qp_solver: str = setting(Str("auto", choices=(*QP_SOLVERS, "auto"),
                                  help="solver of the condensed tracking QP of every "
                                       "controller: DAQP (dual active set, dense, "
                                       "warm-started from the last working set, ends on "
                                       "the QP's solution) or OSQP (ADMM, sparse, stops "
-                                      "within qp_eps of it); both solve the same QP"))
+                                      "within qp_eps of it); both solve the same QP. "
+                                      "\"auto\": DAQP for the QPs with a trust region "
+                                      "(TPWL + SCP), OSQP for the others (ROMPC, Koopman, "
+                                      "SSMR, ARX), the choice of the side-by-side "
+                                      "measurement of docs/method.md"))
     qp_eps: float = setting(Float(1e-4, gt=0, unit="1",
                                   help="OSQP absolute and relative tolerance (DAQP solves "
                                        "to its own feasibility tolerance)"))
@@ -177,8 +181,9 @@ class ControlSettings:
              f"must be 'penalty' or 'constraint', got {self.trust_mode!r}"),
             ("on_stale", self.on_stale in ("zero", "hold"),
              f"must be 'zero' or 'hold', got {self.on_stale!r}"),
-            ("qp_solver", self.qp_solver in QP_SOLVERS,
-             f"must be one of {', '.join(map(repr, QP_SOLVERS))}, got {self.qp_solver!r}"),
+            ("qp_solver", self.qp_solver in (*QP_SOLVERS, "auto"),
+             f"must be one of {', '.join(map(repr, (*QP_SOLVERS, 'auto')))}, got "
+             f"{self.qp_solver!r}"),
         ]
         for key, ok, msg in checks:
             if not ok:

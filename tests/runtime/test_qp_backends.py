@@ -161,3 +161,28 @@ def test_an_unknown_solver_in_a_config_is_a_config_error(tmp_path):
     assert "osqp" in str(info.value) and "daqp" in str(info.value)
     path.write_text('[control]\nqp_solver = "daqp"\n')
     assert load_config(path)["control"]["qp_solver"] == "daqp"
+
+
+def test_auto_is_the_default_and_picks_daqp_for_the_trust_region_qps_only(paper_model,
+                                                                        linear_pwa):
+    from softrom.runtime.controller import rompc_controller
+
+    s = ControlSettings().for_robot(LIMITS)
+    assert s.qp_solver == "auto"
+    assert SCP(linear_pwa, s).qp.solver == "daqp"                      # TPWL + SCP
+    assert SCP(paper_model, s, trust_region=False).qp.solver == "osqp"  # ROMPC
+    rompc = rompc_controller(paper_model, s, make_task("figure8"),
+                             np.zeros((42, paper_model.C_y.shape[0])))
+    assert rompc.scp.qp.solver == "osqp"
+    n, m, T = 3, 2, 4
+    kw = dict(q_weight=1.0, r_weight=1.0, u_min=0.0, u_max=1.0, p_lo=np.full(2, -1.0),
+              p_hi=np.full(2, 1.0), slack_penalty=10.0)
+    plain = TrackingQP(n, m, T, np.ones((2, n)), np.zeros(2), solver="auto", **kw)
+    trust = TrackingQP(n, m, T, np.ones((2, n)), np.zeros(2), solver="auto",
+                       state_scale=np.ones(n), **kw)
+    assert (plain.solver, trust.solver) == ("osqp", "daqp")
+    # An explicit choice is kept.
+    assert SCP(linear_pwa, ControlSettings(qp_solver="osqp").for_robot(LIMITS)
+               ).qp.solver == "osqp"
+    with pytest.raises(ValueError, match="'osqp', 'daqp' or 'auto'"):
+        TrackingQP(n, m, T, np.ones((2, n)), np.zeros(2), solver="gurobi", **kw)
