@@ -539,6 +539,10 @@ class _DAQP:
 def _pwa_rollout(x0: np.ndarray, u: np.ndarray, mi: np.ndarray, sw: np.ndarray,
                  pwT: np.ndarray, pw2: np.ndarray, A: np.ndarray, B: np.ndarray,
                  d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - compiled
+    """:func:`softrom.core.pwa.pwa_rollout` of ``u`` (T, m) from ``x0`` (n,): states
+    (T + 1, n) and regions (T,), the nearest point by PointMetric's scores (``mi``, ``sw``,
+    ``pwT``, ``pw2``: its weighted states and points), the points' models ``A``, ``B``,
+    ``d``."""
     T, N = u.shape[0], pw2.shape[0]
     X = np.empty((T + 1, x0.shape[0]))
     X[0] = x0
