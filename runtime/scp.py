@@ -19,7 +19,8 @@ At these sizes (a few knots, tens of states) the loops cost more in the interpre
 arithmetic, so the PWA rollout, the condensing recurrences and an SCP step's sizes
 and costs are compiled (numba), each with the operations numpy performs in numpy's order
 (the same BLAS products, numpy's pairwise sums): the plans are those of the numpy
-expressions bit for bit.
+expressions bit for bit. The kernels release the GIL, so a plan made in a worker thread
+(``controller_for(..., realtime=True)``) leaves the feedback thread free while they run.
 """
 
 from __future__ import annotations
@@ -77,7 +78,7 @@ def _vector(a: np.ndarray) -> np.ndarray:
     return np.require(a, dtype=float, requirements=("C", "W"))
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _condense(x0: np.ndarray, A: np.ndarray, Bs: np.ndarray, d: np.ndarray, f: np.ndarray,
               G: np.ndarray, gain: bool) -> None:  # pragma: no cover - compiled
     """The states' affine dependence on the inputs, x_j = G_j w + f_j, in place: the free
@@ -95,7 +96,7 @@ def _condense(x0: np.ndarray, A: np.ndarray, Bs: np.ndarray, d: np.ndarray, f: n
             G[j + 1, :, j * m:(j + 1) * m] = Bs[j]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _output_rows(C: np.ndarray, G: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
     """The tracked outputs' rows E (T, k, T m), E_j = C G_j for j = 1..T: the products
     summed in the order of ``np.einsum("pi,jiu->jpu", C, G[1:])``, so the same numbers."""
@@ -535,7 +536,7 @@ class _DAQP:
         return (x if ok else None), _DAQP_STATUS.get(flag, f"exit flag {flag}"), iterations
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _pwa_rollout(x0: np.ndarray, u: np.ndarray, mi: np.ndarray, sw: np.ndarray,
                  pwT: np.ndarray, pw2: np.ndarray, A: np.ndarray, B: np.ndarray,
                  d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - compiled
@@ -598,7 +599,7 @@ class _Rollout:
                             self._pw2, self._A, self._B, self._d)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _block_sum(a: np.ndarray, lo: int, n: int) -> float:  # pragma: no cover - compiled
     """numpy's sum of one block ``a[lo:lo + n]``, n <= 128: in order below 8 elements,
     else eight interleaved partial sums added pairwise, then the rest in order."""
@@ -620,7 +621,7 @@ def _block_sum(a: np.ndarray, lo: int, n: int) -> float:  # pragma: no cover - c
     return res
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _pairwise_sum(a: np.ndarray) -> float:  # pragma: no cover - compiled
     """``np.sum`` of a contiguous 1-d ``a`` to the last bit: numpy's pairwise summation
     (blocks of at most 128, each longer stretch halved at a multiple of 8), walked with an
@@ -653,7 +654,7 @@ def _pairwise_sum(a: np.ndarray) -> float:  # pragma: no cover - compiled
     return values[0]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _cost(p: np.ndarray, target: np.ndarray, U: np.ndarray, lo: np.ndarray, hi: np.ndarray,
           q: float, r: float, rho: float) -> float:  # pragma: no cover - compiled
     """:meth:`SCP.cost` of the tracked outputs ``p`` (T, k) against ``target`` (T, k), the
@@ -672,7 +673,7 @@ def _cost(p: np.ndarray, target: np.ndarray, U: np.ndarray, lo: np.ndarray, hi: 
     return q * _pairwise_sum(err) + r * _pairwise_sum(u2) + rho * _pairwise_sum(excess)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _step_sizes(X_new: np.ndarray, X_qp: np.ndarray, X_bar: np.ndarray, scale: np.ndarray
                 ) -> tuple[float, float, float]:  # pragma: no cover - compiled
     """An SCP step's scaled state differences, as numpy computes them: the largest
