@@ -7,7 +7,8 @@ turns runs into the reported numbers:
   times also as ratios to :func:`baseline_qp_ms`, a fixed small OSQP solve timed in the same
   process (the machine is shared and noisy: absolute times mean little).
 - :func:`solver_comparison`: the same loop with each QP solver (``control.qp_solver``) in one
-  process: whether they agree on the MSE (:data:`SAME_MSE_MM2`) and DAQP's times per OSQP's.
+  process: whether they agree on the MSE (:data:`SAME_MSE_MM2`) and DAQP's times per OSQP's;
+  :func:`solver_table` prints them side by side.
 - :func:`ssmr_report`: SSMR against TPWL + SCP on one plant, the models' open-loop tip errors
   (:func:`open_loop_errors`) under the TPWL + SCP run's inputs, and both closed loops.
 - :func:`paper_table1`: the paper's Table I (``paper_table1.json``), which the comparison
@@ -17,6 +18,7 @@ turns runs into the reported numbers:
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -25,8 +27,8 @@ from typing import Any
 import numpy as np
 
 __all__ = ["CLOSED_LOOP_KEYS", "SAME_MSE_MM2", "TARGETS", "baseline_qp_ms", "control_report",
-           "open_loop_errors", "paper_table1", "solver_comparison", "ssmr_markdown",
-           "ssmr_report"]
+           "open_loop_errors", "paper_table1", "solver_comparison", "solver_table",
+           "ssmr_markdown", "ssmr_report"]
 
 #: What ``bench control`` asks of the TPWL + SCP loop (mm², mm, ms, 1, ×).
 TARGETS = {"mse_mm2": 0.10, "max_violation_mm": 0.5, "qp_mean_ms": 2.0, "qp_max_ms": 8.0,
@@ -106,6 +108,14 @@ def control_report(run: Any, summary: Mapping[str, Any], baseline_ms: float) -> 
             "targets": dict(TARGETS), "meets": meets}
 
 
+def _load_average() -> float | None:
+    """The 1-minute load average, ``None`` where the system has none."""
+    try:
+        return float(os.getloadavg()[0])
+    except (AttributeError, OSError):
+        return None
+
+
 def solver_comparison(reports: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     """The same closed loop with each QP solver, side by side.
 
@@ -120,7 +130,9 @@ def solver_comparison(reports: Mapping[str, Mapping[str, Any]]) -> dict[str, Any
     dict
         ``mse_difference_mm2`` (|daqp - osqp|), ``same_mse`` (within :data:`SAME_MSE_MM2`),
         ``daqp_per_osqp``: the ratios of the QP time's mean, min and max and of the
-        controller call's mean (< 1: DAQP is faster).
+        controller call's mean (< 1: DAQP is faster); ``load_average``: the machine's
+        1-minute load when the runs had ended (``None`` where the system has none): other
+        processes on a shared machine slow every time down.
     """
     a, b = reports["osqp"], reports["daqp"]
     diff = abs(float(b["mse_mm2"]) - float(a["mse_mm2"]))
@@ -135,7 +147,45 @@ def solver_comparison(reports: Mapping[str, Mapping[str, Any]]) -> dict[str, Any
             **{f"qp_{k}": ratio(b["qp_ms"][k], a["qp_ms"][k]) for k in ("mean", "min", "max")},
             "controller_mean": ratio(b["controller_ms"]["mean"], a["controller_ms"]["mean"]),
         },
+        "load_average": _load_average(),
     }
+
+
+def solver_table(entry: Mapping[str, Any]) -> str:
+    """One config's loops with each QP solver side by side, as text.
+
+    Parameters
+    ----------
+    entry : mapping
+        ``{"osqp": report, "daqp": report, **solver_comparison(...)}``: the
+        :func:`control_report` of each solver's run and their :func:`solver_comparison`.
+
+    Returns
+    -------
+    str
+        A row per solver (QP mean, controller call mean and max in ms, MSE in mm², SCP
+        iterations per call, fallbacks), the row of DAQP's times per OSQP's with the MSE
+        difference, and the machine's load.
+    """
+    head = (f"  {'solver':<11}{'QP mean':>9}{'call mean':>11}{'call max':>10}"
+            f"{'MSE (mm²)':>13}{'SCP it.':>9}{'fallbacks':>11}")
+    lines = [head, "  " + "-" * (len(head) - 2)]
+    for solver in ("osqp", "daqp"):
+        r = entry[solver]
+        lines.append(f"  {solver:<11}{r['qp_ms']['mean']:>9.3f}"
+                     f"{r['controller_ms']['mean']:>11.3f}{r['controller_ms']['max']:>10.2f}"
+                     f"{r['mse_mm2']:>13.6f}{r['scp_iterations_mean']:>9.2f}"
+                     f"{r['fallbacks']:>11d}")
+    ratio = entry["daqp_per_osqp"]
+    same = "same" if entry["same_mse"] else "DIFFERENT"
+    lines.append(f"  {'daqp/osqp':<11}{ratio['qp_mean']:>8.2f}x"
+                 f"{ratio['controller_mean']:>10.2f}x{'':>10}"
+                 f"   Δ {entry['mse_difference_mm2']:.1e} ({same})")
+    load = entry.get("load_average")
+    lines.append("  (ms; QP: the solver's update and solve, summed over a call's QPs; call: the "
+                 "whole plan,\n  rollouts and QP builds included; the machine's 1-minute load "
+                 f"average after the runs: {'unknown' if load is None else f'{load:.2f}'})")
+    return "\n".join(lines)
 
 
 def open_loop_errors(t: np.ndarray, tip: np.ndarray, predicted: np.ndarray, start: float

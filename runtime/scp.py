@@ -14,6 +14,13 @@ T m inputs and k T slacks as variables. One solver object lives as long as the Q
 updated by values: OSQP (ADMM on the sparse form, whose pattern causality fixes: ``Px``,
 ``Ax``, ``q``, ``l``, ``u``) or DAQP (a dual active-set method on the dense form, warm-started
 from the previous call's working set). Both solve the same problem, slacks included.
+
+At these sizes (a few knots, tens of states) the loops cost more in the interpreter than in
+arithmetic, so the PWA rollout, the condensing recurrences and an SCP step's sizes
+and costs are compiled (numba), each with the operations numpy performs in numpy's order
+(the same BLAS products, numpy's pairwise sums): the plans are those of the numpy
+expressions bit for bit. The kernels release the GIL, so a plan made in a worker thread
+(``controller_for(..., realtime=True)``) leaves the feedback thread free while they run.
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 import osqp
 import scipy.sparse as sp
@@ -64,6 +72,46 @@ class QPResult:
     seconds: float
 
 
+def _vector(a: np.ndarray) -> np.ndarray:
+    """``a`` as the compiled kernels take it: float, C order, writable (one numba type per
+    argument, compiled before the first call); copied only when it is not already."""
+    return np.require(a, dtype=float, requirements=("C", "W"))
+
+
+@nb.njit(cache=True, nogil=True)
+def _condense(x0: np.ndarray, A: np.ndarray, Bs: np.ndarray, d: np.ndarray, f: np.ndarray,
+              G: np.ndarray, gain: bool) -> None:  # pragma: no cover - compiled
+    """The states' affine dependence on the inputs, x_j = G_j w + f_j, in place: the free
+    response ``f`` (T + 1, n) from ``x0`` and, with ``gain``, ``G`` (T + 1, n, T m) of the
+    scaled inputs' maps ``Bs`` (T, n, m). The matrix products are the BLAS's, as numpy's
+    ``@`` calls them: the same numbers bit for bit."""
+    T, m = Bs.shape[0], Bs.shape[2]
+    f[0] = x0
+    for j in range(T):
+        f[j + 1] = np.dot(A[j], f[j]) + d[j]
+    if gain:
+        G[0] = 0.0
+        for j in range(T):
+            G[j + 1] = np.dot(A[j], G[j])
+            G[j + 1, :, j * m:(j + 1) * m] = Bs[j]
+
+
+@nb.njit(cache=True, nogil=True)
+def _output_rows(C: np.ndarray, G: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
+    """The tracked outputs' rows E (T, k, T m), E_j = C G_j for j = 1..T: the products
+    summed in the order of ``np.einsum("pi,jiu->jpu", C, G[1:])``, so the same numbers."""
+    T, n, nu = G.shape[0] - 1, G.shape[1], G.shape[2]
+    k = C.shape[0]
+    E = np.zeros((T, k, nu))
+    for j in range(T):
+        for p in range(k):
+            for i in range(n):
+                c = C[p, i]
+                for u in range(nu):
+                    E[j, p, u] += c * G[j + 1, i, u]
+    return E
+
+
 class TrackingQP:
     """The condensed tracking QP with a fixed sparsity pattern on one OSQP object.
 
@@ -88,8 +136,11 @@ class TrackingQP:
         Per-state scale of the trust region; ``None``: no trust-region rows at all.
     trust_states : ndarray of int, optional
         States the trust region bounds (default all).
-    solver : {"daqp", "osqp"}
-        The backend (:data:`QP_SOLVERS`; ``control.qp_solver``).
+    solver : {"daqp", "osqp", "auto"}
+        The backend (:data:`QP_SOLVERS`; ``control.qp_solver``); ``"auto"``: DAQP when
+        there is a trust region (``state_scale``: the QPs of TPWL + SCP, whose Hessian
+        changes at every solve, so OSQP would factorise anew each time), OSQP otherwise
+        (docs/method.md, the solvers compared per controller).
     eps : float
         OSQP's absolute and relative tolerance (DAQP, an active-set method, solves to its
         own feasibility tolerance).
@@ -111,9 +162,11 @@ class TrackingQP:
                  max_iter: int = 4000) -> None:
         if trust_mode not in ("penalty", "constraint"):
             raise ValueError(f"trust_mode: 'penalty' or 'constraint', got {trust_mode!r}")
+        if solver == "auto":
+            solver = "daqp" if state_scale is not None else "osqp"
         if solver not in QP_SOLVERS:
-            raise ValueError(f"solver: one of {', '.join(map(repr, QP_SOLVERS))}, got "
-                             f"{solver!r}")
+            raise ValueError(f"solver: one of {', '.join(map(repr, QP_SOLVERS))} or 'auto', "
+                             f"got {solver!r}")
         T = horizon
         self.n, self.m, self.T = n, m, T
         self.C_p = np.array(C_p, dtype=float, ndmin=2)
@@ -141,6 +194,10 @@ class TrackingQP:
         if trust_states is None:
             trust_states = np.arange(n)
         self.trust_states = np.asarray(trust_states, dtype=np.intp)
+        # A run of consecutive states (the positions q) indexes as a view, not a copy.
+        ts = self.trust_states
+        self._ts = (slice(int(ts[0]), int(ts[-1]) + 1) if ts.size and np.array_equal(
+            ts, np.arange(ts[0], ts[-1] + 1)) else ts)
         self.scale = (None if state_scale is None
                       else np.asarray(state_scale, float)[self.trust_states])
         nu, ns = T * m, k * T
@@ -184,8 +241,18 @@ class TrackingQP:
         self._q[nu:] = slack_penalty
         self._G = np.zeros((T + 1, n, nu))
         self._free = np.zeros((T + 1, n))
+        self._B0 = np.zeros((T, n, m))     # a stand-in of the inputs' map when G is kept
+        # Compile (or load the cached code) now, not in the first solve: for the models of
+        # every kind a caller passes, writable or read-only (numba's types differ).
+        for read_only in range(4):
+            A0, d0 = np.zeros((T, n, n)), np.zeros((T, n))
+            A0.setflags(write=not read_only & 1)
+            d0.setflags(write=not read_only & 2)
+            _condense(np.zeros(n), A0, self._B0, d0, self._free, self._G, False)
+        _output_rows(self.C_p, self._G)
         self._condensed: tuple | None = None     # (A, B, C, E, P) of a frozen model
         self._model: tuple | None = None         # (A, B, C, E, P) of the last build
+        self._gram: tuple | None = None          # (Gt, Gt' Gt) of the trust penalty on it
         self.solver = solver
         self._solver: _OSQP | _DAQP = (_OSQP if solver == "osqp" else _DAQP)(self, eps,
                                                                              max_iter)
@@ -233,12 +300,13 @@ class TrackingQP:
                   and not C.flags.writeable)
         reuse = frozen and self._condensed is not None and all(
             a is b for a, b in zip((A, B, C), self._condensed[:3], strict=True))
-        f[0] = x0
-        for j in range(T):
-            f[j + 1] = A[j] @ f[j] + d[j]
         same = not reuse and self._model is not None and all(
             a is b or np.array_equal(a, b)
             for a, b in zip((A, B, C), self._model[:3], strict=True))
+        new = not (reuse or same)
+        _condense(_vector(x0), np.ascontiguousarray(A, dtype=float),
+                  np.ascontiguousarray(B * self.u_scale) if new else self._B0,
+                  np.ascontiguousarray(d, dtype=float), f, G, new)
         if reuse:
             E, P = self._condensed[3], self._condensed[4]
         elif same:
@@ -247,21 +315,15 @@ class TrackingQP:
             E, P = self._model[3], self._model[4].copy()
             self._condensed = (A, B, C, E, P) if frozen else None
         else:
-            G[0] = 0.0
-            Bs = B * self.u_scale
-            for j in range(T):
-                G[j + 1] = A[j] @ G[j]
-                G[j + 1][:, j * m:(j + 1) * m] = Bs[j]
             if output is None:
-                E = np.einsum("pi,jiu->jpu", C, G[1:]).reshape(k * T, nu)
+                E = _output_rows(C, G).reshape(k * T, nu)
             else:
                 E = np.einsum("jpi,jiu->jpu", C, G[1:]).reshape(k * T, nu)
             P = 2.0 * self.Q * (E.T @ E)
-            P[np.diag_indices(nu)] += self.R_w
+            P.flat[::nu + 1] += self.R_w
             self._condensed = (A, B, C, E, P) if frozen else None
-            # (A read-only C, the fixed output map, is kept as it is.)
-            self._model = (A.copy(), B.copy(), C if not C.flags.writeable else C.copy(), E,
-                           P.copy())
+            self._model = (_kept(A), _kept(B), _kept(C), E, P.copy())
+            self._gram = None
         if output is None:
             e = (f[1:] @ C.T + self.p_ref).reshape(k * T)
         else:
@@ -271,16 +333,20 @@ class TrackingQP:
                 and x_bar is not None:
             # GuSTO's penalised trust region: mu / radius^2 * |(x - xbar) / scale|^2 on the
             # states the metric sees, a proximal term that keeps P's pattern.
-            ts = self.trust_states
-            Gt = (G[1:, ts] / self.scale[None, :, None]).reshape(T * ts.size, nu)
-            ft = ((f[1:, ts] - x_bar[1:, ts]) / self.scale).reshape(T * ts.size)
+            ts, n_ts = self._ts, self.trust_states.size
+            if self._gram is None:
+                # Depends on G alone: kept while the affine models are.
+                Gt = (G[1:, ts] / self.scale[None, :, None]).reshape(T * n_ts, nu)
+                self._gram = (Gt, Gt.T @ Gt)
+            Gt, GtGt = self._gram
+            ft = ((f[1:, ts] - x_bar[1:, ts]) / self.scale).reshape(T * n_ts)
             w = 2.0 * self.trust_weight / radius ** 2
-            P += w * (Gt.T @ Gt)
+            P += w * GtGt
             self._q[:nu] += w * (Gt.T @ ft)
         lo = self._p_lo_T - e
         hi = self._p_hi_T - e
         r = nu + ns
-        if not reuse:
+        if new:
             self._A[r:r + ns, :nu] = E
             self._A[r + ns:r + 2 * ns, :nu] = E
         self._l[r:r + ns] = lo
@@ -295,7 +361,9 @@ class TrackingQP:
                 centre = ((x_bar[1:, ts] - f[1:, ts]) / self.scale).reshape(T * ts.size)
                 self._l[r0:] = centre - radius
                 self._u[r0:] = centre + radius
-        self._solver.load(P, reuse)
+        # The affine models of the last call give its constraint rows (E; the trust rows
+        # from G): the solver need not compare them.
+        self._solver.load(P, reuse, not new)
         # QP time = what the solver does (set-up or update + solve), like the paper's
         # Gurobi times; building the condensed matrices counts in the controller's time.
         t_qp = time.perf_counter()
@@ -311,6 +379,12 @@ class TrackingQP:
         X[1:] = np.einsum("jiu,u->ji", G[1:], w[:nu]) + f[1:]
         return QPResult(u=u, X=X, slack=np.maximum(w[nu:], 0.0).reshape(T, k), ok=ok,
                         status=status, iterations=iterations, seconds=seconds)
+
+
+def _kept(a: np.ndarray) -> np.ndarray:
+    """``a`` itself when it is read-only (a model that cannot change: compared by identity
+    at the next call), else a copy the caller cannot change."""
+    return a if not a.flags.writeable else a.copy()
 
 
 class _OSQP:
@@ -334,14 +408,14 @@ class _OSQP:
         self._w = np.zeros(qp.nv)
         self._y = np.zeros(qp.nc)
 
-    def load(self, P: np.ndarray, reuse: bool) -> None:
+    def load(self, P: np.ndarray, reuse: bool, same_rows: bool) -> None:
         """Take the Hessian's input block ``P`` (nu, nu) and the QP's current A, q, l, u;
-        ``reuse``: the matrices are those of the last call."""
+        ``reuse``: the matrices are those of the last call; ``same_rows``: A is."""
         qp = self.qp
         self._P, self._reuse = P, reuse
         if not reuse:
             self._new_Px = P[qp._P_rows, qp._P_cols]
-            self._new_Ax = qp._A[qp._A_rows, qp._A_cols]
+            self._new_Ax = self._Ax if same_rows else qp._A[qp._A_rows, qp._A_cols]
         else:
             self._new_Px, self._new_Ax = self._Px, self._Ax
 
@@ -360,9 +434,8 @@ class _OSQP:
         else:
             # New matrix values make OSQP refactorise its KKT system; a linear model gives
             # the same matrices at every call, and only the vectors change.
-            matrices = {} if self._reuse or (np.array_equal(Px, self._Px)
-                                             and np.array_equal(Ax, self._Ax)) \
-                else {"Px": Px, "Ax": Ax}
+            matrices = {} if self._reuse or (np.array_equal(Px, self._Px) and (
+                Ax is self._Ax or np.array_equal(Ax, self._Ax))) else {"Px": Px, "Ax": Ax}
             self._solver.update(q=qp._q, l=qp._l, u=qp._u, **matrices)
         self._Px, self._Ax = Px, Ax
         if u_warm is not None:
@@ -415,9 +488,9 @@ class _DAQP:
         self._warm = False
         self._changed: dict[str, np.ndarray] = {}
 
-    def load(self, P: np.ndarray, reuse: bool) -> None:
+    def load(self, P: np.ndarray, reuse: bool, same_rows: bool) -> None:
         """Take the Hessian's input block ``P`` (nu, nu) and the QP's current A, q, l, u;
-        ``reuse``: the matrices are those of the last call."""
+        ``reuse``: the matrices are those of the last call; ``same_rows``: A is."""
         qp, nu = self.qp, self.qp.nu
         changed: dict[str, np.ndarray] = {}
         # DAQP keeps the arrays it is given: hand it copies the next build cannot touch.
@@ -426,7 +499,7 @@ class _DAQP:
             self._H[:nu, :nu] = P
             changed["H"] = self._H
         Ag = qp._A[qp.nv:]
-        if not reuse and not np.array_equal(Ag, self._Ag):
+        if not (reuse or same_rows) and not np.array_equal(Ag, self._Ag):
             self._Ag = Ag.copy()
             changed["A"] = self._Ag
         changed["f"] = qp._q.copy()
@@ -461,6 +534,166 @@ class _DAQP:
         ok = flag == 1 and x is not None and bool(np.all(np.isfinite(x)))
         self._warm = ok
         return (x if ok else None), _DAQP_STATUS.get(flag, f"exit flag {flag}"), iterations
+
+
+@nb.njit(cache=True, nogil=True)
+def _pwa_rollout(x0: np.ndarray, u: np.ndarray, mi: np.ndarray, sw: np.ndarray,
+                 pwT: np.ndarray, pw2: np.ndarray, A: np.ndarray, B: np.ndarray,
+                 d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - compiled
+    """:func:`softrom.core.pwa.pwa_rollout` of ``u`` (T, m) from ``x0`` (n,): states
+    (T + 1, n) and regions (T,), the nearest point by PointMetric's scores (``mi``, ``sw``,
+    ``pwT``, ``pw2``: its weighted states and points), the points' models ``A``, ``B``,
+    ``d``."""
+    T, N = u.shape[0], pw2.shape[0]
+    X = np.empty((T + 1, x0.shape[0]))
+    X[0] = x0
+    regions = np.empty(T, dtype=np.intp)
+    v = np.empty(mi.shape[0])
+    for j in range(T):
+        x = X[j]
+        best = 0
+        if N > 1 and mi.shape[0] > 0:
+            for a in range(mi.shape[0]):
+                v[a] = x[mi[a]] * sw[a]
+            # The products and sums of PointMetric.nearest in its order (the same BLAS
+            # matrix-vector kernel), so the first minimum is the same point.
+            score = np.dot(v, pwT)
+            low = pw2[0] - 2.0 * score[0]
+            for p in range(1, N):
+                value = pw2[p] - 2.0 * score[p]
+                if value < low:
+                    low, best = value, p
+        regions[j] = best
+        X[j + 1] = np.dot(A[best], x) + np.dot(B[best], u[j]) + d[best]
+    return X, regions
+
+
+class _Rollout:
+    """:meth:`ReducedModel.rollout` at one rate, compiled: the same states and regions bit
+    for bit (the same matrix-vector products), without the interpreter's cost per step,
+    which dominates at these sizes.
+
+    Parameters
+    ----------
+    model : ReducedModel
+    dt : float
+        The rate (s); the model must have it.
+    """
+
+    def __init__(self, model: ReducedModel, dt: float) -> None:
+        dm = model.rate(dt)
+        weights = np.asarray(model.metric_weights, dtype=float)
+        # PointMetric's weighted points, computed as it computes them.
+        self._mi = np.flatnonzero(weights > 0)
+        self._sw = np.sqrt(weights[self._mi])
+        pw = np.ascontiguousarray(np.asarray(model.points, dtype=float)[:, self._mi] * self._sw)
+        self._pwT = np.ascontiguousarray(pw.T)
+        self._pw2 = np.einsum("ij,ij->i", pw, pw)
+        self._A, self._B, self._d = (_vector(a) for a in (dm.A, dm.B, dm.d))
+        # Compile (or load the cached code) now, not in the first controller call.
+        self(np.zeros(model.n_state), np.zeros((1, model.n_inputs)))
+
+    def __call__(self, x0: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """States (T + 1, n) and regions (T,) of the inputs ``u`` (T, m) from ``x0`` (n,)."""
+        return _pwa_rollout(_vector(x0), _vector(u), self._mi, self._sw, self._pwT,
+                            self._pw2, self._A, self._B, self._d)
+
+
+@nb.njit(cache=True, nogil=True)
+def _block_sum(a: np.ndarray, lo: int, n: int) -> float:  # pragma: no cover - compiled
+    """numpy's sum of one block ``a[lo:lo + n]``, n <= 128: in order below 8 elements,
+    else eight interleaved partial sums added pairwise, then the rest in order."""
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[lo + i]
+        return res
+    r = a[lo:lo + 8].copy()
+    i = 8
+    while i < n - n % 8:
+        for j in range(8):
+            r[j] += a[lo + i + j]
+        i += 8
+    res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+@nb.njit(cache=True, nogil=True)
+def _pairwise_sum(a: np.ndarray) -> float:  # pragma: no cover - compiled
+    """``np.sum`` of a contiguous 1-d ``a`` to the last bit: numpy's pairwise summation
+    (blocks of at most 128, each longer stretch halved at a multiple of 8), walked with an
+    explicit stack (numba's cache cannot hold a recursive function)."""
+    los, ns, states = np.zeros(64, np.int64), np.zeros(64, np.int64), np.zeros(64, np.int64)
+    values = np.zeros(64)
+    los[0], ns[0] = 0, a.size
+    top, n_values = 0, 0
+    while top >= 0:
+        lo, n = los[top], ns[top]
+        if n <= 128:
+            values[n_values] = _block_sum(a, lo, n)
+            n_values += 1
+            top -= 1
+            continue
+        half = n // 2
+        half -= half % 8
+        if states[top] == 0:            # the first half next
+            states[top] = 1
+            top += 1
+            los[top], ns[top], states[top] = lo, half, 0
+        elif states[top] == 1:          # then the second
+            states[top] = 2
+            top += 1
+            los[top], ns[top], states[top] = lo + half, n - half, 0
+        else:                           # both done: their sum
+            n_values -= 1
+            values[n_values - 1] = values[n_values - 1] + values[n_values]
+            top -= 1
+    return values[0]
+
+
+@nb.njit(cache=True, nogil=True)
+def _cost(p: np.ndarray, target: np.ndarray, U: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+          q: float, r: float, rho: float) -> float:  # pragma: no cover - compiled
+    """:meth:`SCP.cost` of the tracked outputs ``p`` (T, k) against ``target`` (T, k), the
+    inputs ``U`` (T, m): its numpy expression's operations in their order."""
+    T, k = p.shape
+    err = np.empty(T * k)
+    excess = np.empty(T * k)
+    for j in range(T):
+        for c in range(k):
+            e = p[j, c] - target[j, c]
+            err[j * k + c] = e * e
+            below, above = lo[c] - p[j, c], p[j, c] - hi[c]
+            worst = below if below >= above or np.isnan(below) else above
+            excess[j * k + c] = worst if worst >= 0.0 or np.isnan(worst) else 0.0
+    u2 = (U * U).ravel()
+    return q * _pairwise_sum(err) + r * _pairwise_sum(u2) + rho * _pairwise_sum(excess)
+
+
+@nb.njit(cache=True, nogil=True)
+def _step_sizes(X_new: np.ndarray, X_qp: np.ndarray, X_bar: np.ndarray, scale: np.ndarray
+                ) -> tuple[float, float, float]:  # pragma: no cover - compiled
+    """An SCP step's scaled state differences, as numpy computes them: the largest
+    |X_new - X_qp| / scale (the model's error), the largest |X_qp - X_bar| / scale (the
+    predicted step) and the mean |X_new - X_bar| / scale (the step taken)."""
+    rows, n = X_new.shape
+    err = pred = -np.inf
+    err_nan = pred_nan = False
+    taken = np.empty(rows * n)
+    for j in range(rows):
+        for i in range(n):
+            a = np.abs(X_new[j, i] - X_qp[j, i]) / scale[i]
+            b = np.abs(X_qp[j, i] - X_bar[j, i]) / scale[i]
+            err_nan |= np.isnan(a)
+            pred_nan |= np.isnan(b)
+            err, pred = max(err, a), max(pred, b)
+            taken[j * n + i] = np.abs(X_new[j, i] - X_bar[j, i]) / scale[i]
+    # np.max of an array holding a NaN is NaN.
+    return (np.nan if err_nan else err, np.nan if pred_nan else pred,
+            _pairwise_sum(taken) / (rows * n))
 
 
 @dataclass
@@ -544,14 +777,44 @@ class SCP:
             trust_weight=s.trust_weight, solver=s.qp_solver, eps=s.qp_eps,
             max_iter=s.qp_max_iter)
         self.radius = s.trust_region
+        self._rollout = _Rollout(model, s.dt)
+        self._lo, self._hi = _vector(self.lo), _vector(self.hi)
+        self._scale = _vector(model.state_scale)
+        # Compile (or load) the step's kernels now, not in the first call.
+        X0 = np.zeros((s.horizon + 1, model.n_state))
+        _step_sizes(X0, X0, X0, self._scale)
+        self.cost(X0, np.zeros((s.horizon, model.n_inputs)), np.zeros((s.horizon + 1,
+                                                                       self.C_p.shape[0])))
+        self._gathered: tuple | None = None      # (regions, A, B, d) of the last gather
+
+    def _models(self, regions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The affine models (A, B, d) of the points ``regions``, read-only; the very arrays
+        of the last call when the regions are the same (TrackingQP then knows them unchanged
+        without comparing their values)."""
+        g = self._gathered
+        if g is None or not np.array_equal(g[0], regions):
+            dm = self.model.rate(self.settings.dt)
+            A, B, d = dm.A[regions], dm.B[regions], dm.d[regions]
+            for a in (A, B, d):
+                a.setflags(write=False)
+            g = self._gathered = (regions.copy(), A, B, d)
+        return g[1], g[2], g[3]
 
     def cost(self, X: np.ndarray, U: np.ndarray, target: np.ndarray) -> float:
-        """The OCP's objective of a trajectory: tracking + input + exact penalty."""
+        """The OCP's objective of a trajectory: tracking + input + exact penalty.
+
+        Parameters
+        ----------
+        X : ndarray, shape (T + 1, n)
+        U : ndarray, shape (T, m)
+            mN.
+        target : ndarray, shape (T + 1, k)
+            mm; knot 0 is the start and not counted.
+        """
         s = self.settings
         p = X[1:] @ self.C_p.T + self.p_ref
-        excess = np.maximum(np.maximum(self.lo - p, p - self.hi), 0.0)
-        return float(s.q_weight * np.sum((p - target[1:]) ** 2) + s.r_weight * np.sum(U ** 2)
-                     + s.slack_penalty * np.sum(excess))
+        return float(_cost(_vector(p), _vector(target[1:]), _vector(U), self._lo, self._hi,
+                           s.q_weight, s.r_weight, s.slack_penalty))
 
     def _violation(self, X: np.ndarray) -> float:
         p = X[1:] @ self.C_p.T + self.p_ref
@@ -571,8 +834,7 @@ class SCP:
         s, model = self.settings, self.model
         t0 = time.perf_counter()
         u_bar = np.clip(u_guess, s.u_min, s.u_upper)
-        X_bar, regions = model.rollout(x0, u_bar, s.dt)
-        dm = model.rate(s.dt)
+        X_bar, regions = self._rollout(x0, u_bar)
         j_bar = None
         scale = model.state_scale
         out = SCPResult(X=X_bar, U=u_bar)
@@ -585,7 +847,7 @@ class SCP:
                 break
             # The rollout already found the regions along the guess: its affine models are
             # the Jacobians (the PWA model's linearisation is its nearest point's model).
-            A, B, d = dm.A[regions], dm.B[regions], dm.d[regions]
+            A, B, d = self._models(regions)
             used = None if (free_step or not self.trust_region) else radius
             res = self.qp.solve(x0, A, B, d, target, X_bar, used, u_bar)
             out.scp_iterations += 1
@@ -594,16 +856,14 @@ class SCP:
             if not res.ok:
                 out.qp_failures += 1
                 break
-            X_new, regions_new = model.rollout(x0, res.u, s.dt)
+            X_new, regions_new = self._rollout(x0, res.u)
             if not self.trust_region:
                 u_bar, X_bar = res.u, X_new
                 accepted += 1
                 out.converged = True
                 break
-            err = float(np.max(np.abs(X_new - res.X) / scale))
-            pred = float(np.max(np.abs(res.X - X_bar) / scale))
+            err, pred, change = _step_sizes(X_new, res.X, X_bar, self._scale)
             ratio = err / max(pred, 1e-12)
-            change = float(np.mean(np.abs(X_new - X_bar) / scale))
             if s.acceptance == "cost":
                 # Classic trust-region test on the true (PWA) cost: robust to the model's
                 # discontinuities, where the accuracy ratio can be large for a good step.

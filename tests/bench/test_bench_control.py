@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from types import SimpleNamespace
 
 import numpy as np
@@ -13,6 +14,7 @@ from softrom.bench.control import (
     open_loop_errors,
     paper_table1,
     solver_comparison,
+    solver_table,
 )
 from softrom.runtime.settings import ControlSettings
 
@@ -71,7 +73,68 @@ def test_solver_comparison_gives_the_mse_difference_and_daqps_times_per_osqps():
                     controller_ms={"mean": 1.5, "max": 6.0})
     out = solver_comparison({"osqp": osqp, "daqp": daqp})
     assert out["mse_difference_mm2"] == pytest.approx(4e-7, rel=1e-6) and out["same_mse"]
+    assert out["load_average"] is None or out["load_average"] >= 0.0
     assert out["daqp_per_osqp"] == pytest.approx({"qp_mean": 0.2, "qp_min": 0.2,
                                                   "qp_max": 0.5, "controller_mean": 0.75})
     apart = solver_comparison({"osqp": osqp, "daqp": _summary(mse_mm2=0.05 + 2e-6)})
     assert not apart["same_mse"]
+
+
+def test_the_solver_table_puts_both_solvers_times_side_by_side_with_their_ratio():
+    osqp = _summary(mse_mm2=0.0507026, qp_ms={"mean": 0.571, "min": 0.2, "max": 2.0},
+                    controller_ms={"mean": 2.04, "max": 9.5})
+    daqp = _summary(mse_mm2=0.0507019, qp_ms={"mean": 0.198, "min": 0.1, "max": 1.0},
+                    controller_ms={"mean": 0.816, "max": 4.0})
+    entry = {"osqp": osqp, "daqp": daqp}
+    entry.update(solver_comparison(entry), load_average=3.254)
+    lines = solver_table(entry).splitlines()
+    row = {line.split()[0]: line.split() for line in lines[2:5]}
+    assert row["osqp"][1:] == ["0.571", "2.040", "9.50", "0.050703", "2.00", "0"]
+    assert row["daqp"][1:] == ["0.198", "0.816", "4.00", "0.050702", "2.00", "0"]
+    assert row["daqp/osqp"][1:3] == ["0.35x", "0.40x"]   # 0.198 / 0.571, 0.816 / 2.04
+    assert "7.0e-07 (same)" in lines[4]
+    assert lines[-1].endswith("after the runs: 3.25)")
+    entry["load_average"] = None
+    assert solver_table(entry).endswith("after the runs: unknown)")
+
+
+@pytest.fixture(scope="module")
+def tiny_store(tmp_path_factory):
+    from click.testing import CliRunner
+    from softrom.pipeline.cli import main
+
+    root = tmp_path_factory.mktemp("bench-control") / "store"
+    res = CliRunner().invoke(main, ["run", "--config", "tiny", "--store", str(root), "--jobs",
+                                    "2", "--quiet"])
+    assert res.exit_code == 0, res.output
+    return root
+
+
+def test_bench_control_runs_both_solvers_in_one_run_side_by_side(tiny_store):
+    from click.testing import CliRunner
+    from softrom.pipeline.cli import main
+
+    res = CliRunner().invoke(main, ["bench", "control", "--configs", "tiny", "--store",
+                                    str(tiny_store), "--duration", "4", "--quiet"])
+    assert res.exit_code == 0, res.output
+    lines = res.output.splitlines()
+    head = next(i for i, line in enumerate(lines) if line.split()[:3] == ["solver", "QP",
+                                                                          "mean"])
+    rows = {line.split()[0]: line.split() for line in lines[head + 2:head + 5]}
+    assert set(rows) == {"osqp", "daqp", "daqp/osqp"}
+    qp = {solver: float(rows[solver][1]) for solver in ("osqp", "daqp")}
+    call = {solver: float(rows[solver][2]) for solver in ("osqp", "daqp")}
+    assert all(v > 0 for v in (*qp.values(), *call.values()))
+    # The ratio row is the rows' own ratio (to the printed digits).
+    assert float(rows["daqp/osqp"][1].rstrip("x")) == pytest.approx(qp["daqp"] / qp["osqp"],
+                                                                    abs=0.01)
+    assert float(rows["daqp/osqp"][2].rstrip("x")) == pytest.approx(
+        call["daqp"] / call["osqp"], abs=0.01)
+    assert "after the runs:" in lines[head + 6]
+    json_res = CliRunner().invoke(main, ["bench", "control", "--configs", "tiny", "--store",
+                                         str(tiny_store), "--duration", "4", "--json"])
+    assert json_res.exit_code == 0, json_res.output
+    entry = json.loads(json_res.output)["tiny"]
+    assert set(entry["daqp_per_osqp"]) == {"qp_mean", "qp_min", "qp_max", "controller_mean"}
+    assert entry["mse_difference_mm2"] == pytest.approx(
+        abs(entry["daqp"]["mse_mm2"] - entry["osqp"]["mse_mm2"]))
