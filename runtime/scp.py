@@ -746,6 +746,9 @@ class SCP:
     Parameters
     ----------
     model : ReducedModel
+        Or a model with the same interface whose ``rollout(x0, u, dt)`` returns the states
+        and the indices of their affine models in ``rate(dt)`` (the hyper-reduced model's
+        plan steps, :mod:`softrom.runtime.hrom_mpc`).
     settings : ControlSettings
     trust_region : bool
         ``False`` (the ROMPC baseline): one QP per call, states free.
@@ -777,7 +780,10 @@ class SCP:
             trust_weight=s.trust_weight, solver=s.qp_solver, eps=s.qp_eps,
             max_iter=s.qp_max_iter)
         self.radius = s.trust_region
-        self._rollout = _Rollout(model, s.dt)
+        # The compiled rollout is the PWA model's; another model (one that linearises its
+        # own nonlinear step along the plan) rolls out by its own method.
+        self._rollout = (_Rollout(model, s.dt) if isinstance(model, ReducedModel)
+                         else lambda x0, u: model.rollout(x0, u, s.dt))
         self._lo, self._hi = _vector(self.lo), _vector(self.hi)
         self._scale = _vector(model.state_scale)
         # Compile (or load) the step's kernels now, not in the first call.
