@@ -177,6 +177,37 @@ def element_set(robot: Any) -> tuple[ElementSet, np.ndarray]:
                       np.concatenate(lames)), tet
 
 
+@nb.njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _node_positions(q: np.ndarray, ref: np.ndarray, basis: np.ndarray, x: np.ndarray) -> None:
+    """x = q_ref + U q_r at the active nodes (n, 3), mm."""
+    n, r = x.shape[0], q.shape[0]
+    for a in range(n):
+        for i in range(3):
+            s = ref[a, i]
+            for m in range(r):
+                s += basis[a, i, m] * q[m]
+            x[a, i] = s
+
+
+@nb.njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _element_strain(x: np.ndarray, nodes: np.ndarray, grads: np.ndarray,
+                    strain0: np.ndarray, e: int, rot: np.ndarray, F: np.ndarray,
+                    eps: np.ndarray) -> None:
+    """Element ``e``'s frame R into ``rot``, F = Σ_a x_a g_aᵀ into ``F`` and Rᵀ F − ε_0 (not
+    yet symmetrised) into ``eps``, each (3, 3)."""
+    element_frame(x, nodes[e, 0], nodes[e, 1], nodes[e, 2], rot)
+    for lr in range(3):
+        for k in range(3):
+            s = 0.0
+            for a in range(4):
+                s += x[nodes[e, a], lr] * grads[e, a, k]
+            F[lr, k] = s
+    for i in range(3):
+        for k in range(3):
+            eps[i, k] = (rot[0, i] * F[0, k] + rot[1, i] * F[1, k] + rot[2, i] * F[2, k]
+                         - strain0[e, i, k])
+
+
 @nb.njit(cache=True, nogil=True, fastmath=True)
 def _reduced_elements(q: np.ndarray, x: np.ndarray, ref: np.ndarray, basis: np.ndarray,
                       nodes: np.ndarray, grads: np.ndarray, W: np.ndarray,
@@ -218,29 +249,14 @@ def _reduced_elements(q: np.ndarray, x: np.ndarray, ref: np.ndarray, basis: np.n
     ehat : ndarray, shape (3, 3, r)
         Scratch.
     """
-    n, r = x.shape[0], q.shape[0]
-    for a in range(n):
-        for i in range(3):
-            s = ref[a, i]
-            for m in range(r):
-                s += basis[a, i, m] * q[m]
-            x[a, i] = s
+    r = q.shape[0]
+    _node_positions(q, ref, basis, x)
     f[:] = 0.0
     rot = np.empty((3, 3))
     F = np.empty((3, 3))
     eps = np.empty((3, 3))
     for e in range(nodes.shape[0]):
-        element_frame(x, nodes[e, 0], nodes[e, 1], nodes[e, 2], rot)
-        for lr in range(3):
-            for k in range(3):
-                s = 0.0
-                for a in range(4):
-                    s += x[nodes[e, a], lr] * grads[e, a, k]
-                F[lr, k] = s
-        for i in range(3):
-            for k in range(3):
-                eps[i, k] = (rot[0, i] * F[0, k] + rot[1, i] * F[1, k] + rot[2, i] * F[2, k]
-                             - strain0[e, i, k])
+        _element_strain(x, nodes, grads, strain0, e, rot, F, eps)
         for i in range(3):
             for k in range(i + 1, 3):
                 s = 0.5 * (eps[i, k] + eps[k, i])

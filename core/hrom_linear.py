@@ -36,7 +36,7 @@ from typing import Any
 
 import numba as nb
 import numpy as np
-from softrom.fem.kernels import element_frame
+from softrom.core.hrom import _element_strain, _node_positions
 
 __all__ = ["StepJacobians", "force_jacobian", "input_jacobian", "step_jacobians",
            "tangent_derivative"]
@@ -63,13 +63,8 @@ def _frame_rows(q: np.ndarray, w: np.ndarray, x: np.ndarray, ref: np.ndarray,
     such that Σ_e ê_eᵀ Y1_e + W_eᵀ Y2_e = a_f G_f + a_k Σ_n ((∂K/∂q_n) w) e_nᵀ, with W
     given as (k, 3, 3, r) [e, l, k, m] = Σ_a U_a,l,m g_a,k (rows (e, l, k) of Y2).
     """
-    n, r = x.shape[0], q.shape[0]
-    for a in range(n):
-        for i in range(3):
-            s = ref[a, i]
-            for m in range(r):
-                s += basis[a, i, m] * q[m]
-            x[a, i] = s
+    r = q.shape[0]
+    _node_positions(q, ref, basis, x)
     rot = np.empty((3, 3))
     F = np.empty((3, 3))
     eps = np.empty((3, 3))
@@ -83,18 +78,8 @@ def _frame_rows(q: np.ndarray, w: np.ndarray, x: np.ndarray, ref: np.ndarray,
     s2 = np.empty((3, 3))
     for e in range(nodes.shape[0]):
         n0, n1, n2 = nodes[e, 0], nodes[e, 1], nodes[e, 2]
-        element_frame(x, n0, n1, n2, rot)
+        _element_strain(x, nodes, grads, strain0, e, rot, F, eps)
         lam, mu, vol = lame[e, 0], lame[e, 1], volume[e]
-        for lr in range(3):
-            for k in range(3):
-                s = 0.0
-                for a in range(4):
-                    s += x[nodes[e, a], lr] * grads[e, a, k]
-                F[lr, k] = s
-        for i in range(3):
-            for k in range(3):
-                eps[i, k] = (rot[0, i] * F[0, k] + rot[1, i] * F[1, k] + rot[2, i] * F[2, k]
-                             - strain0[e, i, k])
         _sigma(eps, lam, mu, sig)
         # σ'(sym eps) of the non-symmetric eps is the stress of its symmetric part
         row = 9 * e
