@@ -38,11 +38,12 @@ def test_the_predict_table_scores_every_model_and_both_baselines(report):
     persistence = p["baselines"]["persistence"]
     assert [round(persistence[k], 2) for k in ("0.1", "0.5", "1", "all")] == \
         [3.77, 12.70, 21.05, 70.59]
-    # The SSM's step-by-step flow beats holding still at every horizon, by 37 % at 1 s, and
-    # the ARX baseline from 0.5 s on (by 11-19 %).
+    # The SSM's step-by-step flow beats holding still at every horizon, by 35 % at 1 s, and
+    # the ARX baseline of its two delays at every horizon: by 5 % at 0.1 s, 13-33 % beyond.
     ssmr, baseline = p["models"]["ssmr"], p["baselines"]["arx"]
     assert all(ssmr[k] < persistence[k] for k in persistence)
     assert ssmr["1"] < 0.67 * persistence["1"] and ssmr["all"] < 0.35 * persistence["all"]
+    assert ssmr["0.1"] < 0.97 * baseline["0.1"]
     assert all(ssmr[k] < 0.9 * baseline[k] for k in ("0.5", "1", "all"))
     # The arx stage (4 delays, fitted on the runs alone) beats holding still at every
     # horizon, and the ARX baseline fitted on the decays too (their rests spread).

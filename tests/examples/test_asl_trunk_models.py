@@ -41,7 +41,7 @@ def test_the_example_builds_its_models_within_a_minute(built):
     assert built[2] < 60.0
 
 
-def test_the_ssm_beats_both_baselines_from_half_a_second_on_and_predict_says_where_not(built):
+def test_the_ssm_beats_both_baselines_at_every_horizon_and_predict_warns_of_no_loss(built):
     config, store, _ = built
     result = CliRunner().invoke(main, ["predict", "--config", str(config), "--store", str(store),
                                        "--log", str(config.parent / "runs" / "beta_4.csv"),
@@ -51,13 +51,16 @@ def test_the_ssm_beats_both_baselines_from_half_a_second_on_and_predict_says_whe
     ssm = table["models"]["ssmr"]
     persistence, arx = table["baselines"]["persistence"], table["baselines"]["arx"]
     assert list(ssm) == ["0.1", "0.5", "1", "all"]
+    # The held-out 22 s, scored once: better than holding still and than least squares on
+    # the same two delays, the input and a constant, at every horizon, 0.1 s included.
     for h in ssm:
         assert ssm[h] < persistence[h], h
-    for h in ("0.5", "1", "all"):
         assert ssm[h] < arx[h], h
-    assert ssm["1"] < 0.67 * persistence["1"] and ssm["1"] < 0.9 * arx["1"]
-    assert ssm["all"] < 0.35 * persistence["all"]
-    # At 0.1 s the least-squares baseline predicts better, and predict says so.
-    assert ssm["0.1"] > arx["0.1"]
-    assert (f"warning: ssmr loses to the arx baseline ({arx['0.1']:.2f} mm) at 0.1 s: ssmr "
-            f"{ssm['0.1']:.2f} mm tip RMSE") in result.stderr
+    assert ssm["0.1"] < 0.97 * arx["0.1"]
+    assert ssm["0.5"] < 0.8 * arx["0.5"] and ssm["1"] < 0.75 * arx["1"]
+    assert ssm["1"] < 0.67 * persistence["1"] and ssm["all"] < 0.35 * persistence["all"]
+    assert "warning: ssmr loses" not in result.stderr
+    # The stored models that do lose are named, with the horizon.
+    koopman = table["models"]["koopman"]["0.1"]
+    assert (f"warning: koopman loses to the arx baseline ({arx['0.1']:.2f} mm) at 0.1 s: "
+            f"koopman {koopman:.2f} mm tip RMSE") in result.stderr
