@@ -28,11 +28,11 @@ from softrom.core.schema import Float, Int, Str
 from softrom.core.ssm import SSMDiverged, SSMModel, _heldout, fit_ssm
 from softrom.stages.base import Stage, StageContext
 from softrom.stages.errors import StageError
-from softrom.stages.log import LogStage, log_of, training_log
+from softrom.stages.log import LogStage, RobotLog, log_of, training_log
 from softrom.stages.snapshots import rows
 from softrom.store import Artifact
 
-__all__ = ["controlled_segments", "STAGE", "LOG_STAGE"]
+__all__ = ["controlled_segments", "fit_log", "log_training", "STAGE", "LOG_STAGE"]
 
 
 def controlled_segments(z: object, run: str, end_effector: int, ee_eq: np.ndarray
@@ -151,15 +151,39 @@ def run(ctx: StageContext) -> None:
            end_effector=int(robot.end_effector), inputs=[i.name for i in robot.inputs])
 
 
+def log_training(log: RobotLog) -> tuple[list[np.ndarray], list[tuple[np.ndarray, np.ndarray]],
+                                          list[np.ndarray | None]]:
+    """What the SSM is fitted on of a log's training episodes.
+
+    Returns
+    -------
+    decays : list of ndarray, shape (T_i, 3)
+        Each training decay's tip relative to its own rest (mm).
+    controlled : list of (ndarray (T_i, 3), ndarray (T_i - 1, m))
+        Each training run's tip relative to the equilibrium (mm) and its inputs.
+    releases : list of (ndarray, shape (m,)) or None
+        Per decay, the input it was released from (its row 0), None for one pushed by hand.
+    """
+    train_dec, train_runs = log.split("decays")[0], log.split("runs")[0]
+    decays = [e.tip - e.rest for e in train_dec]
+    controlled = [(e.tip - log.equilibrium, e.u[:-1]) for e in train_runs]
+    releases = [e.u[0] if np.any(e.u[0] != 0) else None for e in train_dec]
+    return decays, controlled, releases
+
+
+def fit_log(log: RobotLog, table: dict) -> SSMModel:
+    """The stage's SSM of a log's training episodes (:func:`log_training`), ``table`` a
+    complete ``[ssm]`` table; nothing is held out inside the fit."""
+    decays, controlled, releases = log_training(log)
+    return _fit_table(table, decays, controlled, log.dt, 0.0, releases)
+
+
 def run_from_log(ctx: StageContext) -> None:
     """Fit the SSM on the log's decays and runs, report it on the held-out episodes."""
     log = log_of(ctx.config)
     ee_eq = log.equilibrium
-    (train_dec, held_dec), (train_runs, held_runs) = log.split("decays"), log.split("runs")
-    decays = [e.tip - e.rest for e in train_dec]
-    controlled = [(e.tip - ee_eq, e.u[:-1]) for e in train_runs]
-    # Row 0 of a decay holds the input it was released from, if any (none: pushed by hand).
-    releases = [e.u[0] if np.any(e.u[0] != 0) else None for e in train_dec]
+    held_dec, held_runs = log.split("decays")[1], log.split("runs")[1]
+    decays, controlled, releases = log_training(log)
     model = _fit(ctx, decays, controlled, log.dt, holdout_fraction=0.0, releases=releases)
     m = len(log.input_names)
     try:
@@ -183,16 +207,10 @@ def _fit(ctx: StageContext, decays: list[np.ndarray],
          controlled: list[tuple[np.ndarray, np.ndarray]], dt: float,
          holdout_fraction: float, releases: list[np.ndarray | None] | None = None
          ) -> SSMModel:
-    p = ctx.params["ssm"]
     started = time.perf_counter()
     try:
-        model = fit_ssm(decays, controlled, dt=dt, dim=p["dim"], order=p["order"],
-                        delays=p["delays"], ridge_manifold=p["ridge_manifold"],
-                        ridge_flow=p["ridge_flow"], ridge_input=p["ridge_input"],
-                        fd_order=p["fd_order"], cut_start=p["cut_start"],
-                        cut_end=p["cut_end"], holdout_fraction=holdout_fraction,
-                        flow=p["flow"], decay_weight=p["decay_weight"], releases=releases,
-                        release_weight=p["release_weight"])
+        model = _fit_table(ctx.params["ssm"], decays, controlled, dt, holdout_fraction,
+                           releases)
     except SSMDiverged as exc:
         raise StageError("ssm.ridge_flow", f"the fitted model diverges on held-out data: "
                          f"{exc}; raise ssm.ridge_flow or lower ssm.order") from exc
@@ -200,6 +218,20 @@ def _fit(ctx: StageContext, decays: list[np.ndarray],
         raise StageError("ssm", str(exc)) from exc
     ctx.info["fit_s"] = round(time.perf_counter() - started, 3)
     return model
+
+
+def _fit_table(p: dict, decays: list[np.ndarray],
+               controlled: list[tuple[np.ndarray, np.ndarray]], dt: float,
+               holdout_fraction: float, releases: list[np.ndarray | None] | None
+               ) -> SSMModel:
+    """:func:`softrom.core.ssm.fit_ssm` with the keys of an ``[ssm]`` table."""
+    return fit_ssm(decays, controlled, dt=dt, dim=p["dim"], order=p["order"],
+                   delays=p["delays"], ridge_manifold=p["ridge_manifold"],
+                   ridge_flow=p["ridge_flow"], ridge_input=p["ridge_input"],
+                   fd_order=p["fd_order"], cut_start=p["cut_start"], cut_end=p["cut_end"],
+                   holdout_fraction=holdout_fraction, flow=p["flow"],
+                   decay_weight=p["decay_weight"], releases=releases,
+                   release_weight=p["release_weight"])
 
 
 def _write(ctx: StageContext, model: SSMModel, decays: list[np.ndarray],
