@@ -22,8 +22,10 @@ kernel's CSR scatter becomes one dense 12 × 12 block per element and the forces
 
 The step itself does not form the 12 × 12 blocks: an element's reduced tangent U_eᵀ R̂ K_e R̂ᵀ U_e
 is V eᵀ C e with e the (6, r) strains of the basis rotated into the element's current frame, so
-the kept elements' tangents are Pᵀ P for six rows per element, one matrix product; what of e
-does not change with q_r (the basis' rest-frame gradient) is computed once.
+the kept elements' tangents are P Pᵀ for six columns of P per element; what of e does not
+change with q_r (the basis' rest-frame gradient, the factor of C) is computed once. One
+compiled call (:func:`_step`) does the whole step into preallocated buffers: forces,
+tangent, input matrix and the Cholesky solve of the symmetric positive definite A_r.
 """
 
 from __future__ import annotations
@@ -208,20 +210,22 @@ def _element_strain(x: np.ndarray, nodes: np.ndarray, grads: np.ndarray,
                          - strain0[e, i, k])
 
 
-@nb.njit(cache=True, nogil=True, fastmath=True)
-def _reduced_elements(q: np.ndarray, x: np.ndarray, ref: np.ndarray, basis: np.ndarray,
-                      nodes: np.ndarray, grads: np.ndarray, W: np.ndarray,
-                      strain0: np.ndarray,
-                      volume: np.ndarray, lame: np.ndarray, chol: np.ndarray, f: np.ndarray,
-                      P: np.ndarray, ehat: np.ndarray) -> None:
-    """Reduced elastic force Σ_e Vᵀ f_e into ``f`` and the tangent's factor rows into ``P``.
+@nb.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
+def _elastic(q: np.ndarray, x: np.ndarray, ref: np.ndarray, basis: np.ndarray,
+             nodes: np.ndarray, grads: np.ndarray, strain0: np.ndarray, W: np.ndarray,
+             coef: np.ndarray, f: np.ndarray, K: np.ndarray, P: np.ndarray, E: np.ndarray,
+             frame: np.ndarray) -> None:
+    """Reduced elastic force Σ_e U_eᵀ f_e into ``f`` and tangent Σ_e U_eᵀ K_e U_e into ``K``.
 
     With W_e[k, l] = Σ_a g_a,k U_a,l (the rest-frame gradient of the basis, (3, 3, r)) and
     R the element's current frame, ê_ik = Σ_l R_li W_e[k, l] is the local displacement
-    gradient of every mode and e = sym ê its strain. The element's strain is
-    sym(Rᵀ F) − ε_0 with F = Σ_a x_a g_aᵀ, its reduced force −V Σ_ik σ_ik e_ik, and its
-    reduced tangent U_eᵀ R̂ K_e R̂ᵀ U_e = V eᵀ C e: six rank-one terms, the rows
-    ``P[6e:6e + 6]`` (Cᵀ's Cholesky factor times √V, in ``chol``), so K_r = S_r + Pᵀ P.
+    gradient of every mode; its strain rows E = (ê_11, ê_22, ê_33, ê_12 + ê_21, ê_13 + ê_31,
+    ê_23 + ê_32) (6, r). The element's strain is ε = sym(Rᵀ F) − ε_0 with
+    F = Σ_a x_a g_aᵀ, its reduced force −V Σ_ik σ_ik e_ik = Σ_j s_j E_j, and its reduced
+    tangent U_eᵀ R̂ K_e R̂ᵀ U_e = V eᵀ C e = p_eᵀ p_e with the six rows p_e = T_e E (T_e:
+    √V Lᵀ on the normal strains, L Lᵀ the normal-strain block [[λ + 2μ, λ, λ], …], and
+    √(μV) on the shears). The rows of all elements, stacked as the columns of ``P``, give
+    the tangent as one symmetric product P Pᵀ.
 
     Parameters
     ----------
@@ -233,117 +237,258 @@ def _reduced_elements(q: np.ndarray, x: np.ndarray, ref: np.ndarray, basis: np.n
     nodes : ndarray, shape (k, 4), int64
     grads : ndarray, shape (k, 4, 3)
         Rest-frame shape-function gradients, 1/mm.
-    W : ndarray, shape (k, 3, 3, r)
     strain0 : ndarray, shape (k, 3, 3)
-        Σ_a p_a g_aᵀ of the rest positions in the rest frame (its transpose: [i, k] is
-        Σ_a p_a,i g_a,k).
-    volume : ndarray, shape (k,)
-        Weighted rest volumes, mm³.
-    lame : ndarray, shape (k, 2)
-    chol : ndarray, shape (k, 3, 3)
-        √V L of the normal-strain block [[λ + 2μ, λ, λ], …] = L Lᵀ.
+        Σ_a p_a g_aᵀ of the rest positions in the rest frame ([i, k] is Σ_a p_a,i g_a,k).
+    W : ndarray, shape (k, 3, 3, r)
+        W_e[k, l], 1/mm · (basis units).
+    coef : ndarray, shape (k, 12)
+        √V L ((3, 3) row-major), √(μV), λV, μV of each element (V its weighted rest
+        volume, mm³; λ, μ kPa).
     f : ndarray, shape (r,)
-        Output: Σ_e U_eᵀ f_e(q), mN (overwritten).
-    P : ndarray, shape (6k, r)
-        Output (overwritten).
-    ehat : ndarray, shape (3, 3, r)
-        Scratch.
+        Output, mN (overwritten).
+    K : ndarray, shape (r, r)
+        Output, mN/mm (overwritten, both triangles).
+    P : ndarray, shape (r, 6k)
+        Output: the tangent's factor, K = P Pᵀ (overwritten).
+    E, frame : ndarray, shapes (6, r), (3, 3, 3)
+        Scratch: the strain rows, and R, F, ε.
     """
     r = q.shape[0]
     _node_positions(q, ref, basis, x)
     f[:] = 0.0
-    rot = np.empty((3, 3))
-    F = np.empty((3, 3))
-    eps = np.empty((3, 3))
+    rot, F, eps = frame[0], frame[1], frame[2]
     for e in range(nodes.shape[0]):
         _element_strain(x, nodes, grads, strain0, e, rot, F, eps)
-        for i in range(3):
-            for k in range(i + 1, 3):
-                s = 0.5 * (eps[i, k] + eps[k, i])
-                eps[i, k] = s
-                eps[k, i] = s
-        lam, mu, vol = lame[e, 0], lame[e, 1], volume[e]
-        tr = lam * (eps[0, 0] + eps[1, 1] + eps[2, 2])
-        for i in range(3):
-            for k in range(3):
-                for m in range(r):
-                    ehat[i, k, m] = (rot[0, i] * W[e, k, 0, m] + rot[1, i] * W[e, k, 1, m]
-                                     + rot[2, i] * W[e, k, 2, m])
-        row = 6 * e
-        for i in range(3):
-            c0, c1, c2 = chol[e, 0, i], chol[e, 1, i], chol[e, 2, i]
-            sd = -vol * (tr + 2.0 * mu * eps[i, i])
-            for m in range(r):
-                f[m] += sd * ehat[i, i, m]
-                P[row + i, m] = c0 * ehat[0, 0, m] + c1 * ehat[1, 1, m] + c2 * ehat[2, 2, m]
-        shear = np.sqrt(mu * vol)
-        j = 3
-        for i in range(3):
-            for k in range(i + 1, 3):
-                so = -2.0 * vol * mu * eps[i, k]
-                for m in range(r):
-                    sym = ehat[i, k, m] + ehat[k, i, m]
-                    f[m] += so * sym
-                    P[row + j, m] = shear * sym
-                j += 1
+        lv, mv = coef[e, 10], coef[e, 11]
+        tr = lv * (eps[0, 0] + eps[1, 1] + eps[2, 2])
+        # V times the stress of the symmetrised strain, paired with E's rows
+        s0 = -(tr + 2.0 * mv * eps[0, 0])
+        s1 = -(tr + 2.0 * mv * eps[1, 1])
+        s2 = -(tr + 2.0 * mv * eps[2, 2])
+        s01 = -mv * (eps[0, 1] + eps[1, 0])
+        s02 = -mv * (eps[0, 2] + eps[2, 0])
+        s12 = -mv * (eps[1, 2] + eps[2, 1])
+        R00, R01, R02 = rot[0, 0], rot[0, 1], rot[0, 2]
+        R10, R11, R12 = rot[1, 0], rot[1, 1], rot[1, 2]
+        R20, R21, R22 = rot[2, 0], rot[2, 1], rot[2, 2]
+        We = W[e]
+        # one output row per loop: simple enough for the compiler to vectorise over m
+        for m in range(r):
+            E[0, m] = R00 * We[0, 0, m] + R10 * We[0, 1, m] + R20 * We[0, 2, m]
+        for m in range(r):
+            E[1, m] = R01 * We[1, 0, m] + R11 * We[1, 1, m] + R21 * We[1, 2, m]
+        for m in range(r):
+            E[2, m] = R02 * We[2, 0, m] + R12 * We[2, 1, m] + R22 * We[2, 2, m]
+        for m in range(r):
+            E[3, m] = (R00 * We[1, 0, m] + R10 * We[1, 1, m] + R20 * We[1, 2, m]
+                       + R01 * We[0, 0, m] + R11 * We[0, 1, m] + R21 * We[0, 2, m])
+        for m in range(r):
+            E[4, m] = (R00 * We[2, 0, m] + R10 * We[2, 1, m] + R20 * We[2, 2, m]
+                       + R02 * We[0, 0, m] + R12 * We[0, 1, m] + R22 * We[0, 2, m])
+        for m in range(r):
+            E[5, m] = (R01 * We[2, 0, m] + R11 * We[2, 1, m] + R21 * We[2, 2, m]
+                       + R02 * We[1, 0, m] + R12 * We[1, 1, m] + R22 * We[1, 2, m])
+        for m in range(r):
+            f[m] += (s0 * E[0, m] + s1 * E[1, m] + s2 * E[2, m] + s01 * E[3, m]
+                     + s02 * E[4, m] + s12 * E[5, m])
+        l00, l10, l11 = coef[e, 0], coef[e, 3], coef[e, 4]
+        l20, l21, l22 = coef[e, 6], coef[e, 7], coef[e, 8]
+        sh = coef[e, 9]
+        b = 6 * e
+        for m in range(r):
+            P[m, b] = l00 * E[0, m] + l10 * E[1, m] + l20 * E[2, m]
+            P[m, b + 1] = l11 * E[1, m] + l21 * E[2, m]
+            P[m, b + 2] = l22 * E[2, m]
+            P[m, b + 3] = sh * E[3, m]
+            P[m, b + 4] = sh * E[4, m]
+            P[m, b + 5] = sh * E[5, m]
+    _gram(P, K)
 
 
-@nb.njit(cache=True, nogil=True)
-def _cable_matrix(q: np.ndarray, cable_ref: np.ndarray, cable_map: np.ndarray,
-                  cable_index: np.ndarray, prev: np.ndarray, nxt: np.ndarray,
-                  pulls: np.ndarray, p: np.ndarray, H: np.ndarray) -> None:
-    """The cables' columns of H_r (docs/fem.md §7): Σ_points Pᵀ (unit(prev − p) +
-    unit(next − p)) per cable, P the point's affine map (3, r). ``p`` (P, 3) is scratch,
-    ``H`` (r, ≥ c) is overwritten in its first c columns."""
-    n_points, r = cable_map.shape[0], q.shape[0]
+@nb.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
+def _gram(P: np.ndarray, K: np.ndarray) -> None:
+    """K = P Pᵀ for P (r, n), in 3 × 3 tiles of the upper triangle (nine dot products
+    sharing their loads), then mirrored."""
+    r, n = P.shape
+    for i in range(0, r, 3):
+        i1, i2 = min(i + 1, r - 1), min(i + 2, r - 1)
+        for j in range(i, r, 3):
+            j1, j2 = min(j + 1, r - 1), min(j + 2, r - 1)
+            a00 = a01 = a02 = a10 = a11 = a12 = a20 = a21 = a22 = 0.0
+            for p in range(n):
+                x0, x1, x2 = P[i, p], P[i1, p], P[i2, p]
+                y0, y1, y2 = P[j, p], P[j1, p], P[j2, p]
+                a00 += x0 * y0
+                a01 += x0 * y1
+                a02 += x0 * y2
+                a10 += x1 * y0
+                a11 += x1 * y1
+                a12 += x1 * y2
+                a20 += x2 * y0
+                a21 += x2 * y1
+                a22 += x2 * y2
+            K[i, j], K[i, j1], K[i, j2] = a00, a01, a02
+            K[i1, j], K[i1, j1], K[i1, j2] = a10, a11, a12
+            K[i2, j], K[i2, j1], K[i2, j2] = a20, a21, a22
+    for i in range(r):
+        for j in range(i):
+            K[i, j] = K[j, i]
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _input_matrix(q: np.ndarray, cable_ref: np.ndarray, cable_map: np.ndarray,
+                  cable_links: np.ndarray, pulls: np.ndarray, cavity_ref: np.ndarray,
+                  cavity_map: np.ndarray, cavity_index: np.ndarray, triangles: np.ndarray,
+                  p: np.ndarray, g: np.ndarray, H: np.ndarray) -> None:
+    """H_r = Uᵀ H(q) into ``H`` (r, m), overwritten (docs/fem.md §7).
+
+    A cable's column is Σ_points Pᵀ (unit(prev − p) + unit(next − p)), a cavity's
+    Σ_vertices Pᵀ ∇V, P a point's affine map (3, r) (``*_map``, ``*_ref``: p = ref + P q) and
+    ∇V the volume gradient, Σ over the vertex's triangles of (x₁ − x₀) × (x₂ − x₀)/6.
+    ``cable_links`` (P, 3) holds each cable point's cable, previous and next path vertex (a
+    point < P, a pull point P + cable, or −1); ``p`` (P + V, 3) and ``g`` (V, 3) are scratch.
+    """
+    n_points, n_vertices, r = cable_map.shape[0], cavity_map.shape[0], q.shape[0]
+    n_cables = pulls.shape[0]
+    H[:, :] = 0.0
     for k in range(n_points):
         for d in range(3):
             s = cable_ref[k, d]
             for m in range(r):
                 s += cable_map[k, d, m] * q[m]
             p[k, d] = s
-    H[:, :pulls.shape[0]] = 0.0
-    g = np.empty(3)
     for k in range(n_points):
         J0 = J1 = J2 = 0.0
-        for other in (prev[k], nxt[k]):
+        for other in (cable_links[k, 1], cable_links[k, 2]):
             if other < 0:
                 continue
-            for d in range(3):
-                g[d] = (pulls[other - n_points, d] if other >= n_points else p[other, d]) - p[k, d]
-            norm = np.sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2])
-            J0 += g[0] / norm
-            J1 += g[1] / norm
-            J2 += g[2] / norm
-        c = cable_index[k]
+            if other >= n_points:
+                o = pulls[other - n_points]
+            else:
+                o = p[other]
+            g0, g1, g2 = o[0] - p[k, 0], o[1] - p[k, 1], o[2] - p[k, 2]
+            norm = np.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+            J0 += g0 / norm
+            J1 += g1 / norm
+            J2 += g2 / norm
+        c = cable_links[k, 0]
         for m in range(r):
             H[m, c] += cable_map[k, 0, m] * J0 + cable_map[k, 1, m] * J1 + cable_map[k, 2, m] * J2
+    if n_vertices == 0:
+        return
+    xv = p[n_points:]
+    for k in range(n_vertices):
+        for d in range(3):
+            s = cavity_ref[k, d]
+            for m in range(r):
+                s += cavity_map[k, d, m] * q[m]
+            xv[k, d] = s
+    g[:, :] = 0.0
+    for t in range(triangles.shape[0]):
+        a, b, c = triangles[t, 0], triangles[t, 1], triangles[t, 2]
+        u0, u1, u2 = xv[b, 0] - xv[a, 0], xv[b, 1] - xv[a, 1], xv[b, 2] - xv[a, 2]
+        w0, w1, w2 = xv[c, 0] - xv[a, 0], xv[c, 1] - xv[a, 1], xv[c, 2] - xv[a, 2]
+        n0 = (u1 * w2 - u2 * w1) / 6.0
+        n1 = (u2 * w0 - u0 * w2) / 6.0
+        n2 = (u0 * w1 - u1 * w0) / 6.0
+        for vtx in (a, b, c):
+            g[vtx, 0] += n0
+            g[vtx, 1] += n1
+            g[vtx, 2] += n2
+    for k in range(n_vertices):
+        col = n_cables + cavity_index[k]
+        for m in range(r):
+            H[m, col] += (cavity_map[k, 0, m] * g[k, 0] + cavity_map[k, 1, m] * g[k, 1]
+                          + cavity_map[k, 2, m] * g[k, 2])
+
+
+# no fastmath: it would assume the pivots finite and drop the test of them
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _cholesky_solve(A: np.ndarray, b: np.ndarray) -> bool:
+    """b ← A⁻¹ b for A symmetric positive definite (its upper triangle is read; A is
+    overwritten by its Cholesky factor Lᵀ, in the upper triangle). False if a pivot is not
+    positive (b is then not a solution)."""
+    r = b.shape[0]
+    for j in range(r):
+        s = A[j, j]
+        for k in range(j):
+            s -= A[k, j] * A[k, j]
+        if not s > 0.0:
+            return False
+        d = np.sqrt(s)
+        A[j, j] = d
+        for i in range(j + 1, r):
+            s = A[j, i]
+            for k in range(j):
+                s -= A[k, j] * A[k, i]
+            A[j, i] = s / d
+    for i in range(r):              # Lᵀ-transpose solve: L y = b, L = (upper)ᵀ
+        s = b[i]
+        for k in range(i):
+            s -= A[k, i] * b[k]
+        b[i] = s / A[i, i]
+    for i in range(r - 1, -1, -1):  # Lᵀ x = y
+        s = b[i]
+        for k in range(i + 1, r):
+            s -= A[i, k] * b[k]
+        b[i] = s / A[i, i]
+    return True
 
 
 @nb.njit(cache=True, nogil=True)
-def _implicit_euler(q: np.ndarray, v: np.ndarray, u: np.ndarray, mass: np.ndarray,
-                    force0: np.ndarray, spring: np.ndarray, f_el: np.ndarray, K_el: np.ndarray,
-                    H: np.ndarray, h: float, alpha: float, beta: float, q1: np.ndarray,
-                    v1: np.ndarray) -> None:
-    """The reduced linearised backward-Euler step from the elastic force and tangent
-    (docs/method.md, hyper-reduction): K = S_r + K_el, f = f_0 − S_r q + f_el, into q1, v1."""
-    r = q.shape[0]
-    A = np.empty((r, r))
-    rhs = np.empty(r)
-    c1, c2 = 1.0 + h * alpha, h * (h + beta)
+def _work_size(r: int, n_inputs: int) -> int:
+    """Length of :func:`_step`'s scratch for r modes and m inputs."""
+    return 2 * r * r + r * n_inputs + 8 * r + 27
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _work_views(work: np.ndarray, r: int, n_inputs: int) -> tuple:
+    """K (r, r), A (r, r), H (r, m), f (r,), rhs (r,), E (6, r) and R, F, ε (3, 3, 3),
+    views of ``work``."""
+    a, b, c = r * r, 2 * r * r, 2 * r * r + r * n_inputs
+    return (work[:a].reshape(r, r), work[a:b].reshape(r, r),
+            work[b:c].reshape(r, n_inputs), work[c:c + r], work[c + r:c + 2 * r],
+            work[c + 2 * r:c + 8 * r].reshape(6, r),
+            work[c + 8 * r:c + 8 * r + 27].reshape(3, 3, 3))
+
+
+@nb.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
+def _step(q: np.ndarray, v: np.ndarray, u: np.ndarray, x: np.ndarray, ref: np.ndarray,
+          basis: np.ndarray, nodes: np.ndarray, grads: np.ndarray, strain0: np.ndarray,
+          W: np.ndarray, coef: np.ndarray, reduced: np.ndarray, cable_ref: np.ndarray,
+          cable_map: np.ndarray, cable_links: np.ndarray, pulls: np.ndarray,
+          cavity_ref: np.ndarray, cavity_map: np.ndarray, cavity_index: np.ndarray,
+          triangles: np.ndarray, work: np.ndarray, P: np.ndarray, p: np.ndarray,
+          g: np.ndarray, h: float,
+          alpha: float, beta: float, out: np.ndarray) -> bool:
+    """One reduced linearised backward-Euler step (q, v) → ``out`` = [q'; v'] (2r,).
+
+    ``reduced`` (2r + 1, r) stacks M_r, S_r and f_0ᵀ; ``work`` (:func:`_work_size`) is
+    scratch for K, A, H, f, the right-hand side, E and R, F, ε. The other arrays are
+    :func:`_elastic`'s and :func:`_input_matrix`'s. False if A is not positive definite.
+    """
+    r, n_in = q.shape[0], u.shape[0]
+    K, A, H, f, rhs, rows, frame = _work_views(work, r, n_in)
+    _elastic(q, x, ref, basis, nodes, grads, strain0, W, coef, f, K, P, rows, frame)
+    _input_matrix(q, cable_ref, cable_map, cable_links, pulls, cavity_ref, cavity_map,
+                  cavity_index, triangles, p, g, H)
+    c1, c2, hb = 1.0 + h * alpha, h * (h + beta), h + beta
     for i in range(r):
-        s = force0[i] + f_el[i]
+        s = reduced[2 * r, i] + f[i]
         for j in range(r):
-            k = spring[i, j] + K_el[i, j]
-            A[i, j] = c1 * mass[i, j] + c2 * k
-            s -= spring[i, j] * q[j] + alpha * mass[i, j] * v[j] + (h + beta) * k * v[j]
-        for j in range(u.shape[0]):
+            M, S = reduced[i, j], reduced[r + i, j]
+            k = S + K[i, j]
+            A[i, j] = c1 * M + c2 * k
+            s -= S * q[j] + alpha * M * v[j] + hb * k * v[j]
+        for j in range(n_in):
             s += H[i, j] * max(u[j], 0.0)
         rhs[i] = h * s
-    dv = np.linalg.solve(A, rhs)
+    if not _cholesky_solve(A, rhs):
+        return False
     for i in range(r):
-        v1[i] = v[i] + dv[i]
-        q1[i] = q[i] + h * v1[i]
+        out[r + i] = v[i] + rhs[i]
+        out[i] = q[i] + h * out[r + i]
+    return True
 
 
 #: The arrays a :class:`HyperReducedModel` is made of, as the ``ecsw`` artifact stores them.
@@ -415,36 +560,43 @@ class HyperReducedModel:
         self._basis = np.ascontiguousarray(self.node_basis, dtype=np.float64)
         self._ref = np.ascontiguousarray(self.node_ref, dtype=np.float64)
         el = self.elements
-        k = len(el)
-        # what of an element's force and tangent does not change with q_r (see
-        # _reduced_elements): the basis' rest-frame gradient, the rest strain offset and the
-        # factor of the normal-strain stiffness
+        # what of an element's force and tangent does not change with q_r (see _elastic): the
+        # basis' rest-frame gradient, the rest strain offset, the factor of the normal-strain
+        # stiffness and the weighted Lamé constants
         self._W = np.ascontiguousarray(np.einsum("eak,ealr->eklr", el.grads,
                                                  self._basis[el.nodes]))
         self._strain0 = np.ascontiguousarray(np.einsum("eai,eak->eik", el.p_local, el.grads))
-        lam, mu = el.lame[:, 0], el.lame[:, 1]
+        lam, mu, vol = el.lame[:, 0], el.lame[:, 1], el.volume
         normal = lam[:, None, None] * np.ones((3, 3)) + 2.0 * mu[:, None, None] * np.eye(3)
-        self._chol = np.ascontiguousarray(np.sqrt(el.volume)[:, None, None]
-                                          * np.linalg.cholesky(normal))
-        self._lame = np.ascontiguousarray(el.lame, dtype=np.float64)
-        self._x = np.empty((self.n_nodes, 3))
-        self._ehat = np.empty((3, 3, r))
-        self._f = np.empty(r)
-        self._P = np.empty((6 * k, r))
-        self._cable_points = np.empty((len(self.cable_nodes), 3))
-        self._K = np.empty((r, r))
-        self._mass, self._force0, self._spring = (
-            np.ascontiguousarray(a, dtype=np.float64) for a in (self.mass, self.force0,
-                                                                self.spring))
-        # a cable point is affine in q_r: p = Σ_j w_j (q_ref,j + U_j q_r)
+        chol = np.sqrt(vol)[:, None, None] * np.linalg.cholesky(normal)
+        self._coef = np.ascontiguousarray(np.column_stack(
+            [chol.reshape(-1, 9), np.sqrt(mu * vol), lam * vol, mu * vol]))
+        self._nodes = np.ascontiguousarray(el.nodes, dtype=np.int64)
+        self._grads = np.ascontiguousarray(el.grads, dtype=np.float64)
+        self._reduced = np.ascontiguousarray(np.vstack([self.mass, self.spring,
+                                                        self.force0[None]]), dtype=np.float64)
+        # a cable point or cavity vertex is affine in q_r: p = Σ_j w_j (q_ref,j + U_j q_r)
         cn = self.cable_nodes.astype(np.int64)
-        self._cable_map = np.einsum("kj,kjdr->kdr", self.cable_weights, self.node_basis[cn])
-        self._cable_ref = np.einsum("kj,kjd->kd", self.cable_weights, self.node_ref[cn])
-        self._cable_index = self.cable_index.astype(np.int64)
-        self._cable_prev = self.cable_prev.astype(np.int64)
-        self._cable_next = self.cable_next.astype(np.int64)
-        self._pulls = np.ascontiguousarray(self.pull_points, dtype=np.float64)
-        self._cavity_basis = self.node_basis[self.cavity_nodes.astype(np.int64)]
+        self._cable_map = np.ascontiguousarray(
+            np.einsum("kj,kjdr->kdr", self.cable_weights, self._basis[cn]))
+        self._cable_ref = np.ascontiguousarray(
+            np.einsum("kj,kjd->kd", self.cable_weights, self._ref[cn]))
+        self._cable_links = np.ascontiguousarray(np.column_stack(
+            [self.cable_index, self.cable_prev, self.cable_next]).astype(np.int64))
+        self._pulls = np.ascontiguousarray(self.pull_points, dtype=np.float64).reshape(-1, 3)
+        vn = self.cavity_nodes.astype(np.int64)
+        self._cavity_map = np.ascontiguousarray(
+            np.einsum("kj,kjdr->kdr", self.cavity_weights, self._basis[vn]))
+        self._cavity_ref = np.ascontiguousarray(
+            np.einsum("kj,kjd->kd", self.cavity_weights, self._ref[vn]))
+        self._cavity_index = np.ascontiguousarray(self.cavity_index, dtype=np.int64)
+        self._triangles = np.ascontiguousarray(self.cavity_triangles,
+                                               dtype=np.int64).reshape(-1, 3)
+        self._x = np.empty((self.n_nodes, 3))
+        self._points = np.empty((len(cn) + len(vn), 3))
+        self._grad_v = np.empty((len(vn), 3))
+        self._work = np.empty(_work_size(r, self.n_inputs))
+        self._P = np.empty((r, 6 * len(el)))
         self._out_rows = self.node_basis[self.output_nodes.astype(np.int64)]       # (o, 3, r)
         self._out_ref = self.node_ref[self.output_nodes.astype(np.int64)]
 
@@ -470,37 +622,23 @@ class HyperReducedModel:
 
     def force_tangent(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """f_r(q_r) (r,) mN, K_r(q_r) (r, r) mN/mm and H_r(q_r) (r, m) at reduced positions."""
-        f, P = self._elastic(q)
-        return self.force0 - self.spring @ q + f, self.spring + P.T @ P, self.input_matrix(q)
+        q = np.ascontiguousarray(q, dtype=np.float64)
+        K, _, _, f, _, E, frame = self._views()
+        _elastic(q, self._x, self._ref, self._basis, self._nodes, self._grads, self._strain0,
+                 self._W, self._coef, f, K, self._P, E, frame)
+        return self.force0 - self.spring @ q + f, self.spring + K, self.input_matrix(q)
 
-    def _elastic(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Σ_e ξ_e U_eᵀ f_e(q) (r,) and the rows P (6k, r) of Σ_e ξ_e U_eᵀ K_e U_e = Pᵀ P,
-        in buffers the next call overwrites."""
-        el = self.elements
-        _reduced_elements(np.ascontiguousarray(q, dtype=np.float64), self._x, self._ref,
-                          self._basis, el.nodes, el.grads, self._W, self._strain0, el.volume,
-                          self._lame, self._chol, self._f, self._P, self._ehat)
-        return self._f, self._P
+    def _views(self) -> tuple[np.ndarray, ...]:
+        """The scratch of :func:`_step`: K, A, H, f, rhs, E, (R, F, ε)."""
+        return _work_views(self._work, self.n_modes, self.n_inputs)
 
     def input_matrix(self, q: np.ndarray) -> np.ndarray:
         """H_r = Uᵀ H(q), shape (r, m), at reduced positions q_r (docs/fem.md §7)."""
-        r, nc = self.n_modes, self.n_cables
-        H = np.zeros((r, self.n_inputs))
-        if nc:
-            _cable_matrix(np.ascontiguousarray(q, dtype=np.float64), self._cable_ref,
-                          self._cable_map, self._cable_index, self._cable_prev,
-                          self._cable_next, self._pulls, self._cable_points, H)
-        if self.n_cavities:
-            x = self.positions(q)
-            xv = np.einsum("kj,kjd->kd", self.cavity_weights, x[self.cavity_nodes])
-            tri = self.cavity_triangles
-            p0 = xv[tri[:, 0]]
-            n = np.cross(xv[tri[:, 1]] - p0, xv[tri[:, 2]] - p0) / 6.0
-            g = np.zeros_like(xv)
-            for c in range(3):
-                np.add.at(g, tri[:, c], n)
-            per = np.einsum("kj,kjdr,kd->kr", self.cavity_weights, self._cavity_basis, g)
-            np.add.at(H.T, nc + self.cavity_index, per)
+        H = np.empty((self.n_modes, self.n_inputs))
+        _input_matrix(np.ascontiguousarray(q, dtype=np.float64), self._cable_ref,
+                      self._cable_map, self._cable_links, self._pulls, self._cavity_ref,
+                      self._cavity_map, self._cavity_index, self._triangles, self._points,
+                      self._grad_v, H)
         return H
 
     def step(self, q: np.ndarray, v: np.ndarray, u: np.ndarray
@@ -517,16 +655,26 @@ class HyperReducedModel:
         Returns
         -------
         q_next, v_next : ndarray, shape (r,)
+
+        Raises
+        ------
+        FloatingPointError
+            The step matrix A_r is not positive definite (a state far outside the basis'
+            range, or non-finite).
         """
-        q = np.ascontiguousarray(q, dtype=np.float64)
-        f, P = self._elastic(q)
-        np.matmul(P.T, P, out=self._K)
-        q1, v1 = np.empty_like(q), np.empty_like(q)
-        _implicit_euler(q, np.ascontiguousarray(v, dtype=np.float64),
-                        np.ascontiguousarray(u, dtype=np.float64), self._mass, self._force0,
-                        self._spring, f, self._K, self.input_matrix(q), self.dt, self.alpha,
-                        self.beta, q1, v1)
-        return q1, v1
+        out = np.empty(2 * self.n_modes)
+        if not _step(np.ascontiguousarray(q, dtype=np.float64),
+                     np.ascontiguousarray(v, dtype=np.float64),
+                     np.ascontiguousarray(u, dtype=np.float64), self._x, self._ref,
+                     self._basis, self._nodes, self._grads, self._strain0, self._W,
+                     self._coef, self._reduced, self._cable_ref, self._cable_map,
+                     self._cable_links, self._pulls, self._cavity_ref, self._cavity_map,
+                     self._cavity_index, self._triangles, self._work, self._P, self._points,
+                     self._grad_v, self.dt, self.alpha, self.beta, out):
+            raise FloatingPointError("HyperReducedModel.step: the step matrix A_r is not "
+                                     "positive definite at this q_r (non-finite or far "
+                                     "outside the basis' range)")
+        return out[:self.n_modes], out[self.n_modes:]
 
     def simulate(self, u: np.ndarray, q0: np.ndarray | None = None,
                  v0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

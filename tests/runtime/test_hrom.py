@@ -175,3 +175,71 @@ def test_reduced_force_and_tangent_are_the_element_sums(which, request):
             assert np.abs(f_el - f_ref).max() <= 1e-10 * np.abs(f_ref).max()
             assert np.abs(K_el - K_ref).max() <= 1e-10 * np.abs(K_ref).max()
             np.testing.assert_allclose(K, K.T, rtol=0, atol=1e-12 * np.abs(K).max())
+
+
+MESH = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "meshes" / "diamond.vtu"
+
+
+@pytest.fixture(scope="module")
+def diamond():
+    """The paper's Diamond (4,147 tets, four cables), from ../shared/data."""
+    if not MESH.is_file():
+        pytest.skip(f"reference mesh absent: {MESH} not found")
+    robot = load_config(CONFIGS / "diamond-paper.toml", mesh=str(MESH)).robot
+    return robot, FEM(robot)
+
+
+def _reference_step(model, fem, U, q_ref, q, v, u):
+    """The reduced step from the FEM kernel's element blocks, the FEM's input matrix and a
+    general dense solve."""
+    h, a, b = model.dt, model.alpha, model.beta
+    f_el, K_el = _element_by_element(model, q)
+    f = model.force0 - model.spring @ q + f_el
+    K = model.spring + K_el
+    H = U.T @ fem.input_matrix(q_ref + U @ q)
+    A = (1 + h * a) * model.mass + h * (h + b) * K
+    rhs = h * (f - a * model.mass @ v - (h + b) * K @ v + H @ np.maximum(u, 0.0))
+    v1 = v + np.linalg.solve(A, rhs)
+    return q + h * v1, v1
+
+
+@pytest.mark.parametrize("which", ["diamond", "finger"])
+def test_compiled_step_is_the_step_of_the_element_blocks(which, request):
+    """The one compiled step (forces, tangent P Pᵀ, input matrix, Cholesky solve) against
+    the same step assembled from the FEM kernel's 12 × 12 blocks, on a model of the size
+    the ecsw stage keeps (r = 23, ~180 weighted elements)."""
+    robot, fem = request.getfixturevalue(which)
+    rng = np.random.default_rng(6)
+    r = 23
+    fd = (3 * robot.fixed_nodes[:, None] + np.arange(3)).ravel()
+    S = rng.standard_normal((fem.n_dof, r))
+    S[fd] = 0.0
+    U, _ = np.linalg.qr(S)
+    q_ref = fem.static_equilibrium() if which == "finger" else fem.X0.copy()
+    elements, _ = element_set(robot)
+    kept = rng.choice(len(elements), size=min(179, len(elements) // 2), replace=False)
+    model = reduced_model(robot, U, q_ref, elements.subset(kept, rng.uniform(0.5, 20.0,
+                                                                             len(kept))))
+    m = model.n_inputs
+    for scale in (0.0, 2.0, 20.0):
+        q, v = rng.normal(scale=scale, size=r), rng.normal(scale=50.0, size=r)
+        u = rng.uniform(-0.2, 1.0, size=m) * robot.input_upper[:m]
+        got = model.step(q, v, u)
+        want = _reference_step(model, fem, U, q_ref, q, v, u)
+        for g, w in zip(got, want, strict=True):
+            assert np.abs(g - w).max() <= 1e-10 * np.abs(w).max()
+        # the step leaves nothing behind: the same call, the same result
+        again = model.step(q, v, u)
+        for g, w in zip(got, again, strict=True):
+            np.testing.assert_array_equal(g, w)
+
+
+def test_step_at_a_non_finite_state_is_an_error(tiny):
+    robot, fem = tiny
+    U = np.linalg.qr(np.random.default_rng(7).standard_normal((fem.n_dof, 5)))[0]
+    elements, _ = element_set(robot)
+    model = reduced_model(robot, U, fem.X0.copy(), elements)
+    q = np.zeros(5)
+    q[2] = np.nan
+    with pytest.raises(FloatingPointError, match="not positive definite"):
+        model.step(q, np.zeros(5), np.zeros(4))
