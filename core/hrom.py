@@ -192,6 +192,21 @@ def _node_positions(q: np.ndarray, ref: np.ndarray, basis: np.ndarray, x: np.nda
 
 
 @nb.njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _positions_by_mode(q: np.ndarray, ref: np.ndarray, basis_t: np.ndarray,
+                       x: np.ndarray) -> None:
+    """:func:`_node_positions` from the basis by mode, ``basis_t`` (r, 3n): one contiguous
+    multiply-add over all nodes per mode, where the node-major order needs a short dot
+    product per coordinate."""
+    flat, ref_flat = x.reshape(-1), ref.reshape(-1)
+    flat[:] = ref_flat
+    for m in range(q.shape[0]):
+        qm = q[m]
+        row = basis_t[m]
+        for j in range(flat.shape[0]):
+            flat[j] += row[j] * qm
+
+
+@nb.njit(cache=True, nogil=True, fastmath=True, inline="always")
 def _element_strain(x: np.ndarray, nodes: np.ndarray, grads: np.ndarray,
                     strain0: np.ndarray, e: int, rot: np.ndarray, F: np.ndarray,
                     eps: np.ndarray) -> None:
@@ -211,7 +226,7 @@ def _element_strain(x: np.ndarray, nodes: np.ndarray, grads: np.ndarray,
 
 
 @nb.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def _elastic(q: np.ndarray, x: np.ndarray, ref: np.ndarray, basis: np.ndarray,
+def _elastic(q: np.ndarray, x: np.ndarray, ref: np.ndarray, basis_t: np.ndarray,
              nodes: np.ndarray, grads: np.ndarray, strain0: np.ndarray, W: np.ndarray,
              coef: np.ndarray, f: np.ndarray, K: np.ndarray, P: np.ndarray, E: np.ndarray,
              frame: np.ndarray) -> None:
@@ -232,29 +247,30 @@ def _elastic(q: np.ndarray, x: np.ndarray, ref: np.ndarray, basis: np.ndarray,
     q : ndarray, shape (r,)
     x : ndarray, shape (n, 3)
         Scratch: the active nodes' positions, mm (overwritten).
-    ref, basis : ndarray, shapes (n, 3), (n, 3, r)
-        q_ref and the basis rows of the active nodes.
+    ref, basis_t : ndarray, shapes (n, 3), (r, 3n)
+        q_ref and the basis rows of the active nodes, by mode.
     nodes : ndarray, shape (k, 4), int64
     grads : ndarray, shape (k, 4, 3)
         Rest-frame shape-function gradients, 1/mm.
     strain0 : ndarray, shape (k, 3, 3)
         Σ_a p_a g_aᵀ of the rest positions in the rest frame ([i, k] is Σ_a p_a,i g_a,k).
-    W : ndarray, shape (k, 3, 3, r)
-        W_e[k, l], 1/mm · (basis units).
+    W : ndarray, shape (k, 3, 3, r')
+        W_e[k, l], 1/mm · (basis units); r' ≥ r, the columns past r zero (a multiple of the
+        vector width spares the loops over the modes their scalar remainder).
     coef : ndarray, shape (k, 12)
         √V L ((3, 3) row-major), √(μV), λV, μV of each element (V its weighted rest
         volume, mm³; λ, μ kPa).
-    f : ndarray, shape (r,)
-        Output, mN (overwritten).
+    f : ndarray, shape (r',)
+        Output, mN (overwritten; zero past r).
     K : ndarray, shape (r, r)
         Output, mN/mm (overwritten, both triangles).
-    P : ndarray, shape (r, 6k)
-        Output: the tangent's factor, K = P Pᵀ (overwritten).
-    E, frame : ndarray, shapes (6, r), (3, 3, 3)
+    P : ndarray, shape (r', 6k)
+        Output: the tangent's factor, K = P[:r] P[:r]ᵀ (overwritten).
+    E, frame : ndarray, shapes (6, r'), (3, 3, 3)
         Scratch: the strain rows, and R, F, ε.
     """
-    r = q.shape[0]
-    _node_positions(q, ref, basis, x)
+    r = W.shape[3]
+    _positions_by_mode(q, ref, basis_t, x)
     f[:] = 0.0
     rot, F, eps = frame[0], frame[1], frame[2]
     for e in range(nodes.shape[0]):
@@ -307,9 +323,9 @@ def _elastic(q: np.ndarray, x: np.ndarray, ref: np.ndarray, basis: np.ndarray,
 
 @nb.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def _gram(P: np.ndarray, K: np.ndarray) -> None:
-    """K = P Pᵀ for P (r, n), in 3 × 3 tiles of the upper triangle (nine dot products
-    sharing their loads), then mirrored."""
-    r, n = P.shape
+    """K = P[:r] P[:r]ᵀ for P (≥ r, n) and K (r, r), in 3 × 3 tiles of the upper triangle
+    (nine dot products sharing their loads), then mirrored."""
+    r, n = K.shape[0], P.shape[1]
     for i in range(0, r, 3):
         i1, i2 = min(i + 1, r - 1), min(i + 2, r - 1)
         for j in range(i, r, 3):
@@ -435,26 +451,32 @@ def _cholesky_solve(A: np.ndarray, b: np.ndarray) -> bool:
     return True
 
 
+def _padded(r: int) -> int:
+    """r' ≥ r, a multiple of four doubles (one AVX2 register)."""
+    return -(-r // 4) * 4
+
+
 @nb.njit(cache=True, nogil=True)
-def _work_size(r: int, n_inputs: int) -> int:
-    """Length of :func:`_step`'s scratch for r modes and m inputs."""
-    return 2 * r * r + r * n_inputs + 8 * r + 27
+def _work_size(r: int, rp: int, n_inputs: int) -> int:
+    """Length of :func:`_step`'s scratch for r modes (padded to r') and m inputs."""
+    return 2 * r * r + r * n_inputs + 2 * r + 7 * rp + 27
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _work_views(work: np.ndarray, r: int, n_inputs: int) -> tuple:
-    """K (r, r), A (r, r), H (r, m), f (r,), rhs (r,), E (6, r) and R, F, ε (3, 3, 3),
+def _work_views(work: np.ndarray, r: int, rp: int, n_inputs: int) -> tuple:
+    """K (r, r), A (r, r), H (r, m), rhs (r,), f (r',), E (6, r') and R, F, ε (3, 3, 3),
     views of ``work``."""
     a, b, c = r * r, 2 * r * r, 2 * r * r + r * n_inputs
+    d = c + r
     return (work[:a].reshape(r, r), work[a:b].reshape(r, r),
-            work[b:c].reshape(r, n_inputs), work[c:c + r], work[c + r:c + 2 * r],
-            work[c + 2 * r:c + 8 * r].reshape(6, r),
-            work[c + 8 * r:c + 8 * r + 27].reshape(3, 3, 3))
+            work[b:c].reshape(r, n_inputs), work[c:d], work[d:d + rp],
+            work[d + rp:d + 7 * rp].reshape(6, rp),
+            work[d + 7 * rp:d + 7 * rp + 27].reshape(3, 3, 3))
 
 
 @nb.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def _step(q: np.ndarray, v: np.ndarray, u: np.ndarray, x: np.ndarray, ref: np.ndarray,
-          basis: np.ndarray, nodes: np.ndarray, grads: np.ndarray, strain0: np.ndarray,
+          basis_t: np.ndarray, nodes: np.ndarray, grads: np.ndarray, strain0: np.ndarray,
           W: np.ndarray, coef: np.ndarray, reduced: np.ndarray, cable_ref: np.ndarray,
           cable_map: np.ndarray, cable_links: np.ndarray, pulls: np.ndarray,
           cavity_ref: np.ndarray, cavity_map: np.ndarray, cavity_index: np.ndarray,
@@ -468,8 +490,8 @@ def _step(q: np.ndarray, v: np.ndarray, u: np.ndarray, x: np.ndarray, ref: np.nd
     :func:`_elastic`'s and :func:`_input_matrix`'s. False if A is not positive definite.
     """
     r, n_in = q.shape[0], u.shape[0]
-    K, A, H, f, rhs, rows, frame = _work_views(work, r, n_in)
-    _elastic(q, x, ref, basis, nodes, grads, strain0, W, coef, f, K, P, rows, frame)
+    K, A, H, rhs, f, rows, frame = _work_views(work, r, W.shape[3], n_in)
+    _elastic(q, x, ref, basis_t, nodes, grads, strain0, W, coef, f, K, P, rows, frame)
     _input_matrix(q, cable_ref, cable_map, cable_links, pulls, cavity_ref, cavity_map,
                   cavity_index, triangles, p, g, H)
     c1, c2, hb = 1.0 + h * alpha, h * (h + beta), h + beta
@@ -559,12 +581,14 @@ class HyperReducedModel:
         self._flat_ref = self.node_ref.ravel()
         self._basis = np.ascontiguousarray(self.node_basis, dtype=np.float64)
         self._ref = np.ascontiguousarray(self.node_ref, dtype=np.float64)
+        self._basis_t = np.ascontiguousarray(self._basis.reshape(-1, r).T)
         el = self.elements
         # what of an element's force and tangent does not change with q_r (see _elastic): the
         # basis' rest-frame gradient, the rest strain offset, the factor of the normal-strain
         # stiffness and the weighted Lamé constants
-        self._W = np.ascontiguousarray(np.einsum("eak,ealr->eklr", el.grads,
-                                                 self._basis[el.nodes]))
+        rp = _padded(r)
+        self._W = np.zeros((len(el), 3, 3, rp))
+        self._W[..., :r] = np.einsum("eak,ealr->eklr", el.grads, self._basis[el.nodes])
         self._strain0 = np.ascontiguousarray(np.einsum("eai,eak->eik", el.p_local, el.grads))
         lam, mu, vol = el.lame[:, 0], el.lame[:, 1], el.volume
         normal = lam[:, None, None] * np.ones((3, 3)) + 2.0 * mu[:, None, None] * np.eye(3)
@@ -595,8 +619,8 @@ class HyperReducedModel:
         self._x = np.empty((self.n_nodes, 3))
         self._points = np.empty((len(cn) + len(vn), 3))
         self._grad_v = np.empty((len(vn), 3))
-        self._work = np.empty(_work_size(r, self.n_inputs))
-        self._P = np.empty((r, 6 * len(el)))
+        self._work = np.empty(_work_size(r, rp, self.n_inputs))
+        self._P = np.empty((rp, 6 * len(el)))
         self._out_rows = self.node_basis[self.output_nodes.astype(np.int64)]       # (o, 3, r)
         self._out_ref = self.node_ref[self.output_nodes.astype(np.int64)]
 
@@ -623,14 +647,15 @@ class HyperReducedModel:
     def force_tangent(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """f_r(q_r) (r,) mN, K_r(q_r) (r, r) mN/mm and H_r(q_r) (r, m) at reduced positions."""
         q = np.ascontiguousarray(q, dtype=np.float64)
-        K, _, _, f, _, E, frame = self._views()
-        _elastic(q, self._x, self._ref, self._basis, self._nodes, self._grads, self._strain0,
+        K, _, _, _, f, E, frame = self._views()
+        _elastic(q, self._x, self._ref, self._basis_t, self._nodes, self._grads, self._strain0,
                  self._W, self._coef, f, K, self._P, E, frame)
-        return self.force0 - self.spring @ q + f, self.spring + K, self.input_matrix(q)
+        return (self.force0 - self.spring @ q + f[:self.n_modes], self.spring + K,
+                self.input_matrix(q))
 
     def _views(self) -> tuple[np.ndarray, ...]:
-        """The scratch of :func:`_step`: K, A, H, f, rhs, E, (R, F, ε)."""
-        return _work_views(self._work, self.n_modes, self.n_inputs)
+        """The scratch of :func:`_step`: K, A, H, rhs, f, E, (R, F, ε)."""
+        return _work_views(self._work, self.n_modes, self._P.shape[0], self.n_inputs)
 
     def input_matrix(self, q: np.ndarray) -> np.ndarray:
         """H_r = Uᵀ H(q), shape (r, m), at reduced positions q_r (docs/fem.md §7)."""
@@ -666,7 +691,7 @@ class HyperReducedModel:
         if not _step(np.ascontiguousarray(q, dtype=np.float64),
                      np.ascontiguousarray(v, dtype=np.float64),
                      np.ascontiguousarray(u, dtype=np.float64), self._x, self._ref,
-                     self._basis, self._nodes, self._grads, self._strain0, self._W,
+                     self._basis_t, self._nodes, self._grads, self._strain0, self._W,
                      self._coef, self._reduced, self._cable_ref, self._cable_map,
                      self._cable_links, self._pulls, self._cavity_ref, self._cavity_map,
                      self._cavity_index, self._triangles, self._work, self._P, self._points,
