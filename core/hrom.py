@@ -438,7 +438,7 @@ def _cholesky_solve(A: np.ndarray, b: np.ndarray) -> bool:
             for k in range(j):
                 s -= A[k, j] * A[k, i]
             A[j, i] = s / d
-    for i in range(r):              # Lᵀ-transpose solve: L y = b, L = (upper)ᵀ
+    for i in range(r):              # L y = b, L the transpose of the stored factor
         s = b[i]
         for k in range(i):
             s -= A[k, i] * b[k]
@@ -481,17 +481,17 @@ def _step(q: np.ndarray, v: np.ndarray, u: np.ndarray, x: np.ndarray, ref: np.nd
           cable_map: np.ndarray, cable_links: np.ndarray, pulls: np.ndarray,
           cavity_ref: np.ndarray, cavity_map: np.ndarray, cavity_index: np.ndarray,
           triangles: np.ndarray, work: np.ndarray, P: np.ndarray, p: np.ndarray,
-          g: np.ndarray, h: float,
-          alpha: float, beta: float, out: np.ndarray) -> bool:
+          g: np.ndarray, h: float, alpha: float, beta: float, out: np.ndarray) -> bool:
     """One reduced linearised backward-Euler step (q, v) → ``out`` = [q'; v'] (2r,).
 
     ``reduced`` (2r + 1, r) stacks M_r, S_r and f_0ᵀ; ``work`` (:func:`_work_size`) is
-    scratch for K, A, H, f, the right-hand side, E and R, F, ε. The other arrays are
-    :func:`_elastic`'s and :func:`_input_matrix`'s. False if A is not positive definite.
+    scratch for K, A, H, f, the right-hand side, E and R, F, ε, ``P`` (r', 6k) for the
+    tangent's factor; h (s), α (1/s), β (s). The other arrays are :func:`_elastic`'s and
+    :func:`_input_matrix`'s. False if A is not positive definite (``out`` then undefined).
     """
     r, n_in = q.shape[0], u.shape[0]
-    K, A, H, rhs, f, rows, frame = _work_views(work, r, W.shape[3], n_in)
-    _elastic(q, x, ref, basis_t, nodes, grads, strain0, W, coef, f, K, P, rows, frame)
+    K, A, H, rhs, f, E, frame = _work_views(work, r, W.shape[3], n_in)
+    _elastic(q, x, ref, basis_t, nodes, grads, strain0, W, coef, f, K, P, E, frame)
     _input_matrix(q, cable_ref, cable_map, cable_links, pulls, cavity_ref, cavity_map,
                   cavity_index, triangles, p, g, H)
     c1, c2, hb = 1.0 + h * alpha, h * (h + beta), h + beta
