@@ -7,10 +7,12 @@ projected on the basis, q = q_ref + U Uᵀ (q^f − q_ref): the states the reduc
 moves through; the static equilibrium is projected alike. At each the reduced elastic force of
 every element g_e = U_eᵀ f_e(q) (an r-vector) is computed with the FEM's kernel. The fit's rows
 are every state's force increment from the equilibrium, scaled to norm 1
-(:func:`increment_rows`), and the reduced force at the equilibrium itself as equalities:
-non-negative weights ξ ≥ 0 with ‖Ĝ ξ − b̂‖ ≤ τ ‖b̂‖, G_eq ξ = b_eq and few nonzeros come
-from Lawson and Hanson's active-set NNLS stopped as soon as the tolerance is met
-(:func:`greedy_nnls`); the elements with ξ_e > 0 and everything the reduced step needs
+(:func:`increment_rows`; held in float32, the difference taken in float64 and every product
+with them accumulated in float64, so that the stage's largest array takes half the memory),
+and the reduced force at the equilibrium itself as equalities: non-negative weights ξ ≥ 0
+with ‖Ĝ ξ − b̂‖ ≤ τ ‖b̂‖, G_eq ξ = b_eq and few nonzeros come from Lawson and Hanson's
+active-set NNLS stopped as soon as the tolerance is met (:func:`greedy_nnls`); the
+elements with ξ_e > 0 and everything the reduced step needs
 (:func:`softrom.core.hrom.reduced_model`) are the artifact. The fit's residual on as many
 held-out states (midway between the training ones) says how well the weights generalise.
 """
@@ -79,8 +81,9 @@ def greedy_nnls(G: np.ndarray, b: np.ndarray, tolerance: float,
 
     Parameters
     ----------
-    G : ndarray, shape (n, E)
-        One column per element.
+    G : ndarray, shape (n, E), float64 or float32, C-contiguous
+        One column per element. Only products with it are formed (in float64), never a
+        copy: a float32 G fits in half the memory.
     b : ndarray, shape (n,)
     tolerance
         τ in (0, 1).
@@ -95,18 +98,22 @@ def greedy_nnls(G: np.ndarray, b: np.ndarray, tolerance: float,
     -------
     NNLSResult
     """
+    from softrom.core.nnls import transposed_product
+
     n, E = G.shape
     # the equality rows enter only through Gᵀb and the Gram columns (G is not copied)
     C, d = exact if exact is not None else (np.zeros((0, E)), np.zeros(0))
     w2 = (EXACT_WEIGHT * float(np.linalg.norm(b)) / float(np.linalg.norm(d))) ** 2 \
         if exact is not None else 0.0
     limit = E if max_elements is None else min(int(max_elements), E)
-    Gtb = G.T @ b + w2 * (C.T @ d)
+    Gtb = transposed_product(G, b) + w2 * (C.T @ d)
     bb = float(b @ b)
     bb_all = bb + w2 * float(d @ d)
     xi = np.zeros(E)
     active: list[int] = []
-    gram = np.zeros((E, 0))                          # G.T @ G[:, active]
+    # G.T @ G[:, active] in its first len(active) columns, grown by half when full: never
+    # re-stacked per iteration (on a fine mesh a column has 10⁵ entries)
+    gram = np.empty((E, min(limit, 64)))
     w_desc = Gtb.copy()                              # G.T (b - G xi)
     res = 1.0 if bb > 0 else 0.0
     iterations = 0
@@ -117,11 +124,16 @@ def greedy_nnls(G: np.ndarray, b: np.ndarray, tolerance: float,
         if w_in[e] <= 0:
             break                                    # optimal: no descent left
         iterations += 1
+        p = len(active)
+        if p == gram.shape[1]:
+            grown = np.empty((E, min(limit, p + max(p // 2, 1))))
+            grown[:, :p] = gram
+            gram = grown
+        gram[:, p] = transposed_product(G, G[:, e]) + w2 * (C.T @ C[:, e])
         active.append(e)
-        gram = np.hstack([gram, G.T @ G[:, e:e + 1] + w2 * (C.T @ C[:, e:e + 1])])
         while True:
             P = np.asarray(active)
-            A = gram[P]                              # (p, p) Gram matrix of the active set
+            A = gram[P, :len(P)]                     # (p, p) Gram matrix of the active set
             z = np.linalg.lstsq(A, Gtb[P], rcond=None)[0]
             if np.all(z > 0):
                 xi[P] = z
@@ -133,14 +145,15 @@ def greedy_nnls(G: np.ndarray, b: np.ndarray, tolerance: float,
             keep = xi[P] > 1e-14 * max(1.0, float(np.abs(xi[P]).max()))
             xi[P[~keep]] = 0.0
             active = [int(j) for j in P[keep]]
-            gram = gram[:, keep]
+            gram[:, :len(active)] = gram[:, :len(P)][:, keep]
             if not active:
                 break
         P = np.asarray(active, dtype=np.int64)
-        w_desc = Gtb - gram @ xi[P]
+        A = gram[P, :len(P)]
+        w_desc = Gtb - gram[:, :len(P)] @ xi[P]
         # ‖b − G ξ‖² = bᵀb − 2 ξᵀ Gᵀ b + ξᵀ GᵀG ξ over the active set, less the equality
         # rows' share (they do not count towards the tolerance)
-        res2 = bb_all - 2.0 * float(xi[P] @ Gtb[P]) + float(xi[P] @ (gram[P] @ xi[P]))
+        res2 = bb_all - 2.0 * float(xi[P] @ Gtb[P]) + float(xi[P] @ (A @ xi[P]))
         if exact is not None:
             res2 -= w2 * float(np.sum((C[:, P] @ xi[P] - d) ** 2))
         res = float(np.sqrt(max(res2, 0.0) / bb))
@@ -316,34 +329,37 @@ def run(ctx: StageContext) -> None:
     tasks = [{"robot": robot, "basis": U, "q_ref": q_ref, "zarr": where, "run": run_,
               "states": states} for run_, states in blocks]
     names = [f"{run_}-{int(states[0]):07d}-{i:04d}" for i, (run_, states) in enumerate(blocks)]
-    parts: dict[int, np.ndarray] = {}
-
-    def keep(i: int, arrays: dict[str, np.ndarray]) -> None:
-        # the held-out blocks stay in the chunk area until the weights are known: only the
-        # training half of the force matrix is ever in memory
-        if i < split:
-            parts[i] = arrays["G"]
-
     started = time.perf_counter()
-    ctx.map_chunks(_chunk, tasks, names, keep, desc="ecsw forces")
     elements, _ = element_set(robot)
     q_eq = np.asarray(z["q_equilibrium"][...])
     g_eq = reduced_element_forces(elements, U, q_ref, q_eq[None])
-    t_forces = time.perf_counter() - started
     b_eq = g_eq.sum(axis=1)
-    r = U.shape[1]
-    n_train = sum(len(s) for _, s in blocks[:split])
-    # filled block by block, each freed as it is copied: the training rows are in memory once
-    G = np.empty((n_train * r, len(elements)))
-    row = 0
-    for i in range(split):
-        part = parts.pop(i)
-        G[row:row + len(part)] = part
-        row += len(part)
-        del part
-    floor = FLOOR * float(np.linalg.norm((G.sum(axis=1) - np.tile(b_eq, n_train))
-                                         .reshape(-1, r), axis=1).max())
-    G, b = increment_rows(G, g_eq, floor)
+    r, n_el = U.shape[1], len(elements)
+    first = np.cumsum([0] + [len(s) for _, s in blocks[:split]])
+    n_train = int(first[-1])
+    # the training rows, as float32 force increments from the equilibrium (the difference is
+    # taken in float64 first): the largest array of any stage on a fine mesh, held once
+    G = np.empty((n_train * r, n_el), dtype=np.float32)
+    norms = np.empty(n_train)
+
+    def keep(i: int, arrays: dict[str, np.ndarray]) -> None:
+        # the held-out blocks stay in the chunk area until the weights are known
+        if i < split:
+            increments = arrays["G"].reshape(-1, r, n_el)
+            if not increments.flags.writeable:
+                increments = increments.copy()
+            increments -= g_eq
+            norms[first[i]:first[i + 1]] = np.linalg.norm(increments.sum(axis=2), axis=1)
+            G[first[i] * r:first[i + 1] * r] = increments.reshape(-1, n_el)
+
+    ctx.map_chunks(_chunk, tasks, names, keep, desc="ecsw forces")
+    t_forces = time.perf_counter() - started
+    floor = FLOOR * float(norms.max())
+    by_state = G.reshape(n_train, r, n_el)
+    for i, scale in enumerate(1.0 / np.maximum(norms, floor)):
+        by_state[i] *= np.float32(scale)
+    # b = G 1 of the rounded rows themselves, so that the fit is exact for the matrix it has
+    b = G.sum(axis=1, dtype=np.float64)
     started = time.perf_counter()
     # one matrix-vector product and one small solve per iteration: waking BLAS threads for
     # each costs more than the products
@@ -356,7 +372,7 @@ def run(ctx: StageContext) -> None:
                          f"{fit.support.size} of {len(elements)} elements; raise it")
     kept = fit.support
     weights = fit.weights[kept]
-    del G
+    G = by_state = None                           # freed before the held-out rows are read
     r2 = b2 = 0.0
     for name in names[split:]:
         G_held, b_held = increment_rows(ctx.chunks.load(name)["G"], g_eq, floor)

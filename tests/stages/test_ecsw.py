@@ -3,6 +3,7 @@ stage on a small build of the tiny robot."""
 
 from __future__ import annotations
 
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +55,26 @@ def test_greedy_nnls_recovers_a_sparse_nonnegative_solution():
     # scipy's active set reaches the same optimum
     ref, _ = nnls(G_, G_ @ xi)
     np.testing.assert_allclose(ref, xi, atol=1e-8)
+
+
+def test_greedy_nnls_fits_a_float32_matrix_without_copying_it():
+    rng = np.random.default_rng(7)
+    G32 = (np.abs(rng.standard_normal((600, 3000)))
+           + rng.standard_normal((600, 3000))).astype(np.float32)
+    b = G32.sum(axis=1, dtype=np.float64)
+    greedy_nnls(G32[:10].copy(), b[:10], 0.5)            # compiled before it is measured
+    tracemalloc.start()
+    fit = greedy_nnls(G32, b, 0.1)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    # the Gram columns and vectors only: a float64 copy of G alone would be 2 G32.nbytes
+    assert peak < 0.5 * G32.nbytes
+    # the products are accumulated in float64: the fit is the one of the same numbers in
+    # float64, element for element
+    ref = greedy_nnls(G32.astype(np.float64), b, 0.1)
+    np.testing.assert_array_equal(fit.support, ref.support)
+    np.testing.assert_allclose(fit.weights, ref.weights, rtol=1e-12, atol=0)
+    assert fit.residual <= 0.1
 
 
 def test_greedy_nnls_reproduces_the_rows_fitted_as_equalities():
