@@ -58,11 +58,12 @@ MODEL_TABLE: Table = {
 
 #: Tables that no stage declares, with their declarations. ``[robot]`` and ``[log]`` are
 #: optional: a config of recordings (``[log]``, shared by every model fitted from data) has
-#: no ``[robot]`` (:meth:`Config.robot` then names it missing).
+#: no ``[robot]`` (:meth:`Config.robot` then names it missing). So is the ``plant`` stage's
+#: table: that stage is built only for a config that has it.
 OTHER_TABLES: dict[str, Table] = {"robot": ROBOT_TABLE, "log": LOG_TABLE,
                                   "control": CONTROL_TABLE, "task": TASK_TABLE,
                                   "model": MODEL_TABLE}
-OPTIONAL_TABLES = frozenset({"robot", "log"})
+OPTIONAL_TABLES = frozenset({"robot", "log", "plant"})
 
 
 class ConfigError(ValueError):

@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from softrom.pipeline import __version__
-from softrom.pipeline.config import Config, ConfigError
+from softrom.pipeline.config import OPTIONAL_TABLES, Config, ConfigError
 from softrom.pipeline.keys import (
     CODE,
     CodeIndex,
@@ -177,10 +177,16 @@ class Graph:
         A config with a ``[log]`` table (recordings of a real robot) builds the stages of
         ``from_log`` from it instead of FEM data, except ``ssm`` when ``log.decays`` is
         empty (SSMR needs decays); a config without ``[log]`` leaves out the stages that use
-        that table (``arx``). If then the config has no ``[robot]`` table, the stages
+        that table (``arx``); the stage of an optional table (``plant``) is left out of a
+        config without that table. If then the config has no ``[robot]`` table, the stages
         that need the robot (``uses`` it, or read a stage that does) are left out, so a
         config holding only recordings builds its models and nothing else.
         """
+        absent = OPTIONAL_TABLES.difference(config.tables)
+        if absent.intersection(self.stages):
+            # a stage of an optional table is built only for a config that has the table
+            return Graph([s for n, s in self.stages.items() if n not in absent],
+                         self.from_log).for_config(config)
         log = config.tables.get("log")
         if log is None:
             # A stage that uses the [log] table itself has no FEM variant.

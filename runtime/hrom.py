@@ -22,9 +22,10 @@ __all__ = ["HROMPlant", "load_hrom"]
 
 
 @_reading
-def load_hrom(store: Store | str | os.PathLike[str], ref_or_key: ModelRef
+def load_hrom(store: Store | str | os.PathLike[str], ref_or_key: ModelRef, stage: str = "ecsw"
               ) -> tuple[HyperReducedModel, dict[str, Any]]:
-    """The hyper-reduced model of a ref (its ``ecsw`` artifact).
+    """The hyper-reduced model of a ref: its ``ecsw`` artifact, or with ``stage="plant"``
+    the plant's (a config with a ``[plant]`` table).
 
     Returns
     -------
@@ -36,10 +37,10 @@ def load_hrom(store: Store | str | os.PathLike[str], ref_or_key: ModelRef
     Raises
     ------
     LoadError
-        The ref has no ``ecsw`` artifact, or it lacks a declared dataset or attribute.
+        The ref has no artifact of ``stage``, or it lacks a declared dataset or attribute.
     """
     keys = _resolve(store, ref_or_key)
-    art = _open(store, keys, "ecsw", ref_or_key)
+    art = _open(store, keys, stage, ref_or_key)
     with art.h5() as f:
         arrays = {name: _read(art, f, name) for name in MODEL_ARRAYS}
         scalars = {name: _attr(art, f, name) for name in (
@@ -51,8 +52,8 @@ def load_hrom(store: Store | str | os.PathLike[str], ref_or_key: ModelRef
     try:
         model = HyperReducedModel(**{k: float(v) for k, v in scalars.items()}, **arrays)
     except (ValueError, IndexError) as exc:
-        raise LoadError(f"ecsw/{art.key[:12]}: inconsistent arrays ({exc}); rebuild it with "
-                        f"`softrom run ecsw`") from None
+        raise LoadError(f"{stage}/{art.key[:12]}: inconsistent arrays ({exc}); rebuild it "
+                        f"with `softrom run {stage}`") from None
     return model, meta
 
 

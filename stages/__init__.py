@@ -14,6 +14,7 @@ from softrom.stages import (
     koopman,
     linear,
     lqr,
+    plant,
     pod,
     sample,
     simulate,
@@ -40,6 +41,7 @@ STAGES: tuple[Stage, ...] = (
     ssm.STAGE,
     arx.STAGE,
     ecsw.STAGE,
+    plant.STAGE,
 )
 
 #: Stages that can be built from a real robot's recordings instead of FEM data: in a config

@@ -32,8 +32,8 @@ from softrom.store import Artifact
 if TYPE_CHECKING:
     from softrom.core.hrom import ElementSet
 
-__all__ = ["NNLSResult", "STAGE", "greedy_nnls", "increment_rows", "own_basis",
-           "reduced_element_forces", "relative_residual", "snapshot_states"]
+__all__ = ["NNLSResult", "STAGE", "TABLE", "fit_model", "greedy_nnls", "increment_rows",
+           "own_basis", "reduced_element_forces", "relative_residual", "snapshot_states"]
 
 
 class NNLSResult:
@@ -236,7 +236,8 @@ def increment_rows(G: np.ndarray, g_eq: np.ndarray, floor: float
     return G, (b * scale[:, None]).ravel()
 
 
-def own_basis(z: Any, kind: str, q_ref: np.ndarray, modes: int) -> np.ndarray:
+def own_basis(z: Any, kind: str, q_ref: np.ndarray, modes: int, table: str = "ecsw"
+              ) -> np.ndarray:
     """``modes`` POD modes of the POD run's snapshots of the pod stage's kind, about q_ref.
 
     Returns
@@ -249,8 +250,8 @@ def own_basis(z: Any, kind: str, q_ref: np.ndarray, modes: int) -> np.ndarray:
 
     source, n = pod_snapshots(z, kind, q_ref)
     if modes > n:
-        raise StageError("ecsw.modes", f"{modes} modes asked for but the POD run has only "
-                         f"{n} snapshots; lower ecsw.modes")
+        raise StageError(f"{table}.modes", f"{modes} modes asked for but the POD run has "
+                         f"only {n} snapshots; lower {table}.modes")
     return pod_randomized(source, q_ref.size, rank=modes).basis
 
 
@@ -311,18 +312,23 @@ def _blocks(z: Any, runs: tuple[str, ...], count: int
 
 
 def run(ctx: StageContext) -> None:
-    """Fit the element weights and store the hyper-reduced model."""
+    """Fit the element weights and store the hyper-reduced model of ``[ecsw]``."""
+    fit_model(ctx, "ecsw")
+
+
+def fit_model(ctx: StageContext, table: str) -> None:
+    """Fit the element weights with the keys of ``table`` and store the model."""
     # the element kernels (numba) are imported when the stage runs, not when keys are stated
     from softrom.core.hrom import element_set, reduced_model
     from softrom.fem._blas import single_threaded
 
-    p = ctx.params["ecsw"]
+    p = ctx.params[table]
     robot = ctx.config.robot
     z = ctx.inputs["simulate"].zarr()
     with ctx.inputs["pod"].h5() as f:
         U, q_ref, kind = f["basis"][()], f["q_ref"][()], str(f.attrs["snapshot"])
     if p["modes"]:
-        U = own_basis(z, kind, q_ref, p["modes"])
+        U = own_basis(z, kind, q_ref, p["modes"], table)
     runs = ("pod", "tpwl") if p["runs"] == "both" else (p["runs"],)
     blocks, split = _blocks(z, runs, p["snapshots"])
     where = str(ctx.inputs["simulate"].path / "data.zarr")
@@ -367,7 +373,7 @@ def run(ctx: StageContext) -> None:
         fit = greedy_nnls(G, b, p["tolerance"], exact=(g_eq, b_eq))
     t_fit = time.perf_counter() - started
     if fit.residual > p["tolerance"]:
-        raise StageError("ecsw.tolerance", f"the weight fit stopped at a relative residual "
+        raise StageError(f"{table}.tolerance", f"the weight fit stopped at a relative residual "
                          f"{fit.residual:.3g} above the tolerance {p['tolerance']:g} with "
                          f"{fit.support.size} of {len(elements)} elements; raise it")
     kept = fit.support
@@ -411,3 +417,4 @@ def summary(art: Artifact) -> str:
 STAGE = Stage("ecsw", run, inputs=("simulate", "pod"), table=TABLE, outputs=OUTPUTS,
               uses=("robot",), summary=summary,
               description="ECSW element weights of the hyper-reduced POD-Galerkin model")
+

@@ -251,7 +251,7 @@ def require_model(opts: Options, ctx: dict[str, Any], kinds: tuple[str, ...],
     if isinstance(ctx["robot"], _LoggedRobot):
         needed.add("ssm")                     # the plant: the SSM fitted on the log
     if ctx.get("plant") == "rom":
-        needed.add("ecsw")                    # the plant: the hyper-reduced model
+        needed.add(_plant_stage(ctx))         # the plant: the hyper-reduced model
     needed = sorted(needed)
     problems = []
     with store.reading():
@@ -298,7 +298,8 @@ def _run_key(ctx: dict[str, Any], kind: str, settings: Any) -> Any:
     inputs = _model_keys(ctx, kind)
     modules = LOOP_CODE
     if plant:
-        inputs["ecsw"] = ctx["keys"]["ecsw"].key
+        stage = _plant_stage(ctx)
+        inputs[stage] = ctx["keys"][stage].key
         modules = (*LOOP_CODE, "softrom.runtime.hrom")
     code = CODE.digest(*modules)
     return StageKey(cache_key("control", params, inputs, code), params, inputs, code)
@@ -390,17 +391,18 @@ def _ssm_plant(ctx: dict[str, Any], settings: Any) -> Any:
 
 
 def _rom_plant(ctx: dict[str, Any], settings: Any) -> Any:
-    """The config's hyper-reduced model as the plant (said on stderr once per command)."""
+    """The config's hyper-reduced plant (said on stderr once per command)."""
     from softrom.runtime.hrom import HROMPlant, load_hrom
     from softrom.runtime.loader import LoadError
 
-    key = ctx["keys"]["ecsw"].key
+    stage = _plant_stage(ctx)
+    key = ctx["keys"][stage].key
     try:
-        model, meta = load_hrom(ctx["store"], {"ecsw": key})
+        model, meta = load_hrom(ctx["store"], {stage: key}, stage=stage)
     except LoadError as exc:
         raise _Fail(str(exc), EXIT_FAILURE) from None
     if not ctx.get("plant_said"):
-        click.echo(f"plant: the hyper-reduced model ecsw/{key[:12]} ({model.n_modes} modes, "
+        click.echo(f"plant: the hyper-reduced model {stage}/{key[:12]} ({model.n_modes} modes, "
                    f"{model.n_elements} of {meta['n_elements']} elements), not the FEM: the "
                    f"results measure the controllers on that model", err=True)
         ctx["plant_said"] = True
@@ -538,6 +540,12 @@ _build_opt = click.option("--build", is_flag=True,
 def _out_dir(ctx: dict[str, Any], out: Path | None) -> Path:
     plant = "-rom-plant" if ctx.get("plant") == "rom" else ""
     return out or Path("reports") / _ref_name(f"{ctx['config'].ref_name}-{ctx['task']}{plant}")
+
+
+def _plant_stage(ctx: dict[str, Any]) -> str:
+    """The stage of the hyper-reduced plant: ``plant`` when the config has a ``[plant]``
+    table (a more faithful model than the ``hrom`` controller's), else ``ecsw``."""
+    return "plant" if "plant" in ctx["graph"] else "ecsw"
 
 
 def _set_plant(ctx: dict[str, Any], plant: str) -> None:

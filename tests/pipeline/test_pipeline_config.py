@@ -8,7 +8,13 @@ from pathlib import Path
 
 import pytest
 from softrom.core.schema import FloatList, Int, SchemaError, validate_table
-from softrom.pipeline.config import ConfigError, builtin_configs, load_config, schema
+from softrom.pipeline.config import (
+    OPTIONAL_TABLES,
+    ConfigError,
+    builtin_configs,
+    load_config,
+    schema,
+)
 from softrom.pipeline.graph import default_graph
 
 SHARED_MESH = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "meshes" / \
@@ -30,7 +36,7 @@ def error_of(path: Path) -> ConfigError:
 def test_defaults_are_the_papers_settings(tmp_path):
     config = load_config(write(tmp_path, ""))
     assert config.name == "diamond"
-    assert set(config.tables) == set(schema(default_graph())) - {"robot", "log"}  # optional
+    assert set(config.tables) == set(schema(default_graph())) - OPTIONAL_TABLES
     assert config["pod"]["tolerance"] == 5e-5
     assert config["pod"]["snapshot"] == "velocity_increment"
     assert config["tpwl"]["threshold"] == 200.0

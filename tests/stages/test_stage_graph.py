@@ -82,8 +82,9 @@ def _digests(store: Store, stage: str, key: str) -> dict[str, str]:
 
 def test_build_is_complete_and_consistent(built):
     cfg, store, results, _ = built
-    assert [r.status for r in results] == ["ran"] * len([s for s in STAGES
-                                                         if "log" not in s.uses])
+    # every stage but those of a log and of an optional table the config lacks ([plant])
+    assert [r.status for r in results] == ["ran"] * len(G.default_graph().for_config(cfg).stages)
+    assert len(results) == len([s for s in STAGES if "log" not in s.uses]) - 1
     keys = {r.stage: r.key for r in results}
     assert store.read_ref(cfg.ref_name)["stages"] == keys
     robot = cfg.robot
@@ -260,8 +261,8 @@ def test_ssm_data_and_model(built):
 
 def test_status_summaries(built):
     cfg, store, results, _ = built
-    for stage in STAGES:
-        if stage.summary is None or "log" in stage.uses:      # not built without [log]
+    for stage in G.default_graph().for_config(cfg).stages.values():
+        if stage.summary is None:
             continue
         key = next(r.key for r in results if r.stage == stage.name)
         text = stage.summary(store.open(stage.name, key))
