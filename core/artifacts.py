@@ -25,7 +25,7 @@ from __future__ import annotations
 import re
 import sys
 from collections.abc import Collection, Iterable, Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 __all__ = ["ArtifactContract", "Attr", "CONTRACTS", "ContractError", "Dataset",
@@ -500,9 +500,6 @@ CONTRACTS: dict[str, ArtifactContract] = {c.stage: c for c in (
         Attr("n_test", "held-out samples"),
     )),
 )}
-
-#: The plant's hyper-reduced model (``[plant]``): the same arrays as ``ecsw``'s.
-CONTRACTS["plant"] = replace(CONTRACTS["ecsw"], stage="plant")
 
 
 # ----------------------------------------------------------------------------- the docs

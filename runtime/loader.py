@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from softrom.core.artifacts import CONTRACTS, shape_text
+from softrom.core.artifacts import CONTRACTS, ArtifactContract, shape_text
 from softrom.core.koopman import KoopmanModel
 from softrom.core.ssm import SSMModel
 from softrom.core.zoh import rate_group
@@ -64,13 +64,21 @@ def _open(store: Store, keys: dict[str, str], stage: str, ref: ModelRef) -> Arti
         raise LoadError(f"{stage}/{keys[stage][:12]}: {exc}") from None
 
 
+#: Stages whose artifacts hold what another stage's contract declares.
+SAME_CONTRACT = {"plant": "ecsw"}
+
+
+def _contract(stage: str) -> ArtifactContract:
+    return CONTRACTS[SAME_CONTRACT.get(stage, stage)]
+
+
 def _where(art: Artifact) -> str:
-    return f"{art.stage}/{art.key[:12]} ({art.path / CONTRACTS[art.stage].file})"
+    return f"{art.stage}/{art.key[:12]} ({art.path / _contract(art.stage).file})"
 
 
 def _dataset(art: Artifact, f: Any, path: str) -> Any:
     """Dataset ``path`` of ``art``'s open data file, checked against its declaration."""
-    ds = CONTRACTS[art.stage].dataset(path)
+    ds = _contract(art.stage).dataset(path)
     if path not in f:
         raise LoadError(f"{_where(art)}: no dataset {path!r}, which the {art.stage} contract "
                         f"declares {shape_text(ds.shape)}; rebuild it with "
@@ -87,7 +95,7 @@ def _read(art: Artifact, f: Any, path: str) -> np.ndarray:
 
 def _attr(art: Artifact, f: Any, name: str, group: str = "") -> Any:
     """Attribute ``name`` of ``group`` (``""``: the root) of ``art``'s open data file."""
-    CONTRACTS[art.stage].attr(name, group)
+    _contract(art.stage).attr(name, group)
     node = f[group] if group else f
     if name not in node.attrs:
         where = f" of group {group!r}" if group else ""
@@ -131,7 +139,7 @@ def _pod(store: Store, keys: dict[str, str], ref: ModelRef) -> tuple[dict[str, A
 
 def _rates(art: Artifact, f: Any) -> dict[float, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """``{dt: (A, B, d)}`` of every rate group (the groups carrying the declared ``dt``)."""
-    rate = CONTRACTS[art.stage].attr("dt", rate_group(1.0))
+    rate = _contract(art.stage).attr("dt", rate_group(1.0))
     out = {}
     for name, grp in f.items():
         if hasattr(grp, "keys") and rate.on(name):

@@ -11,6 +11,8 @@ the ``ecsw`` artifact's model.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 from softrom.core.artifacts import CONTRACTS
 from softrom.stages.base import Stage, StageContext
 from softrom.stages.ecsw import TABLE, fit_model, summary
@@ -23,7 +25,10 @@ def run(ctx: StageContext) -> None:
     fit_model(ctx, "plant")
 
 
+#: The ``ecsw`` stage's contract (the runtime reads it as one: ``loader.SAME_CONTRACT``).
+OUTPUTS = replace(CONTRACTS["ecsw"], stage="plant")
+
 STAGE = Stage("plant", run, inputs=("simulate", "pod"), table=TABLE,
-              outputs=CONTRACTS["plant"], uses=("robot",), summary=summary,
+              outputs=OUTPUTS, uses=("robot",), summary=summary,
               description="the hyper-reduced model `--plant rom` simulates, with the [ecsw] "
                           "keys in its own [plant] table (only when the config has one)")
