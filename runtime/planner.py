@@ -25,6 +25,7 @@ raised.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import pickle
 import select
@@ -35,10 +36,10 @@ import subprocess
 import sys
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
-__all__ = ["Planner", "PlannerError", "timed_plan"]
+__all__ = ["Planner", "PlannerError", "single_core", "timed_plan"]
 
 #: How long (s) a new worker may take to import softrom and build its controller.
 START_S = 300.0
@@ -91,6 +92,30 @@ class _Channel:
 
     def close(self) -> None:
         self.sock.close()
+
+
+@contextlib.contextmanager
+def single_core() -> Iterator[None]:
+    """Context in which the process computes on one thread: every BLAS (threadpoolctl) and
+    numba's parallel loops (the FEM's and the hyper-reduced model's kernels, whose results do
+    not depend on it).
+
+    The feedback process, the planner and a simulated robot share the machine's cores:
+    a second thread of one of them waits at its loops' barriers for a core another holds
+    (numba's OpenMP workers spin there), and on a loaded machine makes that process several
+    times slower instead of faster. The thread count is the calling thread's; it is restored
+    after.
+    """
+    import numba
+    from softrom.fem._blas import single_threaded
+
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        with single_threaded():
+            yield
+    finally:
+        numba.set_num_threads(before)
 
 
 def timed_plan(controller: Any, req: Any) -> tuple[Any, float]:
@@ -241,11 +266,9 @@ def _serve(conn: _Channel) -> None:
     except Exception as exc:
         conn.send(("failed", f"{type(exc).__name__}: {exc}"))
         return
-    from softrom.fem._blas import single_threaded
-
     conn.send(("ready", ""))
-    # The feedback process has the other core: a plan never takes a second BLAS thread.
-    with single_threaded():
+    # The feedback process has the other core: a plan never takes a second thread.
+    with single_core():
         while True:
             try:
                 msg = conn.recv()

@@ -116,7 +116,7 @@ class _WholeCall:
         if y is not None:
             self._y = y
 
-    def request(self, t: float, from_estimate: bool = False) -> None:
+    def request(self, t: float) -> None:
         return None
 
     def apply(self, t: float) -> np.ndarray:

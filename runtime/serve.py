@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
+from softrom.runtime.planner import single_core
 from softrom.runtime.recording import Recorder
 
 __all__ = ["FrameError", "FrameReader", "HILRun", "Measurement", "ProtocolError", "Reply",
@@ -410,10 +411,13 @@ def on_signals(server: Server) -> Iterator[None]:
 @contextlib.contextmanager
 def _responsive() -> Iterator[None]:
     """While serving: the objects loaded so far left out of the garbage collector's full
-    passes (a pause in the feedback path otherwise)."""
+    passes (a pause in the feedback path otherwise), and one thread
+    (:func:`~softrom.runtime.planner.single_core`): the planner and the robot's own
+    program need the other cores."""
     gc.freeze()
     try:
-        yield
+        with single_core():
+            yield
     finally:
         gc.unfreeze()
 

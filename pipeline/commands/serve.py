@@ -307,7 +307,7 @@ def hil_cmd(opts: Options, task: str | None, kind: str, duration: float,
     """Rehearse the robot: serve the controller in one process, drive it from a simulated
     robot in another, paced by the wall clock, and measure."""
     import numpy as np
-    from softrom.fem._blas import single_threaded
+    from softrom.runtime.planner import single_core
     from softrom.runtime.serve import ServeError, drive_plant
 
     ctx = _setup(opts, task, duration, None)
@@ -320,7 +320,8 @@ def hil_cmd(opts: Options, task: str | None, kind: str, duration: float,
         if not opts.json and not opts.quiet:
             click.echo(f"serve {kind} on {endpoint}; the plant runs {duration:g} s at "
                        f"{1 / settings.feedback_dt:g} Hz", err=True)
-        with single_threaded():
+        # The plant is the robot: it leaves the server and its planner a core of their own.
+        with single_core():
             run = drive_plant(plant, endpoint, steps)
     except ServeError as exc:
         ended = proc.poll()

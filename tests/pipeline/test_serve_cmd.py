@@ -88,26 +88,12 @@ class Serve:
         return self.proc.returncode, out, err
 
 
-def gone(pid: int, within: float = 10.0) -> bool:
-    """Whether process ``pid`` has ended within ``within`` s (a zombie has)."""
-    end = time.monotonic() + within
-    while time.monotonic() < end:
-        try:
-            state = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0]
-        except (FileNotFoundError, ProcessLookupError):
-            return True
-        if state in ("Z", "X"):
-            return True
-        time.sleep(0.02)
-    return False
-
-
 def read_back(folder: Path):
     table = tomllib.loads((folder / "softrom.toml").read_text())["log"]
     return read_log(validate_table("log", LOG_TABLE, table, folder), folder)
 
 
-def test_serve_answers_records_and_stops_on_request(store, tmp_path):
+def test_serve_answers_records_and_stops_on_request(store, tmp_path, gone):
     y0 = rest_points(store)
     serve = Serve(store, tmp_path / "rec")
     planner = serve.planner()
@@ -136,7 +122,7 @@ def test_serve_answers_records_and_stops_on_request(store, tmp_path):
     assert np.array_equal(log.runs[0].y, np.array(points))
 
 
-def test_serve_sends_the_safe_inputs_on_sigint_and_exits_130(store, tmp_path):
+def test_serve_sends_the_safe_inputs_on_sigint_and_exits_130(store, tmp_path, gone):
     y0 = rest_points(store)
     serve = Serve(store, tmp_path / "rec")
     planner = serve.planner()
@@ -159,7 +145,7 @@ def test_serve_sends_the_safe_inputs_on_sigint_and_exits_130(store, tmp_path):
     assert info["ended"] == "interrupt" and info["rows"] == answered
 
 
-def test_a_killed_server_leaves_no_planner_process_behind(store, tmp_path):
+def test_a_killed_server_leaves_no_planner_process_behind(store, tmp_path, gone):
     """SIGKILL gives the server no chance to stop its planner: the planner sees its socket
     closed and ends by itself."""
     serve = Serve(store, tmp_path / "rec")

@@ -336,23 +336,8 @@ def _realtime(store, **faults) -> RobotController:
                                                               **faults))
 
 
-def _gone(pid: int, within: float = 10.0) -> bool:
-    """Whether process ``pid`` has ended within ``within`` s (a zombie not yet reaped by
-    its parent has)."""
-    end = time.monotonic() + within
-    while time.monotonic() < end:
-        try:
-            state = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0]
-        except (FileNotFoundError, ProcessLookupError):
-            return True
-        if state in ("Z", "X"):
-            return True
-        time.sleep(0.02)
-    return False
-
-
 def test_realtime_plans_in_a_process_beside_the_feedback_and_never_waits(tmp_path, store,
-                                                                         linear_pwa):
+                                                                         linear_pwa, gone):
     """A plan costing 30 ms (3 feedback periods) delays no step: they apply the plan in
     force, which the planner process replaces when it is done (from where it stands)."""
     plant = ModelPlant(linear_pwa, 0.01, 0.1 ** 0.5, 0)
@@ -370,7 +355,7 @@ def test_realtime_plans_in_a_process_beside_the_feedback_and_never_waits(tmp_pat
         target = np.clip(ctrl.controller.reference(np.arange(300) * 0.01), *ctrl.settings.box)
         mse = float(np.mean(np.sum((tips - target) ** 2, axis=1)[150:]))
         assert mse < 0.1
-    assert _gone(worker)
+    assert gone(worker)
 
 
 def test_realtime_plans_are_those_of_the_controller_itself(store, linear_pwa):
@@ -433,7 +418,7 @@ def test_a_planner_process_that_dies_leaves_the_plan_in_force_then_holds(store, 
         assert not ctrl._planner.alive
 
 
-def test_closing_ends_the_planner_process(store):
+def test_closing_ends_the_planner_process(store, gone):
     ctrl = controller_for(store, "toy", "tpwl", realtime=True)
     worker = ctrl._planner.pid
     # Running, below the feedback process: nicer, and without a real-time policy.
@@ -443,7 +428,7 @@ def test_closing_ends_the_planner_process(store):
         19, os.getpriority(os.PRIO_PROCESS, 0) + NICENESS)
     assert os.sched_getscheduler(worker) == os.SCHED_OTHER
     ctrl.close()
-    assert _gone(worker, within=0.5)
+    assert gone(worker, within=0.5)
     ctrl.close()                            # twice is harmless
 
 
