@@ -51,6 +51,12 @@ MEASUREMENT_HEADER = bytes((255, 253))
 #: How long (s) a ZeroMQ server asked to stop by a signal waits for the robot's next
 #: request, to answer it with the safe inputs.
 STOP_GRACE_S = 1.0
+#: How long (ms) a ZeroMQ server leaves the cores to a reply on its way before it records
+#: the answered measurement and prepares its next step (a request that comes sooner has
+#: them done first).
+AFTER_REPLY_MS = 1
+#: How long (s) the plant of :func:`drive_plant` waits awake for a reply before it blocks.
+REPLY_SPIN_S = 0.0005
 
 
 class ServeError(RuntimeError):
@@ -476,11 +482,18 @@ def _zmq_loop(server: Server, socket: Any, poll_ms: int) -> str:
     planner = getattr(server.controller, "planner_fd", None)
     if planner is not None:
         poller.register(planner, zmq.POLLIN)
+    sent: Reply | None = None      # answered; its recording and next step still to do
     while True:
         if (server.interrupted is not None
                 and time.monotonic() - server.interrupted > STOP_GRACE_S):
             return "interrupt"
-        events = dict(poller.poll(poll_ms))
+        events = dict(poller.poll(AFTER_REPLY_MS if sent is not None else poll_ms))
+        if sent is not None:
+            # The reply has had the cores to itself on its way to the robot (this
+            # process's ZeroMQ thread and the robot's): now the rest of the step, before
+            # whatever woke the loop.
+            server.record(reply=sent)
+            sent = None
         if planner is not None and planner in events:
             server.poll()
             if getattr(server.controller, "planner_fd", None) is None:   # it stopped
@@ -492,10 +505,10 @@ def _zmq_loop(server: Server, socket: Any, poll_ms: int) -> str:
         if server.interrupted is not None:
             socket.send(server.stop("interrupted").to_json())
             return "interrupt"
-        reply = server.handle(data)
-        socket.send(reply.to_json())
-        server.record(reply=reply)
+        sent = server.handle(data)
+        socket.send(sent.to_json())
         if server.stopped:
+            server.record(reply=sent)
             return "stop"
 
 
@@ -752,13 +765,24 @@ def drive_plant(plant: Any, endpoint: str, steps: int, timeout_s: float = 10.0) 
     socket.setsockopt(zmq.RCVTIMEO, int(timeout_s * 1000))
     socket.connect(endpoint)
 
-    def ask(request: dict[str, Any]) -> dict[str, Any]:
-        socket.send(json.dumps(request).encode())
+    def ask(request: dict[str, Any]) -> tuple[dict[str, Any], float, float]:
+        """The reply to ``request``, when it was sent and how long its reply took (s)."""
+        data = json.dumps(request).encode()
+        sent = time.perf_counter()
+        socket.send(data)
+        # A reply comes within a fraction of a millisecond: waiting for it awake saves the
+        # wake-up of a core gone idle; a later one is waited for asleep.
+        spin_until = sent + REPLY_SPIN_S
+        while not socket.getsockopt(zmq.EVENTS) & zmq.POLLIN:
+            if time.perf_counter() > spin_until:
+                break
         try:
-            return json.loads(socket.recv())
+            raw = socket.recv()
         except zmq.Again:
             raise ServeError(f"the server at {endpoint} did not answer within "
                              f"{timeout_s:g} s") from None
+        took = time.perf_counter() - sent
+        return json.loads(raw), sent, took
 
     try:
         plant.reset()
@@ -784,9 +808,7 @@ def drive_plant(plant: Any, endpoint: str, steps: int, timeout_s: float = 10.0) 
             z[k] = plant.end_effector()
             y = np.asarray(plant.measure(), dtype=float)
             points = y[y.size // 2:].reshape(-1, 3)
-            sent = time.perf_counter()
-            reply = ask({"t": float(t[k]), "y": points.tolist()})
-            latency[k] = time.perf_counter() - sent
+            reply, sent, latency[k] = ask({"t": float(t[k]), "y": points.tolist()})
             sent_at[k] = sent - start
             u = reply.get("u")
             if not isinstance(u, list) or (u_rows and len(u) != len(u_rows[0])):
@@ -798,7 +820,7 @@ def drive_plant(plant: Any, endpoint: str, steps: int, timeout_s: float = 10.0) 
             if k < K - 1:
                 plant.step(np.asarray(u, dtype=float))
         wall = time.perf_counter() - start
-        final = ask({"cmd": "stop"})
+        final = ask({"cmd": "stop"})[0]
         return HILRun(t, z, np.asarray(u_rows, dtype=float), sent_at, latency, age, status,
                       behind, wall, dict(final.get("stats", {})))
     finally:

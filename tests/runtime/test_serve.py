@@ -170,6 +170,23 @@ def test_request_reply_over_zmq_reset_and_stop():
     assert double.prepared == 8                 # after each answered measurement's reply
 
 
+def test_the_rest_of_a_step_comes_after_its_reply_and_before_the_next_answer():
+    """The server sends the reply first; the controller's next-step work follows it, and
+    precedes the next answer however soon the next request comes."""
+    double = Double()
+    events: list[str] = []
+    answer, prepare = double.answer, double.prepare
+    double.answer = lambda t, y: events.append("answer") or answer(t, y)
+    double.prepare = lambda: events.append("prepare") or prepare()
+    srv = ZmqServer(Server(double))
+    replies = [srv.ask({"t": 0.01 * k, "y": points(k).tolist()}) for k in range(20)]
+    srv.ask({"cmd": "stop"})
+    assert srv.close() == "stop"
+    assert [r["u"] for r in replies] == [
+        np.clip(0.01 * k + points(k)[:, 0], 0, U_MAX).tolist() for k in range(20)]
+    assert events == ["answer", "prepare"] * 20
+
+
 MALFORMED = [
     (b"{not json", "not JSON"),
     (b"\xff\xfe", "not JSON"),
