@@ -97,8 +97,7 @@ class _Channel:
 @contextlib.contextmanager
 def single_core() -> Iterator[None]:
     """Context in which the process computes on one thread: every BLAS (threadpoolctl) and
-    numba's parallel loops (the FEM's and the hyper-reduced model's kernels, whose results do
-    not depend on it).
+    numba's parallel loops (the FEM's kernels, whose results do not depend on it).
 
     The feedback process, the planner and a simulated robot share the machine's cores:
     a second thread of one of them waits at its loops' barriers for a core another holds
