@@ -23,10 +23,16 @@ frame's derivative along the basis rows of its first three nodes),
     (G_f)_mn = −V [σ'(sym dR_nᵀ F) : ê_m + (dR_n σ) : W_m],
     ((∂K/∂q_n) w)_m = V [σ'(sym dR_nᵀ W w) : ê_m + (dR_n σ'(sym ê w)) : W_m],
 
-σ' the isotropic elasticity (λ tr I + 2μ). Both are contractions of the (9, r) blocks ê_e and
-W_e with (9, r) blocks the compiled loop fills, summed over the kept elements as two matrix
-products. The cables' and cavities' (∂H/∂q) u⁺ are the derivatives of their unit vectors and
-volume gradients.
+σ' the isotropic elasticity (λ tr I + 2μ). The frame stays orthonormal, so Rᵀ dR_n = S(ω_n)
+is skew, ω_n ∈ R³ linear in the basis rows of the frame's nodes (S(ω) a = ω × a). Every term
+above is then linear in ω_n: with F̂ = Rᵀ F, Ê_w = Rᵀ W w, σ_w = σ'(sym Ê_w), S_c = S(e_c) and
+
+    T_c = V [a_k (σ'(sym S_cᵀ Ê_w) + S_c σ_w) − a_f (σ'(sym S_cᵀ F̂) + S_c σ)],   c = 1, 2, 3,
+
+an element adds Σ_c ((R T_c) : W_m) ω_c,n to the entry (m, n) of a_f G_f + a_k (∂K/∂q) w: a
+rank-3 term per element, the kept elements' terms one (r × 3k)(3k × r) matrix product. The
+cables' and cavities' (∂H/∂q) u⁺ are the derivatives of their unit vectors and volume
+gradients.
 """
 
 from __future__ import annotations
@@ -56,12 +62,14 @@ def _sigma(e: np.ndarray, lam: float, mu: float, out: np.ndarray) -> None:
 def _frame_rows(q: np.ndarray, w: np.ndarray, x: np.ndarray, ref: np.ndarray,
                 basis: np.ndarray, nodes: np.ndarray, grads: np.ndarray, W: np.ndarray,
                 strain0: np.ndarray, volume: np.ndarray, lame: np.ndarray, a_f: float,
-                a_k: float, ehat: np.ndarray, Y1: np.ndarray, Y2: np.ndarray) -> None:
-    """The rotation-derivative blocks of every kept element.
+                a_k: float, a: np.ndarray, omega: np.ndarray) -> None:
+    """The rotation-derivative factors of every kept element.
 
-    Fills ``ehat`` (9k, r) with ê (rows (e, i, k)) and ``Y1`` (9k, r), ``Y2`` (9k, r)
-    such that Σ_e ê_eᵀ Y1_e + W_eᵀ Y2_e = a_f G_f + a_k Σ_n ((∂K/∂q_n) w) e_nᵀ, with W
-    given as (k, 3, 3, r) [e, l, k, m] = Σ_a U_a,l,m g_a,k (rows (e, l, k) of Y2).
+    Fills ``a`` (3k, r) and ``omega`` (3k, r) such that aᵀ omega = a_f G_f + a_k Σ_n
+    ((∂K/∂q_n) w) e_nᵀ (module docstring): rows 3e + c of ``omega`` are the components
+    ω_c of the frame's rate Rᵀ dR_n = S(ω) of every mode n, rows 3e + c of ``a`` the
+    contractions (R T_c) : W_m of every mode m, W given as (k, 3, 3, r) [e, l, k, m] =
+    Σ_a U_a,l,m g_a,k.
     """
     r = q.shape[0]
     _node_positions(q, ref, basis, x)
@@ -69,80 +77,88 @@ def _frame_rows(q: np.ndarray, w: np.ndarray, x: np.ndarray, ref: np.ndarray,
     F = np.empty((3, 3))
     eps = np.empty((3, 3))
     sig = np.empty((3, 3))
+    Fh = np.empty((3, 3))
     Ew = np.empty((3, 3))
     sig_w = np.empty((3, 3))
     Ww = np.empty((3, 3))
-    dR = np.empty((3, 3))
-    T = np.empty((3, 3))
+    Z = np.empty((3, 3))
     s1 = np.empty((3, 3))
     s2 = np.empty((3, 3))
+    T = np.empty((3, 3))
+    M = np.empty((3, 3, 3))
+    u = np.empty((3, 3))
+    t = np.empty((3, 3))
     for e in range(nodes.shape[0]):
         n0, n1, n2 = nodes[e, 0], nodes[e, 1], nodes[e, 2]
         _element_strain(x, nodes, grads, strain0, e, rot, F, eps)
         lam, mu, vol = lame[e, 0], lame[e, 1], volume[e]
-        _sigma(eps, lam, mu, sig)
         # σ'(sym eps) of the non-symmetric eps is the stress of its symmetric part
-        row = 9 * e
+        _sigma(eps, lam, mu, sig)
+        for lr in range(3):
+            for k in range(3):
+                Fh[lr, k] = eps[lr, k] + strain0[e, lr, k]
+                s = 0.0
+                for m in range(r):
+                    s += W[e, lr, k, m] * w[m]
+                Ww[lr, k] = s
         for i in range(3):
             for k in range(3):
-                s = 0.0
-                for m in range(r):
-                    v = (rot[0, i] * W[e, 0, k, m] + rot[1, i] * W[e, 1, k, m]
-                         + rot[2, i] * W[e, 2, k, m])
-                    ehat[row + 3 * i + k, m] = v
-                    s += v * w[m]
-                Ew[i, k] = s
-                s = 0.0
-                for m in range(r):
-                    s += W[e, i, k, m] * w[m]
-                Ww[i, k] = s
+                Ew[i, k] = rot[0, i] * Ww[0, k] + rot[1, i] * Ww[1, k] + rot[2, i] * Ww[2, k]
         _sigma(Ew, lam, mu, sig_w)
-        # the frame: e_x = b/|b|, z = e_x × c, e_z = z/|z|, e_y = e_z × e_x
-        b0, b1, b2 = x[n1, 0] - x[n0, 0], x[n1, 1] - x[n0, 1], x[n1, 2] - x[n0, 2]
-        c0, c1, c2 = x[n2, 0] - x[n0, 0], x[n2, 1] - x[n0, 1], x[n2, 2] - x[n0, 2]
-        nb_ = np.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
-        ex0, ex1, ex2 = rot[0, 0], rot[1, 0], rot[2, 0]
-        ez0, ez1, ez2 = rot[0, 2], rot[1, 2], rot[2, 2]
-        z0, z1, z2 = ex1 * c2 - ex2 * c1, ex2 * c0 - ex0 * c2, ex0 * c1 - ex1 * c0
-        nz = np.sqrt(z0 * z0 + z1 * z1 + z2 * z2)
-        for m in range(r):
-            db0 = basis[n1, 0, m] - basis[n0, 0, m]
-            db1 = basis[n1, 1, m] - basis[n0, 1, m]
-            db2 = basis[n1, 2, m] - basis[n0, 2, m]
-            dc0 = basis[n2, 0, m] - basis[n0, 0, m]
-            dc1 = basis[n2, 1, m] - basis[n0, 1, m]
-            dc2 = basis[n2, 2, m] - basis[n0, 2, m]
-            p = ex0 * db0 + ex1 * db1 + ex2 * db2
-            dx0, dx1, dx2 = (db0 - ex0 * p) / nb_, (db1 - ex1 * p) / nb_, (db2 - ex2 * p) / nb_
-            dz0 = dx1 * c2 - dx2 * c1 + ex1 * dc2 - ex2 * dc1
-            dz1 = dx2 * c0 - dx0 * c2 + ex2 * dc0 - ex0 * dc2
-            dz2 = dx0 * c1 - dx1 * c0 + ex0 * dc1 - ex1 * dc0
-            p = ez0 * dz0 + ez1 * dz1 + ez2 * dz2
-            dn0, dn1, dn2 = (dz0 - ez0 * p) / nz, (dz1 - ez1 * p) / nz, (dz2 - ez2 * p) / nz
-            dR[0, 0], dR[1, 0], dR[2, 0] = dx0, dx1, dx2
-            dR[0, 1] = dn1 * ex2 - dn2 * ex1 + ez1 * dx2 - ez2 * dx1
-            dR[1, 1] = dn2 * ex0 - dn0 * ex2 + ez2 * dx0 - ez0 * dx2
-            dR[2, 1] = dn0 * ex1 - dn1 * ex0 + ez0 * dx1 - ez1 * dx0
-            dR[0, 2], dR[1, 2], dR[2, 2] = dn0, dn1, dn2
-            # ehat-side: σ'(sym dRᵀ F) (force) and σ'(sym dRᵀ W w) (tangent)
-            for i in range(3):
-                for k in range(3):
-                    T[i, k] = dR[0, i] * F[0, k] + dR[1, i] * F[1, k] + dR[2, i] * F[2, k]
-            _sigma(T, lam, mu, s1)
-            for i in range(3):
-                for k in range(3):
-                    T[i, k] = dR[0, i] * Ww[0, k] + dR[1, i] * Ww[1, k] + dR[2, i] * Ww[2, k]
-            _sigma(T, lam, mu, s2)
-            for i in range(3):
-                for k in range(3):
-                    Y1[row + 3 * i + k, m] = vol * (a_k * s2[i, k] - a_f * s1[i, k])
-            # W-side: dR σ (force) and dR σ'(sym ê w) (tangent)
+        # T_c = V [a_k (σ'(sym S_cᵀ Ê_w) + S_c σ_w) − a_f (σ'(sym S_cᵀ F̂) + S_c σ)], S_c the
+        # cross product with the unit vector c (S_cᵀ = −S_c), and M_c = R T_c
+        for c in range(3):
+            c1, c2 = (c + 1) % 3, (c + 2) % 3
+            # (S_c X)[i] = e_c × X[:, ·]: rows c1 ← −X[c2], c2 ← X[c1], c ← 0
+            for k in range(3):
+                Z[c, k] = 0.0
+                Z[c1, k] = Fh[c2, k]
+                Z[c2, k] = -Fh[c1, k]
+            _sigma(Z, lam, mu, s1)
+            for k in range(3):
+                Z[c, k] = 0.0
+                Z[c1, k] = Ew[c2, k]
+                Z[c2, k] = -Ew[c1, k]
+            _sigma(Z, lam, mu, s2)
+            for k in range(3):
+                T[c, k] = vol * (a_k * s2[c, k] - a_f * s1[c, k])
+                T[c1, k] = vol * (a_k * (s2[c1, k] - sig_w[c2, k])
+                                  - a_f * (s1[c1, k] - sig[c2, k]))
+                T[c2, k] = vol * (a_k * (s2[c2, k] + sig_w[c1, k])
+                                  - a_f * (s1[c2, k] + sig[c1, k]))
             for lr in range(3):
                 for k in range(3):
-                    f_part = dR[lr, 0] * sig[0, k] + dR[lr, 1] * sig[1, k] + dR[lr, 2] * sig[2, k]
-                    k_part = (dR[lr, 0] * sig_w[0, k] + dR[lr, 1] * sig_w[1, k]
-                              + dR[lr, 2] * sig_w[2, k])
-                    Y2[row + 3 * lr + k, m] = vol * (a_k * k_part - a_f * f_part)
+                    M[c, lr, k] = rot[lr, 0] * T[0, k] + rot[lr, 1] * T[1, k] + rot[lr, 2] * T[2, k]
+        row = 3 * e
+        for c in range(3):
+            for m in range(r):
+                s = 0.0
+                for lr in range(3):
+                    for k in range(3):
+                        s += M[c, lr, k] * W[e, lr, k, m]
+                a[row + c, m] = s
+        # the frame's rate, e_x = b/|b|, e_z ∥ e_x × c, e_y = e_z × e_x: ω_z = e_y·db/|b|,
+        # ω_y = −e_z·db/|b|, ω_x = (e_z·dc − (c·e_x) e_z·db/|b|)/(c·e_y); as
+        # ω_c = u_c · db + t_c · dc
+        b0, b1, b2 = x[n1, 0] - x[n0, 0], x[n1, 1] - x[n0, 1], x[n1, 2] - x[n0, 2]
+        cc0, cc1, cc2 = x[n2, 0] - x[n0, 0], x[n2, 1] - x[n0, 1], x[n2, 2] - x[n0, 2]
+        nb_ = np.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+        cx = cc0 * rot[0, 0] + cc1 * rot[1, 0] + cc2 * rot[2, 0]
+        cy = cc0 * rot[0, 1] + cc1 * rot[1, 1] + cc2 * rot[2, 1]
+        for d in range(3):
+            u[0, d] = -cx / (nb_ * cy) * rot[d, 2]
+            t[0, d] = rot[d, 2] / cy
+            u[1, d] = -rot[d, 2] / nb_
+            t[1, d] = 0.0
+            u[2, d] = rot[d, 1] / nb_
+            t[2, d] = 0.0
+        for c in range(3):
+            for m in range(r):
+                s = 0.0
+                for d in range(3):
+                    s += (u[c, d] * (basis[n1, d, m] - basis[n0, d, m])
+                          + t[c, d] * (basis[n2, d, m] - basis[n0, d, m]))
+                omega[row + c, m] = s
 
 
 @nb.njit(cache=True, nogil=True)
@@ -207,14 +223,10 @@ class _Parts:
         # W[e, l, k, m] = Σ_a U_a,l,m g_a,k and its rows (e, l, k) for the W-side product
         self.W = np.ascontiguousarray(np.einsum("eak,ealm->elkm", self.grads,
                                                 basis[self.nodes]))
-        self.W_rows = self.W.reshape(9 * k, r)
         self.strain0 = np.ascontiguousarray(np.einsum("eai,eak->eik", el.p_local, el.grads))
         self.x = np.empty((len(self.ref), 3))
-        # [ê; W] and [Y1; Y2] stacked, so the sum of the two products is one product
-        self.L = np.empty((18 * k, r))
-        self.L[9 * k:] = self.W_rows
-        self.Y = np.empty((18 * k, r))
-        self.ehat, self.Y1, self.Y2 = self.L[:9 * k], self.Y[:9 * k], self.Y[9 * k:]
+        self.a = np.empty((3 * k, r))
+        self.omega = np.empty((3 * k, r))
         # cables: every (point, neighbour) link of the paths; a point is affine in q
         cn = np.asarray(model.cable_nodes, dtype=np.int64)
         self.cable_map = np.einsum("kj,kjdr->kdr", model.cable_weights, basis[cn])
@@ -249,9 +261,9 @@ def _frame_terms(model: Any, q: np.ndarray, w: np.ndarray, a_f: float, a_k: floa
     p = _parts(model)
     _frame_rows(np.ascontiguousarray(q, dtype=np.float64),
                 np.ascontiguousarray(w, dtype=np.float64), p.x, p.ref, p.basis, p.nodes,
-                p.grads, p.W, p.strain0, p.volume, p.lame, float(a_f), float(a_k), p.ehat,
-                p.Y1, p.Y2)
-    return p.L.T @ p.Y
+                p.grads, p.W, p.strain0, p.volume, p.lame, float(a_f), float(a_k), p.a,
+                p.omega)
+    return p.a.T @ p.omega
 
 
 def force_jacobian(model: Any, q: np.ndarray) -> np.ndarray:
