@@ -34,6 +34,7 @@ on the inputs.
 
 from __future__ import annotations
 
+import dataclasses
 from collections import OrderedDict
 
 import numpy as np
@@ -41,13 +42,15 @@ from softrom.core.hrom import HyperReducedModel
 from softrom.core.hrom_linear import step_jacobians
 from softrom.core.riccati import lqr_gain
 from softrom.core.weights import output_weight
+from softrom.fem._blas import single_threaded
 from softrom.runtime.controller import CallRecord, MPCController, Plan, PlanRequest
 from softrom.runtime.estimator import ExtendedKalmanFilter
 from softrom.runtime.scp import SCP
 from softrom.runtime.settings import ControlSettings
 from softrom.runtime.tasks import Reference
 
-__all__ = ["HROMController", "HROMFilter", "HROMPlanModel", "hrom_controller"]
+__all__ = ["HROMController", "HROMFilter", "HROMPlanModel", "hrom_controller",
+           "leading_modes"]
 
 #: Excitation of :meth:`HROMPlanModel.excursions`: each input alone at its upper bound for
 #: this long (s) from the reference state, then released for as long.
@@ -63,8 +66,9 @@ class _PlanSteps:
     #: Plan steps kept (a few calls' worth of rollouts).
     KEEP = 512
 
-    def __init__(self, model: HyperReducedModel, dt: float) -> None:
+    def __init__(self, model: HyperReducedModel, dt: float, every: int = 1) -> None:
         m = model
+        self.every = int(every)
         self.model = HyperReducedModel(dt=dt, rayleigh_mass=m.alpha,
                                        rayleigh_stiffness=m.beta, **m.arrays())
         self.dt = float(dt)
@@ -82,7 +86,8 @@ class _PlanSteps:
     def start(self, t0: float) -> None:
         """A call's plans start at ``t0`` (s): forget the Jacobians of earlier plan steps."""
         self._first = int(round(t0 / self.dt))
-        self._jacobians = {k: v for k, v in self._jacobians.items() if k >= self._first}
+        keep = self._first - self._first % self.every
+        self._jacobians = {k: v for k, v in self._jacobians.items() if k >= keep}
 
     def reset(self) -> None:
         """Forget every plan step and Jacobian (a new run)."""
@@ -116,6 +121,7 @@ class _PlanSteps:
         step = self._steps[int(i)]
         if step[4] is None:
             slot, x, u, x_next = step[:4]
+            slot -= slot % self.every
             AB = self._jacobians.get(slot)
             if AB is None:
                 J = step_jacobians(self.model, x[self.r:], x[:self.r], u)
@@ -135,6 +141,40 @@ class _Field:
     def __getitem__(self, idx: np.ndarray) -> np.ndarray:
         idx = np.atleast_1d(np.asarray(idx))
         return np.stack([self.steps.affine(i)[self.which] for i in idx])
+
+
+def leading_modes(model: HyperReducedModel, modes: int) -> HyperReducedModel:
+    """The model on the leading ``modes`` columns of its basis.
+
+    Every array of the model that depends on the basis is a projection on it (the basis
+    rows, M_r = Uᵀ M U, f_0 = Uᵀ (gravity + springs), S_r = k_s U_fᵀ U_f), so keeping the
+    leading columns U' of U is keeping their rows and blocks: the result is the Galerkin
+    projection on U' with the same kept elements and weights, what
+    :func:`~softrom.core.hrom.reduced_model` builds on U' (to round-off). POD columns come by
+    decreasing energy, so the leading ones are the best subspace of their size; the weights
+    were fitted to the forces on all r modes, of which those on the leading ones are rows.
+
+    Parameters
+    ----------
+    model : HyperReducedModel
+    modes : int
+        1 ≤ ``modes``; at least the model's r: the model itself.
+
+    Returns
+    -------
+    HyperReducedModel
+    """
+    if modes < 1:
+        raise ValueError(f"modes must be >= 1, got {modes}")
+    if modes >= model.n_modes:
+        return model
+    arrays = model.arrays()
+    arrays["node_basis"] = np.ascontiguousarray(arrays["node_basis"][:, :, :modes])
+    arrays["mass"] = np.ascontiguousarray(arrays["mass"][:modes, :modes])
+    arrays["force0"] = np.ascontiguousarray(arrays["force0"][:modes])
+    arrays["spring"] = np.ascontiguousarray(arrays["spring"][:modes, :modes])
+    return HyperReducedModel(dt=model.dt, rayleigh_mass=model.alpha,
+                             rayleigh_stiffness=model.beta, **arrays)
 
 
 class HROMPlanModel:
@@ -171,6 +211,8 @@ class HROMPlanModel:
         if abs(settings.feedback_dt - model.dt) > 1e-12:
             raise ValueError(f"control.feedback_dt = {settings.feedback_dt:g} s: the "
                              f"hyper-reduced model steps every {model.dt:g} s")
+        if settings.hrom_modes:
+            model = leading_modes(model, settings.hrom_modes)
         self.hrom = model
         self.settings = settings
         self.provenance = dict(provenance or {})
@@ -189,12 +231,14 @@ class HROMPlanModel:
         self.u_min = np.broadcast_to(np.asarray(settings.u_min, dtype=float), (m,)).copy()
         self.u_max = np.broadcast_to(np.asarray(settings.u_upper, dtype=float), (m,)).copy()
         self.rate(settings.dt)
-        states, changes = self.excursions()
+        # thousands of small products: the BLAS's threads would only wait for each other
+        with single_threaded():
+            states, changes = self.excursions()
+            J = step_jacobians(model, np.zeros(r), np.zeros(r), np.zeros(m))
+            Q = self.C_z.T @ output_weight(settings.q_weight, settings.track) @ self.C_z
+            self._gain = lqr_gain(J.A, J.B, Q, settings.r_weight * np.eye(m))[0]
         self.state_scale = _scale(states)
         self.step_change = changes
-        J = step_jacobians(model, np.zeros(r), np.zeros(r), np.zeros(m))
-        Q = self.C_z.T @ output_weight(settings.q_weight, settings.track) @ self.C_z
-        self._gain = lqr_gain(J.A, J.B, Q, settings.r_weight * np.eye(m))[0]
 
     # ------------------------------------------------------------------ dynamics
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -206,7 +250,8 @@ class HROMPlanModel:
         """The plan steps of ``dt`` (s): the model stepped at h = ``dt``."""
         steps = self._rates.get(float(dt))
         if steps is None:
-            steps = self._rates[float(dt)] = _PlanSteps(self.hrom, float(dt))
+            steps = self._rates[float(dt)] = _PlanSteps(self.hrom, float(dt),
+                                                        self.settings.hrom_jacobian_every)
         return steps
 
     @property
@@ -351,7 +396,16 @@ class HROMFilter(ExtendedKalmanFilter):
 class HROMController(MPCController):
     """:class:`~softrom.runtime.controller.MPCController` on a :class:`HROMPlanModel`: it
     tells the model when each call's plans start (the plan steps' Jacobians are kept by
-    time), and :meth:`reset` forgets everything a run leaves behind."""
+    time), gives the calls after the first (warm-started from the shifted plan) at most
+    ``control.hrom_warm_iterations`` SCP iterations, and :meth:`reset` forgets everything a
+    run leaves behind."""
+
+    def __init__(self, *args, **kwargs) -> None:  # noqa: ANN002, ANN003 - MPCController's
+        super().__init__(*args, **kwargs)
+        s = self.settings
+        self._cold = s
+        self._warm = (dataclasses.replace(s, scp_max_iterations=s.hrom_warm_iterations)
+                      if s.hrom_warm_iterations else s)
 
     def reset(self) -> None:
         """Forget the plan, the statistics, the estimate, the model's rollouts and what the
@@ -364,6 +418,7 @@ class HROMController(MPCController):
     def make_plan(self, req: PlanRequest) -> tuple[Plan, CallRecord]:
         """SCP from ``req`` on the model linearised along its plan steps."""
         self.model.start(req.t)
+        self.scp.settings = self._cold if self.plan is None else self._warm
         return super().make_plan(req)
 
 

@@ -128,6 +128,20 @@ class ControlSettings:
         help="SSMR EKF: random-walk step per feedback step of an offset on each measured tip "
              "coordinate, estimated beside the state and added to the planned output "
              "(offset-free tracking of the model's bias); 0: no offset"))
+    hrom_modes: int = setting(Int(
+        0, ge=0, unit="modes",
+        help="HROM controller: plan and filter on the leading hrom_modes modes of the ecsw "
+             "model (its Galerkin projection on them, the same elements and weights); 0: all "
+             "of its modes"))
+    hrom_jacobian_every: int = setting(Int(
+        1, ge=1, unit="steps",
+        help="HROM controller: one step Jacobian per this many plan steps (those from a "
+             "multiple of it in time share the first's, each with the affine term of its own "
+             "step); 1: every plan step its own"))
+    hrom_warm_iterations: int = setting(Int(
+        0, ge=0,
+        help="HROM controller: SCP iterations per call, at most, in the calls after the first "
+             "(those warm-started from the shifted plan); 0: control.scp_max_iterations"))
     qp_solver: str = setting(Str("auto", choices=(*QP_SOLVERS, "auto"),
                                  help="solver of the condensed tracking QP of every "
                                       "controller: DAQP (dual active set, dense, "

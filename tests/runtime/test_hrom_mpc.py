@@ -1,6 +1,7 @@
 """The nonlinear MPC on the hyper-reduced model: its plan model (rollouts, affine models
-exact at the guess, Jacobians kept per plan step), the controller tracking a reachable
-target, its registry entry, and bad settings."""
+exact at the guess, Jacobians kept per plan step or shared by a few), the model on its
+leading modes, the controller tracking a reachable target, its
+registry entry, and bad settings."""
 
 from __future__ import annotations
 
@@ -17,7 +18,11 @@ from softrom.pipeline.config import load_config
 from softrom.runtime.closed_loop import run_closed_loop, summarize
 from softrom.runtime.controllers import CONTROLLERS, LoadedModel
 from softrom.runtime.hrom import HROMPlant
-from softrom.runtime.hrom_mpc import HROMPlanModel, hrom_controller
+from softrom.runtime.hrom_mpc import (
+    HROMPlanModel,
+    hrom_controller,
+    leading_modes,
+)
 from softrom.runtime.plant import FEMPlant
 from softrom.runtime.settings import ControlSettings
 from softrom.runtime.tasks import make_task
@@ -93,6 +98,71 @@ def test_rollouts_and_affine_models_are_the_models(model):
     assert plan.jacobian_evaluations == T + 2
 
 
+def test_jacobians_shared_by_every_k_plan_steps_keep_the_affine_models_exact(model):
+    hrom, robot = model
+    s = _settings(robot, hrom_jacobian_every=2)
+    plan = HROMPlanModel(hrom, s)
+    m, T, r = hrom.n_inputs, s.horizon, hrom.n_modes
+    rng = np.random.default_rng(2)
+    U = rng.uniform(0, 0.6, size=(T, m)) * robot.input_upper
+    x0 = np.r_[rng.normal(size=r), rng.normal(scale=0.5, size=r)]
+    X, idx = plan.rollout(x0, U, s.dt)
+    dm = plan.rate(s.dt)
+    A, B, d = dm.A[idx], dm.B[idx], dm.d[idx]
+    # plan steps 0-1, 2-3 and 4 (times 0, 1 | 2, 3 | 4): one Jacobian each, at the first
+    assert plan.jacobian_evaluations == 3
+    coarse = dm.model
+    for j in (0, 2, 4):
+        J = step_jacobians(coarse, X[j, r:], X[j, :r], U[j])
+        np.testing.assert_array_equal(A[j], J.A)
+        np.testing.assert_array_equal(B[j], J.B)
+    np.testing.assert_array_equal(A[1], A[0])
+    np.testing.assert_array_equal(A[3], A[2])
+    assert np.abs(A[1] - step_jacobians(coarse, X[1, r:], X[1, :r], U[1]).A).max() > 0
+    pred = np.einsum("tij,tj->ti", A, X[:-1]) + np.einsum("tij,tj->ti", B, U) + d
+    np.testing.assert_allclose(pred, X[1:], rtol=0, atol=1e-9 * np.abs(X).max())
+    # a call from time 1 shares the Jacobians of the pairs (0, 1), (2, 3), (4, 5) the last
+    # one evaluated: its plan steps 1 … 5 need none of their own
+    plan.start(s.dt)
+    _, idx2 = plan.rollout(X[1], np.r_[U[1:], U[-1:]], s.dt)
+    A2 = dm.A[idx2]
+    for j, same in enumerate((0, 2, 2, 4, 4)):
+        np.testing.assert_array_equal(A2[j], A[same])
+    assert plan.jacobian_evaluations == 3
+    # from time 6 on, the pairs are new again
+    plan.start(6 * s.dt)
+    dm.A[plan.rollout(X[-1], U, s.dt)[1]]
+    assert plan.jacobian_evaluations == 3 + 3
+
+
+def test_leading_modes_is_the_galerkin_model_on_the_leading_basis_columns(model):
+    hrom, robot = model
+    fem = FEM(robot, solver="direct")
+    q_eq = fem.static_equilibrium()
+    rng = np.random.default_rng(0)
+    u = np.repeat(rng.uniform(0, 0.5, size=(12, fem.n_inputs)) * robot.input_upper, 15, axis=0)
+    Q, _ = fem.simulate(u, q0=q_eq)
+    U = np.linalg.svd((Q - q_eq).T, full_matrices=False)[0][:, :4]
+    elements, _ = element_set(robot)
+    direct = reduced_model(robot, U, q_eq, elements)
+    cut = leading_modes(hrom, 4)
+    assert cut.n_modes == 4 and leading_modes(hrom, hrom.n_modes) is hrom
+    # the fixed nodes' springs (1e12 mN/mm on basis rows at round-off) are round-off too:
+    # they count against the tangent they add to
+    stiffness = float(np.abs(direct.force_tangent(np.zeros(4))[1]).max())
+    for name, value in direct.arrays().items():
+        scale = stiffness if name == "spring" else (float(np.abs(value).max()) if value.size
+                                                    else 0.0)
+        np.testing.assert_allclose(getattr(cut, name), value, rtol=1e-12,
+                                   atol=1e-12 * max(scale, 1e-300), err_msg=name)
+    q, v = rng.normal(size=4), rng.normal(size=4)
+    np.testing.assert_allclose(cut.step(q, v, u[3]), direct.step(q, v, u[3]), rtol=1e-10)
+    s = _settings(robot, hrom_modes=4)
+    assert HROMPlanModel(hrom, s).n_state == 8
+    with pytest.raises(ValueError, match="modes must be >= 1"):
+        leading_modes(hrom, 0)
+
+
 def test_hrom_mpc_tracks_a_reachable_set_point_far_better_than_zero_input(model):
     hrom, robot = model
     u_star = robot.input_upper * np.array([0.35, 0.0, 0.15, 0.0])
@@ -113,6 +183,24 @@ def test_hrom_mpc_tracks_a_reachable_set_point_far_better_than_zero_input(model)
     # a run after a reset is a new controller's run: nothing of the last one carries over
     again = run_closed_loop(plant, controller, s, ref)
     np.testing.assert_array_equal(again.u, run.u)
+
+
+def test_warm_calls_take_at_most_hrom_warm_iterations(model):
+    hrom, robot = model
+    target = _target(hrom, robot.input_upper * np.array([0.35, 0.0, 0.15, 0.0]))
+    runs = {}
+    for warm in (0, 1):
+        s = _settings(robot, duration=1.5, startup_time=0.5, hrom_warm_iterations=warm)
+        ref = make_task("setpoint", {"center_x": float(target[0]),
+                                     "center_y": float(target[1])},
+                        start=s.settle_time, track=s.track)
+        controller = hrom_controller(HROMPlanModel(hrom, s), s, ref)
+        plant = HROMPlant(hrom, np.zeros(hrom.n_modes), 0.0, 0)
+        runs[warm] = [c.scp_iterations for c in run_closed_loop(plant, controller, s,
+                                                                ref).calls]
+    # the first call is cold either way: the same iterations; the warm ones are cut to one
+    assert runs[1][0] == runs[0][0] > 1
+    assert max(runs[0][1:]) > 1 and max(runs[1][1:]) == 1 and len(runs[1]) == 11
 
 
 def test_positions_only_the_filter_estimates_the_velocities(model):
