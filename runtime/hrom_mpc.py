@@ -400,8 +400,9 @@ class HROMController(MPCController):
     ``control.hrom_warm_iterations`` SCP iterations, and :meth:`reset` forgets everything a
     run leaves behind."""
 
-    def __init__(self, *args, **kwargs) -> None:  # noqa: ANN002, ANN003 - MPCController's
-        super().__init__(*args, **kwargs)
+    def __init__(self, model: HROMPlanModel, settings: ControlSettings, reference: Reference,
+                 estimator: HROMFilter, trust_region: bool = True, name: str = "hrom") -> None:
+        super().__init__(model, settings, reference, estimator, trust_region, name)
         s = self.settings
         self._cold = s
         self._warm = (dataclasses.replace(s, scp_max_iterations=s.hrom_warm_iterations)
