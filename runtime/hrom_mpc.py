@@ -19,9 +19,13 @@ rollout that reaches τ (the call's first guess, or, for the steps the previous 
 already covered, an earlier call's) and kept for every later SCP iterate and call; the
 affine term d_j is always that of the rollout the QP is built on, so the QP is exact at its
 guess. A call then evaluates ``replan_steps`` new Jacobians, not ``horizon`` × (SCP
-iterations). Rollouts apply their inputs clipped to the input box (as the robot gets them)
-and remember their plan steps: the shifted plan's rollout repeats the plan in force's
-states and costs only its new plan steps.
+iterations); with ``control.hrom_jacobian_every`` = k the plan steps of the times from a
+multiple of k dt on share the first one's Jacobian (each with its own d_j), a k-th of them.
+Rollouts apply their inputs clipped to the input box (as the robot gets them) and remember
+their plan steps: the shifted plan's rollout repeats the plan in force's states and costs
+only its new plan steps. The calls after the first start from that shifted plan and take at
+most ``control.hrom_warm_iterations`` SCP iterations; with ``control.hrom_modes`` the plans
+and the filter run on the model's projection on its leading modes (:func:`leading_modes`).
 
 The state estimate is the runtime's extended Kalman filter
 (:class:`~softrom.runtime.estimator.ExtendedKalmanFilter`) on the model at its own step
