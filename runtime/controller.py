@@ -271,13 +271,11 @@ class MPCController(ControllerBase):
         predict only)."""
         self.x_hat = self.estimator.update(y, self._u_prev)
 
-    def request(self, t: float, from_estimate: bool = False) -> PlanRequest | None:
+    def request(self, t: float) -> PlanRequest | None:
         """The plan due at ``t``, if one is: every ``replan_steps`` OCP steps.
 
         The first starts from the estimate; the next ones from the state the plan in force
-        predicts for ``t`` (``from_estimate``: from the estimate, as a plan made beside the
-        feedback must, the plan in force having run on for as long as it took), warm-started
-        from its inputs from ``t`` on.
+        predicts for ``t``, warm-started from its inputs from ``t`` on.
         """
         s = self.settings
         if not self._due(self._tick(t), s.replan_steps * s.substeps):
@@ -285,8 +283,7 @@ class MPCController(ControllerBase):
         if self.plan is None:
             return PlanRequest(t, self.x_hat.copy(), np.zeros((s.horizon, self.m)))
         knots = int(round((t - self.plan.t0) / s.dt))
-        x0 = self.x_hat.copy() if from_estimate else self.plan.X[min(knots, s.horizon)]
-        return PlanRequest(t, x0, self._shift(self.plan.U, knots))
+        return PlanRequest(t, self.plan.X[min(knots, s.horizon)], self._shift(self.plan.U, knots))
 
     def make_plan(self, req: PlanRequest) -> tuple[Plan, CallRecord]:
         """SCP from ``req``: the plan and the record of its call."""
@@ -455,7 +452,7 @@ class KoopmanController(HeldInputController):
         if y is not None:
             self._p_now = np.asarray(y)[self.rows]
 
-    def request(self, t: float, from_estimate: bool = False) -> PlanRequest | None:
+    def request(self, t: float) -> PlanRequest | None:
         """The QP due at ``t``, if one is (every ``model.dt``): the lift of the newest and
         the previous measured position and the input held in between."""
         if not self._due(self._tick(t), self.hold):
@@ -468,8 +465,7 @@ class KoopmanController(HeldInputController):
             return None
         psi = (self.model.lift(self._p_now, p_prev, self._u_hold) if self.L is None
                else self._z[:self.model.n_lifted])
-        knots = 1 if self.plan is None else max(int(round((t - self.plan.t0) / self.model.dt)),
-                                                 1 if not from_estimate else 0)
+        knots = 1 if self.plan is None else max(int(round((t - self.plan.t0) / self.model.dt)), 1)
         return PlanRequest(t, psi, self._shift(self._U, knots), {"p_ref": self.qp.p_ref.copy()})
 
     def _filter(self) -> None:

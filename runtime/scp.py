@@ -471,6 +471,11 @@ class _DAQP:
     Between calls the workspace keeps its working set: the next solve starts from the last
     one's active constraints, the warm start of an active-set method (``u_warm`` is not
     used). A failed solve leaves no working set behind: the next one starts cold.
+
+    The workspace reads the problem through pointers into the arrays it was given, so
+    those are this object's own buffers, set up once and overwritten in place before each
+    update: an update passes the very arrays again (no conversion, no copy) and names only
+    what changed, so the Hessian is factorised only when it is new.
     """
 
     def __init__(self, qp: TrackingQP, eps: float, max_iter: int) -> None:
@@ -484,54 +489,59 @@ class _DAQP:
         self.setups = 0
         self._H = np.zeros((qp.nv, qp.nv))
         self._Ag = np.zeros((qp.nc - qp.nv, qp.nv))
-        self._cold = np.zeros(qp.nc, dtype=np.intc)
+        self._f = np.zeros(qp.nv)
+        self._bu = np.zeros(qp.nc)
+        self._bl = np.zeros(qp.nc)
+        self._sense = np.zeros(qp.nc, dtype=np.intc)
         self._warm = False
-        self._changed: dict[str, np.ndarray] = {}
+        self._new_H = self._new_A = True
 
     def load(self, P: np.ndarray, reuse: bool, same_rows: bool) -> None:
         """Take the Hessian's input block ``P`` (nu, nu) and the QP's current A, q, l, u;
         ``reuse``: the matrices are those of the last call; ``same_rows``: A is."""
         qp, nu = self.qp, self.qp.nu
-        changed: dict[str, np.ndarray] = {}
-        # DAQP keeps the arrays it is given: hand it copies the next build cannot touch.
-        if not reuse and not np.array_equal(P, self._H[:nu, :nu]):
-            self._H = self._H.copy()
-            self._H[:nu, :nu] = P
-            changed["H"] = self._H
-        Ag = qp._A[qp.nv:]
-        if not (reuse or same_rows) and not np.array_equal(Ag, self._Ag):
-            self._Ag = Ag.copy()
-            changed["A"] = self._Ag
-        changed["f"] = qp._q.copy()
-        changed["bupper"] = np.minimum(qp._u, _DAQP_INF)
-        changed["blower"] = np.maximum(qp._l, -_DAQP_INF)
-        self._changed = changed
+        H = self._H[:nu, :nu]
+        if not reuse and not np.array_equal(P, H):
+            H[...] = P
+            self._new_H = True
+        if not (reuse or same_rows):
+            Ag = qp._A[qp.nv:]
+            if not np.array_equal(Ag, self._Ag):
+                self._Ag[...] = Ag
+                self._new_A = True
+        self._f[...] = qp._q
+        np.minimum(qp._u, _DAQP_INF, out=self._bu)
+        np.maximum(qp._l, -_DAQP_INF, out=self._bl)
 
     def solve(self, u_warm: np.ndarray | None) -> tuple[np.ndarray | None, str, int]:
         """Solve the loaded QP: (solution [w; s] or ``None`` on failure, status,
         iterations)."""
-        data = self._changed
-        iterations = 0
+        model = self._model
         if self.setups == 0:
-            flag, _ = self._model.setup(self._H, data["f"], self._Ag, data["bupper"],
-                                        data["blower"], self._cold.copy())
+            flag, _ = model.setup(self._H, self._f, self._Ag, self._bu, self._bl, self._sense)
             if flag < 0:
                 return None, f"set-up failed: {_DAQP_STATUS.get(flag, flag)}", 0
             self.setups += 1
         else:
-            flag = self._model.update(**data, **({} if self._warm
-                                                 else {"sense": self._cold.copy()}))
+            if not self._warm:
+                self._sense[...] = 0
+            flag = model.update(H=self._H if self._new_H else None,
+                                A=self._Ag if self._new_A else None, f=self._f,
+                                bupper=self._bu, blower=self._bl,
+                                sense=None if self._warm else self._sense)
             if flag < 0:
                 self._warm = False
                 return None, f"update failed: {_DAQP_STATUS.get(flag, flag)}", 0
-        x, _, flag, info = self._model.solve()
-        iterations += int(info["iterations"])
+        self._new_H = self._new_A = False
+        x, _, flag, info = model.solve()
+        iterations = int(info["iterations"])
         if flag != 1 and self._warm:
             # The last working set may not fit the new problem: once more from scratch.
-            self._model.update(sense=self._cold.copy())
-            x, _, flag, info = self._model.solve()
+            self._sense[...] = 0
+            model.update(sense=self._sense)
+            x, _, flag, info = model.solve()
             iterations += int(info["iterations"])
-        ok = flag == 1 and x is not None and bool(np.all(np.isfinite(x)))
+        ok = flag == 1 and bool(np.all(np.isfinite(x)))
         self._warm = ok
         return (x if ok else None), _DAQP_STATUS.get(flag, f"exit flag {flag}"), iterations
 

@@ -171,15 +171,14 @@ class SSMRController(HeldInputController):
         if self.settings.ssmr_observer == "ekf":
             self._filter(p)
 
-    def request(self, t: float, from_estimate: bool = False) -> PlanRequest | None:
+    def request(self, t: float) -> PlanRequest | None:
         """The plan due at ``t``, if one is (every ``ssmr_dt``): from the estimate (or the
         chart), warm-started from the plan in force shifted to ``t``."""
         if not self._due(self._tick(t), self.hold):
             return None
         if self.settings.ssmr_observer == "chart" or not self._filtering:
             self._x = self._observe()
-        knots = 1 if self.plan is None else max(int(round((t - self.plan.t0) / self.dt)),
-                                                 1 if not from_estimate else 0)
+        knots = 1 if self.plan is None else max(int(round((t - self.plan.t0) / self.dt)), 1)
         X_prev = None if self._X is None else self._shift(self._X, knots)
         return PlanRequest(t, self._x.copy(), self._shift(self._U, knots),
                            {"X_prev": X_prev, "offset": self._offset.copy()})
