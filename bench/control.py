@@ -7,8 +7,8 @@ turns runs into the reported numbers:
   times also as ratios to :func:`baseline_qp_ms`, a fixed small OSQP solve timed in the same
   process (the machine is shared and noisy: absolute times mean little).
 - :func:`solver_comparison`: the same loop with each QP solver (``control.qp_solver``) in one
-  process: whether they agree on the MSE (:data:`SAME_MSE_MM2`) and DAQP's times per OSQP's;
-  :func:`solver_table` prints them side by side.
+  process: whether they agree on the MSE (:data:`SAME_MSE_MM2`) and each one's times per
+  OSQP's; :func:`solver_table` prints them side by side.
 - :func:`ssmr_report`: SSMR against TPWL + SCP on one plant, the models' open-loop tip errors
   (:func:`open_loop_errors`) under the TPWL + SCP run's inputs, and both closed loops.
 - :func:`paper_table1`: the paper's Table I (``paper_table1.json``), which the comparison
@@ -117,38 +117,43 @@ def _load_average() -> float | None:
 
 
 def solver_comparison(reports: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
-    """The same closed loop with each QP solver, side by side.
+    """The same closed loop with each QP solver, side by side, each against OSQP's.
 
     Parameters
     ----------
     reports : mapping
-        ``{"osqp": entry, "daqp": entry}``: :func:`control_report` of the run with each
-        ``control.qp_solver``, measured in the same process.
+        ``{"osqp": entry, "daqp": entry, ...}``: :func:`control_report` of the run with each
+        ``control.qp_solver``, measured in the same process; OSQP's is the reference.
 
     Returns
     -------
     dict
-        ``mse_difference_mm2`` (|daqp - osqp|), ``same_mse`` (within :data:`SAME_MSE_MM2`),
-        ``daqp_per_osqp``: the ratios of the QP time's mean, min and max and of the
-        controller call's mean (< 1: DAQP is faster); ``load_average``: the machine's
+        ``mse_difference_mm2`` (the largest |solver - osqp|), ``same_mse`` (every one within
+        :data:`SAME_MSE_MM2`); per other solver ``<solver>_mse_difference_mm2`` and
+        ``<solver>_per_osqp``: the ratios of the QP time's mean, min and max and of the
+        controller call's mean (< 1: faster than OSQP); ``load_average``: the machine's
         1-minute load when the runs had ended (``None`` where the system has none): other
         processes on a shared machine slow every time down.
     """
-    a, b = reports["osqp"], reports["daqp"]
-    diff = abs(float(b["mse_mm2"]) - float(a["mse_mm2"]))
+    a = reports["osqp"]
 
     def ratio(x: float, y: float) -> float:
         return float(x) / float(y) if y > 0 else float("nan")
 
-    return {
-        "mse_difference_mm2": diff,
-        "same_mse": diff <= SAME_MSE_MM2,
-        "daqp_per_osqp": {
+    out: dict[str, Any] = {}
+    worst = 0.0
+    for solver, b in reports.items():
+        if solver == "osqp":
+            continue
+        diff = abs(float(b["mse_mm2"]) - float(a["mse_mm2"]))
+        worst = max(worst, diff)
+        out[f"{solver}_mse_difference_mm2"] = diff
+        out[f"{solver}_per_osqp"] = {
             **{f"qp_{k}": ratio(b["qp_ms"][k], a["qp_ms"][k]) for k in ("mean", "min", "max")},
             "controller_mean": ratio(b["controller_ms"]["mean"], a["controller_ms"]["mean"]),
-        },
-        "load_average": _load_average(),
-    }
+        }
+    return {"mse_difference_mm2": worst, "same_mse": worst <= SAME_MSE_MM2, **out,
+            "load_average": _load_average()}
 
 
 def solver_table(entry: Mapping[str, Any]) -> str:
@@ -157,30 +162,35 @@ def solver_table(entry: Mapping[str, Any]) -> str:
     Parameters
     ----------
     entry : mapping
-        ``{"osqp": report, "daqp": report, **solver_comparison(...)}``: the
-        :func:`control_report` of each solver's run and their :func:`solver_comparison`.
+        ``{"osqp": report, "daqp": report, ..., **solver_comparison(...)}``: the
+        :func:`control_report` of each solver's run (those of :data:`QP_SOLVERS` it holds)
+        and their :func:`solver_comparison`.
 
     Returns
     -------
     str
         A row per solver (QP mean, controller call mean and max in ms, MSE in mm², SCP
-        iterations per call, fallbacks), the row of DAQP's times per OSQP's with the MSE
-        difference, and the machine's load.
+        iterations per call, fallbacks), a row per other solver of its times per OSQP's with
+        the MSE difference, and the machine's load.
     """
-    head = (f"  {'solver':<11}{'QP mean':>9}{'call mean':>11}{'call max':>10}"
+    from softrom.runtime.settings import QP_SOLVERS
+
+    solvers = [s for s in QP_SOLVERS if s in entry]
+    head = (f"  {'solver':<15}{'QP mean':>9}{'call mean':>11}{'call max':>10}"
             f"{'MSE (mm²)':>13}{'SCP it.':>9}{'fallbacks':>11}")
     lines = [head, "  " + "-" * (len(head) - 2)]
-    for solver in ("osqp", "daqp"):
+    for solver in solvers:
         r = entry[solver]
-        lines.append(f"  {solver:<11}{r['qp_ms']['mean']:>9.3f}"
+        lines.append(f"  {solver:<15}{r['qp_ms']['mean']:>9.3f}"
                      f"{r['controller_ms']['mean']:>11.3f}{r['controller_ms']['max']:>10.2f}"
                      f"{r['mse_mm2']:>13.6f}{r['scp_iterations_mean']:>9.2f}"
                      f"{r['fallbacks']:>11d}")
-    ratio = entry["daqp_per_osqp"]
-    same = "same" if entry["same_mse"] else "DIFFERENT"
-    lines.append(f"  {'daqp/osqp':<11}{ratio['qp_mean']:>8.2f}x"
-                 f"{ratio['controller_mean']:>10.2f}x{'':>10}"
-                 f"   Δ {entry['mse_difference_mm2']:.1e} ({same})")
+    for solver in solvers[1:]:
+        ratio = entry[f"{solver}_per_osqp"]
+        diff = entry[f"{solver}_mse_difference_mm2"]
+        same = "same" if diff <= SAME_MSE_MM2 else "DIFFERENT"
+        lines.append(f"  {solver + '/osqp':<15}{ratio['qp_mean']:>8.2f}x"
+                     f"{ratio['controller_mean']:>10.2f}x{'':>10}   Δ {diff:.1e} ({same})")
     load = entry.get("load_average")
     lines.append("  (ms; QP: the solver's update and solve, summed over a call's QPs; call: the "
                  "whole plan,\n  rollouts and QP builds included; the machine's 1-minute load "

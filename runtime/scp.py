@@ -32,6 +32,7 @@ import numba as nb
 import numpy as np
 import osqp
 import scipy.sparse as sp
+from softrom.runtime.activeset import ACTIVE_SET_STATUS, solve_penalty_box_qp
 from softrom.runtime.model import ReducedModel
 from softrom.runtime.settings import QP_SOLVERS, ControlSettings
 
@@ -239,6 +240,8 @@ class TrackingQP:
         self._l[nu:nu + ns] = 0.0
         self._q = np.zeros(self.nv)
         self._q[nu:] = slack_penalty
+        self.slack_penalty = float(slack_penalty)
+        self.u_scale_T = np.tile(self.u_scale, T)
         self._G = np.zeros((T + 1, n, nu))
         self._free = np.zeros((T + 1, n))
         self._B0 = np.zeros((T, n, m))     # a stand-in of the inputs' map when G is kept
@@ -254,8 +257,7 @@ class TrackingQP:
         self._model: tuple | None = None         # (A, B, C, E, P) of the last build
         self._gram: tuple | None = None          # (Gt, Gt' Gt) of the trust penalty on it
         self.solver = solver
-        self._solver: _OSQP | _DAQP = (_OSQP if solver == "osqp" else _DAQP)(self, eps,
-                                                                             max_iter)
+        self._solver: _OSQP | _DAQP | _ActiveSet = _BACKENDS[solver](self, eps, max_iter)
 
     @property
     def setups(self) -> int:
@@ -544,6 +546,79 @@ class _DAQP:
         ok = flag == 1 and bool(np.all(np.isfinite(x)))
         self._warm = ok
         return (x if ok else None), _DAQP_STATUS.get(flag, f"exit flag {flag}"), iterations
+
+
+@nb.njit(cache=True, nogil=True)
+def _solve_with_slacks(P: np.ndarray, g: np.ndarray, E: np.ndarray, lo: np.ndarray,
+                       hi: np.ndarray, rho: float, w_lo: np.ndarray, w_hi: np.ndarray,
+                       x: np.ndarray, max_iter: int) -> tuple[int, int]:  # pragma: no cover
+    """:func:`solve_penalty_box_qp` on ``x[:nu]`` (the start, then the solution), the slacks
+    ``x[nu:]`` (each row's distance to its box) filled in."""
+    nu = P.shape[0]
+    w = x[:nu]
+    flag, iterations = solve_penalty_box_qp(P, g, E, lo, hi, rho, w_lo, w_hi, w, max_iter)
+    for i in range(E.shape[0]):
+        z = 0.0
+        for j in range(nu):
+            z += E[i, j] * w[j]
+        x[nu + i] = max(lo[i] - z, z - hi[i], 0.0)
+    return flag, iterations
+
+
+class _ActiveSet:
+    """The QP by :func:`~softrom.runtime.activeset.solve_penalty_box_qp`: the slacks
+    eliminated (each is its row's distance to the output box, whose exact penalty the
+    solver's objective holds), the input box as bounds.
+
+    Nothing is kept between calls but the last solution: a solve starts from the inputs
+    given (the SCP's current iterate) or else from it. Only the output rows of
+    :class:`TrackingQP` are penalised; its trust-region rows (``trust_mode =
+    "constraint"``) are hard constraints, which this solver does not take.
+    """
+
+    def __init__(self, qp: TrackingQP, eps: float, max_iter: int) -> None:
+        if qp.trust_rows:
+            raise ValueError("solver 'activeset' takes the trust region as a penalty only "
+                             "(trust_mode = 'penalty'), not as constraint rows")
+        self.qp = qp
+        self.max_iter = int(max_iter)
+        self.setups = 0
+        nu, ns = qp.nu, qp.ns
+        r = nu + ns
+        self._E = np.zeros((ns, nu))
+        self._x = np.zeros(qp.nv)
+        self._P = np.eye(nu)
+        # Views of the QP's vectors, which it overwrites in place: made once, not per solve.
+        self._g, self._w_lo, self._w_hi = qp._q[:nu], qp._l[:nu], qp._u[:nu]
+        self._lo, self._hi = qp._l[r:r + ns], qp._u[r + ns:r + 2 * ns]
+        # Compile (or load the cached code) now, not in the first solve.
+        _solve_with_slacks(self._P, self._g, self._E, self._lo, self._hi, 1.0, self._w_lo,
+                           self._w_hi, np.zeros(qp.nv), 0)
+
+    def load(self, P: np.ndarray, reuse: bool, same_rows: bool) -> None:
+        """Take the Hessian's input block ``P`` (nu, nu) and the QP's current A, q, l, u;
+        ``same_rows``: the output rows are those of the last call."""
+        self._P = P
+        if not (reuse or same_rows) or self.setups == 0:
+            r = self.qp.nu + self.qp.ns
+            self._E[...] = self.qp._A[r:r + self.qp.ns, :self.qp.nu]
+
+    def solve(self, u_warm: np.ndarray | None) -> tuple[np.ndarray | None, str, int]:
+        """Solve the loaded QP: (solution [w; s] or ``None`` on failure, status,
+        iterations)."""
+        qp, x = self.qp, self._x
+        if u_warm is not None:
+            np.divide(np.ravel(u_warm), qp.u_scale_T, out=x[:qp.nu])
+        flag, iterations = _solve_with_slacks(self._P, self._g, self._E, self._lo, self._hi,
+                                              qp.slack_penalty, self._w_lo, self._w_hi, x,
+                                              self.max_iter)
+        self.setups = 1
+        if flag != 1:
+            return None, ACTIVE_SET_STATUS.get(flag, f"exit flag {flag}"), iterations
+        return x.copy(), "optimal", iterations
+
+
+_BACKENDS = {"osqp": _OSQP, "daqp": _DAQP, "activeset": _ActiveSet}
 
 
 @nb.njit(cache=True, nogil=True)

@@ -16,7 +16,7 @@ __all__ = ["AXES", "CONTROL_TABLE", "QP_SOLVERS", "ControlSettings", "SettingsEr
 AXES = ("x", "y", "z")
 
 #: The solvers of the tracking QP (``softrom.runtime.scp.TrackingQP``).
-QP_SOLVERS = ("osqp", "daqp")
+QP_SOLVERS = ("osqp", "daqp", "activeset")
 
 
 class SettingsError(ValueError):
@@ -132,8 +132,12 @@ class ControlSettings:
                                  help="solver of the condensed tracking QP of every "
                                       "controller: DAQP (dual active set, dense, "
                                       "warm-started from the last working set, ends on "
-                                      "the QP's solution) or OSQP (ADMM, sparse, stops "
-                                      "within qp_eps of it); both solve the same QP. "
+                                      "the QP's solution), activeset (softrom's compiled "
+                                      "primal active set on the QP without its slacks, "
+                                      "started from the SCP's iterate, ends on the QP's "
+                                      "solution; trust_mode = \"penalty\" only) or OSQP "
+                                      "(ADMM, sparse, stops within qp_eps of it); all "
+                                      "solve the same QP. "
                                       "\"auto\": DAQP for the QPs with a trust region "
                                       "(TPWL + SCP), OSQP for the others (ROMPC, Koopman, "
                                       "SSMR, ARX), the choice of the side-by-side "
@@ -201,6 +205,9 @@ class ControlSettings:
             ("qp_solver", self.qp_solver in (*QP_SOLVERS, "auto"),
              f"must be one of {', '.join(map(repr, (*QP_SOLVERS, 'auto')))}, got "
              f"{self.qp_solver!r}"),
+            ("qp_solver", not (self.qp_solver == "activeset" and self.trust_mode == "constraint"),
+             "'activeset' takes the trust region as a penalty only, but trust_mode = "
+             "'constraint' makes it rows"),
         ]
         for key, ok, msg in checks:
             if not ok:

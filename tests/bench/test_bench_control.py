@@ -78,6 +78,12 @@ def test_solver_comparison_gives_the_mse_difference_and_daqps_times_per_osqps():
                                                   "qp_max": 0.5, "controller_mean": 0.75})
     apart = solver_comparison({"osqp": osqp, "daqp": _summary(mse_mm2=0.05 + 2e-6)})
     assert not apart["same_mse"]
+    # Every solver against OSQP: the difference reported is the largest.
+    three = solver_comparison({"osqp": osqp, "daqp": daqp,
+                               "activeset": _summary(mse_mm2=0.05 - 9e-7)})
+    assert three["activeset_mse_difference_mm2"] == pytest.approx(9e-7, rel=1e-6)
+    assert three["mse_difference_mm2"] == pytest.approx(9e-7, rel=1e-6) and three["same_mse"]
+    assert three["daqp_per_osqp"] == out["daqp_per_osqp"]
 
 
 def test_the_solver_table_puts_both_solvers_times_side_by_side_with_their_ratio():
@@ -120,21 +126,25 @@ def test_bench_control_runs_both_solvers_in_one_run_side_by_side(tiny_store):
     lines = res.output.splitlines()
     head = next(i for i, line in enumerate(lines) if line.split()[:3] == ["solver", "QP",
                                                                           "mean"])
-    rows = {line.split()[0]: line.split() for line in lines[head + 2:head + 5]}
-    assert set(rows) == {"osqp", "daqp", "daqp/osqp"}
-    qp = {solver: float(rows[solver][1]) for solver in ("osqp", "daqp")}
-    call = {solver: float(rows[solver][2]) for solver in ("osqp", "daqp")}
+    rows = {line.split()[0]: line.split() for line in lines[head + 2:head + 7]}
+    assert set(rows) == {"osqp", "daqp", "activeset", "daqp/osqp", "activeset/osqp"}
+    qp = {solver: float(rows[solver][1]) for solver in ("osqp", "daqp", "activeset")}
+    call = {solver: float(rows[solver][2]) for solver in ("osqp", "daqp", "activeset")}
     assert all(v > 0 for v in (*qp.values(), *call.values()))
-    # The ratio row is the rows' own ratio (to the printed digits).
-    assert float(rows["daqp/osqp"][1].rstrip("x")) == pytest.approx(qp["daqp"] / qp["osqp"],
-                                                                    abs=0.01)
-    assert float(rows["daqp/osqp"][2].rstrip("x")) == pytest.approx(
-        call["daqp"] / call["osqp"], abs=0.01)
-    assert "after the runs:" in lines[head + 6]
+    # The ratio rows are the rows' own ratios (to the printed digits).
+    for solver in ("daqp", "activeset"):
+        ratio = rows[f"{solver}/osqp"]
+        assert float(ratio[1].rstrip("x")) == pytest.approx(qp[solver] / qp["osqp"],
+                                                            abs=0.01)
+        assert float(ratio[2].rstrip("x")) == pytest.approx(call[solver] / call["osqp"],
+                                                            abs=0.01)
+    assert "after the runs:" in lines[head + 8]
     json_res = CliRunner().invoke(main, ["bench", "control", "--configs", "tiny", "--store",
                                          str(tiny_store), "--duration", "4", "--json"])
     assert json_res.exit_code == 0, json_res.output
     entry = json.loads(json_res.output)["tiny"]
     assert set(entry["daqp_per_osqp"]) == {"qp_mean", "qp_min", "qp_max", "controller_mean"}
-    assert entry["mse_difference_mm2"] == pytest.approx(
-        abs(entry["daqp"]["mse_mm2"] - entry["osqp"]["mse_mm2"]))
+    assert set(entry["activeset_per_osqp"]) == set(entry["daqp_per_osqp"])
+    assert entry["mse_difference_mm2"] == pytest.approx(max(
+        abs(entry[solver]["mse_mm2"] - entry["osqp"]["mse_mm2"])
+        for solver in ("daqp", "activeset")))

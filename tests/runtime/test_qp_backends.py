@@ -147,7 +147,10 @@ def test_an_unknown_solver_is_a_settings_error_naming_the_key_and_the_choices():
     with pytest.raises(SettingsError) as info:
         ControlSettings(qp_solver="nope")
     assert info.value.key == "control.qp_solver"
-    assert "'osqp', 'daqp'" in str(info.value) and "'nope'" in str(info.value)
+    assert "'osqp', 'daqp', 'activeset'" in str(info.value) and "'nope'" in str(info.value)
+    with pytest.raises(SettingsError, match="trust_mode = 'constraint'") as info:
+        ControlSettings(qp_solver="activeset", trust_mode="constraint")
+    assert info.value.key == "control.qp_solver"
 
 
 def test_an_unknown_solver_in_a_config_is_a_config_error(tmp_path):
@@ -184,5 +187,5 @@ def test_auto_is_the_default_and_picks_daqp_for_the_trust_region_qps_only(paper_
     # An explicit choice is kept.
     assert SCP(linear_pwa, ControlSettings(qp_solver="osqp").for_robot(LIMITS)
                ).qp.solver == "osqp"
-    with pytest.raises(ValueError, match="'osqp', 'daqp' or 'auto'"):
+    with pytest.raises(ValueError, match="'osqp', 'daqp', 'activeset' or 'auto'"):
         TrackingQP(n, m, T, np.ones((2, n)), np.zeros(2), solver="gurobi", **kw)
