@@ -116,7 +116,7 @@ def test_the_step_sizes_and_the_cost_are_the_numpy_expressions_bit_for_bit(pwa):
     assert np.isnan(err) and not np.isnan(pred) and np.isnan(change)
 
 
-@pytest.mark.parametrize("solver", ["daqp", "osqp"])
+@pytest.mark.parametrize("solver", ["daqp", "osqp", "activeset"])
 def test_models_recognised_by_identity_give_the_plans_of_models_compared_by_value(pwa, solver):
     # The SCP hands TrackingQP the very (read-only) arrays again when the regions repeat;
     # the plans must be those of comparing fresh copies by value, bit for bit.
