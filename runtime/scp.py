@@ -137,16 +137,18 @@ class TrackingQP:
         Per-state scale of the trust region; ``None``: no trust-region rows at all.
     trust_states : ndarray of int, optional
         States the trust region bounds (default all).
-    solver : {"daqp", "osqp", "auto"}
-        The backend (:data:`QP_SOLVERS`; ``control.qp_solver``); ``"auto"``: DAQP when
-        there is a trust region (``state_scale``: the QPs of TPWL + SCP, whose Hessian
-        changes at every solve, so OSQP would factorise anew each time), OSQP otherwise
+    solver : {"activeset", "daqp", "osqp", "auto"}
+        The backend (:data:`QP_SOLVERS`; ``control.qp_solver``); ``"auto"``: the active set
+        when there is a trust region as a penalty (``state_scale``: the QPs of TPWL + SCP,
+        whose Hessian changes at every solve, so a solver that keeps a factorisation would
+        factorise anew each time), DAQP for one as constraint rows, OSQP without one
         (docs/method.md, the solvers compared per controller).
     eps : float
         OSQP's absolute and relative tolerance (DAQP, an active-set method, solves to its
         own feasibility tolerance).
     max_iter : int
-        Iterations per solve, at most: ADMM iterations (OSQP) or working-set changes (DAQP).
+        Iterations per solve, at most: ADMM iterations (OSQP) or working-set changes (DAQP,
+        the active set).
 
     Attributes
     ----------
@@ -164,7 +166,8 @@ class TrackingQP:
         if trust_mode not in ("penalty", "constraint"):
             raise ValueError(f"trust_mode: 'penalty' or 'constraint', got {trust_mode!r}")
         if solver == "auto":
-            solver = "daqp" if state_scale is not None else "osqp"
+            solver = ("osqp" if state_scale is None
+                      else "activeset" if trust_mode == "penalty" else "daqp")
         if solver not in QP_SOLVERS:
             raise ValueError(f"solver: one of {', '.join(map(repr, QP_SOLVERS))} or 'auto', "
                              f"got {solver!r}")

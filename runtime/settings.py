@@ -138,10 +138,11 @@ class ControlSettings:
                                       "solution; trust_mode = \"penalty\" only) or OSQP "
                                       "(ADMM, sparse, stops within qp_eps of it); all "
                                       "solve the same QP. "
-                                      "\"auto\": DAQP for the QPs with a trust region "
-                                      "(TPWL + SCP), OSQP for the others (ROMPC, Koopman, "
-                                      "SSMR, ARX), the choice of the side-by-side "
-                                      "measurement of docs/method.md"))
+                                      "\"auto\": activeset for the QPs with a trust region "
+                                      "(TPWL + SCP; DAQP with trust_mode = \"constraint\"), "
+                                      "OSQP for the others (ROMPC, Koopman, SSMR, ARX), the "
+                                      "choice of the side-by-side measurement of "
+                                      "docs/method.md"))
     qp_eps: float = setting(Float(1e-4, gt=0, unit="1",
                                   help="OSQP absolute and relative tolerance (DAQP solves "
                                        "to its own feasibility tolerance)"))
