@@ -12,8 +12,10 @@ with p_j = C_p x_j + p_ref the end effector's k tracked coordinates (``control.t
 states are eliminated (the "condensed" form): x_j is affine in the inputs, so the QP has only
 T m inputs and k T slacks as variables. One solver object lives as long as the QP and is only
 updated by values: OSQP (ADMM on the sparse form, whose pattern causality fixes: ``Px``,
-``Ax``, ``q``, ``l``, ``u``) or DAQP (a dual active-set method on the dense form, warm-started
-from the previous call's working set). Both solve the same problem, slacks included.
+``Ax``, ``q``, ``l``, ``u``), DAQP (a dual active-set method on the dense form, warm-started
+from the previous call's working set) or the compiled primal active set of
+:mod:`softrom.runtime.activeset` (the slacks eliminated into its exact-penalty objective,
+started from the inputs given). All solve the same problem.
 
 At these sizes (a few knots, tens of states) the loops cost more in the interpreter than in
 arithmetic, so the PWA rollout, the condensing recurrences and an SCP step's sizes
@@ -114,7 +116,7 @@ def _output_rows(C: np.ndarray, G: np.ndarray) -> np.ndarray:  # pragma: no cove
 
 
 class TrackingQP:
-    """The condensed tracking QP with a fixed sparsity pattern on one OSQP object.
+    """The condensed tracking QP with a fixed sparsity pattern on one solver object.
 
     Parameters
     ----------
@@ -573,8 +575,8 @@ class _ActiveSet:
     eliminated (each is its row's distance to the output box, whose exact penalty the
     solver's objective holds), the input box as bounds.
 
-    Nothing is kept between calls but the last solution: a solve starts from the inputs
-    given (the SCP's current iterate) or else from it. Only the output rows of
+    Nothing is kept between calls but where the last solve ended: a solve starts from the
+    inputs given (the SCP's current iterate) or else from there. Only the output rows of
     :class:`TrackingQP` are penalised; its trust-region rows (``trust_mode =
     "constraint"``) are hard constraints, which this solver does not take.
     """

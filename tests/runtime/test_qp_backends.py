@@ -1,4 +1,4 @@
-"""The tracking QP's two backends, OSQP and DAQP: the same QP, the same solution."""
+"""The tracking QP's backends, OSQP, DAQP and the active set: the same QP, the same solution."""
 
 from __future__ import annotations
 
