@@ -15,6 +15,7 @@ import numpy as np
 from scipy.linalg.lapack import dpotrf as _potrf
 from scipy.linalg.lapack import dpotrs as _potrs
 from softrom.runtime.model import ReducedModel
+from softrom.runtime.scp import _Rollout
 
 __all__ = ["EKF", "ExtendedKalmanFilter", "FilterModel", "Luenberger"]
 
@@ -145,13 +146,16 @@ class _PWAFilterModel:
     def __init__(self, model: ReducedModel, dt: float, rows: np.ndarray | None = None) -> None:
         self.model = model
         self.dm = model.rate(dt)
+        # The nearest point of every step, compiled (the interpreter's cost of the metric's
+        # query exceeds its arithmetic at this size): the same point as model.nearest.
+        self._nearest = _Rollout(model, dt).nearest
         self.n_state = model.n_state
         rows = slice(None) if rows is None else np.asarray(rows, dtype=np.intp)
         self.C = np.ascontiguousarray(model.C_y[rows])
         self.c = model.y_ref[rows]
 
     def predict(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        i = self.model.nearest(x)
+        i = self._nearest(x)
         A = self.dm.A[i]
         return A @ x + self.dm.B[i] @ u + self.dm.d[i], A
 

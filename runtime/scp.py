@@ -627,6 +627,27 @@ _BACKENDS = {"osqp": _OSQP, "daqp": _DAQP, "activeset": _ActiveSet}
 
 
 @nb.njit(cache=True, nogil=True)
+def _nearest(x: np.ndarray, mi: np.ndarray, sw: np.ndarray, pwT: np.ndarray, pw2: np.ndarray,
+             v: np.ndarray) -> int:  # pragma: no cover - compiled
+    """:meth:`PointMetric.nearest` of ``x`` (n,) by its scores (``mi``, ``sw``, ``pwT``,
+    ``pw2``: its weighted states and points); ``v`` (len(mi),) is scratch."""
+    N = pw2.shape[0]
+    best = 0
+    if N > 1 and mi.shape[0] > 0:
+        for a in range(mi.shape[0]):
+            v[a] = x[mi[a]] * sw[a]
+        # The products and sums of PointMetric.nearest in its order (the same BLAS
+        # matrix-vector kernel), so the first minimum is the same point.
+        score = np.dot(v, pwT)
+        low = pw2[0] - 2.0 * score[0]
+        for p in range(1, N):
+            value = pw2[p] - 2.0 * score[p]
+            if value < low:
+                low, best = value, p
+    return best
+
+
+@nb.njit(cache=True, nogil=True)
 def _pwa_rollout(x0: np.ndarray, u: np.ndarray, mi: np.ndarray, sw: np.ndarray,
                  pwT: np.ndarray, pw2: np.ndarray, A: np.ndarray, B: np.ndarray,
                  d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - compiled
@@ -634,25 +655,14 @@ def _pwa_rollout(x0: np.ndarray, u: np.ndarray, mi: np.ndarray, sw: np.ndarray,
     (T + 1, n) and regions (T,), the nearest point by PointMetric's scores (``mi``, ``sw``,
     ``pwT``, ``pw2``: its weighted states and points), the points' models ``A``, ``B``,
     ``d``."""
-    T, N = u.shape[0], pw2.shape[0]
+    T = u.shape[0]
     X = np.empty((T + 1, x0.shape[0]))
     X[0] = x0
     regions = np.empty(T, dtype=np.intp)
     v = np.empty(mi.shape[0])
     for j in range(T):
         x = X[j]
-        best = 0
-        if N > 1 and mi.shape[0] > 0:
-            for a in range(mi.shape[0]):
-                v[a] = x[mi[a]] * sw[a]
-            # The products and sums of PointMetric.nearest in its order (the same BLAS
-            # matrix-vector kernel), so the first minimum is the same point.
-            score = np.dot(v, pwT)
-            low = pw2[0] - 2.0 * score[0]
-            for p in range(1, N):
-                value = pw2[p] - 2.0 * score[p]
-                if value < low:
-                    low, best = value, p
+        best = _nearest(x, mi, sw, pwT, pw2, v)
         regions[j] = best
         X[j + 1] = np.dot(A[best], x) + np.dot(B[best], u[j]) + d[best]
     return X, regions
@@ -680,13 +690,19 @@ class _Rollout:
         self._pwT = np.ascontiguousarray(pw.T)
         self._pw2 = np.einsum("ij,ij->i", pw, pw)
         self._A, self._B, self._d = (_vector(a) for a in (dm.A, dm.B, dm.d))
+        self._v = np.empty(self._mi.shape[0])
         # Compile (or load the cached code) now, not in the first controller call.
         self(np.zeros(model.n_state), np.zeros((1, model.n_inputs)))
+        self.nearest(np.zeros(model.n_state))
 
     def __call__(self, x0: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """States (T + 1, n) and regions (T,) of the inputs ``u`` (T, m) from ``x0`` (n,)."""
         return _pwa_rollout(_vector(x0), _vector(u), self._mi, self._sw, self._pwT,
                             self._pw2, self._A, self._B, self._d)
+
+    def nearest(self, x: np.ndarray) -> int:
+        """:meth:`ReducedModel.nearest` of one state ``x`` (n,), compiled: the same point."""
+        return _nearest(_vector(x), self._mi, self._sw, self._pwT, self._pw2, self._v)
 
 
 @nb.njit(cache=True, nogil=True)

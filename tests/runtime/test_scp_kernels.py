@@ -49,6 +49,26 @@ def test_the_compiled_rollout_is_the_models_rollout_bit_for_bit(pwa):
                                   pwa.rollout(np.zeros(42), u, dt)[0])
 
 
+def test_the_compiled_nearest_point_is_the_models_and_the_ekf_predicts_with_it(pwa):
+    from softrom.runtime.estimator import EKF
+
+    nearest = scp_module._Rollout(pwa, 0.01).nearest
+    rng = np.random.default_rng(4)
+    X = pwa.points[rng.integers(len(pwa.points), size=200)] + rng.standard_normal((200, 42))
+    found = [nearest(x) for x in X]
+    assert found == [pwa.nearest(x) for x in X]
+    assert len(set(found)) > 5
+    # The EKF's time update: the nearest point's model, as the numpy expression gives it.
+    ekf = EKF(pwa, 0.01, 0.1)
+    dm = pwa.rate(0.01)
+    for x in X[:20]:
+        u = rng.uniform(0.0, 6000.0, 4)
+        i = pwa.nearest(x)
+        x_next, F = ekf.system.predict(x, u)
+        np.testing.assert_array_equal(x_next, dm.A[i] @ x + dm.B[i] @ u + dm.d[i])
+        assert F is dm.A[i] or np.array_equal(F, dm.A[i])
+
+
 def test_the_compiled_rollout_of_a_one_point_model_stays_at_the_point(paper_model):
     rollout = scp_module._Rollout(paper_model, 0.05)
     u = np.full((5, 4), 300.0)
