@@ -26,7 +26,7 @@ from softrom.core.koopman import KoopmanModel
 from softrom.core.riccati import observer_gain
 from softrom.runtime.estimator import EKF, Luenberger
 from softrom.runtime.model import ReducedModel
-from softrom.runtime.scp import SCP, SCPResult, TrackingQP
+from softrom.runtime.scp import SCP, SCPResult, TrackingQP, _Rollout
 from softrom.runtime.settings import ControlSettings
 from softrom.runtime.tasks import Reference
 
@@ -251,6 +251,13 @@ class MPCController(ControllerBase):
         self.name = name
         self.estimator = estimator
         self.scp = SCP(model, settings, trust_region=trust_region)
+        # The gain of the point nearest to the plan, found by the SCP's compiled kernel when
+        # the model is the PWA one (the same point as model.gain finds, at every feedback
+        # step without the interpreter's cost); another model schedules its own gain.
+        rollout = self.scp._rollout
+        self._gain = (model.gain if not isinstance(rollout, _Rollout)
+                      or type(model).gain is not ReducedModel.gain
+                      else lambda x: model.gains[rollout.nearest(x)])
         self._u_prev: np.ndarray | None = None
         self.x_hat = np.zeros(model.n_state)
 
@@ -304,7 +311,7 @@ class MPCController(ControllerBase):
         x_star = (1 - a) * plan.X[j] + a * plan.X[j + 1]
         u_next = plan.U[min(j + 1, s.horizon - 1)]
         u_star = (1 - a) * plan.U[j] + a * u_next
-        u = u_star + self.model.gain(x_star) @ (self.x_hat - x_star)
+        u = u_star + self._gain(x_star) @ (self.x_hat - x_star)
         self._u_prev = np.clip(u, s.u_min, s.u_upper)
         return self._u_prev
 

@@ -206,3 +206,16 @@ def test_no_solve_compiles_a_kernel(pwa, paper_model):
     frozen.solve(x0, *(np.broadcast_to(a[0], (T,) + a.shape[1:]) for a in (dm.A, dm.B, dm.d)),
                  target)
     assert [len(kernel.signatures) for kernel in kernels] == compiled
+
+
+def test_the_feedback_gain_is_the_models_scheduled_gain(pwa):
+    from softrom.runtime.controller import tpwl_controller
+    from softrom.runtime.settings import ControlSettings
+    from softrom.runtime.tasks import make_task
+
+    ctrl = tpwl_controller(pwa, ControlSettings().for_robot([6000.0] * 4), make_task("figure8"))
+    rng = np.random.default_rng(8)
+    X = pwa.points[rng.integers(len(pwa.points), size=100)] + rng.standard_normal((100, 42))
+    gains = [ctrl._gain(x) for x in X]
+    assert all(np.array_equal(g, pwa.gain(x)) for g, x in zip(gains, X, strict=True))
+    assert len({pwa.nearest(x) for x in X}) > 5      # scheduled over several points
