@@ -12,8 +12,10 @@ with p_j = C_p x_j + p_ref the end effector's k tracked coordinates (``control.t
 states are eliminated (the "condensed" form): x_j is affine in the inputs, so the QP has only
 T m inputs and k T slacks as variables. One solver object lives as long as the QP and is only
 updated by values: OSQP (ADMM on the sparse form, whose pattern causality fixes: ``Px``,
-``Ax``, ``q``, ``l``, ``u``) or DAQP (a dual active-set method on the dense form, warm-started
-from the previous call's working set). Both solve the same problem, slacks included.
+``Ax``, ``q``, ``l``, ``u``), DAQP (a dual active-set method on the dense form, warm-started
+from the previous call's working set) or the compiled primal active set of
+:mod:`softrom.runtime.activeset` (the slacks eliminated into its exact-penalty objective,
+started from the inputs given). All solve the same problem.
 
 At these sizes (a few knots, tens of states) the loops cost more in the interpreter than in
 arithmetic, so the PWA rollout, the condensing recurrences and an SCP step's sizes
@@ -32,6 +34,7 @@ import numba as nb
 import numpy as np
 import osqp
 import scipy.sparse as sp
+from softrom.runtime.activeset import ACTIVE_SET_STATUS, solve_penalty_box_qp
 from softrom.runtime.model import ReducedModel
 from softrom.runtime.settings import QP_SOLVERS, ControlSettings
 
@@ -113,7 +116,7 @@ def _output_rows(C: np.ndarray, G: np.ndarray) -> np.ndarray:  # pragma: no cove
 
 
 class TrackingQP:
-    """The condensed tracking QP with a fixed sparsity pattern on one OSQP object.
+    """The condensed tracking QP with a fixed sparsity pattern on one solver object.
 
     Parameters
     ----------
@@ -136,16 +139,18 @@ class TrackingQP:
         Per-state scale of the trust region; ``None``: no trust-region rows at all.
     trust_states : ndarray of int, optional
         States the trust region bounds (default all).
-    solver : {"daqp", "osqp", "auto"}
-        The backend (:data:`QP_SOLVERS`; ``control.qp_solver``); ``"auto"``: DAQP when
-        there is a trust region (``state_scale``: the QPs of TPWL + SCP, whose Hessian
-        changes at every solve, so OSQP would factorise anew each time), OSQP otherwise
+    solver : {"activeset", "daqp", "osqp", "auto"}
+        The backend (:data:`QP_SOLVERS`; ``control.qp_solver``); ``"auto"``: the active set
+        when there is a trust region as a penalty (``state_scale``: the QPs of TPWL + SCP,
+        whose Hessian changes at every solve, so a solver that keeps a factorisation would
+        factorise anew each time), DAQP for one as constraint rows, OSQP without one
         (docs/method.md, the solvers compared per controller).
     eps : float
         OSQP's absolute and relative tolerance (DAQP, an active-set method, solves to its
         own feasibility tolerance).
     max_iter : int
-        Iterations per solve, at most: ADMM iterations (OSQP) or working-set changes (DAQP).
+        Iterations per solve, at most: ADMM iterations (OSQP) or working-set changes (DAQP,
+        the active set).
 
     Attributes
     ----------
@@ -163,7 +168,8 @@ class TrackingQP:
         if trust_mode not in ("penalty", "constraint"):
             raise ValueError(f"trust_mode: 'penalty' or 'constraint', got {trust_mode!r}")
         if solver == "auto":
-            solver = "daqp" if state_scale is not None else "osqp"
+            solver = ("osqp" if state_scale is None
+                      else "activeset" if trust_mode == "penalty" else "daqp")
         if solver not in QP_SOLVERS:
             raise ValueError(f"solver: one of {', '.join(map(repr, QP_SOLVERS))} or 'auto', "
                              f"got {solver!r}")
@@ -239,6 +245,8 @@ class TrackingQP:
         self._l[nu:nu + ns] = 0.0
         self._q = np.zeros(self.nv)
         self._q[nu:] = slack_penalty
+        self.slack_penalty = float(slack_penalty)
+        self.u_scale_T = np.tile(self.u_scale, T)
         self._G = np.zeros((T + 1, n, nu))
         self._free = np.zeros((T + 1, n))
         self._B0 = np.zeros((T, n, m))     # a stand-in of the inputs' map when G is kept
@@ -254,8 +262,7 @@ class TrackingQP:
         self._model: tuple | None = None         # (A, B, C, E, P) of the last build
         self._gram: tuple | None = None          # (Gt, Gt' Gt) of the trust penalty on it
         self.solver = solver
-        self._solver: _OSQP | _DAQP = (_OSQP if solver == "osqp" else _DAQP)(self, eps,
-                                                                             max_iter)
+        self._solver: _OSQP | _DAQP | _ActiveSet = _BACKENDS[solver](self, eps, max_iter)
 
     @property
     def setups(self) -> int:
@@ -471,6 +478,11 @@ class _DAQP:
     Between calls the workspace keeps its working set: the next solve starts from the last
     one's active constraints, the warm start of an active-set method (``u_warm`` is not
     used). A failed solve leaves no working set behind: the next one starts cold.
+
+    The workspace reads the problem through pointers into the arrays it was given, so
+    those are this object's own buffers, set up once and overwritten in place before each
+    update: an update passes the very arrays again (no conversion, no copy) and names only
+    what changed, so the Hessian is factorised only when it is new.
     """
 
     def __init__(self, qp: TrackingQP, eps: float, max_iter: int) -> None:
@@ -484,56 +496,155 @@ class _DAQP:
         self.setups = 0
         self._H = np.zeros((qp.nv, qp.nv))
         self._Ag = np.zeros((qp.nc - qp.nv, qp.nv))
-        self._cold = np.zeros(qp.nc, dtype=np.intc)
+        self._f = np.zeros(qp.nv)
+        self._bu = np.zeros(qp.nc)
+        self._bl = np.zeros(qp.nc)
+        self._sense = np.zeros(qp.nc, dtype=np.intc)
         self._warm = False
-        self._changed: dict[str, np.ndarray] = {}
+        self._new_H = self._new_A = True
 
     def load(self, P: np.ndarray, reuse: bool, same_rows: bool) -> None:
         """Take the Hessian's input block ``P`` (nu, nu) and the QP's current A, q, l, u;
         ``reuse``: the matrices are those of the last call; ``same_rows``: A is."""
         qp, nu = self.qp, self.qp.nu
-        changed: dict[str, np.ndarray] = {}
-        # DAQP keeps the arrays it is given: hand it copies the next build cannot touch.
-        if not reuse and not np.array_equal(P, self._H[:nu, :nu]):
-            self._H = self._H.copy()
-            self._H[:nu, :nu] = P
-            changed["H"] = self._H
-        Ag = qp._A[qp.nv:]
-        if not (reuse or same_rows) and not np.array_equal(Ag, self._Ag):
-            self._Ag = Ag.copy()
-            changed["A"] = self._Ag
-        changed["f"] = qp._q.copy()
-        changed["bupper"] = np.minimum(qp._u, _DAQP_INF)
-        changed["blower"] = np.maximum(qp._l, -_DAQP_INF)
-        self._changed = changed
+        H = self._H[:nu, :nu]
+        if not reuse and not np.array_equal(P, H):
+            H[...] = P
+            self._new_H = True
+        if not (reuse or same_rows):
+            Ag = qp._A[qp.nv:]
+            if not np.array_equal(Ag, self._Ag):
+                self._Ag[...] = Ag
+                self._new_A = True
+        self._f[...] = qp._q
+        np.minimum(qp._u, _DAQP_INF, out=self._bu)
+        np.maximum(qp._l, -_DAQP_INF, out=self._bl)
 
     def solve(self, u_warm: np.ndarray | None) -> tuple[np.ndarray | None, str, int]:
         """Solve the loaded QP: (solution [w; s] or ``None`` on failure, status,
         iterations)."""
-        data = self._changed
-        iterations = 0
+        model = self._model
         if self.setups == 0:
-            flag, _ = self._model.setup(self._H, data["f"], self._Ag, data["bupper"],
-                                        data["blower"], self._cold.copy())
+            flag, _ = model.setup(self._H, self._f, self._Ag, self._bu, self._bl, self._sense)
             if flag < 0:
                 return None, f"set-up failed: {_DAQP_STATUS.get(flag, flag)}", 0
             self.setups += 1
         else:
-            flag = self._model.update(**data, **({} if self._warm
-                                                 else {"sense": self._cold.copy()}))
+            if not self._warm:
+                self._sense[...] = 0
+            flag = model.update(H=self._H if self._new_H else None,
+                                A=self._Ag if self._new_A else None, f=self._f,
+                                bupper=self._bu, blower=self._bl,
+                                sense=None if self._warm else self._sense)
             if flag < 0:
                 self._warm = False
                 return None, f"update failed: {_DAQP_STATUS.get(flag, flag)}", 0
-        x, _, flag, info = self._model.solve()
-        iterations += int(info["iterations"])
+        self._new_H = self._new_A = False
+        x, _, flag, info = model.solve()
+        iterations = int(info["iterations"])
         if flag != 1 and self._warm:
             # The last working set may not fit the new problem: once more from scratch.
-            self._model.update(sense=self._cold.copy())
-            x, _, flag, info = self._model.solve()
+            self._sense[...] = 0
+            model.update(sense=self._sense)
+            x, _, flag, info = model.solve()
             iterations += int(info["iterations"])
-        ok = flag == 1 and x is not None and bool(np.all(np.isfinite(x)))
+        ok = flag == 1 and bool(np.all(np.isfinite(x)))
         self._warm = ok
         return (x if ok else None), _DAQP_STATUS.get(flag, f"exit flag {flag}"), iterations
+
+
+@nb.njit(cache=True, nogil=True)
+def _solve_with_slacks(P: np.ndarray, g: np.ndarray, E: np.ndarray, lo: np.ndarray,
+                       hi: np.ndarray, rho: float, w_lo: np.ndarray, w_hi: np.ndarray,
+                       x: np.ndarray, max_iter: int) -> tuple[int, int]:  # pragma: no cover
+    """:func:`solve_penalty_box_qp` on ``x[:nu]`` (the start, then the solution), the slacks
+    ``x[nu:]`` (each row's distance to its box) filled in."""
+    nu = P.shape[0]
+    w = x[:nu]
+    flag, iterations = solve_penalty_box_qp(P, g, E, lo, hi, rho, w_lo, w_hi, w, max_iter)
+    for i in range(E.shape[0]):
+        z = 0.0
+        for j in range(nu):
+            z += E[i, j] * w[j]
+        x[nu + i] = max(lo[i] - z, z - hi[i], 0.0)
+    return flag, iterations
+
+
+class _ActiveSet:
+    """The QP by :func:`~softrom.runtime.activeset.solve_penalty_box_qp`: the slacks
+    eliminated (each is its row's distance to the output box, whose exact penalty the
+    solver's objective holds), the input box as bounds.
+
+    Nothing is kept between calls but where the last solve ended: a solve starts from the
+    inputs given (the SCP's current iterate) or else from there. Only the output rows of
+    :class:`TrackingQP` are penalised; its trust-region rows (``trust_mode =
+    "constraint"``) are hard constraints, which this solver does not take.
+    """
+
+    def __init__(self, qp: TrackingQP, eps: float, max_iter: int) -> None:
+        if qp.trust_rows:
+            raise ValueError("solver 'activeset' takes the trust region as a penalty only "
+                             "(trust_mode = 'penalty'), not as constraint rows")
+        self.qp = qp
+        self.max_iter = int(max_iter)
+        self.setups = 0
+        nu, ns = qp.nu, qp.ns
+        r = nu + ns
+        self._E = np.zeros((ns, nu))
+        self._x = np.zeros(qp.nv)
+        self._P = np.eye(nu)
+        # Views of the QP's vectors, which it overwrites in place: made once, not per solve.
+        self._g, self._w_lo, self._w_hi = qp._q[:nu], qp._l[:nu], qp._u[:nu]
+        self._lo, self._hi = qp._l[r:r + ns], qp._u[r + ns:r + 2 * ns]
+        # Compile (or load the cached code) now, not in the first solve.
+        _solve_with_slacks(self._P, self._g, self._E, self._lo, self._hi, 1.0, self._w_lo,
+                           self._w_hi, np.zeros(qp.nv), 0)
+
+    def load(self, P: np.ndarray, reuse: bool, same_rows: bool) -> None:
+        """Take the Hessian's input block ``P`` (nu, nu) and the QP's current A, q, l, u;
+        ``same_rows``: the output rows are those of the last call."""
+        self._P = P
+        if not (reuse or same_rows) or self.setups == 0:
+            r = self.qp.nu + self.qp.ns
+            self._E[...] = self.qp._A[r:r + self.qp.ns, :self.qp.nu]
+
+    def solve(self, u_warm: np.ndarray | None) -> tuple[np.ndarray | None, str, int]:
+        """Solve the loaded QP: (solution [w; s] or ``None`` on failure, status,
+        iterations)."""
+        qp, x = self.qp, self._x
+        if u_warm is not None:
+            np.divide(np.ravel(u_warm), qp.u_scale_T, out=x[:qp.nu])
+        flag, iterations = _solve_with_slacks(self._P, self._g, self._E, self._lo, self._hi,
+                                              qp.slack_penalty, self._w_lo, self._w_hi, x,
+                                              self.max_iter)
+        self.setups = 1
+        if flag != 1:
+            return None, ACTIVE_SET_STATUS.get(flag, f"exit flag {flag}"), iterations
+        return x.copy(), "optimal", iterations
+
+
+_BACKENDS = {"osqp": _OSQP, "daqp": _DAQP, "activeset": _ActiveSet}
+
+
+@nb.njit(cache=True, nogil=True)
+def _nearest(x: np.ndarray, mi: np.ndarray, sw: np.ndarray, pwT: np.ndarray, pw2: np.ndarray,
+             v: np.ndarray) -> int:  # pragma: no cover - compiled
+    """:meth:`PointMetric.nearest` of ``x`` (n,) by its scores (``mi``, ``sw``, ``pwT``,
+    ``pw2``: its weighted states and points); ``v`` (len(mi),) is scratch."""
+    N = pw2.shape[0]
+    best = 0
+    if N > 1 and mi.shape[0] > 0:
+        for a in range(mi.shape[0]):
+            v[a] = x[mi[a]] * sw[a]
+        # The products and sums of PointMetric.nearest in its order (the same BLAS
+        # matrix-vector kernel), so the first minimum is the same point.
+        score = np.dot(v, pwT)
+        low = pw2[0] - 2.0 * score[0]
+        for p in range(1, N):
+            value = pw2[p] - 2.0 * score[p]
+            if value < low:
+                low, best = value, p
+    return best
 
 
 @nb.njit(cache=True, nogil=True)
@@ -544,25 +655,14 @@ def _pwa_rollout(x0: np.ndarray, u: np.ndarray, mi: np.ndarray, sw: np.ndarray,
     (T + 1, n) and regions (T,), the nearest point by PointMetric's scores (``mi``, ``sw``,
     ``pwT``, ``pw2``: its weighted states and points), the points' models ``A``, ``B``,
     ``d``."""
-    T, N = u.shape[0], pw2.shape[0]
+    T = u.shape[0]
     X = np.empty((T + 1, x0.shape[0]))
     X[0] = x0
     regions = np.empty(T, dtype=np.intp)
     v = np.empty(mi.shape[0])
     for j in range(T):
         x = X[j]
-        best = 0
-        if N > 1 and mi.shape[0] > 0:
-            for a in range(mi.shape[0]):
-                v[a] = x[mi[a]] * sw[a]
-            # The products and sums of PointMetric.nearest in its order (the same BLAS
-            # matrix-vector kernel), so the first minimum is the same point.
-            score = np.dot(v, pwT)
-            low = pw2[0] - 2.0 * score[0]
-            for p in range(1, N):
-                value = pw2[p] - 2.0 * score[p]
-                if value < low:
-                    low, best = value, p
+        best = _nearest(x, mi, sw, pwT, pw2, v)
         regions[j] = best
         X[j + 1] = np.dot(A[best], x) + np.dot(B[best], u[j]) + d[best]
     return X, regions
@@ -590,13 +690,19 @@ class _Rollout:
         self._pwT = np.ascontiguousarray(pw.T)
         self._pw2 = np.einsum("ij,ij->i", pw, pw)
         self._A, self._B, self._d = (_vector(a) for a in (dm.A, dm.B, dm.d))
+        self._v = np.empty(self._mi.shape[0])
         # Compile (or load the cached code) now, not in the first controller call.
         self(np.zeros(model.n_state), np.zeros((1, model.n_inputs)))
+        self.nearest(np.zeros(model.n_state))
 
     def __call__(self, x0: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """States (T + 1, n) and regions (T,) of the inputs ``u`` (T, m) from ``x0`` (n,)."""
         return _pwa_rollout(_vector(x0), _vector(u), self._mi, self._sw, self._pwT,
                             self._pw2, self._A, self._B, self._d)
+
+    def nearest(self, x: np.ndarray) -> int:
+        """:meth:`ReducedModel.nearest` of one state ``x`` (n,), compiled: the same point."""
+        return _nearest(_vector(x), self._mi, self._sw, self._pwT, self._pw2, self._v)
 
 
 @nb.njit(cache=True, nogil=True)

@@ -49,6 +49,26 @@ def test_the_compiled_rollout_is_the_models_rollout_bit_for_bit(pwa):
                                   pwa.rollout(np.zeros(42), u, dt)[0])
 
 
+def test_the_compiled_nearest_point_is_the_models_and_the_ekf_predicts_with_it(pwa):
+    from softrom.runtime.estimator import EKF
+
+    nearest = scp_module._Rollout(pwa, 0.01).nearest
+    rng = np.random.default_rng(4)
+    X = pwa.points[rng.integers(len(pwa.points), size=200)] + rng.standard_normal((200, 42))
+    found = [nearest(x) for x in X]
+    assert found == [pwa.nearest(x) for x in X]
+    assert len(set(found)) > 5
+    # The EKF's time update: the nearest point's model, as the numpy expression gives it.
+    ekf = EKF(pwa, 0.01, 0.1)
+    dm = pwa.rate(0.01)
+    for x in X[:20]:
+        u = rng.uniform(0.0, 6000.0, 4)
+        i = pwa.nearest(x)
+        x_next, F = ekf.system.predict(x, u)
+        np.testing.assert_array_equal(x_next, dm.A[i] @ x + dm.B[i] @ u + dm.d[i])
+        assert F is dm.A[i] or np.array_equal(F, dm.A[i])
+
+
 def test_the_compiled_rollout_of_a_one_point_model_stays_at_the_point(paper_model):
     rollout = scp_module._Rollout(paper_model, 0.05)
     u = np.full((5, 4), 300.0)
@@ -116,7 +136,7 @@ def test_the_step_sizes_and_the_cost_are_the_numpy_expressions_bit_for_bit(pwa):
     assert np.isnan(err) and not np.isnan(pred) and np.isnan(change)
 
 
-@pytest.mark.parametrize("solver", ["daqp", "osqp"])
+@pytest.mark.parametrize("solver", ["daqp", "osqp", "activeset"])
 def test_models_recognised_by_identity_give_the_plans_of_models_compared_by_value(pwa, solver):
     # The SCP hands TrackingQP the very (read-only) arrays again when the regions repeat;
     # the plans must be those of comparing fresh copies by value, bit for bit.
@@ -186,3 +206,16 @@ def test_no_solve_compiles_a_kernel(pwa, paper_model):
     frozen.solve(x0, *(np.broadcast_to(a[0], (T,) + a.shape[1:]) for a in (dm.A, dm.B, dm.d)),
                  target)
     assert [len(kernel.signatures) for kernel in kernels] == compiled
+
+
+def test_the_feedback_gain_is_the_models_scheduled_gain(pwa):
+    from softrom.runtime.controller import tpwl_controller
+    from softrom.runtime.settings import ControlSettings
+    from softrom.runtime.tasks import make_task
+
+    ctrl = tpwl_controller(pwa, ControlSettings().for_robot([6000.0] * 4), make_task("figure8"))
+    rng = np.random.default_rng(8)
+    X = pwa.points[rng.integers(len(pwa.points), size=100)] + rng.standard_normal((100, 42))
+    gains = [ctrl._gain(x) for x in X]
+    assert all(np.array_equal(g, pwa.gain(x)) for g, x in zip(gains, X, strict=True))
+    assert len({pwa.nearest(x) for x in X}) > 5      # scheduled over several points
