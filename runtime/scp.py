@@ -140,11 +140,11 @@ class TrackingQP:
     trust_states : ndarray of int, optional
         States the trust region bounds (default all).
     solver : {"activeset", "daqp", "osqp", "auto"}
-        The backend (:data:`QP_SOLVERS`; ``control.qp_solver``); ``"auto"``: the active set
-        when there is a trust region as a penalty (``state_scale``: the QPs of TPWL + SCP,
-        whose Hessian changes at every solve, so a solver that keeps a factorisation would
-        factorise anew each time), DAQP for one as constraint rows, OSQP without one
-        (docs/method.md, the solvers compared per controller).
+        The backend (:data:`QP_SOLVERS`; ``control.qp_solver``); ``"auto"``: DAQP when
+        there is a trust region (``state_scale``: the QPs of TPWL + SCP and HROM + SCP),
+        OSQP without one (docs/method.md, the solvers compared per controller). The active
+        set is the fastest on the Diamond's QPs but can cycle to its iteration limit on
+        larger ones (the Trunk's 40 inputs and 15 output rows), so it is a config's choice.
     eps : float
         OSQP's absolute and relative tolerance (DAQP, an active-set method, solves to its
         own feasibility tolerance).
@@ -168,8 +168,7 @@ class TrackingQP:
         if trust_mode not in ("penalty", "constraint"):
             raise ValueError(f"trust_mode: 'penalty' or 'constraint', got {trust_mode!r}")
         if solver == "auto":
-            solver = ("osqp" if state_scale is None
-                      else "activeset" if trust_mode == "penalty" else "daqp")
+            solver = "osqp" if state_scale is None else "daqp"
         if solver not in QP_SOLVERS:
             raise ValueError(f"solver: one of {', '.join(map(repr, QP_SOLVERS))} or 'auto', "
                              f"got {solver!r}")

@@ -85,12 +85,16 @@ class Reference:
             raise TaskError(f"task {self.name}: {len(self.coords)} coordinates "
                             f"{', '.join(self.coords)} need values of shape "
                             f"({self.t.size}, {len(self.coords)}), got {self.values.shape}")
+        # np.interp copies a strided column at every call: the controllers call this on
+        # every replan, so the columns are kept contiguous once
+        object.__setattr__(self, "_columns", tuple(
+            np.ascontiguousarray(self.values[:, i], dtype=float)
+            for i in range(self.values.shape[1])))
 
     def __call__(self, t: np.ndarray | float) -> np.ndarray:
         """Desired positions at times ``t``, shape (..., k)."""
         t = np.asarray(t, dtype=float)
-        return np.stack([np.interp(t, self.t, self.values[:, i])
-                         for i in range(self.values.shape[1])], axis=-1)
+        return np.stack([np.interp(t, self.t, column) for column in self._columns], axis=-1)
 
     @property
     def dim(self) -> int:
