@@ -133,6 +133,9 @@ def solve_penalty_box_qp(P: np.ndarray, g: np.ndarray, E: np.ndarray, lo: np.nda
     for j in range(n):
         scale = max(scale, abs(g[j]))
     scale = max(scale, rho)
+    # After a full step the iterate is the working set's minimiser: the next step is only
+    # round-off, which near an ill-conditioned P can stay above any fixed threshold
+    at_minimum = False
     for it in range(max_iter):
         # The smooth model of the current piece: gradient P w + g + rho * (sum of the rows
         # above minus the rows below), the pinned rows' penalty left to their multipliers.
@@ -200,7 +203,8 @@ def solve_penalty_box_qp(P: np.ndarray, g: np.ndarray, E: np.ndarray, lo: np.nda
             step_norm = max(step_norm, abs(sol[a]))
         for j in range(n):
             w_norm = max(w_norm, abs(w[j]))
-        if step_norm <= 1e-13 * w_norm:
+        if at_minimum or step_norm <= 1e-13 * w_norm:
+            at_minimum = False
             # Stationary on the working set: is every multiplier where it must be?
             total = grad.copy()
             for c in range(nr):
@@ -275,6 +279,7 @@ def solve_penalty_box_qp(P: np.ndarray, g: np.ndarray, E: np.ndarray, lo: np.nda
                 alpha, kind, index, side = max(t, 0.0), 1, i, k
         for j in range(n):
             w[j] += alpha * p[j]
+        at_minimum = kind < 0
         if kind == 0:
             fixed[index] = side
             w[index] = w_lo[index] if side < 0 else w_hi[index]

@@ -72,6 +72,28 @@ def test_random_qps_give_daqps_solution_from_any_start():
     assert kinks > 30 and bounds > 120
 
 
+def test_ill_conditioned_qps_of_a_larger_robot_end_on_their_optimum():
+    """At the scale of the Trunk's QPs (40 inputs, 15 rows, P's condition 1e5, a penalty
+    1e4): after a full step the next one is round-off, which must count as stationary (it
+    stays above any fixed threshold there, and the method would take it forever)."""
+    n, r = 40, 15
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        Q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+        P = (Q * (0.05 * np.logspace(0, 5, n))) @ Q.T
+        P = 0.5 * (P + P.T)
+        g = 3e3 * rng.standard_normal(n)
+        E = 20.0 * rng.standard_normal((r, n))
+        lo, hi = -50.0 * np.abs(rng.standard_normal(r)), 50.0 * np.abs(rng.standard_normal(r))
+        prob = (P, g, E, lo, hi, 1e4, np.zeros(n), np.ones(n))
+        w = np.full(n, 0.5)
+        flag, iterations = solve_penalty_box_qp(*prob, w, 2000)
+        assert flag == 1 and iterations < 400
+        ref = _daqp(*prob)
+        best = _objective(*prob, ref)
+        assert _objective(*prob, w) <= best + 1e-9 * abs(best)
+
+
 def test_an_unconstrained_problem_is_solved_in_one_step():
     rng = np.random.default_rng(2)
     M = rng.standard_normal((5, 5))
