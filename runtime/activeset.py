@@ -26,7 +26,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-__all__ = ["ACTIVE_SET_STATUS", "solve_penalty_box_qp"]
+__all__ = ["ACTIVE_SET_STATUS", "solve_penalty_box_qp", "solve_with_slacks"]
 
 #: The exit flags of :func:`solve_penalty_box_qp`.
 ACTIVE_SET_STATUS = {1: "optimal", -1: "iteration limit", -2: "singular working set",
@@ -286,3 +286,22 @@ def solve_penalty_box_qp(P: np.ndarray, g: np.ndarray, E: np.ndarray, lo: np.nda
         elif kind == 1:
             pinned[index] = side
     return -1, max_iter
+
+
+@nb.njit(cache=True, nogil=True)
+def solve_with_slacks(P: np.ndarray, g: np.ndarray, E: np.ndarray, lo: np.ndarray,
+                      hi: np.ndarray, rho: float, w_lo: np.ndarray, w_hi: np.ndarray,
+                      x: np.ndarray, max_iter: int) -> tuple[int, int]:  # pragma: no cover
+    """:func:`solve_penalty_box_qp` on ``x[:nu]`` (the start, then the solution), the slacks
+    ``x[nu:]`` (each row's distance to its box) filled in. (Here, beside its callee: numba's
+    on-disk cache of a compiled function is renewed when its own file changes, not when a
+    function it calls from another file does.)"""
+    nu = P.shape[0]
+    w = x[:nu]
+    flag, iterations = solve_penalty_box_qp(P, g, E, lo, hi, rho, w_lo, w_hi, w, max_iter)
+    for i in range(E.shape[0]):
+        z = 0.0
+        for j in range(nu):
+            z += E[i, j] * w[j]
+        x[nu + i] = max(lo[i] - z, z - hi[i], 0.0)
+    return flag, iterations

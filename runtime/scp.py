@@ -34,7 +34,7 @@ import numba as nb
 import numpy as np
 import osqp
 import scipy.sparse as sp
-from softrom.runtime.activeset import ACTIVE_SET_STATUS, solve_penalty_box_qp
+from softrom.runtime.activeset import ACTIVE_SET_STATUS, solve_with_slacks
 from softrom.runtime.model import ReducedModel
 from softrom.runtime.settings import QP_SOLVERS, ControlSettings
 
@@ -140,11 +140,11 @@ class TrackingQP:
     trust_states : ndarray of int, optional
         States the trust region bounds (default all).
     solver : {"activeset", "daqp", "osqp", "auto"}
-        The backend (:data:`QP_SOLVERS`; ``control.qp_solver``); ``"auto"``: DAQP when
-        there is a trust region (``state_scale``: the QPs of TPWL + SCP and HROM + SCP),
-        OSQP without one (docs/method.md, the solvers compared per controller). The active
-        set is the fastest on the Diamond's QPs but can cycle to its iteration limit on
-        larger ones (the Trunk's 40 inputs and 15 output rows), so it is a config's choice.
+        The backend (:data:`QP_SOLVERS`; ``control.qp_solver``); ``"auto"``: the active set
+        when there is a trust region as a penalty (``state_scale``: the QPs of TPWL + SCP
+        and HROM + SCP, whose Hessian changes at every solve, so a solver that keeps a
+        factorisation would factorise anew each time), DAQP for one as constraint rows,
+        OSQP without one (docs/method.md, the solvers compared per controller).
     eps : float
         OSQP's absolute and relative tolerance (DAQP, an active-set method, solves to its
         own feasibility tolerance).
@@ -168,7 +168,8 @@ class TrackingQP:
         if trust_mode not in ("penalty", "constraint"):
             raise ValueError(f"trust_mode: 'penalty' or 'constraint', got {trust_mode!r}")
         if solver == "auto":
-            solver = "osqp" if state_scale is None else "daqp"
+            solver = ("osqp" if state_scale is None
+                      else "activeset" if trust_mode == "penalty" else "daqp")
         if solver not in QP_SOLVERS:
             raise ValueError(f"solver: one of {', '.join(map(repr, QP_SOLVERS))} or 'auto', "
                              f"got {solver!r}")
@@ -552,23 +553,6 @@ class _DAQP:
         return (x if ok else None), _DAQP_STATUS.get(flag, f"exit flag {flag}"), iterations
 
 
-@nb.njit(cache=True, nogil=True)
-def _solve_with_slacks(P: np.ndarray, g: np.ndarray, E: np.ndarray, lo: np.ndarray,
-                       hi: np.ndarray, rho: float, w_lo: np.ndarray, w_hi: np.ndarray,
-                       x: np.ndarray, max_iter: int) -> tuple[int, int]:  # pragma: no cover
-    """:func:`solve_penalty_box_qp` on ``x[:nu]`` (the start, then the solution), the slacks
-    ``x[nu:]`` (each row's distance to its box) filled in."""
-    nu = P.shape[0]
-    w = x[:nu]
-    flag, iterations = solve_penalty_box_qp(P, g, E, lo, hi, rho, w_lo, w_hi, w, max_iter)
-    for i in range(E.shape[0]):
-        z = 0.0
-        for j in range(nu):
-            z += E[i, j] * w[j]
-        x[nu + i] = max(lo[i] - z, z - hi[i], 0.0)
-    return flag, iterations
-
-
 class _ActiveSet:
     """The QP by :func:`~softrom.runtime.activeset.solve_penalty_box_qp`: the slacks
     eliminated (each is its row's distance to the output box, whose exact penalty the
@@ -596,7 +580,7 @@ class _ActiveSet:
         self._g, self._w_lo, self._w_hi = qp._q[:nu], qp._l[:nu], qp._u[:nu]
         self._lo, self._hi = qp._l[r:r + ns], qp._u[r + ns:r + 2 * ns]
         # Compile (or load the cached code) now, not in the first solve.
-        _solve_with_slacks(self._P, self._g, self._E, self._lo, self._hi, 1.0, self._w_lo,
+        solve_with_slacks(self._P, self._g, self._E, self._lo, self._hi, 1.0, self._w_lo,
                            self._w_hi, np.zeros(qp.nv), 0)
 
     def load(self, P: np.ndarray, reuse: bool, same_rows: bool) -> None:
@@ -613,7 +597,7 @@ class _ActiveSet:
         qp, x = self.qp, self._x
         if u_warm is not None:
             np.divide(np.ravel(u_warm), qp.u_scale_T, out=x[:qp.nu])
-        flag, iterations = _solve_with_slacks(self._P, self._g, self._E, self._lo, self._hi,
+        flag, iterations = solve_with_slacks(self._P, self._g, self._E, self._lo, self._hi,
                                               qp.slack_penalty, self._w_lo, self._w_hi, x,
                                               self.max_iter)
         self.setups = 1

@@ -149,15 +149,13 @@ class ControlSettings:
                                       "the QP's solution), activeset (softrom's compiled "
                                       "primal active set on the QP without its slacks, "
                                       "started from the SCP's iterate, ends on the QP's "
-                                      "solution; trust_mode = \"penalty\" only; the "
-                                      "fastest on small QPs such as the Diamond's, it can "
-                                      "cycle to its iteration limit on larger ones such as "
-                                      "the Trunk's) or OSQP (ADMM, sparse, stops within "
-                                      "qp_eps of it); all solve the same QP. \"auto\": DAQP "
-                                      "for the QPs with a trust region (TPWL + SCP, HROM + "
-                                      "SCP), OSQP for the others (ROMPC, Koopman, SSMR, "
-                                      "ARX), the choice of the side-by-side measurement of "
-                                      "docs/method.md"))
+                                      "solution; trust_mode = \"penalty\" only) or OSQP "
+                                      "(ADMM, sparse, stops within qp_eps of it); all "
+                                      "solve the same QP. \"auto\": activeset for the QPs "
+                                      "with a trust region (TPWL + SCP, HROM + SCP; DAQP "
+                                      "with trust_mode = \"constraint\"), OSQP for the "
+                                      "others (ROMPC, Koopman, SSMR, ARX), the choice of the "
+                                      "side-by-side measurement of docs/method.md"))
     qp_eps: float = setting(Float(1e-4, gt=0, unit="1",
                                   help="OSQP absolute and relative tolerance (DAQP solves "
                                        "to its own feasibility tolerance)"))

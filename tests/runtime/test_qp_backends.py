@@ -166,13 +166,14 @@ def test_an_unknown_solver_in_a_config_is_a_config_error(tmp_path):
     assert load_config(path)["control"]["qp_solver"] == "daqp"
 
 
-def test_auto_is_the_default_and_picks_daqp_for_the_trust_region_qps_only(
+def test_auto_is_the_default_and_picks_the_active_set_for_the_trust_region_qps_only(
         paper_model, linear_pwa):
     from softrom.runtime.controller import rompc_controller
 
     s = ControlSettings().for_robot(LIMITS)
     assert s.qp_solver == "auto"
-    assert SCP(linear_pwa, s).qp.solver == "daqp"                      # TPWL + SCP
+    assert SCP(linear_pwa, s).qp.solver == "activeset"                 # TPWL + SCP
+    # The trust region as rows, which the active set does not take: DAQP.
     rows = ControlSettings(trust_mode="constraint").for_robot(LIMITS)
     assert SCP(linear_pwa, rows).qp.solver == "daqp"
     assert SCP(paper_model, s, trust_region=False).qp.solver == "osqp"  # ROMPC
@@ -185,7 +186,7 @@ def test_auto_is_the_default_and_picks_daqp_for_the_trust_region_qps_only(
     plain = TrackingQP(n, m, T, np.ones((2, n)), np.zeros(2), solver="auto", **kw)
     trust = TrackingQP(n, m, T, np.ones((2, n)), np.zeros(2), solver="auto",
                        state_scale=np.ones(n), **kw)
-    assert (plain.solver, trust.solver) == ("osqp", "daqp")
+    assert (plain.solver, trust.solver) == ("osqp", "activeset")
     # An explicit choice is kept.
     assert SCP(linear_pwa, ControlSettings(qp_solver="osqp").for_robot(LIMITS)
                ).qp.solver == "osqp"
