@@ -22,7 +22,6 @@ from softrom.pipeline.graph import run as run_stages
 from softrom.runtime.closed_loop import SUMMARY_KEYS, load_run
 from softrom.runtime.controller import ControllerBase
 from softrom.runtime.controllers import CONTROLLERS, ControllerSpec
-from softrom.stages import STAGES
 from softrom.store import Store
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "store"))
@@ -342,7 +341,8 @@ print(json.dumps(results))
         assert results[name]["code"] == 0, (name, results[name])
         assert "Traceback" not in results[name]["output"], name
     assert "up to date" in results["status"]["output"]
-    assert f"{len([s for s in STAGES if 'log' not in s.uses])} cached" in results["run"]["output"]
+    tiny = default_graph().for_config(load_config("tiny"))
+    assert f"{len(tiny.stages)} cached" in results["run"]["output"]
     assert "is read-only" in results["control"]["output"]
     assert (out / "control" / "run-tpwl.h5").is_file()
     assert json.loads((out / "compare" / "comparison.json").read_text())["seed"] == 3

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import h5py
@@ -18,6 +19,7 @@ from softrom.core.artifacts import (
 )
 from softrom.pipeline.config import load_config
 from softrom.pipeline.graph import Graph, StageFailed, run
+from softrom.runtime.loader import SAME_CONTRACT
 from softrom.stages import STAGES
 from softrom.stages.base import Stage, StageContext
 from softrom.stages.koopman import LOG_STAGE as KOOPMAN_LOG
@@ -30,9 +32,14 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def test_every_stage_writes_its_declared_contract():
     stages = {s.name: s for s in STAGES}
-    assert set(stages) == set(CONTRACTS)
+    # plant writes what ecsw's contract declares (the runtime reads it as one)
+    assert set(stages) == set(CONTRACTS) | set(SAME_CONTRACT)
     for stage in (*STAGES, KOOPMAN_LOG, SSM_LOG):
-        assert stage.outputs is CONTRACTS[stage.name]
+        if stage.name in SAME_CONTRACT:
+            assert stage.outputs == replace(CONTRACTS[SAME_CONTRACT[stage.name]],
+                                            stage=stage.name)
+        else:
+            assert stage.outputs is CONTRACTS[stage.name]
     with pytest.raises(ValueError, match=r"stage 'tpwl': its outputs are the contract of 'pod'"):
         Stage("tpwl", LQR.run, outputs=CONTRACTS["pod"])
 
