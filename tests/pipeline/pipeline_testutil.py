@@ -52,3 +52,33 @@ def edited_code(module: str, edit) -> Any:  # noqa: ANN001 - edit(text) -> text
         return (edit(text) if name == module else text), file
 
     return CodeIndex(source)
+
+
+#: A small build of the tiny robot: its sample table shrunk, few ECSW training states.
+SMALL_TINY = """
+[sample]
+pod_ramps = 6
+pod_steps = 20
+tpwl_ramps = 4
+tpwl_steps = 20
+interpolation_points = 4
+hold_steps = 10
+settle_steps = 20
+segment_steps = 400
+
+[ecsw]
+snapshots = 40
+"""
+
+
+def small_tiny_config(folder: Path, extra: str = "") -> Path:
+    """``folder/small.toml``: the built-in tiny config with :data:`SMALL_TINY` for its
+    ``[sample]`` table, without its ``[model]`` table (the ref is named after the file), and
+    ``extra`` appended."""
+    tiny = Path(__file__).resolve().parents[2] / "pipeline" / "configs" / "tiny.toml"
+    head, _, rest = tiny.read_text().partition("[sample]")
+    text = head + "[" + rest.split("\n[", 1)[1]
+    text = text[:text.index("[model]")]
+    path = folder / "small.toml"
+    path.write_text(text + SMALL_TINY + extra)
+    return path

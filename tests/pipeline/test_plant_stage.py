@@ -4,31 +4,14 @@ config with a ``[plant]`` table, on a small build of the tiny robot."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
+from pipeline_testutil import small_tiny_config
 from softrom.pipeline.cli import main
 from softrom.pipeline.config import load_config
 from softrom.pipeline.graph import default_graph
 from softrom.runtime.hrom import load_hrom
-
-TINY = Path(__file__).resolve().parents[2] / "pipeline" / "configs" / "tiny.toml"
-
-SMALL = """
-[sample]
-pod_ramps = 6
-pod_steps = 20
-tpwl_ramps = 4
-tpwl_steps = 20
-interpolation_points = 4
-hold_steps = 10
-settle_steps = 20
-segment_steps = 400
-
-[ecsw]
-snapshots = 40
-"""
 
 #: The plant's own basis: more modes than the pod stage's.
 PLANT = """
@@ -43,21 +26,11 @@ def cli(*args):
     return CliRunner().invoke(main, [str(a) for a in args])
 
 
-def _config(folder: Path, extra: str) -> Path:
-    text = TINY.read_text()
-    head, _, rest = text.partition("[sample]")
-    text = head + "[" + rest.split("\n[", 1)[1]
-    text = text[:text.index("[model]")]
-    path = folder / "small.toml"
-    path.write_text(text + SMALL + extra)
-    return path
-
-
 def test_the_plant_stage_is_built_only_for_a_config_with_its_table(tmp_path):
-    without = load_config(_config(tmp_path, ""))
+    without = load_config(small_tiny_config(tmp_path, ""))
     assert "plant" not in default_graph().for_config(without)
     (tmp_path / "p").mkdir()
-    with_plant = load_config(_config(tmp_path / "p", PLANT))
+    with_plant = load_config(small_tiny_config(tmp_path / "p", PLANT))
     graph = default_graph().for_config(with_plant)
     assert "plant" in graph and "ecsw" in graph
     assert with_plant.tables["plant"]["modes"] == 9
@@ -66,7 +39,7 @@ def test_the_plant_stage_is_built_only_for_a_config_with_its_table(tmp_path):
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
     folder = tmp_path_factory.mktemp("plant")
-    config = _config(folder, PLANT)
+    config = small_tiny_config(folder, PLANT)
     store = folder / "store"
     res = cli("run", "--config", config, "--store", store, "--quiet", "sample", "simulate",
               "pod", "tpwl", "ecsw", "plant", "discretize", "lqr")

@@ -8,26 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from pipeline_testutil import small_tiny_config
 from softrom.bench.rom import REPORT_KEYS
 from softrom.pipeline.cli import main
 from softrom.runtime.closed_loop import load_run
-
-TINY = Path(__file__).resolve().parents[2] / "pipeline" / "configs" / "tiny.toml"
-
-SMALL = """
-[sample]
-pod_ramps = 6
-pod_steps = 20
-tpwl_ramps = 4
-tpwl_steps = 20
-interpolation_points = 4
-hold_steps = 10
-settle_steps = 20
-segment_steps = 400
-
-[ecsw]
-snapshots = 40
-"""
 
 
 def cli(*args):
@@ -37,12 +21,7 @@ def cli(*args):
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
     folder = tmp_path_factory.mktemp("rom")
-    text = TINY.read_text()
-    head, _, rest = text.partition("[sample]")
-    text = head + "[" + rest.split("\n[", 1)[1]
-    text = text[:text.index("[model]")]
-    config = folder / "small.toml"
-    config.write_text(text + SMALL)
+    config = small_tiny_config(folder)
     store = folder / "store"
     res = cli("run", "--config", config, "--store", store, "--quiet", "sample", "simulate",
               "pod", "tpwl", "validate", "ecsw", "discretize", "lqr")
