@@ -39,7 +39,7 @@ import warnings
 from collections.abc import Callable, Iterator
 from typing import Any
 
-__all__ = ["Planner", "PlannerError", "single_core", "timed_plan"]
+__all__ = ["Planner", "PlannerError", "core_split", "on_cores", "single_core", "timed_plan"]
 
 #: How long (s) a new worker may take to import softrom and build its controller.
 START_S = 300.0
@@ -117,6 +117,39 @@ def single_core() -> Iterator[None]:
         numba.set_num_threads(before)
 
 
+def core_split() -> tuple[frozenset[int], frozenset[int]]:
+    """The core the feedback path keeps to itself and the cores left to the rest (the
+    planner, the robot's own program): the last of the cores the calling thread may run on,
+    and the others; with one core (or where the platform cannot tell), the same cores twice.
+
+    A feedback thread that shares its core with a plan or a simulated robot answers after
+    whatever holds the core, from caches the other evicted; on a core of its own (its
+    ZeroMQ I/O thread beside it, which runs only while the feedback thread waits) it
+    answers at once.
+    """
+    if not hasattr(os, "sched_getaffinity"):
+        return frozenset(), frozenset()
+    cores = sorted(os.sched_getaffinity(0))
+    if len(cores) < 2:
+        return frozenset(cores), frozenset(cores)
+    return frozenset(cores[-1:]), frozenset(cores[:-1])
+
+
+@contextlib.contextmanager
+def on_cores(cores: frozenset[int]) -> Iterator[None]:
+    """Context in which the calling thread, and the threads it starts, run on ``cores``
+    only (:func:`core_split`); restored after. Nothing changes for an empty set."""
+    if not cores or not hasattr(os, "sched_setaffinity"):
+        yield
+        return
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, cores)
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, before)
+
+
 def timed_plan(controller: Any, req: Any) -> tuple[Any, float]:
     """``controller.make_plan(req)`` (or the exception it raised) and its wall time (s)."""
     start = time.perf_counter()
@@ -161,6 +194,11 @@ class Planner:
                 pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, start_new_session=True)
         finally:
             theirs.close()
+        # The worker starts single-threaded: the threads its libraries start later inherit.
+        rest = core_split()[1]
+        if rest and hasattr(os, "sched_setaffinity"):
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(self._proc.pid, rest)
         self.busy = False
         self.generation = 0
         self._pending: Any = None

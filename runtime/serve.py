@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
-from softrom.runtime.planner import single_core
+from softrom.runtime.planner import core_split, on_cores, single_core
 from softrom.runtime.recording import Recorder
 
 __all__ = ["FrameError", "FrameReader", "HILRun", "Measurement", "ProtocolError", "Reply",
@@ -55,8 +55,6 @@ STOP_GRACE_S = 1.0
 #: the answered measurement and prepares its next step (a request that comes sooner has
 #: them done first).
 AFTER_REPLY_MS = 1
-#: How long (s) the plant of :func:`drive_plant` waits awake for a reply before it blocks.
-REPLY_SPIN_S = 0.0005
 
 
 class ServeError(RuntimeError):
@@ -418,11 +416,12 @@ def on_signals(server: Server) -> Iterator[None]:
 def _responsive() -> Iterator[None]:
     """While serving: the objects loaded so far left out of the garbage collector's full
     passes (a pause in the feedback path otherwise), and one thread
-    (:func:`~softrom.runtime.planner.single_core`): the planner and the robot's own
+    (:func:`~softrom.runtime.planner.single_core`) on a core of its own
+    (:func:`~softrom.runtime.planner.core_split`): the planner and the robot's own
     program need the other cores."""
     gc.freeze()
     try:
-        with single_core():
+        with single_core(), on_cores(core_split()[0]):
             yield
     finally:
         gc.unfreeze()
@@ -455,21 +454,22 @@ def serve_zmq(server: Server, endpoint: str,
     """
     import zmq
 
-    context = zmq.Context()
-    socket = context.socket(zmq.REP)
-    socket.setsockopt(zmq.LINGER, 1000)
-    try:
+    # ZeroMQ's I/O thread starts with the first socket: it shares the feedback's core.
+    with _responsive():
+        context = zmq.Context()
+        socket = context.socket(zmq.REP)
+        socket.setsockopt(zmq.LINGER, 1000)
         try:
-            socket.bind(endpoint)
-        except zmq.ZMQError as exc:
-            raise ServeError(f"--zmq {endpoint}: cannot bind: {exc}") from None
-        if ready is not None:
-            ready(socket.getsockopt_string(zmq.LAST_ENDPOINT))
-        with _responsive():
+            try:
+                socket.bind(endpoint)
+            except zmq.ZMQError as exc:
+                raise ServeError(f"--zmq {endpoint}: cannot bind: {exc}") from None
+            if ready is not None:
+                ready(socket.getsockopt_string(zmq.LAST_ENDPOINT))
             return _zmq_loop(server, socket, max(1, int(poll_s * 1000)))
-    finally:
-        socket.close()
-        context.term()
+        finally:
+            socket.close()
+            context.term()
 
 
 def _zmq_loop(server: Server, socket: Any, poll_ms: int) -> str:
@@ -770,12 +770,8 @@ def drive_plant(plant: Any, endpoint: str, steps: int, timeout_s: float = 10.0) 
         data = json.dumps(request).encode()
         sent = time.perf_counter()
         socket.send(data)
-        # A reply comes within a fraction of a millisecond: waiting for it awake saves the
-        # wake-up of a core gone idle; a later one is waited for asleep.
-        spin_until = sent + REPLY_SPIN_S
-        while not socket.getsockopt(zmq.EVENTS) & zmq.POLLIN:
-            if time.perf_counter() > spin_until:
-                break
+        # Blocked, not awake in a loop: the message leaves through ZeroMQ's I/O thread,
+        # which a waiting loop would keep from its core on a small machine.
         try:
             raw = socket.recv()
         except zmq.Again:

@@ -307,7 +307,7 @@ def hil_cmd(opts: Options, task: str | None, kind: str, duration: float,
     """Rehearse the robot: serve the controller in one process, drive it from a simulated
     robot in another, paced by the wall clock, and measure."""
     import numpy as np
-    from softrom.runtime.planner import single_core
+    from softrom.runtime.planner import core_split, on_cores, single_core
     from softrom.runtime.serve import ServeError, drive_plant
 
     ctx = _setup(opts, task, duration, None)
@@ -320,8 +320,9 @@ def hil_cmd(opts: Options, task: str | None, kind: str, duration: float,
         if not opts.json and not opts.quiet:
             click.echo(f"serve {kind} on {endpoint}; the plant runs {duration:g} s at "
                        f"{1 / settings.feedback_dt:g} Hz", err=True)
-        # The plant is the robot: it leaves the server and its planner a core of their own.
-        with single_core():
+        # The plant is the robot: one thread, off the core the server keeps to itself
+        # (serve, started from this process, splits the same cores the same way).
+        with single_core(), on_cores(core_split()[1]):
             run = drive_plant(plant, endpoint, steps)
     except ServeError as exc:
         ended = proc.poll()

@@ -427,6 +427,10 @@ def test_closing_ends_the_planner_process(store, gone):
     assert os.getpriority(os.PRIO_PROCESS, worker) == min(
         19, os.getpriority(os.PRIO_PROCESS, 0) + NICENESS)
     assert os.sched_getscheduler(worker) == os.SCHED_OTHER
+    # and off the core the feedback keeps to itself
+    from softrom.runtime.planner import core_split
+
+    assert os.sched_getaffinity(worker) == set(core_split()[1])
     ctrl.close()
     assert gone(worker, within=0.5)
     ctrl.close()                            # twice is harmless
@@ -653,3 +657,24 @@ def test_koopman_takes_the_tip_from_the_measured_positions(tmp_path, linear_pwa,
         for k in range(1, 10):
             ctrl.step(0.01 * k, y)
         assert ctrl.stats.replans == 2 and ctrl.plan.t0 == pytest.approx(0.05)
+
+
+def test_the_feedback_core_is_the_last_one_and_the_rest_the_others():
+    from softrom.runtime.planner import core_split, on_cores
+
+    allowed = sorted(os.sched_getaffinity(0))
+    feedback, rest = core_split()
+    if len(allowed) == 1:
+        assert feedback == rest == set(allowed)
+    else:
+        assert feedback == {allowed[-1]} and rest == set(allowed[:-1])
+    with on_cores(frozenset(allowed[:1])):
+        assert os.sched_getaffinity(0) == {allowed[0]}
+        # a thread started inside runs on the same cores
+        seen = []
+        thread = threading.Thread(target=lambda: seen.append(os.sched_getaffinity(0)))
+        thread.start()
+        thread.join()
+        assert seen == [{allowed[0]}]
+        assert core_split() == ({allowed[0]}, {allowed[0]})
+    assert sorted(os.sched_getaffinity(0)) == allowed

@@ -146,6 +146,24 @@ class ZmqServer:
         return self.result[0]
 
 
+def test_the_server_answers_on_the_feedback_core_and_gives_it_back():
+    from softrom.runtime.planner import core_split
+
+    class Where(Double):
+        def answer(self, t, y):
+            self.cores = os.sched_getaffinity(0)
+            return super().answer(t, y)
+
+    where = Where()
+    before = os.sched_getaffinity(0)
+    srv = ZmqServer(Server(where))
+    srv.ask({"t": 0.0, "y": points(0).tolist()})
+    srv.ask({"cmd": "stop"})
+    assert srv.close() == "stop"
+    assert where.cores == set(core_split()[0])
+    assert os.sched_getaffinity(0) == before
+
+
 def test_request_reply_over_zmq_reset_and_stop():
     double = Double()
     srv = ZmqServer(Server(double))
