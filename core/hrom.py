@@ -194,15 +194,21 @@ def _node_positions(q: np.ndarray, ref: np.ndarray, basis: np.ndarray, x: np.nda
 @nb.njit(cache=True, nogil=True, fastmath=True, inline="always")
 def _positions_by_mode(q: np.ndarray, ref: np.ndarray, basis_t: np.ndarray,
                        x: np.ndarray) -> None:
-    """:func:`_node_positions` from the basis by mode, ``basis_t`` (r, 3n): one contiguous
-    multiply-add over all nodes per mode, where the node-major order needs a short dot
-    product per coordinate."""
+    """:func:`_node_positions` from the basis by mode, ``basis_t`` (r, 3n): contiguous
+    multiply-adds over all nodes, four modes per pass (one load and store of x per four
+    products), where the node-major order needs a short dot product per coordinate."""
     flat, ref_flat = x.reshape(-1), ref.reshape(-1)
+    n, r = flat.shape[0], q.shape[0]
     flat[:] = ref_flat
-    for m in range(q.shape[0]):
+    for m in range(0, r - 3, 4):
+        q0, q1, q2, q3 = q[m], q[m + 1], q[m + 2], q[m + 3]
+        b0, b1, b2, b3 = basis_t[m], basis_t[m + 1], basis_t[m + 2], basis_t[m + 3]
+        for j in range(n):
+            flat[j] += b0[j] * q0 + b1[j] * q1 + b2[j] * q2 + b3[j] * q3
+    for m in range(r - r % 4, r):
         qm = q[m]
         row = basis_t[m]
-        for j in range(flat.shape[0]):
+        for j in range(n):
             flat[j] += row[j] * qm
 
 
@@ -225,11 +231,107 @@ def _element_strain(x: np.ndarray, nodes: np.ndarray, grads: np.ndarray,
                          - strain0[e, i, k])
 
 
+#: Elements per block of the element-fastest layouts (:func:`_elastic`). A loop over a block's
+#: elements vectorises only if its length is a compile-time constant (its accesses then lie
+#: at fixed distances from each other, one run-time alias check per array) of at least 16
+#: (below that, LLVM does not emit the checks).
+BLOCK = 16
+
+#: Rows of an element's constants in ``coef`` (:func:`_elastic`): the lower triangle of
+#: √V L, √(μV), λV, μV, the rest-frame gradients g_a,k (row 9 + 3a + k) and the rest
+#: strain offset ε_0 (row 21 + 3i + k).
+N_COEF = 30
+
+#: Rows of an element's scratch in ``rs``: R[l, j] (row 3l + j), the stresses s (9 … 14)
+#: and the corner positions x_a (row 15 + 3a + d).
+N_SCRATCH = 27
+
+
+def _n_blocks(k: int) -> int:
+    """Blocks of :data:`BLOCK` elements for k elements (the last one zero-padded)."""
+    return -(-k // BLOCK)
+
+
+@nb.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
+def _element_stresses(x: np.ndarray, nodes: np.ndarray, coef: np.ndarray, rot: np.ndarray,
+                      rs: np.ndarray) -> None:
+    """Every element's frame R and stress into ``rs`` (module constants for the rows).
+
+    The frames, element by element (:func:`softrom.fem.kernels.element_frame`), with the
+    corner positions gathered beside them; then, block by block in a loop that vectorises
+    over the elements, F = Σ_a x_a g_aᵀ, the strain ε = sym(Rᵀ F) − ε_0 and
+    s = −V (σ₁₁, σ₂₂, σ₃₃, σ₁₂, σ₁₃, σ₂₃), mN/mm (paired with the strain rows E of
+    :func:`_elastic`). ``rot`` (3, 3) is scratch; the padding of the last block is only read.
+
+    Parameters
+    ----------
+    x : ndarray, shape (n, 3)
+        Active-node positions, mm.
+    nodes : ndarray, shape (k, 4), int64
+    coef : ndarray, shape (⌈k/B⌉, N_COEF B)
+        Element e = B b + i's constant c in ``coef[b, B c + i]`` (:data:`N_COEF`).
+    rot : ndarray, shape (3, 3)
+    rs : ndarray, shape (⌈k/B⌉, N_SCRATCH B)
+        Output, element e's row c in ``rs[b, B c + i]`` (:data:`N_SCRATCH`).
+    """
+    B = BLOCK
+    for e in range(nodes.shape[0]):
+        b, i = e // B, e % B
+        element_frame(x, nodes[e, 0], nodes[e, 1], nodes[e, 2], rot)
+        for l in range(3):
+            for j in range(3):
+                rs[b, (3 * l + j) * B + i] = rot[l, j]
+        for a in range(4):
+            n = nodes[e, a]
+            for d in range(3):
+                rs[b, (15 + 3 * a + d) * B + i] = x[n, d]
+    for b in range(rs.shape[0]):
+        for i in range(B):
+            R00, R01, R02 = rs[b, i], rs[b, B + i], rs[b, 2 * B + i]
+            R10, R11, R12 = rs[b, 3 * B + i], rs[b, 4 * B + i], rs[b, 5 * B + i]
+            R20, R21, R22 = rs[b, 6 * B + i], rs[b, 7 * B + i], rs[b, 8 * B + i]
+            # F[l, k] = Σ_a x_a,l g_a,k
+            F00 = F01 = F02 = F10 = F11 = F12 = F20 = F21 = F22 = 0.0
+            for a in range(4):
+                x0 = rs[b, (15 + 3 * a) * B + i]
+                x1 = rs[b, (16 + 3 * a) * B + i]
+                x2 = rs[b, (17 + 3 * a) * B + i]
+                g0 = coef[b, (9 + 3 * a) * B + i]
+                g1 = coef[b, (10 + 3 * a) * B + i]
+                g2 = coef[b, (11 + 3 * a) * B + i]
+                F00 += x0 * g0
+                F01 += x0 * g1
+                F02 += x0 * g2
+                F10 += x1 * g0
+                F11 += x1 * g1
+                F12 += x1 * g2
+                F20 += x2 * g0
+                F21 += x2 * g1
+                F22 += x2 * g2
+            # (Rᵀ F − ε_0)[i', k]: its diagonal and the symmetric sums of its off-diagonals
+            e00 = R00 * F00 + R10 * F10 + R20 * F20 - coef[b, 21 * B + i]
+            e11 = R01 * F01 + R11 * F11 + R21 * F21 - coef[b, 25 * B + i]
+            e22 = R02 * F02 + R12 * F12 + R22 * F22 - coef[b, 29 * B + i]
+            e01 = (R00 * F01 + R10 * F11 + R20 * F21 + R01 * F00 + R11 * F10 + R21 * F20
+                   - coef[b, 22 * B + i] - coef[b, 24 * B + i])
+            e02 = (R00 * F02 + R10 * F12 + R20 * F22 + R02 * F00 + R12 * F10 + R22 * F20
+                   - coef[b, 23 * B + i] - coef[b, 27 * B + i])
+            e12 = (R01 * F02 + R11 * F12 + R21 * F22 + R02 * F01 + R12 * F11 + R22 * F21
+                   - coef[b, 26 * B + i] - coef[b, 28 * B + i])
+            lv, mv = coef[b, 7 * B + i], coef[b, 8 * B + i]
+            tr = lv * (e00 + e11 + e22)
+            rs[b, 9 * B + i] = -(tr + 2.0 * mv * e00)
+            rs[b, 10 * B + i] = -(tr + 2.0 * mv * e11)
+            rs[b, 11 * B + i] = -(tr + 2.0 * mv * e22)
+            rs[b, 12 * B + i] = -mv * e01
+            rs[b, 13 * B + i] = -mv * e02
+            rs[b, 14 * B + i] = -mv * e12
+
+
 @nb.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def _elastic(q: np.ndarray, x: np.ndarray, ref: np.ndarray, basis_t: np.ndarray,
-             nodes: np.ndarray, grads: np.ndarray, strain0: np.ndarray, W: np.ndarray,
-             coef: np.ndarray, f: np.ndarray, K: np.ndarray, P: np.ndarray, E: np.ndarray,
-             frame: np.ndarray) -> None:
+             nodes: np.ndarray, W: np.ndarray, coef: np.ndarray, f: np.ndarray, K: np.ndarray,
+             P: np.ndarray, rs: np.ndarray, rot: np.ndarray) -> None:
     """Reduced elastic force Σ_e U_eᵀ f_e into ``f`` and tangent Σ_e U_eᵀ K_e U_e into ``K``.
 
     With W_e[k, l] = Σ_a g_a,k U_a,l (the rest-frame gradient of the basis, (3, 3, r)) and
@@ -242,6 +344,13 @@ def _elastic(q: np.ndarray, x: np.ndarray, ref: np.ndarray, basis_t: np.ndarray,
     √(μV) on the shears). The rows of all elements, stacked as the columns of ``P``, give
     the tangent as one symmetric product P Pᵀ.
 
+    R and s come first (:func:`_element_stresses`); then, for every mode and block of
+    B = :data:`BLOCK` elements, one loop over the block computes E, the force's sum and the
+    six columns of P of each element. Everything these loops read or write is laid out
+    element-fastest within its block, so they vectorise over the elements. The last block
+    is padded with elements of zero W and ``coef``: their columns of P and their force are
+    zero.
+
     Parameters
     ----------
     q : ndarray, shape (r,)
@@ -250,74 +359,55 @@ def _elastic(q: np.ndarray, x: np.ndarray, ref: np.ndarray, basis_t: np.ndarray,
     ref, basis_t : ndarray, shapes (n, 3), (r, 3n)
         q_ref and the basis rows of the active nodes, by mode.
     nodes : ndarray, shape (k, 4), int64
-    grads : ndarray, shape (k, 4, 3)
-        Rest-frame shape-function gradients, 1/mm.
-    strain0 : ndarray, shape (k, 3, 3)
-        Σ_a p_a g_aᵀ of the rest positions in the rest frame ([i, k] is Σ_a p_a,i g_a,k).
-    W : ndarray, shape (k, 3, 3, r')
-        W_e[k, l], 1/mm · (basis units); r' ≥ r, the columns past r zero (a multiple of the
-        vector width spares the loops over the modes their scalar remainder).
-    coef : ndarray, shape (k, 12)
-        √V L ((3, 3) row-major), √(μV), λV, μV of each element (V its weighted rest
-        volume, mm³; λ, μ kPa).
-    f : ndarray, shape (r',)
-        Output, mN (overwritten; zero past r).
+    W : ndarray, shape (r, 9 B ⌈k/B⌉)
+        W_e[k, l] of mode m in ``W[m, B (9 b + 3k + l) + i]``, e = B b + i,
+        1/mm · (basis units).
+    coef : ndarray, shape (⌈k/B⌉, N_COEF B)
+        Each element's constants (:data:`N_COEF`; V its weighted rest volume, mm³, λ, μ kPa,
+        g 1/mm).
+    f : ndarray, shape (r,)
+        Output, mN (overwritten).
     K : ndarray, shape (r, r)
         Output, mN/mm (overwritten, both triangles).
-    P : ndarray, shape (r', 6k)
-        Output: the tangent's factor, K = P[:r] P[:r]ᵀ (overwritten).
-    E, frame : ndarray, shapes (6, r'), (3, 3, 3)
-        Scratch: the strain rows, and R, F, ε.
+    P : ndarray, shape (r, 6 B ⌈k/B⌉)
+        Output: the tangent's factor, K = P Pᵀ, element e's row j in column B (6 b + j) + i
+        (overwritten).
+    rs, rot : ndarray, shapes (⌈k/B⌉, N_SCRATCH B), (3, 3)
+        Scratch: every element's R, s and corner positions (:func:`_element_stresses`; the
+        padding zero), and one frame.
     """
-    r = W.shape[3]
+    B = BLOCK
+    r, n_blocks = W.shape[0], rs.shape[0]
     _positions_by_mode(q, ref, basis_t, x)
-    f[:] = 0.0
-    rot, F, eps = frame[0], frame[1], frame[2]
-    for e in range(nodes.shape[0]):
-        _element_strain(x, nodes, grads, strain0, e, rot, F, eps)
-        lv, mv = coef[e, 10], coef[e, 11]
-        tr = lv * (eps[0, 0] + eps[1, 1] + eps[2, 2])
-        # V times the stress of the symmetrised strain, paired with E's rows
-        s0 = -(tr + 2.0 * mv * eps[0, 0])
-        s1 = -(tr + 2.0 * mv * eps[1, 1])
-        s2 = -(tr + 2.0 * mv * eps[2, 2])
-        s01 = -mv * (eps[0, 1] + eps[1, 0])
-        s02 = -mv * (eps[0, 2] + eps[2, 0])
-        s12 = -mv * (eps[1, 2] + eps[2, 1])
-        R00, R01, R02 = rot[0, 0], rot[0, 1], rot[0, 2]
-        R10, R11, R12 = rot[1, 0], rot[1, 1], rot[1, 2]
-        R20, R21, R22 = rot[2, 0], rot[2, 1], rot[2, 2]
-        We = W[e]
-        # one output row per loop: simple enough for the compiler to vectorise over m
-        for m in range(r):
-            E[0, m] = R00 * We[0, 0, m] + R10 * We[0, 1, m] + R20 * We[0, 2, m]
-        for m in range(r):
-            E[1, m] = R01 * We[1, 0, m] + R11 * We[1, 1, m] + R21 * We[1, 2, m]
-        for m in range(r):
-            E[2, m] = R02 * We[2, 0, m] + R12 * We[2, 1, m] + R22 * We[2, 2, m]
-        for m in range(r):
-            E[3, m] = (R00 * We[1, 0, m] + R10 * We[1, 1, m] + R20 * We[1, 2, m]
-                       + R01 * We[0, 0, m] + R11 * We[0, 1, m] + R21 * We[0, 2, m])
-        for m in range(r):
-            E[4, m] = (R00 * We[2, 0, m] + R10 * We[2, 1, m] + R20 * We[2, 2, m]
-                       + R02 * We[0, 0, m] + R12 * We[0, 1, m] + R22 * We[0, 2, m])
-        for m in range(r):
-            E[5, m] = (R01 * We[2, 0, m] + R11 * We[2, 1, m] + R21 * We[2, 2, m]
-                       + R02 * We[1, 0, m] + R12 * We[1, 1, m] + R22 * We[1, 2, m])
-        for m in range(r):
-            f[m] += (s0 * E[0, m] + s1 * E[1, m] + s2 * E[2, m] + s01 * E[3, m]
-                     + s02 * E[4, m] + s12 * E[5, m])
-        l00, l10, l11 = coef[e, 0], coef[e, 3], coef[e, 4]
-        l20, l21, l22 = coef[e, 6], coef[e, 7], coef[e, 8]
-        sh = coef[e, 9]
-        b = 6 * e
-        for m in range(r):
-            P[m, b] = l00 * E[0, m] + l10 * E[1, m] + l20 * E[2, m]
-            P[m, b + 1] = l11 * E[1, m] + l21 * E[2, m]
-            P[m, b + 2] = l22 * E[2, m]
-            P[m, b + 3] = sh * E[3, m]
-            P[m, b + 4] = sh * E[4, m]
-            P[m, b + 5] = sh * E[5, m]
+    _element_stresses(x, nodes, coef, rot, rs)
+    for m in range(r):
+        acc = 0.0
+        for b in range(n_blocks):
+            w, p = 9 * B * b, 6 * B * b
+            for i in range(B):
+                R00, R01, R02 = rs[b, i], rs[b, B + i], rs[b, 2 * B + i]
+                R10, R11, R12 = rs[b, 3 * B + i], rs[b, 4 * B + i], rs[b, 5 * B + i]
+                R20, R21, R22 = rs[b, 6 * B + i], rs[b, 7 * B + i], rs[b, 8 * B + i]
+                W00, W01, W02 = W[m, w + i], W[m, w + B + i], W[m, w + 2 * B + i]
+                W10, W11, W12 = W[m, w + 3 * B + i], W[m, w + 4 * B + i], W[m, w + 5 * B + i]
+                W20, W21, W22 = W[m, w + 6 * B + i], W[m, w + 7 * B + i], W[m, w + 8 * B + i]
+                E0 = R00 * W00 + R10 * W01 + R20 * W02
+                E1 = R01 * W10 + R11 * W11 + R21 * W12
+                E2 = R02 * W20 + R12 * W21 + R22 * W22
+                E3 = R00 * W10 + R10 * W11 + R20 * W12 + R01 * W00 + R11 * W01 + R21 * W02
+                E4 = R00 * W20 + R10 * W21 + R20 * W22 + R02 * W00 + R12 * W01 + R22 * W02
+                E5 = R01 * W20 + R11 * W21 + R21 * W22 + R02 * W10 + R12 * W11 + R22 * W12
+                acc += (rs[b, 9 * B + i] * E0 + rs[b, 10 * B + i] * E1
+                        + rs[b, 11 * B + i] * E2 + rs[b, 12 * B + i] * E3
+                        + rs[b, 13 * B + i] * E4 + rs[b, 14 * B + i] * E5)
+                sh = coef[b, 6 * B + i]
+                P[m, p + i] = coef[b, i] * E0 + coef[b, B + i] * E1 + coef[b, 3 * B + i] * E2
+                P[m, p + B + i] = coef[b, 2 * B + i] * E1 + coef[b, 4 * B + i] * E2
+                P[m, p + 2 * B + i] = coef[b, 5 * B + i] * E2
+                P[m, p + 3 * B + i] = sh * E3
+                P[m, p + 4 * B + i] = sh * E4
+                P[m, p + 5 * B + i] = sh * E5
+        f[m] = acc
     _gram(P, K)
 
 
@@ -451,33 +541,35 @@ def _cholesky_solve(A: np.ndarray, b: np.ndarray) -> bool:
     return True
 
 
-def _padded(r: int) -> int:
-    """r' ≥ r, a multiple of four doubles (one AVX2 register)."""
-    return -(-r // 4) * 4
+def _blocked(a: np.ndarray) -> np.ndarray:
+    """(r, B n, C) → (r, C B n): entry c of element e = B b + i moves to column
+    B (C b + c) + i (n blocks of B = :data:`BLOCK` elements, each element-fastest)."""
+    r, k, c = a.shape
+    return np.ascontiguousarray(
+        a.reshape(r, k // BLOCK, BLOCK, c).transpose(0, 1, 3, 2).reshape(r, c * k))
 
 
-@nb.njit(cache=True, nogil=True)
-def _work_size(r: int, rp: int, n_inputs: int) -> int:
-    """Length of :func:`_step`'s scratch for r modes (padded to r') and m inputs."""
-    return 2 * r * r + r * n_inputs + 2 * r + 7 * rp + 27
+def _work_size(r: int, n_inputs: int, n_blocks: int) -> int:
+    """Length of :func:`_step`'s scratch for r modes, m inputs and blocks of elements."""
+    return 2 * r * r + r * n_inputs + 2 * r + N_SCRATCH * BLOCK * n_blocks + 9
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _work_views(work: np.ndarray, r: int, rp: int, n_inputs: int) -> tuple:
-    """K (r, r), A (r, r), H (r, m), rhs (r,), f (r',), E (6, r') and R, F, ε (3, 3, 3),
-    views of ``work``."""
+def _work_views(work: np.ndarray, r: int, n_inputs: int, n_blocks: int) -> tuple:
+    """K (r, r), A (r, r), H (r, m), rhs (r,), f (r,), the elements' scratch
+    (n_blocks, N_SCRATCH B) and one frame (3, 3), views of ``work``."""
     a, b, c = r * r, 2 * r * r, 2 * r * r + r * n_inputs
-    d = c + r
+    d = c + 2 * r
+    e = d + N_SCRATCH * BLOCK * n_blocks
     return (work[:a].reshape(r, r), work[a:b].reshape(r, r),
-            work[b:c].reshape(r, n_inputs), work[c:d], work[d:d + rp],
-            work[d + rp:d + 7 * rp].reshape(6, rp),
-            work[d + 7 * rp:d + 7 * rp + 27].reshape(3, 3, 3))
+            work[b:c].reshape(r, n_inputs), work[c:c + r], work[c + r:d],
+            work[d:e].reshape(n_blocks, N_SCRATCH * BLOCK), work[e:e + 9].reshape(3, 3))
 
 
 @nb.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def _step(q: np.ndarray, v: np.ndarray, u: np.ndarray, x: np.ndarray, ref: np.ndarray,
-          basis_t: np.ndarray, nodes: np.ndarray, grads: np.ndarray, strain0: np.ndarray,
-          W: np.ndarray, coef: np.ndarray, reduced: np.ndarray, cable_ref: np.ndarray,
+          basis_t: np.ndarray, nodes: np.ndarray, W: np.ndarray, coef: np.ndarray,
+          reduced: np.ndarray, cable_ref: np.ndarray,
           cable_map: np.ndarray, cable_links: np.ndarray, pulls: np.ndarray,
           cavity_ref: np.ndarray, cavity_map: np.ndarray, cavity_index: np.ndarray,
           triangles: np.ndarray, work: np.ndarray, P: np.ndarray, p: np.ndarray,
@@ -485,13 +577,14 @@ def _step(q: np.ndarray, v: np.ndarray, u: np.ndarray, x: np.ndarray, ref: np.nd
     """One reduced linearised backward-Euler step (q, v) → ``out`` = [q'; v'] (2r,).
 
     ``reduced`` (2r + 1, r) stacks M_r, S_r and f_0ᵀ; ``work`` (:func:`_work_size`) is
-    scratch for K, A, H, f, the right-hand side, E and R, F, ε, ``P`` (r', 6k) for the
-    tangent's factor; h (s), α (1/s), β (s). The other arrays are :func:`_elastic`'s and
-    :func:`_input_matrix`'s. False if A is not positive definite (``out`` then undefined).
+    scratch for K, A, H, f, the right-hand side, the elements' and one frame, ``P``
+    (r, 6 B ⌈k/B⌉) for the tangent's factor; h (s), α (1/s), β (s). The other arrays are
+    :func:`_elastic`'s and :func:`_input_matrix`'s. False if A is not positive definite
+    (``out`` then undefined).
     """
     r, n_in = q.shape[0], u.shape[0]
-    K, A, H, rhs, f, E, frame = _work_views(work, r, W.shape[3], n_in)
-    _elastic(q, x, ref, basis_t, nodes, grads, strain0, W, coef, f, K, P, E, frame)
+    K, A, H, rhs, f, rs, rot = _work_views(work, r, n_in, coef.shape[0])
+    _elastic(q, x, ref, basis_t, nodes, W, coef, f, K, P, rs, rot)
     _input_matrix(q, cable_ref, cable_map, cable_links, pulls, cavity_ref, cavity_map,
                   cavity_index, triangles, p, g, H)
     c1, c2, hb = 1.0 + h * alpha, h * (h + beta), h + beta
@@ -585,18 +678,22 @@ class HyperReducedModel:
         el = self.elements
         # what of an element's force and tangent does not change with q_r (see _elastic): the
         # basis' rest-frame gradient, the rest strain offset, the factor of the normal-strain
-        # stiffness and the weighted Lamé constants
-        rp = _padded(r)
-        self._W = np.zeros((len(el), 3, 3, rp))
-        self._W[..., :r] = np.einsum("eak,ealr->eklr", el.grads, self._basis[el.nodes])
-        self._strain0 = np.ascontiguousarray(np.einsum("eai,eak->eik", el.p_local, el.grads))
+        # stiffness and the weighted Lamé constants; what the loop over the elements reads,
+        # element-fastest
+        k, n_blocks = len(el), _n_blocks(len(el))
+        W = np.zeros((r, n_blocks * BLOCK, 9))
+        W[:, :k] = np.einsum("eak,ealm->mekl", el.grads, self._basis[el.nodes]).reshape(r, k, 9)
+        self._W = _blocked(W)
         lam, mu, vol = el.lame[:, 0], el.lame[:, 1], el.volume
         normal = lam[:, None, None] * np.ones((3, 3)) + 2.0 * mu[:, None, None] * np.eye(3)
         chol = np.sqrt(vol)[:, None, None] * np.linalg.cholesky(normal)
-        self._coef = np.ascontiguousarray(np.column_stack(
-            [chol.reshape(-1, 9), np.sqrt(mu * vol), lam * vol, mu * vol]))
+        strain0 = np.einsum("eai,eak->eik", el.p_local, el.grads)
+        coef = np.zeros((n_blocks * BLOCK, N_COEF))
+        coef[:k] = np.column_stack([chol[:, [0, 1, 1, 2, 2, 2], [0, 0, 1, 0, 1, 2]],
+                                    np.sqrt(mu * vol), lam * vol, mu * vol,
+                                    el.grads.reshape(k, 12), strain0.reshape(k, 9)])
+        self._coef = _blocked(coef[None])[0].reshape(n_blocks, N_COEF * BLOCK)
         self._nodes = np.ascontiguousarray(el.nodes, dtype=np.int64)
-        self._grads = np.ascontiguousarray(el.grads, dtype=np.float64)
         self._reduced = np.ascontiguousarray(np.vstack([self.mass, self.spring,
                                                         self.force0[None]]), dtype=np.float64)
         # a cable point or cavity vertex is affine in q_r: p = Σ_j w_j (q_ref,j + U_j q_r)
@@ -619,8 +716,9 @@ class HyperReducedModel:
         self._x = np.empty((self.n_nodes, 3))
         self._points = np.empty((len(cn) + len(vn), 3))
         self._grad_v = np.empty((len(vn), 3))
-        self._work = np.empty(_work_size(r, rp, self.n_inputs))
-        self._P = np.empty((rp, 6 * len(el)))
+        # zeros: the padding of the last block must be finite (it multiplies zeros)
+        self._work = np.zeros(_work_size(r, self.n_inputs, n_blocks))
+        self._P = np.empty((r, 6 * BLOCK * n_blocks))
         self._out_rows = self.node_basis[self.output_nodes.astype(np.int64)]       # (o, 3, r)
         self._out_ref = self.node_ref[self.output_nodes.astype(np.int64)]
 
@@ -647,15 +745,15 @@ class HyperReducedModel:
     def force_tangent(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """f_r(q_r) (r,) mN, K_r(q_r) (r, r) mN/mm and H_r(q_r) (r, m) at reduced positions."""
         q = np.ascontiguousarray(q, dtype=np.float64)
-        K, _, _, _, f, E, frame = self._views()
-        _elastic(q, self._x, self._ref, self._basis_t, self._nodes, self._grads, self._strain0,
-                 self._W, self._coef, f, K, self._P, E, frame)
-        return (self.force0 - self.spring @ q + f[:self.n_modes], self.spring + K,
+        K, _, _, _, f, rs, rot = self._views()
+        _elastic(q, self._x, self._ref, self._basis_t, self._nodes, self._W, self._coef, f, K,
+                 self._P, rs, rot)
+        return (self.force0 - self.spring @ q + f, self.spring + K,
                 self.input_matrix(q))
 
     def _views(self) -> tuple[np.ndarray, ...]:
-        """The scratch of :func:`_step`: K, A, H, rhs, f, E, (R, F, ε)."""
-        return _work_views(self._work, self.n_modes, self._P.shape[0], self.n_inputs)
+        """The scratch of :func:`_step`: K, A, H, rhs, f, the elements', one frame."""
+        return _work_views(self._work, self.n_modes, self.n_inputs, self._coef.shape[0])
 
     def input_matrix(self, q: np.ndarray) -> np.ndarray:
         """H_r = Uᵀ H(q), shape (r, m), at reduced positions q_r (docs/fem.md §7)."""
@@ -691,11 +789,11 @@ class HyperReducedModel:
         if not _step(np.ascontiguousarray(q, dtype=np.float64),
                      np.ascontiguousarray(v, dtype=np.float64),
                      np.ascontiguousarray(u, dtype=np.float64), self._x, self._ref,
-                     self._basis_t, self._nodes, self._grads, self._strain0, self._W,
-                     self._coef, self._reduced, self._cable_ref, self._cable_map,
-                     self._cable_links, self._pulls, self._cavity_ref, self._cavity_map,
-                     self._cavity_index, self._triangles, self._work, self._P, self._points,
-                     self._grad_v, self.dt, self.alpha, self.beta, out):
+                     self._basis_t, self._nodes, self._W, self._coef, self._reduced,
+                     self._cable_ref, self._cable_map, self._cable_links, self._pulls,
+                     self._cavity_ref, self._cavity_map, self._cavity_index, self._triangles,
+                     self._work, self._P, self._points, self._grad_v, self.dt, self.alpha,
+                     self.beta, out):
             raise FloatingPointError("HyperReducedModel.step: the step matrix A_r is not "
                                      "positive definite at this q_r (non-finite or far "
                                      "outside the basis' range)")
