@@ -23,9 +23,14 @@ kernel's CSR scatter becomes one dense 12 × 12 block per element and the forces
 The step itself does not form the 12 × 12 blocks: an element's reduced tangent U_eᵀ R̂ K_e R̂ᵀ U_e
 is V eᵀ C e with e the (6, r) strains of the basis rotated into the element's current frame, so
 the kept elements' tangents are P Pᵀ for six columns of P per element; what of e does not
-change with q_r (the basis' rest-frame gradient, the factor of C) is computed once. One
-compiled call (:func:`_step`) does the whole step into preallocated buffers: forces,
-tangent, input matrix and the Cholesky solve of the symmetric positive definite A_r.
+change with q_r (the basis' rest-frame gradient, the factor of C) is computed once. The
+elements are taken in blocks of :data:`BLOCK`, every per-element quantity laid out
+element-fastest within its block, so that the loops over a block's elements (strains,
+stresses, and per mode the strains of the basis, the force and the columns of P) vectorise
+over the elements; only the frames (:func:`softrom.fem.kernels.element_frame`) are computed
+element by element. One compiled call (:func:`_step`) does the whole step into preallocated
+buffers: forces, tangent, input matrix and the Cholesky solve of the symmetric positive
+definite A_r.
 """
 
 from __future__ import annotations
@@ -380,10 +385,12 @@ def _elastic(q: np.ndarray, x: np.ndarray, ref: np.ndarray, basis_t: np.ndarray,
     r, n_blocks = W.shape[0], rs.shape[0]
     _positions_by_mode(q, ref, basis_t, x)
     _element_stresses(x, nodes, coef, rot, rs)
-    for m in range(r):
-        acc = 0.0
-        for b in range(n_blocks):
-            w, p = 9 * B * b, 6 * B * b
+    f[:] = 0.0
+    # blocks outermost: a block's frames, stresses and constants stay in cache for all modes
+    for b in range(n_blocks):
+        w, p = 9 * B * b, 6 * B * b
+        for m in range(r):
+            acc = 0.0
             for i in range(B):
                 R00, R01, R02 = rs[b, i], rs[b, B + i], rs[b, 2 * B + i]
                 R10, R11, R12 = rs[b, 3 * B + i], rs[b, 4 * B + i], rs[b, 5 * B + i]
@@ -407,7 +414,7 @@ def _elastic(q: np.ndarray, x: np.ndarray, ref: np.ndarray, basis_t: np.ndarray,
                 P[m, p + 3 * B + i] = sh * E3
                 P[m, p + 4 * B + i] = sh * E4
                 P[m, p + 5 * B + i] = sh * E5
-        f[m] = acc
+            f[m] += acc
     _gram(P, K)
 
 
@@ -721,6 +728,12 @@ class HyperReducedModel:
         self._P = np.empty((r, 6 * BLOCK * n_blocks))
         self._out_rows = self.node_basis[self.output_nodes.astype(np.int64)]       # (o, 3, r)
         self._out_ref = self.node_ref[self.output_nodes.astype(np.int64)]
+        # the model's side of every step call, gathered once
+        self._step_args = (self._x, self._ref, self._basis_t, self._nodes, self._W, self._coef,
+                           self._reduced, self._cable_ref, self._cable_map, self._cable_links,
+                           self._pulls, self._cavity_ref, self._cavity_map, self._cavity_index,
+                           self._triangles, self._work, self._P, self._points, self._grad_v,
+                           self.dt, self.alpha, self.beta)
 
     # --------------------------------------------------------------- construction / storage
     def arrays(self) -> dict[str, np.ndarray]:
@@ -788,12 +801,7 @@ class HyperReducedModel:
         out = np.empty(2 * self.n_modes)
         if not _step(np.ascontiguousarray(q, dtype=np.float64),
                      np.ascontiguousarray(v, dtype=np.float64),
-                     np.ascontiguousarray(u, dtype=np.float64), self._x, self._ref,
-                     self._basis_t, self._nodes, self._W, self._coef, self._reduced,
-                     self._cable_ref, self._cable_map, self._cable_links, self._pulls,
-                     self._cavity_ref, self._cavity_map, self._cavity_index, self._triangles,
-                     self._work, self._P, self._points, self._grad_v, self.dt, self.alpha,
-                     self.beta, out):
+                     np.ascontiguousarray(u, dtype=np.float64), *self._step_args, out):
             raise FloatingPointError("HyperReducedModel.step: the step matrix A_r is not "
                                      "positive definite at this q_r (non-finite or far "
                                      "outside the basis' range)")

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import softrom.pipeline
-from softrom.core.hrom import element_set, reduced_model
+from softrom.core.hrom import BLOCK, element_set, reduced_model
 from softrom.core.robot_table import load_robot
 from softrom.fem import FEM
 from softrom.pipeline.config import load_config
@@ -175,6 +175,37 @@ def test_reduced_force_and_tangent_are_the_element_sums(which, request):
             assert np.abs(f_el - f_ref).max() <= 1e-10 * np.abs(f_ref).max()
             assert np.abs(K_el - K_ref).max() <= 1e-10 * np.abs(K_ref).max()
             np.testing.assert_allclose(K, K.T, rtol=0, atol=1e-12 * np.abs(K).max())
+
+
+@pytest.mark.parametrize("n_kept", [0, 1, BLOCK - 1, BLOCK, BLOCK + 1, 3 * BLOCK + 5])
+def test_force_and_tangent_do_not_depend_on_the_blocks(tiny, n_kept):
+    """Any number of elements, a partial last block or none: the element sums, and the
+    step of the same elements in another order (other blocks, other padding) is the same."""
+    robot, fem = tiny
+    rng = np.random.default_rng(8)
+    r = 7
+    fd = (3 * robot.fixed_nodes[:, None] + np.arange(3)).ravel()
+    S = rng.standard_normal((fem.n_dof, r))
+    S[fd] = 0.0
+    U, _ = np.linalg.qr(S)
+    q_ref = fem.X0.copy()
+    elements, _ = element_set(robot)
+    kept = rng.choice(len(elements), size=n_kept, replace=False)
+    w = rng.uniform(0.5, 2.0, size=n_kept)
+    model = reduced_model(robot, U, q_ref, elements.subset(kept, w))
+    flip = reduced_model(robot, U, q_ref, elements.subset(kept[::-1], w[::-1]))
+    q, v = rng.normal(scale=5.0, size=r), rng.normal(scale=20.0, size=r)
+    u = np.array([200.0, 0.0, 100.0, 50.0])
+    f, K, _ = model.force_tangent(q)
+    f_ref, K_ref = _element_by_element(model, q)
+    scale_f, scale_K = max(np.abs(f_ref).max(), 1.0), max(np.abs(K_ref).max(), 1.0)
+    assert np.abs(f - model.force0 + model.spring @ q - f_ref).max() <= 1e-10 * scale_f
+    assert np.abs(K - model.spring - K_ref).max() <= 1e-10 * scale_K
+    if n_kept == 0:
+        np.testing.assert_array_equal(K, model.spring)
+        np.testing.assert_array_equal(f, model.force0 - model.spring @ q)
+    for a, b in zip(model.step(q, v, u), flip.step(q, v, u), strict=True):
+        assert np.abs(a - b).max() <= 1e-12 * np.abs(a).max()
 
 
 MESH = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "meshes" / "diamond.vtu"
