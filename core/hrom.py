@@ -199,7 +199,7 @@ def _node_positions(q: np.ndarray, ref: np.ndarray, basis: np.ndarray, x: np.nda
 @nb.njit(cache=True, nogil=True, fastmath=True, inline="always")
 def _positions_by_mode(q: np.ndarray, ref: np.ndarray, basis_t: np.ndarray,
                        x: np.ndarray) -> None:
-    """:func:`_node_positions` from the basis by mode, ``basis_t`` (r, 3n): contiguous
+    """:func:`_node_positions` from the basis by mode, ``basis_t`` (r, ≥ 3n): contiguous
     multiply-adds over all nodes, four modes per pass (one load and store of x per four
     products), where the node-major order needs a short dot product per coordinate."""
     flat, ref_flat = x.reshape(-1), ref.reshape(-1)
@@ -361,12 +361,12 @@ def _elastic(q: np.ndarray, x: np.ndarray, ref: np.ndarray, basis_t: np.ndarray,
     q : ndarray, shape (r,)
     x : ndarray, shape (n, 3)
         Scratch: the active nodes' positions, mm (overwritten).
-    ref, basis_t : ndarray, shapes (n, 3), (r, 3n)
-        q_ref and the basis rows of the active nodes, by mode.
+    ref, basis_t : ndarray, shapes (n, 3), (r, ≥ 3n)
+        q_ref and the basis rows of the active nodes, by mode (columns past 3n unused).
     nodes : ndarray, shape (k, 4), int64
-    W : ndarray, shape (r, 9 B ⌈k/B⌉)
-        W_e[k, l] of mode m in ``W[m, B (9 b + 3k + l) + i]``, e = B b + i,
-        1/mm · (basis units).
+    W : ndarray, shape (⌈k/B⌉, r, 9 B)
+        W_e[k, l] of mode m in ``W[b, m, B (3k + l) + i]``, e = B b + i (a block's modes
+        contiguous), 1/mm · (basis units).
     coef : ndarray, shape (⌈k/B⌉, N_COEF B)
         Each element's constants (:data:`N_COEF`; V its weighted rest volume, mm³, λ, μ kPa,
         g 1/mm).
@@ -382,22 +382,22 @@ def _elastic(q: np.ndarray, x: np.ndarray, ref: np.ndarray, basis_t: np.ndarray,
         padding zero), and one frame.
     """
     B = BLOCK
-    r, n_blocks = W.shape[0], rs.shape[0]
+    n_blocks, r = W.shape[0], W.shape[1]
     _positions_by_mode(q, ref, basis_t, x)
     _element_stresses(x, nodes, coef, rot, rs)
     f[:] = 0.0
     # blocks outermost: a block's frames, stresses and constants stay in cache for all modes
     for b in range(n_blocks):
-        w, p = 9 * B * b, 6 * B * b
+        p = 6 * B * b
         for m in range(r):
             acc = 0.0
             for i in range(B):
                 R00, R01, R02 = rs[b, i], rs[b, B + i], rs[b, 2 * B + i]
                 R10, R11, R12 = rs[b, 3 * B + i], rs[b, 4 * B + i], rs[b, 5 * B + i]
                 R20, R21, R22 = rs[b, 6 * B + i], rs[b, 7 * B + i], rs[b, 8 * B + i]
-                W00, W01, W02 = W[m, w + i], W[m, w + B + i], W[m, w + 2 * B + i]
-                W10, W11, W12 = W[m, w + 3 * B + i], W[m, w + 4 * B + i], W[m, w + 5 * B + i]
-                W20, W21, W22 = W[m, w + 6 * B + i], W[m, w + 7 * B + i], W[m, w + 8 * B + i]
+                W00, W01, W02 = W[b, m, i], W[b, m, B + i], W[b, m, 2 * B + i]
+                W10, W11, W12 = W[b, m, 3 * B + i], W[b, m, 4 * B + i], W[b, m, 5 * B + i]
+                W20, W21, W22 = W[b, m, 6 * B + i], W[b, m, 7 * B + i], W[b, m, 8 * B + i]
                 E0 = R00 * W00 + R10 * W01 + R20 * W02
                 E1 = R01 * W10 + R11 * W11 + R21 * W12
                 E2 = R02 * W20 + R12 * W21 + R22 * W22
@@ -548,6 +548,18 @@ def _cholesky_solve(A: np.ndarray, b: np.ndarray) -> bool:
     return True
 
 
+def _aligned(a: np.ndarray) -> np.ndarray:
+    """A C-contiguous float64 copy of ``a`` starting on a 64-byte boundary (a cache line).
+
+    numpy aligns to 16 bytes only; the kernels' 256-bit loads and stores from rows of a
+    multiple of 4 doubles then straddle two cache lines in every other access."""
+    buf = np.empty(a.size + 8)
+    start = (-buf.ctypes.data % 64) // 8
+    out = buf[start:start + a.size].reshape(a.shape)
+    out[...] = a
+    return out
+
+
 def _blocked(a: np.ndarray) -> np.ndarray:
     """(r, B n, C) → (r, C B n): entry c of element e = B b + i moves to column
     B (C b + c) + i (n blocks of B = :data:`BLOCK` elements, each element-fastest)."""
@@ -565,12 +577,14 @@ def _work_size(r: int, n_inputs: int, n_blocks: int) -> int:
 def _work_views(work: np.ndarray, r: int, n_inputs: int, n_blocks: int) -> tuple:
     """K (r, r), A (r, r), H (r, m), rhs (r,), f (r,), the elements' scratch
     (n_blocks, N_SCRATCH B) and one frame (3, 3), views of ``work``."""
-    a, b, c = r * r, 2 * r * r, 2 * r * r + r * n_inputs
+    # the elements' scratch first: on the (aligned) start of ``work`` for any r and m
+    s = N_SCRATCH * BLOCK * n_blocks
+    a, b = s + r * r, s + 2 * r * r
+    c = b + r * n_inputs
     d = c + 2 * r
-    e = d + N_SCRATCH * BLOCK * n_blocks
-    return (work[:a].reshape(r, r), work[a:b].reshape(r, r),
+    return (work[s:a].reshape(r, r), work[a:b].reshape(r, r),
             work[b:c].reshape(r, n_inputs), work[c:c + r], work[c + r:d],
-            work[d:e].reshape(n_blocks, N_SCRATCH * BLOCK), work[e:e + 9].reshape(3, 3))
+            work[:s].reshape(n_blocks, N_SCRATCH * BLOCK), work[d:d + 9].reshape(3, 3))
 
 
 @nb.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
@@ -681,7 +695,10 @@ class HyperReducedModel:
         self._flat_ref = self.node_ref.ravel()
         self._basis = np.ascontiguousarray(self.node_basis, dtype=np.float64)
         self._ref = np.ascontiguousarray(self.node_ref, dtype=np.float64)
-        self._basis_t = np.ascontiguousarray(self._basis.reshape(-1, r).T)
+        # rows padded to whole cache lines, so that every row starts on one
+        n3 = 3 * self.n_nodes
+        self._basis_t = _aligned(np.zeros((r, -(-n3 // 8) * 8)))
+        self._basis_t[:, :n3] = self._basis.reshape(-1, r).T
         el = self.elements
         # what of an element's force and tangent does not change with q_r (see _elastic): the
         # basis' rest-frame gradient, the rest strain offset, the factor of the normal-strain
@@ -690,7 +707,7 @@ class HyperReducedModel:
         k, n_blocks = len(el), _n_blocks(len(el))
         W = np.zeros((r, n_blocks * BLOCK, 9))
         W[:, :k] = np.einsum("eak,ealm->mekl", el.grads, self._basis[el.nodes]).reshape(r, k, 9)
-        self._W = _blocked(W)
+        self._W = _aligned(_blocked(W).reshape(r, n_blocks, 9 * BLOCK).transpose(1, 0, 2))
         lam, mu, vol = el.lame[:, 0], el.lame[:, 1], el.volume
         normal = lam[:, None, None] * np.ones((3, 3)) + 2.0 * mu[:, None, None] * np.eye(3)
         chol = np.sqrt(vol)[:, None, None] * np.linalg.cholesky(normal)
@@ -699,7 +716,7 @@ class HyperReducedModel:
         coef[:k] = np.column_stack([chol[:, [0, 1, 1, 2, 2, 2], [0, 0, 1, 0, 1, 2]],
                                     np.sqrt(mu * vol), lam * vol, mu * vol,
                                     el.grads.reshape(k, 12), strain0.reshape(k, 9)])
-        self._coef = _blocked(coef[None])[0].reshape(n_blocks, N_COEF * BLOCK)
+        self._coef = _aligned(_blocked(coef[None])[0].reshape(n_blocks, N_COEF * BLOCK))
         self._nodes = np.ascontiguousarray(el.nodes, dtype=np.int64)
         self._reduced = np.ascontiguousarray(np.vstack([self.mass, self.spring,
                                                         self.force0[None]]), dtype=np.float64)
@@ -720,12 +737,12 @@ class HyperReducedModel:
         self._cavity_index = np.ascontiguousarray(self.cavity_index, dtype=np.int64)
         self._triangles = np.ascontiguousarray(self.cavity_triangles,
                                                dtype=np.int64).reshape(-1, 3)
-        self._x = np.empty((self.n_nodes, 3))
+        self._x = _aligned(np.zeros((self.n_nodes, 3)))
         self._points = np.empty((len(cn) + len(vn), 3))
         self._grad_v = np.empty((len(vn), 3))
         # zeros: the padding of the last block must be finite (it multiplies zeros)
-        self._work = np.zeros(_work_size(r, self.n_inputs, n_blocks))
-        self._P = np.empty((r, 6 * BLOCK * n_blocks))
+        self._work = _aligned(np.zeros(_work_size(r, self.n_inputs, n_blocks)))
+        self._P = _aligned(np.zeros((r, 6 * BLOCK * n_blocks)))
         self._out_rows = self.node_basis[self.output_nodes.astype(np.int64)]       # (o, 3, r)
         self._out_ref = self.node_ref[self.output_nodes.astype(np.int64)]
         # the model's side of every step call, gathered once
