@@ -251,13 +251,18 @@ class MPCController(ControllerBase):
         self.name = name
         self.estimator = estimator
         self.scp = SCP(model, settings, trust_region=trust_region)
-        # The gain of the point nearest to the plan, found by the SCP's compiled kernel when
-        # the model is the PWA one (the same point as model.gain finds, at every feedback
-        # step without the interpreter's cost); another model schedules its own gain.
+        # On the PWA model the whole input, the gain of the point nearest to the plan
+        # included, is one compiled call of the SCP's kernels (the same input as numpy's
+        # arithmetic, without the interpreter's cost at every feedback step); another model
+        # schedules its own gain.
         rollout = self.scp._rollout
-        self._gain = (model.gain if not isinstance(rollout, _Rollout)
-                      or type(model).gain is not ReducedModel.gain
-                      else lambda x: model.gains[rollout.nearest(x)])
+        pwa = isinstance(rollout, _Rollout) and type(model).gain is ReducedModel.gain
+        self._feedback = rollout.feedback if pwa else None
+        if pwa:
+            m = model.n_inputs
+            self._gains = np.ascontiguousarray(model.gains, dtype=float)
+            self._lo = np.broadcast_to(np.asarray(settings.u_min, dtype=float), (m,)).copy()
+            self._hi = np.broadcast_to(np.asarray(settings.u_upper, dtype=float), (m,)).copy()
         self._u_prev: np.ndarray | None = None
         self.x_hat = np.zeros(model.n_state)
 
@@ -308,10 +313,14 @@ class MPCController(ControllerBase):
         a = tau - j
         if a > 1.0:     # a plan older than its horizon holds its last knot
             a = 1.0
+        if self._feedback is not None:
+            self._u_prev = self._feedback(plan.X, plan.U, j, a, self.x_hat, self._gains,
+                                          self._lo, self._hi)
+            return self._u_prev
         x_star = (1 - a) * plan.X[j] + a * plan.X[j + 1]
         u_next = plan.U[min(j + 1, s.horizon - 1)]
         u_star = (1 - a) * plan.U[j] + a * u_next
-        u = u_star + self._gain(x_star) @ (self.x_hat - x_star)
+        u = u_star + self.model.gain(x_star) @ (self.x_hat - x_star)
         self._u_prev = np.clip(u, s.u_min, s.u_upper)
         return self._u_prev
 

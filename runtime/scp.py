@@ -631,6 +631,32 @@ def _nearest(x: np.ndarray, mi: np.ndarray, sw: np.ndarray, pwT: np.ndarray, pw2
 
 
 @nb.njit(cache=True, nogil=True)
+def _feedback(X: np.ndarray, U: np.ndarray, j: int, a: float, x_hat: np.ndarray,
+              mi: np.ndarray, sw: np.ndarray, pwT: np.ndarray, pw2: np.ndarray,
+              v: np.ndarray, gains: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+              out: np.ndarray) -> None:  # pragma: no cover - compiled
+    """:meth:`_Rollout.feedback` into ``out`` (m,); ``v`` is :func:`_nearest`'s scratch."""
+    n, m, T = X.shape[1], U.shape[1], U.shape[0]
+    b = 1.0 - a
+    x_star = np.empty(n)
+    for i in range(n):
+        x_star[i] = b * X[j, i] + a * X[j + 1, i]
+    error = np.empty(n)
+    for i in range(n):
+        error[i] = x_hat[i] - x_star[i]
+    # the same BLAS matrix-vector kernel as numpy's ``G @ error``
+    correction = np.dot(gains[_nearest(x_star, mi, sw, pwT, pw2, v)], error)
+    following = min(j + 1, T - 1)
+    for k in range(m):
+        u = (b * U[j, k] + a * U[following, k]) + correction[k]
+        if u < lo[k]:
+            u = lo[k]
+        if u > hi[k]:
+            u = hi[k]
+        out[k] = u
+
+
+@nb.njit(cache=True, nogil=True)
 def _pwa_rollout(x0: np.ndarray, u: np.ndarray, mi: np.ndarray, sw: np.ndarray,
                  pwT: np.ndarray, pw2: np.ndarray, A: np.ndarray, B: np.ndarray,
                  d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - compiled
@@ -675,8 +701,11 @@ class _Rollout:
         self._A, self._B, self._d = (_vector(a) for a in (dm.A, dm.B, dm.d))
         self._v = np.empty(self._mi.shape[0])
         # Compile (or load the cached code) now, not in the first controller call.
-        self(np.zeros(model.n_state), np.zeros((1, model.n_inputs)))
-        self.nearest(np.zeros(model.n_state))
+        n, m = model.n_state, model.n_inputs
+        self(np.zeros(n), np.zeros((1, m)))
+        self.nearest(np.zeros(n))
+        self.feedback(np.zeros((2, n)), np.zeros((1, m)), 0, 0.0, np.zeros(n),
+                      np.zeros((len(self._pw2), m, n)), np.zeros(m), np.zeros(m))
 
     def __call__(self, x0: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """States (T + 1, n) and regions (T,) of the inputs ``u`` (T, m) from ``x0`` (n,)."""
@@ -686,6 +715,35 @@ class _Rollout:
     def nearest(self, x: np.ndarray) -> int:
         """:meth:`ReducedModel.nearest` of one state ``x`` (n,), compiled: the same point."""
         return _nearest(_vector(x), self._mi, self._sw, self._pwT, self._pw2, self._v)
+
+    def feedback(self, X: np.ndarray, U: np.ndarray, j: int, a: float, x_hat: np.ndarray,
+                 gains: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """The plan's input at ``a`` of its step ``j`` with the gain of the point nearest to
+        the plan's state there, saturated: ``clip(u* + G (x_hat − x*), lo, hi)`` with
+        ``x* = (1 − a) X[j] + a X[j + 1]``, ``u* = (1 − a) U[j] + a U[min(j + 1, T − 1)]``
+        and ``G = gains[nearest(x*)]``; numpy's operations in numpy's order, so the same
+        input to the bit, one compiled call instead of a dozen array operations on the
+        feedback path.
+
+        Parameters
+        ----------
+        X, U : ndarray, shapes (T + 1, n), (T, m)
+            The plan's states and inputs.
+        j : int
+            Its step, 0 <= j < T.
+        a : float
+            Where in the step, 0 <= a <= 1.
+        x_hat : ndarray, shape (n,)
+            The state estimate.
+        gains : ndarray, shape (N, m, n)
+            The points' gains, C order.
+        lo, hi : ndarray, shape (m,)
+            The input limits.
+        """
+        out = np.empty(U.shape[1])
+        _feedback(_vector(X), _vector(U), j, a, _vector(x_hat), self._mi, self._sw,
+                  self._pwT, self._pw2, self._v, gains, lo, hi, out)
+        return out
 
 
 @nb.njit(cache=True, nogil=True)

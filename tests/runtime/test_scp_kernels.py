@@ -208,14 +208,29 @@ def test_no_solve_compiles_a_kernel(pwa, paper_model):
     assert [len(kernel.signatures) for kernel in kernels] == compiled
 
 
-def test_the_feedback_gain_is_the_models_scheduled_gain(pwa):
+def test_the_feedback_input_is_the_numpy_expression_bit_for_bit(pwa):
+    """The compiled input of a plan's step, its gain the model's scheduled one."""
     from softrom.runtime.controller import tpwl_controller
     from softrom.runtime.settings import ControlSettings
     from softrom.runtime.tasks import make_task
 
-    ctrl = tpwl_controller(pwa, ControlSettings().for_robot([6000.0] * 4), make_task("figure8"))
+    s = ControlSettings().for_robot([6000.0] * 4)
+    ctrl = tpwl_controller(pwa, s, make_task("figure8"))
+    assert ctrl._feedback is not None
     rng = np.random.default_rng(8)
-    X = pwa.points[rng.integers(len(pwa.points), size=100)] + rng.standard_normal((100, 42))
-    gains = [ctrl._gain(x) for x in X]
-    assert all(np.array_equal(g, pwa.gain(x)) for g, x in zip(gains, X, strict=True))
-    assert len({pwa.nearest(x) for x in X}) > 5      # scheduled over several points
+    T, n = s.horizon, pwa.n_state
+    seen, clipped = set(), 0
+    for trial in range(200):
+        X = pwa.points[rng.integers(len(pwa.points), size=T + 1)] + rng.standard_normal((T + 1, n))
+        U = rng.uniform(-2000.0, 8000.0, size=(T, 4))
+        x_hat = X[0] + rng.standard_normal(n)
+        j = int(rng.integers(T))
+        a = (0.0, 1.0, float(rng.uniform()))[trial % 3]
+        x_star = (1 - a) * X[j] + a * X[j + 1]
+        u_star = (1 - a) * U[j] + a * U[min(j + 1, T - 1)]
+        want = np.clip(u_star + pwa.gain(x_star) @ (x_hat - x_star), s.u_min, s.u_upper)
+        got = ctrl._feedback(X, U, j, a, x_hat, ctrl._gains, ctrl._lo, ctrl._hi)
+        assert np.array_equal(got, want), (trial, got, want)
+        seen.add(pwa.nearest(x_star))
+        clipped += int(np.any((want == 0.0) | (want == 6000.0)))
+    assert len(seen) > 5 and clipped > 20      # several points' gains, and the limits hit
