@@ -306,7 +306,14 @@ class MPCController(ControllerBase):
         return plan, CallRecord.from_scp(req.t, res, time.perf_counter() - t_call)
 
     def apply(self, t: float) -> np.ndarray:
-        """``u* + G (x_hat - x*)`` from the plan in force at ``t``, saturated."""
+        """``u* + G (x_hat - x*)`` from the plan in force at ``t``, saturated
+        (:meth:`input_at`); the estimator predicts with it."""
+        self._u_prev = self.input_at(t)
+        return self._u_prev
+
+    def input_at(self, t: float) -> np.ndarray:
+        """The input :meth:`apply` gives at ``t`` with the estimate as it stands, changing
+        nothing."""
         s, plan = self.settings, self.plan
         tau = (t - plan.t0) / s.dt
         j = min(int(np.floor(tau + 1e-9)), s.horizon - 1)
@@ -314,15 +321,13 @@ class MPCController(ControllerBase):
         if a > 1.0:     # a plan older than its horizon holds its last knot
             a = 1.0
         if self._feedback is not None:
-            self._u_prev = self._feedback(plan.X, plan.U, j, a, self.x_hat, self._gains,
-                                          self._lo, self._hi)
-            return self._u_prev
+            return self._feedback(plan.X, plan.U, j, a, self.x_hat, self._gains, self._lo,
+                                  self._hi)
         x_star = (1 - a) * plan.X[j] + a * plan.X[j + 1]
         u_next = plan.U[min(j + 1, s.horizon - 1)]
         u_star = (1 - a) * plan.U[j] + a * u_next
         u = u_star + self.model.gain(x_star) @ (self.x_hat - x_star)
-        self._u_prev = np.clip(u, s.u_min, s.u_upper)
-        return self._u_prev
+        return np.clip(u, s.u_min, s.u_upper)
 
     def applied(self, u: np.ndarray) -> None:
         """The input the robot got over the last step (the estimator predicts with it, and

@@ -24,6 +24,7 @@ costs, and never waits for the interpreter a plan holds. The synchronous mode pl
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import os
@@ -300,6 +301,19 @@ class RobotController:
         if elapsed > self.dt:
             self.stats.deadline_misses += 1
         return u.copy()
+
+    def rehearse(self, t: float, y: Any) -> None:
+        """What :meth:`answer` computes of ``(t, y)`` without changing anything (the
+        measurement's checks, the plan's input with the estimate as it stands), the results
+        dropped: a server calls it shortly before the robot's next measurement is due, so
+        that the answer finds its code and data in the caches and its core awake."""
+        _, problem = self._parse(y)
+        ctrl = self.controller
+        input_at = getattr(ctrl, "input_at", None)
+        if problem or input_at is None or getattr(ctrl, "plan", None) is None:
+            return
+        with contextlib.suppress(Exception):     # the answer itself reports a failure
+            input_at(float(t))
 
     def prepare(self) -> None:
         """What the next step needs and the last answer did not: the controller is told

@@ -55,6 +55,9 @@ STOP_GRACE_S = 1.0
 #: the answered measurement and prepares its next step (a request that comes sooner has
 #: them done first).
 AFTER_REPLY_MS = 1
+#: How long (s) before the robot's next request is due (one feedback period after the last
+#: one) a ZeroMQ server rehearses the last answer's decoding and encoding (:meth:`Server.rehearse`).
+REHEARSE_LEAD_S = 0.0015
 
 
 class ServeError(RuntimeError):
@@ -258,6 +261,7 @@ class Server:
         self.u_max = np.asarray(controller.u_max, dtype=float)
         self.requests = self.errors = self.exceptions = 0
         self.stopped = False
+        self._last: tuple[bytes, Reply] | None = None     # what rehearse repeats
         self.interrupted: float | None = None
         self._last_t: float | None = None
         self._pending: tuple[float, np.ndarray] | None = None
@@ -346,12 +350,32 @@ class Server:
         try:
             request = parse_request(data, self.n_points)
         except ProtocolError as exc:
+            self._last = None
             return self.fault(str(exc))
         if request == "reset":
+            self._last = None
             return self.reset()
         if request == "stop":
+            self._last = None
             return self.stop()
-        return self.step(request.t, request.y)
+        reply = self.step(request.t, request.y)
+        self._last = (data, reply)
+        return reply
+
+    def rehearse(self) -> None:
+        """Decode the last measurement answered, let the controller rehearse its answer one
+        period later (``controller.rehearse(t, y)``, if it has one) and encode the reply
+        again, the results dropped (nothing changes): shortly before the robot's next
+        request, this brings the feedback path's code and data back into the caches and its
+        core out of idle, which a request otherwise meets cold."""
+        if self._last is None:
+            return
+        data, reply = self._last
+        request = parse_request(data, self.n_points)      # it was answered: it parses
+        rehearse = getattr(self.controller, "rehearse", None)
+        if rehearse is not None and isinstance(request, Measurement):
+            rehearse(request.t + float(self.controller.dt), request.y)
+        reply.to_json()
 
     def record(self, applied: np.ndarray | None = None, reply: Reply | None = None) -> None:
         """After a reply is sent: let the controller prepare its next step (what the reply
@@ -483,11 +507,21 @@ def _zmq_loop(server: Server, socket: Any, poll_ms: int) -> str:
     if planner is not None:
         poller.register(planner, zmq.POLLIN)
     sent: Reply | None = None      # answered; its recording and next step still to do
+    period = float(server.controller.dt)
+    rehearse_at: float | None = None   # when to rehearse before the next request (perf_counter)
     while True:
         if (server.interrupted is not None
                 and time.monotonic() - server.interrupted > STOP_GRACE_S):
             return "interrupt"
-        events = dict(poller.poll(AFTER_REPLY_MS if sent is not None else poll_ms))
+        timeout = AFTER_REPLY_MS if sent is not None else poll_ms
+        if sent is None and rehearse_at is not None:
+            ahead = rehearse_at - time.perf_counter()
+            if ahead > 1e-3:
+                timeout = min(timeout, int(ahead * 1e3))
+            else:
+                rehearse_at = None
+                server.rehearse()
+        events = dict(poller.poll(timeout))
         if sent is not None:
             # The reply has had the cores to itself on its way to the robot (this
             # process's ZeroMQ thread and the robot's): now the rest of the step, before
@@ -507,6 +541,7 @@ def _zmq_loop(server: Server, socket: Any, poll_ms: int) -> str:
             return "interrupt"
         sent = server.handle(data)
         socket.send(sent.to_json())
+        rehearse_at = time.perf_counter() + period - REHEARSE_LEAD_S
         if server.stopped:
             server.record(reply=sent)
             return "stop"

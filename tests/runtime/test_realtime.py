@@ -194,6 +194,32 @@ def test_an_estimate_prepared_between_steps_is_the_same_to_the_bit(store, linear
     np.testing.assert_array_equal(runs[0][1], runs[1][1])
 
 
+def test_a_rehearsal_between_steps_changes_nothing(store, linear_pwa):
+    """Rehearsing the next answer (as a server does before each request) leaves every
+    estimate and input of the run as they are, to the bit."""
+    runs = []
+    for rehearse in (True, False):
+        plant = ModelPlant(linear_pwa, 0.01, 0.1 ** 0.5, 0)
+        plant.reset()
+        with controller_for(store, "toy", "tpwl") as ctrl:
+            ctrl.reset()
+            xs, us = [], []
+            for k in range(120):
+                y = np.full((5, 3), np.nan) if k % 37 == 5 else _positions(plant)
+                if rehearse:
+                    ctrl.rehearse(k * 0.01, y)
+                u = ctrl.step(k * 0.01, y)
+                if rehearse:
+                    ctrl.rehearse((k + 1) * 0.01, y)
+                xs.append(ctrl.controller.x_hat.copy())
+                us.append(u)
+                plant.step(u)
+        runs.append((np.array(xs), np.array(us)))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    np.testing.assert_array_equal(runs[0][1], runs[1][1])
+    assert np.ptp(runs[0][1], axis=0).max() > 0      # the inputs moved
+
+
 def test_a_robots_jittery_clock_still_replans(store, linear_pwa):
     """Steps that skip a tick (a robot's clock) replan at the next one, not never."""
     plant = ModelPlant(linear_pwa, 0.01, 0.0, 0)

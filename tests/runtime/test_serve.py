@@ -12,6 +12,7 @@ import json
 import os
 import signal
 import threading
+import time
 import tomllib
 import warnings
 from dataclasses import dataclass
@@ -162,6 +163,37 @@ def test_the_server_answers_on_the_feedback_core_and_gives_it_back():
     assert srv.close() == "stop"
     assert where.cores == set(core_split()[0])
     assert os.sched_getaffinity(0) == before
+
+
+def test_a_rehearsal_repeats_the_last_answers_decoding_and_changes_nothing():
+    server = Server(Double())
+    server.rehearse()                                   # nothing answered yet: nothing to do
+    data = json.dumps({"t": 0.0, "y": points(0).tolist()}).encode()
+    reply = server.handle(data)
+    before = (server.requests, server.errors, server.exceptions, list(server.controller.times))
+    server.rehearse()
+    assert (server.requests, server.errors, server.exceptions,
+            list(server.controller.times)) == before
+    assert server.handle(json.dumps({"t": 0.01, "y": points(1).tolist()}).encode()).u == \
+        pytest.approx(np.clip(0.01 + points(1)[:, 0], 0, U_MAX), abs=0, rel=1e-15)
+    assert reply.status == "ok"
+
+
+def test_the_zmq_server_rehearses_before_each_request_at_the_robots_rate():
+    class Counting(Server):
+        rehearsals = 0
+
+        def rehearse(self):
+            Counting.rehearsals += 1
+            super().rehearse()
+
+    srv = ZmqServer(Counting(Double()))
+    for k in range(6):                      # at the controller's rate, 10 ms apart
+        srv.ask({"t": 0.01 * k, "y": points(k).tolist()})
+        time.sleep(0.01)
+    srv.ask({"cmd": "stop"})
+    assert srv.close() == "stop"
+    assert Counting.rehearsals >= 4
 
 
 def test_request_reply_over_zmq_reset_and_stop():
