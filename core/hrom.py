@@ -185,21 +185,10 @@ def element_set(robot: Any) -> tuple[ElementSet, np.ndarray]:
 
 
 @nb.njit(cache=True, nogil=True, fastmath=True, inline="always")
-def _node_positions(q: np.ndarray, ref: np.ndarray, basis: np.ndarray, x: np.ndarray) -> None:
-    """x = q_ref + U q_r at the active nodes (n, 3), mm."""
-    n, r = x.shape[0], q.shape[0]
-    for a in range(n):
-        for i in range(3):
-            s = ref[a, i]
-            for m in range(r):
-                s += basis[a, i, m] * q[m]
-            x[a, i] = s
-
-
-@nb.njit(cache=True, nogil=True, fastmath=True, inline="always")
 def _positions_by_mode(q: np.ndarray, ref: np.ndarray, basis_t: np.ndarray,
                        x: np.ndarray) -> None:
-    """:func:`_node_positions` from the basis by mode, ``basis_t`` (r, ≥ 3n): contiguous
+    """x = q_ref + U q_r at the active nodes (n, 3), mm, from the basis by mode, ``basis_t``
+    (r, ≥ 3n): contiguous
     multiply-adds over all nodes, four modes per pass (one load and store of x per four
     products), where the node-major order needs a short dot product per coordinate."""
     flat, ref_flat = x.reshape(-1), ref.reshape(-1)
@@ -215,25 +204,6 @@ def _positions_by_mode(q: np.ndarray, ref: np.ndarray, basis_t: np.ndarray,
         row = basis_t[m]
         for j in range(n):
             flat[j] += row[j] * qm
-
-
-@nb.njit(cache=True, nogil=True, fastmath=True, inline="always")
-def _element_strain(x: np.ndarray, nodes: np.ndarray, grads: np.ndarray,
-                    strain0: np.ndarray, e: int, rot: np.ndarray, F: np.ndarray,
-                    eps: np.ndarray) -> None:
-    """Element ``e``'s frame R into ``rot``, F = Σ_a x_a g_aᵀ into ``F`` and Rᵀ F − ε_0 (not
-    yet symmetrised) into ``eps``, each (3, 3)."""
-    element_frame(x, nodes[e, 0], nodes[e, 1], nodes[e, 2], rot)
-    for lr in range(3):
-        for k in range(3):
-            s = 0.0
-            for a in range(4):
-                s += x[nodes[e, a], lr] * grads[e, a, k]
-            F[lr, k] = s
-    for i in range(3):
-        for k in range(3):
-            eps[i, k] = (rot[0, i] * F[0, k] + rot[1, i] * F[1, k] + rot[2, i] * F[2, k]
-                         - strain0[e, i, k])
 
 
 #: Elements per block of the element-fastest layouts (:func:`_elastic`). A loop over a block's

@@ -196,7 +196,7 @@ class Planner:
             theirs.close()
         # The worker starts single-threaded: the threads its libraries start later inherit.
         rest = core_split()[1]
-        if rest and hasattr(os, "sched_setaffinity"):
+        if rest:            # empty where the platform cannot tell
             with contextlib.suppress(OSError):
                 os.sched_setaffinity(self._proc.pid, rest)
         self.busy = False

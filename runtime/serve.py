@@ -56,7 +56,7 @@ STOP_GRACE_S = 1.0
 #: them done first).
 AFTER_REPLY_MS = 1
 #: How long (s) before the robot's next request is due (one feedback period after the last
-#: one) a ZeroMQ server rehearses the last answer's decoding and encoding (:meth:`Server.rehearse`).
+#: one) a ZeroMQ server rehearses its last answer (:meth:`Server.rehearse`).
 REHEARSE_LEAD_S = 0.0015
 
 
@@ -347,16 +347,14 @@ class Server:
 
     def handle(self, data: bytes) -> Reply:
         """Answer one request of the ZeroMQ protocol (:func:`parse_request`)."""
+        self._last = None
         try:
             request = parse_request(data, self.n_points)
         except ProtocolError as exc:
-            self._last = None
             return self.fault(str(exc))
         if request == "reset":
-            self._last = None
             return self.reset()
         if request == "stop":
-            self._last = None
             return self.stop()
         reply = self.step(request.t, request.y)
         self._last = (data, reply)
